@@ -1,0 +1,61 @@
+# Viscera developer entry points. Needs: python3 (>= 3.10, with venv), cargo, a C linker.
+#   make test    bootstrap .venv, build the extension, run the Rust and the Python tests (CI runs this)
+#   make run     bootstrap, build, run `python -m viscera`
+#   make bench   bootstrap, build, run benchmarks/*.py
+#   make wheel   build a release wheel into target/wheels
+#   make clean   remove .venv, the in-place extension and caches (keeps cargo's target/)
+
+SHELL := bash
+.SHELLFLAGS := -euo pipefail -c
+.DEFAULT_GOAL := test
+MAKEFLAGS += --no-builtin-rules
+
+PYTHON ?= python3
+VENV := .venv
+VENV_ABS := $(abspath $(VENV))
+PY := $(VENV)/bin/python
+REQUIREMENTS := requirements/dev.txt
+# The stamp is named after the requirements' hash: editing the file re-installs, nothing else does.
+REQ_HASH := $(shell sha256sum $(REQUIREMENTS) | cut -c1-16)
+REQ_STAMP := $(VENV)/.requirements-$(REQ_HASH).stamp
+
+# Same interpreter for maturin and for any cargo build of pyo3, so cargo does not rebuild pyo3
+# because its build configuration changed.
+export PYO3_PYTHON := $(VENV_ABS)/bin/python
+export VIRTUAL_ENV := $(VENV_ABS)
+export PIP_DISABLE_PIP_VERSION_CHECK := 1
+
+.PHONY: test run bench build venv wheel clean
+
+$(PY):
+	$(PYTHON) -m venv $(VENV)
+
+$(REQ_STAMP): $(REQUIREMENTS) | $(PY)
+	rm -f $(VENV)/.requirements-*.stamp
+	$(PY) -m pip install --quiet -r $(REQUIREMENTS)
+	touch $@
+
+venv: $(REQ_STAMP)
+
+# Always handed to maturin: cargo decides what is stale (a no-op build takes a second or two).
+build: venv
+	PIP_QUIET=1 $(VENV)/bin/maturin develop --release --quiet
+
+test: build
+	cargo test --workspace --release
+	$(PY) -m pytest -q
+
+run: build
+	$(PY) -m viscera
+
+bench: build
+	@shopt -s nullglob; files=(benchmarks/*.py); \
+	if (( $${#files[@]} == 0 )); then echo "no benchmarks/*.py yet"; exit 0; fi; \
+	for f in "$${files[@]}"; do echo "== $$f"; $(PY) "$$f"; done
+
+wheel: venv
+	$(VENV)/bin/maturin build --release --out target/wheels
+
+clean:
+	rm -rf $(VENV) .pytest_cache python/viscera/_core*.so
+	find python tests -name __pycache__ -type d -prune -exec rm -rf {} +

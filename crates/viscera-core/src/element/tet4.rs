@@ -1,0 +1,107 @@
+//! Total-Lagrangian linear tetrahedron (one integration point, exact for constant strain).
+//!
+//! F = sum_a x_a ⊗ dN_a/dX,  C = F^T F,  E = (C - I)/2.
+//! Internal force  f_a = V0 F S dN_a/dX.
+//! Tangent  K_ab = V0 [ B_a^T D B_b + (dN_a/dX · S dN_b/dX) I ]   (material + geometric part),
+//! with B_a the 6 x 3 strain-displacement matrix of node a in Voigt order [11,22,33,12,23,13]
+//! (Bathe, Finite Element Procedures, 1996, sec. 6.2.3; Bonet & Wood 2008, ch. 9).
+
+use nalgebra::{SMatrix, SVector};
+
+use crate::material::{Mat3, Mat6};
+
+/// 12 x 12 element matrix (node-major: dof 3a + i).
+pub(crate) type Mat12 = SMatrix<f64, 12, 12>;
+/// 12-vector (node-major).
+pub(crate) type Vec12 = SVector<f64, 12>;
+
+/// Reference gradients of the four shape functions, dN_a/dX [1/m], and the reference volume.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Tet4Geometry {
+    pub grad: [[f64; 3]; 4],
+    pub vol0: f64,
+}
+
+impl Tet4Geometry {
+    /// Computes dN_a/dX from the reference nodes: the rows of J^{-1} with J = [X1-X0, X2-X0, X3-X0]
+    /// (columns), and dN_0 = -(dN_1 + dN_2 + dN_3).
+    pub fn new(x: &[[f64; 3]; 4]) -> Self {
+        let j = Mat3::from_fn(|i, k| x[k + 1][i] - x[0][i]);
+        let vol0 = j.determinant() / 6.0;
+        // The mesh has been validated (vol0 > 0), so J is invertible.
+        let jinv = j.try_inverse().unwrap_or_else(Mat3::zeros);
+        let mut grad = [[0.0; 3]; 4];
+        for a in 1..4 {
+            for i in 0..3 {
+                grad[a][i] = jinv[(a - 1, i)];
+            }
+        }
+        for i in 0..3 {
+            grad[0][i] = -(grad[1][i] + grad[2][i] + grad[3][i]);
+        }
+        Self { grad, vol0 }
+    }
+
+    /// F = sum_a x_a ⊗ dN_a/dX for current nodal positions x.
+    #[inline]
+    pub fn deformation_gradient(&self, x: &[[f64; 3]; 4]) -> Mat3 {
+        let mut f = Mat3::zeros();
+        for a in 0..4 {
+            for i in 0..3 {
+                for k in 0..3 {
+                    f[(i, k)] += x[a][i] * self.grad[a][k];
+                }
+            }
+        }
+        f
+    }
+
+    /// Internal force V0 F S dN_a/dX and, when `d` is given, the tangent
+    /// V0 [B^T D B + G] for a stress S and material tangent D at deformation F.
+    pub fn force_and_tangent(&self, f: &Mat3, s: &Mat3, d: Option<&Mat6>) -> (Vec12, Option<Mat12>) {
+        let v0 = self.vol0;
+        let mut force = Vec12::zeros();
+        let fs = f * s;
+        for a in 0..4 {
+            let g = self.grad[a];
+            for i in 0..3 {
+                force[3 * a + i] = v0 * (fs[(i, 0)] * g[0] + fs[(i, 1)] * g[1] + fs[(i, 2)] * g[2]);
+            }
+        }
+        let Some(d) = d else { return (force, None) };
+        // B (6 x 12): variation of the Green-Lagrange strain (engineering shear) per nodal dof.
+        let mut b = SMatrix::<f64, 6, 12>::zeros();
+        for a in 0..4 {
+            let g = self.grad[a];
+            for k in 0..3 {
+                let c = 3 * a + k;
+                b[(0, c)] = f[(k, 0)] * g[0];
+                b[(1, c)] = f[(k, 1)] * g[1];
+                b[(2, c)] = f[(k, 2)] * g[2];
+                b[(3, c)] = f[(k, 0)] * g[1] + f[(k, 1)] * g[0];
+                b[(4, c)] = f[(k, 1)] * g[2] + f[(k, 2)] * g[1];
+                b[(5, c)] = f[(k, 0)] * g[2] + f[(k, 2)] * g[0];
+            }
+        }
+        let db = d * b;
+        let mut k = b.transpose() * db;
+        // Geometric stiffness: (dN_a · S dN_b) on the 3 x 3 diagonal of each block.
+        for a in 0..4 {
+            let ga = self.grad[a];
+            let sga = [
+                s[(0, 0)] * ga[0] + s[(1, 0)] * ga[1] + s[(2, 0)] * ga[2],
+                s[(0, 1)] * ga[0] + s[(1, 1)] * ga[1] + s[(2, 1)] * ga[2],
+                s[(0, 2)] * ga[0] + s[(1, 2)] * ga[1] + s[(2, 2)] * ga[2],
+            ];
+            for bn in 0..4 {
+                let gb = self.grad[bn];
+                let gsg = sga[0] * gb[0] + sga[1] * gb[1] + sga[2] * gb[2];
+                for i in 0..3 {
+                    k[(3 * a + i, 3 * bn + i)] += gsg;
+                }
+            }
+        }
+        k *= v0;
+        (force, Some(k))
+    }
+}

@@ -1,0 +1,193 @@
+//! Reduced polynomial (generalised Yeoh) law: Wbar = sum_{i=1..N} C_i0 (Ibar1 - 3)^i.
+
+use super::invariants::{isochoric_response, IsochoricDerivatives};
+use super::volumetric::check_kappa;
+use super::{ElasticResponse, Hyperelastic, Mat3, VolumetricLaw, VolumetricResponse};
+use crate::error::{Error, Result};
+
+/// Most terms accepted (C10 .. C60), as in Abaqus.
+const MAX_TERMS: usize = 6;
+/// Range of Ibar1 - 3 over which dWbar/dIbar1 > 0 is required (Ibar1 = 53 is a uniaxial stretch of
+/// about 7.2, far beyond soft tissue).
+const STABILITY_RANGE: f64 = 50.0;
+/// Grid intervals for the stability check (step 0.005 in Ibar1).
+const STABILITY_STEPS: usize = 10_000;
+
+/// Reduced polynomial law (Rivlin's polynomial with C_ij = 0 for j > 0; Holzapfel 2000,
+/// ch. 6; Yeoh 1993):
+///
+/// W_e = Wbar(Ibar1) = sum_{i=1..N} C_i0 (Ibar1 - 3)^i,  N = 1..=6,  U(J) from a [`VolumetricLaw`].
+///
+/// N = 1 is the isochoric neo-Hookean law, N = 3 the Yeoh law. Small-strain moduli:
+/// mu = 2 C10, kappa as given.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ReducedPolynomial {
+    /// C_10 .. C_N0 \[Pa\]; entries past `n` are zero.
+    c: [f64; MAX_TERMS],
+    n: usize,
+    kappa: f64,
+    volumetric: VolumetricLaw,
+}
+
+/// Parameter name of coefficient index i (0-based): C10, C20, ...
+fn coefficient_name(i: usize) -> String {
+    format!("C{}0", i + 1)
+}
+
+impl ReducedPolynomial {
+    /// Law with coefficients C10, C20, ... \[Pa\] (1 to 6 of them), bulk modulus `kappa` \[Pa\] and
+    /// volumetric energy `volumetric`.
+    ///
+    /// # Errors
+    ///
+    /// [`Error::Material`] for no or more than 6 coefficients, non-finite values,
+    /// C10 <= 0 (mu = 2 C10 must be positive), kappa <= 0, and energies with dWbar/dIbar1 <= 0
+    /// anywhere for Ibar1 in [3, 53] (checked on a grid of step 0.005). The last condition keeps
+    /// the generalised shear modulus positive; fits with negative higher-order terms often break
+    /// it at moderate stretch, where Newton then diverges.
+    pub fn new(coefficients: &[f64], kappa: f64, volumetric: VolumetricLaw) -> Result<Self> {
+        let n = coefficients.len();
+        if n == 0 || n > MAX_TERMS {
+            return Err(Error::Material(format!(
+                "reduced polynomial needs 1 to {MAX_TERMS} coefficients C10 .. C60, got {n}: pass \
+                 [C10] for neo-Hookean, [C10, C20, C30] for Yeoh"
+            )));
+        }
+        for (i, &ci) in coefficients.iter().enumerate() {
+            if !ci.is_finite() {
+                return Err(Error::Material(format!(
+                    "{} = {ci} Pa is not a finite number: give every coefficient in Pa",
+                    coefficient_name(i)
+                )));
+            }
+        }
+        let c10 = coefficients[0];
+        if c10 <= 0.0 {
+            return Err(Error::Material(format!(
+                "C10 = {c10} Pa must be positive: it is half the initial shear modulus (mu = 2 C10)"
+            )));
+        }
+        check_kappa(kappa)?;
+
+        let mut c = [0.0; MAX_TERMS];
+        c[..n].copy_from_slice(coefficients);
+        let law = ReducedPolynomial { c, n, kappa, volumetric };
+
+        // Drucker-type check along Ibar1: the energy must keep increasing with Ibar1.
+        for k in 0..=STABILITY_STEPS {
+            let x = STABILITY_RANGE * k as f64 / STABILITY_STEPS as f64;
+            let (_, d1, _) = law.wbar(x);
+            if d1 <= 0.0 || !d1.is_finite() {
+                let negative: Vec<String> = (0..n).filter(|&i| coefficients[i] < 0.0).map(coefficient_name).collect();
+                return Err(Error::Material(format!(
+                    "unstable reduced polynomial: dW/dIbar1 = {d1:.4e} Pa <= 0 at Ibar1 = {:.3} \
+                     (coefficients C10 .. C{n}0 = {coefficients:?} Pa); the energy must increase \
+                     with Ibar1 for Ibar1 in [3, {}]. Reduce the magnitude of the negative \
+                     coefficient(s) {} or refit with non-negative coefficients",
+                    3.0 + x,
+                    3.0 + STABILITY_RANGE,
+                    negative.join(", ")
+                )));
+            }
+        }
+        Ok(law)
+    }
+
+    /// Human liver (Nava et al. 2008, in vivo aspiration; the law of the founding paper):
+    /// C10 .. C50 = 0.8838, 1.7079, 1.4499, 2.6918, 1.7575 kPa, kappa = 1000 mu with
+    /// mu = 2 C10 = 1.7676 kPa (Poisson's ratio nu = (3 kappa - 2 mu) / (6 kappa + 2 mu) ≈ 0.4995),
+    /// Simo-Taylor volumetric energy.
+    ///
+    /// These C_i0 are the instantaneous moduli: the paper's Prony series is normalised with
+    /// G(0) = 1, so the relaxed law scales them by G(infinity).
+    pub fn liver() -> Self {
+        const C: [f64; 5] = [883.8, 1707.9, 1449.9, 2691.8, 1757.5];
+        let mut c = [0.0; MAX_TERMS];
+        c[..C.len()].copy_from_slice(&C);
+        ReducedPolynomial { c, n: C.len(), kappa: 1000.0 * 2.0 * C[0], volumetric: VolumetricLaw::default() }
+    }
+
+    /// C10 .. C_N0 \[Pa\].
+    pub fn coefficients(&self) -> &[f64] {
+        &self.c[..self.n]
+    }
+
+    /// Bulk modulus kappa \[Pa\].
+    pub fn kappa(&self) -> f64 {
+        self.kappa
+    }
+
+    /// Form of U(J).
+    pub fn volumetric_law(&self) -> VolumetricLaw {
+        self.volumetric
+    }
+
+    /// (Wbar, dWbar/dIbar1, d^2Wbar/dIbar1^2) at x = Ibar1 - 3, by Horner's rule:
+    /// Wbar = sum C_i0 x^i, Wbar' = sum i C_i0 x^(i-1), Wbar'' = sum i (i-1) C_i0 x^(i-2).
+    #[inline]
+    fn wbar(&self, x: f64) -> (f64, f64, f64) {
+        let (mut w, mut d1, mut d2) = (0.0, 0.0, 0.0);
+        for i in (0..self.n).rev() {
+            let p = (i + 1) as f64; // power of x carried by c[i]
+            w = w * x + self.c[i];
+            d1 = d1 * x + p * self.c[i];
+            if i > 0 {
+                d2 = d2 * x + p * (p - 1.0) * self.c[i];
+            }
+        }
+        (w * x, d1, d2)
+    }
+}
+
+impl Hyperelastic for ReducedPolynomial {
+    fn name(&self) -> &'static str {
+        "reduced_polynomial"
+    }
+
+    /// Isochoric part Wbar(Ibar1) through [`isochoric_response`].
+    #[inline]
+    fn element_part(&self, c: &Mat3) -> ElasticResponse {
+        isochoric_response(c, |ib1, _| {
+            let (w, d1, d2) = self.wbar(ib1 - 3.0);
+            IsochoricDerivatives { value: w, first: [d1, 0.0], second: [[d2, 0.0], [0.0, 0.0]] }
+        })
+    }
+
+    #[inline]
+    fn volumetric(&self, j: f64) -> VolumetricResponse {
+        self.volumetric.eval(self.kappa, j)
+    }
+
+    /// mu = 2 C10.
+    fn shear_modulus(&self) -> f64 {
+        2.0 * self.c[0]
+    }
+
+    fn bulk_modulus(&self) -> f64 {
+        self.kappa
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn liver_passes_its_own_validation() {
+        let l = ReducedPolynomial::liver();
+        let checked = ReducedPolynomial::new(l.coefficients(), l.kappa(), l.volumetric_law()).unwrap();
+        assert_eq!(checked, l);
+    }
+
+    #[test]
+    fn horner_matches_power_sums() {
+        let l = ReducedPolynomial::new(&[1.0, -0.2, 0.3, 0.04, 0.005, 0.0006], 1.0, VolumetricLaw::Quadratic).unwrap();
+        let x: f64 = 0.7;
+        let c = l.coefficients();
+        let w: f64 = (0..6).map(|i| c[i] * x.powi(i as i32 + 1)).sum();
+        let d1: f64 = (0..6).map(|i| (i + 1) as f64 * c[i] * x.powi(i as i32)).sum();
+        let d2: f64 = (1..6).map(|i| ((i + 1) * i) as f64 * c[i] * x.powi(i as i32 - 1)).sum();
+        let (hw, h1, h2) = l.wbar(x);
+        assert!((hw - w).abs() < 1e-14 && (h1 - d1).abs() < 1e-14 && (h2 - d2).abs() < 1e-14);
+    }
+}

@@ -1,0 +1,6 @@
+//! Tetrahedral meshes: validation on construction, reference geometry, quality measures.
+
+mod generate;
+pub(crate) mod tet_mesh;
+
+pub use tet_mesh::TetMesh;

@@ -1,0 +1,93 @@
+//! Solver and analysis parameters: plain structs with `Default`; every field documents its
+//! default, range and unit.
+
+use crate::error::{Error, Result};
+
+/// Newton-Raphson settings.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NewtonParams {
+    /// Iterations per step before the step is cut back. Default 25, range >= 1.
+    pub max_iterations: usize,
+    /// Relative tolerance on the free-dof residual norm, relative to the larger of the external
+    /// and internal force norms. Default 1e-9, range [1e-14, 1e-2].
+    pub rtol: f64,
+    /// Absolute residual tolerance [N]. Default 0.
+    pub atol: f64,
+    /// Projection line search (Bonet & Wood 2008, sec. 7.5.1) on every iteration after the first.
+    /// Default true.
+    pub line_search: bool,
+    /// How many times a failing step is halved before giving up. Default 10, range >= 0.
+    pub max_cutbacks: usize,
+}
+
+impl Default for NewtonParams {
+    fn default() -> Self {
+        Self { max_iterations: 25, rtol: 1e-9, atol: 0.0, line_search: true, max_cutbacks: 10 }
+    }
+}
+
+impl NewtonParams {
+    /// Checks ranges.
+    pub fn validate(&self) -> Result<()> {
+        if self.max_iterations == 0 {
+            return Err(Error::Parameter("max_iterations must be at least 1".into()));
+        }
+        if !(self.rtol >= 1e-14 && self.rtol <= 1e-2) {
+            return Err(Error::Parameter(format!(
+                "rtol = {} is outside [1e-14, 1e-2]: below 1e-14 round-off prevents convergence",
+                self.rtol
+            )));
+        }
+        if !(self.atol >= 0.0 && self.atol.is_finite()) {
+            return Err(Error::Parameter(format!("atol = {} N must be a finite non-negative force", self.atol)));
+        }
+        Ok(())
+    }
+}
+
+/// Newmark time integration and Rayleigh damping for implicit dynamics.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DynamicParams {
+    /// Newmark beta. Default 0.25 (average acceleration: unconditionally stable, no numerical
+    /// damping). Range (0, 0.5].
+    pub beta: f64,
+    /// Newmark gamma. Default 0.5. Range [0.5, 1]; gamma > 0.5 adds numerical damping.
+    pub gamma: f64,
+    /// Mass-proportional Rayleigh damping alpha [1/s]. Default 0.
+    pub alpha_mass: f64,
+    /// Stiffness-proportional Rayleigh damping beta [s], on the initial (small-strain)
+    /// stiffness. Default 0.
+    pub beta_stiffness: f64,
+}
+
+impl Default for DynamicParams {
+    fn default() -> Self {
+        Self { beta: 0.25, gamma: 0.5, alpha_mass: 0.0, beta_stiffness: 0.0 }
+    }
+}
+
+impl DynamicParams {
+    /// Checks ranges.
+    pub fn validate(&self) -> Result<()> {
+        if !(self.beta > 0.0 && self.beta <= 0.5) {
+            return Err(Error::Parameter(format!("Newmark beta = {} must be in (0, 0.5]", self.beta)));
+        }
+        if !(self.gamma >= 0.5 && self.gamma <= 1.0) {
+            return Err(Error::Parameter(format!("Newmark gamma = {} must be in [0.5, 1]", self.gamma)));
+        }
+        if !(self.alpha_mass >= 0.0 && self.beta_stiffness >= 0.0) {
+            return Err(Error::Parameter("Rayleigh damping coefficients must be non-negative".into()));
+        }
+        Ok(())
+    }
+}
+
+/// Which elastic response a static analysis uses for a viscoelastic material.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ElasticLimit {
+    /// The instantaneous response (G(0) = 1): the elastic law as given.
+    #[default]
+    Instantaneous,
+    /// The fully relaxed response: the element (shear) part scaled by g_inf.
+    LongTerm,
+}

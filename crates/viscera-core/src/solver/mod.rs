@@ -1,0 +1,8 @@
+//! Nonlinear and linear solvers: the Newton-Raphson step with line search and cut-back, and the
+//! sparse direct solve.
+
+pub(crate) mod linear;
+pub(crate) mod newton;
+
+pub use linear::Timings;
+pub use newton::{Solver, StepInfo};

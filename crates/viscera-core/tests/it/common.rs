@@ -1,0 +1,66 @@
+//! Shared meshes and materials for the integration tests.
+
+use std::sync::Arc;
+
+use viscera_core::material::{CompressibleNeoHookean, Hyperelastic, MooneyRivlin, ReducedPolynomial, VolumetricLaw};
+use viscera_core::mesh::TetMesh;
+
+/// Deterministic pseudo-random numbers in [-1, 1) (SplitMix64), so tests never depend on a crate.
+pub struct Rng(pub u64);
+impl Rng {
+    pub fn next(&mut self) -> f64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^= z >> 31;
+        (z >> 11) as f64 / (1u64 << 52) as f64 - 1.0
+    }
+}
+
+/// A box of n^3 Kuhn cells of side l whose nodes are moved by up to `amp` cell sizes: interior
+/// nodes in all directions, face nodes only within their face (the box stays a box), so the
+/// mesh is irregular (unstructured-like) but its boundary planes stay exact.
+pub fn distorted_box(n: [usize; 3], l: [f64; 3], amp: f64, seed: u64) -> TetMesh {
+    let base = TetMesh::box_grid(n, l).unwrap();
+    let h = [l[0] / n[0] as f64, l[1] / n[1] as f64, l[2] / n[2] as f64];
+    let mut rng = Rng(seed);
+    let offsets: Vec<[f64; 3]> = base
+        .points()
+        .iter()
+        .map(|p| {
+            let mut d = [0.0; 3];
+            for i in 0..3 {
+                let r = rng.next();
+                let on_face = p[i].abs() < 1e-12 || (p[i] - l[i]).abs() < 1e-12;
+                if !on_face {
+                    d[i] = amp * h[i] * r;
+                }
+            }
+            d
+        })
+        .collect();
+    base.perturbed(|a, _| offsets[a]).unwrap()
+}
+
+/// Every element law with a label: the liver law, a Yeoh, Mooney-Rivlin, compressible neo-Hookean.
+pub fn materials() -> Vec<(&'static str, Arc<dyn Hyperelastic>)> {
+    vec![
+        ("liver reduced polynomial", Arc::new(ReducedPolynomial::liver())),
+        ("yeoh", Arc::new(ReducedPolynomial::new(&[500.0, 80.0, 10.0], 2.0e4, VolumetricLaw::LogSquared).unwrap())),
+        ("mooney-rivlin", Arc::new(MooneyRivlin::new(400.0, 150.0, 1.0e4, VolumetricLaw::Quadratic).unwrap())),
+        ("compressible neo-Hookean", Arc::new(CompressibleNeoHookean::from_young_poisson(5000.0, 0.3).unwrap())),
+    ]
+}
+
+/// Nodes with coordinate `axis` equal to `value` (within 1e-9).
+pub fn nodes_at(mesh: &TetMesh, axis: usize, value: f64) -> Vec<usize> {
+    (0..mesh.n_nodes()).filter(|&a| (mesh.points()[a][axis] - value).abs() < 1e-9).collect()
+}
+
+/// Relative difference ||a - b|| / ||b||.
+pub fn rel_diff(a: &[f64], b: &[f64]) -> f64 {
+    let num: f64 = a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum();
+    let den: f64 = b.iter().map(|y| y * y).sum();
+    (num / den).sqrt()
+}

@@ -1,0 +1,10 @@
+//! Integration tests, one binary; modules mirror `src/`.
+
+mod common;
+
+mod analysis;
+mod element;
+mod locking;
+mod material;
+mod mesh;
+mod viscous;

@@ -1,0 +1,111 @@
+//! Quasi-linear viscoelasticity: step-stretch relaxation follows G(t) for any time step, creep
+//! under a constant load tends to the long-term elastic solution.
+
+use std::sync::Arc;
+
+use viscera_core::material::ReducedPolynomial;
+use viscera_core::mesh::TetMesh;
+use viscera_core::{Dirichlet, ElasticLimit, Load, Model, NewtonParams, Prony, Solver, State, TimeFunction};
+
+use crate::common::{distorted_box, nodes_at};
+
+fn symmetric_cube(mesh: &TetMesh) -> Vec<Dirichlet> {
+    (0..3)
+        .map(|axis| {
+            let mut dofs = [false; 3];
+            dofs[axis] = true;
+            Dirichlet { nodes: nodes_at(mesh, axis, 0.0), dofs, value: [0.0; 3], time: TimeFunction::Constant }
+        })
+        .collect()
+}
+
+/// sigma_xx(t) of a liver cube held at stretch 1.2 from t = 0, sampled after every step.
+fn relaxation(dt: f64, t_end: f64) -> Vec<(f64, f64)> {
+    let mesh = distorted_box([2, 2, 2], [1.0, 1.0, 1.0], 0.2, 3);
+    let mut b = Model::builder(mesh.clone(), Arc::new(ReducedPolynomial::liver())).viscoelastic(Prony::liver());
+    for bc in symmetric_cube(&mesh) {
+        b = b.dirichlet(bc);
+    }
+    let model = b
+        .dirichlet(Dirichlet {
+            nodes: nodes_at(&mesh, 0, 1.0),
+            dofs: [true, false, false],
+            value: [0.2, 0.0, 0.0],
+            time: TimeFunction::Step { t0: 0.0 },
+        })
+        .build()
+        .unwrap();
+    let mut state = State::new(&model);
+    let mut out = Vec::new();
+    let mut solver = Solver::new(NewtonParams { rtol: 1e-11, ..Default::default() });
+    solver
+        .run_quasi_static(&model, &mut state, t_end, dt, 4, |s, _| {
+            let f = model.fields(s).unwrap();
+            let mean = f.cauchy.iter().map(|c| c[0]).sum::<f64>() / f.cauchy.len() as f64;
+            out.push((s.time(), mean));
+        })
+        .unwrap();
+    out
+}
+
+#[test]
+fn step_stretch_relaxation_follows_the_prony_series_for_any_step_size() {
+    let g = Prony::liver();
+    assert!((g.g_inf() - 0.3461).abs() < 1e-12);
+    for dt in [0.05, 0.5, 2.5] {
+        let history = relaxation(dt, 30.0);
+        let sigma0 = history.iter().rev().find(|(t, _)| *t == 0.0).expect("instantaneous response at t = 0").1;
+        // Instantaneous stress of the elastic law (compressible, kappa = 1000 mu) at l = 1.2.
+        assert!((sigma0 / 1589.56 - 1.0).abs() < 1e-3, "sigma(0+) = {sigma0}");
+        let mut checked = 0;
+        for &(t, s) in history.iter().filter(|(t, _)| *t > 0.0) {
+            let expected = g.relaxation(t);
+            let err = (s / sigma0 - expected).abs() / expected;
+            assert!(err < 5e-3, "dt = {dt}: t = {t}: sigma/sigma0 = {:.5} vs G(t) = {expected:.5}", s / sigma0);
+            checked += 1;
+        }
+        assert!(checked >= 12, "dt = {dt}: only {checked} samples");
+        assert!((history.last().unwrap().0 - 30.0).abs() < 1e-12);
+    }
+}
+
+#[test]
+fn creep_under_constant_load_tends_to_the_long_term_elastic_solution() {
+    let mesh = distorted_box([2, 2, 2], [1.0, 1.0, 1.0], 0.2, 9);
+    let faces: Vec<[usize; 3]> =
+        mesh.boundary_faces().into_iter().filter(|f| f.iter().all(|&a| (mesh.points()[a][0] - 1.0).abs() < 1e-12)).collect();
+    let mut b = Model::builder(mesh.clone(), Arc::new(ReducedPolynomial::liver())).viscoelastic(Prony::liver());
+    for bc in symmetric_cube(&mesh) {
+        b = b.dirichlet(bc);
+    }
+    // 20 Pa: a small load (strain ~ 0.4% instantaneously, ~1.1% relaxed).
+    let model = b
+        .load(Load::Traction { faces, traction: [20.0, 0.0, 0.0], time: TimeFunction::Step { t0: 0.0 } })
+        .build()
+        .unwrap();
+    let tip = nodes_at(&mesh, 0, 1.0);
+    let ux = |s: &State| tip.iter().map(|&a| s.displacement()[3 * a]).sum::<f64>() / tip.len() as f64;
+
+    let mut state = State::new(&model);
+    let mut history = Vec::new();
+    Solver::default()
+        .run_quasi_static(&model, &mut state, 80.0, 0.5, 2, |s, _| history.push((s.time(), ux(s))))
+        .unwrap();
+    let mut long_term = State::new(&model);
+    Solver::default().solve_static(&model, &mut long_term, 2, ElasticLimit::LongTerm).unwrap();
+    let mut instantaneous = State::new(&model);
+    Solver::default().solve_static(&model, &mut instantaneous, 2, ElasticLimit::Instantaneous).unwrap();
+
+    // Creep is monotonic and starts at the instantaneous response.
+    let u0 = history.iter().rev().find(|(t, _)| *t == 0.0).unwrap().1;
+    assert!((u0 / ux(&instantaneous) - 1.0).abs() < 1e-6);
+    for w in history.windows(2) {
+        assert!(w[1].1 >= w[0].1 - 1e-15, "creep not monotonic at t = {}", w[1].0);
+    }
+    // After 80 s (11.6 tau_2) it has reached the long-term solution.
+    let u_end = ux(&state);
+    assert!((u_end / ux(&long_term) - 1.0).abs() < 2e-3, "u(80 s) = {u_end} vs long-term {}", ux(&long_term));
+    // Nearly incompressible and small strain: the ratio approaches 1/g_inf = 2.89.
+    let ratio = u_end / u0;
+    assert!((ratio * Prony::liver().g_inf() - 1.0).abs() < 0.03, "creep ratio {ratio}");
+}

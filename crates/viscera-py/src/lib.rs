@@ -1,0 +1,88 @@
+//! `viscera._core`: the compiled half of the `viscera` Python package (python/viscera is the other).
+//!
+//! Pattern for every binding that does real work: convert the numpy inputs into owned Rust data
+//! while attached to the interpreter (`convert`), run the core with the GIL released
+//! (`py.detach(|| ...)`), map its error with `error::to_pyerr`, and build numpy outputs.
+//! Functions whose names start with `_selftest_` exist only for tests/test_packaging.py.
+
+use pyo3::exceptions::PyValueError;
+use pyo3::prelude::*;
+
+pub mod convert;
+pub mod error;
+
+pub use error::to_pyerr;
+
+/// Sum of all coordinates of an `(n, 3)` float64 array, computed with the GIL released.
+#[pyfunction]
+fn _selftest_sum(py: Python<'_>, points: &Bound<'_, PyAny>) -> PyResult<f64> {
+    let points = convert::read_points(points, "points")?;
+    Ok(py.detach(move || points.iter().flatten().sum()))
+}
+
+/// `(nodes (n, 3) float64, flattened tet indices (4 m,) float64)`.
+type Roundtrip<'py> = (
+    Bound<'py, numpy::PyArray2<f64>>,
+    Bound<'py, numpy::PyArray1<f64>>,
+);
+
+/// Reads nodes `(n, 3)` float64 and tets `(m, 4)` int32/int64 and returns them as
+/// `(nodes (n, 3) float64, tet indices flattened to (4 m,) float64)`.
+#[pyfunction]
+fn _selftest_roundtrip<'py>(
+    py: Python<'py>,
+    nodes: &Bound<'py, PyAny>,
+    tets: &Bound<'py, PyAny>,
+) -> PyResult<Roundtrip<'py>> {
+    let nodes = convert::read_points(nodes, "nodes")?;
+    let tets = convert::read_tets(tets, "tets")?;
+    let flat: Vec<f64> = tets.iter().flatten().map(|&i| i as f64).collect();
+    Ok((
+        convert::points_to_numpy(py, nodes),
+        convert::vec_to_numpy(py, flat),
+    ))
+}
+
+/// Raises the Python exception that `to_pyerr` maps the named `viscera_core::Error` variant to.
+#[pyfunction]
+fn _selftest_raise(variant: &str) -> PyResult<()> {
+    use viscera_core::Error;
+    let text = || format!("selftest {variant}");
+    let e = match variant {
+        "Mesh" => Error::Mesh(text()),
+        "BadElements" => Error::BadElements {
+            kind: "inverted",
+            count: 2,
+            elements: vec![3, 7],
+            hint: "selftest hint",
+        },
+        "Material" => Error::Material(text()),
+        "BoundaryCondition" => Error::BoundaryCondition(text()),
+        "Parameter" => Error::Parameter(text()),
+        "Singular" => Error::Singular(text()),
+        "Inverted" => Error::Inverted {
+            element: 5,
+            jacobian: -0.25,
+            time: 0.5,
+        },
+        "NotConverged" => Error::NotConverged {
+            time: 1.5,
+            cutbacks: 4,
+            dt: 1e-3,
+            reason: text(),
+        },
+        "StateMismatch" => Error::StateMismatch(text()),
+        other => return Err(PyValueError::new_err(format!("unknown variant {other:?}"))),
+    };
+    Err(to_pyerr(e))
+}
+
+#[pymodule]
+fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    error::register(m)?;
+    m.add_function(wrap_pyfunction!(_selftest_sum, m)?)?;
+    m.add_function(wrap_pyfunction!(_selftest_roundtrip, m)?)?;
+    m.add_function(wrap_pyfunction!(_selftest_raise, m)?)?;
+    Ok(())
+}

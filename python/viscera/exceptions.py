@@ -1,0 +1,118 @@
+"""Exceptions raised by viscera.
+
+Every error from the engine is an instance of :class:`VisceraError`, and each kind of problem has
+exactly one class, so ``except viscera.MeshError:`` catches precisely the mesh problems. The four
+classes for bad *input* (:class:`MeshError`, :class:`MaterialError`,
+:class:`BoundaryConditionError`, :class:`ParameterError`) are also :class:`ValueError`\\ s, so code
+that validates arguments generically keeps working. The message always says what is wrong and how
+to fix it.
+
+The classes are defined in the compiled module :mod:`viscera._core` (their ``__module__``); this
+module re-exports them and documents when each one is raised.
+"""
+
+from __future__ import annotations
+
+from viscera import _core
+
+VisceraError = _core.VisceraError
+VisceraError.__doc__ = """Base class of every error raised by viscera.
+
+Catch this to handle any failure of the engine; it is never raised itself.
+"""
+
+MeshError = _core.MeshError
+MeshError.__doc__ = """The mesh is unusable as given (also a ValueError).
+
+Raised when building a model from nodes and tetrahedra that cannot form a valid mesh: fewer than
+4 nodes or no tetrahedron, a non-finite coordinate, a node index out of range (indices are
+0-based), a tetrahedron repeating a node, or nodes that belong to no tetrahedron. Fix the input
+mesh. (Arrays of the wrong shape or dtype are rejected earlier with a plain ValueError.)
+"""
+
+BadElementsError = _core.BadElementsError
+BadElementsError.__doc__ = """The reference mesh has inverted or degenerate tetrahedra.
+
+Raised when building a model whose reference configuration contains tetrahedra with negative
+(``kind == "inverted"``) or near-zero (``kind == "degenerate"``) volume. Attributes:
+
+* ``kind`` (str): ``"inverted"`` or ``"degenerate"``;
+* ``count`` (int): how many elements are affected in total;
+* ``elements`` (list[int]): the first affected element indices (at most 20).
+
+Inverted elements usually mean the node order of some tetrahedra is flipped; degenerate ones
+need remeshing.
+"""
+
+MaterialError = _core.MaterialError
+MaterialError.__doc__ = """A material parameter is out of its physical range (also a ValueError).
+
+Raised when a material law or model is created with, e.g., a non-positive shear or bulk modulus,
+a non-positive or non-finite density, or a Prony series whose terms are negative, have
+non-positive time constants, or sum to 1 or more.
+"""
+
+BoundaryConditionError = _core.BoundaryConditionError
+BoundaryConditionError.__doc__ = """A boundary condition or load is inconsistent (also a ValueError).
+
+Raised when a displacement constraint or load refers to nodes or faces that do not exist, has no
+nodes, has a non-finite value, or when a surface load is put on a face that is not on the
+boundary of the mesh.
+"""
+
+ParameterError = _core.ParameterError
+ParameterError.__doc__ = """Solver or analysis settings are out of range (also a ValueError).
+
+Raised when, e.g., the number of load steps, the time step, tolerances or iteration limits are
+non-positive or otherwise invalid.
+"""
+
+SingularError = _core.SingularError
+SingularError.__doc__ = """The stiffness matrix is singular.
+
+Raised during a solve when the linear system cannot be factorised, usually because rigid-body
+motion is not prevented: add enough Dirichlet boundary conditions to fix the body in space.
+"""
+
+InvertedError = _core.InvertedError
+InvertedError.__doc__ = """An element turned inside out (J <= 0) during the solve.
+
+Raised when an element's volume ratio becomes non-positive and no step cut-back could avoid it:
+the load step is too large, or the load is beyond what the mesh can carry. Attributes:
+
+* ``element`` (int): the element index;
+* ``jacobian`` (float): its volume ratio J;
+* ``time`` (float): the time (or load factor) at which it happened.
+"""
+
+NotConvergedError = _core.NotConvergedError
+NotConvergedError.__doc__ = """Newton did not converge even after all step cut-backs.
+
+Raised by quasi-static and dynamic solves. Try more load steps, a smaller time step, more
+iterations, or check that the load is not beyond the structure's limit. Attributes:
+
+* ``time`` (float): the time (or load factor) that could not be reached;
+* ``cutbacks`` (int): the number of cut-backs tried;
+* ``dt`` (float): the smallest step tried;
+* ``reason`` (str): what failed last.
+"""
+
+StateMismatchError = _core.StateMismatchError
+StateMismatchError.__doc__ = """A state was used with a model it does not belong to.
+
+Raised when a state (displacements, velocities, internal variables) is passed to a solver or
+model other than the one that created it, so its sizes or layout do not match.
+"""
+
+__all__ = [
+    "BadElementsError",
+    "BoundaryConditionError",
+    "InvertedError",
+    "MaterialError",
+    "MeshError",
+    "NotConvergedError",
+    "ParameterError",
+    "SingularError",
+    "StateMismatchError",
+    "VisceraError",
+]
