@@ -67,8 +67,9 @@ impl Solver {
     /// Quasi-static analysis in time from the state's time to `t_end` [s] with time step `dt`
     /// [s], carrying the QLV history. When the state is at t = 0 the loads present at t = 0 are
     /// first applied instantaneously in `ramp_steps` increments (viscous dt = 0, the exact
-    /// response to a step load). `observer` is called after every converged step.
-    pub fn run_quasi_static<F: FnMut(&State, &StepInfo)>(
+    /// response to a step load). `observer` is called after every converged step; returning
+    /// false stops the run there (the state stays consistent, so a later call resumes).
+    pub fn run_quasi_static<F: FnMut(&State, &StepInfo) -> bool>(
         &mut self,
         model: &Model,
         state: &mut State,
@@ -81,16 +82,17 @@ impl Solver {
         check_time(state.t, t_end, dt)?;
         self.bind(model);
         let mut u = Vec::new();
-        if state.t == 0.0 && ramp_steps > 0 {
-            self.ramp(model, state, ramp_steps, &mut u, None, &mut observer)?;
+        if state.t == 0.0 && ramp_steps > 0 && !self.ramp(model, state, ramp_steps, &mut u, &mut observer)? {
+            return Ok(());
         }
         self.march(model, state, t_end, dt, None, &mut u, &mut observer)
     }
 
     /// Implicit dynamics (Newmark, consistent mass, optional Rayleigh damping) from the state's
     /// time to `t_end` [s] with step `dt` [s], carrying the QLV history. Loads follow their time
-    /// functions (a load already present at t = 0 acts as a sudden load).
-    pub fn run_dynamic<F: FnMut(&State, &StepInfo)>(
+    /// functions (a load already present at t = 0 acts as a sudden load). `observer` as in
+    /// [`Solver::run_quasi_static`].
+    pub fn run_dynamic<F: FnMut(&State, &StepInfo) -> bool>(
         &mut self,
         model: &Model,
         state: &mut State,
@@ -111,26 +113,26 @@ impl Solver {
         self.march(model, state, t_end, dt, Some(params), &mut u, &mut observer)
     }
 
-    fn ramp<F: FnMut(&State, &StepInfo)>(
+    fn ramp<F: FnMut(&State, &StepInfo) -> bool>(
         &mut self,
         model: &Model,
         state: &mut State,
         steps: usize,
         u: &mut Vec<f64>,
-        dynamic: Option<DynamicParams>,
         observer: &mut F,
-    ) -> Result<()> {
+    ) -> Result<bool> {
         let nominal = 1.0 / steps as f64;
         let (mut lambda, mut dl, mut cut) = (0.0, nominal, 0);
         while lambda < 1.0 - 1e-12 {
             let target_l = (lambda + dl).min(1.0);
             let target = StepTarget { t: state.t, lambda: target_l, visc: ViscMode::History { dt: 0.0 }, dynamic: None };
-            let _ = dynamic;
             match self.newton(model, state, target, u) {
                 Ok(info) => {
                     self.commit(model, state, u, state.t, 0.0, None);
                     lambda = target_l;
-                    observer(state, &info);
+                    if !observer(state, &info) {
+                        return Ok(false);
+                    }
                     cut = 0;
                     dl = (dl * 2.0).min(nominal);
                 }
@@ -143,11 +145,11 @@ impl Solver {
                 }
             }
         }
-        Ok(())
+        Ok(true)
     }
 
     #[allow(clippy::too_many_arguments)]
-    fn march<F: FnMut(&State, &StepInfo)>(
+    fn march<F: FnMut(&State, &StepInfo) -> bool>(
         &mut self,
         model: &Model,
         state: &mut State,
@@ -174,7 +176,9 @@ impl Solver {
                 Ok(info) => {
                     let newmark = dynamic.map(|p| (p, step));
                     self.commit(model, state, u, t_new, step, newmark);
-                    observer(state, &info);
+                    if !observer(state, &info) {
+                        return Ok(());
+                    }
                     if cut > 0 {
                         cut -= 1;
                         h = (h * 2.0).min(dt);

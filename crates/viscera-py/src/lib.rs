@@ -10,6 +10,11 @@ use pyo3::prelude::*;
 
 pub mod convert;
 pub mod error;
+mod loads;
+mod material;
+mod mesh;
+mod model;
+mod solver;
 
 pub use error::to_pyerr;
 
@@ -81,6 +86,15 @@ fn _selftest_raise(variant: &str) -> PyResult<()> {
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     error::register(m)?;
+    m.add_class::<mesh::PyMesh>()?;
+    m.add_class::<material::PyMaterial>()?;
+    m.add_class::<material::PyProny>()?;
+    m.add_class::<loads::PyTimeFunction>()?;
+    m.add_class::<loads::PyLoad>()?;
+    m.add_class::<loads::PyDirichlet>()?;
+    m.add_class::<model::PyModel>()?;
+    m.add_class::<model::PyState>()?;
+    m.add_class::<solver::PySolver>()?;
     m.add_function(wrap_pyfunction!(_selftest_sum, m)?)?;
     m.add_function(wrap_pyfunction!(_selftest_roundtrip, m)?)?;
     m.add_function(wrap_pyfunction!(_selftest_raise, m)?)?;

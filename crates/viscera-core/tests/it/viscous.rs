@@ -43,6 +43,7 @@ fn relaxation(dt: f64, t_end: f64) -> Vec<(f64, f64)> {
             let f = model.fields(s).unwrap();
             let mean = f.cauchy.iter().map(|c| c[0]).sum::<f64>() / f.cauchy.len() as f64;
             out.push((s.time(), mean));
+            true
         })
         .unwrap();
     out
@@ -89,7 +90,10 @@ fn creep_under_constant_load_tends_to_the_long_term_elastic_solution() {
     let mut state = State::new(&model);
     let mut history = Vec::new();
     Solver::default()
-        .run_quasi_static(&model, &mut state, 80.0, 0.5, 2, |s, _| history.push((s.time(), ux(s))))
+        .run_quasi_static(&model, &mut state, 80.0, 0.5, 2, |s, _| {
+            history.push((s.time(), ux(s)));
+            true
+        })
         .unwrap();
     let mut long_term = State::new(&model);
     Solver::default().solve_static(&model, &mut long_term, 2, ElasticLimit::LongTerm).unwrap();

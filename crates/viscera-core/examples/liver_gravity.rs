@@ -1,0 +1,130 @@
+//! Quasi-static sag of a liver-sized organ under its own weight: the performance benchmark.
+//!
+//! Compressible neo-Hookean tissue (E = 5000 Pa, nu = 0.3), gravity as a body force
+//! rho g = [0, 0, -9810] N/m^3, a fixed region of nodes, 10 load steps of full Newton.
+//!
+//! Usage:
+//!
+//! ```text
+//! cargo run --release --example liver_gravity -- MESH.txt [REPEATS]
+//! ```
+//!
+//! `MESH.txt` is a whitespace-separated text file:
+//!
+//! ```text
+//! n_nodes n_tets
+//! x y z            (n_nodes lines, metres)
+//! a b c d          (n_tets lines, 0-based node ids, positively oriented)
+//! n_fixed
+//! i                (n_fixed 0-based node ids, any whitespace)
+//! ```
+//!
+//! The benchmark mesh comes from `benchmarks/liver_mesh.py` (`liver_like_mesh()` and
+//! `fixed_region()`, 4385 nodes, 21049 tets, 285 fixed nodes). `REPEATS` (default 1) solves
+//! the problem that many times from scratch (new model, state and solver) and reports each run
+//! and the median wall time. Prints the wall time, the per-phase timings of the solver, the
+//! Newton iterations of every load step and the largest displacement magnitude.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use viscera_core::material::CompressibleNeoHookean;
+use viscera_core::mesh::TetMesh;
+use viscera_core::{ElasticLimit, Load, Model, Solver, State, TimeFunction};
+
+type AnyResult<T> = std::result::Result<T, Box<dyn std::error::Error>>;
+
+/// Mesh and fixed nodes read from the text format described in the module documentation.
+struct MeshFile {
+    points: Vec<[f64; 3]>,
+    tets: Vec<[usize; 4]>,
+    fixed: Vec<usize>,
+}
+
+fn read_mesh(path: &str) -> AnyResult<MeshFile> {
+    let text = std::fs::read_to_string(path).map_err(|e| format!("cannot read {path}: {e}"))?;
+    let mut tok = text.split_ascii_whitespace();
+    let mut next = |what: &str| tok.next().ok_or_else(|| format!("{path}: file ends before {what}"));
+    let n_nodes: usize = next("n_nodes")?.parse()?;
+    let n_tets: usize = next("n_tets")?.parse()?;
+    let mut points = Vec::with_capacity(n_nodes);
+    for _ in 0..n_nodes {
+        points.push([next("a node")?.parse()?, next("a node")?.parse()?, next("a node")?.parse()?]);
+    }
+    let mut tets = Vec::with_capacity(n_tets);
+    for _ in 0..n_tets {
+        let mut t = [0usize; 4];
+        for v in &mut t {
+            *v = next("a tetrahedron")?.parse()?;
+        }
+        tets.push(t);
+    }
+    let n_fixed: usize = next("n_fixed")?.parse()?;
+    let mut fixed = Vec::with_capacity(n_fixed);
+    for _ in 0..n_fixed {
+        fixed.push(next("a fixed node id")?.parse()?);
+    }
+    Ok(MeshFile { points, tets, fixed })
+}
+
+/// One complete solve from scratch; returns the wall time [s].
+fn run(mesh: &MeshFile, verbose: bool) -> AnyResult<f64> {
+    let t0 = Instant::now();
+    let material = Arc::new(CompressibleNeoHookean::from_young_poisson(5000.0, 0.3)?);
+    let model = Model::builder(TetMesh::new(mesh.points.clone(), mesh.tets.clone())?, material)
+        .fix(mesh.fixed.clone())
+        .load(Load::BodyForce { density: [0.0, 0.0, -9810.0], time: TimeFunction::Constant })
+        .build()?;
+    let t_model = t0.elapsed().as_secs_f64();
+    let mut state = State::new(&model);
+    let mut solver = Solver::default();
+    let infos = solver.solve_static(&model, &mut state, 10, ElasticLimit::Instantaneous)?;
+    let wall = t0.elapsed().as_secs_f64();
+
+    if verbose {
+        let tm = solver.timings();
+        let iters: Vec<usize> = infos.iter().map(|i| i.iterations).collect();
+        let u = state.displacement();
+        let umax = (0..model.mesh().n_nodes())
+            .map(|a| (u[3 * a] * u[3 * a] + u[3 * a + 1] * u[3 * a + 1] + u[3 * a + 2] * u[3 * a + 2]).sqrt())
+            .fold(0.0f64, f64::max);
+        println!(
+            "mesh: {} nodes, {} tets, {} fixed nodes, {} free dofs, nnz {}",
+            model.mesh().n_nodes(),
+            model.mesh().n_tets(),
+            mesh.fixed.len(),
+            model.n_free(),
+            model.nnz()
+        );
+        println!("wall time      {:8.3} s  (model build {:.3} s)", wall, t_model);
+        println!("  assembly     {:8.3} s", tm.assembly);
+        println!("  factorise    {:8.3} s  ({} factorisations, {} LU fallbacks)", tm.factorisation, tm.factorisations, tm.lu_fallbacks);
+        println!("  solve        {:8.3} s", tm.solve);
+        println!(
+            "  other        {:8.3} s",
+            wall - t_model - tm.assembly - tm.factorisation - tm.solve
+        );
+        println!("Newton iterations per step: {:?} (total {})", iters, iters.iter().sum::<usize>());
+        println!("max |u| = {umax:.6} m");
+    }
+    Ok(wall)
+}
+
+fn main() -> AnyResult<()> {
+    let mut args = std::env::args().skip(1);
+    let path = args.next().ok_or("usage: liver_gravity MESH.txt [REPEATS]")?;
+    let repeats: usize = args.next().map(|s| s.parse()).transpose()?.unwrap_or(1).max(1);
+    let mesh = read_mesh(&path)?;
+    let mut walls = Vec::with_capacity(repeats);
+    for k in 0..repeats {
+        if repeats > 1 {
+            println!("--- run {} of {repeats}", k + 1);
+        }
+        walls.push(run(&mesh, true)?);
+    }
+    if repeats > 1 {
+        walls.sort_by(f64::total_cmp);
+        println!("median wall time over {repeats} runs: {:.3} s", walls[repeats / 2]);
+    }
+    Ok(())
+}
