@@ -65,8 +65,8 @@ impl Solver {
     }
 
     /// Quasi-static analysis in time from the state's time to `t_end` [s] with time step `dt`
-    /// [s], carrying the QLV history. When the state is at t = 0 the loads present at t = 0 are
-    /// first applied instantaneously in `ramp_steps` increments (viscous dt = 0, the exact
+    /// [s], carrying the QLV history. When the state is at t = 0 and no time step has been taken
+    /// yet, the loads present at t = 0 are first applied instantaneously in `ramp_steps` increments (viscous dt = 0, the exact
     /// response to a step load). `observer` is called after every converged step; returning
     /// false stops the run there (the state stays consistent, so a later call resumes).
     pub fn run_quasi_static<F: FnMut(&State, &StepInfo) -> bool>(
@@ -82,7 +82,7 @@ impl Solver {
         check_time(state.t, t_end, dt)?;
         self.bind(model);
         let mut u = Vec::new();
-        if state.t == 0.0 && ramp_steps > 0 && !self.ramp(model, state, ramp_steps, &mut u, &mut observer)? {
+        if state.t == 0.0 && state.response != Response::History && ramp_steps > 0 && !self.ramp(model, state, ramp_steps, &mut u, &mut observer)? {
             return Ok(());
         }
         self.march(model, state, t_end, dt, None, &mut u, &mut observer)
