@@ -28,6 +28,9 @@
 //! assert!(state.displacement()[11] > 0.0);
 //! ```
 
+// Index loops mirror the component equations they implement (f_a = V F S dN_a, K_ab ...).
+#![allow(clippy::needless_range_loop)]
+
 mod analysis;
 mod assembly;
 pub mod element;

@@ -3,9 +3,10 @@
 use crate::error::{Error, Result};
 
 /// A scalar multiplier in time for a load or prescribed displacement.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Default)]
 pub enum TimeFunction {
     /// 1 at all times.
+    #[default]
     Constant,
     /// 0 before t0, 1 from t0 on (a load applied at once and held).
     Step {
@@ -21,12 +22,6 @@ pub enum TimeFunction {
     },
     /// Piecewise-linear table of (t [s], value), times increasing; constant beyond the ends.
     Table(Vec<(f64, f64)>),
-}
-
-impl Default for TimeFunction {
-    fn default() -> Self {
-        TimeFunction::Constant
-    }
 }
 
 impl TimeFunction {

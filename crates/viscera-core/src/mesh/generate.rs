@@ -12,7 +12,7 @@ impl TetMesh {
     /// tetrahedra: (nx+1)(ny+1)(nz+1) nodes, 6 nx ny nz elements. Node (i, j, k) has index
     /// i + (nx+1) (j + (ny+1) k).
     pub fn box_grid(n: [usize; 3], l: [f64; 3]) -> Result<Self> {
-        if n.iter().any(|&k| k == 0) || l.iter().any(|&x| !(x > 0.0 && x.is_finite())) {
+        if n.contains(&0) || l.iter().any(|&x| !(x > 0.0 && x.is_finite())) {
             return Err(Error::Mesh(format!(
                 "box_grid needs at least one cell per direction and positive lengths, got {n:?} cells and {l:?} m"
             )));
