@@ -1,7 +1,7 @@
 # Viscera developer entry points. Needs: python3 (>= 3.10, with venv), cargo, a C linker.
 #   make test    bootstrap .venv, build the extension, run the Rust and the Python tests (CI runs this)
 #   make run     bootstrap, build, run `python -m viscera`
-#   make bench   bootstrap, build, run benchmarks/*.py
+#   make bench   bootstrap, build, install requirements/bench.txt (SfePy), run benchmarks/*.py
 #   make wheel   build a release wheel into target/wheels
 #   make clean   remove .venv, the in-place extension and caches (keeps cargo's target/)
 
@@ -18,6 +18,10 @@ REQUIREMENTS := requirements/dev.txt
 # The stamp is named after the requirements' hash: editing the file re-installs, nothing else does.
 REQ_HASH := $(shell sha256sum $(REQUIREMENTS) | cut -c1-16)
 REQ_STAMP := $(VENV)/.requirements-$(REQ_HASH).stamp
+# Benchmark-only extras (the SfePy peer), installed by `make bench` only; same stamp scheme.
+BENCH_REQUIREMENTS := requirements/bench.txt
+BENCH_HASH := $(shell sha256sum $(BENCH_REQUIREMENTS) | cut -c1-16)
+BENCH_STAMP := $(VENV)/.bench-requirements-$(BENCH_HASH).stamp
 
 # Same interpreter for maturin and for any cargo build of pyo3, so cargo does not rebuild pyo3
 # because its build configuration changed.
@@ -37,6 +41,13 @@ $(REQ_STAMP): $(REQUIREMENTS) | $(PY)
 
 venv: $(REQ_STAMP)
 
+# A failed install (SfePy builds from source) is not fatal: no stamp is written, so the next
+# `make bench` retries, and the benchmark reports "SfePy: not installed".
+$(BENCH_STAMP): $(BENCH_REQUIREMENTS) $(REQ_STAMP)
+	rm -f $(VENV)/.bench-requirements-*.stamp
+	if $(PY) -m pip install --quiet -r $(BENCH_REQUIREMENTS); then touch $@; \
+	else echo "warning: installing $(BENCH_REQUIREMENTS) failed; benchmarks run without SfePy" >&2; fi
+
 # Always handed to maturin: cargo decides what is stale (a no-op build takes a second or two).
 build: venv
 	PIP_QUIET=1 $(VENV)/bin/maturin develop --release --quiet
@@ -48,7 +59,7 @@ test: build
 run: build
 	$(PY) -m viscera
 
-bench: build
+bench: $(BENCH_STAMP) build
 	@shopt -s nullglob; files=(benchmarks/*.py); \
 	if (( $${#files[@]} == 0 )); then echo "no benchmarks/*.py yet"; exit 0; fi; \
 	for f in "$${files[@]}"; do echo "== $$f"; $(PY) "$$f"; done
