@@ -1,11 +1,59 @@
-"""Type stubs for the compiled module ``viscera._core`` (crates/viscera-py)."""
+"""Type stubs for the compiled module ``viscera._core`` (crates/viscera-py).
 
-from typing import Literal
+Docstrings live in the extension (``help(viscera.Model)``); these stubs carry the signatures
+only. Parameter names, defaults and keyword-only markers mirror the ``#[pyo3(signature = ...)]``
+of each binding (tests/test_model.py checks them against the runtime signatures). Classes are
+final: the extension does not allow subclassing. Arrays returned are fresh copies.
+"""
+
+from collections.abc import Callable, Sequence
+from typing import Literal, final
 
 import numpy as np
 import numpy.typing as npt
+from typing_extensions import NotRequired, TypedDict
+
+__all__ = [
+    "__version__",
+    "VisceraError",
+    "MeshError",
+    "BadElementsError",
+    "MaterialError",
+    "BoundaryConditionError",
+    "ParameterError",
+    "SingularError",
+    "InvertedError",
+    "NotConvergedError",
+    "StateMismatchError",
+    "Mesh",
+    "Material",
+    "Prony",
+    "TimeFunction",
+    "Load",
+    "Dirichlet",
+    "Model",
+    "State",
+    "Solver",
+    "_selftest_sum",
+    "_selftest_roundtrip",
+    "_selftest_raise",
+]
 
 __version__: str
+
+_Float64Array = npt.NDArray[np.float64]
+_Int64Array = npt.NDArray[np.int64]
+_IndexArray = npt.NDArray[np.int32] | npt.NDArray[np.int64]
+_Vec3 = Sequence[float] | _Float64Array
+_Nodes = Sequence[int] | npt.NDArray[np.integer]
+_Faces = Sequence[Sequence[int]] | npt.NDArray[np.integer]
+
+_Element = Literal["tet4", "tet4anp"]
+_Volumetric = Literal["simo_taylor", "quadratic", "log_squared"]
+_Limit = Literal["instantaneous", "long_term"]
+
+# ----------------------------------------------------------------------------------------------
+# Exceptions (python/viscera/exceptions.py documents when each is raised)
 
 class VisceraError(Exception): ...
 class MeshError(VisceraError, ValueError): ...
@@ -33,12 +81,242 @@ class NotConvergedError(VisceraError):
 
 class StateMismatchError(VisceraError): ...
 
+# ----------------------------------------------------------------------------------------------
+# Mesh
+
+@final
+class Mesh:
+    def __new__(cls, points: _Float64Array, tets: _IndexArray) -> Mesh: ...
+    @staticmethod
+    def box_grid(cells: Sequence[int], lengths: Sequence[float]) -> Mesh: ...
+    @property
+    def points(self) -> _Float64Array: ...
+    @property
+    def tets(self) -> _Int64Array: ...
+    @property
+    def volumes(self) -> _Float64Array: ...
+    @property
+    def n_nodes(self) -> int: ...
+    @property
+    def n_tets(self) -> int: ...
+    @property
+    def volume(self) -> float: ...
+    def boundary_faces(self) -> _Int64Array: ...
+
+# ----------------------------------------------------------------------------------------------
+# Materials and viscoelasticity
+
+@final
+class Material:
+    @staticmethod
+    def reduced_polynomial(
+        coefficients: Sequence[float],
+        kappa: float | None = None,
+        volumetric: _Volumetric = "simo_taylor",
+    ) -> Material: ...
+    @staticmethod
+    def liver() -> Material: ...
+    @staticmethod
+    def mooney_rivlin(c10: float, c01: float, kappa: float, volumetric: _Volumetric = "simo_taylor") -> Material: ...
+    @staticmethod
+    def neo_hookean(mu: float, lam: float) -> Material: ...
+    @staticmethod
+    def neo_hookean_from_young_poisson(young: float, poisson: float) -> Material: ...
+    @property
+    def name(self) -> Literal["reduced_polynomial", "mooney_rivlin", "compressible_neo_hookean"]: ...
+    @property
+    def shear_modulus(self) -> float: ...
+    @property
+    def bulk_modulus(self) -> float: ...
+    @property
+    def nearly_incompressible(self) -> bool: ...
+    def evaluate(self, f: _Float64Array) -> tuple[float, _Float64Array, _Float64Array]: ...
+
+@final
+class Prony:
+    def __new__(cls, terms: Sequence[tuple[float, float]]) -> Prony: ...
+    @staticmethod
+    def liver() -> Prony: ...
+    @property
+    def terms(self) -> list[tuple[float, float]]: ...
+    @property
+    def g_inf(self) -> float: ...
+    def relaxation(self, t: float) -> float: ...
+
+# ----------------------------------------------------------------------------------------------
+# Time functions, loads, supports
+
+@final
+class TimeFunction:
+    @staticmethod
+    def constant() -> TimeFunction: ...
+    @staticmethod
+    def step(t0: float = 0.0) -> TimeFunction: ...
+    @staticmethod
+    def ramp(t0: float, t1: float) -> TimeFunction: ...
+    @staticmethod
+    def table(times: Sequence[float], values: Sequence[float]) -> TimeFunction: ...
+    def __call__(self, t: float) -> float: ...
+
+@final
+class Load:
+    @staticmethod
+    def nodal_force(nodes: _Nodes, force: _Vec3, time: TimeFunction | None = None) -> Load: ...
+    @staticmethod
+    def traction(faces: _Faces, traction: _Vec3, time: TimeFunction | None = None) -> Load: ...
+    @staticmethod
+    def pressure(faces: _Faces, pressure: float, time: TimeFunction | None = None) -> Load: ...
+    @staticmethod
+    def body_force(density: _Vec3, time: TimeFunction | None = None) -> Load: ...
+    @staticmethod
+    def gravity(rho: float, g: _Vec3 = ..., time: TimeFunction | None = None) -> Load: ...
+
+@final
+class Dirichlet:
+    def __new__(
+        cls,
+        nodes: _Nodes,
+        dofs: str = "xyz",
+        value: _Vec3 = ...,
+        time: TimeFunction | None = None,
+    ) -> Dirichlet: ...
+
+# ----------------------------------------------------------------------------------------------
+# Model and state
+
+class _Assembled(TypedDict):
+    energy: float
+    internal_force: _Float64Array
+    # CSC arrays of the 3n x 3n tangent (dof 3a + i); present only when tangent=True.
+    data: NotRequired[_Float64Array]
+    indices: NotRequired[_Int64Array]
+    indptr: NotRequired[_Int64Array]
+    shape: NotRequired[tuple[int, int]]
+
+class _Fields(TypedDict):
+    cauchy: _Float64Array
+    jacobian: _Float64Array
+    strain_energy: float
+    reactions: _Float64Array
+
+@final
+class Model:
+    def __new__(
+        cls,
+        mesh: Mesh,
+        material: Material,
+        *,
+        element: _Element | None = None,
+        prony: Prony | None = None,
+        density: float = 1000.0,
+        fixed: _Nodes | None = None,
+        dirichlet: Sequence[Dirichlet] = ...,
+        loads: Sequence[Load] = ...,
+    ) -> Model: ...
+    @property
+    def element(self) -> _Element: ...
+    @property
+    def n_dofs(self) -> int: ...
+    @property
+    def n_free(self) -> int: ...
+    @property
+    def nnz(self) -> int: ...
+    @property
+    def n_nodes(self) -> int: ...
+    @property
+    def mesh(self) -> Mesh: ...
+    @property
+    def constrained(self) -> npt.NDArray[np.bool_]: ...
+    def new_state(self) -> State: ...
+    def assemble(self, u: _Float64Array, tangent: bool = True) -> _Assembled: ...
+    def fields(self, state: State) -> _Fields: ...
+
+@final
+class State:
+    @property
+    def displacement(self) -> _Float64Array: ...
+    @displacement.setter
+    def displacement(self, u: _Float64Array) -> None: ...
+    @property
+    def velocity(self) -> _Float64Array: ...
+    @property
+    def acceleration(self) -> _Float64Array: ...
+    @property
+    def time(self) -> float: ...
+    def copy(self) -> State: ...
+
+# ----------------------------------------------------------------------------------------------
+# Solver
+
+class _StaticStep(TypedDict):
+    iterations: int
+    residuals: list[float]
+
+class _History(TypedDict):
+    time: _Float64Array
+    iterations: _Int64Array
+    nodes: _Int64Array
+    displacement: _Float64Array
+    fields: NotRequired[_Float64Array]
+
+class _Timings(TypedDict):
+    assembly: float
+    factorisation: float
+    solve: float
+    factorisations: int
+    lu_fallbacks: int
+
+# callback(t, iterations) after each converged step; returning False stops the run.
+_Callback = Callable[[float, int], object]
+
+@final
+class Solver:
+    def __new__(
+        cls,
+        *,
+        rtol: float = 1e-9,
+        atol: float = 0.0,
+        max_iterations: int = 25,
+        line_search: bool = True,
+        max_cutbacks: int = 10,
+    ) -> Solver: ...
+    def static(self, model: Model, state: State, n_steps: int = 10, limit: _Limit = "instantaneous") -> list[_StaticStep]: ...
+    def quasi_static(
+        self,
+        model: Model,
+        state: State,
+        t_end: float,
+        dt: float,
+        *,
+        ramp_steps: int = 4,
+        record_nodes: _Nodes | None = None,
+        record_fields: bool = False,
+        callback: _Callback | None = None,
+    ) -> _History: ...
+    def dynamic(
+        self,
+        model: Model,
+        state: State,
+        t_end: float,
+        dt: float,
+        *,
+        beta: float = 0.25,
+        gamma: float = 0.5,
+        alpha_mass: float = 0.0,
+        beta_stiffness: float = 0.0,
+        record_nodes: _Nodes | None = None,
+        record_fields: bool = False,
+        callback: _Callback | None = None,
+    ) -> _History: ...
+    @property
+    def timings(self) -> _Timings: ...
+    def reset_timings(self) -> None: ...
+
+# ----------------------------------------------------------------------------------------------
 # Internal: used by tests/test_packaging.py only.
-def _selftest_sum(points: npt.NDArray[np.float64]) -> float: ...
-def _selftest_roundtrip(
-    nodes: npt.NDArray[np.float64],
-    tets: npt.NDArray[np.int32] | npt.NDArray[np.int64],
-) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]: ...
+
+def _selftest_sum(points: _Float64Array) -> float: ...
+def _selftest_roundtrip(nodes: _Float64Array, tets: _IndexArray) -> tuple[_Float64Array, _Float64Array]: ...
 def _selftest_raise(
     variant: Literal[
         "Mesh",
