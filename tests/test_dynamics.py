@@ -188,13 +188,6 @@ def test_rayleigh_damping_decay_rate(beam, kind):
     assert -slope == pytest.approx(rate, rel=0.03)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="engine bug: Solver::prepare_dynamics caches the mass matrix (and K0) whenever its "
-    "length equals model.nnz(), and bind() resets the workspace only when (n_dofs, nnz) changes, so "
-    "a solver reused on a model of the same mesh with another density keeps the first model's mass "
-    "(here accelerations 4x too large)",
-)
 def test_solver_reused_on_a_model_with_another_density(beam):
     mesh, clamp = beam["mesh"], nodes_at(beam["mesh"], 0, 0.0)
     heavy = vc.Model(mesh, vc.Material.liver(), density=4 * RHO, fixed=clamp, loads=[vc.Load.gravity(4 * RHO)])

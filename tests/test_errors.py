@@ -335,13 +335,6 @@ def test_plain_value_errors_of_loads_and_supports():
         vc.Load.gravity(-1.0)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=OverflowError,
-    reason="binding bug: negative node indices in Vec<usize> arguments (fixed=, Dirichlet, "
-    "Load.nodal_force, record_nodes) raise OverflowError('can't convert negative int to unsigned'), "
-    "which names neither the argument nor the index; faces and tets give a ValueError instead",
-)
 def test_negative_node_index_in_a_support_names_it():
     with pytest.raises(ValueError, match="-1"):
         vc.Dirichlet([0, -1])
@@ -504,16 +497,10 @@ def test_state_from_another_model(bar, soft, cantilever):
     assert_untouched(state)
     small = vc.Mesh.box_grid([2, 1, 1], [0.04, 0.01, 0.01])
     small_state = vc.Model(small, soft, fixed=nodes_at(small, 0, 0.0)).new_state()
-    with pytest.raises(vc.StateMismatchError, match="the state has 36 dofs and 12 elements, the model 243 dofs and 192 elements"):
+    with pytest.raises(vc.StateMismatchError, match="created by another model"):
         cantilever.fields(small_state)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="binding bug: Model.fields checks only the state's sizes, not that the model created "
-    "it (Solver methods do, via Arc::ptr_eq), so a state of another model of the same mesh is "
-    "post-processed silently with this model's loads and supports",
-)
 def test_fields_rejects_a_state_of_another_model_of_the_same_mesh(bar, soft, cantilever):
     state = vc.Model(bar, soft, fixed=nodes_at(bar, 0, 0.0)).new_state()
     with pytest.raises(vc.StateMismatchError):

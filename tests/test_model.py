@@ -256,13 +256,6 @@ def test_stopping_and_resuming_matches_an_uninterrupted_run(viscous_bar):
     assert np.abs(stopped.displacement - straight.displacement).max() <= 1e-10 * scale
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="engine bug (since f414958 'ramp only once per state'): run_quasi_static skips the t = 0 "
-    "ramp once the state has committed any step (state.response == History), so a run stopped by the "
-    "callback inside the ramp resumes by marching in time with the load only partly applied: the "
-    "rest of the step load is applied over the first viscous time step (1.5 % off at t = 1 s here)",
-)
 def test_stopping_inside_the_ramp_and_resuming(viscous_bar):
     model = viscous_bar
     solver = vc.Solver()
@@ -277,11 +270,6 @@ def test_stopping_inside_the_ramp_and_resuming(viscous_bar):
     assert np.abs(stopped.displacement - straight.displacement).max() <= 1e-10 * scale
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="binding bug: run_time stops only when the callback returns the Python singleton False "
-    "(`v.is(False)`), so a falsy numpy.bool_ such as `return u.max() < limit` does not stop the run",
-)
 def test_callback_returning_numpy_false_stops(viscous_bar):
     state = viscous_bar.new_state()
     vc.Solver().quasi_static(viscous_bar, state, 1.0, 0.25, callback=lambda t, it: np.bool_(t < 0.5))
@@ -372,12 +360,6 @@ def test_long_term_static_is_the_g_inf_scaled_response(uniaxial):
     np.testing.assert_allclose(a.displacement, b.displacement, rtol=0, atol=1e-13 * np.abs(a.displacement).max())
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="engine bug: after a limit='long_term' static solve, Model.fields()['strain_energy'] is "
-    "the instantaneous-law energy W_e + U (evaluate() does not scale the element energy by g_inf, "
-    "although the stress it reports is scaled), so it is 1/g_inf too large and not f.u/2",
-)
 def test_long_term_strain_energy_is_half_the_external_work(uniaxial):
     model, states, _, _, f_ext = uniaxial
     state = states["long_term"]
@@ -400,13 +382,6 @@ def test_solver_timings_accumulate_and_reset(viscous_bar):
     assert s.timings["factorisations"] == 0 and s.timings["assembly"] == 0.0
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="engine bug: Solver::bind identifies a model by (n_dofs, nnz) only, so a solver reused "
-    "on another model of the same mesh with different supports keeps the old symbolic "
-    "factorisation; with a different number of free dofs faer panics (PanicException: "
-    "'self.len().unbound() == dim.unbound()' in Llt::try_new_with_symbolic)",
-)
 def test_solver_reused_on_a_model_with_other_supports(bar):
     material = vc.Material.neo_hookean_from_young_poisson(1e4, 0.4)
     left = nodes_at(bar, 0, 0.0)

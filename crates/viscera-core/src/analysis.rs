@@ -65,8 +65,9 @@ impl Solver {
     }
 
     /// Quasi-static analysis in time from the state's time to `t_end` [s] with time step `dt`
-    /// [s], carrying the QLV history. When the state is at t = 0 and no time step has been taken
-    /// yet, the loads present at t = 0 are first applied instantaneously in `ramp_steps` increments (viscous dt = 0, the exact
+    /// [s], carrying the QLV history. When the state is at t = 0 and its loads are not yet fully
+    /// applied, the loads present at t = 0 are first applied (or their application resumed)
+    /// instantaneously in `ramp_steps` increments (viscous dt = 0, the exact
     /// response to a step load). `observer` is called after every converged step; returning
     /// false stops the run there (the state stays consistent, so a later call resumes).
     pub fn run_quasi_static<F: FnMut(&State, &StepInfo) -> bool>(
@@ -82,7 +83,7 @@ impl Solver {
         check_time(state.t, t_end, dt)?;
         self.bind(model);
         let mut u = Vec::new();
-        if state.t == 0.0 && state.response != Response::History && ramp_steps > 0 && !self.ramp(model, state, ramp_steps, &mut u, &mut observer)? {
+        if state.t == 0.0 && state.ramp_lambda < 1.0 && ramp_steps > 0 && !self.ramp(model, state, ramp_steps, &mut u, &mut observer)? {
             return Ok(());
         }
         self.march(model, state, t_end, dt, None, &mut u, &mut observer)
@@ -122,7 +123,7 @@ impl Solver {
         observer: &mut F,
     ) -> Result<bool> {
         let nominal = 1.0 / steps as f64;
-        let (mut lambda, mut dl, mut cut) = (0.0, nominal, 0);
+        let (mut lambda, mut dl, mut cut) = (state.ramp_lambda, nominal, 0);
         while lambda < 1.0 - 1e-12 {
             let target_l = (lambda + dl).min(1.0);
             let target = StepTarget { t: state.t, lambda: target_l, visc: ViscMode::History { dt: 0.0 }, dynamic: None };
@@ -130,6 +131,7 @@ impl Solver {
                 Ok(info) => {
                     self.commit(model, state, u, state.t, 0.0, None);
                     lambda = target_l;
+                    state.ramp_lambda = lambda;
                     if !observer(state, &info) {
                         return Ok(false);
                     }
@@ -219,6 +221,9 @@ impl Solver {
             }
         }
         state.u.copy_from_slice(u);
+        if t_new > state.t {
+            state.ramp_lambda = 1.0;
+        }
         state.t = t_new;
         state.response = Response::History;
     }
@@ -301,7 +306,9 @@ pub struct Fields {
     pub cauchy: Vec<[f64; 6]>,
     /// Volume ratio J per element.
     pub jacobian: Vec<f64>,
-    /// Stored elastic energy [J] (element part with the elastic law, plus volumetric).
+    /// Strain energy [J] of the response in use: the elastic law (instantaneous), g_inf W_e + U
+    /// (long-term), or for a viscoelastic history the potential g_inf W_e + (sum_k h_k) : E + U
+    /// whose gradient is the current stress.
     pub strain_energy: f64,
     /// Internal minus external force (3N) [N]: the reactions on constrained dofs, ~0 elsewhere
     /// (quasi-static); in dynamics it also holds the inertial force.

@@ -54,7 +54,12 @@ pub struct Model {
     pub(crate) free: FreePattern,
     /// Load vectors (3N) before their time functions, one per load.
     pub(crate) load_vectors: Vec<Vec<f64>>,
+    /// Unique per build (clones share it): lets a solver or state tell its model apart from
+    /// another of the same size.
+    pub(crate) id: u64,
 }
+
+static NEXT_MODEL_ID: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
 
 /// Builder for [`Model`]; `build` validates everything.
 #[derive(Debug, Clone)]
@@ -313,6 +318,7 @@ impl ModelBuilder {
             constrained,
             free,
             load_vectors,
+            id: NEXT_MODEL_ID.fetch_add(1, std::sync::atomic::Ordering::Relaxed),
         })
     }
 }

@@ -31,6 +31,10 @@ pub struct State {
     pub(crate) h: Vec<Mat3>,
     /// The response the last analysis used.
     pub(crate) response: Response,
+    /// Share of the t = 0 loads applied so far by the instantaneous ramp (1 once complete).
+    pub(crate) ramp_lambda: f64,
+    /// The model this state was made for.
+    pub(crate) model_id: u64,
 }
 
 impl State {
@@ -47,20 +51,17 @@ impl State {
             s_elastic: vec![Mat3::zeros(); ne],
             h: vec![Mat3::zeros(); ne * nk],
             response: Response::Elastic(ElasticLimit::Instantaneous),
+            ramp_lambda: 0.0,
+            model_id: model.id,
         }
     }
 
     /// Checks that this state was made for `model`.
     pub fn check(&self, model: &Model) -> Result<()> {
-        let nk = model.prony.as_ref().map_or(0, |p| p.len());
-        if self.u.len() != model.n_dofs() || self.s_elastic.len() != model.mesh.n_tets() || self.h.len() != self.s_elastic.len() * nk {
-            return Err(Error::StateMismatch(format!(
-                "the state has {} dofs and {} elements, the model {} dofs and {} elements; create the state with State::new(&model)",
-                self.u.len(),
-                self.s_elastic.len(),
-                model.n_dofs(),
-                model.mesh.n_tets()
-            )));
+        if self.model_id != model.id {
+            return Err(Error::StateMismatch(
+                "this state was created for another model; create it with State::new(&model) (model.new_state() in Python)".into(),
+            ));
         }
         Ok(())
     }

@@ -148,3 +148,15 @@ pub fn points_to_numpy<'py>(py: Python<'py>, points: Vec<[f64; 3]>) -> Bound<'py
 pub fn vec_to_numpy<'py>(py: Python<'py>, values: Vec<f64>) -> Bound<'py, PyArray1<f64>> {
     values.into_pyarray(py)
 }
+
+/// Node indices from Python ints, with an error naming the argument for a negative one.
+pub fn node_indices(values: Vec<i64>, what: &str) -> PyResult<Vec<usize>> {
+    values
+        .into_iter()
+        .map(|v| {
+            usize::try_from(v).map_err(|_| {
+                PyValueError::new_err(format!("{what} must hold non-negative node indices, got {v}"))
+            })
+        })
+        .collect()
+}

@@ -88,8 +88,12 @@ impl PyLoad {
     /// The same force [N] on each of ``nodes``.
     #[staticmethod]
     #[pyo3(signature = (nodes, force, time=None))]
-    fn nodal_force(nodes: Vec<usize>, force: [f64; 3], time: Option<PyRef<'_, PyTimeFunction>>) -> Self {
-        Self { inner: Load::NodalForce { nodes, force, time: time_or_default(time) } }
+    fn nodal_force(nodes: Vec<i64>, force: [f64; 3], time: Option<PyRef<'_, PyTimeFunction>>) -> PyResult<Self> {
+        let nodes = crate::convert::node_indices(nodes, "nodes")?;
+        if nodes.is_empty() {
+            return Err(to_pyerr(viscera_core::Error::BoundaryCondition("a nodal force needs at least one node".into())));
+        }
+        Ok(Self { inner: Load::NodalForce { nodes, force, time: time_or_default(time) } })
     }
     /// Dead traction [Pa] (per reference area, fixed direction) on boundary triangles (f, 3).
     #[staticmethod]
@@ -114,7 +118,7 @@ impl PyLoad {
     #[pyo3(signature = (rho, g=[0.0, 0.0, -9.81], time=None))]
     fn gravity(rho: f64, g: [f64; 3], time: Option<PyRef<'_, PyTimeFunction>>) -> PyResult<Self> {
         if !(rho > 0.0 && rho.is_finite()) {
-            return Err(PyValueError::new_err(format!("density rho = {rho} kg/m^3 must be positive")));
+            return Err(to_pyerr(viscera_core::Error::Material(format!("density rho = {rho} kg/m^3 must be positive"))));
         }
         Ok(Self { inner: Load::BodyForce { density: g.map(|c| rho * c), time: time_or_default(time) } })
     }
@@ -148,7 +152,8 @@ pub struct PyDirichlet {
 impl PyDirichlet {
     #[new]
     #[pyo3(signature = (nodes, dofs="xyz", value=[0.0, 0.0, 0.0], time=None))]
-    fn new(nodes: Vec<usize>, dofs: &str, value: [f64; 3], time: Option<PyRef<'_, PyTimeFunction>>) -> PyResult<Self> {
+    fn new(nodes: Vec<i64>, dofs: &str, value: [f64; 3], time: Option<PyRef<'_, PyTimeFunction>>) -> PyResult<Self> {
+        let nodes = crate::convert::node_indices(nodes, "nodes")?;
         let mut mask = [false; 3];
         for ch in dofs.chars() {
             match ch {
@@ -161,6 +166,11 @@ impl PyDirichlet {
                     )))
                 }
             }
+        }
+        if mask == [false; 3] {
+            return Err(to_pyerr(viscera_core::Error::BoundaryCondition(
+                "dofs is empty: name the constrained directions, e.g. 'xyz' or 'z'".into(),
+            )));
         }
         Ok(Self { inner: Dirichlet { nodes, dofs: mask, value, time: time_or_default(time) } })
     }

@@ -42,8 +42,9 @@ impl PyMesh {
     /// A box [0, lx] x [0, ly] x [0, lz] [m] of nx x ny x nz cubes, each split into six
     /// tetrahedra. Node (i, j, k) has index i + (nx+1) (j + (ny+1) k).
     #[staticmethod]
-    fn box_grid(cells: [usize; 3], lengths: [f64; 3]) -> PyResult<Self> {
-        Ok(Self { inner: TetMesh::box_grid(cells, lengths).map_err(to_pyerr)? })
+    fn box_grid(cells: [i64; 3], lengths: [f64; 3]) -> PyResult<Self> {
+        let c = convert::node_indices(cells.to_vec(), "cells")?;
+        Ok(Self { inner: TetMesh::box_grid([c[0], c[1], c[2]], lengths).map_err(to_pyerr)? })
     }
 
     /// Node coordinates, shape (n, 3) [m] (a copy).

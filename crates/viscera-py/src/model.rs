@@ -78,7 +78,7 @@ impl PyModel {
         element: Option<&str>,
         prony: Option<PyRef<'_, PyProny>>,
         density: f64,
-        fixed: Option<Vec<usize>>,
+        fixed: Option<Vec<i64>>,
         dirichlet: Vec<PyRef<'_, PyDirichlet>>,
         loads: Vec<PyRef<'_, PyLoad>>,
     ) -> PyResult<Self> {
@@ -90,7 +90,7 @@ impl PyModel {
             b = b.viscoelastic(p.inner.clone());
         }
         if let Some(f) = fixed {
-            b = b.fix(f);
+            b = b.fix(convert::node_indices(f, "fixed")?);
         }
         for d in dirichlet {
             b = b.dirichlet(d.inner.clone());
@@ -169,6 +169,11 @@ impl PyModel {
     /// [xx, yy, zz, xy, yz, xz], ``jacobian`` (m,), ``strain_energy`` [J] and ``reactions``
     /// (n, 3) [N] (internal minus external force; non-zero on constrained dofs).
     fn fields<'py>(&self, py: Python<'py>, state: &PyState) -> PyResult<Bound<'py, PyDict>> {
+        if !Arc::ptr_eq(&self.inner, &state.model) {
+            return Err(to_pyerr(viscera_core::Error::StateMismatch(
+                "this state was created by another model; use model.new_state()".into(),
+            )));
+        }
         let f = self.inner.fields(&state.inner).map_err(to_pyerr)?;
         let d = PyDict::new(py);
         let m = f.cauchy.len();

@@ -59,14 +59,14 @@ impl PySolver {
         py: Python<'py>,
         model: &PyModel,
         state: &mut PyState,
-        record_nodes: Option<Vec<usize>>,
+        record_nodes: Option<Vec<i64>>,
         record_fields: bool,
         callback: Option<Py<PyAny>>,
         run: impl FnOnce(&mut Solver, &Model, &mut State, &mut dyn FnMut(&State, &StepInfo) -> bool) -> viscera_core::Result<()> + Send,
     ) -> PyResult<Bound<'py, PyDict>> {
         check_pair(model, state)?;
         let n = model.inner.mesh().n_nodes();
-        let nodes = record_nodes.unwrap_or_default();
+        let nodes = crate::convert::node_indices(record_nodes.unwrap_or_default(), "record_nodes")?;
         if let Some(&a) = nodes.iter().find(|&&a| a >= n) {
             return Err(PyValueError::new_err(format!("record_nodes names node {a}, but the mesh has {n} nodes")));
         }
@@ -93,8 +93,12 @@ impl PySolver {
                         return false;
                     }
                     if let Some(cb) = &callback {
-                        match cb.call1(py, (s.time(), info.iterations)) {
-                            Ok(v) => !v.bind(py).is(&pyo3::types::PyBool::new(py, false).to_owned()),
+                        // None (no return) continues; anything falsy (False, np.False_) stops.
+                        match cb.call1(py, (s.time(), info.iterations)).and_then(|v| {
+                            let v = v.bind(py);
+                            if v.is_none() { Ok(true) } else { v.is_truthy() }
+                        }) {
+                            Ok(go) => go,
                             Err(e) => {
                                 py_err = Some(e);
                                 false
@@ -130,7 +134,11 @@ impl PySolver {
 impl PySolver {
     #[new]
     #[pyo3(signature = (*, rtol=1e-9, atol=0.0, max_iterations=25, line_search=true, max_cutbacks=10))]
-    fn new(rtol: f64, atol: f64, max_iterations: usize, line_search: bool, max_cutbacks: usize) -> PyResult<Self> {
+    fn new(rtol: f64, atol: f64, max_iterations: i64, line_search: bool, max_cutbacks: i64) -> PyResult<Self> {
+        let count = |v: i64, what: &str| {
+            usize::try_from(v).map_err(|_| PyValueError::new_err(format!("{what} = {v} must be a non-negative count")))
+        };
+        let (max_iterations, max_cutbacks) = (count(max_iterations, "max_iterations")?, count(max_cutbacks, "max_cutbacks")?);
         let params = NewtonParams { max_iterations, rtol, atol, line_search, max_cutbacks };
         params.validate().map_err(to_pyerr)?;
         Ok(Self { inner: Solver::new(params) })
@@ -187,7 +195,7 @@ impl PySolver {
         t_end: f64,
         dt: f64,
         ramp_steps: usize,
-        record_nodes: Option<Vec<usize>>,
+        record_nodes: Option<Vec<i64>>,
         record_fields: bool,
         callback: Option<Py<PyAny>>,
     ) -> PyResult<Bound<'py, PyDict>> {
@@ -213,7 +221,7 @@ impl PySolver {
         gamma: f64,
         alpha_mass: f64,
         beta_stiffness: f64,
-        record_nodes: Option<Vec<usize>>,
+        record_nodes: Option<Vec<i64>>,
         record_fields: bool,
         callback: Option<Py<PyAny>>,
     ) -> PyResult<Bound<'py, PyDict>> {

@@ -26,7 +26,8 @@ pub(crate) struct Visc<'a> {
 /// Output buffers of one evaluation, reused across Newton iterations.
 #[derive(Debug, Clone, Default)]
 pub(crate) struct Evaluation {
-    /// Stored elastic energy sum_e V_e W_e + volumetric energy [J].
+    /// Energy [J]: sum_e V_e W_e + volumetric energy for the elastic law; with QLV the step
+    /// potential sum_e V_e (gamma W_e + S_hist : E) + volumetric energy.
     pub energy: f64,
     /// Internal force (3N) [N].
     pub f_int: Vec<f64>,
@@ -132,10 +133,16 @@ pub(crate) fn evaluate(
                 }
                 let c = f.transpose() * f;
                 let resp = material.element_part(&c);
-                let mut w = geo.vol0 * resp.energy;
-                let (mut s, mut d) = match visc {
-                    Some(v) => (resp.stress * v.gamma + v.s_hist[e], resp.tangent * v.gamma),
-                    None => (resp.stress, resp.tangent),
+                // With QLV the element part acts through the step potential
+                // gamma W_e(C) + S_hist : E, whose gradient is the viscous stress (and which is
+                // the relaxed energy g_inf W_e for the long-term limit).
+                let (mut w, mut s, mut d) = match visc {
+                    Some(v) => {
+                        let green = (c - Mat3::identity()) * 0.5;
+                        let w = geo.vol0 * (v.gamma * resp.energy + v.s_hist[e].component_mul(&green).sum());
+                        (w, resp.stress * v.gamma + v.s_hist[e], resp.tangent * v.gamma)
+                    }
+                    None => (geo.vol0 * resp.energy, resp.stress, resp.tangent),
                 };
                 let pressure;
                 let mut extra: Option<(f64, Vec12, Option<Mat12>)> = None;

@@ -63,7 +63,7 @@ pub struct Solver {
     /// Consistent mass and initial stiffness values (dynamics only), on the model pattern.
     pub(crate) mass: Vec<f64>,
     pub(crate) k0: Vec<f64>,
-    model_id: Option<(usize, usize)>,
+    model_id: Option<u64>,
     x_scale: f64,
     kdiag_max: f64,
 }
@@ -84,8 +84,9 @@ impl Solver {
         self.lin.timings = Timings::default();
     }
 
+    /// Drops everything derived from another model (factorisation, mass, buffers).
     pub(crate) fn bind(&mut self, model: &Model) {
-        let id = (model.n_dofs(), model.nnz());
+        let id = model.id;
         if self.model_id != Some(id) {
             let params = self.params;
             *self = Solver::new(params);
@@ -232,7 +233,8 @@ impl Solver {
                     }
                 }
             }
-            self.lin.solve(fp, k_ref, &mut rhs)?;
+            // Linear residuals below 1% of Newton's tolerance leave its convergence unchanged.
+            self.lin.solve_to(fp, k_ref, &mut rhs, 1e-2 * tol)?;
             info.iterations += 1;
             let r0_dot: f64 = fp.free.iter().zip(&rhs).map(|(&d, x)| r[d] * x).sum();
 
