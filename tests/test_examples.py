@@ -39,3 +39,19 @@ def test_liver_creep_main_job(tmp_path: Path) -> None:
     summary = module.main(["--h", "16", "--duration", "3", "--dt", "0.5", "--out", str(tmp_path)])
     assert summary["final_mm"] > summary["instantaneous_mm"] > 0
     assert (tmp_path / "creep.csv").read_text().count("\n") >= 7
+
+
+def test_main_job_resumes_from_its_checkpoint(tmp_path: Path) -> None:
+    # A run cut at 1.5 s and resumed to 3 s gives the same curve as an uninterrupted 3 s run.
+    from viscera.__main__ import main
+
+    common = ["--h", "16", "--dt", "0.5", "--checkpoint-every", "1"]
+    assert main([*common, "--duration", "3", "--out", str(tmp_path / "straight")]) == 0
+    assert main([*common, "--duration", "1.5", "--out", str(tmp_path / "cut")]) == 0
+    assert main([*common, "--duration", "3", "--out", str(tmp_path / "cut"), "--resume"]) == 0
+    straight = (tmp_path / "straight" / "creep.csv").read_text().splitlines()
+    resumed = (tmp_path / "cut" / "creep.csv").read_text().splitlines()
+    assert len(straight) == len(resumed) == 8
+    for a, b in zip(straight[1:], resumed[1:]):
+        (ta, ua), (tb, ub) = map(float, a.split(",")), map(float, b.split(","))
+        assert ta == tb and abs(ua - ub) <= 1e-9 * abs(ua)

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -35,14 +36,23 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--dt", type=float, default=0.25, help="time step [s] (default 0.25)")
     p.add_argument("--element", choices=["tet4anp", "tet4"], default="tet4anp", help="element (default tet4anp, locking-free)")
     p.add_argument("--out", type=Path, default=Path("results/creep"), help="output folder (default results/creep)")
+    p.add_argument("--checkpoint-every", type=int, default=10, help="save the state every N time steps (default 10)")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.state if present")
     return p
 
 
+def _write_atomic(path: Path, data: bytes) -> None:
+    """Writes ``data`` so that a crash leaves either the old or the new file, never half of one."""
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Runs the creep experiment; returns the process exit code."""
+    """Runs the creep experiment; returns the process exit code (130 when interrupted)."""
     args = _parser().parse_args(argv)
-    if not (args.h > 0 and args.dt > 0 and args.duration > 0):
-        print("error: --h, --dt and --duration must be positive", file=sys.stderr)
+    if not (args.h > 0 and args.dt > 0 and args.duration > 0 and args.checkpoint_every > 0):
+        print("error: --h, --dt, --duration and --checkpoint-every must be positive", file=sys.stderr)
         return 2
     t_start = time.perf_counter()
     points, tets = liver_like_mesh(h=args.h * 1e-3)
@@ -63,35 +73,48 @@ def main(argv: list[str] | None = None) -> int:
         f"  mesh {mesh.n_nodes} nodes, {mesh.n_tets} tetrahedra ({model.n_free} free dofs), element {model.element}; "
         f"ends fixed: {len(low)} + {len(high)} nodes; loaded node {node} at {np.round(points[node] * 1e3, 1).tolist()} mm"
     )
-    state = model.new_state()
+    args.out.mkdir(parents=True, exist_ok=True)
+    checkpoint, curve = args.out / "checkpoint.state", args.out / "creep.csv"
+    inputs = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items() if k != "resume"}
+    rows: list[tuple[float, float]] = []
+    if args.resume and checkpoint.exists():
+        state = model.state_from_bytes(checkpoint.read_bytes())
+        with open(curve, newline="") as f:
+            rows = [(float(t), float(u) * 1e-3) for t, u in list(csv.reader(f))[1:] if float(t) <= state.time]
+        print(f"  resuming from {checkpoint} at t = {state.time:g} s ({len(rows)} samples kept)")
+    else:
+        state = model.new_state()
+    (args.out / "inputs.json").write_text(json.dumps(inputs, indent=2))
+
+    def save_curve() -> None:
+        text = "time_s,displacement_mm\n" + "".join(f"{t:.6g},{u * 1e3:.9g}\n" for t, u in rows)
+        _write_atomic(curve, text.encode())
+
     solver = vc.Solver()
-
-    def progress(t: float, iterations: int) -> bool:
-        print(f"  t = {t:7.3f} s  Newton iterations {iterations:2d}", flush=True)
-        return True
-
     interrupted = False
+    steps = 0
     try:
-        r = solver.quasi_static(
-            model, state, args.duration, args.dt, ramp_steps=4, record_nodes=[node], callback=progress
-        )
-        times = r["time"].tolist()
-        disp = np.linalg.norm(r["displacement"][:, 0, :], axis=1).tolist()
+        if not rows:
+            # The instantaneous response: the 1 N applied at t = 0 in four load increments.
+            solver.quasi_static(model, state, 0.0, args.dt, ramp_steps=4)
+            rows.append((0.0, float(np.linalg.norm(state.displacement[node]))))
+            print(f"  t = {0.0:7.3f} s  |u| = {rows[-1][1] * 1e3:8.4f} mm  (instantaneous)", flush=True)
+        while state.time < args.duration - 1e-9 * args.dt:
+            r = solver.quasi_static(model, state, min(args.duration, state.time + args.dt), args.dt, record_nodes=[node])
+            rows.append((state.time, float(np.linalg.norm(r["displacement"][-1, 0]))))
+            steps += 1
+            print(f"  t = {state.time:7.3f} s  |u| = {rows[-1][1] * 1e3:8.4f} mm  Newton {int(r['iterations'].sum()):2d}", flush=True)
+            if steps % args.checkpoint_every == 0:
+                save_curve()
+                _write_atomic(checkpoint, state.to_bytes())
     except KeyboardInterrupt:
         interrupted = True
-        times, disp = [state.time], [float(np.linalg.norm(state.displacement[node]))]
-        print(f"  interrupted at t = {state.time:g} s: writing the last converged state", file=sys.stderr)
-    # The instantaneous response is the last sample at t = 0 (after the load ramp).
-    k0 = max(i for i, t in enumerate(times) if t == times[0])
-    times, disp = times[k0:], disp[k0:]
+        print(f"  interrupted at t = {state.time:g} s; rerun with --resume to continue", file=sys.stderr)
+    save_curve()
+    _write_atomic(checkpoint, state.to_bytes())
     wall = time.perf_counter() - t_start
 
-    args.out.mkdir(parents=True, exist_ok=True)
-    with open(args.out / "creep.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["time_s", "displacement_mm"])
-        for t, u in zip(times, disp):
-            w.writerow([f"{t:.6g}", f"{u * 1e3:.9g}"])
+    times, disp = [t for t, _ in rows], [u for _, u in rows]
     g_inf = vc.Prony.liver().g_inf
     summary = {
         "mesh": {"nodes": mesh.n_nodes, "tets": mesh.n_tets, "h_mm": args.h},
@@ -108,12 +131,12 @@ def main(argv: list[str] | None = None) -> int:
         "interrupted": interrupted,
     }
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
-    if disp:
+    if len(disp) > 1:
         print(
             f"instantaneous {disp[0] * 1e3:.3f} mm -> {disp[-1] * 1e3:.3f} mm at t = {times[-1]:g} s "
             f"(ratio {disp[-1] / disp[0]:.3f}; the small-load, fully relaxed limit is 1/g_inf = {1 / g_inf:.3f})"
         )
-    print(f"wall time {wall:.1f} s; wrote {args.out / 'creep.csv'} and {args.out / 'summary.json'}")
+    print(f"wall time {wall:.1f} s; wrote {curve}, {args.out / 'summary.json'} and {checkpoint}")
     return 130 if interrupted else 0
 
 

@@ -139,6 +139,17 @@ impl PyModel {
         Array2::from_shape_fn((c.len() / 3, 3), |(a, i)| c[3 * a + i]).into_pyarray(py)
     }
 
+    /// Restores a state saved with ``State.to_bytes()`` for this model (checkpoint/resume).
+    ///
+    /// Raises
+    /// ------
+    /// StateMismatchError
+    ///     The bytes are not a state of this model (other mesh, Prony terms), truncated or corrupt.
+    fn state_from_bytes(&self, data: &[u8]) -> PyResult<PyState> {
+        let inner = State::from_bytes(&self.inner, data).map_err(to_pyerr)?;
+        Ok(PyState { inner, model: self.inner.clone() })
+    }
+
     /// A new state at rest, undeformed, at t = 0.
     fn new_state(&self) -> PyState {
         PyState { inner: State::new(&self.inner), model: self.inner.clone() }
@@ -234,6 +245,12 @@ impl PyState {
     fn time(&self) -> f64 {
         self.inner.time()
     }
+    /// The complete state (displacements, velocities, accelerations, viscoelastic internal
+    /// variables, time) as bytes, for ``Model.state_from_bytes`` in this or another process.
+    fn to_bytes<'py>(&self, py: Python<'py>) -> Bound<'py, pyo3::types::PyBytes> {
+        pyo3::types::PyBytes::new(py, &self.inner.to_bytes(&self.model))
+    }
+
     /// An independent copy (to branch a simulation or keep a checkpoint).
     fn copy(&self) -> Self {
         Self { inner: self.inner.clone(), model: self.model.clone() }

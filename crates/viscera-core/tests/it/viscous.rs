@@ -113,3 +113,38 @@ fn creep_under_constant_load_tends_to_the_long_term_elastic_solution() {
     let ratio = u_end / u0;
     assert!((ratio * Prony::liver().g_inf() - 1.0).abs() < 0.03, "creep ratio {ratio}");
 }
+
+#[test]
+fn a_saved_state_resumes_a_creep_run_exactly_and_refuses_another_model() {
+    let build = |traction: f64| {
+        let mesh = distorted_box([2, 2, 2], [1.0, 1.0, 1.0], 0.2, 9);
+        let faces: Vec<[usize; 3]> = mesh
+            .boundary_faces()
+            .into_iter()
+            .filter(|f| f.iter().all(|&a| (mesh.points()[a][0] - 1.0).abs() < 1e-12))
+            .collect();
+        let mut b = Model::builder(mesh.clone(), Arc::new(ReducedPolynomial::liver())).viscoelastic(Prony::liver());
+        for bc in symmetric_cube(&mesh) {
+            b = b.dirichlet(bc);
+        }
+        b.load(Load::Traction { faces, traction: [traction, 0.0, 0.0], time: TimeFunction::Step { t0: 0.0 } }).build().unwrap()
+    };
+    let model = build(20.0);
+    let mut straight = State::new(&model);
+    Solver::default().run_quasi_static(&model, &mut straight, 4.0, 0.5, 2, |_, _| true).unwrap();
+    // Stop at t = 1.5 s, save, restore into a fresh process-like state, continue.
+    let mut first = State::new(&model);
+    Solver::default().run_quasi_static(&model, &mut first, 4.0, 0.5, 2, |s, _| s.time() < 1.5).unwrap();
+    assert!((first.time() - 1.5).abs() < 1e-12);
+    let bytes = first.to_bytes(&model);
+    let mut resumed = State::from_bytes(&model, &bytes).unwrap();
+    assert_eq!(resumed, first);
+    Solver::default().run_quasi_static(&model, &mut resumed, 4.0, 0.5, 2, |_, _| true).unwrap();
+    let diff = resumed.displacement().iter().zip(straight.displacement()).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+    assert!(diff < 1e-12, "resumed run differs by {diff}");
+    // Truncated files and states of a different model are refused.
+    assert!(State::from_bytes(&model, &bytes[..bytes.len() - 8]).is_err());
+    let mesh = TetMesh::box_grid([2, 2, 2], [1.0, 1.0, 1.0]).unwrap();
+    let other = Model::builder(mesh, Arc::new(ReducedPolynomial::liver())).viscoelastic(Prony::liver()).fix(vec![0, 1, 2]).build().unwrap();
+    assert!(matches!(State::from_bytes(&other, &bytes), Err(viscera_core::Error::StateMismatch(_))));
+}
