@@ -48,7 +48,10 @@ pub struct Model {
     pub(crate) pattern: Pattern,
     /// Per element, block bases of its 16 node pairs (row a, column b) -> index 4a + b.
     pub(crate) elem_base: Vec<[usize; 16]>,
-    pub(crate) elem_colours: Vec<Vec<usize>>,
+    /// Parallel assembly: part p owns the nodes part_nodes[p]..part_nodes[p + 1] and lists, in
+    /// increasing order, every element touching one of them (see `assembly::global`).
+    pub(crate) part_nodes: Vec<usize>,
+    pub(crate) elem_parts: Vec<Vec<usize>>,
     pub(crate) anp: Option<AnpData>,
     pub(crate) constrained: Vec<bool>,
     pub(crate) free: FreePattern,
@@ -178,7 +181,7 @@ impl ModelBuilder {
                 b
             })
             .collect();
-        let elem_colours = colour(mesh.n_tets(), n, |e| mesh.tets()[e]);
+        let (part_nodes, elem_parts) = element_parts(&mesh, rayon::current_num_threads());
 
         let anp = (element == ElementKind::Tet4Anp).then(|| {
             let mut vol0 = vec![0.0; n];
@@ -313,7 +316,8 @@ impl ModelBuilder {
             geometry,
             pattern,
             elem_base,
-            elem_colours,
+            part_nodes,
+            elem_parts,
             anp,
             constrained,
             free,
@@ -399,6 +403,44 @@ impl Model {
             }
         }
     }
+}
+
+/// Splits the nodes into `n_parts` contiguous ranges holding about equal numbers of elements
+/// (counted at their first node), and lists for each range the elements touching it. Meshes
+/// numbered coherently (grid or bandwidth order) give compact parts, so few elements straddle
+/// two parts and each part's matrix columns stay in cache.
+fn element_parts(mesh: &TetMesh, n_parts: usize) -> (Vec<usize>, Vec<Vec<usize>>) {
+    let n = mesh.n_nodes();
+    let ne = mesh.n_tets();
+    let n_parts = n_parts.clamp(1, n.max(1));
+    let mut count = vec![0usize; n];
+    for t in mesh.tets() {
+        count[t[0]] += 1;
+    }
+    let mut part_nodes = vec![0usize];
+    let mut acc = 0usize;
+    for (a, c) in count.iter().enumerate() {
+        acc += c;
+        if part_nodes.len() < n_parts && acc * n_parts >= part_nodes.len() * ne {
+            part_nodes.push(a + 1);
+        }
+    }
+    while part_nodes.len() <= n_parts {
+        part_nodes.push(n);
+    }
+    *part_nodes.last_mut().expect("non-empty") = n;
+    let part_of = |a: usize| part_nodes.partition_point(|&p| p <= a) - 1;
+    let mut elem_parts = vec![Vec::new(); n_parts];
+    for (e, t) in mesh.tets().iter().enumerate() {
+        let mut parts: [usize; 4] = t.map(part_of);
+        parts.sort_unstable();
+        for (k, &p) in parts.iter().enumerate() {
+            if k == 0 || parts[k - 1] != p {
+                elem_parts[p].push(e);
+            }
+        }
+    }
+    (part_nodes, elem_parts)
 }
 
 fn node_elements(mesh: &TetMesh) -> (Vec<usize>, Vec<usize>) {

@@ -2,7 +2,7 @@
 //!
 //! Stages (inputs => outputs):
 //! 1. `anp_nodal`      u => nodal volume ratios J_a and pressures U'(J_a)      (T4ANP only)
-//! 2. element pass     u, history => element energy, force, 12 x 12 tangent, scattered by colour
+//! 2. element pass     u, history => element energy, force, 12 x 12 tangent, scattered by node part
 //! 3. node-patch pass  J_a => U''(J_a)/V_a g_a g_a^T on each node patch         (T4ANP only)
 
 use rayon::prelude::*;
@@ -12,7 +12,7 @@ use crate::element::volume::{volume_and_gradient, volume_hessian};
 use crate::element::ElementKind;
 use crate::error::{Error, Result};
 use crate::material::invariants::volumetric_stress_tangent;
-use crate::material::Mat3;
+use crate::material::{Mat3, VolumetricResponse};
 use crate::model::Model;
 
 /// The viscoelastic step data: S = gamma S_e + S_hist, D = gamma D_e (see `viscous::prony`).
@@ -39,9 +39,13 @@ pub(crate) struct Evaluation {
     pub pressure: Vec<f64>,
     /// Element volume ratio J_e.
     pub jacobian: Vec<f64>,
+    /// Energy of each element (summed in element order, so the total does not depend on the
+    /// number of threads).
+    pub elem_energy: Vec<f64>,
 }
 
-/// Raw pointer that may cross threads: the colouring guarantees disjoint writes.
+/// Raw pointer that may cross threads: the node-range partition (or, for the T4ANP patch pass,
+/// the colouring) guarantees disjoint writes.
 #[derive(Clone, Copy)]
 struct Shared(*mut f64);
 unsafe impl Send for Shared {}
@@ -68,6 +72,157 @@ fn positions(model: &Model, u: &[f64], e: usize) -> [[f64; 3]; 4] {
     t.map(|a| [p[a][0] + u[3 * a], p[a][1] + u[3 * a + 1], p[a][2] + u[3 * a + 2]])
 }
 
+/// What one element contributes.
+struct ElementOut {
+    energy: f64,
+    fe: Vec12,
+    ke: Option<Mat12>,
+    /// Elastic element-part stress S_e.
+    stress: Mat3,
+    pressure: f64,
+    jacobian: f64,
+}
+
+fn error_element(e: &Error) -> usize {
+    match e {
+        Error::Inverted { element, .. } => *element,
+        _ => usize::MAX,
+    }
+}
+
+/// Energy, force and (when `tangent`) tangent of element `e`.
+#[inline]
+fn element(
+    model: &Model,
+    u: &[f64],
+    e: usize,
+    visc: Option<Visc<'_>>,
+    nodal_ref: Option<&[VolumetricResponse]>,
+    tangent: bool,
+    time: f64,
+) -> Result<ElementOut> {
+    let material = model.material.as_ref();
+    let x = positions(model, u, e);
+    let geo = &model.geometry[e];
+    let f = geo.deformation_gradient(&x);
+    let j = f.determinant();
+    if !(j > 0.0) || !j.is_finite() {
+        return Err(Error::Inverted { element: e, jacobian: j, time });
+    }
+    let c = f.transpose() * f;
+    let resp = material.element_part(&c);
+    // With QLV the element part acts through the step potential
+    // gamma W_e(C) + S_hist : E, whose gradient is the viscous stress (and which is
+    // the relaxed energy g_inf W_e for the long-term limit).
+    let (mut w, mut s, mut d) = match visc {
+        Some(v) => {
+            let green = (c - Mat3::identity()) * 0.5;
+            let w = geo.vol0 * (v.gamma * resp.energy + v.s_hist[e].component_mul(&green).sum());
+            (w, resp.stress * v.gamma + v.s_hist[e], resp.tangent * v.gamma)
+        }
+        None => (geo.vol0 * resp.energy, resp.stress, resp.tangent),
+    };
+    let pressure;
+    let mut extra: Option<(f64, Vec12, Option<Mat12>)> = None;
+    match model.element {
+        ElementKind::Tet4 => {
+            let vol = material.volumetric(j);
+            w += geo.vol0 * vol.energy;
+            let (sv, dv) = volumetric_stress_tangent(&c, j, vol.first, vol.second);
+            s += sv;
+            d += dv;
+            pressure = vol.first;
+        }
+        ElementKind::Tet4Anp => {
+            let nr = nodal_ref.expect("nodal data for T4ANP");
+            let t = model.mesh.tets()[e];
+            pressure = t.iter().map(|&a| nr[a].first).sum::<f64>() / 4.0;
+            // Volumetric energy is nodal (added below); here only the element-local
+            // part of its derivatives: p_e dv_e/dx and p_e d^2 v_e/dx^2.
+            let (_, g) = volume_and_gradient(&x);
+            let h = tangent.then(|| volume_hessian(&x) * pressure);
+            extra = Some((pressure, g * pressure, h));
+        }
+    }
+    let (mut fe, ke) = geo.force_and_tangent(&f, &s, tangent.then_some(&d));
+    let mut ke = ke;
+    if let Some((_, fv, hv)) = extra {
+        fe += fv;
+        if let (Some(k), Some(h)) = (ke.as_mut(), hv) {
+            *k += h;
+        }
+    }
+    Ok(ElementOut { energy: w, fe, ke, stress: resp.stress, pressure, jacobian: j })
+}
+
+/// Inputs and output pointers of the element pass, shared by the parts.
+struct PartContext<'a> {
+    u: &'a [f64],
+    visc: Option<Visc<'a>>,
+    nodal: Option<&'a [VolumetricResponse]>,
+    tangent: bool,
+    time: f64,
+    f: Shared,
+    k: Shared,
+    se: usize,
+    p: Shared,
+    j: Shared,
+    w: Shared,
+}
+
+/// The element pass of one part (see `evaluate`).
+fn assemble_part(model: &Model, cx: &PartContext<'_>, part: usize, elems: &[usize]) -> Option<Error> {
+    let (lo, hi) = (model.part_nodes[part], model.part_nodes[part + 1]);
+    let owned = |a: usize| a >= lo && a < hi;
+    for &e in elems {
+        let el = match element(model, cx.u, e, cx.visc, cx.nodal, cx.tangent, cx.time) {
+            Ok(el) => el,
+            Err(err) => return Some(err),
+        };
+        let t = model.mesh.tets()[e];
+        // SAFETY: node ranges of the parts are disjoint, so these force rows, matrix
+        // columns (those of the owned column node) and per-element slots (owner of the
+        // first node) are written by this part only.
+        unsafe {
+            for a in 0..4 {
+                if owned(t[a]) {
+                    for i in 0..3 {
+                        cx.f.add(3 * t[a] + i, el.fe[3 * a + i]);
+                    }
+                }
+            }
+            if let Some(k) = el.ke {
+                let base = &model.elem_base[e];
+                let ks = k.as_slice(); // column-major 12 x 12
+                for cn in 0..4 {
+                    if !owned(t[cn]) {
+                        continue;
+                    }
+                    // Column dof 3 t[cn] + jj of the global matrix holds the rows of
+                    // node t[r] as three consecutive entries from base + 3 jj deg.
+                    let stride = 3 * model.pattern.deg(t[cn]);
+                    for jj in 0..3 {
+                        let src = &ks[12 * (3 * cn + jj)..12 * (3 * cn + jj) + 12];
+                        for r in 0..4 {
+                            let col = base[4 * r + cn] + jj * stride;
+                            cx.k.add(col, src[3 * r]);
+                            cx.k.add(col + 1, src[3 * r + 1]);
+                            cx.k.add(col + 2, src[3 * r + 2]);
+                        }
+                    }
+                }
+            }
+            if owned(t[0]) {
+                *((cx.se as *mut Mat3).add(e)) = el.stress;
+                cx.p.set(e, el.pressure);
+                cx.j.set(e, el.jacobian);
+                cx.w.set(e, el.energy);
+            }
+        }
+    }
+    None
+}
+
 /// Evaluates energy, internal force, optionally the tangent, for displacements `u`.
 /// Fails with `Error::Inverted` on the first element (or nodal patch) with J <= 0.
 pub(crate) fn evaluate(
@@ -89,6 +244,7 @@ pub(crate) fn evaluate(
     out.s_elastic.resize(ne, Mat3::zeros());
     out.pressure.resize(ne, 0.0);
     out.jacobian.resize(ne, 0.0);
+    out.elem_energy.resize(ne, 0.0);
     let material = model.material.as_ref();
 
     // Stage 1 (T4ANP): nodal volume ratios and pressures.
@@ -113,100 +269,49 @@ pub(crate) fn evaluate(
     };
     let nodal_ref = nodal.as_deref();
 
-    // Stage 2: element pass, colour by colour.
+    // Stage 2: element pass. Each part owns a range of nodes and visits, in element order,
+    // every element touching them; it writes only its own nodes' force rows and matrix columns
+    // (an element straddling two parts is evaluated by both), and the per-element slots of the
+    // elements whose first node it owns. No two parts write the same entry, and every entry
+    // receives its contributions in element order, whatever the number of parts.
     let f_ptr = Shared(out.f_int.as_mut_ptr());
     let k_ptr = Shared(out.k.as_mut_ptr());
     let se_ptr = out.s_elastic.as_mut_ptr() as usize;
     let p_ptr = Shared(out.pressure.as_mut_ptr());
     let j_ptr = Shared(out.jacobian.as_mut_ptr());
-    let mut energy = 0.0;
-    for group in &model.elem_colours {
-        let result: Result<f64> = group
-            .par_iter()
-            .map(|&e| -> Result<f64> {
-                let x = positions(model, u, e);
-                let geo = &model.geometry[e];
-                let f = geo.deformation_gradient(&x);
-                let j = f.determinant();
-                if !(j > 0.0) || !j.is_finite() {
-                    return Err(Error::Inverted { element: e, jacobian: j, time });
-                }
-                let c = f.transpose() * f;
-                let resp = material.element_part(&c);
-                // With QLV the element part acts through the step potential
-                // gamma W_e(C) + S_hist : E, whose gradient is the viscous stress (and which is
-                // the relaxed energy g_inf W_e for the long-term limit).
-                let (mut w, mut s, mut d) = match visc {
-                    Some(v) => {
-                        let green = (c - Mat3::identity()) * 0.5;
-                        let w = geo.vol0 * (v.gamma * resp.energy + v.s_hist[e].component_mul(&green).sum());
-                        (w, resp.stress * v.gamma + v.s_hist[e], resp.tangent * v.gamma)
-                    }
-                    None => (geo.vol0 * resp.energy, resp.stress, resp.tangent),
-                };
-                let pressure;
-                let mut extra: Option<(f64, Vec12, Option<Mat12>)> = None;
-                match model.element {
-                    ElementKind::Tet4 => {
-                        let vol = material.volumetric(j);
-                        w += geo.vol0 * vol.energy;
-                        let (sv, dv) = volumetric_stress_tangent(&c, j, vol.first, vol.second);
-                        s += sv;
-                        d += dv;
-                        pressure = vol.first;
-                    }
-                    ElementKind::Tet4Anp => {
-                        let nr = nodal_ref.expect("nodal data for T4ANP");
-                        let t = model.mesh.tets()[e];
-                        pressure = t.iter().map(|&a| nr[a].first).sum::<f64>() / 4.0;
-                        // Volumetric energy is nodal (added below); here only the element-local
-                        // part of its derivatives: p_e dv_e/dx and p_e d^2 v_e/dx^2.
-                        let (_, g) = volume_and_gradient(&x);
-                        let h = tangent.then(|| volume_hessian(&x) * pressure);
-                        extra = Some((pressure, g * pressure, h));
-                    }
-                }
-                let (mut fe, ke) = geo.force_and_tangent(&f, &s, tangent.then_some(&d));
-                let mut ke = ke;
-                if let Some((_, fv, hv)) = extra {
-                    fe += fv;
-                    if let (Some(k), Some(h)) = (ke.as_mut(), hv) {
-                        *k += h;
-                    }
-                }
-                let t = model.mesh.tets()[e];
-                // SAFETY: elements of one colour share no node, so these dofs, matrix columns and
-                // per-element slots are written by this thread only.
-                unsafe {
-                    for a in 0..4 {
-                        for i in 0..3 {
-                            f_ptr.add(3 * t[a] + i, fe[3 * a + i]);
-                        }
-                    }
-                    if let Some(k) = ke {
-                        let base = &model.elem_base[e];
-                        for r in 0..4 {
-                            for cn in 0..4 {
-                                let b0 = base[4 * r + cn];
-                                let deg = model.pattern.deg(t[cn]);
-                                for jj in 0..3 {
-                                    let col = b0 + 3 * jj * deg;
-                                    for ii in 0..3 {
-                                        k_ptr.add(col + ii, k[(3 * r + ii, 3 * cn + jj)]);
-                                    }
-                                }
-                            }
-                        }
-                    }
-                    *((se_ptr as *mut Mat3).add(e)) = resp.stress;
-                    p_ptr.set(e, pressure);
-                    j_ptr.set(e, j);
-                }
-                Ok(w)
-            })
-            .try_reduce(|| 0.0, |a, b| Ok(a + b));
-        energy += result?;
+    let w_ptr = Shared(out.elem_energy.as_mut_ptr());
+    let parts = &model.elem_parts;
+    let cx = PartContext {
+        u,
+        visc,
+        nodal: nodal_ref,
+        tangent,
+        time,
+        f: f_ptr,
+        k: k_ptr,
+        se: se_ptr,
+        p: p_ptr,
+        j: j_ptr,
+        w: w_ptr,
+    };
+    let first_error: Option<Error> = parts
+        .par_iter()
+        .enumerate()
+        .map(|(part, elems)| -> Option<Error> {
+            assemble_part(model, &cx, part, elems)
+        })
+        .reduce(
+            || None,
+            |a, b| match (a, b) {
+                // Report the lowest-numbered failing element, as a sequential loop would.
+                (Some(x), Some(y)) => Some(if error_element(&x) <= error_element(&y) { x } else { y }),
+                (x, y) => x.or(y),
+            },
+        );
+    if let Some(err) = first_error {
+        return Err(err);
     }
+    let mut energy: f64 = out.elem_energy.iter().sum();
 
     // Stage 3 (T4ANP): nodal volumetric energy and the patch coupling U''/V_a g_a g_a^T.
     if let (Some(anp), Some(nr)) = (&model.anp, nodal_ref) {

@@ -90,17 +90,26 @@ impl Pattern {
     }
 }
 
-/// The sub-matrix over free (unconstrained) dofs, gathered from the full matrix by a fixed map.
+/// The sub-matrix over free (unconstrained) dofs, gathered from the full matrix by fixed maps.
+///
+/// The tangent is symmetric, so the factorisation and the matrix-vector products only need its
+/// lower triangle (`col_ptr`, `row_idx`, `src`; the diagonal is the first entry of each column).
+/// The full sub-matrix structure (`full_*`) is kept for the rare LU fallback.
 #[derive(Debug, Clone)]
 pub(crate) struct FreePattern {
     /// Free dof index -> global dof.
     pub free: Vec<usize>,
     /// Global dof -> free index (usize::MAX when constrained).
     pub to_free: Vec<usize>,
+    /// Lower triangle (rows >= column), CSC, rows sorted.
     pub col_ptr: Vec<usize>,
     pub row_idx: Vec<usize>,
-    /// For each free entry, its index in the full value array.
+    /// For each lower entry, its index in the full value array.
     pub src: Vec<usize>,
+    /// Both triangles, CSC, rows sorted.
+    pub full_col_ptr: Vec<usize>,
+    pub full_row_idx: Vec<usize>,
+    pub full_src: Vec<usize>,
 }
 
 impl FreePattern {
@@ -115,25 +124,54 @@ impl FreePattern {
                 free.push(d);
             }
         }
+        let mut full_col_ptr = Vec::with_capacity(free.len() + 1);
+        full_col_ptr.push(0);
+        let mut full_row_idx = Vec::new();
+        let mut full_src = Vec::new();
         let mut col_ptr = Vec::with_capacity(free.len() + 1);
         col_ptr.push(0);
         let mut row_idx = Vec::new();
         let mut src = Vec::new();
-        for &d in &free {
+        for (c, &d) in free.iter().enumerate() {
             for k in full.col_ptr[d]..full.col_ptr[d + 1] {
                 let r = to_free[full.row_idx[k]];
                 if r != usize::MAX {
-                    row_idx.push(r);
-                    src.push(k);
+                    full_row_idx.push(r);
+                    full_src.push(k);
+                    if r >= c {
+                        row_idx.push(r);
+                        src.push(k);
+                    }
                 }
             }
+            full_col_ptr.push(full_row_idx.len());
             col_ptr.push(row_idx.len());
+            debug_assert_eq!(row_idx.get(col_ptr[c]), Some(&c), "diagonal first in each lower column");
         }
-        Self { free, to_free, col_ptr, row_idx, src }
+        Self { free, to_free, col_ptr, row_idx, src, full_col_ptr, full_row_idx, full_src }
     }
 
     /// Number of free dofs.
     pub fn n(&self) -> usize {
         self.free.len()
+    }
+
+    /// y = A x for the symmetric matrix whose lower triangle `lower` is stored on this pattern.
+    pub fn sym_matvec(&self, lower: &[f64], x: &[f64], y: &mut [f64]) {
+        let n = self.n();
+        y[..n].iter_mut().for_each(|v| *v = 0.0);
+        for j in 0..n {
+            let (lo, hi) = (self.col_ptr[j], self.col_ptr[j + 1]);
+            let xj = x[j];
+            // Diagonal first (rows sorted, each free dof couples to itself).
+            let mut acc = lower[lo] * xj;
+            for k in lo + 1..hi {
+                let i = self.row_idx[k];
+                let a = lower[k];
+                y[i] += a * xj;
+                acc += a * x[i];
+            }
+            y[j] += acc;
+        }
     }
 }

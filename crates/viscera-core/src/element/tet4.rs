@@ -58,6 +58,7 @@ impl Tet4Geometry {
 
     /// Internal force V0 F S dN_a/dX and, when `d` is given, the tangent
     /// V0 [B^T D B + G] for a stress S and material tangent D at deformation F.
+    #[inline]
     pub fn force_and_tangent(&self, f: &Mat3, s: &Mat3, d: Option<&Mat6>) -> (Vec12, Option<Mat12>) {
         let v0 = self.vol0;
         let mut force = Vec12::zeros();
@@ -69,39 +70,70 @@ impl Tet4Geometry {
             }
         }
         let Some(d) = d else { return (force, None) };
-        // B (6 x 12): variation of the Green-Lagrange strain (engineering shear) per nodal dof.
-        let mut b = SMatrix::<f64, 6, 12>::zeros();
+        // B_a (6 x 3) per node: variation of the Green-Lagrange strain (engineering shear) with
+        // the node's three displacements; then DB_a = D B_a. Plain arrays: the compiler keeps
+        // them in registers and vectorises the small products.
+        let ff = [[f[(0, 0)], f[(0, 1)], f[(0, 2)]], [f[(1, 0)], f[(1, 1)], f[(1, 2)]], [f[(2, 0)], f[(2, 1)], f[(2, 2)]]];
+        let mut dm = [[0.0f64; 6]; 6];
+        for p in 0..6 {
+            for q in 0..6 {
+                dm[p][q] = d[(p, q)];
+            }
+        }
+        let mut b = [[[0.0f64; 3]; 6]; 4];
+        let mut db = [[[0.0f64; 3]; 6]; 4];
         for a in 0..4 {
             let g = self.grad[a];
             for k in 0..3 {
-                let c = 3 * a + k;
-                b[(0, c)] = f[(k, 0)] * g[0];
-                b[(1, c)] = f[(k, 1)] * g[1];
-                b[(2, c)] = f[(k, 2)] * g[2];
-                b[(3, c)] = f[(k, 0)] * g[1] + f[(k, 1)] * g[0];
-                b[(4, c)] = f[(k, 1)] * g[2] + f[(k, 2)] * g[1];
-                b[(5, c)] = f[(k, 0)] * g[2] + f[(k, 2)] * g[0];
+                let fk = ff[k];
+                b[a][0][k] = fk[0] * g[0];
+                b[a][1][k] = fk[1] * g[1];
+                b[a][2][k] = fk[2] * g[2];
+                b[a][3][k] = fk[0] * g[1] + fk[1] * g[0];
+                b[a][4][k] = fk[1] * g[2] + fk[2] * g[1];
+                b[a][5][k] = fk[0] * g[2] + fk[2] * g[0];
+            }
+            for p in 0..6 {
+                let mut row = [0.0f64; 3];
+                for q in 0..6 {
+                    for k in 0..3 {
+                        row[k] += dm[p][q] * b[a][q][k];
+                    }
+                }
+                db[a][p] = row;
             }
         }
-        let db = d * b;
-        let mut k = b.transpose() * db;
-        // Geometric stiffness: (dN_a · S dN_b) on the 3 x 3 diagonal of each block.
+        // S dN_a for the geometric stiffness (dN_a . S dN_b) I.
+        let mut sg = [[0.0f64; 3]; 4];
         for a in 0..4 {
             let ga = self.grad[a];
-            let sga = [
-                s[(0, 0)] * ga[0] + s[(1, 0)] * ga[1] + s[(2, 0)] * ga[2],
-                s[(0, 1)] * ga[0] + s[(1, 1)] * ga[1] + s[(2, 1)] * ga[2],
-                s[(0, 2)] * ga[0] + s[(1, 2)] * ga[1] + s[(2, 2)] * ga[2],
-            ];
-            for bn in 0..4 {
+            for j in 0..3 {
+                sg[a][j] = s[(0, j)] * ga[0] + s[(1, j)] * ga[1] + s[(2, j)] * ga[2];
+            }
+        }
+        // K_ab = V0 (B_a^T D B_b + (dN_a . S dN_b) I) for a <= b; K_ba = K_ab^T (D and S are
+        // symmetric).
+        let mut k = Mat12::zeros();
+        for a in 0..4 {
+            for bn in a..4 {
                 let gb = self.grad[bn];
-                let gsg = sga[0] * gb[0] + sga[1] * gb[1] + sga[2] * gb[2];
+                let gsg = sg[a][0] * gb[0] + sg[a][1] * gb[1] + sg[a][2] * gb[2];
                 for i in 0..3 {
-                    k[(3 * a + i, 3 * bn + i)] += gsg;
+                    for j in 0..3 {
+                        let mut v = 0.0;
+                        for p in 0..6 {
+                            v += b[a][p][i] * db[bn][p][j];
+                        }
+                        if i == j {
+                            v += gsg;
+                        }
+                        v *= v0;
+                        k[(3 * a + i, 3 * bn + j)] = v;
+                        k[(3 * bn + j, 3 * a + i)] = v;
+                    }
                 }
             }
         }
-        k *= v0;
         (force, Some(k))
     }
 }

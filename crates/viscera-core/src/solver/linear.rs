@@ -1,17 +1,42 @@
-//! Sparse symmetric direct solve of the free-dof tangent system with faer.
+//! Sparse symmetric solve of the free-dof tangent system K x = b.
 //!
-//! The symbolic Cholesky factorisation (AMD fill-reducing ordering, supernodal or simplicial as
-//! faer chooses from the flop count) is computed once per model and reused for every numeric
-//! factorisation. A tangent that is not positive definite (beyond a limit point, or far from
-//! equilibrium) falls back to a sparse LU factorisation, whose symbolic part is likewise reused.
+//! Strategy (every branch ends with the true residual |b - K x| checked in f64):
+//!
+//! 1. **Reuse.** If a Cholesky factor of an earlier matrix is at hand (an earlier Newton
+//!    iterate's tangent, usually), solve by conjugate gradients preconditioned with it. Newton
+//!    iterates close to each other have close tangents, so this converges in a few iterations,
+//!    each costing one pair of triangular solves and one product with K: far less than a new
+//!    factorisation. The solve is still exact to [`REL_TOL`] (or to a small fraction of
+//!    Newton's own tolerance, see [`LinearSolver::solve_to`]), so Newton's iterates and its
+//!    quadratic convergence are those of a direct solve; only the linear algebra is cheaper.
+//!    When the iteration converges too slowly (judged from its rate after two iterations), it
+//!    is abandoned for step 2; once that has happened, a factor that has drifted as far again
+//!    (sum of the solution norms since it was computed) is not tried at all.
+//! 2. **Refactorise** K itself, in single precision by default (faster than double precision,
+//!    and applied by single-precision triangular solves, `supernodal32`, that stream half the
+//!    bytes), and refine the solution by the same preconditioned CG. If the single-precision
+//!    factor fails (not positive definite in f32) or refines too slowly (K too ill-conditioned
+//!    for f32), the solver switches to double-precision factors for good.
+//! 3. **LU fallback** for a tangent that is not positive definite (beyond a limit point, far from
+//!    equilibrium): sparse LU of the full sub-matrix, its symbolic part reused.
+//!
+//! The symbolic Cholesky analysis (AMD fill-reducing ordering, supernodal or simplicial as faer
+//! chooses from the flop count) is computed once per pattern; numeric factor values and all
+//! workspaces are allocated once and reused. Only the lower triangle of K is gathered.
 
 use std::time::Instant;
 
+use faer::dyn_stack::{MemBuffer, MemStack, StackReq};
 use faer::linalg::solvers::SolveCore;
-use faer::sparse::linalg::solvers::{Llt, Lu, SymbolicLlt, SymbolicLu};
+use faer::sparse::linalg::cholesky::{
+    factorize_symbolic_cholesky, CholeskySymbolicParams, LltRef, SymbolicCholesky,
+    SymmetricOrdering,
+};
+use faer::sparse::linalg::solvers::{Lu, SymbolicLu};
 use faer::sparse::{SparseColMatRef, SymbolicSparseColMatRef};
-use faer::{Conj, MatMut, Side};
+use faer::{Conj, MatMut, Par, Side};
 
+use super::supernodal32::SupernodalF32;
 use crate::assembly::pattern::FreePattern;
 use crate::error::{Error, Result};
 
@@ -22,7 +47,7 @@ pub struct Timings {
     pub assembly: f64,
     /// Numeric factorisation (plus the one-off symbolic analysis).
     pub factorisation: f64,
-    /// Triangular solves.
+    /// Triangular solves and the conjugate-gradient iterations around them.
     pub solve: f64,
     /// Number of factorisations.
     pub factorisations: usize,
@@ -30,77 +55,425 @@ pub struct Timings {
     pub lu_fallbacks: usize,
 }
 
-/// Reusable direct solver for one free pattern.
-#[derive(Debug, Default)]
+/// Relative residual |b - K x| / |b| every solve reaches. Far below what Newton needs (its
+/// residual after a step is |K dx + R| plus the quadratic term), so the iterates are those of an
+/// exact solve.
+const REL_TOL: f64 = 1e-10;
+/// Relative residual above which a solve is reported as singular.
+const SINGULAR_TOL: f64 = 1e-6;
+/// Most CG iterations spent with a factor of an earlier matrix before refactorising. A
+/// single-precision factorisation costs about as much as 15-20 of them.
+const MAX_STALE_ITERATIONS: usize = 10;
+/// Most CG iterations to refine the solution with a fresh single-precision factor of K itself
+/// (2-3 for a well-conditioned K); beyond, K is too ill-conditioned for f32 and the solver
+/// moves to f64 factors.
+const MAX_FRESH_ITERATIONS: usize = 12;
+
+/// Precision in which the Cholesky factor was computed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Precision {
+    F32,
+    F64,
+}
+
+/// How a preconditioned CG solve ended.
+enum Cg {
+    /// After this many iterations.
+    Converged(usize),
+    /// Too slow, or broke down (K not positive definite along a search direction).
+    Failed,
+}
+
+impl Cg {
+    fn describe(&self) -> String {
+        match self {
+            Cg::Converged(k) => format!("CG converged in {k} iteration(s)"),
+            Cg::Failed => "CG too slow, abandoned".into(),
+        }
+    }
+}
+
+/// Reusable solver for one free pattern.
+#[derive(Default)]
 pub(crate) struct LinearSolver {
+    /// Lower-triangle values of the current K.
     values: Vec<f64>,
-    llt_symbolic: Option<SymbolicLlt<usize>>,
+    values32: Vec<f32>,
+    symbolic: Option<SymbolicCholesky<usize>>,
+    l32: Vec<f32>,
+    l64: Vec<f64>,
+    /// The precision of the valid factor (of the current or an earlier matrix), if any: f32 in
+    /// `l32` (supernodal; simplicial ones are widened into `l64`), f64 in `l64`.
+    factor: Option<Precision>,
+    /// Single precision proved inadequate for this pattern: factorise in f64 from now on.
+    f64_only: bool,
+    numeric_mem: Option<MemBuffer>,
+    solve_mem: Option<MemBuffer>,
+    /// Single-precision solves with a supernodal f32 factor, and their workspace.
+    supernodal32: Option<SupernodalF32>,
+    x32: Vec<f32>,
+    tmp32: Vec<f32>,
     lu_symbolic: Option<SymbolicLu<usize>>,
-    rhs_copy: Vec<f64>,
+    full_values: Vec<f64>,
+    cg: CgWork,
+    /// Sum of |x| over the solves since the last factorisation: how far the Newton iterates have
+    /// moved from the matrix that was factorised, hence how stale the factor is.
+    drift: f64,
+    /// Smallest drift at which reusing a factor failed; from half of it on, refactorise straight
+    /// away (saves the CG iterations of a doomed attempt). Zero: not known yet.
+    fail_drift: f64,
     pub timings: Timings,
 }
+
+impl std::fmt::Debug for LinearSolver {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("LinearSolver")
+            .field("n", &self.values.len())
+            .field("factor", &self.factor)
+            .field("f64_only", &self.f64_only)
+            .field("timings", &self.timings)
+            .finish_non_exhaustive()
+    }
+}
+
+/// CG vectors (free-dof length).
+#[derive(Debug, Default)]
+struct CgWork {
+    x: Vec<f64>,
+    r: Vec<f64>,
+    r_old: Vec<f64>,
+    z: Vec<f64>,
+    p: Vec<f64>,
+    q: Vec<f64>,
+}
+
+impl CgWork {
+    fn resize(&mut self, n: usize) {
+        for v in [&mut self.x, &mut self.r, &mut self.r_old, &mut self.z, &mut self.p, &mut self.q] {
+            v.resize(n, 0.0);
+        }
+    }
+}
+
+#[inline]
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+/// The factor of some matrix close to K, applied as z = (L L^T)^{-1} r: by our single-precision
+/// supernodal solve for an f32 factor, by faer's f64 solve otherwise.
+struct Preconditioner<'a> {
+    symbolic: &'a SymbolicCholesky<usize>,
+    /// Set for a single-precision supernodal factor, applied in f32.
+    f32_solve: Option<F32Solve<'a>>,
+    l64: &'a [f64],
+    mem: &'a mut MemBuffer,
+}
+
+/// A single-precision supernodal factor and the workspace of its solves.
+struct F32Solve<'a> {
+    structure: &'a SupernodalF32,
+    l32: &'a [f32],
+    x: &'a mut Vec<f32>,
+    tmp: &'a mut Vec<f32>,
+}
+
+impl Preconditioner<'_> {
+    fn apply(&mut self, r: &[f64], z: &mut [f64]) {
+        let n = r.len();
+        if let Some(f) = self.f32_solve.as_mut() {
+            f.structure.solve(f.l32, r, z, f.x, f.tmp);
+            return;
+        }
+        z.copy_from_slice(r);
+        LltRef::new(self.symbolic, self.l64).solve_in_place_with_conj(
+            Conj::No,
+            MatMut::from_column_major_slice_mut(z, n, 1),
+            Par::Seq,
+            MemStack::new(self.mem),
+        );
+    }
+}
+
+/// Preconditioned conjugate gradients for K x = b from x = 0, with the flexible (Polak-Ribiere)
+/// beta, which tolerates the slight non-linearity of a single-precision preconditioner. Gives
+/// up when the observed rate predicts more than `max_it` iterations.
+fn pcg(
+    fp: &FreePattern,
+    k: &[f64],
+    b: &[f64],
+    tol: f64,
+    max_it: usize,
+    pre: &mut Preconditioner<'_>,
+    w: &mut CgWork,
+) -> Cg {
+    let CgWork { x, r, r_old, z, p, q } = w;
+    let b_norm = dot(b, b).sqrt();
+    x.iter_mut().for_each(|v| *v = 0.0);
+    r.copy_from_slice(b);
+    pre.apply(r, z);
+    let mut rz = dot(r, z);
+    if !(rz > 0.0 && rz.is_finite()) {
+        return Cg::Failed;
+    }
+    p.copy_from_slice(z);
+    let mut it = 0;
+    while it < max_it {
+        it += 1;
+        fp.sym_matvec(k, p, q);
+        let pq = dot(p, q);
+        if !(pq > 0.0 && pq.is_finite()) {
+            return Cg::Failed;
+        }
+        let alpha = rz / pq;
+        r_old.copy_from_slice(r);
+        for i in 0..x.len() {
+            x[i] += alpha * p[i];
+            r[i] -= alpha * q[i];
+        }
+        let mut r_norm = dot(r, r).sqrt();
+        if r_norm <= tol {
+            // Confirm with the true residual (the recursive one drifts by round-off).
+            fp.sym_matvec(k, x, q);
+            r.iter_mut().zip(b).zip(q.iter()).for_each(|((ri, bi), qi)| *ri = bi - qi);
+            r_norm = dot(r, r).sqrt();
+            if r_norm <= tol {
+                return Cg::Converged(it);
+            }
+        }
+        if !r_norm.is_finite() {
+            return Cg::Failed;
+        }
+        // Predicted iterations at the average rate so far.
+        if it >= 2 {
+            let rate = (r_norm / b_norm).powf(1.0 / it as f64);
+            let needed = if rate < 1.0 { (tol / b_norm).ln() / rate.ln() } else { f64::INFINITY };
+            if needed > (max_it + 1) as f64 {
+                return Cg::Failed;
+            }
+        }
+        pre.apply(r, z);
+        let rz_new = dot(r, z);
+        let beta = (rz_new - dot(r_old, z)) / rz;
+        if !(rz_new > 0.0 && beta.is_finite()) {
+            return Cg::Failed;
+        }
+        rz = rz_new;
+        for i in 0..p.len() {
+            p[i] = z[i] + beta * p[i];
+        }
+    }
+    Cg::Failed
+}
+
 
 impl LinearSolver {
     /// Solves K_ff x = b in place (b holds the right-hand side on entry, x on return), gathering
     /// K_ff from the full tangent values `k_full`.
     pub fn solve(&mut self, fp: &FreePattern, k_full: &[f64], b: &mut [f64]) -> Result<()> {
+        self.solve_to(fp, k_full, b, 0.0)
+    }
+
+    /// As [`Self::solve`], accepting a residual |b - K x| up to `abs_tol` even when that is
+    /// above `REL_TOL |b|` (Newton passes a small fraction of its own tolerance: a linear
+    /// residual far below what Newton accepts cannot change its convergence).
+    pub fn solve_to(&mut self, fp: &FreePattern, k_full: &[f64], b: &mut [f64], abs_tol: f64) -> Result<()> {
         let n = fp.n();
         let t0 = Instant::now();
         self.values.clear();
         self.values.extend(fp.src.iter().map(|&s| k_full[s]));
         // SAFETY: the free pattern is built sorted, without duplicates, indices in range.
         let sym = unsafe { SymbolicSparseColMatRef::new_unchecked(n, n, &fp.col_ptr, None, &fp.row_idx) };
-        let mat = SparseColMatRef::new(sym, &self.values);
-        if self.llt_symbolic.is_none() {
-            self.llt_symbolic = Some(
-                SymbolicLlt::try_new(sym, Side::Lower)
-                    .map_err(|e| Error::Singular(format!("symbolic factorisation failed: {e:?}")))?,
+        if self.symbolic.is_none() {
+            let symbolic =
+                factorize_symbolic_cholesky(sym, Side::Lower, SymmetricOrdering::Amd, CholeskySymbolicParams::default())
+                    .map_err(|e| Error::Singular(format!("symbolic factorisation failed: {e:?}")))?;
+            let par = Par::Seq;
+            let numeric = StackReq::or(
+                symbolic.factorize_numeric_llt_scratch::<f32>(par, Default::default()),
+                symbolic.factorize_numeric_llt_scratch::<f64>(par, Default::default()),
             );
+            let solve = StackReq::or(
+                symbolic.solve_in_place_scratch::<f32>(1, par),
+                symbolic.solve_in_place_scratch::<f64>(1, par),
+            );
+            self.numeric_mem = Some(MemBuffer::try_new(numeric).map_err(|_| Error::Singular("out of memory".into()))?);
+            self.solve_mem = Some(MemBuffer::try_new(solve).map_err(|_| Error::Singular("out of memory".into()))?);
+            self.supernodal32 = SupernodalF32::new(&symbolic);
+            self.symbolic = Some(symbolic);
+            self.factor = None;
+            self.timings.factorisation += t0.elapsed().as_secs_f64();
         }
-        self.rhs_copy.clear();
-        self.rhs_copy.extend_from_slice(b);
-        let llt = Llt::try_new_with_symbolic(self.llt_symbolic.clone().expect("set above"), mat, Side::Lower);
-        self.timings.factorisations += 1;
-        let factor: Box<dyn SolveCore<f64>> = match llt {
-            Ok(f) => Box::new(f),
-            Err(_) => {
-                self.timings.lu_fallbacks += 1;
-                if self.lu_symbolic.is_none() {
-                    self.lu_symbolic = Some(
-                        SymbolicLu::try_new(sym)
-                            .map_err(|e| Error::Singular(format!("symbolic LU failed: {e:?}")))?,
-                    );
+        self.cg.resize(n);
+
+        let b_norm = dot(b, b).sqrt();
+        if b_norm == 0.0 {
+            return Ok(());
+        }
+        if !b_norm.is_finite() {
+            return Err(Error::Singular("the right-hand side of the linear system is not finite".into()));
+        }
+        let tol = (REL_TOL * b_norm).max(abs_tol.min(SINGULAR_TOL * b_norm));
+
+        // 1. A factor of an earlier matrix as preconditioner, unless it is known to be too stale.
+        let hopeless = self.fail_drift > 0.0 && self.drift >= 0.5 * self.fail_drift;
+        let debug = std::env::var_os("VISCERA_DEBUG").is_some();
+        if self.factor.is_some() && !hopeless {
+            let t = Instant::now();
+            let outcome = self.run_pcg(fp, b, tol, MAX_STALE_ITERATIONS);
+            self.timings.solve += t.elapsed().as_secs_f64();
+            if debug {
+                eprintln!("  linear: reused factor (drift {:.2e}): {}", self.drift, outcome.describe());
+            }
+            match outcome {
+                Cg::Converged(_) => {
+                    b.copy_from_slice(&self.cg.x);
+                    self.drift += dot(b, b).sqrt();
+                    return Ok(());
                 }
-                let lu = Lu::try_new_with_symbolic(self.lu_symbolic.clone().expect("set above"), mat).map_err(|_| {
-                    Error::Singular(
-                        "the tangent stiffness is singular: some part of the body can move without resistance \
-                         (rigid-body motion not fully prevented, or a disconnected piece); add displacement constraints"
-                            .into(),
-                    )
-                })?;
-                Box::new(lu)
+                Cg::Failed => {
+                    self.fail_drift = if self.fail_drift > 0.0 { self.fail_drift.min(self.drift) } else { self.drift };
+                }
+            }
+        }
+
+        // 2. Factorise K (f32, else f64) and refine.
+        let mut precision = if self.f64_only { Precision::F64 } else { Precision::F32 };
+        loop {
+            let t = Instant::now();
+            let ok = self.factorise(precision, sym);
+            self.timings.factorisation += t.elapsed().as_secs_f64();
+            self.timings.factorisations += 1;
+            if !ok {
+                if precision == Precision::F32 {
+                    precision = Precision::F64;
+                    continue;
+                }
+                break; // not positive definite: LU
+            }
+            if precision == Precision::F64 {
+                self.f64_only = true;
+            }
+            let t = Instant::now();
+            let outcome = self.run_pcg(fp, b, tol, MAX_FRESH_ITERATIONS);
+            self.timings.solve += t.elapsed().as_secs_f64();
+            if debug {
+                eprintln!("  linear: new {precision:?} factor: {}", outcome.describe());
+            }
+            match outcome {
+                Cg::Converged(_) => {
+                    b.copy_from_slice(&self.cg.x);
+                    self.drift = dot(b, b).sqrt();
+                    return Ok(());
+                }
+                Cg::Failed if precision == Precision::F32 => {
+                    precision = Precision::F64;
+                }
+                Cg::Failed => {
+                    // The f64 factor of K itself does not solve K x = b: K is (nearly) singular,
+                    // or indefinite with a factorisation that happened to succeed.
+                    break;
+                }
+            }
+        }
+
+        // 3. LU of the full sub-matrix.
+        self.factor = None;
+        self.solve_lu(fp, k_full, b)
+    }
+
+    /// Numeric Cholesky factorisation of the current values into `l32` or `l64`; false when
+    /// the matrix is not numerically positive definite.
+    fn factorise(&mut self, precision: Precision, sym: SymbolicSparseColMatRef<'_, usize>) -> bool {
+        let symbolic = self.symbolic.as_ref().expect("symbolic analysis done");
+        let stack = MemStack::new(self.numeric_mem.as_mut().expect("allocated with the symbolic analysis"));
+        self.factor = None;
+        let ok = match precision {
+            Precision::F64 => {
+                self.l64.resize(symbolic.len_val(), 0.0);
+                let mat = SparseColMatRef::new(sym, &self.values);
+                symbolic
+                    .factorize_numeric_llt(&mut self.l64, mat, Side::Lower, Default::default(), Par::Seq, stack, Default::default())
+                    .is_ok()
+            }
+            Precision::F32 => {
+                self.l32.resize(symbolic.len_val(), 0.0);
+                self.values32.clear();
+                self.values32.extend(self.values.iter().map(|&v| v as f32));
+                if self.values32.iter().any(|v| !v.is_finite()) {
+                    return false;
+                }
+                let mat = SparseColMatRef::new(sym, &self.values32);
+                let ok = symbolic
+                    .factorize_numeric_llt(&mut self.l32, mat, Side::Lower, Default::default(), Par::Seq, stack, Default::default())
+                    .is_ok();
+                if ok && self.supernodal32.is_none() {
+                    // Simplicial factor (small problems): solve with faer's f64 kernels.
+                    self.l64.clear();
+                    self.l64.extend(self.l32.iter().map(|&v| f64::from(v)));
+                }
+                ok
             }
         };
+        if ok {
+            self.factor = Some(precision);
+        }
+        ok
+    }
+
+    fn run_pcg(&mut self, fp: &FreePattern, b: &[f64], tol: f64, max_it: usize) -> Cg {
+        let f32_solve = match (self.factor, self.supernodal32.as_ref()) {
+            (Some(Precision::F32), Some(sn)) => {
+                Some(F32Solve { structure: sn, l32: &self.l32, x: &mut self.x32, tmp: &mut self.tmp32 })
+            }
+            _ => None,
+        };
+        let mut pre = Preconditioner {
+            symbolic: self.symbolic.as_ref().expect("symbolic analysis done"),
+            f32_solve,
+            l64: &self.l64,
+            mem: self.solve_mem.as_mut().expect("allocated with the symbolic analysis"),
+        };
+        pcg(fp, &self.values, b, tol, max_it, &mut pre, &mut self.cg)
+    }
+
+    /// Sparse LU of the full free sub-matrix (indefinite tangent), with a residual check.
+    fn solve_lu(&mut self, fp: &FreePattern, k_full: &[f64], b: &mut [f64]) -> Result<()> {
+        let n = fp.n();
+        let t0 = Instant::now();
+        self.timings.lu_fallbacks += 1;
+        self.full_values.clear();
+        self.full_values.extend(fp.full_src.iter().map(|&s| k_full[s]));
+        // SAFETY: as for the lower triangle.
+        let sym = unsafe { SymbolicSparseColMatRef::new_unchecked(n, n, &fp.full_col_ptr, None, &fp.full_row_idx) };
+        let mat = SparseColMatRef::new(sym, &self.full_values);
+        if self.lu_symbolic.is_none() {
+            self.lu_symbolic =
+                Some(SymbolicLu::try_new(sym).map_err(|e| Error::Singular(format!("symbolic LU failed: {e:?}")))?);
+        }
+        let lu = Lu::try_new_with_symbolic(self.lu_symbolic.clone().expect("set above"), mat).map_err(|_| {
+            Error::Singular(
+                "the tangent stiffness is singular: some part of the body can move without resistance \
+                 (rigid-body motion not fully prevented, or a disconnected piece); add displacement constraints"
+                    .into(),
+            )
+        })?;
         let t1 = Instant::now();
         self.timings.factorisation += (t1 - t0).as_secs_f64();
-        factor.solve_in_place_with_conj(Conj::No, MatMut::from_column_major_slice_mut(b, n, 1));
+        let rhs = &mut self.cg.r;
+        rhs.copy_from_slice(b);
+        lu.solve_in_place_with_conj(Conj::No, MatMut::from_column_major_slice_mut(b, n, 1));
         // A numerically singular matrix factorises with tiny pivots and returns garbage:
         // check the residual of the linear solve.
-        let mut r2 = 0.0;
-        let mut b2 = 0.0;
-        let mut res = self.rhs_copy.clone();
-        for col in 0..n {
-            let xj = b[col];
-            for k in fp.col_ptr[col]..fp.col_ptr[col + 1] {
-                res[fp.row_idx[k]] -= self.values[k] * xj;
-            }
-        }
-        for (r, b0) in res.iter().zip(&self.rhs_copy) {
-            r2 += r * r;
-            b2 += b0 * b0;
+        let q = &mut self.cg.q;
+        fp.sym_matvec(&self.values, b, q);
+        let (mut r2, mut b2) = (0.0, 0.0);
+        for (qi, bi) in q.iter().zip(rhs.iter()) {
+            r2 += (bi - qi) * (bi - qi);
+            b2 += bi * bi;
         }
         self.timings.solve += t1.elapsed().as_secs_f64();
-        if !(r2.is_finite()) || r2 > 1e-12 * b2.max(f64::MIN_POSITIVE) {
+        if !(r2.is_finite()) || r2 > SINGULAR_TOL * SINGULAR_TOL * b2.max(f64::MIN_POSITIVE) {
             return Err(Error::Singular(format!(
                 "the linear solve is inaccurate (relative residual {:.1e}): the tangent stiffness is (nearly) singular; \
                  check that the displacement constraints prevent rigid-body motion of every piece of the mesh",

@@ -3,6 +3,7 @@
 
 pub(crate) mod linear;
 pub(crate) mod newton;
+mod supernodal32;
 
 pub use linear::Timings;
 pub use newton::{Solver, StepInfo};

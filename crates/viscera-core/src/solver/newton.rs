@@ -66,6 +66,10 @@ pub struct Solver {
     model_id: Option<u64>,
     x_scale: f64,
     kdiag_max: f64,
+    /// Displacements at which `eval` was computed, when it is a purely elastic evaluation (no
+    /// viscous history) with tangent: a step starting there reuses it instead of assembling
+    /// again (static load stepping starts each increment where the last one converged).
+    eval_u: Option<Vec<f64>>,
 }
 
 impl Solver {
@@ -142,9 +146,16 @@ impl Solver {
         let du_c: Vec<f64> = (0..n).map(|d| if model.constrained[d] { u_pres[d] - u[d] } else { 0.0 }).collect();
         let has_du_c = du_c.iter().any(|&x| x != 0.0);
 
-        let t_asm = Instant::now();
-        evaluate(model, u, visc, true, target.t, &mut self.eval)?;
-        self.lin.timings.assembly += t_asm.elapsed().as_secs_f64();
+        let reusable = visc.is_none() && self.eval_u.as_deref() == Some(&u[..]) && self.eval.k.len() == model.nnz();
+        if !reusable {
+            self.eval_u = None;
+            let t_asm = Instant::now();
+            evaluate(model, u, visc, true, target.t, &mut self.eval)?;
+            self.lin.timings.assembly += t_asm.elapsed().as_secs_f64();
+            if visc.is_none() {
+                self.eval_u = Some(u.clone());
+            }
+        }
         self.x_scale = model.mesh.points().iter().flatten().fold(0.0f64, |a, b| a.max(b.abs()))
             + u.iter().fold(0.0f64, |a, b| a.max(b.abs()));
         self.kdiag_max = model.free.free.iter().fold(0.0f64, |a, &d| {
@@ -283,6 +294,9 @@ impl Solver {
                         };
                         s *= alpha.clamp(0.1, 1.0);
                         corrected = true;
+                        if std::env::var_os("VISCERA_DEBUG").is_some() {
+                            eprintln!("  line search: step scaled to {s:.3}");
+                        }
                         continue;
                     }
                 }
@@ -290,6 +304,11 @@ impl Solver {
             }
             std::mem::swap(&mut self.eval, &mut self.trial);
             std::mem::swap(u, &mut trial_u);
+            match (&mut self.eval_u, visc.is_none()) {
+                (Some(eu), true) => eu.copy_from_slice(u),
+                (eu, true) => *eu = Some(u.clone()),
+                (eu, false) => *eu = None,
+            }
             first = false;
         }
     }
