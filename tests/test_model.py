@@ -372,12 +372,12 @@ def test_long_term_strain_energy_is_half_the_external_work(uniaxial):
 
 def test_solver_timings_accumulate_and_reset(viscous_bar):
     s = vc.Solver()
-    assert s.timings == {"assembly": 0.0, "factorisation": 0.0, "solve": 0.0, "factorisations": 0, "lu_fallbacks": 0}
+    assert s.timings == {"assembly": 0.0, "factorisation": 0.0, "solve": 0.0, "factorisations": 0, "lblt_fallbacks": 0, "lu_fallbacks": 0}
     steps = s.static(viscous_bar, viscous_bar.new_state(), n_steps=2)
     t = s.timings
     assert 1 <= t["factorisations"] <= sum(step["iterations"] for step in steps)
     assert t["assembly"] > 0 and t["factorisation"] > 0 and t["solve"] > 0
-    assert 0 <= t["lu_fallbacks"] <= t["factorisations"]
+    assert 0 <= t["lu_fallbacks"] + t["lblt_fallbacks"] <= t["factorisations"]
     s.reset_timings()
     assert s.timings["factorisations"] == 0 and s.timings["assembly"] == 0.0
 

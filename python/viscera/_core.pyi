@@ -266,6 +266,7 @@ class _Timings(TypedDict):
     factorisation: float
     solve: float
     factorisations: int
+    lblt_fallbacks: int
     lu_fallbacks: int
 
 # callback(t, iterations) after each converged step; returning False stops the run.

@@ -232,7 +232,8 @@ impl PySolver {
     }
 
     /// Accumulated wall-clock seconds per phase (``assembly``, ``factorisation``, ``solve``)
-    /// and counts (``factorisations``, ``lu_fallbacks``).
+    /// and counts (``factorisations``, ``lblt_fallbacks``, ``lu_fallbacks``: solves of an
+    /// indefinite tangent by symmetric LBL^T, or by LU when LBL^T was not accurate).
     #[getter]
     fn timings<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let t = self.inner.timings();
@@ -241,6 +242,7 @@ impl PySolver {
         d.set_item("factorisation", t.factorisation)?;
         d.set_item("solve", t.solve)?;
         d.set_item("factorisations", t.factorisations)?;
+        d.set_item("lblt_fallbacks", t.lblt_fallbacks)?;
         d.set_item("lu_fallbacks", t.lu_fallbacks)?;
         Ok(d)
     }

@@ -51,7 +51,9 @@ pub struct Timings {
     pub solve: f64,
     /// Number of factorisations.
     pub factorisations: usize,
-    /// How many of them fell back to LU (indefinite tangent).
+    /// How many solves used the symmetric indefinite LBL^T factorisation (indefinite tangent).
+    pub lblt_fallbacks: usize,
+    /// How many solves fell back to LU (indefinite tangent that LBL^T could not solve).
     pub lu_fallbacks: usize,
 }
 
@@ -377,9 +379,61 @@ impl LinearSolver {
             }
         }
 
-        // 3. LU of the full sub-matrix.
+        // 3. Symmetric indefinite LBL^T (Bunch-Kaufman pivoting within supernodes) on the same
+        //    symbolic analysis: far cheaper than LU on the same pattern. Its pivoting is local,
+        //    so its answer is accepted only if the residual says so; else LU.
         self.factor = None;
+        if self.solve_lblt(fp, b, tol)? {
+            return Ok(());
+        }
         self.solve_lu(fp, k_full, b)
+    }
+
+    /// Intranode LBL^T of the current lower-triangle values; true (with x in `b`) when the
+    /// residual meets `tol`, false (b untouched) otherwise.
+    fn solve_lblt(&mut self, fp: &FreePattern, b: &mut [f64], tol: f64) -> Result<bool> {
+        let n = fp.n();
+        let t0 = Instant::now();
+        let symbolic = self.symbolic.as_ref().expect("symbolic analysis done");
+        let par = Par::Seq;
+        let req = StackReq::or(
+            symbolic.factorize_numeric_intranode_lblt_scratch::<f64>(par, Default::default()),
+            symbolic.solve_in_place_scratch::<f64>(1, par),
+        );
+        let mut mem = MemBuffer::try_new(req).map_err(|_| Error::Singular("out of memory".into()))?;
+        self.l64.resize(symbolic.len_val(), 0.0);
+        let mut subdiag = vec![0.0; n];
+        let (mut fwd, mut inv) = (vec![0usize; n], vec![0usize; n]);
+        // SAFETY: the free pattern is built sorted, without duplicates, indices in range.
+        let sym = unsafe { SymbolicSparseColMatRef::new_unchecked(n, n, &fp.col_ptr, None, &fp.row_idx) };
+        let mat = SparseColMatRef::new(sym, &self.values);
+        let factor = symbolic.factorize_numeric_intranode_lblt(
+            &mut self.l64,
+            &mut subdiag,
+            &mut fwd,
+            &mut inv,
+            mat,
+            Side::Lower,
+            par,
+            MemStack::new(&mut mem),
+            Default::default(),
+        );
+        let t1 = Instant::now();
+        self.timings.factorisation += (t1 - t0).as_secs_f64();
+        self.timings.factorisations += 1;
+        let x = &mut self.cg.x;
+        x.copy_from_slice(b);
+        factor.solve_in_place_with_conj(Conj::No, MatMut::from_column_major_slice_mut(x, n, 1), par, MemStack::new(&mut mem));
+        let q = &mut self.cg.q;
+        fp.sym_matvec(&self.values, x, q);
+        let r2: f64 = q.iter().zip(b.iter()).map(|(qi, bi)| (bi - qi) * (bi - qi)).sum();
+        self.timings.solve += t1.elapsed().as_secs_f64();
+        if r2.is_finite() && r2.sqrt() <= tol.max(1e-8 * dot(b, b).sqrt()) {
+            self.timings.lblt_fallbacks += 1;
+            b.copy_from_slice(x);
+            return Ok(true);
+        }
+        Ok(false)
     }
 
     /// Numeric Cholesky factorisation of the current values into `l32` or `l64`; false when
@@ -481,5 +535,54 @@ impl LinearSolver {
             )));
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::assembly::pattern::Pattern;
+
+    /// Solves the 6 x 6 system of two coupled nodes for a given full (column-major) matrix.
+    fn solve(k: &[[f64; 6]; 6], b: &[f64; 6]) -> (Vec<f64>, Timings) {
+        let pattern = Pattern::from_adjacency(vec![vec![1], vec![0]]);
+        let free = FreePattern::new(&pattern, &[false; 6]);
+        let values: Vec<f64> = (0..6)
+            .flat_map(|c| (pattern.col_ptr[c]..pattern.col_ptr[c + 1]).map(move |e| (e, c)))
+            .map(|(e, c)| k[pattern.row_idx[e]][c])
+            .collect();
+        let mut solver = LinearSolver::default();
+        let mut x = b.to_vec();
+        solver.solve(&free, &values, &mut x).unwrap();
+        (x, solver.timings)
+    }
+
+    fn residual(k: &[[f64; 6]; 6], x: &[f64], b: &[f64; 6]) -> f64 {
+        (0..6).map(|r| (b[r] - (0..6).map(|c| k[r][c] * x[c]).sum::<f64>()).abs()).fold(0.0, f64::max)
+    }
+
+    #[test]
+    fn definite_and_indefinite_symmetric_systems_are_solved_exactly() {
+        let b = [1.0, -2.0, 0.5, 3.0, 0.0, -1.0];
+        // Symmetric positive definite: Cholesky.
+        let mut spd = [[0.0; 6]; 6];
+        for i in 0..6 {
+            spd[i][i] = 4.0 + i as f64;
+            if i + 1 < 6 {
+                spd[i][i + 1] = 1.0;
+                spd[i + 1][i] = 1.0;
+            }
+        }
+        let (x, t) = solve(&spd, &b);
+        assert!(residual(&spd, &x, &b) < 1e-12);
+        assert_eq!((t.lblt_fallbacks, t.lu_fallbacks), (0, 0));
+        // Symmetric indefinite (a saddle, as a tangent beyond a limit point): Cholesky fails and
+        // the symmetric indefinite factorisation (or LU) must still give the exact solution.
+        let mut indef = spd;
+        indef[2][2] = -3.0;
+        indef[5][5] = -2.5;
+        let (x, t) = solve(&indef, &b);
+        assert!(residual(&indef, &x, &b) < 1e-12, "residual {}", residual(&indef, &x, &b));
+        assert_eq!(t.lblt_fallbacks + t.lu_fallbacks, 1);
     }
 }
