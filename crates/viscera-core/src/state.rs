@@ -60,7 +60,7 @@ impl State {
     pub fn check(&self, model: &Model) -> Result<()> {
         if self.model_id != model.id {
             return Err(Error::StateMismatch(
-                "this state was created for another model; create it with State::new(&model) (model.new_state() in Python)".into(),
+                "this state was created by another model; use model.new_state() (State::new(&model) in Rust)".into(),
             ));
         }
         Ok(())

@@ -180,11 +180,6 @@ impl PyModel {
     /// [xx, yy, zz, xy, yz, xz], ``jacobian`` (m,), ``strain_energy`` [J] and ``reactions``
     /// (n, 3) [N] (internal minus external force; non-zero on constrained dofs).
     fn fields<'py>(&self, py: Python<'py>, state: &PyState) -> PyResult<Bound<'py, PyDict>> {
-        if !Arc::ptr_eq(&self.inner, &state.model) {
-            return Err(to_pyerr(viscera_core::Error::StateMismatch(
-                "this state was created by another model; use model.new_state()".into(),
-            )));
-        }
         let f = self.inner.fields(&state.inner).map_err(to_pyerr)?;
         let d = PyDict::new(py);
         let m = f.cauchy.len();

@@ -1,6 +1,5 @@
 //! `Solver`: Newton settings plus a reusable workspace (symbolic factorisation, buffers).
 
-use std::sync::Arc;
 
 use numpy::ndarray::{Array1, Array3};
 use numpy::IntoPyArray;
@@ -42,15 +41,6 @@ struct Records {
     fields: Vec<f64>,
 }
 
-fn check_pair(model: &PyModel, state: &PyState) -> PyResult<()> {
-    if !Arc::ptr_eq(&model.inner, &state.model) {
-        return Err(to_pyerr(viscera_core::Error::StateMismatch(
-            "this state was created by another model; use model.new_state()".into(),
-        )));
-    }
-    Ok(())
-}
-
 impl PySolver {
     /// Runs a time analysis with recording, a Python callback and Ctrl-C handling.
     #[allow(clippy::too_many_arguments)]
@@ -64,7 +54,6 @@ impl PySolver {
         callback: Option<Py<PyAny>>,
         run: impl FnOnce(&mut Solver, &Model, &mut State, &mut dyn FnMut(&State, &StepInfo) -> bool) -> viscera_core::Result<()> + Send,
     ) -> PyResult<Bound<'py, PyDict>> {
-        check_pair(model, state)?;
         let n = model.inner.mesh().n_nodes();
         let nodes = crate::convert::node_indices(record_nodes.unwrap_or_default(), "record_nodes")?;
         if let Some(&a) = nodes.iter().find(|&&a| a >= n) {
@@ -157,7 +146,6 @@ impl PySolver {
         n_steps: usize,
         limit: &str,
     ) -> PyResult<Bound<'py, PyList>> {
-        check_pair(model, state)?;
         let limit = match limit {
             "instantaneous" => ElasticLimit::Instantaneous,
             "long_term" => ElasticLimit::LongTerm,
