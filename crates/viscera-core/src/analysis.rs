@@ -8,7 +8,7 @@
 //! 2. `newton`     state_n, target => u_{n+1}, evaluation at u_{n+1}
 //! 3. `commit`     u_{n+1}, S_e^{n+1} => state_{n+1} (u, v, a, h_k, S_e, t)
 
-use crate::assembly::global::{evaluate, Evaluation, Visc};
+use crate::assembly::global::{evaluate, positions, Evaluation, Visc};
 use crate::error::{Error, Result};
 use crate::material::Mat3;
 use crate::model::Model;
@@ -213,7 +213,7 @@ impl Solver {
             }
         }
         if let Some((p, h)) = newmark {
-            let (c0, c1, c2) = (1.0 / (p.beta * h * h), 1.0 / (p.beta * h), 1.0 / (2.0 * p.beta) - 1.0);
+            let (c0, c1, c2) = p.newmark_coefficients(h);
             for d in 0..u.len() {
                 let a_new = c0 * (u[d] - state.u[d]) - c1 * state.v[d] - c2 * state.a[d];
                 state.v[d] += h * ((1.0 - p.gamma) * state.a[d] + p.gamma * a_new);
@@ -341,12 +341,9 @@ impl Model {
         let mut f_ext = vec![0.0; self.n_dofs()];
         self.external_force(state.t, 1.0, &mut f_ext);
         let reactions: Vec<f64> = ev.f_int.iter().zip(&f_ext).map(|(a, b)| a - b).collect();
-        let p = self.mesh.points();
         let cauchy = (0..ne)
             .map(|e| {
-                let t = self.mesh.tets()[e];
-                let x = t.map(|a| [p[a][0] + state.u[3 * a], p[a][1] + state.u[3 * a + 1], p[a][2] + state.u[3 * a + 2]]);
-                let f = self.geometry[e].deformation_gradient(&x);
+                let f = self.geometry[e].deformation_gradient(&positions(self, &state.u, e));
                 let s_dev = match visc {
                     Some(v) => ev.s_elastic[e] * v.gamma + v.s_hist[e],
                     None => ev.s_elastic[e],

@@ -67,6 +67,13 @@ impl Default for DynamicParams {
 }
 
 impl DynamicParams {
+    /// Newmark coefficients (c0, c1, c2) for a step dt [s]: the end-of-step acceleration is
+    /// a = c0 (u - u_n) - c1 v_n - c2 a_n, with c0 = 1/(beta dt^2), c1 = 1/(beta dt),
+    /// c2 = 1/(2 beta) - 1.
+    pub(crate) fn newmark_coefficients(&self, dt: f64) -> (f64, f64, f64) {
+        (1.0 / (self.beta * dt * dt), 1.0 / (self.beta * dt), 1.0 / (2.0 * self.beta) - 1.0)
+    }
+
     /// Checks ranges.
     pub fn validate(&self) -> Result<()> {
         if !(self.beta > 0.0 && self.beta <= 0.5) {

@@ -66,7 +66,8 @@ impl Shared {
 }
 
 #[inline]
-fn positions(model: &Model, u: &[f64], e: usize) -> [[f64; 3]; 4] {
+/// Current positions x = X + u of the four nodes of element `e`.
+pub(crate) fn positions(model: &Model, u: &[f64], e: usize) -> [[f64; 3]; 4] {
     let t = model.mesh.tets()[e];
     let p = model.mesh.points();
     t.map(|a| [p[a][0] + u[3 * a], p[a][1] + u[3 * a + 1], p[a][2] + u[3 * a + 2]])

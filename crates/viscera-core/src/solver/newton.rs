@@ -134,8 +134,8 @@ impl Solver {
 
         // Newmark constants: a = c0 (u - u_n) - c1 v_n - c2 a_n;  v = v_n + dt((1-g) a_n + g a).
         let newmark = target.dynamic.map(|d| {
-            let (b, g, dt) = (d.params.beta, d.params.gamma, d.dt);
-            (1.0 / (b * dt * dt), 1.0 / (b * dt), 1.0 / (2.0 * b) - 1.0, g, dt, d.params)
+            let (c0, c1, c2) = d.params.newmark_coefficients(d.dt);
+            (c0, c1, c2, d.params.gamma, d.dt, d.params)
         });
 
         // Start from the last converged displacements; the predictor applies prescribed values.
