@@ -1,28 +1,35 @@
 """The founding paper's creep experiment (its Figure 2) on the built-in liver phantom.
 
-Both ends of the liver fixed, a 1 N force applied at once on a surface node at the top and held
-for 20 s, liver hyperelastic law with the paper's Prony series. This is what ``python -m
-viscera`` (the README's main command) runs; see ``python -m viscera --help`` for the options.
+Both ends of the liver fixed, a 1 N force applied at once on the top surface node and held for
+20 s, the human-liver reduced polynomial with the paper's Prony series, locking-free T4ANP
+elements: the built-in experiment ``paper-creep``, run here through the Python API. The same from
+the shell: ``viscera simulate paper-creep``.
+
+Run: ``python examples/03_liver_creep.py [--level N] [--duration s] [--dt s] [--out DIR]``.
 """
 
 from __future__ import annotations
 
-import json
-import sys
+import argparse
 from pathlib import Path
 from typing import Any
 
-from viscera.__main__ import main as run
+from viscera.experiments import builtin, run_experiment
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
-    """Runs the experiment with command-line style ``argv``; returns the summary dict."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    code = run(argv)
-    if code != 0:
-        raise SystemExit(code)
-    out = Path(argv[argv.index("--out") + 1]) if "--out" in argv else Path("results/creep")
-    return json.loads((out / "summary.json").read_text())
+    """Runs the experiment; prints the header, per-step progress and summary; returns the summary."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--level", type=int, default=0, help="phantom level (0: the paper's size; -1: coarse)")
+    ap.add_argument("--duration", type=float, default=20.0, help="[s] how long the force is held")
+    ap.add_argument("--dt", type=float, default=0.25, help="[s] time step")
+    ap.add_argument("--out", type=Path, default=Path("results/paper-creep"), help="output folder")
+    args = ap.parse_args(argv)
+    spec = builtin("paper-creep").with_overrides(phantom_level=args.level, duration_s=args.duration, dt_s=args.dt)
+    result = run_experiment(spec, args.out, overwrite=True, log=print)
+    s = result.summary
+    print(f"creep ratio {s['results']['creep_ratio']:.3f} after {args.duration:g} s (small-load limit 1/g_inf = 2.889)")
+    return s
 
 
 if __name__ == "__main__":

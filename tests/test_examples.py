@@ -27,31 +27,23 @@ def test_relaxation_follows_prony_series() -> None:
     assert _load("02_relaxation.py").main() < 5e-3
 
 
+def test_material_fit_recovers_the_liver() -> None:
+    # Synthetic liver data + 1% noise fitted back: mu = 2 C10 and the Prony series recovered.
+    result = _load("05_fit_material.py").main([])
+    mu = 2.0 * result.coefficients_pa[0]
+    assert abs(mu / 1767.6 - 1.0) < 0.03, mu
+    assert all(abs(g / g0 - 1.0) < 0.05 for g, g0 in zip(result.g, (0.5054, 0.1485))), result.g
+
+
 def test_every_example_is_tested() -> None:
-    tested = {"01_cube_tension.py", "02_relaxation.py", "03_liver_creep.py"}
+    tested = {"01_cube_tension.py", "02_relaxation.py", "03_liver_creep.py", "04_experiment.py", "05_fit_material.py"}
     assert {p.name for p in EXAMPLES.glob("*.py")} <= tested
 
 
-def test_liver_creep_main_job(tmp_path: Path) -> None:
-    # The README's main command on a coarse phantom and a short hold: the loaded node creeps
-    # monotonically and the summary is written.
-    module = _load("03_liver_creep.py")
-    summary = module.main(["--h", "16", "--duration", "3", "--dt", "0.5", "--out", str(tmp_path)])
-    assert summary["final_mm"] > summary["instantaneous_mm"] > 0
-    assert (tmp_path / "creep.csv").read_text().count("\n") >= 7
-
-
-def test_main_job_resumes_from_its_checkpoint(tmp_path: Path) -> None:
-    # A run cut at 1.5 s and resumed to 3 s gives the same curve as an uninterrupted 3 s run.
-    from viscera.__main__ import main
-
-    common = ["--h", "16", "--dt", "0.5", "--checkpoint-every", "1"]
-    assert main([*common, "--duration", "3", "--out", str(tmp_path / "straight")]) == 0
-    assert main([*common, "--duration", "1.5", "--out", str(tmp_path / "cut")]) == 0
-    assert main([*common, "--duration", "3", "--out", str(tmp_path / "cut"), "--resume"]) == 0
-    straight = (tmp_path / "straight" / "creep.csv").read_text().splitlines()
-    resumed = (tmp_path / "cut" / "creep.csv").read_text().splitlines()
-    assert len(straight) == len(resumed) == 8
-    for a, b in zip(straight[1:], resumed[1:]):
-        (ta, ua), (tb, ub) = map(float, a.split(",")), map(float, b.split(","))
-        assert ta == tb and abs(ua - ub) <= 1e-9 * abs(ua)
+def test_liver_creep_on_the_coarse_phantom(tmp_path: Path) -> None:
+    # The paper's creep test on the coarse phantom, short hold: the loaded node creeps
+    # monotonically, with a ratio between 1 and the small-load limit 1/g_inf.
+    summary = _load("03_liver_creep.py").main(["--level", "-1", "--duration", "2", "--dt", "0.5",
+                                               "--out", str(tmp_path)])
+    assert 1.0 < summary["results"]["creep_ratio"] < 1.0 / 0.3461
+    assert (tmp_path / "history.csv").read_text().count("\n") >= 5
