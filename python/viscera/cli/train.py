@@ -1,18 +1,116 @@
-"""`viscera train`: (being written; owned by the train work package)."""
+"""`viscera train`: training snapshots of the liver for the Karhunen-Loeve reduction.
+
+Designs the load cases (forces on free surface nodes), solves each with the full nonlinear model in
+load increments as Dask tasks, and keeps every converged increment in a Zarr snapshot store.
+Rerunning the same command resumes: finished cases are kept, half-written ones are redone.
+See docs/training.md.
+"""
 
 from __future__ import annotations
 
 import argparse
+import sys
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Adds the `train` subcommand."""
-    p = sub.add_parser("train", help="(not yet available)")
+    p = sub.add_parser(
+        "train",
+        help="compute training snapshots (full nonlinear solves of many load cases) into a Zarr store",
+        description="Solve a space-filling design of nodal forces on the liver phantom (both ends fixed) with "
+        "the full nonlinear elastic model and store every converged load increment as a snapshot. "
+        "Rerun the same command to resume an interrupted run.",
+    )
+    g = p.add_argument_group("problem")
+    g.add_argument("--level", type=int, default=0, metavar="N",
+                   help="[integer] liver phantom refinement level (0: about 4055 nodes, as in the paper; -1: about "
+                        "1000 nodes, quick) (default: %(default)s)")
+    g.add_argument("--material", default="liver", metavar="NAME|PATH",
+                   help="[-] material preset name or material file (.toml, SI units inside) (default: %(default)s)")
+    g.add_argument("--end-fraction", type=float, default=0.1, metavar="F",
+                   help="[fraction of length] share of the organ's length fixed at each end of its long axis "
+                        "(default: %(default)s)")
+    g = p.add_argument_group("design")
+    g.add_argument("--cases", type=int, default=64, metavar="N",
+                   help="[count] number of load cases; a power of two balances the Sobol design best "
+                        "(default: %(default)s)")
+    g.add_argument("--increments", type=int, default=5, metavar="N",
+                   help="[count] equal load increments per case; cut-backs may add more (default: %(default)s)")
+    g.add_argument("--magnitude-min", type=float, default=0.2, metavar="N",
+                   help="[N] smallest force magnitude (default: %(default)s)")
+    g.add_argument("--magnitude-max", type=float, default=1.0, metavar="N",
+                   help="[N] largest force magnitude (default: %(default)s)")
+    g.add_argument("--max-angle", type=float, default=45.0, metavar="DEG",
+                   help="[degrees] half-angle of the cone of force directions about the inward normal "
+                        "(default: %(default)s)")
+    g.add_argument("--seed", type=int, default=0, metavar="S",
+                   help="[integer] seed of the scrambled Sobol design (default: %(default)s)")
+    g = p.add_argument_group("store and execution")
+    g.add_argument("--store", default="results/train.zarr", metavar="PATH",
+                   help="[folder] snapshot store directory (Zarr) (default: %(default)s)")
+    g.add_argument("--tangents", choices=("final", "none", "all"), default="final",
+                   help="[-] tangent stiffness matrices (N/m) to keep: at the full load of each case, none, or at "
+                        "every increment (default: %(default)s)")
+    g.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="[URL] address of a running Dask scheduler (e.g. tcp://host:8786) whose workers share the "
+                        "store's file system; 'serial' runs in this process; default: a local cluster")
+    g.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="[count] worker processes of the local cluster (default: all cores, at most one per case)")
+    g.add_argument("--retry-failed", action="store_true",
+                   help="[flag] also rerun the cases recorded as failed (e.g. after changing solver settings)")
+    g.add_argument("--no-progress", action="store_true", help="[flag] no progress bar or progress lines")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    """Runs `viscera train`."""
+    """Runs `viscera train`; returns 0 when every case is complete or recorded as failed."""
     from viscera.cli import CliError
 
-    raise CliError("viscera train is not available in this build yet")
+    if args.cases < 1:
+        raise CliError(f"--cases {args.cases}: need at least one case")
+    if args.increments < 1:
+        raise CliError(f"--increments {args.increments}: need at least one increment")
+    if not 0 < args.magnitude_min <= args.magnitude_max:
+        raise CliError(f"force range {args.magnitude_min}..{args.magnitude_max} N is empty or not positive",
+                       hint="use 0 < --magnitude-min <= --magnitude-max (newtons)")
+    if not 0 <= args.max_angle <= 90:
+        raise CliError(f"--max-angle {args.max_angle}: the cone half-angle must lie in [0, 90] degrees")
+    if args.workers is not None and args.scheduler is not None:
+        raise CliError("--workers sizes the local cluster and cannot be combined with --scheduler",
+                       hint="size an existing cluster when starting its workers")
+    if args.workers is not None and args.workers < 1:
+        raise CliError(f"--workers {args.workers}: need at least one worker")
+
+    from viscera.rom.design import design_cases
+    from viscera.rom.problem import OrganProblem
+    from viscera.rom.store import SnapshotStore, StoreMismatchError
+    from viscera.rom.train import train
+
+    problem = OrganProblem.default_liver(args.level, args.end_fraction, args.material)
+    cases = design_cases(problem, args.cases, magnitude_n=(args.magnitude_min, args.magnitude_max),
+                         max_angle_deg=args.max_angle, seed=args.seed)
+    meta = {"level": args.level, "end_fraction": args.end_fraction, "seed": args.seed,
+            "magnitude_min_n": args.magnitude_min, "magnitude_max_n": args.magnitude_max,
+            "max_angle_deg": args.max_angle, "material": args.material}
+    try:
+        store = SnapshotStore.open_or_create(args.store, problem, cases, n_increments=args.increments,
+                                             tangents=args.tangents, meta=meta)
+    except StoreMismatchError as e:
+        raise CliError(str(e), hint=f"pass a new --store path, or the options the store {args.store} was made with "
+                                    f"(`viscera info {args.store}` shows them)") from None
+    n_done, n_failed = len(store.completed()), len(store.failed())
+    print(f"viscera train: {problem!r}; {len(cases)} cases x {args.increments} increments -> {store.path} "
+          f"({n_done} complete, {n_failed} failed, {len(cases) - n_done - n_failed} to do)", file=sys.stderr)
+    summary = train(store, scheduler=args.scheduler, n_workers=args.workers, progress=not args.no_progress,
+                    retry_failed=args.retry_failed)
+    recorded = store.failed()
+    crashed = {i: r for i, r in summary.failed.items() if i not in recorded}
+    n_done = len(store.completed())
+    print(f"viscera train: {summary.done} cases solved, {len(summary.failed)} failed in {summary.seconds:.1f} s "
+          f"({summary.scheduler}, {summary.n_workers} workers); store: {n_done}/{len(cases)} complete, "
+          f"{len(recorded)} failed (excluded from the snapshots)", file=sys.stderr)
+    if crashed:
+        raise CliError(f"{len(crashed)} cases stopped with an error (not a solver failure), e.g. case "
+                       f"{next(iter(crashed))}: {next(iter(crashed.values()))}",
+                       hint="rerun the same command to retry them; --debug shows tracebacks")
+    return 0
