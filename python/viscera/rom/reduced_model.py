@@ -1,0 +1,412 @@
+"""The reduced model: everything the online loop needs, in one versioned file.
+
+A :class:`ReducedModel` holds the Karhunen-Loeve basis ``B`` (``3n x r``), the reduced stiffness
+``K_r = B^T K B``, the creep table, the load-level table, the organ's reference mesh and surface,
+its material and the provenance of every number. Online, one force costs an ``r x r`` solve:
+
+.. math::
+
+    K_r \\xi = B^T f, \\qquad u(t) = \\rho(t - t_0)\\, B \\xi
+
+(``rho`` the creep ratio of the nearest recorded node, :mod:`viscera.rom.creep`; optionally
+``xi`` corrected for the load level, :mod:`viscera.rom.levels`).
+
+File format (``.vrom``): a NumPy ``.npz`` archive (no pickles) with the arrays under their names
+(``basis``, ``k_r``, ..., ``creep/ratio``, ``levels/factors``) and one ``meta`` entry holding UTF-8
+JSON: ``format = "viscera-rom"``, ``version``, the stiffness name, material, provenance (mesh
+sha256, problem fingerprint, store, cases, errors table, viscera version). It is written to a
+temporary file and renamed, so a crash leaves the old file or the new one. Loading checks the
+format and version, the mesh stored in the file against its recorded hash, and, when a mesh or
+problem is given, that the model belongs to it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import scipy.linalg as sla
+from numpy.typing import NDArray
+
+import viscera as vc
+from viscera.meshing.data import MeshData
+from viscera.rom.creep import CreepTable
+from viscera.rom.levels import LoadLevels
+
+__all__ = ["FORMAT", "VERSION", "ReducedModel", "ReducedModelMismatchError", "ReducedModelFileError", "describe"]
+
+FORMAT = "viscera-rom"
+VERSION = 1
+
+
+class ReducedModelMismatchError(vc.VisceraError):
+    """A reduced model was used with a mesh (or problem) other than the one it was built from."""
+
+
+class ReducedModelFileError(vc.VisceraError, ValueError):
+    """A file is not a reduced model, is of an unsupported version, or is damaged."""
+
+
+@dataclass(eq=False)
+class ReducedModel:
+    """A reduced organ model (see the module docstring).
+
+    Attributes:
+        basis: ``(3n, r)`` orthonormal modes over all dofs (dof ``3a + i``), zero rows at fixed dofs.
+        k_r: ``(r, r)`` reduced stiffness ``B^T K B`` [N/m], symmetric positive definite.
+        stiffness_name: which ``K`` was projected (``"initial"`` or a training tangent).
+        eigenvalues: Karhunen-Loeve eigenvalues of all non-null modes [m^2] (Figure 3).
+        points: ``(n, 3)`` reference node coordinates [m]; ``tets``: ``(m, 4)`` connectivity.
+        surface_triangles: ``(k, 3)`` outward boundary triangles (rendering, picking).
+        surface_nodes: ``(s,)`` free boundary nodes (where a tool may push), sorted.
+        fixed: ``(f,)`` nodes fixed in all directions.
+        creep: creep table, or ``None`` for a purely elastic model.
+        levels: load-level table, or ``None``.
+        material: the material document (``MaterialSpec.to_dict()``).
+        provenance: mesh sha256, problem fingerprint, store, cases, errors table, versions.
+    """
+
+    basis: NDArray[np.float64]
+    k_r: NDArray[np.float64]
+    stiffness_name: str
+    eigenvalues: NDArray[np.float64]
+    points: NDArray[np.float64]
+    tets: NDArray[np.int64]
+    surface_triangles: NDArray[np.int64]
+    surface_nodes: NDArray[np.int64]
+    fixed: NDArray[np.int64]
+    creep: CreepTable | None = None
+    levels: LoadLevels | None = None
+    material: dict[str, Any] = field(default_factory=dict)
+    provenance: dict[str, Any] = field(default_factory=dict)
+    _cho: Any = field(default=None, init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        self.basis = np.ascontiguousarray(self.basis, dtype=np.float64)
+        self.k_r = np.ascontiguousarray(self.k_r, dtype=np.float64)
+        self.points = np.ascontiguousarray(self.points, dtype=np.float64)
+        for name in ("tets", "surface_triangles", "surface_nodes", "fixed"):
+            setattr(self, name, np.ascontiguousarray(getattr(self, name), dtype=np.int64))
+        n, r = self.points.shape[0], self.basis.shape[1]
+        if self.basis.shape[0] != 3 * n:
+            raise ValueError(f"the basis has {self.basis.shape[0]} rows but the mesh has {n} nodes ({3 * n} dofs)")
+        if self.k_r.shape != (r, r):
+            raise ValueError(f"k_r has shape {self.k_r.shape} but the basis has {r} modes")
+        try:
+            self._cho = sla.cho_factor(self.k_r)
+        except np.linalg.LinAlgError:
+            raise ValueError(f"the reduced stiffness ({self.stiffness_name}) is not positive definite: the "
+                             "chosen K or basis is wrong (are the fixed dofs zero in the basis?)") from None
+
+    # -- construction -------------------------------------------------------------------------
+
+    @classmethod
+    def create(cls, problem, basis: NDArray, k_r: NDArray, *, stiffness_name: str, eigenvalues: NDArray,
+               creep: CreepTable | None = None, levels: LoadLevels | None = None,
+               provenance: dict[str, Any] | None = None) -> ReducedModel:
+        """A reduced model of the ``OrganProblem`` ``problem``: takes the mesh, surface, supports
+        and material from it, zeroes the basis rows at the fixed dofs, and records the problem's
+        fingerprint in the provenance."""
+        B = np.array(basis, dtype=np.float64)
+        fixed = np.asarray(problem.fixed, dtype=np.int64)
+        dof = (3 * fixed[:, None] + np.arange(3)).ravel()
+        B[dof] = 0.0
+        fp = problem.fingerprint()
+        prov = {"mesh_sha256": fp["mesh_sha256"], "fingerprint": fp, "viscera_version": vc.__version__,
+                **(provenance or {})}
+        return cls(basis=B, k_r=k_r, stiffness_name=stiffness_name, eigenvalues=np.asarray(eigenvalues, dtype=np.float64),
+                   points=problem.mesh.points, tets=problem.mesh.tets, surface_triangles=problem.boundary_faces(),
+                   surface_nodes=problem.surface_nodes(), fixed=fixed, creep=creep, levels=levels,
+                   material=problem.material.to_dict(), provenance=prov)
+
+    @property
+    def n_nodes(self) -> int:
+        """Number of mesh nodes ``n``."""
+        return int(self.points.shape[0])
+
+    @property
+    def n_modes(self) -> int:
+        """Number of modes ``r``."""
+        return int(self.basis.shape[1])
+
+    def mesh(self) -> MeshData:
+        """The reference mesh as :class:`MeshData`."""
+        return MeshData(self.points, self.tets)
+
+    # -- online solve ---------------------------------------------------------------------------
+
+    def coordinates(self, forces: NDArray) -> NDArray[np.float64]:
+        """Reduced coordinates ``xi = K_r^{-1} B^T f`` (``(r,)``) of nodal forces ``(n, 3)`` or
+        ``(3n,)`` [N]; forces on fixed nodes are carried by the supports and drop out."""
+        f = self._forces(forces)
+        return sla.cho_solve(self._cho, self.basis.T @ f)
+
+    def _forces(self, forces: NDArray) -> NDArray[np.float64]:
+        f = np.asarray(forces, dtype=np.float64)
+        if f.shape not in ((self.n_nodes, 3), (3 * self.n_nodes,)):
+            raise ValueError(f"forces must have shape ({self.n_nodes}, 3) or ({3 * self.n_nodes},) for this "
+                             f"{self.n_nodes}-node model, got {f.shape}")
+        return f.ravel()
+
+    def solve(self, forces: NDArray, *, t: float | None = None, t0: float = 0.0,
+              interpolate_levels: bool = False) -> NDArray[np.float64]:
+        """The displacement ``(n, 3)`` [m] under nodal forces ``(n, 3)`` or ``(3n,)`` [N].
+
+        ``u = B xi`` with ``K_r xi = B^T f``: the elastic (instantaneous) response. The loaded node
+        is the one with the largest force, and the magnitude is that of the resultant.
+
+        Args:
+            t: if given, the time [s] at which the displacement is wanted for forces applied as a
+                step at ``t0``: ``u`` is scaled by the creep ratio ``rho(t - t0)`` of the recorded
+                node nearest the loaded node (zero before ``t0``; held after the recorded 20 s).
+            t0: the time the forces were applied [s].
+            interpolate_levels: correct ``xi`` for the force magnitude with the load-level table
+                instead of scaling linearly (Figure 7).
+        """
+        f = self._forces(forces)
+        xi = sla.cho_solve(self._cho, self.basis.T @ f)
+        if interpolate_levels or t is not None:
+            fn = f.reshape(-1, 3)
+            node = int(np.argmax(np.linalg.norm(fn, axis=1)))
+            if interpolate_levels:
+                if self.levels is None:
+                    raise ValueError("this reduced model has no load-level table; rebuild it with levels_n or "
+                                     "call solve(..., interpolate_levels=False)")
+                magnitude = float(np.linalg.norm(fn.sum(axis=0)))
+                if magnitude > 0:
+                    xi = self.levels.scale(node, magnitude, xi / magnitude, self.points)
+            if t is not None:
+                if self.creep is None:
+                    raise ValueError("this reduced model has no creep table (built without viscoelasticity); "
+                                     "call solve(...) without t, or rebuild it with creep nodes")
+                xi = xi * self.creep.ratio_at(node, float(t) - float(t0), self.points)
+        return (self.basis @ xi).reshape(-1, 3)
+
+    def solve_nodal(self, node: int, force: NDArray, **kw: Any) -> NDArray[np.float64]:
+        """:meth:`solve` for a single force ``(3,)`` [N] on ``node``."""
+        if not 0 <= int(node) < self.n_nodes:
+            raise ValueError(f"node {node} is outside this {self.n_nodes}-node mesh")
+        f = np.zeros((self.n_nodes, 3))
+        f[int(node)] = np.asarray(force, dtype=np.float64).reshape(3)
+        return self.solve(f, **kw)
+
+    def surface_displacement(self, xi: NDArray) -> NDArray[np.float64]:
+        """Displacements ``(s, 3)`` [m] of :attr:`surface_nodes` for reduced coordinates ``xi``."""
+        rows = (3 * self.surface_nodes[:, None] + np.arange(3)).ravel()
+        return (self.basis[rows] @ np.asarray(xi, dtype=np.float64)).reshape(-1, 3)
+
+    def runtime(self):
+        """The native real-time loop, ``viscera._core.ReducedRuntime``, built from this model.
+
+        The per-surface-node creep terms ``(s, K, 2)`` come from the nearest recorded creep node
+        (all zero, i.e. no creep, without a creep table).
+        """
+        try:
+            from viscera._core import ReducedRuntime
+        except ImportError:
+            raise RuntimeError("this build of viscera._core has no ReducedRuntime (the native real-time loop); "
+                               "rebuild the extension from a source tree that has it, or use "
+                               "ReducedModel.solve from Python") from None
+        if self.creep is not None:
+            terms = self.creep.terms_for(self.surface_nodes, self.points)
+        else:
+            terms = np.zeros((self.surface_nodes.size, 1, 2))
+            terms[:, :, 1] = 1.0  # a = 0: no creep; theta only has to be positive
+        return ReducedRuntime(self.basis, self.k_r, self.points, self.surface_nodes, self.surface_triangles,
+                              np.ascontiguousarray(terms, dtype=np.float64), self.fixed)
+
+    # -- file -----------------------------------------------------------------------------------
+
+    def save(self, path: str | Path) -> Path:
+        """Writes the model to ``path`` (one ``.npz`` file, conventionally ``.vrom``), atomically."""
+        path = Path(path)
+        arrays: dict[str, NDArray] = {
+            "basis": self.basis, "k_r": self.k_r, "eigenvalues": self.eigenvalues, "points": self.points,
+            "tets": self.tets, "surface_triangles": self.surface_triangles, "surface_nodes": self.surface_nodes,
+            "fixed": self.fixed,
+        }
+        meta: dict[str, Any] = {
+            "format": FORMAT, "version": VERSION, "stiffness_name": self.stiffness_name,
+            "material": self.material, "provenance": self.provenance,
+        }
+        if self.creep is not None:
+            c = self.creep
+            ids = [np.asarray(c.neighbours.get(int(a), (np.empty(0, np.int64),))[0], dtype=np.int64) for a in c.nodes]
+            rat = [np.asarray(c.neighbours[int(a)][1]).reshape(-1, c.times_s.size) if int(a) in c.neighbours
+                   else np.empty((0, c.times_s.size)) for a in c.nodes]
+            arrays.update({
+                "creep/nodes": c.nodes, "creep/times_s": c.times_s, "creep/ratio": c.ratio,
+                "creep/directions": c.directions, "creep/prony": c.prony, "creep/positions": c.positions,
+                "creep/displacement_m": c.displacement_m,
+                "creep/neighbour_offsets": np.r_[0, np.cumsum([len(i) for i in ids])].astype(np.int64),
+                "creep/neighbour_ids": np.concatenate(ids) if ids else np.empty(0, np.int64),
+                "creep/neighbour_ratio": np.concatenate(rat) if rat else np.empty((0, c.times_s.size)),
+            })
+            meta["creep"] = {"force_n": c.force_n, "info": c.info}
+        if self.levels is not None:
+            lv = self.levels
+            arrays.update({
+                "levels/nodes": lv.nodes, "levels/levels_n": lv.levels_n, "levels/directions": lv.directions,
+                "levels/xi": lv.xi, "levels/node_displacement_m": lv.node_displacement_m,
+                "levels/xi_unit": lv.xi_unit, "levels/factors": lv.factors, "levels/positions": lv.positions,
+            })
+            meta["levels"] = {"info": lv.info}
+        arrays["meta"] = np.frombuffer(json.dumps(_jsonable(meta)).encode(), dtype=np.uint8)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp")
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **arrays)
+        os.replace(tmp, path)
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path, mesh: MeshData | vc.Mesh | Any | None = None) -> ReducedModel:
+        """Reads a model written by :meth:`save`.
+
+        Args:
+            path: the ``.vrom`` file.
+            mesh: optional :class:`MeshData`, ``viscera.Mesh`` or ``OrganProblem`` the model will
+                be used with. Its mesh hash must equal the model's (and, for a problem, its
+                supports, material and element too).
+
+        Raises:
+            ReducedModelFileError: not a reduced-model file, another version, or damaged.
+            ReducedModelMismatchError: the model belongs to another mesh or problem.
+        """
+        path = Path(path)
+        arrays, meta = _read(path)
+        c = None
+        if "creep" in meta:
+            off = arrays["creep/neighbour_offsets"]
+            nodes = arrays["creep/nodes"]
+            nbr = {int(a): (arrays["creep/neighbour_ids"][off[j]:off[j + 1]], arrays["creep/neighbour_ratio"][off[j]:off[j + 1]])
+                   for j, a in enumerate(nodes)}
+            c = CreepTable(nodes=nodes, times_s=arrays["creep/times_s"], ratio=arrays["creep/ratio"], neighbours=nbr,
+                           force_n=float(meta["creep"]["force_n"]), directions=arrays["creep/directions"],
+                           prony=arrays["creep/prony"], positions=arrays["creep/positions"],
+                           displacement_m=arrays["creep/displacement_m"], info=meta["creep"].get("info", {}))
+        lv = None
+        if "levels" in meta:
+            lv = LoadLevels(**{k: arrays[f"levels/{k}"] for k in ("nodes", "levels_n", "directions", "xi",
+                                                                  "node_displacement_m", "xi_unit", "factors",
+                                                                  "positions")},
+                            info=meta["levels"].get("info", {}))
+        model = cls(basis=arrays["basis"], k_r=arrays["k_r"], stiffness_name=meta["stiffness_name"],
+                    eigenvalues=arrays["eigenvalues"], points=arrays["points"], tets=arrays["tets"],
+                    surface_triangles=arrays["surface_triangles"], surface_nodes=arrays["surface_nodes"],
+                    fixed=arrays["fixed"], creep=c, levels=lv, material=meta.get("material", {}),
+                    provenance=meta.get("provenance", {}))
+        stored = model.provenance.get("mesh_sha256")
+        own = model.mesh().sha256()
+        if stored != own:
+            raise ReducedModelFileError(f"{path}: the mesh inside the file (sha256 {own[:12]}...) does not match the "
+                                        f"hash it was saved with ({str(stored)[:12]}...): the file is damaged; rebuild it")
+        if mesh is not None:
+            model.check_compatible(mesh, source=str(path))
+        return model
+
+    def check_compatible(self, mesh: MeshData | vc.Mesh | Any, *, source: str = "reduced model") -> None:
+        """Raises :class:`ReducedModelMismatchError` unless ``mesh`` (a :class:`MeshData`,
+        ``viscera.Mesh`` or ``OrganProblem``) is the one this model was built from."""
+        problem = mesh if hasattr(mesh, "fingerprint") else None
+        data = problem.mesh if problem is not None else (mesh if isinstance(mesh, MeshData) else MeshData.from_core(mesh))
+        own = self.provenance.get("mesh_sha256")
+        given = data.sha256()
+        if given != own:
+            raise ReducedModelMismatchError(
+                f"{source} was built for another mesh: it has {self.n_nodes} nodes and {self.tets.shape[0]} "
+                f"tetrahedra (sha256 {str(own)[:12]}...), the given mesh {data.n_nodes} nodes and {data.n_tets} "
+                f"tetrahedra (sha256 {given[:12]}...). Build a reduced model for this mesh "
+                "(viscera train / build_reduced_model) or load the one that belongs to it."
+            )
+        stored_fp = self.provenance.get("fingerprint")
+        if problem is not None and stored_fp:
+            from viscera.rom.problem import identity_differences
+
+            diffs = identity_differences(stored_fp, problem.fingerprint())
+            if diffs:
+                raise ReducedModelMismatchError(f"{source} was built for another problem on this mesh: "
+                                                f"{'; '.join(diffs)}. Rebuild it for this problem.")
+
+
+def _read(path: Path) -> tuple[dict[str, NDArray], dict[str, Any]]:
+    """Arrays and metadata of a ``.vrom`` file, with format and version checked."""
+    import zipfile
+
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except FileNotFoundError:
+        raise ReducedModelFileError(f"reduced model file {path} does not exist") from None
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError) as e:
+        raise ReducedModelFileError(f"{path} is not a viscera reduced model (.vrom): {e}") from None
+    if "meta" not in arrays:
+        raise ReducedModelFileError(f"{path} is an .npz archive without reduced-model metadata; not a {FORMAT} file")
+    try:
+        meta = json.loads(arrays.pop("meta").tobytes().decode())
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ReducedModelFileError(f"{path}: damaged metadata ({e}); rebuild the reduced model") from None
+    if meta.get("format") != FORMAT:
+        raise ReducedModelFileError(f"{path}: format {meta.get('format')!r}, expected {FORMAT!r}")
+    if meta.get("version") != VERSION:
+        raise ReducedModelFileError(f"{path}: reduced-model file version {meta.get('version')!r}; this viscera "
+                                    f"reads version {VERSION}. Rebuild the model with this viscera.")
+    missing = {"basis", "k_r", "eigenvalues", "points", "tets", "surface_triangles", "surface_nodes", "fixed"} - set(arrays)
+    if missing:
+        raise ReducedModelFileError(f"{path}: missing arrays {sorted(missing)}; the file is damaged, rebuild it")
+    return arrays, meta
+
+
+def _jsonable(x: Any) -> Any:
+    """Nested dicts/lists with numpy scalars and arrays as plain JSON types."""
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, Path):
+        return str(x)
+    return x
+
+
+def describe(path: str | Path) -> str:
+    """A human-readable summary of a ``.vrom`` file (``viscera info``)."""
+    path = Path(path)
+    m = ReducedModel.load(path)
+    p = m.provenance
+    lam = m.eigenvalues
+    lines = [
+        f"{path}: {FORMAT} version {VERSION}",
+        f"  mesh: {m.n_nodes} nodes, {m.tets.shape[0]} tetrahedra, {m.surface_triangles.shape[0]} surface "
+        f"triangles, {m.fixed.size} fixed nodes (sha256 {str(p.get('mesh_sha256'))[:12]}...)",
+        f"  element: {p.get('fingerprint', {}).get('element', '?')}; material: {m.material.get('name', '?')}",
+        f"  basis: {m.n_modes} modes of {lam.size} non-null; eigenvalues [m^2] "
+        + ", ".join(f"{v:.3g}" for v in lam[: min(lam.size, max(m.n_modes, 3))]),
+        f"  energy captured by {m.n_modes} modes: {100 * lam[: m.n_modes].sum() / lam.sum():.6f} %",
+        f"  stiffness: {m.stiffness_name}",
+    ]
+    table = p.get("stiffness_table")
+    if table:
+        for r in table:
+            mark = "  <- selected" if r["name"] == m.stiffness_name else ""
+            lines.append(f"    {r['name']:<24} mean L2 {r['l2_error_pct']:7.2f} %   max |e| {r['max_error_mm']:8.4f} mm{mark}")
+    if m.creep is not None:
+        c = m.creep
+        lines.append(f"  creep: {c.nodes.size} recorded nodes, {c.times_s[-1]:g} s at dt {c.info.get('dt_s', '?')} s, "
+                     f"{c.force_n:g} N; ratio at the end {c.ratio[:, -1].min():.3f}..{c.ratio[:, -1].max():.3f}; "
+                     f"{c.n_terms} Prony terms")
+    else:
+        lines.append("  creep: none (elastic only)")
+    if m.levels is not None:
+        lines.append(f"  load levels [N]: {', '.join(f'{v:g}' for v in m.levels.levels_n)} at {m.levels.nodes.size} nodes")
+    for key in ("store", "created", "n_train_cases", "n_validation_cases", "viscera_version"):
+        if key in p:
+            lines.append(f"  {key}: {p[key]}")
+    return "\n".join(lines)
