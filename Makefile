@@ -1,6 +1,7 @@
 # Viscera developer entry points. Needs: python3 (>= 3.10, with venv), cargo, a C linker.
-#   make test    bootstrap .venv, build the extension, run the Rust and the Python tests (CI runs this)
-#   make run     bootstrap, build, run `python -m viscera`
+#   make test    bootstrap .venv, build the extension, install Debian's chromium if missing (the
+#                viewer's browser test), run the Rust and the Python tests (CI runs this)
+#   make run     bootstrap, build, run `viscera demo` (the reduced liver in the browser viewer)
 #   make bench   bootstrap, build, install requirements/bench.txt (SfePy), run benchmarks/*.py
 #   make wheel   build a release wheel into target/wheels
 #   make clean   remove .venv, the in-place extension and caches (keeps cargo's target/)
@@ -29,7 +30,7 @@ export PYO3_PYTHON := $(VENV_ABS)/bin/python
 export VIRTUAL_ENV := $(VENV_ABS)
 export PIP_DISABLE_PIP_VERSION_CHECK := 1
 
-.PHONY: test run bench build venv wheel clean
+.PHONY: test run bench build venv wheel clean chromium
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -52,12 +53,16 @@ $(BENCH_STAMP): $(BENCH_REQUIREMENTS) $(REQ_STAMP)
 build: venv
 	PIP_QUIET=1 $(VENV)/bin/maturin develop --release --quiet
 
-test: build
+# Debian's chromium for tests/test_viewer_browser.py (reused when present; never a downloaded browser).
+chromium:
+	bash .ci/install-chromium
+
+test: build chromium
 	cargo test --workspace --release
 	$(PY) -m pytest -q
 
 run: build
-	$(PY) -m viscera
+	$(VENV)/bin/viscera demo
 
 bench: $(BENCH_STAMP) build
 	@shopt -s nullglob; files=(benchmarks/*.py); \

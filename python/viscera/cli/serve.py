@@ -1,18 +1,91 @@
-"""`viscera serve`: (being written; owned by the serve work package)."""
+"""`viscera serve MODEL_FILE`: the browser viewer for a saved reduced model.
+
+Loads the reduced model (``.vrom``), starts the real-time loop on it at ``--rate-hz`` and serves
+the viewer at http://HOST:PORT (127.0.0.1 unless ``--host`` says otherwise). ``--udp HOST:PORT``
+also serves the loop to a haptic device over UDP. Ctrl-C stops cleanly.
+"""
 
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
+
+
+def add_server_options(p: argparse.ArgumentParser) -> None:
+    """The options `demo` and `serve` share."""
+    p.add_argument("--host", default="127.0.0.1",
+                   help="address to bind (default 127.0.0.1: this machine only; 0.0.0.0 for every interface)")
+    p.add_argument("--port", type=int, default=8080, help="TCP port of the viewer (default 8080; the next free "
+                   "one is used if it is taken)")
+    p.add_argument("--rate-hz", type=float, default=1000.0, help="physics loop rate [Hz] (default 1000)")
+    p.add_argument("--no-browser", action="store_true", help="do not open a browser, only print the URL")
+    p.add_argument("--report-every-s", type=float, default=5.0,
+                   help="print the loop's achieved rate every this many seconds [s] (default 5)")
+
+
+def check_server_options(args: argparse.Namespace) -> None:
+    """Raises CliError on values the loop or the server would refuse later, less clearly."""
+    from viscera.cli import CliError
+
+    if not 0 < args.port < 65536:
+        raise CliError(f"--port {args.port} is not a TCP port", hint="use 1024..65535, e.g. --port 8080")
+    if not args.rate_hz > 0:
+        raise CliError(f"--rate-hz {args.rate_hz} must be positive", hint="haptics wants 500-1000, e.g. --rate-hz 1000")
+    if not args.report_every_s > 0:
+        raise CliError(f"--report-every-s {args.report_every_s} must be positive")
+
+
+def parse_udp(text: str | None) -> str | None:
+    """Checks a ``HOST:PORT`` UDP address (returned unchanged) or raises CliError."""
+    from viscera.cli import CliError
+
+    if text is None:
+        return None
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise CliError(f"--udp {text!r} is not HOST:PORT", hint="e.g. --udp 127.0.0.1:9870")
+    return text
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Adds the `serve` subcommand."""
-    p = sub.add_parser("serve", help="(not yet available)")
+    p = sub.add_parser("serve", help="serve a saved reduced model in the browser viewer",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("model_file", metavar="MODEL_FILE", type=Path, help="a saved reduced model (.vrom)")
+    add_server_options(p)
+    p.add_argument("--udp", metavar="HOST:PORT", default=None,
+                   help="also serve the loop to a haptic device over UDP at this address")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     """Runs `viscera serve`."""
     from viscera.cli import CliError
+    from viscera.viewer import ViewerApp, reduced_model_catalog, require_realtime, run_viewer
+    from viscera.viewer.sources import material_name
 
-    raise CliError("viscera serve is not available in this build yet")
+    check_server_options(args)
+    udp = parse_udp(args.udp)
+    path: Path = args.model_file
+    if not path.is_file():
+        raise CliError(f"no reduced model at {path}", hint="build one with `viscera demo` (cached under "
+                       "results/cache) or `viscera train`, then pass its .vrom file")
+    try:
+        require_realtime()
+    except RuntimeError as e:
+        raise CliError(str(e)) from None
+    from viscera.rom.reduced_model import ReducedModel
+
+    model = ReducedModel.load(path)
+    preset = material_name(model.material, fallback=path.stem)
+    catalog = reduced_model_catalog({preset: path}, rate_hz=args.rate_hz, udp_bind=udp,
+                                    missing=_other_presets(preset))
+    app = ViewerApp(catalog, host=args.host, port=args.port)
+    return run_viewer(app, open_browser=not args.no_browser, report_every_s=args.report_every_s)
+
+
+def _other_presets(have: str) -> dict[str, str]:
+    """The built-in presets other than ``have``, each with why it is not offered."""
+    from viscera.materials import PRESETS
+
+    return {name: "no reduced model for it here (serve a model trained with it)" for name in PRESETS if name != have}

@@ -1,0 +1,219 @@
+"""What the viewer shows and where the motion comes from.
+
+The viewer never builds physics itself: it is handed a :class:`Catalog` whose ``open`` returns a
+:class:`Scenario` (a surface and a not-yet-started :class:`PhysicsLoop`) for a (model, material)
+choice. The shipped catalog, :func:`reduced_model_catalog`, serves saved reduced models through
+:class:`viscera.realtime.RealtimeLoop`; tests pass a small stand-in with the same methods.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+
+class PhysicsLoop(Protocol):
+    """The part of ``viscera.realtime.RealtimeLoop`` the viewer uses (SI units throughout).
+
+    ``snapshot()`` returns ``time`` [s], ``seq``, ``surface_positions`` ``(s, 3)`` [m],
+    ``displacement`` ``(s, 3)`` [m] (rows in the order of the scenario's surface), ``probe_force``
+    ``(3,)`` [N] and ``contacts``; ``stats()`` returns ``rate_hz``, ``target_hz``,
+    ``step_median_s``, ``step_p999_s``, ``deadline_misses`` and ``steps``. Every method must be
+    safe to call from another thread than the one stepping the physics, and must not block it.
+    """
+
+    def start(self) -> None: ...
+    def stop(self) -> None: ...
+    def reset(self) -> None: ...
+    def set_probe(self, position: ArrayLike | None) -> None: ...
+    def set_probe_radius(self, r: float) -> None: ...
+    def set_force_scale(self, x: float) -> None: ...
+    def snapshot(self) -> dict[str, Any]: ...
+    def stats(self) -> dict[str, Any]: ...
+
+
+@dataclass(frozen=True)
+class SurfaceGeometry:
+    """The organ's surface in the reference configuration.
+
+    ``reference`` ``(s + e, 3)`` [m]: first the ``s = n_moving`` rows in the order of the loop's
+    ``surface_positions``, then ``e`` boundary nodes the loop does not report because they never
+    move (fixed nodes on the surface); ``triangles`` ``(k, 3)`` rows of ``reference``, outward
+    oriented; ``fixed`` ``(f, 3)`` [m], the positions of the fixed nodes (drawn as markers).
+    ``n_moving`` defaults to every row.
+    """
+
+    reference: NDArray[np.float64]
+    triangles: NDArray[np.int64]
+    fixed: NDArray[np.float64] = field(default_factory=lambda: np.empty((0, 3)))
+    n_moving: int = -1
+
+    def __post_init__(self) -> None:
+        x = np.ascontiguousarray(self.reference, dtype=np.float64)
+        t = np.ascontiguousarray(self.triangles, dtype=np.int64)
+        f = np.ascontiguousarray(self.fixed, dtype=np.float64).reshape(-1, 3)
+        if x.ndim != 2 or x.shape[1] != 3 or len(x) < 3:
+            raise ValueError(f"surface positions must be (s >= 3, 3), got shape {x.shape}")
+        if t.ndim != 2 or t.shape[1] != 3 or len(t) == 0:
+            raise ValueError(f"surface triangles must be (k >= 1, 3), got shape {t.shape}")
+        if t.min() < 0 or t.max() >= len(x):
+            raise ValueError(f"surface triangles index rows 0..{len(x) - 1}, found {t.min()}..{t.max()}")
+        object.__setattr__(self, "reference", x)
+        object.__setattr__(self, "triangles", _outward(x, t))
+        object.__setattr__(self, "fixed", f)
+        n_moving = len(x) if self.n_moving < 0 else int(self.n_moving)
+        if not 0 < n_moving <= len(x):
+            raise ValueError(f"n_moving = {self.n_moving} must be in 1..{len(x)}")
+        object.__setattr__(self, "n_moving", n_moving)
+
+    def full_field(self, live: ArrayLike, static: ArrayLike | None = None) -> NDArray[np.float64]:
+        """A field on every row from the loop's ``(s, 3)`` rows ``live``; the static rows take
+        ``static`` (default: zero), e.g. ``full_field(positions, geometry.reference)``."""
+        v = np.asarray(live, dtype=np.float64)
+        if v.shape != (self.n_moving, 3):
+            raise ValueError(f"the loop reported {v.shape} surface rows, the model has ({self.n_moving}, 3)")
+        if self.n_moving == len(self.reference):
+            return v.copy()
+        out = np.zeros_like(self.reference) if static is None else np.array(static, dtype=np.float64)
+        out[: self.n_moving] = v
+        return out
+
+    @classmethod
+    def from_nodes(
+        cls, points: ArrayLike, surface_nodes: ArrayLike, surface_triangles: ArrayLike, fixed: ArrayLike = ()
+    ) -> SurfaceGeometry:
+        """From a volume mesh's view of its surface: ``points`` ``(n, 3)`` [m], ``surface_nodes``
+        ``(s,)`` (the loop's row order: the free boundary nodes), ``surface_triangles`` ``(k, 3)``
+        and ``fixed`` ``(f,)`` as node indices into ``points``. Triangle corners that are not
+        surface nodes must be fixed nodes; they become the static rows after the ``s`` live ones."""
+        p = np.asarray(points, dtype=np.float64)
+        nodes = np.asarray(surface_nodes, dtype=np.int64).reshape(-1)
+        tri = np.asarray(surface_triangles, dtype=np.int64)
+        fixed_idx = np.asarray(fixed, dtype=np.int64).reshape(-1)
+        static = np.setdiff1d(np.unique(tri), nodes)
+        loose = np.setdiff1d(static, fixed_idx)
+        if loose.size:
+            raise ValueError(f"surface triangles use nodes that are neither surface nodes nor fixed (e.g. "
+                             f"{loose[:5].tolist()}); the reduced model's surface_nodes, surface_triangles and "
+                             "fixed disagree")
+        order = np.concatenate([nodes, static])
+        row = np.full(len(p), -1, dtype=np.int64)
+        row[order] = np.arange(len(order))
+        return cls(p[order], row[tri], p[fixed_idx] if fixed_idx.size else np.empty((0, 3)), n_moving=len(nodes))
+
+    @property
+    def size(self) -> float:
+        """The diagonal of the bounding box [m]."""
+        return float(np.linalg.norm(self.reference.max(axis=0) - self.reference.min(axis=0)))
+
+
+def _outward(x: NDArray[np.float64], t: NDArray[np.int64]) -> NDArray[np.int64]:
+    """The triangles, flipped if their signed enclosed volume is negative (inward oriented): the
+    probe is pushed along the inverse normal, so an inward surface would pull it inside."""
+    a, b, c = x[t[:, 0]], x[t[:, 1]], x[t[:, 2]]
+    volume = float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum()) / 6.0
+    return t[:, [0, 2, 1]].copy() if volume < 0.0 else t
+
+
+@dataclass
+class Scenario:
+    """One thing to look at: a ``label`` for the screen, the ``geometry``, the ``loop`` (not yet
+    started), the ``material`` preset's name, and ``close`` to release anything else it holds."""
+
+    label: str
+    geometry: SurfaceGeometry
+    loop: PhysicsLoop
+    material: str
+    close: Callable[[], None] | None = None
+
+
+@dataclass(frozen=True)
+class Catalog:
+    """The choices the viewer offers and how to open them.
+
+    ``kinds`` and ``presets`` map each model kind ("reduced", "full") and material preset to
+    ``None`` if it can be opened, else to the reason it cannot (shown as the control's hint);
+    ``open(kind, preset)`` returns a new :class:`Scenario`.
+    """
+
+    open: Callable[[str, str], Scenario]
+    kinds: Mapping[str, str | None]
+    presets: Mapping[str, str | None]
+
+    def available(self, mapping: Mapping[str, str | None]) -> list[str]:
+        """The keys of ``mapping`` that can be opened."""
+        return [k for k, why in mapping.items() if why is None]
+
+
+def full_model_unavailable_reason() -> str:
+    """Why the viewer offers no full (unreduced) model in this build."""
+    import viscera._core as core
+
+    if not hasattr(core, "FullRuntime"):
+        return "Full model unavailable: this build of viscera._core has no FullRuntime."
+    return ("Full model unavailable: FullRuntime exists, but saved reduced models do not yet say how "
+            "to build the full model they came from.")
+
+
+def reduced_model_catalog(
+    models: Mapping[str, Path],
+    *,
+    rate_hz: float = 1000.0,
+    probe_radius: float = 0.006,
+    udp_bind: str | None = None,
+    missing: Mapping[str, str] | None = None,
+) -> Catalog:
+    """A :class:`Catalog` of saved reduced models: ``models`` maps a material preset's name to its
+    reduced-model file; ``missing`` maps presets without a model to the reason (shown as a hint).
+
+    The loop is ``viscera.realtime.RealtimeLoop`` at ``rate_hz`` [Hz] with a probe of radius
+    ``probe_radius`` [m]; ``udp_bind`` ("HOST:PORT") also serves it to a haptic device over UDP.
+    """
+    if not models:
+        raise ValueError("reduced_model_catalog needs at least one model file")
+    presets: dict[str, str | None] = {name: None for name in models}
+    presets.update({name: why for name, why in (missing or {}).items() if name not in models})
+
+    def open_scenario(kind: str, preset_name: str) -> Scenario:
+        if kind != "reduced":
+            raise ValueError(full_model_unavailable_reason())
+        if preset_name not in models:
+            raise ValueError(presets.get(preset_name) or f"no reduced model for material {preset_name!r}")
+        from viscera.realtime import RealtimeLoop
+        from viscera.rom.reduced_model import ReducedModel
+
+        path = Path(models[preset_name])
+        model = ReducedModel.load(path)
+        geometry = SurfaceGeometry.from_nodes(model.points, model.surface_nodes, model.surface_triangles, model.fixed)
+        loop = RealtimeLoop(model.runtime(), rate_hz=rate_hz, probe_radius=probe_radius, udp_bind=udp_bind)
+        return Scenario(label=f"reduced model {path.name}", geometry=geometry, loop=loop, material=preset_name)
+
+    return Catalog(open=open_scenario, kinds={"reduced": None, "full": full_model_unavailable_reason()},
+                   presets=presets)
+
+
+def material_name(material: Mapping[str, Any] | None, fallback: str) -> str:
+    """The preset name recorded in a reduced model's ``material`` dict, else ``fallback``."""
+    if material and isinstance(material.get("name"), str) and material["name"]:
+        return str(material["name"])
+    return fallback
+
+
+def require_realtime() -> None:
+    """Raises ``RuntimeError`` saying what is missing if this build cannot run the real-time loop
+    (checked before anything slow, such as building a reduced model, is started)."""
+    import viscera._core as core
+
+    missing = [name for name in ("ReducedRuntime", "RealtimeLoop") if not hasattr(core, name)]
+    try:
+        from viscera.realtime import RealtimeLoop  # noqa: F401
+    except ImportError:
+        missing.append("viscera.realtime.RealtimeLoop")
+    if missing:
+        raise RuntimeError(f"this build has no real-time loop ({', '.join(missing)} missing); rebuild the "
+                           "extension from a source tree that has it (make build)")

@@ -1,0 +1,336 @@
+"""Unit tests of the viewer: colour scale, picking, pacing, probe control, surface bookkeeping,
+and the app itself (server side, without a browser) on the linear stand-in loop."""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+import time
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from viewer_support import LinearLoop, box_surface, linear_catalog
+from viscera.viewer.colormap import DisplacementColors, colormap_rgb, nice_ceiling
+from viscera.viewer.picking import pick, ray_triangle_distances, vertex_normals
+from viscera.viewer.probe import ForceHold, depth_from_drag, place
+from viscera.viewer.sources import SurfaceGeometry
+from viscera.viewer.timing import RollingHistory, Ticker
+
+
+# ----------------------------------------------------------------------------- colour map
+
+@pytest.mark.parametrize("x, expected", [(0.3, 0.5), (1.0, 1.0), (1.01, 2.0), (2.2, 2.5), (3.0, 5.0), (7.0, 10.0),
+                                         (0.012, 0.02), (1234.0, 2000.0)])
+def test_nice_ceiling_is_the_next_1_2_2p5_5_step(x, expected):
+    assert nice_ceiling(x) == pytest.approx(expected)
+
+
+def test_nice_ceiling_rejects_non_positive():
+    with pytest.raises(ValueError, match="positive"):
+        nice_ceiling(0.0)
+
+
+def test_colour_range_only_expands_until_reset():
+    c = DisplacementColors(n_bands=10, initial_max_mm=1.0)
+    assert not c.expand([0.2, 0.9])
+    assert c.expand([3.1]) and c.vmax_mm == 5.0
+    assert not c.expand([0.1]) and c.vmax_mm == 5.0  # never shrinks on its own
+    c.reset()
+    assert c.vmax_mm == 1.0
+
+
+def test_bands_split_the_range_evenly_and_clip():
+    c = DisplacementColors(n_bands=4, initial_max_mm=2.0)
+    np.testing.assert_array_equal(c.bands([0.0, 0.49, 0.5, 1.99, 2.0, 50.0, -1.0, np.nan]), [0, 0, 1, 3, 3, 3, 0, 0])
+
+
+def test_band_colours_follow_viridis_dark_to_bright():
+    rgb = colormap_rgb("viridis", 8)
+    luminance = rgb @ np.array([0.2126, 0.7152, 0.0722])
+    assert np.all(np.diff(luminance) > 0)  # perceptual map: monotone lightness
+    with pytest.raises(ValueError, match="unknown colormap"):
+        colormap_rgb("no-such-map", 4)
+
+
+def test_colorbar_labels_the_range_in_mm():
+    c = DisplacementColors(n_bands=5, initial_max_mm=2.0)
+    html = c.colorbar_html()
+    assert "[mm]" in html and ">0<" in html and ">2<" in html and ">1<" in html
+    assert html.count("rgb(") == 2 * 5
+
+
+# ----------------------------------------------------------------------------- picking
+
+def unit_cube() -> tuple[np.ndarray, np.ndarray]:
+    """The unit cube's 8 corners and 12 outward triangles."""
+    x = np.array([[i, j, k] for k in (0, 1) for j in (0, 1) for i in (0, 1)], dtype=float)
+    quads = [(0, 2, 3, 1), (4, 5, 7, 6), (0, 1, 5, 4), (2, 6, 7, 3), (0, 4, 6, 2), (1, 3, 7, 5)]
+    tri = np.array([t for a, b, c, d in quads for t in ((a, b, c), (a, c, d))])
+    return x, tri
+
+
+def test_ray_hits_the_nearest_face_of_a_cube():
+    x, tri = unit_cube()
+    hit = pick([0.3, 0.6, 5.0], [0, 0, -1], x, tri)
+    assert hit is not None
+    np.testing.assert_allclose(hit.point, [0.3, 0.6, 1.0], atol=1e-12)
+    # the top, not the bottom face; interpolated from the (diagonal) corner normals of a cube
+    assert hit.normal[2] > 0.5 and np.linalg.norm(hit.normal) == pytest.approx(1.0)
+    assert hit.distance == pytest.approx(4.0)
+    assert x[hit.node].tolist() == [0.0, 1.0, 1.0]  # nearest corner of the hit triangle
+
+
+def test_ray_that_misses_or_points_away_gives_none():
+    x, tri = unit_cube()
+    assert pick([2.0, 2.0, 5.0], [0, 0, -1], x, tri) is None
+    assert pick([0.5, 0.5, 5.0], [0, 0, 1], x, tri) is None  # the cube is behind the origin
+
+
+def test_ray_parallel_to_a_triangle_is_a_miss():
+    x = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    t, _, _ = ray_triangle_distances([0.1, 0.1, 0.0], [1.0, 0.0, 0.0], x, [[0, 1, 2]])
+    assert np.isinf(t[0])
+
+
+def test_picking_matches_brute_force_on_a_sphere():
+    # An icosphere-like mesh: every hit lies on the polyhedron, at the smallest positive t.
+    rng = np.random.default_rng(1)
+    from scipy.spatial import ConvexHull
+
+    pts = rng.normal(size=(400, 3))
+    pts /= np.linalg.norm(pts, axis=1, keepdims=True)
+    tri = ConvexHull(pts).simplices
+    for _ in range(20):
+        origin = rng.normal(size=3) * 3 + np.array([0, 0, 4.0])
+        target = rng.normal(size=3) * 0.3
+        d = target - origin
+        t, u, v = ray_triangle_distances(origin, d, pts, tri)
+        k = int(np.argmin(t))
+        assert np.isfinite(t[k])
+        p = origin + t[k] * d
+        a, b, c = pts[tri[k]]
+        np.testing.assert_allclose(p, (1 - u[k] - v[k]) * a + u[k] * b + v[k] * c, atol=1e-12)
+        assert 0.9 < np.linalg.norm(p) <= 1.0 + 1e-12
+        # brute force: no other triangle's hit is closer
+        assert (t[np.isfinite(t)] >= t[k]).all()
+
+
+def test_vertex_normals_of_an_outward_cube_point_out():
+    x, tri = unit_cube()
+    n = vertex_normals(x, tri)
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0)
+    assert (np.einsum("ij,ij->i", n, x - 0.5) > 0).all()
+
+
+# ----------------------------------------------------------------------------- pacing, history
+
+class FakeClock:
+    def __init__(self):
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+    def sleep(self, dt: float) -> None:
+        self.t += dt
+
+
+def test_ticker_keeps_its_rate_and_drops_overrun_frames_instead_of_bursting():
+    clock = FakeClock()
+    ticker = Ticker(30.0, clock=clock, sleep=clock.sleep)
+    for _ in range(30):
+        ticker.wait()
+    assert clock.t == pytest.approx(1.0)
+    clock.t += 0.5  # a frame that took half a second
+    t_before = clock.t
+    ticker.wait()  # returns at once: late
+    assert clock.t == t_before and ticker.dropped == 14  # 15 ticks passed; this call serves one
+    ticker.wait()  # and the next tick is a full period later, not a catch-up burst
+    assert clock.t == pytest.approx(t_before + 1 / 30)
+
+
+def test_ticker_stops_when_told():
+    import threading
+
+    stop = threading.Event()
+    stop.set()
+    assert not Ticker(1.0).wait(stop)
+
+
+def test_history_keeps_the_window_and_restarts_after_a_reset():
+    h = RollingHistory(2, window_s=10.0, capacity=1000)
+    for k in range(300):
+        h.append(0.1 * k, k, -k)
+    t, a, b = h.arrays()
+    assert t[0] >= 29.9 - 10.0 - 1e-9 and t[-1] == pytest.approx(29.9)
+    np.testing.assert_array_equal(a, -b)
+    h.append(0.0, 1.0, 2.0)  # time went back: the simulation was reset
+    assert len(h) == 1
+    small = RollingHistory(1, window_s=1e9, capacity=5)
+    for k in range(20):
+        small.append(float(k), k)
+    assert small.arrays()[0].tolist() == [15.0, 16.0, 17.0, 18.0, 19.0]
+    with pytest.raises(ValueError, match="expected 1 values"):
+        small.append(21.0, 1.0, 2.0)
+
+
+# ----------------------------------------------------------------------------- probe
+
+def test_probe_touches_at_zero_depth_and_pushes_along_the_inverse_normal():
+    p = place([0, 0, 1.0], [0, 0, 2.0], radius=0.1, depth=0.0, node=3)
+    np.testing.assert_allclose(p.center, [0, 0, 1.1])
+    q = p.with_depth(0.04, max_depth=0.03)
+    np.testing.assert_allclose(q.center, [0, 0, 1.07])  # clipped at max_depth
+    assert p.with_depth(-1.0, 0.03).depth == 0.0
+    assert depth_from_drag([0, 0, 0], [3.0, 4.0, 0]) == pytest.approx(1.25)
+    with pytest.raises(ValueError, match="normal"):
+        place([0, 0, 0], [0, 0, 0], 0.1, 0.0, 0)
+
+
+def test_force_hold_converges_on_a_spring_and_sinks_as_the_spring_creeps():
+    k = 100.0  # N/m
+    depth = 0.01
+    hold = ForceHold(target_n=k * depth, depth=depth)
+    for _ in range(40):
+        depth = hold.step(depth, k * depth)
+    assert k * depth == pytest.approx(1.0, rel=1e-6)
+    k_relaxed = 50.0  # the tissue has crept: half as stiff
+    for _ in range(60):
+        depth = hold.step(depth, k_relaxed * depth)
+    assert depth == pytest.approx(0.02, rel=1e-3) and k_relaxed * depth == pytest.approx(1.0, rel=1e-3)
+
+
+# ----------------------------------------------------------------------------- surface bookkeeping
+
+def test_surface_geometry_orders_live_rows_first_and_flips_inward_triangles():
+    x, tri = unit_cube()
+    fixed = np.array([0, 2, 4, 6])  # the face x = 0
+    free = np.array([1, 3, 5, 7])
+    g = SurfaceGeometry.from_nodes(x, free, tri[:, [0, 2, 1]], fixed)  # given inward
+    assert g.n_moving == 4
+    np.testing.assert_array_equal(g.reference[:4], x[free])
+    n = vertex_normals(g.reference, g.triangles)
+    assert (np.einsum("ij,ij->i", n, g.reference - 0.5) > 0).all()  # flipped back outward
+    u = g.full_field(np.ones((4, 3)))
+    assert u[:4].sum() == 12 and u[4:].sum() == 0
+    with pytest.raises(ValueError, match="surface rows"):
+        g.full_field(np.ones((5, 3)))
+    with pytest.raises(ValueError, match="neither surface nodes nor fixed"):
+        SurfaceGeometry.from_nodes(x, free, tri, fixed[:2])
+
+
+# ----------------------------------------------------------------------------- the app, server side
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture()
+def app():
+    from viscera.viewer.app import ViewerApp
+
+    catalog, loops = linear_catalog()
+    a = ViewerApp(catalog, port=free_port(), gui_hz=30.0)
+    a.start()
+    a.loops = loops
+    yield a
+    a.stop()
+
+
+def wait_for(predicate, timeout: float = 5.0) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def test_app_click_push_hold_and_reset(app):
+    assert app.url.startswith("http://127.0.0.1:")
+    assert wait_for(lambda: app.readout() is not None)
+    assert app.readout().force == 0.0 and app.readout().depth is None
+    # A click from above onto the free end's top face, pushed 5 mm.
+    app._on_click(SimpleNamespace(ray_origin=(70.0, 20.0, 200.0), ray_direction=(0.0, 0.0, -1.0)))
+    assert wait_for(lambda: app.readout().force > 0.05)
+    r = app.readout()
+    assert r.depth == pytest.approx(0.005) and r.node_displacement > 1e-3
+    probe = [v for name, v in app.loops[0].calls if name == "set_probe"][-1]
+    assert probe[2] > 0.04  # above the top face z = 0.04, pushed down along -z
+    # Force hold: it starts once the probe has arrived; the stand-in creeps, so the probe sinks
+    # deeper at about the force it had then.
+    assert wait_for(lambda: app.readout().hold_force is not None)
+    f0 = app.readout().hold_force
+    assert f0 == pytest.approx(app.readout().force, rel=0.1)
+    assert wait_for(lambda: app.readout().depth > 0.0055, timeout=5.0)
+    time.sleep(1.0)  # most of the stand-in's creep (tau = 0.5 s) is over
+    # about the held force (the stand-in creeps fast and the machine may be busy) while the
+    # probe went much deeper than the 5 mm it was pushed to
+    assert app.readout().force == pytest.approx(f0, rel=0.2) and app.readout().depth > 0.0065
+    app.reset()
+    assert ("reset", None) in app.loops[0].calls
+    assert wait_for(lambda: app.readout().depth is None and app.readout().force == 0.0)
+
+
+def test_app_drag_sets_depth_from_the_drag_length(app):
+    assert wait_for(lambda: app.readout() is not None)
+    client = SimpleNamespace(camera=SimpleNamespace(position=(40.0, -300.0, 20.0)))
+
+    def drag(phase, end):
+        return SimpleNamespace(phase=phase, start_position=(40.0, 0.0, 20.0), end_position=end, client=client)
+
+    async def gesture():
+        await app._on_drag(drag("start", (40.0, 0.0, 20.0)))
+        await app._on_drag(drag("update", (40.0, 0.0, 0.0)))  # dragged 20 mm: 5 mm deep
+        await app._on_drag(drag("end", (40.0, 0.0, 0.0)))
+
+    asyncio.run(gesture())
+    assert app.readout() is not None
+    assert wait_for(lambda: (app.readout().depth or 0.0) >= 0.005 and app.readout().force > 0.0)
+    assert float(app._gui["depth"].value) == pytest.approx(5.0)
+
+
+def test_app_switches_material_and_refuses_unavailable_ones():
+    from viscera.viewer.app import ViewerApp
+
+    catalog, loops = linear_catalog()
+    with pytest.raises(ValueError, match="not available"):
+        ViewerApp(catalog, preset="liver-elastic")
+    with ViewerApp(catalog, port=free_port()) as a:
+        a._switch("reduced", "soft", None)
+        assert len(loops) == 2 and a._preset == "soft"
+        assert loops[0]._thread is None  # the old loop was stopped
+        a._switch("full", "soft", None)  # refused: the old scenario keeps running
+        assert a._kind == "reduced" and len(loops) == 2 and loops[-1]._thread is not None
+
+
+def test_run_viewer_prints_the_url_and_the_loop_rate_then_stops():
+    import io
+    import threading
+
+    from viscera.viewer.app import ViewerApp, run_viewer
+
+    catalog, loops = linear_catalog()
+    app = ViewerApp(catalog, port=free_port())
+    out, stop = io.StringIO(), threading.Event()
+    threading.Timer(1.5, stop.set).start()
+    assert run_viewer(app, open_browser=False, report_every_s=0.5, stream=out, stop=stop) == 0
+    text = out.getvalue()
+    assert "Viscera viewer: http://127.0.0.1:" in text
+    assert " Hz (target 500)" in text and "probe force 0.000 N" in text
+    assert app.server is None and loops[0]._thread is None  # everything stopped
+
+
+def test_cli_checks_its_options_before_doing_anything_slow(capsys):
+    from viscera.cli import main
+
+    assert main(["serve", "/no/such/model.vrom", "--no-browser"]) == 2
+    assert "no reduced model at" in capsys.readouterr().err
+    assert main(["serve", "x.vrom", "--udp", "nohostport"]) == 2
+    assert "HOST:PORT" in capsys.readouterr().err
+    assert main(["demo", "--port", "0"]) == 2
+    assert "--port 0" in capsys.readouterr().err
