@@ -283,7 +283,7 @@ def test_bad_experiment_files_are_refused_with_the_key_named(edit, message: str)
     [
         ({"load.node": {"ids": [0]}}, r"loaded node 0 .* is fixed"),
         ({"load.node": {"ids": [40, 41]}}, r"selects 2 nodes; it must select exactly one"),
-        ({"boundary.fixed": {"ids": []}}, r"selects no node"),
+        ({"boundary.fixed": {"ids": []}}, r"node id list is empty"),
         ({"load.patch_radius_mm": 0.5}, r"contains no surface triangle"),
         ({"load.patch_radius_mm": 30.0}, r"patch touches .* fixed nodes"),
     ],

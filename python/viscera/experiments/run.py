@@ -132,7 +132,7 @@ def load_material_spec(spec: ExperimentSpec) -> MaterialSpec:
 
 
 def _select(mesh: MeshData, table: dict[str, Any], what: str) -> NDArray[np.int64]:
-    from viscera.experiments import _regions
+    from viscera import regions as _regions
 
     try:
         nodes = _regions.select(mesh, table, units="mm")
@@ -214,7 +214,7 @@ def build(spec: ExperimentSpec, mesh: MeshData | None = None) -> Setup:
     record, roles = [node], ["loaded"]
     rr = spec.record.roi_radius_mm * MM
     if rr > 0:
-        from viscera.experiments import _regions
+        from viscera import regions as _regions
 
         near = _regions.roi_neighbours(mesh, node, rr)
         near = near[~np.isin(near, fixed)]  # supports do not move: nothing to record
