@@ -61,4 +61,10 @@ pub enum Error {
     /// A state does not belong to the model it is used with.
     #[error("state does not match model: {0}")]
     StateMismatch(String),
+    /// The arrays of a reduced model (basis, reduced stiffness, surface, creep terms) are inconsistent.
+    #[error("invalid reduced model: {0}")]
+    ReducedModel(String),
+    /// An operating-system I/O operation failed (e.g. binding the haptic UDP socket).
+    #[error("I/O error: {0}")]
+    Io(String),
 }

@@ -40,6 +40,8 @@ pub mod material;
 pub mod mesh;
 mod model;
 mod params;
+pub mod realtime;
+pub mod rom;
 mod solver;
 mod state;
 pub mod viscous;

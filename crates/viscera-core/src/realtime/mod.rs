@@ -1,0 +1,26 @@
+//! The real-time runtime: a native thread stepping a reduced model at a fixed rate, lock-free
+//! channels for probe input and published snapshots, self-measurement, and the haptic UDP server.
+//!
+//! ```no_run
+//! use std::sync::Arc;
+//! use viscera_core::realtime::{LoopParams, RealtimeLoop};
+//! # fn demo(runtime: Arc<viscera_core::rom::ReducedRuntime>) -> viscera_core::Result<()> {
+//! let rt = RealtimeLoop::new(runtime, LoopParams::default())?; // 1 kHz, 6 mm probe
+//! rt.start_udp("127.0.0.1:0")?;                                 // optional haptic server
+//! rt.start()?;
+//! rt.set_probe(Some([0.0, 0.0, 0.05]))?;
+//! let force = rt.snapshot().probe_force;
+//! println!("{force:?} N at {:.0} Hz", rt.stats().rate_hz);
+//! rt.stop();
+//! # Ok(()) }
+//! ```
+
+mod buffer;
+pub mod haptics;
+mod runner;
+mod stats;
+
+pub use buffer::{triple_buffer, Reader, Writer};
+pub use haptics::{ForceMessage, HapticCounters, PoseMessage};
+pub use runner::{LoopParams, ProbeInput, RealtimeLoop, Snapshot, MAX_RATE_HZ};
+pub use stats::LoopStats;

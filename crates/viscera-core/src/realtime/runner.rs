@@ -1,0 +1,612 @@
+//! The fixed-rate loop: a native thread stepping a [`ReducedRuntime`] on an absolute-deadline
+//! clock, fed and read through triple buffers so it never waits for Python, rendering or the
+//! network.
+//!
+//! Schedule: slot k starts at t0 + k P (P = 1 / rate). The thread sleeps until shortly before the
+//! slot (`LoopParams::spin`) and spins the rest, steps, publishes, and records the step time. A
+//! step that ends after its slot's end is a deadline miss: it is counted (and logged at most once
+//! per second), and the next step starts at the next slot boundary after the overrun, skipping the
+//! missed slots rather than drifting; that step covers the skipped slots (its dt is their total),
+//! so simulated time stays locked to wall time.
+
+use std::net::SocketAddr;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use super::buffer::{triple_buffer, Reader, Writer};
+use super::haptics::{bind_socket, HapticCounters, HapticServer};
+use super::stats::{LoopStats, StatsCell};
+use crate::error::{Error, Result};
+use crate::rom::{Probe, ReducedRuntime, RomState};
+
+/// Highest rate the loop accepts [Hz] (a 10 us period; above this the clock itself dominates).
+pub const MAX_RATE_HZ: f64 = 100_000.0;
+
+/// Loop settings; each field gives its default, range and unit.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LoopParams {
+    /// Step rate [Hz]. Default 1000, range (0, 100000].
+    pub rate_hz: f64,
+    /// Probe sphere radius [m]. Default 0.006, range (0, 1].
+    pub probe_radius: f64,
+    /// Penalty stiffness [N/m]; None uses the runtime's `default_contact_stiffness()`. Default None.
+    pub contact_stiffness: Option<f64>,
+    /// Factor applied to the probe force sent to haptic devices (not to the physics). Default 1,
+    /// range finite.
+    pub force_scale: f64,
+    /// How long before each slot the thread stops sleeping and spins, absorbing the OS's sleep
+    /// overshoot [s]. Default 200e-6, range [0, period].
+    pub spin_s: f64,
+    /// Print deadline misses to stderr (at most once per second). Default true.
+    pub log_overruns: bool,
+}
+
+impl Default for LoopParams {
+    fn default() -> Self {
+        Self {
+            rate_hz: 1000.0,
+            probe_radius: 0.006,
+            contact_stiffness: None,
+            force_scale: 1.0,
+            spin_s: 200e-6,
+            log_overruns: true,
+        }
+    }
+}
+
+impl LoopParams {
+    /// Checks ranges.
+    pub fn validate(&self) -> Result<()> {
+        if !(self.rate_hz.is_finite() && self.rate_hz > 0.0 && self.rate_hz <= MAX_RATE_HZ) {
+            return Err(Error::Parameter(format!(
+                "rate_hz = {} must lie in (0, {MAX_RATE_HZ}] steps per second",
+                self.rate_hz
+            )));
+        }
+        check_radius(self.probe_radius)?;
+        if let Some(k) = self.contact_stiffness {
+            if !(k.is_finite() && k > 0.0) {
+                return Err(Error::Parameter(format!(
+                    "contact_stiffness = {k} must be a positive finite value in N/m (or None for the default)"
+                )));
+            }
+        }
+        check_scale(self.force_scale)?;
+        if !(self.spin_s.is_finite() && self.spin_s >= 0.0 && self.spin_s <= 1.0 / self.rate_hz) {
+            return Err(Error::Parameter(format!(
+                "spin_s = {} must lie in [0, 1/rate_hz = {}] seconds",
+                self.spin_s,
+                1.0 / self.rate_hz
+            )));
+        }
+        Ok(())
+    }
+}
+
+fn check_radius(r: f64) -> Result<()> {
+    if !(r.is_finite() && r > 0.0 && r <= 1.0) {
+        return Err(Error::Parameter(format!(
+            "probe radius {r} must lie in (0, 1] metres (e.g. 0.006)"
+        )));
+    }
+    Ok(())
+}
+
+fn check_scale(x: f64) -> Result<()> {
+    if !x.is_finite() {
+        return Err(Error::Parameter(format!("force scale {x} must be finite")));
+    }
+    Ok(())
+}
+
+/// The probe command the loop reads each step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ProbeInput {
+    /// False: no probe (the organ is free and recovers).
+    pub active: bool,
+    /// Probe centre [m].
+    pub position: [f64; 3],
+    /// Probe radius [m].
+    pub radius: f64,
+    /// Sequence number of the haptic pose that set this input (0 if set through the API).
+    pub pose_seq: u32,
+}
+
+/// What the loop publishes after every step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Snapshot {
+    /// Simulated time [s] (equal to the wall time since the start, slots skipped included).
+    pub time: f64,
+    /// Step counter (0 before the first step).
+    pub seq: u64,
+    /// Surface positions (3s, node order of `ReducedRuntime::surface_nodes`) [m].
+    pub surface_positions: Vec<f64>,
+    /// Reaction force on the probe (physical, unscaled) [N].
+    pub probe_force: [f64; 3],
+    /// Surface nodes in contact.
+    pub contacts: usize,
+    /// Newton iterations of the step.
+    pub iterations: usize,
+    /// The probe input the step used.
+    pub probe: ProbeInput,
+}
+
+/// The latest force, for the haptic server (a separate triple buffer, so the server and the API
+/// never contend for the same reader).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub(crate) struct ForceSample {
+    pub(crate) seq: u64,
+    pub(crate) time: f64,
+    pub(crate) force: [f64; 3],
+    pub(crate) contacts: usize,
+    pub(crate) pose_seq: u32,
+    pub(crate) probe_active: bool,
+    pub(crate) converged: bool,
+}
+
+/// The writing side of the probe input, shared by the API and the haptic server (both outside
+/// the real-time thread; the loop itself only holds the reader).
+pub(crate) struct InputSide {
+    writer: Writer<ProbeInput>,
+    current: ProbeInput,
+}
+
+impl InputSide {
+    pub(crate) fn update(&mut self, f: impl FnOnce(&mut ProbeInput)) {
+        f(&mut self.current);
+        *self.writer.back_mut() = self.current;
+        self.writer.publish();
+    }
+    pub(crate) fn current(&self) -> ProbeInput {
+        self.current
+    }
+}
+
+/// State shared by the loop thread, the API and the haptic server.
+pub(crate) struct Shared {
+    pub(crate) stats: StatsCell,
+    pub(crate) running: AtomicBool,
+    stop: AtomicBool,
+    reset: AtomicBool,
+    pub(crate) force_scale_bits: AtomicU64,
+    /// Origin of all loop and server timestamps.
+    pub(crate) epoch: Instant,
+}
+
+impl Shared {
+    pub(crate) fn force_scale(&self) -> f64 {
+        f64::from_bits(self.force_scale_bits.load(Ordering::Relaxed))
+    }
+    pub(crate) fn now_ns(&self) -> u64 {
+        self.epoch.elapsed().as_nanos().min(u64::MAX as u128) as u64
+    }
+}
+
+/// Everything the loop thread owns while it runs (handed back when it stops).
+struct Core {
+    runtime: Arc<ReducedRuntime>,
+    state: RomState,
+    input: Reader<ProbeInput>,
+    output: Writer<Snapshot>,
+    forces: Writer<ForceSample>,
+    stiffness: f64,
+    seq: u64,
+}
+
+enum Worker {
+    Idle(Box<Core>),
+    Running(JoinHandle<Box<Core>>),
+    /// Only while switching (or if the thread panicked, which the core's error handling prevents).
+    Gone,
+}
+
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    // A panic elsewhere while holding these locks cannot leave them inconsistent (each guarded
+    // update is a plain overwrite), so poisoning is ignored.
+    m.lock().unwrap_or_else(PoisonError::into_inner)
+}
+
+/// A real-time loop over one reduced model; see the module documentation.
+pub struct RealtimeLoop {
+    runtime: Arc<ReducedRuntime>,
+    params: LoopParams,
+    shared: Arc<Shared>,
+    input: Arc<Mutex<InputSide>>,
+    output: Mutex<Reader<Snapshot>>,
+    forces: Mutex<Option<Reader<ForceSample>>>,
+    worker: Mutex<Worker>,
+    udp: Mutex<Option<HapticServer>>,
+}
+
+impl RealtimeLoop {
+    /// A stopped loop over `runtime` at rest; `start` launches the thread.
+    pub fn new(runtime: Arc<ReducedRuntime>, params: LoopParams) -> Result<Self> {
+        params.validate()?;
+        let stiffness = params
+            .contact_stiffness
+            .unwrap_or_else(|| runtime.default_contact_stiffness());
+        let idle = ProbeInput {
+            active: false,
+            position: [0.0; 3],
+            radius: params.probe_radius,
+            pose_seq: 0,
+        };
+        let (iw, ir) = triple_buffer(idle);
+        let state = runtime.new_state();
+        let mut surface = vec![0.0; 3 * runtime.n_surface()];
+        runtime.surface_positions(&state, &mut surface)?;
+        let (ow, or) = triple_buffer(Snapshot {
+            time: 0.0,
+            seq: 0,
+            surface_positions: surface,
+            probe_force: [0.0; 3],
+            contacts: 0,
+            iterations: 0,
+            probe: idle,
+        });
+        let (fw, fr) = triple_buffer(ForceSample::default());
+        let shared = Arc::new(Shared {
+            stats: StatsCell::new(),
+            running: AtomicBool::new(false),
+            stop: AtomicBool::new(false),
+            reset: AtomicBool::new(false),
+            force_scale_bits: AtomicU64::new(params.force_scale.to_bits()),
+            epoch: Instant::now(),
+        });
+        let core = Core {
+            runtime: runtime.clone(),
+            state,
+            input: ir,
+            output: ow,
+            forces: fw,
+            stiffness,
+            seq: 0,
+        };
+        Ok(Self {
+            runtime,
+            params,
+            shared,
+            input: Arc::new(Mutex::new(InputSide {
+                writer: iw,
+                current: idle,
+            })),
+            output: Mutex::new(or),
+            forces: Mutex::new(Some(fr)),
+            worker: Mutex::new(Worker::Idle(Box::new(core))),
+            udp: Mutex::new(None),
+        })
+    }
+
+    /// The model being stepped.
+    pub fn runtime(&self) -> &Arc<ReducedRuntime> {
+        &self.runtime
+    }
+    /// The settings the loop was made with.
+    pub fn params(&self) -> &LoopParams {
+        &self.params
+    }
+    /// The penalty stiffness in use [N/m].
+    pub fn contact_stiffness(&self) -> f64 {
+        self.params
+            .contact_stiffness
+            .unwrap_or_else(|| self.runtime.default_contact_stiffness())
+    }
+
+    /// Starts the loop thread (no-op if it runs). The model continues from where `stop` left it.
+    pub fn start(&self) -> Result<()> {
+        let mut worker = lock(&self.worker);
+        let core = match std::mem::replace(&mut *worker, Worker::Gone) {
+            Worker::Idle(core) => core,
+            other => {
+                *worker = other;
+                return Ok(());
+            }
+        };
+        self.shared.stop.store(false, Ordering::Relaxed);
+        self.shared.running.store(true, Ordering::Relaxed);
+        let shared = self.shared.clone();
+        let params = self.params;
+        let handle = std::thread::Builder::new()
+            .name("viscera-rt".into())
+            .spawn(move || run(core, &shared, &params));
+        match handle {
+            Ok(handle) => {
+                *worker = Worker::Running(handle);
+                Ok(())
+            }
+            Err(e) => {
+                // The core went down with the closure: this loop cannot run again.
+                self.shared.running.store(false, Ordering::Relaxed);
+                Err(Error::Io(format!("cannot start the real-time thread: {e}")))
+            }
+        }
+    }
+
+    /// Stops the loop thread and waits for it (at most one step); no-op if stopped.
+    pub fn stop(&self) {
+        let mut worker = lock(&self.worker);
+        if let Worker::Running(handle) = std::mem::replace(&mut *worker, Worker::Gone) {
+            self.shared.stop.store(true, Ordering::Relaxed);
+            *worker = match handle.join() {
+                Ok(core) => Worker::Idle(core),
+                Err(_) => Worker::Gone,
+            };
+        }
+        self.shared.running.store(false, Ordering::Relaxed);
+    }
+
+    /// True while the loop thread runs.
+    pub fn is_running(&self) -> bool {
+        self.shared.running.load(Ordering::Relaxed)
+    }
+
+    /// Puts the model back at rest at t = 0 and clears the statistics (the running loop does it
+    /// before its next step). Haptic counters are kept.
+    pub fn reset(&self) {
+        let mut worker = lock(&self.worker);
+        match &mut *worker {
+            Worker::Idle(core) => {
+                core.reset();
+                self.shared.stats.clear();
+            }
+            Worker::Running(_) => self.shared.reset.store(true, Ordering::Relaxed),
+            Worker::Gone => {}
+        }
+    }
+
+    /// Moves the probe to `position` [m], or removes it (None).
+    pub fn set_probe(&self, position: Option<[f64; 3]>) -> Result<()> {
+        if let Some(p) = position {
+            if p.iter().any(|v| !v.is_finite()) {
+                return Err(Error::Parameter(format!(
+                    "probe position {p:?} must be finite (metres)"
+                )));
+            }
+        }
+        lock(&self.input).update(|inp| {
+            inp.active = position.is_some();
+            if let Some(p) = position {
+                inp.position = p;
+            }
+            inp.pose_seq = 0;
+        });
+        Ok(())
+    }
+
+    /// Changes the probe radius [m], in (0, 1].
+    pub fn set_probe_radius(&self, radius: f64) -> Result<()> {
+        check_radius(radius)?;
+        lock(&self.input).update(|inp| inp.radius = radius);
+        Ok(())
+    }
+
+    /// The probe command last written (by the API or the haptic server).
+    pub fn probe_input(&self) -> ProbeInput {
+        lock(&self.input).current()
+    }
+
+    /// Sets the factor applied to forces sent to haptic devices.
+    pub fn set_force_scale(&self, scale: f64) -> Result<()> {
+        check_scale(scale)?;
+        self.shared.force_scale_bits.store(scale.to_bits(), Ordering::Relaxed);
+        Ok(())
+    }
+
+    /// The factor applied to forces sent to haptic devices.
+    pub fn force_scale(&self) -> f64 {
+        self.shared.force_scale()
+    }
+
+    /// Calls `f` with the latest snapshot (the reader is locked meanwhile, never the loop).
+    pub fn with_snapshot<R>(&self, f: impl FnOnce(&Snapshot) -> R) -> R {
+        f(lock(&self.output).read())
+    }
+
+    /// A copy of the latest snapshot.
+    pub fn snapshot(&self) -> Snapshot {
+        self.with_snapshot(Snapshot::clone)
+    }
+
+    /// The loop's statistics.
+    pub fn stats(&self) -> LoopStats {
+        self.shared.stats.snapshot(self.params.rate_hz, self.is_running())
+    }
+
+    /// Starts the haptic UDP server on `bind` (e.g. "127.0.0.1:0" for any free port) and returns
+    /// the bound address. One server per loop.
+    pub fn start_udp(&self, bind: &str) -> Result<SocketAddr> {
+        let mut udp = lock(&self.udp);
+        if udp.is_some() {
+            return Err(Error::Parameter(
+                "the haptic server is already running for this loop".into(),
+            ));
+        }
+        let (socket, address) = bind_socket(bind)?;
+        let Some(forces) = lock(&self.forces).take() else {
+            return Err(Error::Parameter(
+                "the haptic server cannot be restarted for this loop".into(),
+            ));
+        };
+        // On a thread-spawn failure the force reader is lost with the closure: no second try.
+        let server = HapticServer::start(socket, address, self.shared.clone(), self.input.clone(), forces)?;
+        *udp = Some(server);
+        Ok(address)
+    }
+
+    /// The haptic server's address, if it runs.
+    pub fn udp_address(&self) -> Option<SocketAddr> {
+        lock(&self.udp).as_ref().map(HapticServer::address)
+    }
+
+    /// The haptic server's counters (zero if it was never started).
+    pub fn udp_counters(&self) -> HapticCounters {
+        lock(&self.udp).as_ref().map(HapticServer::counters).unwrap_or_default()
+    }
+}
+
+impl Drop for RealtimeLoop {
+    fn drop(&mut self) {
+        self.stop();
+        if let Some(server) = lock(&self.udp).take() {
+            server.stop();
+        }
+    }
+}
+
+impl Core {
+    fn reset(&mut self) {
+        // new_state of the same runtime cannot mismatch
+        self.state = self.runtime.new_state();
+        self.seq = 0;
+        let snap = self.output.back_mut();
+        snap.surface_positions.copy_from_slice(self.runtime.reference_surface());
+        snap.time = 0.0;
+        snap.seq = 0;
+        snap.probe_force = [0.0; 3];
+        snap.contacts = 0;
+        snap.iterations = 0;
+        self.output.publish();
+    }
+
+    /// input, state => state, snapshot, force sample; `dt` covers the slots since the last step.
+    fn step(&mut self, shared: &Shared, dt: f64) {
+        let input = *self.input.read();
+        let probe = input.active.then_some(Probe {
+            position: input.position,
+            radius: input.radius,
+            stiffness: self.stiffness,
+        });
+        // Inputs are validated where they are written, so a failing step means a broken state.
+        let out = self.runtime.step(&mut self.state, probe.as_ref(), dt).ok();
+        let finite = out
+            .as_ref()
+            .is_some_and(|o| o.probe_force.iter().all(|v| v.is_finite()))
+            && self.state.xi().iter().all(|v| v.is_finite());
+        if !finite {
+            // Recoverable: back to rest, counted.
+            self.state = self.runtime.new_state();
+            shared.stats.record_recovery();
+        }
+        let out = out.filter(|_| finite).unwrap_or_default();
+        if !out.converged && finite {
+            shared.stats.record_newton_limit();
+        }
+        self.seq += 1;
+        let snap = self.output.back_mut();
+        // Same runtime, right length: cannot fail.
+        let _ = self.runtime.surface_positions(&self.state, &mut snap.surface_positions);
+        snap.time = self.state.time();
+        snap.seq = self.seq;
+        snap.probe_force = out.probe_force;
+        snap.contacts = out.contacts;
+        snap.iterations = out.iterations;
+        snap.probe = input;
+        self.output.publish();
+        *self.forces.back_mut() = ForceSample {
+            seq: self.seq,
+            time: self.state.time(),
+            force: out.probe_force,
+            contacts: out.contacts,
+            pose_seq: input.pose_seq,
+            probe_active: input.active,
+            converged: out.converged,
+        };
+        self.forces.publish();
+    }
+}
+
+/// Sleeps until `target - spin`, then spins until `target`.
+fn wait_until(target: Instant, spin: Duration) {
+    let now = Instant::now();
+    if target > now + spin {
+        std::thread::sleep(target - now - spin);
+    }
+    while Instant::now() < target {
+        std::hint::spin_loop();
+    }
+}
+
+/// The loop thread's body; returns the core when asked to stop.
+fn run(mut core: Box<Core>, shared: &Shared, params: &LoopParams) -> Box<Core> {
+    let period = Duration::from_secs_f64(1.0 / params.rate_hz);
+    let period_s = period.as_secs_f64();
+    let spin = Duration::from_secs_f64(params.spin_s);
+    let mut t0 = Instant::now();
+    let mut slot: u64 = 0;
+    let mut last_slot: Option<u64> = None;
+    // Rate window and overrun log.
+    let mut window_start = t0;
+    let mut window_steps: u64 = 0;
+    let mut have_window = false;
+    let mut run_steps: u64 = 0;
+    let mut last_log = t0;
+    let mut logged_misses = shared.stats.misses();
+    let mut worst = Duration::ZERO;
+    while !shared.stop.load(Ordering::Relaxed) {
+        if shared.reset.swap(false, Ordering::Relaxed) {
+            core.reset();
+            shared.stats.clear();
+            t0 = Instant::now();
+            slot = 0;
+            last_slot = None;
+            window_start = t0;
+            window_steps = 0;
+            have_window = false;
+            run_steps = 0;
+            logged_misses = 0;
+        }
+        let slot_start = t0 + period.mul_f64(slot as f64);
+        wait_until(slot_start, spin);
+        let begin = Instant::now();
+        let slots = last_slot.map_or(1, |l| slot - l);
+        core.step(shared, slots as f64 * period_s);
+        last_slot = Some(slot);
+        let end = Instant::now();
+        let elapsed = end - begin;
+        shared.stats.record_step(elapsed);
+        worst = worst.max(elapsed);
+        // Keep the schedule: the next slot is the first one starting after this step ended.
+        let deadline = slot_start + period;
+        if end > deadline {
+            let next = ((end - t0).as_secs_f64() / period_s).floor() as u64 + 1;
+            let next = next.max(slot + 2);
+            shared.stats.record_miss(next - slot - 1, shared.now_ns());
+            slot = next;
+        } else {
+            slot += 1;
+        }
+        // Rate over the last complete second (running average before the first completes).
+        window_steps += 1;
+        run_steps += 1;
+        let in_window = end - window_start;
+        if in_window >= Duration::from_secs(1) {
+            shared.stats.set_rate(window_steps as f64 / in_window.as_secs_f64());
+            window_start = end;
+            window_steps = 0;
+            have_window = true;
+        } else if !have_window {
+            let since = (end - t0).as_secs_f64().max(period_s);
+            shared.stats.set_rate(run_steps as f64 / since);
+        }
+        if params.log_overruns && end - last_log >= Duration::from_secs(1) {
+            let misses = shared.stats.misses();
+            if misses > logged_misses {
+                eprintln!(
+                    "viscera realtime: {} deadline miss(es) in the last {:.1} s at {} Hz (worst step {:.0} us, period {:.0} us); the schedule is kept, missed slots are skipped",
+                    misses - logged_misses,
+                    (end - last_log).as_secs_f64(),
+                    params.rate_hz,
+                    worst.as_secs_f64() * 1e6,
+                    period_s * 1e6
+                );
+                logged_misses = misses;
+            }
+            last_log = end;
+            worst = Duration::ZERO;
+        }
+    }
+    shared.running.store(false, Ordering::Relaxed);
+    core
+}

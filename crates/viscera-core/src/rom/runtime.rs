@@ -1,0 +1,1212 @@
+//! The online reduced model: linear reduced statics, creep by exact internal variables, and
+//! penalty contact with a spherical probe, all on the r reduced coordinates.
+//!
+//! | symbol | size      | field / meaning                                                     |
+//! |--------|-----------|---------------------------------------------------------------------|
+//! | B      | 3n x r    | `basis`: displacement modes over all dofs (dof 3a + i)              |
+//! | B_s    | 3s x r    | `basis_s`: the surface rows of B (the only rows the loop needs)     |
+//! | K_r    | r x r     | `k_r`: B^T K B, symmetric positive definite [N/m]                   |
+//! | xi_e   | r         | `RomState::xi_e`: elastic (instantaneous) reduced coordinates       |
+//! | q_k    | K x r     | `RomState::q`: creep internal variables                             |
+//! | xi     | r         | `RomState::xi`: total reduced coordinates, xi = xi_e + sum_k q_k    |
+//! | a_k    | s x K     | creep amplitudes per surface node                                   |
+//! | th_k   | s x K     | creep time constants per surface node [s]                           |
+//!
+//! Equations of one step of length dt (u = B xi, f(xi) the contact plus external nodal forces):
+//!
+//! ```text
+//! K_r xi_e^{n+1} = B_s^T f(xi^{n+1})                                  (reduced statics)
+//! q_k^{n+1} = e_k q_k^n + (1 - e_k) a_k xi_e^{n+1},  e_k = exp(-dt/th_k)   (creep)
+//! xi^{n+1} = xi_e^{n+1} + sum_k q_k^{n+1} = c xi_e^{n+1} + h,
+//!     c = 1 + sum_k (1 - e_k) a_k,  h = sum_k e_k q_k^n
+//! ```
+//!
+//! For a load held constant from t = 0 the recurrence gives q_k(t) = a_k (1 - exp(-t/th_k)) xi_e
+//! for any dt, i.e. the creep ratio xi(t)/xi_e = 1 + sum_k a_k (1 - exp(-t/th_k)) exactly (the
+//! Boltzmann superposition of that creep compliance for a load that is constant over each step).
+//! Eliminating xi_e leaves the r-dimensional nonlinear system in xi
+//!
+//! ```text
+//! R(xi) = K_r (xi - h) / c - B_s^T f(xi) = 0
+//! ```
+//!
+//! solved by Newton's method. The contact force on a surface node at x = X + B_i xi within the
+//! probe sphere (centre p, radius R) is the penalty force f_i = k_pen (R - |x - p|) n,
+//! n = (x - p)/|x - p|; its Jacobian term is B_i^T k_pen n n^T B_i (the geometric term
+//! k_pen (R - d)/d (I - n n^T), which can make the Jacobian indefinite, is left out: the iteration
+//! is then a quasi-Newton method that still converges to the exact penalty solution). The reaction
+//! on the probe, the haptic force, is -sum_i f_i.
+
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use crate::error::{Error, Result};
+
+/// Default contact stiffness as a multiple of the surface point stiffness (see
+/// [`ReducedRuntime::default_contact_stiffness`]): 50, so that the penetration is about 2% of the
+/// indentation at a typical surface node.
+pub const DEFAULT_STIFFNESS_FACTOR: f64 = 50.0;
+
+/// Surface nodes farther than `(1 + CONTACT_MARGIN) R` from the probe centre at the start of a
+/// step are left out of the Newton iteration (they are checked again at its end).
+pub const CONTACT_MARGIN: f64 = 1.0;
+
+/// Source of unique runtime identities, so a state is never stepped by a runtime it was not made
+/// for.
+static NEXT_ID: AtomicU64 = AtomicU64::new(1);
+
+/// A spherical probe (tool tip).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Probe {
+    /// Centre of the sphere in the reference frame of the mesh [m].
+    pub position: [f64; 3],
+    /// Sphere radius [m], > 0.
+    pub radius: f64,
+    /// Penalty stiffness k_pen [N/m], > 0 (see [`ReducedRuntime::default_contact_stiffness`]).
+    pub stiffness: f64,
+}
+
+impl Probe {
+    /// Checks that every field is finite and that radius and stiffness are positive.
+    pub fn validate(&self) -> Result<()> {
+        if self.position.iter().any(|v| !v.is_finite()) {
+            return Err(Error::Parameter(format!(
+                "probe position {:?} must be finite (metres)",
+                self.position
+            )));
+        }
+        if !(self.radius.is_finite() && self.radius > 0.0) {
+            return Err(Error::Parameter(format!(
+                "probe radius {} must be a positive finite length in metres (e.g. 0.006)",
+                self.radius
+            )));
+        }
+        if !(self.stiffness.is_finite() && self.stiffness > 0.0) {
+            return Err(Error::Parameter(format!(
+                "contact stiffness {} must be a positive finite value in N/m; use the runtime's \
+                 default_contact_stiffness() if unsure",
+                self.stiffness
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// What one step reports.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct StepOutput {
+    /// Reaction force on the probe, -sum of the nodal contact forces [N] (the haptic feedback).
+    pub probe_force: [f64; 3],
+    /// Number of surface nodes inside the probe sphere at the end of the step.
+    pub contacts: usize,
+    /// Newton iterations used (all rounds).
+    pub iterations: usize,
+    /// False if Newton stopped at its iteration limit before reaching the tolerance (the state is
+    /// still advanced with the last iterate, which is finite).
+    pub converged: bool,
+}
+
+/// The reduced model's arrays, as produced offline (row-major, SI units). Input of
+/// [`ReducedRuntime::new`].
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ReducedModelData {
+    /// Basis B, 3n x r row-major (row 3a + i is dof i of node a) [m per unit xi]; rows of fixed
+    /// dofs must be zero.
+    pub basis: Vec<f64>,
+    /// Number of modes r >= 1.
+    pub n_modes: usize,
+    /// Reduced stiffness K_r = B^T K B, r x r row-major, symmetric positive definite [N/m].
+    pub stiffness: Vec<f64>,
+    /// Reference node positions (n) [m].
+    pub points: Vec<[f64; 3]>,
+    /// Surface node indices (s), distinct, < n.
+    pub surface_nodes: Vec<usize>,
+    /// Surface triangles as node indices (each node must be a surface node); may be empty.
+    pub surface_triangles: Vec<[usize; 3]>,
+    /// Creep terms (a_k, th_k [s]) per surface node, s x K x 2 row-major; a_k >= 0, th_k > 0.
+    pub creep_terms: Vec<f64>,
+    /// Number of creep terms K >= 0.
+    pub n_creep_terms: usize,
+    /// Fixed node indices (< n); their basis rows must be zero.
+    pub fixed: Vec<usize>,
+}
+
+/// The immutable online reduced model (build once, share with `Arc`, step many states).
+#[derive(Debug, Clone)]
+pub struct ReducedRuntime {
+    id: u64,
+    n_nodes: usize,
+    r: usize,
+    n_creep: usize,
+    /// Full basis (3n x r) for reconstructing all nodes off the loop.
+    basis: Vec<f64>,
+    /// Surface rows B_s (3s x r).
+    basis_s: Vec<f64>,
+    /// K_r (r x r).
+    k_r: Vec<f64>,
+    surface_nodes: Vec<usize>,
+    /// Triangles in surface-local indices (0..s).
+    triangles: Vec<[usize; 3]>,
+    /// Reference surface positions X_s (3s) [m].
+    reference: Vec<f64>,
+    /// Area-weighted outward vertex normals of the reference surface (3s), used when a node sits
+    /// exactly at the probe centre and the contact direction is undefined.
+    normals: Vec<f64>,
+    /// (a_k, th_k) per surface node (s x K x 2).
+    creep: Vec<f64>,
+    default_stiffness: f64,
+    max_iterations: usize,
+    rtol: f64,
+}
+
+/// Scratch memory of a step; its contents mean nothing between steps. Sized once, so stepping
+/// allocates nothing.
+#[derive(Debug, Clone, PartialEq)]
+struct Workspace {
+    /// Surface positions (3s) [m]: after a step, those of the committed state.
+    x: Vec<f64>,
+    /// Surface-local indices of the nodes in the Newton iteration.
+    candidates: Vec<usize>,
+    /// Flags of `candidates` (s).
+    is_candidate: Vec<bool>,
+    /// Jacobian and its Cholesky factor (r x r).
+    jac: Vec<f64>,
+    /// Residual, then Newton update (r).
+    res: Vec<f64>,
+    /// h = sum_k e_k q_k^n (r).
+    h: Vec<f64>,
+    /// B_s^T f_ext (r).
+    g: Vec<f64>,
+    /// B_i^T n (r).
+    bn: Vec<f64>,
+    /// e_k (K).
+    decay: Vec<f64>,
+}
+
+/// The mutable state of a [`ReducedRuntime`]. Sizes: r modes, K creep terms, s surface nodes.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RomState {
+    /// Elastic reduced coordinates xi_e (r); written by the commit stage.
+    xi_e: Vec<f64>,
+    /// Creep internal variables q_k (K x r, term-major); written by the commit stage.
+    q: Vec<f64>,
+    /// Total reduced coordinates xi = xi_e + sum_k q_k (r); written by the Newton stage.
+    xi: Vec<f64>,
+    /// Time t [s]; advanced by the commit stage.
+    t: f64,
+    /// Creep amplitudes a_k in use (K): set by the creep stage whenever the surface is loaded,
+    /// kept while it is not (so an unloaded organ recovers with the constants it crept with).
+    creep_a: Vec<f64>,
+    /// Creep time constants th_k in use (K) [s]; as `creep_a`.
+    creep_theta: Vec<f64>,
+    /// Scratch (and the cached surface positions).
+    work: Workspace,
+    runtime_id: u64,
+}
+
+impl RomState {
+    /// Time t [s].
+    pub fn time(&self) -> f64 {
+        self.t
+    }
+    /// Total reduced coordinates xi (r).
+    pub fn xi(&self) -> &[f64] {
+        &self.xi
+    }
+    /// Elastic reduced coordinates xi_e (r).
+    pub fn xi_elastic(&self) -> &[f64] {
+        &self.xi_e
+    }
+    /// Creep internal variables q_k (K x r, term-major).
+    pub fn creep_variables(&self) -> &[f64] {
+        &self.q
+    }
+    /// Creep terms (a_k, th_k [s]) the last loaded step used.
+    pub fn creep_coefficients(&self) -> (&[f64], &[f64]) {
+        (&self.creep_a, &self.creep_theta)
+    }
+}
+
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+fn norm(a: &[f64]) -> f64 {
+    dot(a, a).sqrt()
+}
+
+/// In-place Cholesky factorisation of an r x r row-major SPD matrix (lower triangle L, L L^T = A).
+/// Returns false if a pivot is not positive (the matrix is not positive definite).
+fn cholesky(a: &mut [f64], r: usize) -> bool {
+    for j in 0..r {
+        let mut d = a[j * r + j];
+        for k in 0..j {
+            d -= a[j * r + k] * a[j * r + k];
+        }
+        if !(d > 0.0 && d.is_finite()) {
+            return false;
+        }
+        let d = d.sqrt();
+        a[j * r + j] = d;
+        for i in j + 1..r {
+            let mut s = a[i * r + j];
+            for k in 0..j {
+                s -= a[i * r + k] * a[j * r + k];
+            }
+            a[i * r + j] = s / d;
+        }
+    }
+    true
+}
+
+/// Solves L L^T x = b in place with the factor from [`cholesky`].
+fn cholesky_solve(l: &[f64], r: usize, b: &mut [f64]) {
+    for i in 0..r {
+        let mut s = b[i];
+        for k in 0..i {
+            s -= l[i * r + k] * b[k];
+        }
+        b[i] = s / l[i * r + i];
+    }
+    for i in (0..r).rev() {
+        let mut s = b[i];
+        for k in i + 1..r {
+            s -= l[k * r + i] * b[k];
+        }
+        b[i] = s / l[i * r + i];
+    }
+}
+
+fn invalid(msg: String) -> Error {
+    Error::ReducedModel(msg)
+}
+
+impl ReducedRuntime {
+    /// Validates the arrays and precomputes the surface rows of the basis, the reference surface
+    /// and its normals, and the default contact stiffness.
+    ///
+    /// Errors ([`Error::ReducedModel`]) name the offending array: wrong lengths, non-finite values,
+    /// indices out of range or repeated, a stiffness that is not symmetric positive definite, basis
+    /// rows at fixed dofs that are not zero, negative creep amplitudes or non-positive time
+    /// constants, or a surface that cannot move at all.
+    pub fn new(data: ReducedModelData) -> Result<Self> {
+        let ReducedModelData {
+            basis,
+            n_modes: r,
+            stiffness: k_r,
+            points,
+            surface_nodes,
+            surface_triangles,
+            creep_terms,
+            n_creep_terms: n_creep,
+            fixed,
+        } = data;
+        let n = points.len();
+        if n == 0 {
+            return Err(invalid(
+                "points is empty: pass the (n, 3) reference node positions in metres".into(),
+            ));
+        }
+        if let Some(a) = points.iter().position(|p| p.iter().any(|v| !v.is_finite())) {
+            return Err(invalid(format!("points row {a} is not finite: {:?}", points[a])));
+        }
+        if r == 0 {
+            return Err(invalid(
+                "the basis has no modes: pass a (3n, r) basis with r >= 1".into(),
+            ));
+        }
+        if basis.len() != 3 * n * r {
+            return Err(invalid(format!(
+                "basis has {} entries, expected 3n x r = {} x {r} for n = {n} points",
+                basis.len(),
+                3 * n
+            )));
+        }
+        if let Some(i) = basis.iter().position(|v| !v.is_finite()) {
+            return Err(invalid(format!("basis entry ({}, {}) is not finite", i / r, i % r)));
+        }
+        if k_r.len() != r * r {
+            return Err(invalid(format!(
+                "reduced stiffness has {} entries, expected r x r = {r} x {r} to match the basis",
+                k_r.len()
+            )));
+        }
+        if k_r.iter().any(|v| !v.is_finite()) {
+            return Err(invalid("reduced stiffness contains NaN or infinite values".into()));
+        }
+        let kmax = k_r.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        for i in 0..r {
+            for j in 0..i {
+                let (a, b) = (k_r[i * r + j], k_r[j * r + i]);
+                if (a - b).abs() > 1e-8 * kmax {
+                    return Err(invalid(format!(
+                        "reduced stiffness is not symmetric: K[{i},{j}] = {a:e} but K[{j},{i}] = {b:e}; \
+                         use B^T K B with a symmetric K (or (K + K^T)/2)"
+                    )));
+                }
+            }
+        }
+        let mut chol = k_r.clone();
+        if !cholesky(&mut chol, r) {
+            return Err(invalid(
+                "reduced stiffness is not positive definite: check that the basis columns are linearly \
+                 independent and that the full stiffness has the boundary conditions applied"
+                    .into(),
+            ));
+        }
+        for &a in &fixed {
+            if a >= n {
+                return Err(invalid(format!("fixed node {a} is out of range (n = {n} points)")));
+            }
+        }
+        let bmax = basis.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        for &a in &fixed {
+            let rows = &basis[3 * a * r..3 * (a + 1) * r];
+            let worst = rows.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            if worst > 1e-9 * bmax {
+                return Err(invalid(format!(
+                    "basis rows of fixed node {a} are not zero (max |B| = {worst:e} there, {bmax:e} overall): \
+                     zero the rows of fixed dofs so the modes satisfy the boundary conditions, or do not list \
+                     node {a} as fixed"
+                )));
+            }
+        }
+        let s = surface_nodes.len();
+        if s == 0 {
+            return Err(invalid(
+                "surface_nodes is empty: the probe needs surface nodes to touch".into(),
+            ));
+        }
+        let mut local = vec![usize::MAX; n];
+        for (i, &a) in surface_nodes.iter().enumerate() {
+            if a >= n {
+                return Err(invalid(format!(
+                    "surface node {a} (entry {i}) is out of range (n = {n} points)"
+                )));
+            }
+            if local[a] != usize::MAX {
+                return Err(invalid(format!(
+                    "surface node {a} is listed twice (entries {} and {i})",
+                    local[a]
+                )));
+            }
+            local[a] = i;
+        }
+        let mut triangles = Vec::with_capacity(surface_triangles.len());
+        for (t, tri) in surface_triangles.iter().enumerate() {
+            let mut out = [0usize; 3];
+            for (o, &a) in out.iter_mut().zip(tri) {
+                if a >= n || local[a] == usize::MAX {
+                    return Err(invalid(format!(
+                        "surface triangle {t} uses node {a}, which is not in surface_nodes; triangles index \
+                         nodes of the full mesh and all their nodes must be surface nodes"
+                    )));
+                }
+                *o = local[a];
+            }
+            if out[0] == out[1] || out[1] == out[2] || out[0] == out[2] {
+                return Err(invalid(format!("surface triangle {t} repeats a node: {tri:?}")));
+            }
+            triangles.push(out);
+        }
+        if creep_terms.len() != s * n_creep * 2 {
+            return Err(invalid(format!(
+                "creep_terms has {} entries, expected s x K x 2 = {s} x {n_creep} x 2 (one (a_k, theta_k) pair \
+                 per surface node and term)",
+                creep_terms.len()
+            )));
+        }
+        for i in 0..s {
+            for k in 0..n_creep {
+                let (a, th) = (
+                    creep_terms[2 * (i * n_creep + k)],
+                    creep_terms[2 * (i * n_creep + k) + 1],
+                );
+                if !(a.is_finite() && a >= 0.0) {
+                    return Err(invalid(format!(
+                        "creep amplitude a_{k} = {a} of surface entry {i} must be finite and >= 0 (creep ratio \
+                         1 + sum a_k (1 - exp(-t/theta_k)) can only grow)"
+                    )));
+                }
+                if !(th.is_finite() && th > 0.0) {
+                    return Err(invalid(format!(
+                        "creep time constant theta_{k} = {th} of surface entry {i} must be a positive time in seconds"
+                    )));
+                }
+            }
+        }
+
+        let mut basis_s = Vec::with_capacity(3 * s * r);
+        let mut reference = Vec::with_capacity(3 * s);
+        for &a in &surface_nodes {
+            basis_s.extend_from_slice(&basis[3 * a * r..3 * (a + 1) * r]);
+            reference.extend_from_slice(&points[a]);
+        }
+        let normals = vertex_normals(&reference, &triangles);
+        let default_stiffness = point_stiffness_median(&basis_s, &chol, r, s).ok_or_else(|| {
+            invalid(
+                "no surface node moves in any mode (all surface rows of the basis are zero): the probe \
+                     could never deform the model"
+                    .into(),
+            )
+        })? * DEFAULT_STIFFNESS_FACTOR;
+        Ok(Self {
+            id: NEXT_ID.fetch_add(1, Ordering::Relaxed),
+            n_nodes: n,
+            r,
+            n_creep,
+            basis,
+            basis_s,
+            k_r,
+            surface_nodes,
+            triangles,
+            reference,
+            normals,
+            creep: creep_terms,
+            default_stiffness,
+            max_iterations: 12,
+            rtol: 1e-10,
+        })
+    }
+
+    /// Sets the Newton limits: `max_iterations` >= 1 per round (default 12) and the relative
+    /// tolerance `rtol` on |d xi| / |xi| in [1e-15, 1e-2] (default 1e-10).
+    pub fn with_newton(mut self, max_iterations: usize, rtol: f64) -> Result<Self> {
+        if max_iterations == 0 {
+            return Err(Error::Parameter("max_iterations must be >= 1".into()));
+        }
+        if !(1e-15..=1e-2).contains(&rtol) {
+            return Err(Error::Parameter(format!("rtol = {rtol} must lie in [1e-15, 1e-2]")));
+        }
+        self.max_iterations = max_iterations;
+        self.rtol = rtol;
+        Ok(self)
+    }
+
+    /// Number of nodes n.
+    pub fn n_nodes(&self) -> usize {
+        self.n_nodes
+    }
+    /// Number of modes r.
+    pub fn n_modes(&self) -> usize {
+        self.r
+    }
+    /// Number of surface nodes s.
+    pub fn n_surface(&self) -> usize {
+        self.surface_nodes.len()
+    }
+    /// Number of creep terms K.
+    pub fn n_creep_terms(&self) -> usize {
+        self.n_creep
+    }
+    /// Surface node indices into the full mesh (s).
+    pub fn surface_nodes(&self) -> &[usize] {
+        &self.surface_nodes
+    }
+    /// Surface triangles in surface-local indices (0..s), for rendering the surface positions.
+    pub fn surface_triangles(&self) -> &[[usize; 3]] {
+        &self.triangles
+    }
+    /// Reference surface positions X_s (3s) [m].
+    pub fn reference_surface(&self) -> &[f64] {
+        &self.reference
+    }
+    /// Reduced stiffness K_r (r x r row-major) [N/m].
+    pub fn reduced_stiffness(&self) -> &[f64] {
+        &self.k_r
+    }
+
+    /// The default penalty stiffness k_pen [N/m]: [`DEFAULT_STIFFNESS_FACTOR`] (50) times the
+    /// median over the movable surface nodes of the point stiffness k_i = 1 / max_d C_i,dd, where
+    /// C_i = B_i K_r^{-1} B_i^T is the 3 x 3 reduced compliance of node i (the stiffness of the
+    /// node in its softest axis direction with the rest of the model free). Contact is then stiff
+    /// against the organ (penetration about 2% of the indentation at a median node) while the
+    /// Newton system stays well conditioned.
+    pub fn default_contact_stiffness(&self) -> f64 {
+        self.default_stiffness
+    }
+
+    /// A new state at rest at t = 0; its creep terms start as the surface average.
+    pub fn new_state(&self) -> RomState {
+        let (s, r, kk) = (self.n_surface(), self.r, self.n_creep);
+        let mut creep_a = vec![0.0; kk];
+        let mut creep_theta = vec![0.0; kk];
+        for i in 0..s {
+            for k in 0..kk {
+                creep_a[k] += self.creep[2 * (i * kk + k)] / s as f64;
+                creep_theta[k] += self.creep[2 * (i * kk + k) + 1] / s as f64;
+            }
+        }
+        RomState {
+            xi_e: vec![0.0; r],
+            q: vec![0.0; kk * r],
+            xi: vec![0.0; r],
+            t: 0.0,
+            creep_a,
+            creep_theta,
+            work: Workspace {
+                x: self.reference.clone(),
+                candidates: Vec::with_capacity(s),
+                is_candidate: vec![false; s],
+                jac: vec![0.0; r * r],
+                res: vec![0.0; r],
+                h: vec![0.0; r],
+                g: vec![0.0; r],
+                bn: vec![0.0; r],
+                decay: vec![0.0; kk],
+            },
+            runtime_id: self.id,
+        }
+    }
+
+    fn check_state(&self, state: &RomState) -> Result<()> {
+        if state.runtime_id != self.id {
+            return Err(Error::StateMismatch(
+                "this RomState was created by another ReducedRuntime; use runtime.new_state()".into(),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Surface positions x_s = X_s + B_s xi of the state (3s) [m], node order of
+    /// [`Self::surface_nodes`]. Copies positions cached by the last step (O(s)).
+    pub fn surface_positions(&self, state: &RomState, out: &mut [f64]) -> Result<()> {
+        self.check_state(state)?;
+        if out.len() != 3 * self.n_surface() {
+            return Err(Error::Parameter(format!(
+                "output buffer has length {}, expected 3s = {}",
+                out.len(),
+                3 * self.n_surface()
+            )));
+        }
+        out.copy_from_slice(&state.work.x);
+        Ok(())
+    }
+
+    /// Displacements of all nodes u = B xi (3n) [m] (an O(n r) reconstruction, not for the loop).
+    pub fn displacement(&self, state: &RomState, out: &mut [f64]) -> Result<()> {
+        self.check_state(state)?;
+        if out.len() != 3 * self.n_nodes {
+            return Err(Error::Parameter(format!(
+                "output buffer has length {}, expected 3n = {}",
+                out.len(),
+                3 * self.n_nodes
+            )));
+        }
+        for (o, row) in out.iter_mut().zip(self.basis.chunks_exact(self.r)) {
+            *o = dot(row, &state.xi);
+        }
+        Ok(())
+    }
+
+    /// Resets `state` to rest at t = 0 (keeps its memory).
+    pub fn reset(&self, state: &mut RomState) -> Result<()> {
+        self.check_state(state)?;
+        *state = self.new_state();
+        Ok(())
+    }
+
+    /// One step of length `dt` [s] with an optional probe: see the module documentation.
+    pub fn step(&self, state: &mut RomState, probe: Option<&Probe>, dt: f64) -> Result<StepOutput> {
+        self.step_loaded(state, probe, None, dt)
+    }
+
+    /// [`Self::step`] with additional external forces on the surface nodes (3s, node order of
+    /// [`Self::surface_nodes`]) [N], held constant over the step.
+    pub fn step_loaded(
+        &self,
+        state: &mut RomState,
+        probe: Option<&Probe>,
+        surface_force: Option<&[f64]>,
+        dt: f64,
+    ) -> Result<StepOutput> {
+        self.check_state(state)?;
+        if !(dt.is_finite() && dt > 0.0) {
+            return Err(Error::Parameter(format!(
+                "time step dt = {dt} must be a positive finite time in seconds"
+            )));
+        }
+        if let Some(p) = probe {
+            p.validate()?;
+        }
+        if let Some(f) = surface_force {
+            if f.len() != 3 * self.n_surface() {
+                return Err(Error::Parameter(format!(
+                    "surface force has length {}, expected 3s = {}",
+                    f.len(),
+                    3 * self.n_surface()
+                )));
+            }
+            if f.iter().any(|v| !v.is_finite()) {
+                return Err(Error::Parameter("surface force contains NaN or infinite values".into()));
+            }
+        }
+        // xi^n => x_s (predictor positions)
+        self.reconstruct(&state.xi, &mut state.work.x);
+        // x_s, probe => candidate nodes
+        let nearest = self.select_candidates(&mut state.work, probe);
+        // probe, loads => creep terms in use, e_k, c, h
+        self.update_creep_terms(state, probe, nearest, surface_force);
+        let c = self.creep_factor(state, dt);
+        // f_ext => g = B_s^T f_ext
+        self.external_force(&mut state.work.g, surface_force);
+        // xi^n, h, c, g, probe => xi^{n+1}
+        let mut out = StepOutput {
+            converged: true,
+            ..Default::default()
+        };
+        for _round in 0..3 {
+            let (iterations, converged) = self.newton(state, probe, c);
+            out.iterations += iterations;
+            out.converged &= converged;
+            self.reconstruct(&state.xi, &mut state.work.x);
+            // Nodes that entered the sphere without having been candidates: iterate again with them.
+            if !self.add_missed_contacts(&mut state.work, probe) {
+                break;
+            }
+        }
+        // xi^{n+1}, h, c => xi_e, q_k, t
+        self.commit(state, c, dt);
+        // x_s, probe => probe force, contacts
+        if let Some(p) = probe {
+            let (force, contacts) = self.probe_reaction(&state.work.x, p);
+            out.probe_force = force;
+            out.contacts = contacts;
+        }
+        Ok(out)
+    }
+
+    /// xi => x = X_s + B_s xi (3s).
+    fn reconstruct(&self, xi: &[f64], x: &mut [f64]) {
+        for ((o, row), x0) in x.iter_mut().zip(self.basis_s.chunks_exact(self.r)).zip(&self.reference) {
+            *o = x0 + dot(row, xi);
+        }
+    }
+
+    /// x_s, probe => candidates (nodes within (1 + margin) R of the centre); returns the nearest
+    /// candidate.
+    fn select_candidates(&self, w: &mut Workspace, probe: Option<&Probe>) -> Option<usize> {
+        for &i in &w.candidates {
+            w.is_candidate[i] = false;
+        }
+        w.candidates.clear();
+        let p = probe?;
+        let reach = (1.0 + CONTACT_MARGIN) * p.radius;
+        let mut nearest = None;
+        let mut best = f64::INFINITY;
+        for i in 0..self.n_surface() {
+            let d = distance(&w.x[3 * i..3 * i + 3], &p.position);
+            if d < reach {
+                w.candidates.push(i);
+                w.is_candidate[i] = true;
+                if d < best {
+                    best = d;
+                    nearest = Some(i);
+                }
+            }
+        }
+        nearest
+    }
+
+    /// After a Newton round: adds nodes inside the sphere that were not candidates; true if any.
+    fn add_missed_contacts(&self, w: &mut Workspace, probe: Option<&Probe>) -> bool {
+        let Some(p) = probe else { return false };
+        let mut added = false;
+        for i in 0..self.n_surface() {
+            if !w.is_candidate[i] && distance(&w.x[3 * i..3 * i + 3], &p.position) < p.radius {
+                w.candidates.push(i);
+                w.is_candidate[i] = true;
+                added = true;
+            }
+        }
+        added
+    }
+
+    /// Predictor contact forces and external loads => (a_k, th_k) in use: the force-weighted blend
+    /// over the loaded nodes; the nearest candidate's if the probe is close but not yet pressing;
+    /// unchanged if nothing loads the surface.
+    fn update_creep_terms(
+        &self,
+        state: &mut RomState,
+        probe: Option<&Probe>,
+        nearest: Option<usize>,
+        surface_force: Option<&[f64]>,
+    ) {
+        let kk = self.n_creep;
+        if kk == 0 {
+            return;
+        }
+        let mut total = 0.0;
+        let mut blend = |state: &mut RomState, i: usize, weight: f64| {
+            if total == 0.0 {
+                state.creep_a.fill(0.0);
+                state.creep_theta.fill(0.0);
+            }
+            total += weight;
+            for k in 0..kk {
+                state.creep_a[k] += weight * self.creep[2 * (i * kk + k)];
+                state.creep_theta[k] += weight * self.creep[2 * (i * kk + k) + 1];
+            }
+        };
+        if let Some(p) = probe {
+            for j in 0..state.work.candidates.len() {
+                let i = state.work.candidates[j];
+                let pen = p.radius - distance(&state.work.x[3 * i..3 * i + 3], &p.position);
+                if pen > 0.0 {
+                    blend(state, i, p.stiffness * pen);
+                }
+            }
+        }
+        if let Some(f) = surface_force {
+            for i in 0..self.n_surface() {
+                let m = norm(&f[3 * i..3 * i + 3]);
+                if m > 0.0 {
+                    blend(state, i, m);
+                }
+            }
+        }
+        if total > 0.0 {
+            for k in 0..kk {
+                state.creep_a[k] /= total;
+                state.creep_theta[k] /= total;
+            }
+        } else if let Some(i) = nearest {
+            for k in 0..kk {
+                state.creep_a[k] = self.creep[2 * (i * kk + k)];
+                state.creep_theta[k] = self.creep[2 * (i * kk + k) + 1];
+            }
+        }
+    }
+
+    /// dt, (a_k, th_k), q^n => e_k, h = sum_k e_k q_k^n; returns c = 1 + sum_k (1 - e_k) a_k.
+    fn creep_factor(&self, state: &mut RomState, dt: f64) -> f64 {
+        let r = self.r;
+        let w = &mut state.work;
+        w.h.fill(0.0);
+        let mut c = 1.0;
+        for k in 0..self.n_creep {
+            let e = (-dt / state.creep_theta[k]).exp();
+            w.decay[k] = e;
+            c += (1.0 - e) * state.creep_a[k];
+            for (h, q) in w.h.iter_mut().zip(&state.q[k * r..(k + 1) * r]) {
+                *h += e * q;
+            }
+        }
+        c
+    }
+
+    /// f_ext => g = B_s^T f_ext (r).
+    fn external_force(&self, g: &mut [f64], surface_force: Option<&[f64]>) {
+        g.fill(0.0);
+        if let Some(f) = surface_force {
+            for (row, fi) in self.basis_s.chunks_exact(self.r).zip(f) {
+                if *fi != 0.0 {
+                    for (ga, b) in g.iter_mut().zip(row) {
+                        *ga += b * fi;
+                    }
+                }
+            }
+        }
+    }
+
+    /// Newton on R(xi) = K_r (xi - h)/c - g - sum_i B_i^T f_i(xi) over the candidates, from the
+    /// current xi. Returns (iterations, converged).
+    fn newton(&self, state: &mut RomState, probe: Option<&Probe>, c: f64) -> (usize, bool) {
+        let r = self.r;
+        let RomState { xi, work: w, .. } = state;
+        for it in 1..=self.max_iterations {
+            // R = K_r (xi - h)/c - g, J = K_r / c
+            for a in 0..r {
+                let mut s = 0.0;
+                for b in 0..r {
+                    s += self.k_r[a * r + b] * (xi[b] - w.h[b]);
+                    w.jac[a * r + b] = self.k_r[a * r + b] / c;
+                }
+                w.res[a] = s / c - w.g[a];
+            }
+            // contact: R -= B_i^T f_i, J += k B_i^T n n^T B_i
+            if let Some(p) = probe {
+                for &i in &w.candidates {
+                    let rows = &self.basis_s[3 * i * r..3 * (i + 1) * r];
+                    let mut d = [0.0; 3];
+                    for k in 0..3 {
+                        d[k] = self.reference[3 * i + k] + dot(&rows[k * r..(k + 1) * r], xi) - p.position[k];
+                    }
+                    let dist = norm(&d);
+                    if dist >= p.radius {
+                        continue;
+                    }
+                    let n = if dist > 1e-12 * p.radius {
+                        [d[0] / dist, d[1] / dist, d[2] / dist]
+                    } else {
+                        [self.normals[3 * i], self.normals[3 * i + 1], self.normals[3 * i + 2]]
+                    };
+                    let f = p.stiffness * (p.radius - dist);
+                    for a in 0..r {
+                        w.bn[a] = rows[a] * n[0] + rows[r + a] * n[1] + rows[2 * r + a] * n[2];
+                    }
+                    for a in 0..r {
+                        w.res[a] -= f * w.bn[a];
+                        for b in 0..r {
+                            w.jac[a * r + b] += p.stiffness * w.bn[a] * w.bn[b];
+                        }
+                    }
+                }
+            }
+            // J dxi = -R (J is SPD: K_r/c plus positive semi-definite contact terms)
+            if !cholesky(&mut w.jac, r) {
+                return (it, false);
+            }
+            for v in w.res.iter_mut() {
+                *v = -*v;
+            }
+            cholesky_solve(&w.jac, r, &mut w.res);
+            for (x, d) in xi.iter_mut().zip(&w.res) {
+                *x += d;
+            }
+            let step = norm(&w.res);
+            if step == 0.0 || step <= self.rtol * norm(xi) {
+                return (it, true);
+            }
+        }
+        (self.max_iterations, false)
+    }
+
+    /// xi^{n+1}, h, c => xi_e^{n+1} = (xi - h)/c, q_k^{n+1} = e_k q_k^n + (1 - e_k) a_k xi_e, t += dt.
+    fn commit(&self, state: &mut RomState, c: f64, dt: f64) {
+        let r = self.r;
+        for a in 0..r {
+            state.xi_e[a] = (state.xi[a] - state.work.h[a]) / c;
+        }
+        for k in 0..self.n_creep {
+            let e = state.work.decay[k];
+            let gain = (1.0 - e) * state.creep_a[k];
+            for a in 0..r {
+                state.q[k * r + a] = e * state.q[k * r + a] + gain * state.xi_e[a];
+            }
+        }
+        state.t += dt;
+    }
+
+    /// x_s, probe => (reaction on the probe -sum f_i [N], number of nodes inside the sphere).
+    fn probe_reaction(&self, x: &[f64], p: &Probe) -> ([f64; 3], usize) {
+        let mut force = [0.0; 3];
+        let mut contacts = 0;
+        for i in 0..self.n_surface() {
+            let xi = &x[3 * i..3 * i + 3];
+            let d = [xi[0] - p.position[0], xi[1] - p.position[1], xi[2] - p.position[2]];
+            let dist = norm(&d);
+            if dist >= p.radius {
+                continue;
+            }
+            contacts += 1;
+            let n = if dist > 1e-12 * p.radius {
+                [d[0] / dist, d[1] / dist, d[2] / dist]
+            } else {
+                [self.normals[3 * i], self.normals[3 * i + 1], self.normals[3 * i + 2]]
+            };
+            let f = p.stiffness * (p.radius - dist);
+            for k in 0..3 {
+                force[k] -= f * n[k];
+            }
+        }
+        (force, contacts)
+    }
+}
+
+fn distance(x: &[f64], p: &[f64; 3]) -> f64 {
+    ((x[0] - p[0]).powi(2) + (x[1] - p[1]).powi(2) + (x[2] - p[2]).powi(2)).sqrt()
+}
+
+/// Area-weighted vertex normals of the triangles (3s); nodes in no triangle get +z (any unit vector
+/// serves: it is only used when a node sits exactly at the probe centre).
+fn vertex_normals(x: &[f64], triangles: &[[usize; 3]]) -> Vec<f64> {
+    let s = x.len() / 3;
+    let mut nrm = vec![0.0; 3 * s];
+    for t in triangles {
+        let p = |a: usize| [x[3 * a], x[3 * a + 1], x[3 * a + 2]];
+        let (a, b, c) = (p(t[0]), p(t[1]), p(t[2]));
+        let e1 = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
+        let e2 = [c[0] - a[0], c[1] - a[1], c[2] - a[2]];
+        let cr = [
+            e1[1] * e2[2] - e1[2] * e2[1],
+            e1[2] * e2[0] - e1[0] * e2[2],
+            e1[0] * e2[1] - e1[1] * e2[0],
+        ];
+        for &v in t {
+            for k in 0..3 {
+                nrm[3 * v + k] += cr[k];
+            }
+        }
+    }
+    for v in nrm.chunks_exact_mut(3) {
+        let l = norm(v);
+        if l > 0.0 {
+            v.iter_mut().for_each(|c| *c /= l);
+        } else {
+            v.copy_from_slice(&[0.0, 0.0, 1.0]);
+        }
+    }
+    nrm
+}
+
+/// Median over surface nodes that move of k_i = 1 / max_d (B_i K_r^{-1} B_i^T)_dd; None if no
+/// surface node moves.
+fn point_stiffness_median(basis_s: &[f64], chol: &[f64], r: usize, s: usize) -> Option<f64> {
+    let mut y = vec![0.0; r];
+    let mut k = Vec::with_capacity(s);
+    for i in 0..s {
+        let mut worst = 0.0f64;
+        for d in 0..3 {
+            let row = &basis_s[(3 * i + d) * r..(3 * i + d + 1) * r];
+            y.copy_from_slice(row);
+            cholesky_solve(chol, r, &mut y);
+            worst = worst.max(dot(row, &y));
+        }
+        if worst > 0.0 {
+            k.push(1.0 / worst);
+        }
+    }
+    if k.is_empty() {
+        return None;
+    }
+    k.sort_by(f64::total_cmp);
+    Some(k[k.len() / 2])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// One node at the origin moving along z (one mode, K_r = [k]), no creep unless given.
+    fn one_node(k: f64, creep: &[(f64, f64)]) -> ReducedRuntime {
+        ReducedRuntime::new(ReducedModelData {
+            basis: vec![0.0, 0.0, 1.0],
+            n_modes: 1,
+            stiffness: vec![k],
+            points: vec![[0.0; 3]],
+            surface_nodes: vec![0],
+            surface_triangles: vec![],
+            creep_terms: creep.iter().flat_map(|&(a, t)| [a, t]).collect(),
+            n_creep_terms: creep.len(),
+            fixed: vec![],
+        })
+        .unwrap()
+    }
+
+    /// Probe from above, centre at height R - delta0 (geometric indentation delta0).
+    fn probe_above(delta0: f64, k_pen: f64) -> Probe {
+        let radius = 0.005;
+        Probe {
+            position: [0.0, 0.0, radius - delta0],
+            radius,
+            stiffness: k_pen,
+        }
+    }
+
+    #[test]
+    fn contact_force_is_the_penalty_spring_in_series_with_the_organ() {
+        let (k, k_pen, delta0) = (200.0, 5000.0, 2e-3);
+        let rt = one_node(k, &[]);
+        let mut st = rt.new_state();
+        let out = rt.step(&mut st, Some(&probe_above(delta0, k_pen)), 1e-3).unwrap();
+        let series = k * k_pen / (k + k_pen) * delta0;
+        assert!(out.converged);
+        assert_eq!(out.contacts, 1);
+        assert!(
+            (out.probe_force[2] - series).abs() < 1e-9 * series,
+            "{:?} vs {series}",
+            out.probe_force
+        );
+        assert!(out.probe_force[0].abs() < 1e-15 && out.probe_force[1].abs() < 1e-15);
+        // The node moves down by the organ spring's share of the indentation.
+        assert!((st.xi()[0] + series / k).abs() < 1e-12);
+    }
+
+    #[test]
+    fn force_opposes_the_push_and_grows_with_depth() {
+        let rt = one_node(100.0, &[]);
+        let k_pen = rt.default_contact_stiffness();
+        let mut last = 0.0;
+        for depth in [0.5e-3, 1e-3, 2e-3, 4e-3] {
+            let mut st = rt.new_state();
+            let f = rt
+                .step(&mut st, Some(&probe_above(depth, k_pen)), 1e-3)
+                .unwrap()
+                .probe_force[2];
+            assert!(f > last, "depth {depth}: force {f} after {last}");
+            last = f;
+        }
+        // Far away: nothing.
+        let mut st = rt.new_state();
+        let out = rt.step(&mut st, Some(&probe_above(-1e-3, k_pen)), 1e-3).unwrap();
+        assert_eq!((out.contacts, out.probe_force), (0, [0.0; 3]));
+    }
+
+    #[test]
+    fn default_stiffness_is_fifty_times_the_point_stiffness() {
+        let rt = one_node(123.0, &[]);
+        assert!((rt.default_contact_stiffness() - 50.0 * 123.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn held_force_creeps_by_the_given_creep_ratio_exactly() {
+        let terms = [(0.6, 0.4), (0.3, 5.0)];
+        let rt = one_node(50.0, &terms);
+        let mut st = rt.new_state();
+        let force = [0.0, 0.0, -0.5];
+        let elastic = -0.5 / 50.0;
+        let dt = 0.01;
+        for n in 1..=800 {
+            rt.step_loaded(&mut st, None, Some(&force), dt).unwrap();
+            let t = n as f64 * dt;
+            let ratio: f64 = 1.0 + terms.iter().map(|&(a, th)| a * (1.0 - (-t / th).exp())).sum::<f64>();
+            let got = st.xi()[0] / elastic;
+            assert!((got - ratio).abs() < 1e-12 * ratio, "t = {t}: ratio {got} vs {ratio}");
+        }
+    }
+
+    #[test]
+    fn held_probe_displacement_relaxes_the_force() {
+        let rt = one_node(100.0, &[(0.8, 0.2)]);
+        let probe = probe_above(2e-3, rt.default_contact_stiffness());
+        let mut st = rt.new_state();
+        let first = rt.step(&mut st, Some(&probe), 1e-3).unwrap().probe_force[2];
+        let mut last = first;
+        for _ in 0..2000 {
+            let f = rt.step(&mut st, Some(&probe), 1e-3).unwrap().probe_force[2];
+            assert!(f <= last + 1e-12 * first);
+            last = f;
+        }
+        // Long-term: the organ spring softens to k / (1 + a): series force drops accordingly.
+        let k_pen = probe.stiffness;
+        let k_long = 100.0 / 1.8;
+        let expected = k_long * k_pen / (k_long + k_pen) * 2e-3;
+        assert!(last < 0.99 * first);
+        assert!((last - expected).abs() < 1e-3 * expected, "{last} vs {expected}");
+    }
+
+    #[test]
+    fn released_probe_lets_the_organ_recover() {
+        let rt = one_node(100.0, &[(0.5, 0.1)]);
+        let probe = probe_above(2e-3, rt.default_contact_stiffness());
+        let mut st = rt.new_state();
+        for _ in 0..500 {
+            rt.step(&mut st, Some(&probe), 1e-3).unwrap();
+        }
+        let held = st.xi()[0];
+        for _ in 0..3000 {
+            rt.step(&mut st, None, 1e-3).unwrap();
+        }
+        assert!(held < 0.0 && st.xi()[0].abs() < 1e-6 * held.abs());
+    }
+
+    #[test]
+    fn bad_inputs_are_errors_not_panics() {
+        let base = ReducedModelData {
+            basis: vec![0.0, 0.0, 1.0],
+            n_modes: 1,
+            stiffness: vec![1.0],
+            points: vec![[0.0; 3]],
+            surface_nodes: vec![0],
+            creep_terms: vec![],
+            ..Default::default()
+        };
+        let cases: Vec<(ReducedModelData, &str)> = vec![
+            (
+                ReducedModelData {
+                    basis: vec![0.0; 2],
+                    ..base.clone()
+                },
+                "basis has 2 entries",
+            ),
+            (
+                ReducedModelData {
+                    stiffness: vec![-1.0],
+                    ..base.clone()
+                },
+                "not positive definite",
+            ),
+            (
+                ReducedModelData {
+                    stiffness: vec![f64::NAN],
+                    ..base.clone()
+                },
+                "NaN",
+            ),
+            (
+                ReducedModelData {
+                    surface_nodes: vec![3],
+                    ..base.clone()
+                },
+                "out of range",
+            ),
+            (
+                ReducedModelData {
+                    surface_nodes: vec![0, 0],
+                    ..base.clone()
+                },
+                "listed twice",
+            ),
+            (
+                ReducedModelData {
+                    fixed: vec![0],
+                    ..base.clone()
+                },
+                "not zero",
+            ),
+            (
+                ReducedModelData {
+                    creep_terms: vec![-0.1, 1.0],
+                    n_creep_terms: 1,
+                    ..base.clone()
+                },
+                "amplitude",
+            ),
+            (
+                ReducedModelData {
+                    creep_terms: vec![0.1, 0.0],
+                    n_creep_terms: 1,
+                    ..base.clone()
+                },
+                "time constant",
+            ),
+            (
+                ReducedModelData {
+                    creep_terms: vec![0.1],
+                    n_creep_terms: 1,
+                    ..base.clone()
+                },
+                "s x K x 2",
+            ),
+            (
+                ReducedModelData {
+                    surface_triangles: vec![[0, 0, 0]],
+                    ..base.clone()
+                },
+                "repeats",
+            ),
+            (
+                ReducedModelData {
+                    points: vec![[f64::INFINITY, 0.0, 0.0]],
+                    ..base.clone()
+                },
+                "not finite",
+            ),
+        ];
+        for (data, needle) in cases {
+            let e = ReducedRuntime::new(data).unwrap_err().to_string();
+            assert!(e.contains(needle), "{e:?} should mention {needle:?}");
+        }
+        let rt = ReducedRuntime::new(base).unwrap();
+        let mut st = rt.new_state();
+        assert!(rt.step(&mut st, None, 0.0).is_err());
+        let bad = Probe {
+            position: [f64::NAN, 0.0, 0.0],
+            radius: 0.01,
+            stiffness: 1.0,
+        };
+        assert!(rt.step(&mut st, Some(&bad), 1e-3).is_err());
+        let other = one_node(1.0, &[]);
+        assert!(matches!(other.step(&mut st, None, 1e-3), Err(Error::StateMismatch(_))));
+    }
+}
