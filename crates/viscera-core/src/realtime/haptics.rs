@@ -451,6 +451,8 @@ fn serve(
     // Larger than any valid datagram, so oversized ones are seen as such (the OS truncates
     // anything beyond the buffer, which is still longer than a pose).
     let mut buf = [0u8; 2048];
+    // Answer promptly on a busy machine too (best effort, like the loop thread).
+    super::runner::priority::raise();
     let mut peers = Peers {
         last: HashMap::with_capacity(MAX_PEERS),
     };

@@ -41,6 +41,11 @@ pub struct LoopParams {
     pub spin_s: f64,
     /// Print deadline misses to stderr (at most once per second). Default true.
     pub log_overruns: bool,
+    /// Ask the OS for real-time scheduling of the loop thread (Linux SCHED_FIFO, priority 10),
+    /// so that it is woken on time on a busy machine; silently stays at normal priority if not
+    /// permitted (see `LoopStats::realtime_priority`). The thread sleeps between steps, so it
+    /// takes only its step time plus `spin_s` of each period from its core. Default true.
+    pub realtime_priority: bool,
 }
 
 impl Default for LoopParams {
@@ -52,6 +57,7 @@ impl Default for LoopParams {
             force_scale: 1.0,
             spin_s: 200e-6,
             log_overruns: true,
+            realtime_priority: true,
         }
     }
 }
@@ -168,6 +174,8 @@ impl InputSide {
 pub(crate) struct Shared {
     pub(crate) stats: StatsCell,
     pub(crate) running: AtomicBool,
+    /// True if the loop thread got real-time scheduling.
+    pub(crate) elevated: AtomicBool,
     stop: AtomicBool,
     reset: AtomicBool,
     pub(crate) force_scale_bits: AtomicU64,
@@ -250,6 +258,7 @@ impl RealtimeLoop {
         let shared = Arc::new(Shared {
             stats: StatsCell::new(),
             running: AtomicBool::new(false),
+            elevated: AtomicBool::new(false),
             stop: AtomicBool::new(false),
             reset: AtomicBool::new(false),
             force_scale_bits: AtomicU64::new(params.force_scale.to_bits()),
@@ -411,7 +420,9 @@ impl RealtimeLoop {
 
     /// The loop's statistics.
     pub fn stats(&self) -> LoopStats {
-        self.shared.stats.snapshot(self.params.rate_hz, self.is_running())
+        let mut s = self.shared.stats.snapshot(self.params.rate_hz, self.is_running());
+        s.realtime_priority = self.shared.elevated.load(Ordering::Relaxed);
+        s
     }
 
     /// Starts the haptic UDP server on `bind` (e.g. "127.0.0.1:0" for any free port) and returns
@@ -530,6 +541,8 @@ fn wait_until(target: Instant, spin: Duration) {
 
 /// The loop thread's body; returns the core when asked to stop.
 fn run(mut core: Box<Core>, shared: &Shared, params: &LoopParams) -> Box<Core> {
+    let elevated = params.realtime_priority && priority::raise();
+    shared.elevated.store(elevated, Ordering::Relaxed);
     let period = Duration::from_secs_f64(1.0 / params.rate_hz);
     let period_s = period.as_secs_f64();
     let spin = Duration::from_secs_f64(params.spin_s);
@@ -609,4 +622,42 @@ fn run(mut core: Box<Core>, shared: &Shared, params: &LoopParams) -> Box<Core> {
     }
     shared.running.store(false, Ordering::Relaxed);
     core
+}
+
+/// Real-time scheduling of the calling thread.
+#[cfg(target_os = "linux")]
+pub(crate) mod priority {
+    /// `struct sched_param` of <sched.h>.
+    #[repr(C)]
+    struct SchedParam {
+        sched_priority: i32,
+    }
+    extern "C" {
+        fn pthread_self() -> usize;
+        fn pthread_setschedparam(thread: usize, policy: i32, param: *const SchedParam) -> i32;
+    }
+    /// SCHED_FIFO of <sched.h>.
+    const SCHED_FIFO: i32 = 1;
+    /// Low in the 1-99 range: above every normal thread, below the kernel's own RT threads.
+    const PRIORITY: i32 = 10;
+
+    /// Puts the calling thread under SCHED_FIFO; false if not permitted (no CAP_SYS_NICE or
+    /// RLIMIT_RTPRIO).
+    pub(crate) fn raise() -> bool {
+        let param = SchedParam {
+            sched_priority: PRIORITY,
+        };
+        // SAFETY: pthread_self() is the calling thread's valid handle (pthread_t is an unsigned
+        // long on Linux), and `param` outlives the call, which only reads it.
+        unsafe { pthread_setschedparam(pthread_self(), SCHED_FIFO, &param) == 0 }
+    }
+}
+
+/// Real-time scheduling is only attempted on Linux.
+#[cfg(not(target_os = "linux"))]
+pub(crate) mod priority {
+    /// Always false here.
+    pub(crate) fn raise() -> bool {
+        false
+    }
 }

@@ -41,6 +41,8 @@ pub struct LoopStats {
     pub recoveries: u64,
     /// True while the loop thread runs.
     pub running: bool,
+    /// True if the loop thread got real-time (SCHED_FIFO) scheduling.
+    pub realtime_priority: bool,
 }
 
 /// The atomics behind [`LoopStats`].
@@ -177,6 +179,7 @@ impl StatsCell {
             newton_limit_hits: self.newton.load(Ordering::Relaxed),
             recoveries: self.recoveries.load(Ordering::Relaxed),
             running,
+            realtime_priority: false,
         }
     }
 }

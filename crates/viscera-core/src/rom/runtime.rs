@@ -32,10 +32,16 @@
 //!
 //! solved by Newton's method. The contact force on a surface node at x = X + B_i xi within the
 //! probe sphere (centre p, radius R) is the penalty force f_i = k_pen (R - |x - p|) n,
-//! n = (x - p)/|x - p|; its Jacobian term is B_i^T k_pen n n^T B_i (the geometric term
-//! k_pen (R - d)/d (I - n n^T), which can make the Jacobian indefinite, is left out: the iteration
-//! is then a quasi-Newton method that still converges to the exact penalty solution). The reaction
-//! on the probe, the haptic force, is -sum_i f_i.
+//! n = (x - p)/|x - p|. Within a step, n of each node is frozen at its value at the start of the
+//! step (the node's last position against the current probe position), so that the penetration is
+//! measured along n: f_i = k_pen max(0, R - n . (x - p)) n, the contact of the sphere's tangent
+//! plane at that node. The system is then piecewise linear in xi, with Jacobian
+//! K_r / c + sum_active B_i^T k_pen n n^T B_i, and Newton converges once the active set settles
+//! (typically 1-3 iterations). Across steps n follows the node, so a held probe converges to the
+//! radial penalty solution above. (With the radial n inside the iteration, the geometric term
+//! -k_pen (R - d)/d (I - n n^T) makes a single node under a stiff probe laterally unstable and
+//! Newton stagnates; the frozen normal lets that sliding happen over steps instead, smoothly.)
+//! The reaction on the probe, the haptic force, is -sum_i f_i.
 
 use std::sync::atomic::{AtomicU64, Ordering};
 
@@ -96,7 +102,8 @@ impl Probe {
 pub struct StepOutput {
     /// Reaction force on the probe, -sum of the nodal contact forces [N] (the haptic feedback).
     pub probe_force: [f64; 3],
-    /// Number of surface nodes inside the probe sphere at the end of the step.
+    /// Number of surface nodes in contact (inside the probe along their contact normal) at the
+    /// end of the step.
     pub contacts: usize,
     /// Newton iterations used (all rounds).
     pub iterations: usize,
@@ -168,6 +175,8 @@ struct Workspace {
     candidates: Vec<usize>,
     /// Flags of `candidates` (s).
     is_candidate: Vec<bool>,
+    /// Contact normal of each candidate, frozen for the step (3 per candidate).
+    cand_normals: Vec<f64>,
     /// Jacobian and its Cholesky factor (r x r).
     jac: Vec<f64>,
     /// Residual, then Newton update (r).
@@ -547,6 +556,7 @@ impl ReducedRuntime {
                 x: self.reference.clone(),
                 candidates: Vec::with_capacity(s),
                 is_candidate: vec![false; s],
+                cand_normals: Vec::with_capacity(3 * s),
                 jac: vec![0.0; r * r],
                 res: vec![0.0; r],
                 h: vec![0.0; r],
@@ -668,7 +678,7 @@ impl ReducedRuntime {
         self.commit(state, c, dt);
         // x_s, probe => probe force, contacts
         if let Some(p) = probe {
-            let (force, contacts) = self.probe_reaction(&state.work.x, p);
+            let (force, contacts) = self.probe_reaction(&state.work, p);
             out.probe_force = force;
             out.contacts = contacts;
         }
@@ -682,13 +692,14 @@ impl ReducedRuntime {
         }
     }
 
-    /// x_s, probe => candidates (nodes within (1 + margin) R of the centre); returns the nearest
-    /// candidate.
+    /// x_s, probe => candidates (nodes within (1 + margin) R of the centre) and their contact
+    /// normals; returns the nearest candidate.
     fn select_candidates(&self, w: &mut Workspace, probe: Option<&Probe>) -> Option<usize> {
         for &i in &w.candidates {
             w.is_candidate[i] = false;
         }
         w.candidates.clear();
+        w.cand_normals.clear();
         let p = probe?;
         let reach = (1.0 + CONTACT_MARGIN) * p.radius;
         let mut nearest = None;
@@ -696,8 +707,7 @@ impl ReducedRuntime {
         for i in 0..self.n_surface() {
             let d = distance(&w.x[3 * i..3 * i + 3], &p.position);
             if d < reach {
-                w.candidates.push(i);
-                w.is_candidate[i] = true;
+                self.add_candidate(w, i, p);
                 if d < best {
                     best = d;
                     nearest = Some(i);
@@ -707,18 +717,41 @@ impl ReducedRuntime {
         nearest
     }
 
+    /// Adds node i to the candidates with its contact normal at its current position, (x - p)/|x - p|
+    /// (the reference vertex normal if it sits at the centre).
+    fn add_candidate(&self, w: &mut Workspace, i: usize, p: &Probe) {
+        let x = &w.x[3 * i..3 * i + 3];
+        let d = [x[0] - p.position[0], x[1] - p.position[1], x[2] - p.position[2]];
+        let dist = norm(&d);
+        if dist > 1e-12 * p.radius {
+            w.cand_normals
+                .extend_from_slice(&[d[0] / dist, d[1] / dist, d[2] / dist]);
+        } else {
+            w.cand_normals.extend_from_slice(&self.normals[3 * i..3 * i + 3]);
+        }
+        w.candidates.push(i);
+        w.is_candidate[i] = true;
+    }
+
     /// After a Newton round: adds nodes inside the sphere that were not candidates; true if any.
     fn add_missed_contacts(&self, w: &mut Workspace, probe: Option<&Probe>) -> bool {
         let Some(p) = probe else { return false };
         let mut added = false;
         for i in 0..self.n_surface() {
             if !w.is_candidate[i] && distance(&w.x[3 * i..3 * i + 3], &p.position) < p.radius {
-                w.candidates.push(i);
-                w.is_candidate[i] = true;
+                self.add_candidate(w, i, p);
                 added = true;
             }
         }
         added
+    }
+
+    /// Penetration R - n . (x - p) of candidate j (node i) along its frozen normal, at positions x.
+    fn penetration(&self, x: &[f64], w: &Workspace, j: usize, p: &Probe) -> f64 {
+        let i = w.candidates[j];
+        let n = &w.cand_normals[3 * j..3 * j + 3];
+        let gap: f64 = (0..3).map(|k| n[k] * (x[3 * i + k] - p.position[k])).sum();
+        p.radius - gap
     }
 
     /// Predictor contact forces and external loads => (a_k, th_k) in use: the force-weighted blend
@@ -750,7 +783,7 @@ impl ReducedRuntime {
         if let Some(p) = probe {
             for j in 0..state.work.candidates.len() {
                 let i = state.work.candidates[j];
-                let pen = p.radius - distance(&state.work.x[3 * i..3 * i + 3], &p.position);
+                let pen = self.penetration(&state.work.x, &state.work, j, p);
                 if pen > 0.0 {
                     blend(state, i, p.stiffness * pen);
                 }
@@ -823,29 +856,25 @@ impl ReducedRuntime {
                 }
                 w.res[a] = s / c - w.g[a];
             }
-            // contact: R -= B_i^T f_i, J += k B_i^T n n^T B_i
+            // active contacts: R -= B_i^T f_i, J += k B_i^T n n^T B_i
             if let Some(p) = probe {
-                for &i in &w.candidates {
+                for j in 0..w.candidates.len() {
+                    let i = w.candidates[j];
                     let rows = &self.basis_s[3 * i * r..3 * (i + 1) * r];
-                    let mut d = [0.0; 3];
+                    let n = &w.cand_normals[3 * j..3 * j + 3];
+                    let mut gap = 0.0;
                     for k in 0..3 {
-                        d[k] = self.reference[3 * i + k] + dot(&rows[k * r..(k + 1) * r], xi) - p.position[k];
+                        gap += n[k] * (self.reference[3 * i + k] + dot(&rows[k * r..(k + 1) * r], xi) - p.position[k]);
                     }
-                    let dist = norm(&d);
-                    if dist >= p.radius {
+                    let pen = p.radius - gap;
+                    if pen <= 0.0 {
                         continue;
                     }
-                    let n = if dist > 1e-12 * p.radius {
-                        [d[0] / dist, d[1] / dist, d[2] / dist]
-                    } else {
-                        [self.normals[3 * i], self.normals[3 * i + 1], self.normals[3 * i + 2]]
-                    };
-                    let f = p.stiffness * (p.radius - dist);
                     for a in 0..r {
                         w.bn[a] = rows[a] * n[0] + rows[r + a] * n[1] + rows[2 * r + a] * n[2];
                     }
                     for a in 0..r {
-                        w.res[a] -= f * w.bn[a];
+                        w.res[a] -= p.stiffness * pen * w.bn[a];
                         for b in 0..r {
                             w.jac[a * r + b] += p.stiffness * w.bn[a] * w.bn[b];
                         }
@@ -887,26 +916,18 @@ impl ReducedRuntime {
         state.t += dt;
     }
 
-    /// x_s, probe => (reaction on the probe -sum f_i [N], number of nodes inside the sphere).
-    fn probe_reaction(&self, x: &[f64], p: &Probe) -> ([f64; 3], usize) {
+    /// x_s, probe, frozen normals => (reaction on the probe -sum f_i [N], nodes in contact).
+    fn probe_reaction(&self, w: &Workspace, p: &Probe) -> ([f64; 3], usize) {
         let mut force = [0.0; 3];
         let mut contacts = 0;
-        for i in 0..self.n_surface() {
-            let xi = &x[3 * i..3 * i + 3];
-            let d = [xi[0] - p.position[0], xi[1] - p.position[1], xi[2] - p.position[2]];
-            let dist = norm(&d);
-            if dist >= p.radius {
+        for j in 0..w.candidates.len() {
+            let pen = self.penetration(&w.x, w, j, p);
+            if pen <= 0.0 {
                 continue;
             }
             contacts += 1;
-            let n = if dist > 1e-12 * p.radius {
-                [d[0] / dist, d[1] / dist, d[2] / dist]
-            } else {
-                [self.normals[3 * i], self.normals[3 * i + 1], self.normals[3 * i + 2]]
-            };
-            let f = p.stiffness * (p.radius - dist);
             for k in 0..3 {
-                force[k] -= f * n[k];
+                force[k] -= p.stiffness * pen * w.cand_normals[3 * j + k];
             }
         }
         (force, contacts)

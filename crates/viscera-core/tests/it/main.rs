@@ -8,3 +8,4 @@ mod locking;
 mod material;
 mod mesh;
 mod viscous;
+mod realtime;

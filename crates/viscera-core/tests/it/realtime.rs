@@ -1,0 +1,261 @@
+//! The reduced runtime on a box-derived model, the real-time loop and the haptic UDP server.
+
+use std::net::UdpSocket;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use nalgebra::{DMatrix, DVector};
+use viscera_core::material::CompressibleNeoHookean;
+use viscera_core::mesh::TetMesh;
+use viscera_core::realtime::haptics::{self, PoseMessage, POSE_ACTIVE};
+use viscera_core::realtime::{LoopParams, RealtimeLoop};
+use viscera_core::rom::{Probe, ReducedModelData, ReducedRuntime};
+use viscera_core::Model;
+
+use crate::common::nodes_at;
+
+const L: f64 = 0.04;
+
+/// A 4 cm box (4^3 cells) of a soft compressible solid fixed at its base, reduced to the span of
+/// its linear static responses to unit forces at nine top nodes around the centre (three directions each), with
+/// creep terms (0.5, 0.5 s), (0.2, 5 s) on every surface node.
+fn box_runtime() -> ReducedRuntime {
+    let mesh = TetMesh::box_grid([4, 4, 4], [L, L, L]).unwrap();
+    let fixed = nodes_at(&mesh, 2, 0.0);
+    let top = nodes_at(&mesh, 2, L);
+    let points = mesh.points().to_vec();
+    let faces = mesh.boundary_faces();
+    let mut surface: Vec<usize> = faces.iter().flatten().copied().collect();
+    surface.sort_unstable();
+    surface.dedup();
+    let material = Arc::new(CompressibleNeoHookean::from_young_poisson(5000.0, 0.3).unwrap());
+    let model = Model::builder(mesh, material).fix(fixed.clone()).build().unwrap();
+    let n = points.len();
+    let k = model.assemble(&vec![0.0; 3 * n], true).unwrap().stiffness;
+    let mut free = vec![true; 3 * n];
+    for &a in &fixed {
+        free[3 * a..3 * a + 3].fill(false);
+    }
+    let idx: Vec<usize> = (0..3 * n).filter(|&i| free[i]).collect();
+    let mut pos = vec![usize::MAX; 3 * n];
+    for (j, &i) in idx.iter().enumerate() {
+        pos[i] = j;
+    }
+    let mut kf = DMatrix::<f64>::zeros(idx.len(), idx.len());
+    for c in 0..k.n {
+        for e in k.col_ptr[c]..k.col_ptr[c + 1] {
+            let r = k.row_idx[e];
+            if pos[r] != usize::MAX && pos[c] != usize::MAX {
+                kf[(pos[r], pos[c])] += k.values[e];
+            }
+        }
+    }
+    let chol = kf.clone().cholesky().expect("free stiffness is SPD");
+    // The top-centre node (2, 2, 4), its four neighbours and four others on the top face.
+    let node = |i: usize, j: usize| {
+        top.iter()
+            .copied()
+            .find(|&a| {
+                (points[a][0] - i as f64 * L / 4.0).abs() < 1e-9 && (points[a][1] - j as f64 * L / 4.0).abs() < 1e-9
+            })
+            .unwrap()
+    };
+    let loaded: Vec<usize> = [(2, 2), (1, 2), (3, 2), (2, 1), (2, 3), (1, 1), (3, 3), (1, 3), (3, 1)]
+        .iter()
+        .map(|&(i, j)| node(i, j))
+        .collect();
+    let mut responses = DMatrix::<f64>::zeros(idx.len(), 3 * loaded.len());
+    for (c, &a) in loaded.iter().enumerate() {
+        for d in 0..3 {
+            let mut f = DVector::<f64>::zeros(idx.len());
+            f[pos[3 * a + d]] = 1.0;
+            responses.set_column(3 * c + d, &chol.solve(&f));
+        }
+    }
+    let q = responses.svd(true, false).u.unwrap();
+    let r = 8;
+    let modes = q.columns(0, r).into_owned();
+    let kr = modes.transpose() * &kf * &modes;
+    let kr = (&kr + kr.transpose()) * 0.5;
+    let mut basis = vec![0.0; 3 * n * r];
+    for (j, &i) in idx.iter().enumerate() {
+        for m in 0..r {
+            basis[i * r + m] = modes[(j, m)];
+        }
+    }
+    let s = surface.len();
+    ReducedRuntime::new(ReducedModelData {
+        basis,
+        n_modes: r,
+        stiffness: (0..r * r).map(|i| kr[(i / r, i % r)]).collect(),
+        points,
+        surface_nodes: surface,
+        surface_triangles: faces,
+        creep_terms: (0..s).flat_map(|_| [0.5, 0.5, 0.2, 5.0]).collect(),
+        n_creep_terms: 2,
+        fixed,
+    })
+    .unwrap()
+}
+
+/// A 6 mm probe above the centre of the top face, its lowest point `depth` below the surface.
+fn probe_at(rt: &ReducedRuntime, depth: f64) -> Probe {
+    let radius = 0.006;
+    Probe {
+        position: [L / 2.0, L / 2.0, L + radius - depth],
+        radius,
+        stiffness: rt.default_contact_stiffness(),
+    }
+}
+
+#[test]
+fn probe_force_on_the_box_opposes_the_push_and_grows_with_depth() {
+    let rt = box_runtime();
+    let mut last = 0.0;
+    for depth in [0.5e-3, 1e-3, 2e-3, 3e-3] {
+        let mut st = rt.new_state();
+        let out = rt.step(&mut st, Some(&probe_at(&rt, depth)), 1e-3).unwrap();
+        assert!(out.converged, "depth {depth}: {out:?}");
+        assert!(out.contacts >= 1);
+        let f = out.probe_force;
+        assert!(f[2] > last, "depth {depth}: upward force {} after {last}", f[2]);
+        assert!(f[0].abs() < 1e-6 * f[2] && f[1].abs() < 0.05 * f[2], "{f:?}");
+        last = f[2];
+    }
+}
+
+#[test]
+fn held_probe_on_the_box_creeps_and_the_force_relaxes() {
+    let rt = box_runtime();
+    // A probe wide enough to touch the centre node and its four neighbours (1 cm away), so it
+    // cannot slip between nodes of this coarse mesh.
+    let radius = 0.02;
+    let probe = Probe {
+        position: [L / 2.0, L / 2.0, L + radius - 3e-3],
+        radius,
+        stiffness: rt.default_contact_stiffness(),
+    };
+    let mut st = rt.new_state();
+    let first = rt.step(&mut st, Some(&probe), 1e-3).unwrap().probe_force[2];
+    // The top-centre node, right under the probe.
+    let x0 = rt.reference_surface();
+    let c = (0..rt.n_surface())
+        .min_by(|&a, &b| {
+            let d = |i: usize| {
+                (x0[3 * i] - L / 2.0).powi(2) + (x0[3 * i + 1] - L / 2.0).powi(2) + (x0[3 * i + 2] - L).powi(2)
+            };
+            d(a).total_cmp(&d(b))
+        })
+        .unwrap();
+    let mut x = vec![0.0; 3 * rt.n_surface()];
+    rt.surface_positions(&st, &mut x).unwrap();
+    let z0 = x[3 * c + 2];
+    for _ in 0..1999 {
+        rt.step(&mut st, Some(&probe), 1e-3).unwrap();
+    }
+    let later = rt.step(&mut st, Some(&probe), 1e-3).unwrap().probe_force[2];
+    rt.surface_positions(&st, &mut x).unwrap();
+    let z1 = x[3 * c + 2];
+    assert!(later < 0.9 * first, "force {first} -> {later}");
+    assert!(later > 0.0);
+    assert!(
+        z1 < z0,
+        "the surface sinks further while the probe is held ({z0} -> {z1})"
+    );
+}
+
+#[test]
+fn loop_keeps_its_rate_and_publishes_forces() {
+    let rt = Arc::new(box_runtime());
+    let params = LoopParams {
+        log_overruns: false,
+        ..Default::default()
+    };
+    let lp = RealtimeLoop::new(rt.clone(), params).unwrap();
+    lp.start().unwrap();
+    lp.set_probe(Some(probe_at(&rt, 2e-3).position)).unwrap();
+    std::thread::sleep(Duration::from_millis(600));
+    let snap = lp.snapshot();
+    let stats = lp.stats();
+    lp.stop();
+    eprintln!("{stats:?}");
+    assert!(!lp.is_running());
+    // Generous: the test machine is shared; benchmarks/realtime_rate.py has the exact figures.
+    assert!(stats.rate_hz > 700.0, "{stats:?}");
+    assert!(stats.steps > 400, "{stats:?}");
+    assert!((stats.deadline_misses as f64) < 0.05 * stats.steps as f64, "{stats:?}");
+    assert!(stats.step_median_s > 0.0 && stats.step_median_s < 1e-3, "{stats:?}");
+    assert!(snap.probe_force[2] > 0.0 && snap.contacts > 0, "{snap:?}");
+    // Simulated time follows the wall clock (skipped slots included).
+    assert!((snap.time - snap.seq as f64 * 1e-3) > -1e-9);
+    // Stopped, reset: back at rest.
+    lp.reset();
+    let s = lp.snapshot();
+    assert_eq!((s.seq, s.time), (0, 0.0));
+    assert_eq!(lp.stats().steps, 0);
+}
+
+#[test]
+fn haptic_server_answers_every_pose_and_counts_garbage() {
+    let rt = Arc::new(box_runtime());
+    let lp = RealtimeLoop::new(
+        rt.clone(),
+        LoopParams {
+            log_overruns: false,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let addr = lp.start_udp("127.0.0.1:0").unwrap();
+    lp.start().unwrap();
+    let client = UdpSocket::bind("127.0.0.1:0").unwrap();
+    client.set_read_timeout(Some(Duration::from_millis(500))).unwrap();
+    let position = probe_at(&rt, 2e-3).position;
+    let t0 = Instant::now();
+    let mut buf = [0u8; 256];
+    let mut last_force = [0.0; 3];
+    for seq in 1..=200u32 {
+        let pose = PoseMessage {
+            flags: POSE_ACTIVE,
+            seq,
+            client_time_ns: t0.elapsed().as_nanos() as u64,
+            position,
+            orientation: [1.0, 0.0, 0.0, 0.0],
+            radius: 0.0,
+        };
+        client.send_to(&haptics::encode_pose(&pose), addr).unwrap();
+        let (len, _) = client.recv_from(&mut buf).expect("a force for every pose");
+        let f = haptics::decode_force(&buf[..len]).unwrap();
+        assert_eq!((f.seq, f.client_time_ns), (seq, pose.client_time_ns));
+        last_force = f.force;
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    assert!(last_force[2] > 0.0, "{last_force:?}");
+    // Garbage, a replay and an old sequence number: no answers, each counted.
+    let good = haptics::encode_pose(&PoseMessage {
+        flags: POSE_ACTIVE,
+        seq: 150,
+        client_time_ns: 0,
+        position,
+        orientation: [1.0, 0.0, 0.0, 0.0],
+        radius: 0.0,
+    });
+    client.send_to(b"hello", addr).unwrap();
+    client.send_to(&[0u8; 1500], addr).unwrap();
+    let mut wrong_magic = good;
+    wrong_magic[0] = b'Z';
+    client.send_to(&wrong_magic, addr).unwrap();
+    client.send_to(&good, addr).unwrap();
+    client.set_read_timeout(Some(Duration::from_millis(200))).unwrap();
+    assert!(client.recv_from(&mut buf).is_err(), "no reply to dropped datagrams");
+    let c = lp.udp_counters();
+    lp.stop();
+    assert_eq!(c.accepted, 200);
+    assert_eq!(c.replied, 200);
+    assert_eq!(
+        (c.too_short, c.oversized, c.bad_magic, c.out_of_order),
+        (1, 1, 1, 1),
+        "{c:?}"
+    );
+    assert_eq!(c.received, 204);
+}
