@@ -653,7 +653,7 @@ def _same_params(stub, runtime):
 
 
 @pytest.mark.parametrize(
-    "name", ["Mesh", "Material", "Prony", "TimeFunction", "Load", "Dirichlet", "Model", "State", "Solver"]
+    "name", ["Mesh", "Material", "Prony", "TimeFunction", "Load", "Dirichlet", "Model", "State", "Solver", "ReducedRuntime", "RomState", "RealtimeLoop"]
 )
 def test_type_stubs_match_the_extension(name):
     """Every public method, static method and property of the compiled class is in the stub,

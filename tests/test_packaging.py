@@ -29,8 +29,9 @@ EXCEPTION_NAMES = [
     "InvertedError",
     "NotConvergedError",
     "StateMismatchError",
+    "ReducedModelError",
 ]
-VALUE_ERRORS = {"MeshError", "MaterialError", "BoundaryConditionError", "ParameterError"}
+VALUE_ERRORS = {"MeshError", "MaterialError", "BoundaryConditionError", "ParameterError", "ReducedModelError"}
 # viscera_core::Error variant -> class it must map to (one class per variant).
 VARIANTS = {name.removesuffix("Error"): name for name in EXCEPTION_NAMES}
 

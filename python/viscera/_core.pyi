@@ -34,6 +34,10 @@ __all__ = [
     "Model",
     "State",
     "Solver",
+    "ReducedModelError",
+    "ReducedRuntime",
+    "RomState",
+    "RealtimeLoop",
     "_selftest_sum",
     "_selftest_roundtrip",
     "_selftest_raise",
@@ -80,6 +84,7 @@ class NotConvergedError(VisceraError):
     reason: str
 
 class StateMismatchError(VisceraError): ...
+class ReducedModelError(VisceraError, ValueError): ...
 
 # ----------------------------------------------------------------------------------------------
 # Mesh
@@ -316,6 +321,143 @@ class Solver:
     def reset_timings(self) -> None: ...
 
 # ----------------------------------------------------------------------------------------------
+# Real-time runtime (crates/viscera-py/src/realtime.rs)
+
+class _RomStep(TypedDict):
+    probe_force: _Float64Array
+    contacts: int
+    iterations: int
+    converged: bool
+
+class _Snapshot(TypedDict):
+    time: float
+    seq: int
+    surface_positions: _Float64Array
+    displacement: _Float64Array
+    probe_force: _Float64Array
+    contacts: int
+    iterations: int
+    probe: _Float64Array | None
+    probe_radius: float
+
+class _UdpCounters(TypedDict):
+    received: int
+    accepted: int
+    replied: int
+    dropped: int
+    too_short: int
+    oversized: int
+    bad_magic: int
+    bad_version: int
+    bad_type: int
+    invalid_value: int
+    out_of_order: int
+    send_errors: int
+    recv_errors: int
+
+class _LoopStats(TypedDict):
+    rate_hz: float
+    target_hz: float
+    step_median_s: float
+    step_p999_s: float
+    step_max_s: float
+    deadline_misses: int
+    skipped_slots: int
+    steps: int
+    newton_limit_hits: int
+    recoveries: int
+    running: bool
+    realtime_priority: bool
+    udp: _UdpCounters
+
+@final
+class RomState:
+    @property
+    def time(self) -> float: ...
+    @property
+    def xi(self) -> _Float64Array: ...
+    @property
+    def xi_elastic(self) -> _Float64Array: ...
+
+@final
+class ReducedRuntime:
+    def __new__(
+        cls,
+        basis: _Float64Array,
+        k_r: _Float64Array,
+        points: _Float64Array,
+        surface_nodes: _IndexArray,
+        surface_triangles: _IndexArray,
+        creep_terms: _Float64Array,
+        fixed: _IndexArray,
+    ) -> ReducedRuntime: ...
+    @property
+    def n_nodes(self) -> int: ...
+    @property
+    def n_modes(self) -> int: ...
+    @property
+    def n_surface(self) -> int: ...
+    @property
+    def n_creep_terms(self) -> int: ...
+    @property
+    def surface_nodes(self) -> _Int64Array: ...
+    @property
+    def surface_triangles(self) -> _Int64Array: ...
+    @property
+    def reference_surface(self) -> _Float64Array: ...
+    @property
+    def default_contact_stiffness(self) -> float: ...
+    def new_state(self) -> RomState: ...
+    def step(
+        self,
+        state: RomState,
+        probe: _Vec3 | None = None,
+        dt: float = 1e-3,
+        *,
+        radius: float = 0.006,
+        stiffness: float | None = None,
+        surface_force: _Float64Array | None = None,
+    ) -> _RomStep: ...
+    def surface_positions(self, state: RomState) -> _Float64Array: ...
+    def displacement(self, state: RomState) -> _Float64Array: ...
+
+@final
+class RealtimeLoop:
+    def __new__(
+        cls,
+        runtime: ReducedRuntime,
+        rate_hz: float = 1000.0,
+        probe_radius: float = 0.006,
+        contact_stiffness: float | None = None,
+        udp_bind: str | None = None,
+        *,
+        force_scale: float = 1.0,
+        spin_s: float = 200e-6,
+        realtime_priority: bool = True,
+        log_overruns: bool = True,
+    ) -> RealtimeLoop: ...
+    def start(self) -> None: ...
+    def stop(self) -> None: ...
+    def reset(self) -> None: ...
+    def set_probe(self, position: _Vec3 | None = None) -> None: ...
+    def set_probe_radius(self, radius: float) -> None: ...
+    def set_force_scale(self, scale: float) -> None: ...
+    def snapshot(self) -> _Snapshot: ...
+    def stats(self) -> _LoopStats: ...
+    @property
+    def udp_address(self) -> str | None: ...
+    @property
+    def running(self) -> bool: ...
+    @property
+    def contact_stiffness(self) -> float: ...
+    @property
+    def rate_hz(self) -> float: ...
+    @property
+    def force_scale(self) -> float: ...
+    @property
+    def runtime(self) -> ReducedRuntime: ...
+
+# ----------------------------------------------------------------------------------------------
 # Internal: used by tests/test_packaging.py only.
 
 def _selftest_sum(points: _Float64Array) -> float: ...
@@ -331,5 +473,7 @@ def _selftest_raise(
         "Inverted",
         "NotConverged",
         "StateMismatch",
+        "ReducedModel",
+        "Io",
     ],
 ) -> None: ...

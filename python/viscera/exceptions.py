@@ -104,6 +104,16 @@ Raised when a state (displacements, velocities, internal variables) is passed to
 model other than the one that created it, so its sizes or layout do not match.
 """
 
+ReducedModelError = _core.ReducedModelError
+ReducedModelError.__doc__ = """The arrays of a reduced model are inconsistent (also a ValueError).
+
+Raised when a :class:`viscera.realtime.ReducedRuntime` is built from a basis, reduced stiffness,
+surface or creep terms that do not fit together: wrong sizes, non-finite values, indices out of
+range or repeated, a reduced stiffness that is not symmetric positive definite, basis rows of fixed
+nodes that are not zero, negative creep amplitudes or non-positive creep time constants. The
+message names the array and the fix.
+"""
+
 __all__ = [
     "BadElementsError",
     "BoundaryConditionError",
@@ -112,6 +122,7 @@ __all__ = [
     "MeshError",
     "NotConvergedError",
     "ParameterError",
+    "ReducedModelError",
     "SingularError",
     "StateMismatchError",
     "VisceraError",

@@ -12,6 +12,8 @@
 //! | `Inverted`           | `InvertedError`          | `VisceraError`              |
 //! | `NotConverged`       | `NotConvergedError`      | `VisceraError`              |
 //! | `StateMismatch`      | `StateMismatchError`     | `VisceraError`              |
+//! | `ReducedModel`       | `ReducedModelError`      | `VisceraError`, `ValueError` |
+//! | `Io`                 | `OSError` (built-in)     |                             |
 //!
 //! The message is the core's `Display` text, unchanged. Variants with fields also set them as
 //! attributes on the exception instance (`BadElementsError.kind/.count/.elements`,
@@ -132,6 +134,10 @@ create_value_exception!(
     "A boundary condition or load refers to something that does not exist or is inconsistent."
 );
 create_value_exception!(
+    ReducedModelError,
+    "The arrays of a reduced model (basis, reduced stiffness, surface, creep terms) are inconsistent."
+);
+create_value_exception!(
     ParameterError,
     "Solver or analysis settings are out of range."
 );
@@ -146,6 +152,8 @@ pub fn to_pyerr(e: Error) -> PyErr {
         Error::Parameter(_) => ParameterError::new_err(message),
         Error::Singular(_) => SingularError::new_err(message),
         Error::StateMismatch(_) => StateMismatchError::new_err(message),
+        Error::ReducedModel(_) => ReducedModelError::new_err(message),
+        Error::Io(_) => pyo3::exceptions::PyOSError::new_err(message),
         Error::BadElements {
             kind,
             count,
@@ -207,5 +215,6 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("InvertedError", py.get_type::<InvertedError>())?;
     m.add("NotConvergedError", py.get_type::<NotConvergedError>())?;
     m.add("StateMismatchError", py.get_type::<StateMismatchError>())?;
+    m.add("ReducedModelError", py.get_type::<ReducedModelError>())?;
     Ok(())
 }

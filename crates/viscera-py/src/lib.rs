@@ -14,6 +14,7 @@ mod loads;
 mod material;
 mod mesh;
 mod model;
+mod realtime;
 mod solver;
 
 pub use error::to_pyerr;
@@ -77,6 +78,8 @@ fn _selftest_raise(variant: &str) -> PyResult<()> {
             reason: text(),
         },
         "StateMismatch" => Error::StateMismatch(text()),
+        "ReducedModel" => Error::ReducedModel(text()),
+        "Io" => Error::Io(text()),
         other => return Err(PyValueError::new_err(format!("unknown variant {other:?}"))),
     };
     Err(to_pyerr(e))
@@ -95,6 +98,9 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<model::PyModel>()?;
     m.add_class::<model::PyState>()?;
     m.add_class::<solver::PySolver>()?;
+    m.add_class::<realtime::PyReducedRuntime>()?;
+    m.add_class::<realtime::PyRomState>()?;
+    m.add_class::<realtime::PyRealtimeLoop>()?;
     m.add_function(wrap_pyfunction!(_selftest_sum, m)?)?;
     m.add_function(wrap_pyfunction!(_selftest_roundtrip, m)?)?;
     m.add_function(wrap_pyfunction!(_selftest_raise, m)?)?;

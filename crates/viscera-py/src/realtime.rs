@@ -1,0 +1,544 @@
+//! `ReducedRuntime`, `RomState` and `RealtimeLoop`: the online reduced model and its real-time
+//! loop. The loop thread is native and never touches the interpreter: Python only writes probe
+//! commands and reads snapshots through the core's lock-free buffers.
+
+use std::sync::Arc;
+
+use numpy::ndarray::Array2;
+use numpy::prelude::*;
+use numpy::{PyArray1, PyArray2, PyArrayDyn, PyUntypedArray};
+use pyo3::exceptions::{PyTypeError, PyValueError};
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+use viscera_core::realtime::{HapticCounters, LoopParams, LoopStats, RealtimeLoop, Snapshot};
+use viscera_core::rom::{Probe, ReducedModelData, ReducedRuntime, RomState, StepOutput};
+
+use crate::error::to_pyerr;
+
+/// The array's shape as Python prints it.
+fn shape_str(shape: &[usize]) -> String {
+    match shape {
+        [n] => format!("({n},)"),
+        _ => format!(
+            "({})",
+            shape.iter().map(|d| d.to_string()).collect::<Vec<_>>().join(", ")
+        ),
+    }
+}
+
+fn as_array<'a, 'py>(obj: &'a Bound<'py, PyAny>, what: &str, ndim: usize) -> PyResult<&'a Bound<'py, PyUntypedArray>> {
+    let array = obj.cast::<PyUntypedArray>().map_err(|_| {
+        PyTypeError::new_err(format!(
+            "{what} must be a {ndim}-D numpy.ndarray; convert with np.asarray({what})"
+        ))
+    })?;
+    if array.ndim() != ndim {
+        return Err(PyValueError::new_err(format!(
+            "{what} must be {ndim}-D, got shape {}",
+            shape_str(array.shape())
+        )));
+    }
+    Ok(array)
+}
+
+/// A float64 array of `ndim` dimensions as (shape, values in C order).
+fn read_f64(obj: &Bound<'_, PyAny>, what: &str, ndim: usize) -> PyResult<(Vec<usize>, Vec<f64>)> {
+    let array = as_array(obj, what, ndim)?;
+    let shape = array.shape().to_vec();
+    let typed = array.cast::<PyArrayDyn<f64>>().map_err(|_| {
+        PyValueError::new_err(format!(
+            "{what} must have dtype float64; convert with np.asarray({what}, dtype=np.float64)"
+        ))
+    })?;
+    let ro = typed
+        .try_readonly()
+        .map_err(|e| PyValueError::new_err(format!("{what}: {e}")))?;
+    Ok((shape, ro.as_array().iter().copied().collect()))
+}
+
+/// An int32/int64 array of `ndim` dimensions as (shape, non-negative indices in C order).
+fn read_index(obj: &Bound<'_, PyAny>, what: &str, ndim: usize) -> PyResult<(Vec<usize>, Vec<usize>)> {
+    let array = as_array(obj, what, ndim)?;
+    let shape = array.shape().to_vec();
+    let signed: Vec<i64> = if let Ok(a) = array.cast::<PyArrayDyn<i64>>() {
+        let ro = a
+            .try_readonly()
+            .map_err(|e| PyValueError::new_err(format!("{what}: {e}")))?;
+        ro.as_array().iter().copied().collect()
+    } else if let Ok(a) = array.cast::<PyArrayDyn<i32>>() {
+        let ro = a
+            .try_readonly()
+            .map_err(|e| PyValueError::new_err(format!("{what}: {e}")))?;
+        ro.as_array().iter().map(|&v| i64::from(v)).collect()
+    } else {
+        return Err(PyValueError::new_err(format!(
+            "{what} must have an integer dtype (int32 or int64); convert with np.asarray({what}, dtype=np.int64)"
+        )));
+    };
+    let values = signed
+        .into_iter()
+        .map(|v| {
+            usize::try_from(v)
+                .map_err(|_| PyValueError::new_err(format!("{what} must hold non-negative node indices, got {v}")))
+        })
+        .collect::<PyResult<Vec<_>>>()?;
+    Ok((shape, values))
+}
+
+fn rows3(v: &[f64]) -> Array2<f64> {
+    Array2::from_shape_fn((v.len() / 3, 3), |(a, i)| v[3 * a + i])
+}
+
+/// The online reduced model (immutable): u = B xi, K_r xi_e = B^T f, creep by internal variables,
+/// penalty contact with a spherical probe on the surface nodes. See docs/haptics-protocol.md for
+/// the loop that steps it and crates/viscera-core/src/rom/runtime.rs for the equations.
+///
+/// Parameters
+/// ----------
+/// basis : ndarray, shape (3n, r), float64
+///     Displacement modes over all dofs (row 3a + i is dof i of node a); zero rows at fixed dofs.
+/// k_r : ndarray, shape (r, r), float64
+///     Reduced stiffness B^T K B [N/m], symmetric positive definite.
+/// points : ndarray, shape (n, 3), float64
+///     Reference node positions [m].
+/// surface_nodes : ndarray, shape (s,), int
+///     Surface node indices (distinct).
+/// surface_triangles : ndarray, shape (k, 3), int
+///     Surface triangles as node indices (all surface nodes); may have k = 0.
+/// creep_terms : ndarray, shape (s, K, 2), float64
+///     Per surface node, K pairs (a_k, theta_k [s]): creep ratio 1 + sum a_k (1 - exp(-t/theta_k)).
+/// fixed : ndarray, shape (f,), int
+///     Fixed nodes (their basis rows must be zero).
+///
+/// Raises
+/// ------
+/// ReducedModelError
+///     Inconsistent sizes, non-finite values, a stiffness that is not SPD, non-zero fixed rows...
+#[pyclass(module = "viscera._core", name = "ReducedRuntime", frozen)]
+pub struct PyReducedRuntime {
+    pub inner: Arc<ReducedRuntime>,
+}
+
+/// The mutable state of a ReducedRuntime: reduced coordinates, creep variables, time.
+#[pyclass(module = "viscera._core", name = "RomState")]
+pub struct PyRomState {
+    inner: RomState,
+}
+
+fn step_dict<'py>(py: Python<'py>, out: &StepOutput) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    d.set_item("probe_force", PyArray1::from_slice(py, &out.probe_force))?;
+    d.set_item("contacts", out.contacts)?;
+    d.set_item("iterations", out.iterations)?;
+    d.set_item("converged", out.converged)?;
+    Ok(d)
+}
+
+#[pymethods]
+impl PyReducedRuntime {
+    #[new]
+    #[pyo3(signature = (basis, k_r, points, surface_nodes, surface_triangles, creep_terms, fixed))]
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        py: Python<'_>,
+        basis: &Bound<'_, PyAny>,
+        k_r: &Bound<'_, PyAny>,
+        points: &Bound<'_, PyAny>,
+        surface_nodes: &Bound<'_, PyAny>,
+        surface_triangles: &Bound<'_, PyAny>,
+        creep_terms: &Bound<'_, PyAny>,
+        fixed: &Bound<'_, PyAny>,
+    ) -> PyResult<Self> {
+        let (bshape, basis) = read_f64(basis, "basis", 2)?;
+        let (kshape, stiffness) = read_f64(k_r, "k_r", 2)?;
+        let points = crate::convert::read_points(points, "points")?;
+        let (_, surface_nodes) = read_index(surface_nodes, "surface_nodes", 1)?;
+        let (tshape, tris) = read_index(surface_triangles, "surface_triangles", 2)?;
+        let (cshape, creep) = read_f64(creep_terms, "creep_terms", 3)?;
+        let (_, fixed) = read_index(fixed, "fixed", 1)?;
+        let r = bshape[1];
+        if bshape[0] != 3 * points.len() {
+            return Err(PyValueError::new_err(format!(
+                "basis must have shape (3n, r) = ({}, r) for n = {} points, got {}",
+                3 * points.len(),
+                points.len(),
+                shape_str(&bshape)
+            )));
+        }
+        if kshape != [r, r] {
+            return Err(PyValueError::new_err(format!(
+                "k_r must have shape (r, r) = ({r}, {r}) to match the basis, got {}",
+                shape_str(&kshape)
+            )));
+        }
+        if tshape[1] != 3 {
+            return Err(PyValueError::new_err(format!(
+                "surface_triangles must have shape (k, 3), got {}",
+                shape_str(&tshape)
+            )));
+        }
+        if cshape[0] != surface_nodes.len() || cshape[2] != 2 {
+            return Err(PyValueError::new_err(format!(
+                "creep_terms must have shape (s, K, 2) = ({}, K, 2), got {}",
+                surface_nodes.len(),
+                shape_str(&cshape)
+            )));
+        }
+        let data = ReducedModelData {
+            basis,
+            n_modes: r,
+            stiffness,
+            points,
+            surface_nodes,
+            surface_triangles: tris.chunks_exact(3).map(|t| [t[0], t[1], t[2]]).collect(),
+            creep_terms: creep,
+            n_creep_terms: cshape[1],
+            fixed,
+        };
+        let inner = py.detach(move || ReducedRuntime::new(data)).map_err(to_pyerr)?;
+        Ok(Self { inner: Arc::new(inner) })
+    }
+
+    /// Number of nodes n.
+    #[getter]
+    fn n_nodes(&self) -> usize {
+        self.inner.n_nodes()
+    }
+    /// Number of modes r.
+    #[getter]
+    fn n_modes(&self) -> usize {
+        self.inner.n_modes()
+    }
+    /// Number of surface nodes s.
+    #[getter]
+    fn n_surface(&self) -> usize {
+        self.inner.n_surface()
+    }
+    /// Number of creep terms K.
+    #[getter]
+    fn n_creep_terms(&self) -> usize {
+        self.inner.n_creep_terms()
+    }
+    /// Surface node indices (s,).
+    #[getter]
+    fn surface_nodes<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<i64>> {
+        self.inner
+            .surface_nodes()
+            .iter()
+            .map(|&a| a as i64)
+            .collect::<Vec<_>>()
+            .into_pyarray(py)
+    }
+    /// Surface triangles (k, 3) in surface-local indices (rows of ``surface_positions``).
+    #[getter]
+    fn surface_triangles<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<i64>> {
+        let t = self.inner.surface_triangles();
+        Array2::from_shape_fn((t.len(), 3), |(e, k)| t[e][k] as i64).into_pyarray(py)
+    }
+    /// Reference surface positions (s, 3) [m].
+    #[getter]
+    fn reference_surface<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
+        rows3(self.inner.reference_surface()).into_pyarray(py)
+    }
+    /// Default penalty stiffness [N/m]: 50 x the median surface point stiffness
+    /// 1 / max_d (B_i K_r^-1 B_i^T)_dd.
+    #[getter]
+    fn default_contact_stiffness(&self) -> f64 {
+        self.inner.default_contact_stiffness()
+    }
+
+    /// A new state at rest at t = 0.
+    fn new_state(&self) -> PyRomState {
+        PyRomState {
+            inner: self.inner.new_state(),
+        }
+    }
+
+    /// One step of length ``dt`` [s] with the probe centre at ``probe`` (3,) [m] (None: no probe)
+    /// and optional external ``surface_force`` (s, 3) [N]. Returns a dict: ``probe_force`` (3,)
+    /// [N] (reaction on the probe), ``contacts``, ``iterations``, ``converged``.
+    #[pyo3(signature = (state, probe=None, dt=1e-3, *, radius=0.006, stiffness=None, surface_force=None))]
+    #[allow(clippy::too_many_arguments)]
+    fn step<'py>(
+        &self,
+        py: Python<'py>,
+        state: &mut PyRomState,
+        probe: Option<[f64; 3]>,
+        dt: f64,
+        radius: f64,
+        stiffness: Option<f64>,
+        surface_force: Option<&Bound<'py, PyAny>>,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let force = match surface_force {
+            Some(f) => {
+                let rows = crate::convert::read_points(f, "surface_force")?;
+                if rows.len() != self.inner.n_surface() {
+                    return Err(PyValueError::new_err(format!(
+                        "surface_force must have shape (s, 3) = ({}, 3), got ({}, 3)",
+                        self.inner.n_surface(),
+                        rows.len()
+                    )));
+                }
+                Some(rows.into_flattened())
+            }
+            None => None,
+        };
+        let probe = probe.map(|position| Probe {
+            position,
+            radius,
+            stiffness: stiffness.unwrap_or_else(|| self.inner.default_contact_stiffness()),
+        });
+        let rt = self.inner.clone();
+        let st = &mut state.inner;
+        let out = py
+            .detach(move || rt.step_loaded(st, probe.as_ref(), force.as_deref(), dt))
+            .map_err(to_pyerr)?;
+        step_dict(py, &out)
+    }
+
+    /// Surface positions (s, 3) [m] of ``state``.
+    fn surface_positions<'py>(&self, py: Python<'py>, state: &PyRomState) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        let mut out = vec![0.0; 3 * self.inner.n_surface()];
+        self.inner.surface_positions(&state.inner, &mut out).map_err(to_pyerr)?;
+        Ok(rows3(&out).into_pyarray(py))
+    }
+
+    /// Displacements of all nodes (n, 3) [m] of ``state`` (u = B xi).
+    fn displacement<'py>(&self, py: Python<'py>, state: &PyRomState) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        let mut out = vec![0.0; 3 * self.inner.n_nodes()];
+        self.inner.displacement(&state.inner, &mut out).map_err(to_pyerr)?;
+        Ok(rows3(&out).into_pyarray(py))
+    }
+
+    fn __repr__(&self) -> String {
+        format!(
+            "ReducedRuntime(n_nodes={}, n_modes={}, n_surface={}, n_creep_terms={})",
+            self.inner.n_nodes(),
+            self.inner.n_modes(),
+            self.inner.n_surface(),
+            self.inner.n_creep_terms()
+        )
+    }
+}
+
+#[pymethods]
+impl PyRomState {
+    /// Time t [s].
+    #[getter]
+    fn time(&self) -> f64 {
+        self.inner.time()
+    }
+    /// Total reduced coordinates xi (r,).
+    #[getter]
+    fn xi<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
+        PyArray1::from_slice(py, self.inner.xi())
+    }
+    /// Elastic reduced coordinates xi_e (r,).
+    #[getter]
+    fn xi_elastic<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
+        PyArray1::from_slice(py, self.inner.xi_elastic())
+    }
+}
+
+/// A native thread stepping a ReducedRuntime at a fixed rate on an absolute-deadline clock; it
+/// never holds or waits for the GIL. Probe commands go in and snapshots come out through
+/// lock-free triple buffers; an optional UDP server speaks the haptic protocol v1
+/// (docs/haptics-protocol.md).
+///
+/// Parameters
+/// ----------
+/// runtime : ReducedRuntime
+/// rate_hz : float
+///     Step rate (default 1000, at most 100000).
+/// probe_radius : float
+///     Probe sphere radius [m] (default 0.006).
+/// contact_stiffness : float, optional
+///     Penalty stiffness [N/m]; default ``runtime.default_contact_stiffness``.
+/// udp_bind : str, optional
+///     Start the haptic UDP server on this "host:port" (e.g. "127.0.0.1:0" for a free loopback
+///     port); None (default): no server.
+/// force_scale : float
+///     Factor on the force sent to haptic devices (default 1; the physics is unaffected).
+/// spin_s : float
+///     Spin (instead of sleeping) this long before each slot [s] (default 200e-6).
+/// realtime_priority : bool
+///     Ask for SCHED_FIFO scheduling of the loop thread (default True; ignored if not permitted).
+/// log_overruns : bool
+///     Print deadline misses to stderr at most once per second (default True).
+#[pyclass(module = "viscera._core", name = "RealtimeLoop", frozen)]
+pub struct PyRealtimeLoop {
+    inner: RealtimeLoop,
+    runtime: Py<PyReducedRuntime>,
+}
+
+fn stats_dict<'py>(py: Python<'py>, s: &LoopStats, udp: Option<HapticCounters>) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    d.set_item("rate_hz", s.rate_hz)?;
+    d.set_item("target_hz", s.target_hz)?;
+    d.set_item("step_median_s", s.step_median_s)?;
+    d.set_item("step_p999_s", s.step_p999_s)?;
+    d.set_item("step_max_s", s.step_max_s)?;
+    d.set_item("deadline_misses", s.deadline_misses)?;
+    d.set_item("skipped_slots", s.skipped_slots)?;
+    d.set_item("steps", s.steps)?;
+    d.set_item("newton_limit_hits", s.newton_limit_hits)?;
+    d.set_item("recoveries", s.recoveries)?;
+    d.set_item("running", s.running)?;
+    d.set_item("realtime_priority", s.realtime_priority)?;
+    let u = PyDict::new(py);
+    let c = udp.unwrap_or_default();
+    for (k, v) in [
+        ("received", c.received),
+        ("accepted", c.accepted),
+        ("replied", c.replied),
+        ("dropped", c.dropped()),
+        ("too_short", c.too_short),
+        ("oversized", c.oversized),
+        ("bad_magic", c.bad_magic),
+        ("bad_version", c.bad_version),
+        ("bad_type", c.bad_type),
+        ("invalid_value", c.invalid_value),
+        ("out_of_order", c.out_of_order),
+        ("send_errors", c.send_errors),
+        ("recv_errors", c.recv_errors),
+    ] {
+        u.set_item(k, v)?;
+    }
+    d.set_item("udp", u)?;
+    Ok(d)
+}
+
+fn snapshot_dict<'py>(py: Python<'py>, s: &Snapshot, reference: &[f64]) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    d.set_item("time", s.time)?;
+    d.set_item("seq", s.seq)?;
+    d.set_item("surface_positions", rows3(&s.surface_positions).into_pyarray(py))?;
+    let disp: Vec<f64> = s
+        .surface_positions
+        .iter()
+        .zip(reference)
+        .map(|(x, x0)| x - x0)
+        .collect();
+    d.set_item("displacement", rows3(&disp).into_pyarray(py))?;
+    d.set_item("probe_force", PyArray1::from_slice(py, &s.probe_force))?;
+    d.set_item("contacts", s.contacts)?;
+    d.set_item("iterations", s.iterations)?;
+    d.set_item(
+        "probe",
+        s.probe.active.then(|| PyArray1::from_slice(py, &s.probe.position)),
+    )?;
+    d.set_item("probe_radius", s.probe.radius)?;
+    Ok(d)
+}
+
+#[pymethods]
+impl PyRealtimeLoop {
+    #[new]
+    #[pyo3(signature = (runtime, rate_hz=1000.0, probe_radius=0.006, contact_stiffness=None, udp_bind=None, *, force_scale=1.0, spin_s=200e-6, realtime_priority=true, log_overruns=true))]
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        runtime: Py<PyReducedRuntime>,
+        rate_hz: f64,
+        probe_radius: f64,
+        contact_stiffness: Option<f64>,
+        udp_bind: Option<&str>,
+        force_scale: f64,
+        spin_s: f64,
+        realtime_priority: bool,
+        log_overruns: bool,
+    ) -> PyResult<Self> {
+        let params = LoopParams {
+            rate_hz,
+            probe_radius,
+            contact_stiffness,
+            force_scale,
+            spin_s,
+            log_overruns,
+            realtime_priority,
+        };
+        let inner = RealtimeLoop::new(runtime.get().inner.clone(), params).map_err(to_pyerr)?;
+        if let Some(bind) = udp_bind {
+            inner.start_udp(bind).map_err(to_pyerr)?;
+        }
+        Ok(Self { inner, runtime })
+    }
+
+    /// Starts the loop thread (no-op if running); the model continues where ``stop`` left it.
+    fn start(&self, py: Python<'_>) -> PyResult<()> {
+        py.detach(|| self.inner.start()).map_err(to_pyerr)
+    }
+    /// Stops the loop thread and waits for it (at most one step); no-op if stopped.
+    fn stop(&self, py: Python<'_>) {
+        py.detach(|| self.inner.stop())
+    }
+    /// Puts the model at rest at t = 0 and clears the loop statistics (haptic counters are kept).
+    fn reset(&self) {
+        self.inner.reset()
+    }
+    /// Moves the probe centre to ``position`` (3,) [m], or removes the probe (None).
+    #[pyo3(signature = (position=None))]
+    fn set_probe(&self, position: Option<[f64; 3]>) -> PyResult<()> {
+        self.inner.set_probe(position).map_err(to_pyerr)
+    }
+    /// Sets the probe radius [m], in (0, 1].
+    fn set_probe_radius(&self, radius: f64) -> PyResult<()> {
+        self.inner.set_probe_radius(radius).map_err(to_pyerr)
+    }
+    /// Sets the factor applied to forces sent to haptic devices.
+    fn set_force_scale(&self, scale: f64) -> PyResult<()> {
+        self.inner.set_force_scale(scale).map_err(to_pyerr)
+    }
+    /// The latest published step: dict with ``time`` [s], ``seq``, ``surface_positions`` (s, 3)
+    /// [m], ``displacement`` (s, 3) [m], ``probe_force`` (3,) [N], ``contacts``, ``iterations``,
+    /// ``probe`` ((3,) or None) and ``probe_radius`` [m]. Arrays are fresh copies.
+    fn snapshot<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let s = self.inner.snapshot();
+        snapshot_dict(py, &s, self.inner.runtime().reference_surface())
+    }
+    /// Loop statistics: ``rate_hz`` (last full second), ``target_hz``, ``step_median_s``,
+    /// ``step_p999_s``, ``step_max_s``, ``deadline_misses``, ``skipped_slots``, ``steps``,
+    /// ``newton_limit_hits``, ``recoveries``, ``running``, ``realtime_priority`` and ``udp``
+    /// (a dict of the haptic server's counters, zeros without a server).
+    fn stats<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        stats_dict(py, &self.inner.stats(), Some(self.inner.udp_counters()))
+    }
+    /// The haptic server's "host:port", or None without a server.
+    #[getter]
+    fn udp_address(&self) -> Option<String> {
+        self.inner.udp_address().map(|a| a.to_string())
+    }
+    /// True while the loop thread runs.
+    #[getter]
+    fn running(&self) -> bool {
+        self.inner.is_running()
+    }
+    /// The penalty stiffness in use [N/m].
+    #[getter]
+    fn contact_stiffness(&self) -> f64 {
+        self.inner.contact_stiffness()
+    }
+    /// The step rate asked for [Hz].
+    #[getter]
+    fn rate_hz(&self) -> f64 {
+        self.inner.params().rate_hz
+    }
+    /// The factor applied to forces sent to haptic devices.
+    #[getter]
+    fn force_scale(&self) -> f64 {
+        self.inner.force_scale()
+    }
+    /// The model being stepped.
+    #[getter]
+    fn runtime(&self, py: Python<'_>) -> Py<PyReducedRuntime> {
+        self.runtime.clone_ref(py)
+    }
+
+    fn __repr__(&self) -> String {
+        format!(
+            "RealtimeLoop(rate_hz={}, running={}, udp_address={:?})",
+            self.inner.params().rate_hz,
+            self.inner.is_running(),
+            self.inner.udp_address().map(|a| a.to_string())
+        )
+    }
+}

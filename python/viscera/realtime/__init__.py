@@ -1,0 +1,137 @@
+"""The real-time runtime: a reduced organ model stepped at a fixed rate (default 1 kHz) in a native
+thread, with a spherical probe in contact with its surface.
+
+The loop never holds or waits for the GIL: :meth:`RealtimeLoop.set_probe` writes a command and
+:meth:`RealtimeLoop.snapshot` reads the latest published step through lock-free buffers, so a
+slow Python viewer or a busy interpreter cannot make the loop miss its deadlines. The loop
+measures itself (:meth:`RealtimeLoop.stats`): achieved rate over the last second, median and
+99.9th-percentile step time, deadline misses. An overrun is counted and logged (at most once per
+second) and the schedule is kept: missed slots are skipped, and the next step covers them, so the
+simulated time stays equal to the wall time. With ``udp_bind`` the loop also serves haptic
+devices over UDP (:mod:`viscera.haptics`, docs/haptics-protocol.md).
+
+Example (``runtime`` is a :class:`ReducedRuntime`, e.g. from the reduction pipeline)::
+
+    with RealtimeLoop(runtime, rate_hz=1000) as loop:
+        loop.set_probe([0.02, 0.02, 0.045])     # probe centre [m]
+        time.sleep(1.0)
+        print(loop.snapshot()["probe_force"], loop.stats()["rate_hz"])
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from viscera._core import RealtimeLoop as _NativeLoop
+from viscera._core import ReducedRuntime, RomState
+
+
+class RealtimeLoop:
+    """A fixed-rate loop over a :class:`ReducedRuntime`; a context manager that starts the loop
+    on entry and stops it on exit.
+
+    Parameters
+    ----------
+    runtime : ReducedRuntime
+        The reduced model to step.
+    rate_hz : float
+        Step rate [Hz] (default 1000; at most 100000, in practice what the machine holds: see
+        benchmarks/realtime_rate.py).
+    probe_radius : float
+        Probe sphere radius [m] (default 0.006).
+    contact_stiffness : float, optional
+        Penalty stiffness [N/m]; default ``runtime.default_contact_stiffness`` (50 x the median
+        surface point stiffness).
+    udp_bind : str, optional
+        "host:port" for the haptic UDP server, e.g. "127.0.0.1:0" (any free loopback port; see
+        :attr:`udp_address`). Default None: no server. Bind a non-loopback address only on a
+        trusted network: the protocol has no authentication.
+    **options
+        ``force_scale`` (1.0), ``spin_s`` (200e-6), ``realtime_priority`` (True),
+        ``log_overruns`` (True): see :class:`viscera._core.RealtimeLoop`.
+    """
+
+    def __init__(
+        self,
+        runtime: ReducedRuntime,
+        rate_hz: float = 1000.0,
+        probe_radius: float = 0.006,
+        contact_stiffness: float | None = None,
+        udp_bind: str | None = None,
+        **options: Any,
+    ) -> None:
+        if not isinstance(runtime, ReducedRuntime):
+            raise TypeError(f"runtime must be a viscera.realtime.ReducedRuntime, got {type(runtime).__name__}")
+        self._loop = _NativeLoop(runtime, rate_hz, probe_radius, contact_stiffness, udp_bind, **options)
+
+    def __enter__(self) -> RealtimeLoop:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def start(self) -> None:
+        """Starts the loop thread (no-op if running)."""
+        self._loop.start()
+
+    def stop(self) -> None:
+        """Stops the loop thread (no-op if stopped); the state is kept for a later start."""
+        self._loop.stop()
+
+    def reset(self) -> None:
+        """Puts the organ at rest at t = 0 and clears the loop statistics."""
+        self._loop.reset()
+
+    def set_probe(self, position: Sequence[float] | np.ndarray | None) -> None:
+        """Moves the probe centre to ``position`` (3,) [m]; None removes the probe."""
+        self._loop.set_probe(None if position is None else [float(v) for v in np.asarray(position, dtype=float).reshape(3)])
+
+    def set_probe_radius(self, radius: float) -> None:
+        """Sets the probe radius [m], in (0, 1]."""
+        self._loop.set_probe_radius(float(radius))
+
+    def set_force_scale(self, scale: float) -> None:
+        """Sets the factor on forces sent to haptic devices (the physics is unaffected)."""
+        self._loop.set_force_scale(float(scale))
+
+    def snapshot(self) -> dict:
+        """The latest step: ``time``, ``seq``, ``surface_positions`` (s, 3), ``displacement``
+        (s, 3), ``probe_force`` (3,) [N], ``contacts``, ``iterations``, ``probe``,
+        ``probe_radius``. Rows follow ``runtime.surface_nodes``; arrays are copies."""
+        return self._loop.snapshot()
+
+    def stats(self) -> dict:
+        """``rate_hz``, ``target_hz``, ``step_median_s``, ``step_p999_s``, ``step_max_s``,
+        ``deadline_misses``, ``skipped_slots``, ``steps``, ``newton_limit_hits``,
+        ``recoveries``, ``running``, ``realtime_priority`` and ``udp`` (haptic counters)."""
+        return self._loop.stats()
+
+    @property
+    def udp_address(self) -> str | None:
+        """The haptic server's "host:port", or None."""
+        return self._loop.udp_address
+
+    @property
+    def running(self) -> bool:
+        """True while the loop thread runs."""
+        return self._loop.running
+
+    @property
+    def contact_stiffness(self) -> float:
+        """The penalty stiffness in use [N/m]."""
+        return self._loop.contact_stiffness
+
+    @property
+    def runtime(self) -> ReducedRuntime:
+        """The model being stepped."""
+        return self._loop.runtime
+
+    def __repr__(self) -> str:
+        return repr(self._loop)
+
+
+__all__ = ["RealtimeLoop", "ReducedRuntime", "RomState"]

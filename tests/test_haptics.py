@@ -1,0 +1,132 @@
+"""The haptic UDP protocol v1 against the server of a running loop.
+
+Datagrams are built from the byte tables of docs/haptics-protocol.md (parsed here), so the spec,
+the Rust server and the Python client (viscera.haptics) must agree.
+"""
+
+from __future__ import annotations
+
+import pathlib
+import re
+import socket
+import struct
+import time
+
+import numpy as np
+import pytest
+
+from realtime_model import build_runtime, probe_above_centre
+from viscera.haptics import HapticClient, pack_pose, unpack_force
+from viscera.haptics import protocol
+from viscera.realtime import RealtimeLoop
+
+DOC = pathlib.Path(__file__).resolve().parent.parent / "docs" / "haptics-protocol.md"
+CODES = {"bytes": "4s", "u8": "B", "u16": "H", "u32": "I", "u64": "Q", "f32": "f", "f64": "d"}
+
+
+def doc_table(heading: str) -> list[tuple[int, int, str, str]]:
+    """(offset, size, type, field) rows of the table under ``### heading`` in the spec."""
+    text = DOC.read_text()
+    section = text.split(f"### {heading}", 1)[1].split("\n#", 1)[0]
+    rows = re.findall(r"^\|\s*(\d+)\s*\|\s*(\d+)\s*\|\s*(\w+)\s*\|\s*(\w+)\s*\|", section, flags=re.M)
+    return [(int(o), int(s), t, f) for o, s, t, f in rows]
+
+
+def pack_by_doc(values: dict) -> bytes:
+    table = doc_table("Pose message")
+    buf = bytearray(table[-1][0] + table[-1][1])
+    for offset, size, kind, field in table:
+        assert struct.calcsize("<" + CODES[kind]) == size, field
+        struct.pack_into("<" + CODES[kind], buf, offset, values.get(field, 0))
+    return bytes(buf)
+
+
+def unpack_by_doc(data: bytes) -> dict:
+    table = doc_table("Force message")
+    assert len(data) == table[-1][0] + table[-1][1]
+    return {field: struct.unpack_from("<" + CODES[kind], data, offset)[0] for offset, _, kind, field in table}
+
+
+@pytest.fixture(scope="module")
+def loop():
+    lp = RealtimeLoop(build_runtime(), rate_hz=1000.0, udp_bind="127.0.0.1:0", log_overruns=False)
+    lp.start()
+    yield lp
+    lp.stop()
+
+
+def test_doc_tables_are_contiguous_and_match_the_python_formats():
+    for heading, size in (("Pose message", protocol.POSE_SIZE), ("Force message", protocol.FORCE_SIZE)):
+        table = doc_table(heading)
+        ends = [o + s for o, s, _, _ in table]
+        assert [o for o, _, _, _ in table[1:]] == ends[:-1], heading
+        assert ends[-1] == size
+    example = pack_pose(1, [0.02, 0.02, 0.045], client_time_ns=1_000_000, radius=0.005)
+    assert example == pack_by_doc({"magic": b"VHAP", "version": 1, "type": 1, "flags": 5, "seq": 1,
+                                   "client_time_ns": 1_000_000, "position_x": 0.02, "position_y": 0.02,
+                                   "position_z": 0.045, "orientation_w": 1.0, "radius": 0.005})
+    assert example[:16].hex(" ") == "56 48 41 50 01 01 05 00 01 00 00 00 00 00 00 00"  # the doc's example
+
+
+def test_a_datagram_packed_by_the_spec_gets_a_force_by_the_spec(loop):
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.settimeout(1.0)
+    host, port = loop.udp_address.rsplit(":", 1)
+    position = probe_above_centre(2e-3)
+    try:
+        for seq in range(1, 40):
+            data = pack_by_doc({"magic": b"VHAP", "version": 1, "type": 1, "flags": 1, "seq": seq,
+                                "client_time_ns": 42 + seq, "position_x": position[0],
+                                "position_y": position[1], "position_z": position[2], "orientation_w": 1.0})
+            sock.sendto(data, (host, int(port)))
+            reply = unpack_by_doc(sock.recvfrom(2048)[0])
+            time.sleep(0.002)
+    finally:
+        sock.close()
+    assert (reply["magic"], reply["version"], reply["type"]) == (b"VHAP", 1, 2)
+    assert reply["seq"] == 39 and reply["client_time_ns"] == 42 + 39
+    assert reply["flags"] & protocol.FORCE_RUNNING and reply["flags"] & protocol.FORCE_CONTACT
+    assert reply["force_z"] > 0 and reply["contacts"] > 0
+    assert 0 < reply["applied_seq"] <= 39
+
+
+def test_a_1khz_client_gets_a_force_for_every_datagram(loop):
+    with HapticClient(loop.udp_address) as client:
+        # Press in over the first half second, then hold.
+        result = client.run_fixed_rate(1000.0, 1.0, lambda t: probe_above_centre(min(t, 0.5) * 4e-3))
+    print({k: v for k, v in result.items() if k not in ("forces", "seqs")})
+    assert result["sent"] == 1000
+    assert result["loss"] <= 0.005, result  # a tiny loss is tolerated on a shared machine
+    assert result["duplicates"] == 0
+    assert result["rtt_median_s"] < 2e-3
+    forces = result["forces"]
+    assert forces[-1][2] > 0 and np.all(np.isfinite(forces))
+
+
+def test_garbage_and_out_of_order_datagrams_are_counted_and_ignored(loop):
+    before = loop.stats()["udp"]
+    good = pack_pose(10_000, probe_above_centre(1e-3))
+    bad_version = bytearray(good)
+    bad_version[4] = 2
+    bad_type = bytearray(good)
+    bad_type[5] = 2
+    nan = pack_pose(10_001, [float("nan"), 0.0, 0.0])
+    bad_radius = pack_pose(10_002, probe_above_centre(1e-3), radius=-0.01)
+    with HapticClient(loop.udp_address) as client:
+        client.send_raw(good)
+        assert client.recv_force(timeout=1.0).seq == 10_000
+        for garbage in (b"", b"x" * 10, good + b"\0", b"y" * 4000, b"NOPE" + good[4:], bytes(bad_version),
+                        bytes(bad_type), nan, bad_radius, good, pack_pose(9_999, probe_above_centre(1e-3))):
+            client.send_raw(garbage)
+        assert client.recv_force(timeout=0.3) is None, "dropped datagrams get no answer"
+        client.send_raw(pack_pose(10_003, probe_above_centre(1e-3)))
+        assert client.recv_force(timeout=1.0).seq == 10_003, "the server still answers"
+    after = loop.stats()["udp"]
+    delta = {k: after[k] - before[k] for k in after}
+    assert delta["too_short"] == 2 and delta["oversized"] == 2
+    assert delta["bad_magic"] == 1 and delta["bad_version"] == 1 and delta["bad_type"] == 1
+    assert delta["invalid_value"] == 2 and delta["out_of_order"] == 2
+    assert delta["accepted"] == delta["replied"] == 2
+    assert delta["received"] == 13 and delta["dropped"] == 11
+    with pytest.raises(ValueError):
+        unpack_force(b"short")
