@@ -111,10 +111,14 @@ class HapticClient:
         duplicates = 0
         late = 0
 
-        def collect() -> None:
+        def collect(wait: float = 0.0) -> None:
+            # Block up to `wait` for the first reply, so replies are timestamped on arrival
+            # rather than at the next poll; then drain whatever else is queued.
             nonlocal duplicates
+            timeout = wait
             while True:
-                reply = self.recv_force(timeout=0)
+                reply = self.recv_force(timeout=timeout)
+                timeout = 0
                 if reply is None:
                     return
                 if reply.seq in seen:
@@ -126,7 +130,6 @@ class HapticClient:
                     forces.append(reply.force)
                     seqs.append(reply.seq)
 
-        self._sock.setblocking(False)
         start = time.perf_counter()
         for k in range(n):
             deadline = start + k * period
@@ -134,9 +137,7 @@ class HapticClient:
                 now = time.perf_counter()
                 if now >= deadline:
                     break
-                if deadline - now > 3e-4:
-                    time.sleep(min(deadline - now - 3e-4, 1e-3))
-                collect()
+                collect(wait=max(deadline - now - 1e-4, 0.0))
             if time.perf_counter() - deadline > period:
                 late += 1
             seq = self.send_pose(trajectory(k * period))
@@ -145,8 +146,7 @@ class HapticClient:
         end = time.perf_counter()
         stop = end + drain_s
         while time.perf_counter() < stop and len(seen) < n:
-            collect()
-            time.sleep(1e-4)
+            collect(wait=1e-3)
         lat = np.array(rtts, dtype=float) * 1e-9
         q = (lambda p: float(np.quantile(lat, p))) if len(lat) else (lambda p: float("nan"))
         return {
