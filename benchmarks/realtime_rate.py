@@ -1,11 +1,9 @@
-"""Real-time loop rate on a reduced liver phantom (r = 8).
+"""Real-time loop rate on the reduced liver (r = 8), the model `viscera demo` runs.
 
-Model: ``viscera.phantom.liver_like_mesh()`` (about 4400 nodes, the paper's size), the paper's
-liver law with plain linear tetrahedra (tet4), the right-lobe cap fixed. The basis spans the
-linear static responses (K from ``Model.assemble`` at u = 0) to unit forces at 12 surface nodes
-of the upper side; r = 8 POD modes of them, K_r = B^T K B, the paper's creep terms on every
-surface node. (A real reduced basis of the right size, not a synthetic one; if building it fails,
-the script falls back to a random orthonormal basis and says so.)
+Model: the default reduced liver (``viscera.rom.build.default_reduced_liver()``: the liver phantom
+of ``viscera.meshing.liver_phantom(0)``, both ends fixed, the paper's liver law and Prony series,
+8 Karhunen-Loeve modes of Sobol-designed training solves, creep tables), built into
+``results/cache`` on the first run and reused afterwards; ``--model PATH`` takes any ``.vrom``.
 
 Measures, with a 6 mm probe pressed 3 mm into the top of the liver: achieved rate, step-time
 median and 99.9th percentile and deadline misses at 1 kHz (median of 3 runs of 2 s), then the
@@ -15,6 +13,7 @@ fewer than 1% misses over 1.5 s). Table to stdout, JSON to benchmarks/results/re
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import pathlib
@@ -22,54 +21,21 @@ import platform
 import time
 
 import numpy as np
-import scipy.sparse as sps
-import scipy.sparse.linalg as spla
 
-import viscera as vc
-from viscera.phantom import fixed_region, liver_like_mesh
 from viscera.realtime import RealtimeLoop, ReducedRuntime
+from viscera.rom.build import default_reduced_liver
+from viscera.rom.reduced_model import ReducedModel
 
 OUT = pathlib.Path(__file__).resolve().parent / "results" / "realtime_rate.json"
-R = 8
 
 
-def liver_runtime() -> tuple[ReducedRuntime, str]:
-    points, tets = liver_like_mesh()
-    mesh = vc.Mesh(points, tets)
-    n = mesh.n_nodes
-    fixed = np.flatnonzero(fixed_region(points))
-    faces = mesh.boundary_faces()
-    surface = np.unique(faces)
-    creep = np.tile(np.array([[0.5054 / 0.3461, 0.5784], [0.1485 / 0.3461, 6.8863]]), (len(surface), 1, 1))
-    try:
-        model = vc.Model(mesh, vc.Material.liver(), element="tet4", fixed=fixed.tolist())
-        a = model.assemble(np.zeros((n, 3)))
-        k = sps.csc_matrix((a["data"], a["indices"], a["indptr"]), shape=a["shape"])
-        free = np.ones(3 * n, bool)
-        free[(3 * fixed[:, None] + np.arange(3)).ravel()] = False
-        kf = k[free][:, free].tocsc()
-        lu = spla.splu(kf)
-        upper = surface[np.argsort(points[surface, 2])[-400:]]
-        loaded = upper[np.linspace(0, len(upper) - 1, 12).astype(int)]
-        where = np.full(3 * n, -1)
-        where[free] = np.arange(free.sum())
-        rhs = np.zeros((kf.shape[0], 3 * len(loaded)))
-        for c, node in enumerate(loaded):
-            for d in range(3):
-                rhs[where[3 * node + d], 3 * c + d] = 1.0
-        modes = np.linalg.svd(lu.solve(rhs), full_matrices=False)[0][:, :R]
-        basis = np.zeros((3 * n, R))
-        basis[free] = modes
-        k_r = modes.T @ (kf @ modes)
-        kind = f"reduced liver phantom: {n} nodes, {mesh.n_tets} tet4, r = {R} POD modes of static responses"
-    except Exception as e:  # noqa: BLE001 - fall back, and say so in the results
-        rng = np.random.default_rng(0)
-        basis = np.linalg.qr(rng.standard_normal((3 * n, R)))[0]
-        basis[(3 * fixed[:, None] + np.arange(3)).ravel()] = 0.0
-        k_r = np.diag(np.linspace(1.0, 10.0, R))
-        kind = f"SYNTHETIC random orthonormal basis ({n} nodes, r = {R}) because building the reduced liver failed: {e}"
-    k_r = 0.5 * (k_r + k_r.T)
-    return ReducedRuntime(basis, k_r, points, surface, faces, creep, fixed), kind
+def liver_runtime(path: pathlib.Path | None) -> tuple[ReducedRuntime, str]:
+    """The runtime of the reduced model at ``path`` (default: the cached default reduced liver)."""
+    path = path or default_reduced_liver()
+    model = ReducedModel.load(path)
+    kind = (f"reduced liver {path.name}: {len(model.points)} nodes, r = {model.basis.shape[1]} modes, "
+            f"stiffness {model.stiffness_name}")
+    return model.runtime(), kind
 
 
 def run(runtime: ReducedRuntime, rate: float, seconds: float, probe) -> dict:
@@ -87,8 +53,12 @@ def run(runtime: ReducedRuntime, rate: float, seconds: float, probe) -> dict:
 
 
 def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", type=pathlib.Path, default=None,
+                    help="reduced model file (.vrom) [path] (default: the cached default reduced liver)")
+    args = ap.parse_args()
     t0 = time.perf_counter()
-    runtime, kind = liver_runtime()
+    runtime, kind = liver_runtime(args.model)
     build_s = time.perf_counter() - t0
     top = runtime.reference_surface[np.argmax(runtime.reference_surface[:, 2])]
     probe = [top[0], top[1], top[2] + 0.006 - 0.003]
@@ -111,7 +81,7 @@ def main() -> None:
         "model": kind,
         "n_surface": runtime.n_surface,
         "contact_stiffness_N_per_m": runtime.default_contact_stiffness,
-        "build_s": build_s,
+        "load_s": build_s,
         "realtime_priority": at_1k[0]["realtime_priority"],
         "at_1khz_median_of_3": med,
         "sweep": sweep,

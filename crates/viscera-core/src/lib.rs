@@ -30,6 +30,8 @@
 
 // Index loops mirror the component equations they implement (f_a = V F S dN_a, K_ab ...).
 #![allow(clippy::needless_range_loop)]
+// `!(x > 0.0)` is deliberate throughout: it rejects NaN together with the out-of-range values.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 mod analysis;
 mod assembly;
