@@ -405,8 +405,75 @@ def test_runtime_gets_the_arrays_or_a_clear_error(model):
     terms = model.creep.terms_for(model.surface_nodes, model.points)
     assert terms.shape == (model.surface_nodes.size, model.creep.n_terms, 2)
     np.testing.assert_array_equal(terms[0], model.creep.prony[0])  # one recorded node here
-    if not hasattr(_core, "ReducedRuntime"):
-        with pytest.raises(RuntimeError, match="no ReducedRuntime"):
-            model.runtime()
-    else:
-        assert model.runtime() is not None
+    # The native runtime runs on every corner of the surface triangles (fixed ones included).
+    runtime = model.runtime()
+    assert isinstance(runtime, _core.ReducedRuntime)
+    np.testing.assert_array_equal(runtime.surface_nodes, model.runtime_nodes())
+    assert set(model.surface_nodes.tolist()) <= set(model.runtime_nodes().tolist())
+
+
+# -- training region, probe loads, linear enrichment -------------------------------------------
+
+
+def test_probe_patch_spreads_the_force_and_round_trips(problem, top):
+    from viscera.rom.design import LoadCase, design_cases, probe_patch
+
+    a = int(top[1])
+    patch = probe_patch(problem, a, 0.015)
+    nodes = [b for b, _ in patch]
+    assert a in nodes and len(nodes) > 1 and abs(sum(w for _, w in patch) - 1.0) < 1e-12
+    assert all(w > 0 for _, w in patch) and set(nodes) <= set(problem.surface_nodes().tolist())
+    assert probe_patch(problem, a, 1e-4) == ((a, 1.0),)  # below the mesh spacing: the single node
+    case = LoadCase(0, a, (0.0, 0.0, -1.0), 0.5, patch)
+    f = case.force_vector(problem.mesh.n_nodes).reshape(-1, 3)
+    np.testing.assert_allclose(f.sum(axis=0), [0.0, 0.0, -0.5], atol=1e-15)
+    assert np.count_nonzero(np.linalg.norm(f, axis=1)) == len(nodes) == len(case.loads())
+    assert LoadCase.from_dict(case.to_dict()) == case
+    plain = LoadCase(1, a, (0.0, 0.0, -1.0), 0.5)
+    assert "patch" not in plain.to_dict() and LoadCase.from_dict(plain.to_dict()) == plain
+    with pytest.raises(vc.ParameterError, match="loads"):
+        case.load()
+    spread = design_cases(problem, 4, magnitude_n=(0.02, 0.06), nodes=top, probe_radius_m=0.015)
+    assert all(c.patch == probe_patch(problem, c.node, 0.015) for c in spread)
+
+
+def test_region_nodes_resolve_top_and_refuse_empty(problem):
+    from viscera.regions import top_surface_node
+    from viscera.rom.design import region_nodes
+
+    nodes, info = region_nodes(problem, {"sphere": {"centre": "top", "radius": 8.0}})
+    t = top_surface_node(problem.mesh)
+    assert info["centre_node"] == t and t in nodes.tolist()
+    assert np.all(np.linalg.norm(problem.mesh.points[nodes] - problem.mesh.points[t], axis=1) <= 0.008 + 1e-12)
+    assert set(nodes.tolist()) <= set(problem.surface_nodes().tolist())
+    whole, _ = region_nodes(problem, None)
+    np.testing.assert_array_equal(whole, problem.surface_nodes())
+    with pytest.raises(vc.ParameterError, match="selects no node"):
+        region_nodes(problem, {"sphere": {"centre": [0.0, 0.0, -500.0], "radius": 1.0}})
+
+
+def test_region_and_enrichment_beat_the_whole_surface_design(tmp_path):
+    """Coarse phantom, same budget (4 + 3 cases x 2 increments, 6 modes): the default region with
+    its linear enrichment has a much lower held-out error than the whole-surface design (measured
+    about 15-20 % against about 80 %), and the region is recorded in the model file."""
+    from viscera.regions import top_surface_node
+    from viscera.rom.build import DEFAULT_REGION, BuildConfig, build_reduced_model
+    from viscera.rom.design import region_nodes
+    from viscera.rom.problem import OrganProblem
+
+    liver = OrganProblem.default_liver(level=-1)
+    base = dict(level=-1, n_cases=4, validation_cases=3, n_increments=2, n_modes=6, creep_nodes=0, levels_n=(),
+                scheduler=SERIAL)
+    whole = BuildConfig(**base, region=None, enrich_nodes=0)
+    roi = BuildConfig(**base)
+    assert roi.region == DEFAULT_REGION and roi.enrich_nodes > 0
+    _, r_whole = build_reduced_model(whole, tmp_path / "w.zarr", tmp_path / "w.vrom", progress=False, problem=liver)
+    model, r_roi = build_reduced_model(roi, tmp_path / "r.zarr", tmp_path / "r.vrom", progress=False, problem=liver)
+    e_whole, e_roi = r_whole["stiffness_table"][0]["l2_error_pct"], r_roi["stiffness_table"][0]["l2_error_pct"]
+    assert e_roi < 35.0 and e_whole > 50.0 and e_roi < 0.6 * e_whole, (e_roi, e_whole)
+    assert r_whole["region"]["spec"] is None and r_whole["enrichment"] is None
+    back = ReducedModel.load(tmp_path / "r.vrom", liver).provenance["region"]
+    nodes, _ = region_nodes(liver, DEFAULT_REGION)
+    assert back["spec"] == DEFAULT_REGION and back["units"] == "mm"
+    assert back["nodes"] == nodes.tolist() and back["centre_node"] == top_surface_node(liver.mesh)
+    assert {c["node"] for c in model.provenance["design"]} <= set(back["nodes"])

@@ -4,9 +4,13 @@ Stages (each resumable: training cases, creep runs and load-level solves live in
 store and are not recomputed when the build is run again):
 
 1. **train**: full nonlinear elastic solves of ``n_cases + validation_cases`` designed loads
-   (:func:`viscera.rom.train.train`) => snapshots and final tangents in the store;
-2. **pod**: method of snapshots on the training cases' increments => ``B`` (``n_modes`` modes, or
-   as many as reach ``energy``);
+   (:func:`viscera.rom.train.train`) => snapshots and final tangents in the store. The loads act
+   on the free surface nodes of ``region`` (default: a 30 mm sphere around the top surface node,
+   the paper's loaded place), the validation cases too; single-node forces, or spread over a
+   probe of ``probe_radius_m`` (solved here, kept in store groups ``probe/...``);
+2. **pod**: method of snapshots on the training cases' increments, plus (``enrich_nodes``) the
+   linear responses ``K_0^{-1} e`` to unit loads at region nodes (one sparse factorisation, many
+   solves) => ``B`` (``n_modes`` modes, or as many as reach ``energy``);
 3. **stiffness**: ``K_r = B^T K B`` for the initial stiffness and every stored tangent; the one with
    the least mean L2 error on the held-out validation cases wins (every candidate reported);
 4. **creep**: unit-force creep runs of the full viscoelastic model at sampled surface nodes;
@@ -19,7 +23,7 @@ from __future__ import annotations
 import hashlib
 import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -29,7 +33,16 @@ import numpy as np
 import viscera as vc
 from viscera.rom.reduced_model import ReducedModel, ReducedModelFileError, ReducedModelMismatchError
 
-__all__ = ["BuildConfig", "build_reduced_model", "default_reduced_liver"]
+__all__ = ["BuildConfig", "build_reduced_model", "default_reduced_liver", "DEFAULT_REGION", "linear_enrichment"]
+
+#: The default training region (a ``viscera.regions.select`` table, mm): the upper surface within
+#: 30 mm of the top surface node, where the paper loads the liver; a 6 mm probe has room to push
+#: anywhere in a patch of about 6 cm across.
+DEFAULT_REGION: dict[str, Any] = {"sphere": {"centre": "top", "radius": 30.0}}
+
+
+def _default_region() -> dict[str, Any]:
+    return json.loads(json.dumps(DEFAULT_REGION))
 
 
 @dataclass(frozen=True)
@@ -53,6 +66,19 @@ class BuildConfig:
         roi_radius_m: radius of influence whose nodes are recorded with each creep run [m]
             (default 0.015).
         levels_n: load levels [N] for the magnitude correction (default 0.25, 0.5, 1); empty for none.
+        region: where the training and validation loads act: a ``viscera.regions.select`` table
+            in mm (a sphere's ``centre`` may be ``"top"`` or ``{"node": i}``; see
+            :func:`viscera.rom.design.region_nodes`), restricted to free surface nodes; default
+            :data:`DEFAULT_REGION`; ``None`` for the whole free surface (the former design).
+            Recorded in the model's provenance (``provenance["region"]``, with its node list).
+        probe_radius_m: 0 (default) for single-node forces; a radius [m] to spread each training
+            and validation force over the surface nodes within it like a probe
+            (:func:`viscera.rom.design.probe_patch`).
+        enrich_nodes: region nodes (farthest-point sampled; ``"all"`` for every one) whose
+            linear unit-load responses ``K_0^{-1} e_x, e_y, e_z`` (spread like the training loads)
+            are added to the snapshots (default 48; 0 for none).
+        enrich_weight: each linear snapshot is scaled to ``enrich_weight`` times the mean norm of
+            the training cases' full-load snapshots (default 1).
         seed: seed of the load design and of the creep-node sampling.
         scheduler: Dask scheduler (``None``: local cluster; an address; ``"serial"``).
         n_workers: local cluster size (default: all cores).
@@ -71,6 +97,10 @@ class BuildConfig:
     creep_force_n: float = 1.0
     roi_radius_m: float = 0.015
     levels_n: tuple[float, ...] = (0.25, 0.5, 1.0)
+    region: dict[str, Any] | None = field(default_factory=_default_region)
+    probe_radius_m: float = 0.0
+    enrich_nodes: int | str = 48
+    enrich_weight: float = 1.0
     seed: int = 0
     scheduler: str | None = None
     n_workers: int | None = None
@@ -85,6 +115,13 @@ class BuildConfig:
                                     f"n_increments = {self.n_increments} must all be at least 1")
         if not (self.creep_nodes == "all" or (isinstance(self.creep_nodes, int) and self.creep_nodes >= 0)):
             raise vc.ParameterError(f"creep_nodes = {self.creep_nodes!r}: use a count >= 0 or 'all'")
+        if not (self.enrich_nodes == "all" or (isinstance(self.enrich_nodes, int) and self.enrich_nodes >= 0)):
+            raise vc.ParameterError(f"enrich_nodes = {self.enrich_nodes!r}: use a count >= 0 or 'all'")
+        if not (self.probe_radius_m >= 0 and self.enrich_weight > 0):
+            raise vc.ParameterError(f"probe_radius_m = {self.probe_radius_m} must be >= 0 [m] and enrich_weight = "
+                                    f"{self.enrich_weight} positive")
+        if self.region is not None and not isinstance(self.region, dict):
+            raise vc.ParameterError(f"region = {self.region!r}: a regions.select table (dict, mm) or None")
 
     def physics(self) -> dict[str, Any]:
         """The settings that change the result (not where or how fast it is computed)."""
@@ -112,7 +149,7 @@ def build_reduced_model(config: BuildConfig, store_path: str | Path, out_path: s
         ``creep_failed``, ``training`` (the train summary) and ``timings_s`` per stage.
     """
     from viscera.rom.creep import record_creep, sample_creep_nodes
-    from viscera.rom.design import design_cases
+    from viscera.rom.design import LoadCase, design_cases, region_nodes
     from viscera.rom.levels import record_levels
     from viscera.rom.pod import method_of_snapshots, modes_for_energy
     from viscera.rom.problem import OrganProblem
@@ -132,14 +169,24 @@ def build_reduced_model(config: BuildConfig, store_path: str | Path, out_path: s
     if problem is None:
         problem = OrganProblem.default_liver(level=config.level)
     n_total = config.n_cases + config.validation_cases
-    cases = design_cases(problem, n_total, magnitude_n=config.magnitude_n, seed=config.seed)
-    store = SnapshotStore.open_or_create(store_path, problem, cases, n_increments=config.n_increments,
-                                         tangents="final")
+    roi, region = region_nodes(problem, config.region)
+    cases = design_cases(problem, n_total, magnitude_n=config.magnitude_n, seed=config.seed,
+                         nodes=None if config.region is None else roi, probe_radius_m=config.probe_radius_m)
+    # The store's design is the single-node form of the cases (its format has no patch); probe
+    # cases are solved here and kept in the store's groups.
+    plain = [LoadCase(c.index, c.node, c.direction, c.magnitude_n) for c in cases]
+    store = SnapshotStore.open_or_create(store_path, problem, plain, n_increments=config.n_increments,
+                                         tangents="none" if config.probe_radius_m > 0 else "final",
+                                         meta={"probe_radius_m": config.probe_radius_m} if config.probe_radius_m > 0 else None)
     lap("setup")
 
     # 1. train => snapshots and tangents in the store
-    summary = train(store, scheduler=config.scheduler, n_workers=config.n_workers, progress=progress)
-    done = set(store.completed())
+    if config.probe_radius_m > 0:
+        summary, data = _train_probe(store, cases, config, progress)
+    else:
+        summary = train(store, scheduler=config.scheduler, n_workers=config.n_workers, progress=progress)
+        data = _StoreCases(store)
+    done = set(data.completed())
     train_idx = [i for i in range(config.n_cases) if i in done]
     val_idx = [i for i in range(config.n_cases, n_total) if i in done]
     if not train_idx or not val_idx:
@@ -149,8 +196,20 @@ def build_reduced_model(config: BuildConfig, store_path: str | Path, out_path: s
         )
     lap("train")
 
-    # 2. pod => B
-    pod = method_of_snapshots(store.snapshot_matrix(train_idx))
+    # 2. pod => B (snapshots of the training cases, and the linear enrichment)
+    k0 = store.initial_stiffness()
+    Q = np.hstack([data.displacements(i).T for i in train_idx])
+    enrich = None
+    if config.enrich_nodes:
+        nodes_e = roi if config.enrich_nodes == "all" else _farthest_points(problem.mesh.points, roi,
+                                                                                 int(config.enrich_nodes))
+        ref = float(np.mean([np.linalg.norm(data.displacements(i)[-1]) for i in train_idx]))
+        L = linear_enrichment(problem, k0, nodes_e, probe_radius_m=config.probe_radius_m)
+        L *= (config.enrich_weight * ref / np.linalg.norm(L, axis=0))[None, :]
+        Q = np.hstack([Q, L])
+        enrich = {"nodes": nodes_e.tolist(), "n_snapshots": int(L.shape[1]), "directions": "x, y, z",
+                  "weight": config.enrich_weight, "snapshot_norm_m": config.enrich_weight * ref}
+    pod = method_of_snapshots(Q)
     r = config.n_modes if config.n_modes is not None else modes_for_energy(pod, config.energy)  # type: ignore[arg-type]
     if r > pod.n_modes:
         raise vc.VisceraError(f"{r} modes asked for but the {pod.n_snapshots} snapshots have only {pod.n_modes} "
@@ -160,17 +219,11 @@ def build_reduced_model(config: BuildConfig, store_path: str | Path, out_path: s
     lap("pod")
 
     # 3. stiffness => K_r, chosen on the validation cases
-    k0 = store.initial_stiffness()
     candidates = {"initial": k0}
     for i in train_idx:
-        case = store.case(i)
-        for k in case.tangent_increments.tolist():
-            lf = case.load_factors[k]
-            candidates[f"tangent case {i} at {lf * case.case.magnitude_n:.3g} N"] = case.tangent(k)
-    validation = []
-    for i in val_idx:
-        case = store.case(i)
-        validation.append((case.load_factors[-1] * case.force, case.displacements[-1]))
+        for name, K in data.tangents(i):
+            candidates[name] = K
+    validation = [data.validation(i) for i in val_idx]
     sel = select_stiffness(B, candidates, validation, free)
     k_r = sel.reduced[sel.best]
     lap("stiffness")
@@ -214,6 +267,9 @@ def build_reduced_model(config: BuildConfig, store_path: str | Path, out_path: s
         "energy_captured": float(pod.energy[r - 1]),
         "stiffness_table": table,
         "design": [c.to_dict() for c in cases],
+        "region": {**region, "nodes": roi.tolist(), "n_nodes": int(roi.size),
+                   "probe_radius_m": config.probe_radius_m},
+        "enrichment": enrich,
         "element": problem.element,
     }
     model = ReducedModel.create(problem, B, k_r, stiffness_name=sel.best, eigenvalues=pod.eigenvalues,
@@ -230,6 +286,8 @@ def build_reduced_model(config: BuildConfig, store_path: str | Path, out_path: s
         "energy": pod.energy.tolist(),
         "train_cases": train_idx,
         "validation_cases": val_idx,
+        "region": provenance["region"],
+        "enrichment": enrich,
         "creep_nodes": [] if creep is None else creep.nodes.tolist(),
         "creep_failed": {} if creep is None else creep.info.get("failed", {}),
         "training": {"done": summary.done, "failed": summary.failed, "skipped": summary.skipped,
@@ -238,6 +296,148 @@ def build_reduced_model(config: BuildConfig, store_path: str | Path, out_path: s
         "timings_s": timings,
     }
     return model, results
+
+
+class _StoreCases:
+    """The training data as the store's cases hold them (single-node loads)."""
+
+    def __init__(self, store) -> None:
+        self.store = store
+
+    def completed(self) -> list[int]:
+        return self.store.completed()
+
+    def displacements(self, i: int) -> np.ndarray:
+        return self.store.case(i).displacements
+
+    def tangents(self, i: int):
+        case = self.store.case(i)
+        for k in case.tangent_increments.tolist():
+            lf = case.load_factors[k]
+            yield f"tangent case {i} at {lf * case.case.magnitude_n:.3g} N", case.tangent(k)
+
+    def validation(self, i: int):
+        case = self.store.case(i)
+        return case.load_factors[-1] * case.force, case.displacements[-1]
+
+
+class _ProbeCases:
+    """The training data of probe cases, from the store's groups ``probe/<key>/<index>``."""
+
+    def __init__(self, store, cases, prefix: str) -> None:
+        self.store, self.cases, self.prefix = store, cases, prefix
+
+    def completed(self) -> list[int]:
+        return sorted(int(g.rsplit("/", 1)[1]) for g in self.store.list_groups(self.prefix + "/"))
+
+    def _read(self, i: int):
+        return self.store.read_group(f"{self.prefix}/{i:06d}")[0]
+
+    def displacements(self, i: int) -> np.ndarray:
+        return np.asarray(self._read(i)["displacements"])
+
+    def tangents(self, i: int):
+        import scipy.sparse as sps
+
+        a = self._read(i)
+        if "tangent_data" in a:
+            k0 = self.store.initial_stiffness()
+            K = sps.csc_matrix((np.asarray(a["tangent_data"]), k0.indices, k0.indptr), shape=k0.shape)
+            yield f"tangent case {i} at {self.cases[i].magnitude_n:.3g} N", K
+
+    def validation(self, i: int):
+        a = self._read(i)
+        n = self.store.problem.mesh.n_nodes
+        return float(a["load_factors"][-1]) * self.cases[i].force_vector(n), np.asarray(a["displacements"][-1])
+
+
+def _probe_run(item):
+    """Task: one probe case, the full nonlinear elastic solve (as ``train.solve_case``)."""
+    problem, case, n_increments, tangent = item
+    n = problem.mesh.n_nodes
+    model = problem.model(case.loads())
+    history = vc.Solver().quasi_static(model, model.new_state(), 1.0, 1.0 / n_increments,
+                                       record_nodes=np.arange(n))
+    times = np.asarray(history["time"], dtype=np.float64)
+    keep = times > 0.0
+    lf = times[keep]
+    if lf.size == 0 or abs(lf[-1] - 1.0) > 1e-9:
+        raise vc.NotConvergedError(f"probe case {case.index}: the solve stopped before the full load")
+    u = np.asarray(history["displacement"], dtype=np.float64)[keep].reshape(lf.size, 3 * n)
+    out = {"load_factors": lf, "displacements": u}
+    if tangent:
+        out["tangent_data"] = np.asarray(model.assemble(u[-1].reshape(n, 3), tangent=True)["data"])
+    return out
+
+
+def _train_probe(store, cases, config: BuildConfig, progress: bool):
+    """Solves the probe cases not yet in the store's groups (resumable), like ``train``."""
+    from viscera.rom.train import TrainSummary, map_tasks
+
+    key = hashlib.sha256(json.dumps([c.to_dict() for c in cases] + [config.n_increments],
+                                    sort_keys=True).encode()).hexdigest()[:12]
+    data = _ProbeCases(store, cases, f"probe/{key}")
+    done = set(data.completed())
+    todo = [(store.problem, c, config.n_increments, c.index < config.n_cases) for c in cases if c.index not in done]
+    t0 = time.perf_counter()
+
+    def keep(item, run):
+        store.write_group(f"{data.prefix}/{item[1].index:06d}", run, {"case": item[1].to_dict()})
+
+    failures: dict[int, str] = {}
+    n_workers = config.n_workers
+    if todo:
+        if config.scheduler is None:
+            from dask.system import CPU_COUNT
+
+            n_workers = min(int(n_workers or CPU_COUNT), len(todo))
+        _, failures = map_tasks(_probe_run, todo, scheduler=config.scheduler, n_workers=n_workers,
+                                desc="probe cases", unit="case", on_result=keep, progress=progress)
+    summary = TrainSummary(done=len(todo) - len(failures), failed={todo[i][1].index: r for i, r in failures.items()},
+                           skipped=len(done), seconds=time.perf_counter() - t0,
+                           scheduler=config.scheduler or "local", n_workers=int(n_workers or 1) if todo else 0)
+    return summary, data
+
+
+def linear_enrichment(problem, k0, nodes, *, probe_radius_m: float = 0.0):
+    """Linear responses ``u = K_0^{-1} f`` ``(3n, 3 m)`` [m/N] to unit forces along x, y and z at
+    each of ``nodes`` (spread over a probe of ``probe_radius_m`` if positive): one sparse LU
+    factorisation of ``K_0`` over the free dofs (``scipy.sparse.linalg.splu``), then two
+    triangular solves per column."""
+    import scipy.sparse as sps
+    import scipy.sparse.linalg as spla
+
+    from viscera.rom.design import probe_patch
+
+    n = problem.mesh.n_nodes
+    free = ~problem.model().constrained.ravel()
+    lu = spla.splu(sps.csc_matrix(k0)[free][:, free].tocsc())
+    nodes = np.asarray(nodes, dtype=np.int64).ravel()
+    F = np.zeros((int(free.sum()), 3 * nodes.size))
+    for j, a in enumerate(nodes.tolist()):
+        patch = probe_patch(problem, a, probe_radius_m) if probe_radius_m > 0 else ((a, 1.0),)
+        for b, w in patch:
+            f = np.zeros((3 * n, 3))
+            f[3 * b: 3 * b + 3, :] = w * np.eye(3)
+            F[:, 3 * j: 3 * j + 3] += f[free]
+    U = np.zeros((3 * n, F.shape[1]))
+    U[free] = lu.solve(F)
+    return U
+
+
+def _farthest_points(points, nodes, m: int):
+    """``m`` of ``nodes`` spread by farthest-point sampling (starting at the first), sorted."""
+    nodes = np.asarray(nodes, dtype=np.int64)
+    if m >= nodes.size:
+        return nodes
+    x = points[nodes]
+    chosen = [0]
+    d = np.linalg.norm(x - x[0], axis=1)
+    for _ in range(m - 1):
+        k = int(np.argmax(d))
+        chosen.append(k)
+        d = np.minimum(d, np.linalg.norm(x - x[k], axis=1))
+    return np.sort(nodes[chosen])
 
 
 def config_key(problem, config: BuildConfig) -> str:
@@ -250,8 +450,10 @@ def config_key(problem, config: BuildConfig) -> str:
 
 def default_reduced_liver(cache_dir: str | Path = "results/cache", level: int = 0, *,
                           config: BuildConfig | None = None, progress: bool = True) -> Path:
-    """The reduced model of the paper's liver (``OrganProblem.default_liver(level)``, default
-    :class:`BuildConfig`), built once into ``cache_dir`` and reused afterwards.
+    """The reduced model of the paper's liver (``OrganProblem.default_liver(level)``), built once
+    into ``cache_dir`` and reused afterwards. Without ``config``: the default :class:`BuildConfig`
+    (the top region, 48 enrichment nodes) with the viewer's 6 mm probe loads and 16 modes, the
+    interactive model (docs/reduction.md, "Training region").
 
     The file name carries a hash of the mesh, material, supports, element and settings; a cached
     file is reused only if it loads, belongs to this problem and records the same hash. An
@@ -259,7 +461,7 @@ def default_reduced_liver(cache_dir: str | Path = "results/cache", level: int = 
     """
     from viscera.rom.problem import OrganProblem
 
-    config = config or BuildConfig(level=level)
+    config = config or BuildConfig(level=level, probe_radius_m=0.006, n_modes=16)
     if config.level != level:
         config = BuildConfig(**{**asdict(config), "level": level})
     problem = OrganProblem.default_liver(level=level)

@@ -13,6 +13,17 @@ dimensions:
 
 The same seed gives the same cases (with the same scipy); the store records the cases themselves,
 so a store never depends on regenerating them.
+
+Two options bring the training loads closer to what an interactive probe applies:
+
+* a **region of interest** (:func:`region_nodes`): the candidate nodes are the free surface nodes
+  inside a ``viscera.regions.select`` table (lengths in mm; a sphere's ``centre`` may be ``"top"``,
+  the top surface node), so that a few cases span the responses of the place that is pushed;
+* **probe loads** (``probe_radius_m > 0``, :func:`probe_patch`): each case's force is spread over
+  the free surface nodes within that radius of the case's node, weighted by their lumped surface
+  area times ``1 - (d / R)^2`` (the indentation profile of a sphere of radius ``R``), instead of one
+  node: smoother, mesh-independent, like the viewer's penalty probe. ``LoadCase.patch`` holds the
+  nodes and weights; an empty patch is the single-node load.
 """
 
 from __future__ import annotations
@@ -30,7 +41,7 @@ import viscera as vc
 if TYPE_CHECKING:
     from viscera.rom.problem import OrganProblem
 
-__all__ = ["LoadCase", "design_cases", "vertex_normals"]
+__all__ = ["LoadCase", "design_cases", "vertex_normals", "region_nodes", "probe_patch"]
 
 
 @dataclass(frozen=True)
@@ -43,12 +54,15 @@ class LoadCase:
         node: the loaded node.
         direction: unit vector of the force.
         magnitude_n: force magnitude [N].
+        patch: ``((node, weight), ...)`` with weights summing to 1: the force is spread over these
+            nodes (a probe load, :func:`probe_patch`); empty (default) for the single-node load.
     """
 
     index: int
     node: int
     direction: tuple[float, float, float]
     magnitude_n: float
+    patch: tuple[tuple[int, float], ...] = ()
 
     @property
     def force_n(self) -> NDArray[np.float64]:
@@ -57,25 +71,41 @@ class LoadCase:
 
     def load(self) -> vc.Load:
         """The engine's load: this force on this node, ramped linearly over t in [0, 1] (the
-        quasi-static time is the load factor)."""
+        quasi-static time is the load factor). A probe case (non-empty ``patch``) needs several
+        loads: use :meth:`loads`."""
+        if self.patch:
+            raise vc.ParameterError(f"case {self.index} spreads its force over {len(self.patch)} nodes; "
+                                    "use LoadCase.loads() (one engine load per node)")
         return vc.Load.nodal_force([self.node], self.force_n, vc.TimeFunction.ramp(0.0, 1.0))
+
+    def loads(self) -> list[vc.Load]:
+        """The engine's loads of this case (one per loaded node), ramped over t in [0, 1]."""
+        if not self.patch:
+            return [self.load()]
+        ramp = vc.TimeFunction.ramp(0.0, 1.0)
+        return [vc.Load.nodal_force([a], w * self.force_n, ramp) for a, w in self.patch]
 
     def force_vector(self, n_nodes: int) -> NDArray[np.float64]:
         """The external force over all dofs ``(3 n_nodes,)`` [N] at full load (dof 3a + i)."""
         f = np.zeros(3 * n_nodes)
-        f[3 * self.node: 3 * self.node + 3] = self.force_n
+        for a, w in (self.patch or ((self.node, 1.0),)):
+            f[3 * a: 3 * a + 3] += w * self.force_n
         return f
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain JSON types."""
-        return {"index": self.index, "node": self.node, "direction": list(self.direction),
-                "magnitude_n": self.magnitude_n}
+        """Plain JSON types (``patch`` only when the force is spread)."""
+        d: dict[str, Any] = {"index": self.index, "node": self.node, "direction": list(self.direction),
+                             "magnitude_n": self.magnitude_n}
+        if self.patch:
+            d["patch"] = [[int(a), float(w)] for a, w in self.patch]
+        return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> LoadCase:
         """Inverse of :meth:`to_dict`."""
+        patch = tuple((int(a), float(w)) for a, w in d.get("patch") or ())
         return cls(int(d["index"]), int(d["node"]), tuple(float(x) for x in d["direction"]),  # type: ignore[arg-type]
-                   float(d["magnitude_n"]))
+                   float(d["magnitude_n"]), patch)
 
 
 def vertex_normals(points: NDArray[np.float64], faces: NDArray[np.int64]) -> NDArray[np.float64]:
@@ -102,6 +132,7 @@ def design_cases(
     max_angle_deg: float = 45.0,
     nodes: Sequence[int] | NDArray[np.integer] | None = None,
     seed: int = 0,
+    probe_radius_m: float = 0.0,
 ) -> list[LoadCase]:
     """``n_cases`` load cases over the free surface of ``problem`` (see the module docstring).
 
@@ -113,6 +144,8 @@ def design_cases(
         max_angle_deg: half-angle [deg] of the cone about the inward normal, in [0, 90].
         nodes: candidate nodes (default: ``problem.surface_nodes()``); must be free boundary nodes.
         seed: seed of the Sobol scrambling.
+        probe_radius_m: 0 (default) for single-node loads; a radius [m] to spread each force over
+            the free surface nodes within it (:func:`probe_patch`).
     """
     from scipy.stats import qmc
 
@@ -123,6 +156,8 @@ def design_cases(
         raise vc.ParameterError(f"magnitude range {magnitude_n} N must satisfy 0 < min <= max")
     if not 0.0 <= max_angle_deg <= 90.0:
         raise vc.ParameterError(f"max_angle_deg = {max_angle_deg} must lie in [0, 90] degrees")
+    if not (probe_radius_m >= 0.0 and math.isfinite(probe_radius_m)):
+        raise vc.ParameterError(f"probe_radius_m = {probe_radius_m} must be 0 (single node) or a positive radius [m]")
 
     points = problem.mesh.points
     normals = -vertex_normals(points, problem.boundary_faces())  # inward
@@ -159,8 +194,86 @@ def design_cases(
         phi = 2.0 * math.pi * u2
         d = cos_t * axis + sin_t * (math.cos(phi) * e1 + math.sin(phi) * e2)
         d /= np.linalg.norm(d)
-        cases.append(LoadCase(i, node, (float(d[0]), float(d[1]), float(d[2])), float(lo + u3 * (hi - lo))))
+        patch = probe_patch(problem, node, probe_radius_m) if probe_radius_m > 0 else ()
+        cases.append(LoadCase(i, node, (float(d[0]), float(d[1]), float(d[2])), float(lo + u3 * (hi - lo)), patch))
     return cases
+
+
+def nodal_areas(points: NDArray[np.float64], faces: NDArray[np.int64]) -> NDArray[np.float64]:
+    """Lumped surface area ``(n,)`` [m^2] of every node: a third of each adjacent triangle's."""
+    x = np.asarray(points, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    area = 0.5 * np.linalg.norm(np.cross(x[f[:, 1]] - x[f[:, 0]], x[f[:, 2]] - x[f[:, 0]]), axis=1)
+    out = np.zeros(x.shape[0])
+    for k in range(3):
+        np.add.at(out, f[:, k], area / 3.0)
+    return out
+
+
+def probe_patch(problem: OrganProblem, node: int, radius_m: float) -> tuple[tuple[int, float], ...]:
+    """How a probe of radius ``radius_m`` [m] centred on the surface node ``node`` spreads a force:
+    ``((node, weight), ...)`` over the free surface nodes within the radius, weights
+    ``A_a (1 - (d_a / R)^2)`` normalised to sum 1 (``A_a`` the lumped surface area, ``d_a`` the
+    distance to ``node``). ``node`` itself always carries weight, so a radius below the mesh
+    spacing gives the single-node load."""
+    if not radius_m > 0:
+        raise vc.ParameterError(f"probe radius {radius_m} m must be positive")
+    x = problem.mesh.points
+    surf = problem.surface_nodes()
+    d = np.linalg.norm(x[surf] - x[int(node)], axis=1)
+    inside = d < radius_m
+    nodes, d = surf[inside], d[inside]
+    if int(node) not in nodes.tolist():
+        raise vc.BoundaryConditionError(f"probe node {node} is not a free surface node of the problem")
+    w = nodal_areas(x, problem.boundary_faces())[nodes] * (1.0 - (d / radius_m) ** 2)
+    w /= w.sum()
+    order = np.argsort(nodes)
+    return tuple((int(a), float(v)) for a, v in zip(nodes[order], w[order]))
+
+
+def region_nodes(problem: OrganProblem, spec: Any, units: str = "mm") -> tuple[NDArray[np.int64], dict[str, Any]]:
+    """The free surface nodes of a region table, and the table as resolved (for provenance).
+
+    ``spec`` is a ``viscera.regions.select`` table in ``units`` (e.g. ``{"sphere": {"centre":
+    [x, y, z], "radius": 30}}``), or ``None`` for the whole free surface. Here a sphere's
+    ``centre`` may also be ``"top"`` (``viscera.regions.top_surface_node``) or a node index
+    ``{"node": i}``; the resolved table has the coordinates. Nodes outside the free surface
+    (interior, fixed) are dropped.
+
+    Returns:
+        ``(nodes, resolved)``: sorted node indices (at least one, else ``BoundaryConditionError``)
+        and ``{"spec": the table as given, "select": the table given to regions.select,
+        "units": units, "centre_node": the centre node or None}``.
+    """
+    from viscera import regions
+    from viscera.units import length_scale
+
+    free_surface = problem.surface_nodes()
+    if spec is None:
+        return free_surface, {"spec": None, "select": {"surface": True}, "units": units, "centre_node": None}
+    if not isinstance(spec, dict):
+        raise vc.ParameterError(f"a region must be a table such as {{'sphere': {{'centre': 'top', 'radius': 30}}}} "
+                                f"(lengths in {units}), got {spec!r}")
+    sel = {k: (dict(v) if isinstance(v, dict) else v) for k, v in spec.items()}
+    centre_node = None
+    sphere = sel.get("sphere")
+    if isinstance(sphere, dict):
+        c = sphere.get("centre")
+        if c == "top":
+            centre_node = regions.top_surface_node(problem.mesh)
+        elif isinstance(c, dict) and set(c) == {"node"}:
+            centre_node = int(c["node"])
+        if centre_node is not None:
+            sphere["centre"] = [float(v) for v in problem.mesh.points[centre_node] / length_scale(units)]
+    try:
+        nodes = regions.select(problem.mesh, sel, units=units)
+    except ValueError as e:
+        raise vc.ParameterError(str(e)) from None
+    nodes = np.intersect1d(nodes, free_surface)
+    if nodes.size == 0:
+        raise vc.BoundaryConditionError(f"region {spec!r} holds no free surface node: enlarge it or move it "
+                                        "away from the fixed ends")
+    return nodes.astype(np.int64), {"spec": spec, "select": sel, "units": units, "centre_node": centre_node}
 
 
 def _frame(n: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:

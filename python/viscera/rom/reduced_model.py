@@ -199,8 +199,18 @@ class ReducedModel:
         rows = (3 * self.surface_nodes[:, None] + np.arange(3)).ravel()
         return (self.basis[rows] @ np.asarray(xi, dtype=np.float64)).reshape(-1, 3)
 
+    def runtime_nodes(self) -> NDArray[np.int64]:
+        """Every node of the surface triangles, free and fixed, sorted: the surface rows of the
+        native runtime (:meth:`runtime`) and of its loop's ``snapshot()``.
+
+        The runtime needs every triangle corner among its surface nodes; the fixed ones have zero
+        basis rows, so they never move (a probe pressed on them meets the rigid support).
+        """
+        return np.unique(np.asarray(self.surface_triangles, dtype=np.int64))
+
     def runtime(self):
-        """The native real-time loop, ``viscera._core.ReducedRuntime``, built from this model.
+        """The native real-time loop, ``viscera._core.ReducedRuntime``, built from this model on
+        :meth:`runtime_nodes`.
 
         The per-surface-node creep terms ``(s, K, 2)`` come from the nearest recorded creep node
         (all zero, i.e. no creep, without a creep table).
@@ -211,12 +221,13 @@ class ReducedModel:
             raise RuntimeError("this build of viscera._core has no ReducedRuntime (the native real-time loop); "
                                "rebuild the extension from a source tree that has it, or use "
                                "ReducedModel.solve from Python") from None
+        nodes = self.runtime_nodes()
         if self.creep is not None:
-            terms = self.creep.terms_for(self.surface_nodes, self.points)
+            terms = self.creep.terms_for(nodes, self.points)
         else:
-            terms = np.zeros((self.surface_nodes.size, 1, 2))
+            terms = np.zeros((nodes.size, 1, 2))
             terms[:, :, 1] = 1.0  # a = 0: no creep; theta only has to be positive
-        return ReducedRuntime(self.basis, self.k_r, self.points, self.surface_nodes, self.surface_triangles,
+        return ReducedRuntime(self.basis, self.k_r, self.points, nodes, self.surface_triangles,
                               np.ascontiguousarray(terms, dtype=np.float64), self.fixed)
 
     # -- file -----------------------------------------------------------------------------------
