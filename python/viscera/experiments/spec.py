@@ -326,55 +326,42 @@ def dumps_toml(doc: dict[str, dict[str, Any]]) -> str:
 # ----------------------------------------------------------------------------------------------
 # Built-in experiments (usable by name instead of a path)
 
+# The paper's set-up, shared by the built-ins: both ends of the default liver fixed, the top
+# surface node loaded, the liver law and Prony series on T4ANP elements, held 20 s.
+_PAPER_SETUP = """
+[experiment]
+kind = "{kind}"
+name = "{name}"
+description = "{description}"
+duration_s = 20.0
+dt_s = 0.25
+[mesh]
+phantom = 0
+[material]
+preset = "liver"
+element = "tet4anp"
+[boundary]
+fixed = {{ ends = 0.1 }}
+[load]
+node = {{ nearest_surface = "top" }}
+direction = [0.0, 0.0, -1.0]
+{load}
+[record]
+roi_radius_mm = 15.0
+roi_max_nodes = 3
+fields_every = 4
+checkpoint_every = 10
+"""
+
 BUILTINS: dict[str, str] = {
-    "paper-creep": """
-[experiment]
-kind = "creep"
-name = "paper-creep"
-description = "The founding paper's creep test (its Figure 2): both ends of the liver fixed, 1 N at a top surface node, held 20 s"
-duration_s = 20.0
-dt_s = 0.25
-[mesh]
-phantom = 0
-[material]
-preset = "liver"
-element = "tet4anp"
-[boundary]
-fixed = { ends = 0.1 }
-[load]
-node = { nearest_surface = "top" }
-direction = [0.0, 0.0, -1.0]
-force_N = 1.0
-[record]
-roi_radius_mm = 15.0
-roi_max_nodes = 3
-fields_every = 4
-checkpoint_every = 10
-""",
-    "paper-relaxation": """
-[experiment]
-kind = "relaxation"
-name = "paper-relaxation"
-description = "Relaxation on the paper's set-up: both ends of the liver fixed, a top surface node pushed 5 mm down at t = 0 and held 20 s"
-duration_s = 20.0
-dt_s = 0.25
-[mesh]
-phantom = 0
-[material]
-preset = "liver"
-element = "tet4anp"
-[boundary]
-fixed = { ends = 0.1 }
-[load]
-node = { nearest_surface = "top" }
-direction = [0.0, 0.0, -1.0]
-displacement_mm = 5.0
-[record]
-roi_radius_mm = 15.0
-roi_max_nodes = 3
-fields_every = 4
-checkpoint_every = 10
-""",
+    "paper-creep": _PAPER_SETUP.format(
+        kind="creep", name="paper-creep", load="force_N = 1.0",
+        description="The founding paper's creep test (its Figure 2): both ends of the liver fixed, "
+                    "1 N at a top surface node, held 20 s"),
+    "paper-relaxation": _PAPER_SETUP.format(
+        kind="relaxation", name="paper-relaxation", load="displacement_mm = 5.0",
+        description="Relaxation on the paper's set-up: both ends of the liver fixed, a top surface node "
+                    "pushed 5 mm down at t = 0 and held 20 s"),
 }
 
 
