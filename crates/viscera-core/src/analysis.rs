@@ -10,6 +10,7 @@
 
 use crate::assembly::global::{evaluate, positions, Evaluation, Visc};
 use crate::error::{Error, Result};
+use crate::interaction::Interaction;
 use crate::material::Mat3;
 use crate::model::Model;
 use crate::params::{DynamicParams, ElasticLimit};
@@ -43,7 +44,7 @@ impl Solver {
         while lambda < 1.0 - 1e-12 {
             let target_l = (lambda + dl).min(1.0);
             let target = StepTarget { t, lambda: target_l, visc: ViscMode::Elastic(limit), dynamic: None };
-            match self.newton(model, state, target, &mut u) {
+            match self.newton(model, state, target, None, &mut u) {
                 Ok(info) => {
                     state.u.copy_from_slice(&u);
                     state.response = Response::Elastic(limit);
@@ -86,7 +87,7 @@ impl Solver {
         if state.t == 0.0 && state.ramp_lambda < 1.0 && ramp_steps > 0 && !self.ramp(model, state, ramp_steps, &mut u, &mut observer)? {
             return Ok(());
         }
-        self.march(model, state, t_end, dt, None, &mut u, &mut observer)
+        self.march(model, state, t_end, dt, None, None, &mut u, &mut observer)
     }
 
     /// Implicit dynamics (Newmark, consistent mass, optional Rayleigh damping) from the state's
@@ -111,7 +112,31 @@ impl Solver {
             self.initial_acceleration(model, state)?;
         }
         let mut u = Vec::new();
-        self.march(model, state, t_end, dt, Some(params), &mut u, &mut observer)
+        self.march(model, state, t_end, dt, Some(params), None, &mut u, &mut observer)
+    }
+
+    /// One quasi-static step of length `dt` [s] from the state's time, carrying the QLV history,
+    /// with `interaction` (probe contact, extra nodal forces) added to the model's own loads for
+    /// this step only (see [`crate::interaction`]); the model's loads follow their time functions
+    /// (no instantaneous ramp). A step that fails is cut back into substeps of the same interval
+    /// (at most `NewtonParams::max_cutbacks` halvings); on an error the state is left at the last
+    /// converged substep (consistent, so stepping can go on). Returns the iterations and residuals
+    /// of all substeps.
+    pub fn step_quasi_static(&mut self, model: &Model, state: &mut State, dt: f64, interaction: &Interaction) -> Result<StepInfo> {
+        state.check(model)?;
+        check_time(state.t, state.t + dt, dt)?;
+        interaction.validate(model)?;
+        self.bind(model);
+        let mut u = Vec::new();
+        let mut total = StepInfo::default();
+        let extra = (!interaction.is_empty()).then_some(interaction);
+        let t_end = state.t + dt;
+        self.march(model, state, t_end, dt, None, extra, &mut u, &mut |_: &State, info: &StepInfo| {
+            total.iterations += info.iterations;
+            total.residuals.extend_from_slice(&info.residuals);
+            true
+        })?;
+        Ok(total)
     }
 
     fn ramp<F: FnMut(&State, &StepInfo) -> bool>(
@@ -127,7 +152,7 @@ impl Solver {
         while lambda < 1.0 - 1e-12 {
             let target_l = (lambda + dl).min(1.0);
             let target = StepTarget { t: state.t, lambda: target_l, visc: ViscMode::History { dt: 0.0 }, dynamic: None };
-            match self.newton(model, state, target, u) {
+            match self.newton(model, state, target, None, u) {
                 Ok(info) => {
                     self.commit(model, state, u, state.t, 0.0, None);
                     lambda = target_l;
@@ -158,6 +183,7 @@ impl Solver {
         t_end: f64,
         dt: f64,
         dynamic: Option<DynamicParams>,
+        extra: Option<&Interaction>,
         u: &mut Vec<f64>,
         observer: &mut F,
     ) -> Result<()> {
@@ -174,7 +200,7 @@ impl Solver {
                 visc: ViscMode::History { dt: step },
                 dynamic: dynamic.map(|params| Dyn { dt: step, params }),
             };
-            match self.newton(model, state, target, u) {
+            match self.newton(model, state, target, extra, u) {
                 Ok(info) => {
                     let newmark = dynamic.map(|p| (p, step));
                     self.commit(model, state, u, t_new, step, newmark);

@@ -1,5 +1,6 @@
-//! The real-time runtime: a native thread stepping a reduced model at a fixed rate, lock-free
-//! channels for probe input and published snapshots, self-measurement, and the haptic UDP server.
+//! The real-time runtime: a native thread stepping a reduced model at a fixed rate (or the full
+//! model as fast as it goes, for side-by-side comparison), lock-free channels for probe input and
+//! published snapshots, self-measurement, and the haptic UDP server.
 //!
 //! ```no_run
 //! use std::sync::Arc;
@@ -17,10 +18,12 @@
 
 mod buffer;
 pub mod haptics;
+mod online;
 mod runner;
 mod stats;
 
 pub use buffer::{triple_buffer, Reader, Writer};
 pub use haptics::{ForceMessage, HapticCounters, PoseMessage};
+pub use online::LoopModel;
 pub use runner::{LoopParams, ProbeInput, RealtimeLoop, Snapshot, MAX_RATE_HZ};
 pub use stats::LoopStats;

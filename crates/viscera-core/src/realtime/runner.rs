@@ -1,6 +1,6 @@
-//! The fixed-rate loop: a native thread stepping a [`ReducedRuntime`] on an absolute-deadline
-//! clock, fed and read through triple buffers so it never waits for Python, rendering or the
-//! network.
+//! The loop: a native thread stepping a [`LoopModel`] (the reduced runtime or the full model) on
+//! an absolute-deadline clock, fed and read through triple buffers so it never waits for Python,
+//! rendering or the network.
 //!
 //! Schedule: slot k starts at t0 + k P (P = 1 / rate). The thread sleeps until shortly before the
 //! slot (`LoopParams::spin`) and spins the rest, steps, publishes, and records the step time. A
@@ -8,6 +8,12 @@
 //! per second), and the next step starts at the next slot boundary after the overrun, skipping the
 //! missed slots rather than drifting; that step covers the skipped slots (its dt is their total),
 //! so simulated time stays locked to wall time.
+//!
+//! Free-running (`rate_hz = 0`, for the full model, which cannot hold a haptic rate): no slots and
+//! no deadlines; each step starts as soon as the last one ended (after yielding the core once)
+//! and covers the wall time since the previous step's start, capped at the model's `max_dt`. The
+//! achieved rate is reported; deadline misses stay zero because there are no deadlines. (A full
+//! model can also be given a rate it reaches, e.g. 20 Hz, and its misses then count against it.)
 
 use std::net::SocketAddr;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -17,9 +23,10 @@ use std::time::{Duration, Instant};
 
 use super::buffer::{triple_buffer, Reader, Writer};
 use super::haptics::{bind_socket, HapticCounters, HapticServer};
+use super::online::{LoopModel, LoopState};
 use super::stats::{LoopStats, StatsCell};
 use crate::error::{Error, Result};
-use crate::rom::{Probe, ReducedRuntime, RomState};
+use crate::rom::Probe;
 
 /// Highest rate the loop accepts [Hz] (a 10 us period; above this the clock itself dominates).
 pub const MAX_RATE_HZ: f64 = 100_000.0;
@@ -27,7 +34,8 @@ pub const MAX_RATE_HZ: f64 = 100_000.0;
 /// Loop settings; each field gives its default, range and unit.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LoopParams {
-    /// Step rate [Hz]. Default 1000, range (0, 100000].
+    /// Step rate [Hz]. Default 1000, range (0, 100000], or 0 for free-running (as fast as the
+    /// model goes, see the module documentation; never with real-time priority).
     pub rate_hz: f64,
     /// Probe sphere radius [m]. Default 0.006, range (0, 1].
     pub probe_radius: f64,
@@ -65,9 +73,9 @@ impl Default for LoopParams {
 impl LoopParams {
     /// Checks ranges.
     pub fn validate(&self) -> Result<()> {
-        if !(self.rate_hz.is_finite() && self.rate_hz > 0.0 && self.rate_hz <= MAX_RATE_HZ) {
+        if !(self.rate_hz == 0.0 || (self.rate_hz.is_finite() && self.rate_hz > 0.0 && self.rate_hz <= MAX_RATE_HZ)) {
             return Err(Error::Parameter(format!(
-                "rate_hz = {} must lie in (0, {MAX_RATE_HZ}] steps per second",
+                "rate_hz = {} must lie in (0, {MAX_RATE_HZ}] steps per second, or be 0 for free-running",
                 self.rate_hz
             )));
         }
@@ -80,11 +88,11 @@ impl LoopParams {
             }
         }
         check_scale(self.force_scale)?;
-        if !(self.spin_s.is_finite() && self.spin_s >= 0.0 && self.spin_s <= 1.0 / self.rate_hz) {
+        let period = if self.rate_hz > 0.0 { 1.0 / self.rate_hz } else { f64::INFINITY };
+        if !(self.spin_s.is_finite() && self.spin_s >= 0.0 && self.spin_s <= period) {
             return Err(Error::Parameter(format!(
-                "spin_s = {} must lie in [0, 1/rate_hz = {}] seconds",
-                self.spin_s,
-                1.0 / self.rate_hz
+                "spin_s = {} must lie in [0, 1/rate_hz = {period}] seconds",
+                self.spin_s
             )));
         }
         Ok(())
@@ -127,7 +135,7 @@ pub struct Snapshot {
     pub time: f64,
     /// Step counter (0 before the first step).
     pub seq: u64,
-    /// Surface positions (3s, node order of `ReducedRuntime::surface_nodes`) [m].
+    /// Surface positions (3s, node order of `LoopModel::surface_nodes`) [m].
     pub surface_positions: Vec<f64>,
     /// Reaction force on the probe (physical, unscaled) [N].
     pub probe_force: [f64; 3],
@@ -194,8 +202,8 @@ impl Shared {
 
 /// Everything the loop thread owns while it runs (handed back when it stops).
 struct Core {
-    runtime: Arc<ReducedRuntime>,
-    state: RomState,
+    runtime: LoopModel,
+    state: LoopState,
     input: Reader<ProbeInput>,
     output: Writer<Snapshot>,
     forces: Writer<ForceSample>,
@@ -216,9 +224,9 @@ fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
     m.lock().unwrap_or_else(PoisonError::into_inner)
 }
 
-/// A real-time loop over one reduced model; see the module documentation.
+/// A real-time loop over one online model (reduced or full); see the module documentation.
 pub struct RealtimeLoop {
-    runtime: Arc<ReducedRuntime>,
+    runtime: LoopModel,
     params: LoopParams,
     shared: Arc<Shared>,
     input: Arc<Mutex<InputSide>>,
@@ -229,8 +237,10 @@ pub struct RealtimeLoop {
 }
 
 impl RealtimeLoop {
-    /// A stopped loop over `runtime` at rest; `start` launches the thread.
-    pub fn new(runtime: Arc<ReducedRuntime>, params: LoopParams) -> Result<Self> {
+    /// A stopped loop over `runtime` (an `Arc<ReducedRuntime>`, an `Arc<FullRuntime>` or a
+    /// [`LoopModel`]) at rest; `start` launches the thread.
+    pub fn new(runtime: impl Into<LoopModel>, params: LoopParams) -> Result<Self> {
+        let runtime: LoopModel = runtime.into();
         params.validate()?;
         let stiffness = params
             .contact_stiffness
@@ -243,8 +253,7 @@ impl RealtimeLoop {
         };
         let (iw, ir) = triple_buffer(idle);
         let state = runtime.new_state();
-        let mut surface = vec![0.0; 3 * runtime.n_surface()];
-        runtime.surface_positions(&state, &mut surface)?;
+        let surface = runtime.reference_surface().to_vec();
         let (ow, or) = triple_buffer(Snapshot {
             time: 0.0,
             seq: 0,
@@ -289,7 +298,7 @@ impl RealtimeLoop {
     }
 
     /// The model being stepped.
-    pub fn runtime(&self) -> &Arc<ReducedRuntime> {
+    pub fn runtime(&self) -> &LoopModel {
         &self.runtime
     }
     /// The settings the loop was made with.
@@ -468,8 +477,7 @@ impl Drop for RealtimeLoop {
 
 impl Core {
     fn reset(&mut self) {
-        // new_state of the same runtime cannot mismatch
-        self.state = self.runtime.new_state();
+        self.runtime.reset(&mut self.state);
         self.seq = 0;
         let snap = self.output.back_mut();
         snap.surface_positions.copy_from_slice(self.runtime.reference_surface());
@@ -489,15 +497,16 @@ impl Core {
             radius: input.radius,
             stiffness: self.stiffness,
         });
+        let dt = self.runtime.max_dt().map_or(dt, |m| dt.min(m));
         // Inputs are validated where they are written, so a failing step means a broken state.
         let out = self.runtime.step(&mut self.state, probe.as_ref(), dt).ok();
         let finite = out
             .as_ref()
             .is_some_and(|o| o.probe_force.iter().all(|v| v.is_finite()))
-            && self.state.xi().iter().all(|v| v.is_finite());
+            && LoopModel::is_finite(&self.state);
         if !finite {
             // Recoverable: back to rest, counted.
-            self.state = self.runtime.new_state();
+            self.runtime.reset(&mut self.state);
             shared.stats.record_recovery();
         }
         let out = out.filter(|_| finite).unwrap_or_default();
@@ -508,7 +517,7 @@ impl Core {
         let snap = self.output.back_mut();
         // Same runtime, right length: cannot fail.
         let _ = self.runtime.surface_positions(&self.state, &mut snap.surface_positions);
-        snap.time = self.state.time();
+        snap.time = LoopModel::time(&self.state);
         snap.seq = self.seq;
         snap.probe_force = out.probe_force;
         snap.contacts = out.contacts;
@@ -517,7 +526,7 @@ impl Core {
         self.output.publish();
         *self.forces.back_mut() = ForceSample {
             seq: self.seq,
-            time: self.state.time(),
+            time: LoopModel::time(&self.state),
             force: out.probe_force,
             contacts: out.contacts,
             pose_seq: input.pose_seq,
@@ -539,8 +548,82 @@ fn wait_until(target: Instant, spin: Duration) {
     }
 }
 
+/// Publishes the achieved rate: over the last complete second, or the running average before the
+/// first second completes.
+struct RateMeter {
+    t0: Instant,
+    window_start: Instant,
+    window_steps: u64,
+    run_steps: u64,
+    have_window: bool,
+}
+
+impl RateMeter {
+    fn new(t0: Instant) -> Self {
+        Self {
+            t0,
+            window_start: t0,
+            window_steps: 0,
+            run_steps: 0,
+            have_window: false,
+        }
+    }
+
+    /// One step ended at `end`; `min_span` [s] bounds the running average's time span from below.
+    fn tick(&mut self, end: Instant, shared: &Shared, min_span: f64) {
+        self.window_steps += 1;
+        self.run_steps += 1;
+        let in_window = end - self.window_start;
+        if in_window >= Duration::from_secs(1) {
+            shared.stats.set_rate(self.window_steps as f64 / in_window.as_secs_f64());
+            self.window_start = end;
+            self.window_steps = 0;
+            self.have_window = true;
+        } else if !self.have_window {
+            let since = (end - self.t0).as_secs_f64().max(min_span);
+            shared.stats.set_rate(self.run_steps as f64 / since);
+        }
+    }
+}
+
 /// The loop thread's body; returns the core when asked to stop.
-fn run(mut core: Box<Core>, shared: &Shared, params: &LoopParams) -> Box<Core> {
+fn run(core: Box<Core>, shared: &Shared, params: &LoopParams) -> Box<Core> {
+    if params.rate_hz == 0.0 {
+        return run_free(core, shared);
+    }
+    run_fixed(core, shared, params)
+}
+
+/// Free-running: step after step, each covering the wall time since the previous one started
+/// (capped by the model), at normal priority (a thread that never sleeps must not be SCHED_FIFO).
+fn run_free(mut core: Box<Core>, shared: &Shared) -> Box<Core> {
+    shared.elevated.store(false, Ordering::Relaxed);
+    let mut last = Instant::now();
+    let mut meter = RateMeter::new(last);
+    while !shared.stop.load(Ordering::Relaxed) {
+        if shared.reset.swap(false, Ordering::Relaxed) {
+            core.reset();
+            shared.stats.clear();
+            last = Instant::now();
+            meter = RateMeter::new(last);
+        }
+        let begin = Instant::now();
+        // At least 1 us: the very first step follows the start almost at once.
+        let dt = (begin - last).as_secs_f64().max(1e-6);
+        last = begin;
+        core.step(shared, dt);
+        let end = Instant::now();
+        shared.stats.record_step(end - begin);
+        meter.tick(end, shared, 0.0);
+        // Let the API, the viewer and the haptic server in between two long steps.
+        std::thread::yield_now();
+    }
+    shared.running.store(false, Ordering::Relaxed);
+    core
+}
+
+/// Fixed rate on the absolute-deadline clock.
+fn run_fixed(mut core: Box<Core>, shared: &Shared, params: &LoopParams) -> Box<Core> {
     let elevated = params.realtime_priority && priority::raise();
     shared.elevated.store(elevated, Ordering::Relaxed);
     let period = Duration::from_secs_f64(1.0 / params.rate_hz);
@@ -550,10 +633,7 @@ fn run(mut core: Box<Core>, shared: &Shared, params: &LoopParams) -> Box<Core> {
     let mut slot: u64 = 0;
     let mut last_slot: Option<u64> = None;
     // Rate window and overrun log.
-    let mut window_start = t0;
-    let mut window_steps: u64 = 0;
-    let mut have_window = false;
-    let mut run_steps: u64 = 0;
+    let mut meter = RateMeter::new(t0);
     let mut last_log = t0;
     let mut logged_misses = shared.stats.misses();
     let mut worst = Duration::ZERO;
@@ -564,10 +644,7 @@ fn run(mut core: Box<Core>, shared: &Shared, params: &LoopParams) -> Box<Core> {
             t0 = Instant::now();
             slot = 0;
             last_slot = None;
-            window_start = t0;
-            window_steps = 0;
-            have_window = false;
-            run_steps = 0;
+            meter = RateMeter::new(t0);
             logged_misses = 0;
         }
         let slot_start = t0 + period.mul_f64(slot as f64);
@@ -590,19 +667,7 @@ fn run(mut core: Box<Core>, shared: &Shared, params: &LoopParams) -> Box<Core> {
         } else {
             slot += 1;
         }
-        // Rate over the last complete second (running average before the first completes).
-        window_steps += 1;
-        run_steps += 1;
-        let in_window = end - window_start;
-        if in_window >= Duration::from_secs(1) {
-            shared.stats.set_rate(window_steps as f64 / in_window.as_secs_f64());
-            window_start = end;
-            window_steps = 0;
-            have_window = true;
-        } else if !have_window {
-            let since = (end - t0).as_secs_f64().max(period_s);
-            shared.stats.set_rate(run_steps as f64 / since);
-        }
+        meter.tick(end, shared, period_s);
         if params.log_overruns && end - last_log >= Duration::from_secs(1) {
             let misses = shared.stats.misses();
             if misses > logged_misses {

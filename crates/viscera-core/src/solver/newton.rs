@@ -7,6 +7,7 @@ use std::time::Instant;
 
 use crate::assembly::global::{evaluate, Evaluation, Visc};
 use crate::error::{Error, Result};
+use crate::interaction::{Interaction, ProbeContact};
 use crate::material::Mat3;
 use crate::model::Model;
 use crate::params::{DynamicParams, ElasticLimit, NewtonParams};
@@ -100,7 +101,16 @@ impl Solver {
 
     /// Solves one step from the converged `state` to `target`; on success `u` holds the new
     /// displacements and `self.eval` the evaluation there. `state` itself is not modified.
-    pub(crate) fn newton(&mut self, model: &Model, state: &State, target: StepTarget, u: &mut Vec<f64>) -> Result<StepInfo> {
+    /// `extra` adds its nodal force to f_ext and its probe contact to the residual and tangent
+    /// (see `crate::interaction`).
+    pub(crate) fn newton(
+        &mut self,
+        model: &Model,
+        state: &State,
+        target: StepTarget,
+        extra: Option<&Interaction>,
+        u: &mut Vec<f64>,
+    ) -> Result<StepInfo> {
         self.params.validate()?;
         let n = model.n_dofs();
         let fp = &model.free;
@@ -131,6 +141,14 @@ impl Solver {
 
         self.f_ext.resize(n, 0.0);
         model.external_force(target.t, target.lambda, &mut self.f_ext);
+        if let Some(x) = extra.filter(|x| !x.force.is_empty()) {
+            for (f, g) in self.f_ext.iter_mut().zip(&x.force) {
+                *f += g;
+            }
+        }
+        let contact = extra.and_then(|x| x.contact.as_ref());
+        // Evaluations that include contact tangents are not the model's alone: never cached.
+        let cacheable = visc.is_none() && contact.is_none();
 
         // Newmark constants: a = c0 (u - u_n) - c1 v_n - c2 a_n;  v = v_n + dt((1-g) a_n + g a).
         let newmark = target.dynamic.map(|d| {
@@ -146,13 +164,13 @@ impl Solver {
         let du_c: Vec<f64> = (0..n).map(|d| if model.constrained[d] { u_pres[d] - u[d] } else { 0.0 }).collect();
         let has_du_c = du_c.iter().any(|&x| x != 0.0);
 
-        let reusable = visc.is_none() && self.eval_u.as_deref() == Some(&u[..]) && self.eval.k.len() == model.nnz();
+        let reusable = cacheable && self.eval_u.as_deref() == Some(&u[..]) && self.eval.k.len() == model.nnz();
         if !reusable {
             self.eval_u = None;
             let t_asm = Instant::now();
             evaluate(model, u, visc, true, target.t, &mut self.eval)?;
             self.lin.timings.assembly += t_asm.elapsed().as_secs_f64();
-            if visc.is_none() {
+            if cacheable {
                 self.eval_u = Some(u.clone());
             }
         }
@@ -170,7 +188,7 @@ impl Solver {
         loop {
             // Residual on all dofs (reactions on constrained ones), and its free part.
             let resid_u: &[f64] = u;
-            let (norm, reference) = self.residual(model, state, resid_u, newmark, &mut r);
+            let (norm, reference) = self.residual(model, state, resid_u, newmark, contact, &mut r);
             info.residuals.push(norm);
             if std::env::var("VISCERA_DEBUG").is_ok() {
                 eprintln!("it {} norm {norm:.3e} ref {reference:.3e}", info.iterations);
@@ -212,6 +230,10 @@ impl Solver {
                         info.iterations, norm, tol
                     ),
                 });
+            }
+            // Contact tangent k n n^T of the active nodes (self.eval is fresh at every iteration).
+            if let Some(c) = contact {
+                c.add_tangent(model, u, &mut self.eval.k);
             }
             // Effective tangent values (dynamics adds mass and damping terms).
             let k_eff: Vec<f64>;
@@ -281,7 +303,7 @@ impl Solver {
                 if self.params.line_search && !first && !corrected && r0_dot < 0.0 {
                     std::mem::swap(&mut self.eval, &mut self.trial);
                     let mut rt = vec![0.0; n];
-                    self.residual(model, state, &trial_u, newmark, &mut rt);
+                    self.residual(model, state, &trial_u, newmark, contact, &mut rt);
                     std::mem::swap(&mut self.eval, &mut self.trial);
                     let rs: f64 = fp.free.iter().zip(&rhs).map(|(&d, x)| rt[d] * x).sum();
                     let ratio = rs / r0_dot;
@@ -304,7 +326,7 @@ impl Solver {
             }
             std::mem::swap(&mut self.eval, &mut self.trial);
             std::mem::swap(u, &mut trial_u);
-            match (&mut self.eval_u, visc.is_none()) {
+            match (&mut self.eval_u, cacheable) {
                 (Some(eu), true) => eu.copy_from_slice(u),
                 (eu, true) => *eu = Some(u.clone()),
                 (eu, false) => *eu = None,
@@ -313,19 +335,23 @@ impl Solver {
         }
     }
 
-    /// Full residual r = f_int [+ M a + C v] - f_ext (3N) using `self.eval` at `u`; returns the
-    /// free-dof norm and the reference force norm for the relative tolerance.
+    /// Full residual r = f_int [+ M a + C v] - f_ext [- f_contact(u)] (3N) using `self.eval` at
+    /// `u`; returns the free-dof norm and the reference force norm for the relative tolerance.
     fn residual(
         &self,
         model: &Model,
         state: &State,
         u: &[f64],
         newmark: Option<(f64, f64, f64, f64, f64, DynamicParams)>,
+        contact: Option<&ProbeContact>,
         r: &mut [f64],
     ) -> (f64, f64) {
         let n = model.n_dofs();
         for d in 0..n {
             r[d] = self.eval.f_int[d] - self.f_ext[d];
+        }
+        if let Some(c) = contact {
+            c.add_force(model, u, -1.0, r);
         }
         let mut inertia_norm = 0.0;
         if let Some((c0, c1, c2, g, dt, p)) = newmark {

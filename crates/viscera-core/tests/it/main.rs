@@ -4,6 +4,7 @@ mod common;
 
 mod analysis;
 mod element;
+mod interaction;
 mod locking;
 mod material;
 mod mesh;

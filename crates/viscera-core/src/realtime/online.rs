@@ -1,0 +1,145 @@
+//! The models a [`RealtimeLoop`](super::RealtimeLoop) can step: the reduced runtime (1 kHz and
+//! more) or the full nonlinear model (at whatever rate it reaches), behind one enum so the loop,
+//! its snapshots and the haptic server are the same for both.
+
+use std::sync::Arc;
+
+use crate::error::Result;
+use crate::rom::{FullRuntime, FullState, Probe, ReducedRuntime, RomState, StepOutput};
+
+/// An online model for the loop; build it with `From` (`Arc<ReducedRuntime>` or
+/// `Arc<FullRuntime>`).
+#[derive(Debug, Clone)]
+pub enum LoopModel {
+    /// The reduced model ([`ReducedRuntime`]).
+    Reduced(Arc<ReducedRuntime>),
+    /// The full nonlinear model ([`FullRuntime`]).
+    Full(Arc<FullRuntime>),
+}
+
+impl From<Arc<ReducedRuntime>> for LoopModel {
+    fn from(r: Arc<ReducedRuntime>) -> Self {
+        Self::Reduced(r)
+    }
+}
+
+impl From<Arc<FullRuntime>> for LoopModel {
+    fn from(r: Arc<FullRuntime>) -> Self {
+        Self::Full(r)
+    }
+}
+
+/// The state of a [`LoopModel`].
+#[derive(Debug)]
+pub(crate) enum LoopState {
+    Reduced(Box<RomState>),
+    Full(Box<FullState>),
+}
+
+impl LoopModel {
+    /// "reduced" or "full".
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Self::Reduced(_) => "reduced",
+            Self::Full(_) => "full",
+        }
+    }
+    /// Number of surface nodes s.
+    pub fn n_surface(&self) -> usize {
+        match self {
+            Self::Reduced(r) => r.n_surface(),
+            Self::Full(r) => r.n_surface(),
+        }
+    }
+    /// Surface node indices (s): the row order of the snapshots' surface positions.
+    pub fn surface_nodes(&self) -> &[usize] {
+        match self {
+            Self::Reduced(r) => r.surface_nodes(),
+            Self::Full(r) => r.surface_nodes(),
+        }
+    }
+    /// Reference surface positions X_s (3s) [m].
+    pub fn reference_surface(&self) -> &[f64] {
+        match self {
+            Self::Reduced(r) => r.reference_surface(),
+            Self::Full(r) => r.reference_surface(),
+        }
+    }
+    /// The model's default penalty stiffness [N/m].
+    pub fn default_contact_stiffness(&self) -> f64 {
+        match self {
+            Self::Reduced(r) => r.default_contact_stiffness(),
+            Self::Full(r) => r.default_contact_stiffness(),
+        }
+    }
+    /// The longest step the loop gives the model [s] (None: no cap, the reduced model's exact
+    /// creep recurrence takes any dt).
+    pub fn max_dt(&self) -> Option<f64> {
+        match self {
+            Self::Reduced(_) => None,
+            Self::Full(r) => Some(r.params().max_dt),
+        }
+    }
+
+    pub(crate) fn new_state(&self) -> LoopState {
+        match self {
+            Self::Reduced(r) => LoopState::Reduced(Box::new(r.new_state())),
+            Self::Full(r) => LoopState::Full(Box::new(r.new_state())),
+        }
+    }
+
+    /// Back to rest at t = 0, keeping the state's memory (the full model's solver workspace).
+    pub(crate) fn reset(&self, st: &mut LoopState) {
+        let kept = match (self, &mut *st) {
+            (Self::Full(r), LoopState::Full(s)) => r.reset(s).is_ok(),
+            _ => false,
+        };
+        if !kept {
+            *st = self.new_state();
+        }
+    }
+
+    pub(crate) fn step(
+        &self,
+        st: &mut LoopState,
+        probe: Option<&Probe>,
+        dt: f64,
+    ) -> Result<StepOutput> {
+        match (self, st) {
+            (Self::Reduced(r), LoopState::Reduced(s)) => r.step(s, probe, dt),
+            (Self::Full(r), LoopState::Full(s)) => r.step(s, probe, dt),
+            (_, st) => {
+                // Cannot happen (states come from new_state of the same model); recover anyway.
+                *st = self.new_state();
+                Err(crate::Error::StateMismatch(
+                    "loop state of another model kind; reset".into(),
+                ))
+            }
+        }
+    }
+
+    pub(crate) fn surface_positions(&self, st: &LoopState, out: &mut [f64]) -> Result<()> {
+        match (self, st) {
+            (Self::Reduced(r), LoopState::Reduced(s)) => r.surface_positions(s, out),
+            (Self::Full(r), LoopState::Full(s)) => r.surface_positions(s, out),
+            _ => Err(crate::Error::StateMismatch(
+                "loop state of another model kind".into(),
+            )),
+        }
+    }
+
+    pub(crate) fn time(st: &LoopState) -> f64 {
+        match st {
+            LoopState::Reduced(s) => s.time(),
+            LoopState::Full(s) => s.time(),
+        }
+    }
+
+    /// True if the state holds only finite numbers.
+    pub(crate) fn is_finite(st: &LoopState) -> bool {
+        match st {
+            LoopState::Reduced(s) => s.xi().iter().all(|v| v.is_finite()),
+            LoopState::Full(s) => s.state().displacement().iter().all(|v| v.is_finite()),
+        }
+    }
+}

@@ -1,0 +1,473 @@
+//! The full nonlinear model as an online model, beside [`ReducedRuntime`](super::ReducedRuntime):
+//! one quasi-static viscoelastic step per call with the spherical probe in penalty contact, so the
+//! real-time loop can step either and a viewer can switch between them row for row.
+//!
+//! | symbol | size   | field / meaning                                                       |
+//! |--------|--------|-----------------------------------------------------------------------|
+//! | model  |        | `FullRuntime::model`: mesh, material, Prony series, supports (no probe) |
+//! | s      |        | `FullRuntime::surface_nodes`: the surface rows, in the caller's order |
+//! | X_s    | 3s     | `FullRuntime::reference`: reference surface positions [m]            |
+//! | u      | 3N     | `FullState::state`: displacements and QLV variables ([`State`])      |
+//! | x_s    | 3s     | `FullState::x`: surface positions X_s + u_s after the last step [m]   |
+//!
+//! A step of length dt (stages in [`FullRuntime::step`]):
+//!
+//! ```text
+//! candidates  = { a in s : |x_a - p| < (1 + CONTACT_MARGIN) R },  n_a = (x_a - p)/|x_a - p|
+//! R(u) = f_int(u; QLV history, dt) - f_ext(t + dt) - sum_a k max(0, R - n_a.(x_a - p)) n_a = 0
+//! ```
+//!
+//! solved by Newton with line search and cut-back ([`Solver::step_quasi_static`], contact term as
+//! in [`crate::interaction`]); surface nodes that end inside the sphere without having been
+//! candidates are added and the step is redone (at most twice). The reaction on the probe is
+//! -sum_a f_a, the same definition as the reduced runtime's.
+
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+
+use super::runtime::{Probe, StepOutput, CONTACT_MARGIN, DEFAULT_STIFFNESS_FACTOR};
+use crate::assembly::global::{evaluate, Evaluation};
+use crate::error::{Error, Result};
+use crate::interaction::{Interaction, ProbeContact};
+use crate::model::Model;
+use crate::params::NewtonParams;
+use crate::solver::linear::LinearSolver;
+use crate::solver::Solver;
+use crate::state::State;
+
+/// Source of unique runtime identities (a state is only stepped by the runtime that made it).
+static NEXT_ID: AtomicU64 = AtomicU64::new(1);
+
+/// Surface nodes sampled for the default contact stiffness (evenly over the surface list).
+const STIFFNESS_SAMPLES: usize = 12;
+
+/// Settings of a [`FullRuntime`]; each field gives its default, range and unit.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FullRuntimeParams {
+    /// Longest step the real-time loop takes [s]: the wall time elapsed since the last step is
+    /// capped to it (so a stall does not produce one huge creep step). Default 0.05, range
+    /// (0, 10]. Direct calls of [`FullRuntime::step`] use their `dt` as given.
+    pub max_dt: f64,
+    /// Newton settings of each step. Default: 15 iterations, rtol 1e-6, line search, at most 3
+    /// cut-backs (a step that still fails keeps its last converged substep and reports
+    /// `converged = false`).
+    pub newton: NewtonParams,
+}
+
+impl Default for FullRuntimeParams {
+    fn default() -> Self {
+        Self {
+            max_dt: 0.05,
+            newton: NewtonParams {
+                max_iterations: 15,
+                rtol: 1e-6,
+                max_cutbacks: 3,
+                ..NewtonParams::default()
+            },
+        }
+    }
+}
+
+impl FullRuntimeParams {
+    /// Checks ranges.
+    pub fn validate(&self) -> Result<()> {
+        if !(self.max_dt.is_finite() && self.max_dt > 0.0 && self.max_dt <= 10.0) {
+            return Err(Error::Parameter(format!(
+                "max_dt = {} must lie in (0, 10] seconds (e.g. 0.05)",
+                self.max_dt
+            )));
+        }
+        self.newton.validate()
+    }
+}
+
+/// The immutable online full model (share with `Arc`; each [`FullState`] carries its own solver
+/// workspace).
+#[derive(Debug, Clone)]
+pub struct FullRuntime {
+    id: u64,
+    model: Arc<Model>,
+    surface_nodes: Vec<usize>,
+    triangles: Vec<[usize; 3]>,
+    reference: Vec<f64>,
+    /// Outward vertex normals of the reference surface (used when a node sits at the centre).
+    normals: Vec<[f64; 3]>,
+    params: FullRuntimeParams,
+    default_stiffness: f64,
+}
+
+/// The mutable state of a [`FullRuntime`]: the model's [`State`] plus the solver workspace and
+/// scratch of a step (droppable; sized once).
+#[derive(Debug)]
+pub struct FullState {
+    /// Displacements, QLV internal variables, time; written by the Newton stage.
+    state: State,
+    /// Newton workspace (keeps the symbolic factorisation across steps).
+    solver: Solver,
+    /// The state at the start of the step, for redoing it with missed contacts.
+    backup: State,
+    /// Surface positions x_s (3s) [m] of `state`; written after every step.
+    x: Vec<f64>,
+    /// Surface positions at the start of the step (3s) [m].
+    x_start: Vec<f64>,
+    /// The step's interaction (its buffers are reused).
+    interaction: Interaction,
+    runtime_id: u64,
+}
+
+impl FullState {
+    /// The model's state (displacements, QLV variables, time).
+    pub fn state(&self) -> &State {
+        &self.state
+    }
+    /// Time t [s].
+    pub fn time(&self) -> f64 {
+        self.state.time()
+    }
+    /// Solver timings accumulated since the state was made.
+    pub fn timings(&self) -> crate::Timings {
+        self.solver.timings()
+    }
+}
+
+impl FullRuntime {
+    /// The full model `model` stepped online with the probe touching `surface_nodes` (rows of
+    /// the surface positions, in this order; typically the same list as the reduced runtime's).
+    ///
+    /// Errors: an empty or repeated or out-of-range surface list ([`Error::Parameter`]), invalid
+    /// parameters, or a model whose initial tangent cannot be factorised.
+    pub fn new(
+        model: Arc<Model>,
+        surface_nodes: Vec<usize>,
+        params: FullRuntimeParams,
+    ) -> Result<Self> {
+        params.validate()?;
+        let n = model.mesh.n_nodes();
+        if surface_nodes.is_empty() {
+            return Err(Error::Parameter(
+                "surface_nodes is empty: the probe needs surface nodes to touch".into(),
+            ));
+        }
+        let mut local = vec![usize::MAX; n];
+        for (i, &a) in surface_nodes.iter().enumerate() {
+            if a >= n {
+                return Err(Error::Parameter(format!(
+                    "surface node {a} (entry {i}) is out of range (the model has {n} nodes)"
+                )));
+            }
+            if local[a] != usize::MAX {
+                return Err(Error::Parameter(format!(
+                    "surface node {a} is listed twice (entries {} and {i})",
+                    local[a]
+                )));
+            }
+            local[a] = i;
+        }
+        let triangles: Vec<[usize; 3]> = model
+            .mesh
+            .boundary_faces()
+            .into_iter()
+            .filter(|f| f.iter().all(|&a| local[a] != usize::MAX))
+            .map(|f| [local[f[0]], local[f[1]], local[f[2]]])
+            .collect();
+        let reference: Vec<f64> = surface_nodes
+            .iter()
+            .flat_map(|&a| model.mesh.points()[a])
+            .collect();
+        let normals = vertex_normals(&reference, &triangles);
+        let default_stiffness = point_stiffness_median(&model, &surface_nodes)?.ok_or_else(|| {
+            Error::Parameter("no surface node can move (all are fixed): the probe could never deform the model".into())
+        })? * DEFAULT_STIFFNESS_FACTOR;
+        Ok(Self {
+            id: NEXT_ID.fetch_add(1, Ordering::Relaxed),
+            model,
+            surface_nodes,
+            triangles,
+            reference,
+            normals,
+            params,
+            default_stiffness,
+        })
+    }
+
+    /// The model stepped.
+    pub fn model(&self) -> &Arc<Model> {
+        &self.model
+    }
+    /// The settings.
+    pub fn params(&self) -> &FullRuntimeParams {
+        &self.params
+    }
+    /// Number of nodes n.
+    pub fn n_nodes(&self) -> usize {
+        self.model.mesh.n_nodes()
+    }
+    /// Number of surface nodes s.
+    pub fn n_surface(&self) -> usize {
+        self.surface_nodes.len()
+    }
+    /// Surface node indices (s), the row order of every surface array.
+    pub fn surface_nodes(&self) -> &[usize] {
+        &self.surface_nodes
+    }
+    /// Boundary triangles whose three nodes are surface nodes, in surface-local indices.
+    pub fn surface_triangles(&self) -> &[[usize; 3]] {
+        &self.triangles
+    }
+    /// Reference surface positions X_s (3s) [m].
+    pub fn reference_surface(&self) -> &[f64] {
+        &self.reference
+    }
+
+    /// The default penalty stiffness k_pen [N/m]: [`DEFAULT_STIFFNESS_FACTOR`] (50) times the
+    /// median point stiffness 1 / max_d C_a,dd of up to 12 surface nodes spread over the list,
+    /// C_a the 3 x 3 compliance of node a from the initial (instantaneous, u = 0) tangent: the
+    /// reduced runtime's definition with the full model's compliance (which is softer than a
+    /// reduced basis's, so this default is lower than a reduced model's).
+    pub fn default_contact_stiffness(&self) -> f64 {
+        self.default_stiffness
+    }
+
+    /// A new state at rest at t = 0.
+    pub fn new_state(&self) -> FullState {
+        let mut solver = Solver::new(self.params.newton);
+        solver.bind(&self.model);
+        let state = State::new(&self.model);
+        FullState {
+            backup: state.clone(),
+            state,
+            solver,
+            x: self.reference.clone(),
+            x_start: self.reference.clone(),
+            interaction: Interaction::default(),
+            runtime_id: self.id,
+        }
+    }
+
+    fn check_state(&self, st: &FullState) -> Result<()> {
+        if st.runtime_id != self.id {
+            return Err(Error::StateMismatch(
+                "this FullState was created by another FullRuntime; use runtime.new_state()".into(),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Puts `st` back at rest at t = 0 (keeps the solver workspace).
+    pub fn reset(&self, st: &mut FullState) -> Result<()> {
+        self.check_state(st)?;
+        st.state = State::new(&self.model);
+        st.x.copy_from_slice(&self.reference);
+        Ok(())
+    }
+
+    /// Surface positions x_s (3s) [m] of `st`, node order of [`Self::surface_nodes`] (cached).
+    pub fn surface_positions(&self, st: &FullState, out: &mut [f64]) -> Result<()> {
+        self.check_state(st)?;
+        if out.len() != st.x.len() {
+            return Err(Error::Parameter(format!(
+                "output buffer has length {}, expected 3s = {}",
+                out.len(),
+                st.x.len()
+            )));
+        }
+        out.copy_from_slice(&st.x);
+        Ok(())
+    }
+
+    /// Displacements of all nodes u (3N) [m] of `st`.
+    pub fn displacement<'a>(&self, st: &'a FullState) -> Result<&'a [f64]> {
+        self.check_state(st)?;
+        Ok(st.state.displacement())
+    }
+
+    /// One quasi-static step of length `dt` [s] with an optional probe; see the module
+    /// documentation. Newton failure (after cut-backs) is not an error: the state keeps its last
+    /// converged substep and the output says `converged = false`. Errors: invalid `dt` or probe,
+    /// or a state of another runtime.
+    pub fn step(&self, st: &mut FullState, probe: Option<&Probe>, dt: f64) -> Result<StepOutput> {
+        self.check_state(st)?;
+        if !(dt.is_finite() && dt > 0.0) {
+            return Err(Error::Parameter(format!(
+                "time step dt = {dt} must be a positive finite time in seconds"
+            )));
+        }
+        if let Some(p) = probe {
+            p.validate()?;
+        }
+        // x_s, probe => candidates and their frozen normals
+        st.x_start.copy_from_slice(&st.x);
+        st.interaction.contact = match probe {
+            Some(p) => Some(self.select_candidates(st, p)?),
+            None => None,
+        };
+        if probe.is_some() {
+            st.backup.clone_from(&st.state);
+        }
+        let mut out = StepOutput {
+            converged: true,
+            ..Default::default()
+        };
+        for round in 0..3 {
+            if round > 0 {
+                st.state.clone_from(&st.backup);
+            }
+            // state_n, interaction => state_{n+1} (Newton, cut-back)
+            let FullState {
+                state,
+                solver,
+                interaction,
+                ..
+            } = st;
+            match solver.step_quasi_static(&self.model, state, dt, interaction) {
+                Ok(info) => {
+                    out.iterations += info.iterations;
+                    out.converged = true;
+                }
+                Err(e @ (Error::Parameter(_) | Error::StateMismatch(_))) => return Err(e),
+                Err(_) => out.converged = false,
+            }
+            // u => x_s
+            self.gather_surface(st);
+            // x_s, probe => missed contacts (redo the step with them)
+            if !(round < 2 && probe.is_some_and(|p| self.add_missed(st, p))) {
+                break;
+            }
+        }
+        // u, contact => probe reaction, contacts
+        if let Some(c) = &st.interaction.contact {
+            let (force, contacts) = c.reaction(&self.model, &st.state.u);
+            out.probe_force = force;
+            out.contacts = contacts;
+        }
+        Ok(out)
+    }
+
+    /// x_s = X_s + u_s.
+    fn gather_surface(&self, st: &mut FullState) {
+        for (i, &a) in self.surface_nodes.iter().enumerate() {
+            for k in 0..3 {
+                st.x[3 * i + k] = self.reference[3 * i + k] + st.state.u[3 * a + k];
+            }
+        }
+    }
+
+    /// Surface nodes within (1 + margin) R of the centre at the step start, with their normals.
+    fn select_candidates(&self, st: &mut FullState, p: &Probe) -> Result<ProbeContact> {
+        let mut c = st.interaction.contact.take().map_or_else(
+            || ProbeContact::new(*p, Vec::new(), Vec::new()),
+            |mut c| {
+                c.clear(*p);
+                Ok(c)
+            },
+        )?;
+        let reach = (1.0 + CONTACT_MARGIN) * p.radius;
+        for (i, &a) in self.surface_nodes.iter().enumerate() {
+            let d = offset(&st.x_start[3 * i..3 * i + 3], &p.position);
+            let dist = norm3(d);
+            if dist < reach {
+                c.push(a, d, dist, self.normals[i]);
+            }
+        }
+        Ok(c)
+    }
+
+    /// Adds surface nodes inside the sphere that were not candidates (normals from the step
+    /// start); true if any.
+    fn add_missed(&self, st: &mut FullState, p: &Probe) -> bool {
+        let Some(c) = st.interaction.contact.as_mut() else {
+            return false;
+        };
+        let mut added = false;
+        for i in 0..self.surface_nodes.len() {
+            let a = self.surface_nodes[i];
+            if norm3(offset(&st.x[3 * i..3 * i + 3], &p.position)) < p.radius
+                && !c.nodes().contains(&a)
+            {
+                let d = offset(&st.x_start[3 * i..3 * i + 3], &p.position);
+                c.push(a, d, norm3(d), self.normals[i]);
+                added = true;
+            }
+        }
+        added
+    }
+}
+
+fn offset(x: &[f64], p: &[f64; 3]) -> [f64; 3] {
+    [x[0] - p[0], x[1] - p[1], x[2] - p[2]]
+}
+
+fn norm3(d: [f64; 3]) -> f64 {
+    (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt()
+}
+
+/// Area-weighted outward vertex normals (+z for nodes in no triangle).
+fn vertex_normals(x: &[f64], triangles: &[[usize; 3]]) -> Vec<[f64; 3]> {
+    let mut nrm = vec![[0.0; 3]; x.len() / 3];
+    for t in triangles {
+        let p = |a: usize| [x[3 * a], x[3 * a + 1], x[3 * a + 2]];
+        let (a, b, c) = (p(t[0]), p(t[1]), p(t[2]));
+        let e1 = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
+        let e2 = [c[0] - a[0], c[1] - a[1], c[2] - a[2]];
+        let cr = [
+            e1[1] * e2[2] - e1[2] * e2[1],
+            e1[2] * e2[0] - e1[0] * e2[2],
+            e1[0] * e2[1] - e1[1] * e2[0],
+        ];
+        for &v in t {
+            for k in 0..3 {
+                nrm[v][k] += cr[k];
+            }
+        }
+    }
+    for v in &mut nrm {
+        let l = norm3(*v);
+        *v = if l > 0.0 {
+            [v[0] / l, v[1] / l, v[2] / l]
+        } else {
+            [0.0, 0.0, 1.0]
+        };
+    }
+    nrm
+}
+
+/// Median over up to [`STIFFNESS_SAMPLES`] movable nodes of 1 / max_d C_a,dd (initial tangent).
+fn point_stiffness_median(model: &Model, nodes: &[usize]) -> Result<Option<f64>> {
+    let mut ev = Evaluation::default();
+    evaluate(model, &vec![0.0; model.n_dofs()], None, true, 0.0, &mut ev)?;
+    let fp = &model.free;
+    let mut lin = LinearSolver::default();
+    let movable: Vec<usize> = nodes
+        .iter()
+        .copied()
+        .filter(|&a| (0..3).any(|d| fp.to_free[3 * a + d] != usize::MAX))
+        .collect();
+    if movable.is_empty() {
+        return Ok(None);
+    }
+    let m = STIFFNESS_SAMPLES.min(movable.len());
+    let mut k = Vec::with_capacity(m);
+    let mut rhs = vec![0.0; fp.n()];
+    for j in 0..m {
+        let a = movable[j * movable.len() / m];
+        let mut worst = 0.0f64;
+        for d in 0..3 {
+            let f = fp.to_free[3 * a + d];
+            if f == usize::MAX {
+                continue;
+            }
+            rhs.fill(0.0);
+            rhs[f] = 1.0;
+            lin.solve(fp, &ev.k, &mut rhs)?;
+            worst = worst.max(rhs[f]);
+        }
+        if worst > 0.0 && worst.is_finite() {
+            k.push(1.0 / worst);
+        }
+    }
+    if k.is_empty() {
+        return Ok(None);
+    }
+    k.sort_by(f64::total_cmp);
+    Ok(Some(k[k.len() / 2]))
+}
