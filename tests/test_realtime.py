@@ -61,7 +61,7 @@ def test_bad_arrays_raise_named_errors(runtime):
     with pytest.raises(vc.ParameterError, match="probe radius"):
         runtime.step(runtime.new_state(), x[0], 1e-3, radius=-1.0)
     with pytest.raises(vc.ParameterError, match="rate_hz"):
-        RealtimeLoop(runtime, rate_hz=0.0)
+        RealtimeLoop(runtime, rate_hz=-1.0)  # 0 is valid: free-running
     with pytest.raises(vc.ParameterError):
         RealtimeLoop(runtime, udp_bind="not an address")
 

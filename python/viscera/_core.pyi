@@ -37,6 +37,8 @@ __all__ = [
     "ReducedModelError",
     "ReducedRuntime",
     "RomState",
+    "FullRuntime",
+    "FullState",
     "RealtimeLoop",
     "_selftest_sum",
     "_selftest_roundtrip",
@@ -422,11 +424,56 @@ class ReducedRuntime:
     def displacement(self, state: RomState) -> _Float64Array: ...
 
 @final
+class FullState:
+    @property
+    def time(self) -> float: ...
+
+@final
+class FullRuntime:
+    def __new__(
+        cls,
+        model: Model,
+        surface_nodes: _IndexArray,
+        *,
+        max_dt: float = 0.05,
+        rtol: float = 1e-6,
+        max_iterations: int = 15,
+    ) -> FullRuntime: ...
+    @property
+    def model(self) -> Model: ...
+    @property
+    def n_nodes(self) -> int: ...
+    @property
+    def n_surface(self) -> int: ...
+    @property
+    def surface_nodes(self) -> _Int64Array: ...
+    @property
+    def surface_triangles(self) -> _Int64Array: ...
+    @property
+    def reference_surface(self) -> _Float64Array: ...
+    @property
+    def default_contact_stiffness(self) -> float: ...
+    @property
+    def max_dt(self) -> float: ...
+    def new_state(self) -> FullState: ...
+    def step(
+        self,
+        state: FullState,
+        probe: _Vec3 | None = None,
+        dt: float = 1e-3,
+        *,
+        radius: float = 0.006,
+        stiffness: float | None = None,
+    ) -> _RomStep: ...
+    def surface_positions(self, state: FullState) -> _Float64Array: ...
+    def displacement(self, state: FullState) -> _Float64Array: ...
+
+@final
 class RealtimeLoop:
     def __new__(
         cls,
-        runtime: ReducedRuntime,
-        rate_hz: float = 1000.0,
+        runtime: ReducedRuntime | FullRuntime,
+        rate_hz: float | None = None,
         probe_radius: float = 0.006,
         contact_stiffness: float | None = None,
         udp_bind: str | None = None,
@@ -451,11 +498,13 @@ class RealtimeLoop:
     @property
     def contact_stiffness(self) -> float: ...
     @property
+    def kind(self) -> Literal["reduced", "full"]: ...
+    @property
     def rate_hz(self) -> float: ...
     @property
     def force_scale(self) -> float: ...
     @property
-    def runtime(self) -> ReducedRuntime: ...
+    def runtime(self) -> ReducedRuntime | FullRuntime: ...
 
 # ----------------------------------------------------------------------------------------------
 # Internal: used by tests/test_packaging.py only.

@@ -100,6 +100,8 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<solver::PySolver>()?;
     m.add_class::<realtime::PyReducedRuntime>()?;
     m.add_class::<realtime::PyRomState>()?;
+    m.add_class::<realtime::PyFullRuntime>()?;
+    m.add_class::<realtime::PyFullState>()?;
     m.add_class::<realtime::PyRealtimeLoop>()?;
     m.add_function(wrap_pyfunction!(_selftest_sum, m)?)?;
     m.add_function(wrap_pyfunction!(_selftest_roundtrip, m)?)?;

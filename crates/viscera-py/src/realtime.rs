@@ -1,5 +1,6 @@
-//! `ReducedRuntime`, `RomState` and `RealtimeLoop`: the online reduced model and its real-time
-//! loop. The loop thread is native and never touches the interpreter: Python only writes probe
+//! `ReducedRuntime`, `RomState`, `FullRuntime`, `FullState` and `RealtimeLoop`: the online
+//! reduced model, the full model stepped online beside it, and the real-time loop over either.
+//! The loop thread is native and never touches the interpreter: Python only writes probe
 //! commands and reads snapshots through the core's lock-free buffers.
 
 use std::sync::Arc;
@@ -10,10 +11,14 @@ use numpy::{PyArray1, PyArray2, PyArrayDyn, PyUntypedArray};
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
-use viscera_core::realtime::{HapticCounters, LoopParams, LoopStats, RealtimeLoop, Snapshot};
-use viscera_core::rom::{Probe, ReducedModelData, ReducedRuntime, RomState, StepOutput};
+use viscera_core::realtime::{HapticCounters, LoopModel, LoopParams, LoopStats, RealtimeLoop, Snapshot};
+use viscera_core::rom::{
+    FullRuntime, FullRuntimeParams, FullState, Probe, ReducedModelData, ReducedRuntime, RomState, StepOutput,
+};
+use viscera_core::NewtonParams;
 
 use crate::error::to_pyerr;
+use crate::model::PyModel;
 
 /// The array's shape as Python prints it.
 fn shape_str(shape: &[usize]) -> String {
@@ -340,6 +345,185 @@ impl PyRomState {
     }
 }
 
+/// The full nonlinear viscoelastic model stepped online: one quasi-static step (Newton with line
+/// search and cut-back, QLV history) per call, with the same spherical probe contact as
+/// ReducedRuntime (penalty k (R - n.(x - p)) n, normals frozen at the step start) and surface rows
+/// in the order of ``surface_nodes``, so a viewer can switch between the two models row for row.
+/// See crates/viscera-core/src/rom/full_runtime.rs.
+///
+/// Parameters
+/// ----------
+/// model : Model
+///     The full model (mesh, material, Prony series for viscoelasticity, supports); its own loads
+///     follow their time functions.
+/// surface_nodes : ndarray, shape (s,), int
+///     Surface node indices (distinct): the probe's candidates and the snapshot rows.
+/// max_dt : float
+///     Longest step the real-time loop takes [s] (default 0.05, in (0, 10]): the elapsed wall time
+///     is capped to it. Direct ``step`` calls use their ``dt`` as given.
+/// rtol : float
+///     Newton's relative residual tolerance (default 1e-6, in [1e-14, 1e-2]).
+/// max_iterations : int
+///     Newton iterations per (sub)step before it is cut back (default 15, >= 1).
+///
+/// Raises
+/// ------
+/// ParameterError
+///     Empty, repeated or out-of-range surface nodes; settings out of range.
+#[pyclass(module = "viscera._core", name = "FullRuntime", frozen)]
+pub struct PyFullRuntime {
+    pub inner: Arc<FullRuntime>,
+    model: Py<PyModel>,
+}
+
+/// The mutable state of a FullRuntime: the model's State plus its Newton workspace.
+#[pyclass(module = "viscera._core", name = "FullState")]
+pub struct PyFullState {
+    inner: FullState,
+}
+
+#[pymethods]
+impl PyFullRuntime {
+    #[new]
+    #[pyo3(signature = (model, surface_nodes, *, max_dt=0.05, rtol=1e-6, max_iterations=15))]
+    fn new(
+        py: Python<'_>,
+        model: Py<PyModel>,
+        surface_nodes: &Bound<'_, PyAny>,
+        max_dt: f64,
+        rtol: f64,
+        max_iterations: usize,
+    ) -> PyResult<Self> {
+        let (_, nodes) = read_index(surface_nodes, "surface_nodes", 1)?;
+        let defaults = FullRuntimeParams::default();
+        let params = FullRuntimeParams {
+            max_dt,
+            newton: NewtonParams {
+                rtol,
+                max_iterations,
+                ..defaults.newton
+            },
+        };
+        let m = model.get().inner.clone();
+        let inner = py.detach(move || FullRuntime::new(m, nodes, params)).map_err(to_pyerr)?;
+        Ok(Self {
+            inner: Arc::new(inner),
+            model,
+        })
+    }
+
+    /// The model stepped.
+    #[getter]
+    fn model(&self, py: Python<'_>) -> Py<PyModel> {
+        self.model.clone_ref(py)
+    }
+    /// Number of nodes n.
+    #[getter]
+    fn n_nodes(&self) -> usize {
+        self.inner.n_nodes()
+    }
+    /// Number of surface nodes s.
+    #[getter]
+    fn n_surface(&self) -> usize {
+        self.inner.n_surface()
+    }
+    /// Surface node indices (s,): the row order of every surface array.
+    #[getter]
+    fn surface_nodes<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<i64>> {
+        self.inner
+            .surface_nodes()
+            .iter()
+            .map(|&a| a as i64)
+            .collect::<Vec<_>>()
+            .into_pyarray(py)
+    }
+    /// Boundary triangles (k, 3) whose nodes are all surface nodes, in surface-local indices.
+    #[getter]
+    fn surface_triangles<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<i64>> {
+        let t = self.inner.surface_triangles();
+        Array2::from_shape_fn((t.len(), 3), |(e, k)| t[e][k] as i64).into_pyarray(py)
+    }
+    /// Reference surface positions (s, 3) [m].
+    #[getter]
+    fn reference_surface<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
+        rows3(self.inner.reference_surface()).into_pyarray(py)
+    }
+    /// Default penalty stiffness [N/m]: 50 x the median point stiffness of up to 12 surface nodes
+    /// (compliance of the initial tangent of the full model).
+    #[getter]
+    fn default_contact_stiffness(&self) -> f64 {
+        self.inner.default_contact_stiffness()
+    }
+    /// Longest step the real-time loop takes [s].
+    #[getter]
+    fn max_dt(&self) -> f64 {
+        self.inner.params().max_dt
+    }
+
+    /// A new state at rest at t = 0.
+    fn new_state(&self) -> PyFullState {
+        PyFullState {
+            inner: self.inner.new_state(),
+        }
+    }
+
+    /// One quasi-static step of length ``dt`` [s] with the probe centre at ``probe`` (3,) [m]
+    /// (None: no probe). Returns a dict: ``probe_force`` (3,) [N] (reaction on the probe),
+    /// ``contacts``, ``iterations``, ``converged`` (False: Newton failed even after cut-backs;
+    /// the state keeps its last converged substep).
+    #[pyo3(signature = (state, probe=None, dt=1e-3, *, radius=0.006, stiffness=None))]
+    fn step<'py>(
+        &self,
+        py: Python<'py>,
+        state: &mut PyFullState,
+        probe: Option<[f64; 3]>,
+        dt: f64,
+        radius: f64,
+        stiffness: Option<f64>,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let probe = probe.map(|position| Probe {
+            position,
+            radius,
+            stiffness: stiffness.unwrap_or_else(|| self.inner.default_contact_stiffness()),
+        });
+        let rt = self.inner.clone();
+        let st = &mut state.inner;
+        let out = py.detach(move || rt.step(st, probe.as_ref(), dt)).map_err(to_pyerr)?;
+        step_dict(py, &out)
+    }
+
+    /// Surface positions (s, 3) [m] of ``state``.
+    fn surface_positions<'py>(&self, py: Python<'py>, state: &PyFullState) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        let mut out = vec![0.0; 3 * self.inner.n_surface()];
+        self.inner.surface_positions(&state.inner, &mut out).map_err(to_pyerr)?;
+        Ok(rows3(&out).into_pyarray(py))
+    }
+
+    /// Displacements of all nodes (n, 3) [m] of ``state``.
+    fn displacement<'py>(&self, py: Python<'py>, state: &PyFullState) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        let u = self.inner.displacement(&state.inner).map_err(to_pyerr)?;
+        Ok(rows3(u).into_pyarray(py))
+    }
+
+    fn __repr__(&self) -> String {
+        format!(
+            "FullRuntime(n_nodes={}, n_surface={}, max_dt={})",
+            self.inner.n_nodes(),
+            self.inner.n_surface(),
+            self.inner.params().max_dt
+        )
+    }
+}
+
+#[pymethods]
+impl PyFullState {
+    /// Time t [s].
+    #[getter]
+    fn time(&self) -> f64 {
+        self.inner.time()
+    }
+}
+
 /// A native thread stepping a ReducedRuntime at a fixed rate on an absolute-deadline clock; it
 /// never holds or waits for the GIL. Probe commands go in and snapshots come out through
 /// lock-free triple buffers; an optional UDP server speaks the haptic protocol v1
@@ -347,9 +531,11 @@ impl PyRomState {
 ///
 /// Parameters
 /// ----------
-/// runtime : ReducedRuntime
-/// rate_hz : float
-///     Step rate (default 1000, at most 100000).
+/// runtime : ReducedRuntime or FullRuntime
+/// rate_hz : float, optional
+///     Step rate (at most 100000), or 0 to step as fast as the model goes (free-running: no
+///     deadlines, each step covers the elapsed wall time, capped at the runtime's max_dt).
+///     Default: 1000 for a ReducedRuntime, 0 for a FullRuntime.
 /// probe_radius : float
 ///     Probe sphere radius [m] (default 0.006).
 /// contact_stiffness : float, optional
@@ -368,7 +554,7 @@ impl PyRomState {
 #[pyclass(module = "viscera._core", name = "RealtimeLoop", frozen)]
 pub struct PyRealtimeLoop {
     inner: RealtimeLoop,
-    runtime: Py<PyReducedRuntime>,
+    runtime: Py<PyAny>,
 }
 
 fn stats_dict<'py>(py: Python<'py>, s: &LoopStats, udp: Option<HapticCounters>) -> PyResult<Bound<'py, PyDict>> {
@@ -434,11 +620,11 @@ fn snapshot_dict<'py>(py: Python<'py>, s: &Snapshot, reference: &[f64]) -> PyRes
 #[pymethods]
 impl PyRealtimeLoop {
     #[new]
-    #[pyo3(signature = (runtime, rate_hz=1000.0, probe_radius=0.006, contact_stiffness=None, udp_bind=None, *, force_scale=1.0, spin_s=200e-6, realtime_priority=true, log_overruns=true))]
+    #[pyo3(signature = (runtime, rate_hz=None, probe_radius=0.006, contact_stiffness=None, udp_bind=None, *, force_scale=1.0, spin_s=200e-6, realtime_priority=true, log_overruns=true))]
     #[allow(clippy::too_many_arguments)]
     fn new(
-        runtime: Py<PyReducedRuntime>,
-        rate_hz: f64,
+        runtime: &Bound<'_, PyAny>,
+        rate_hz: Option<f64>,
         probe_radius: f64,
         contact_stiffness: Option<f64>,
         udp_bind: Option<&str>,
@@ -447,6 +633,20 @@ impl PyRealtimeLoop {
         realtime_priority: bool,
         log_overruns: bool,
     ) -> PyResult<Self> {
+        let model: LoopModel = if let Ok(r) = runtime.cast::<PyReducedRuntime>() {
+            r.get().inner.clone().into()
+        } else if let Ok(f) = runtime.cast::<PyFullRuntime>() {
+            f.get().inner.clone().into()
+        } else {
+            return Err(PyTypeError::new_err(format!(
+                "runtime must be a ReducedRuntime or a FullRuntime, got {}",
+                runtime.get_type().name()?
+            )));
+        };
+        let rate_hz = rate_hz.unwrap_or(match model {
+            LoopModel::Reduced(_) => 1000.0,
+            LoopModel::Full(_) => 0.0,
+        });
         let params = LoopParams {
             rate_hz,
             probe_radius,
@@ -456,11 +656,14 @@ impl PyRealtimeLoop {
             log_overruns,
             realtime_priority,
         };
-        let inner = RealtimeLoop::new(runtime.get().inner.clone(), params).map_err(to_pyerr)?;
+        let inner = RealtimeLoop::new(model, params).map_err(to_pyerr)?;
         if let Some(bind) = udp_bind {
             inner.start_udp(bind).map_err(to_pyerr)?;
         }
-        Ok(Self { inner, runtime })
+        Ok(Self {
+            inner,
+            runtime: runtime.clone().unbind(),
+        })
     }
 
     /// Starts the loop thread (no-op if running); the model continues where ``stop`` left it.
@@ -517,7 +720,12 @@ impl PyRealtimeLoop {
     fn contact_stiffness(&self) -> f64 {
         self.inner.contact_stiffness()
     }
-    /// The step rate asked for [Hz].
+    /// "reduced" or "full": the kind of model being stepped.
+    #[getter]
+    fn kind(&self) -> &'static str {
+        self.inner.runtime().kind()
+    }
+    /// The step rate asked for [Hz] (0: free-running).
     #[getter]
     fn rate_hz(&self) -> f64 {
         self.inner.params().rate_hz
@@ -527,15 +735,16 @@ impl PyRealtimeLoop {
     fn force_scale(&self) -> f64 {
         self.inner.force_scale()
     }
-    /// The model being stepped.
+    /// The model being stepped (the ReducedRuntime or FullRuntime passed in).
     #[getter]
-    fn runtime(&self, py: Python<'_>) -> Py<PyReducedRuntime> {
+    fn runtime(&self, py: Python<'_>) -> Py<PyAny> {
         self.runtime.clone_ref(py)
     }
 
     fn __repr__(&self) -> String {
         format!(
-            "RealtimeLoop(rate_hz={}, running={}, udp_address={:?})",
+            "RealtimeLoop(kind={:?}, rate_hz={}, running={}, udp_address={:?})",
+            self.inner.runtime().kind(),
             self.inner.params().rate_hz,
             self.inner.is_running(),
             self.inner.udp_address().map(|a| a.to_string())

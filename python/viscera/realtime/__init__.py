@@ -1,5 +1,6 @@
 """The real-time runtime: a reduced organ model stepped at a fixed rate (default 1 kHz) in a native
-thread, with a spherical probe in contact with its surface.
+thread, with a spherical probe in contact with its surface; or, for side-by-side comparison, the
+full nonlinear model (:class:`FullRuntime`) stepped in the same loop as fast as it goes.
 
 The loop never holds or waits for the GIL: :meth:`RealtimeLoop.set_probe` writes a command and
 :meth:`RealtimeLoop.snapshot` reads the latest published step through lock-free buffers, so a
@@ -16,6 +17,18 @@ Example (``runtime`` is a :class:`ReducedRuntime`, e.g. from the reduction pipel
         loop.set_probe([0.02, 0.02, 0.045])     # probe centre [m]
         time.sleep(1.0)
         print(loop.snapshot()["probe_force"], loop.stats()["rate_hz"])
+
+The full model with the same probe and the same surface rows (``model`` a viscoelastic
+:class:`viscera.Model`, ``surface`` the reduced runtime's ``surface_nodes``)::
+
+    full = FullRuntime(model, surface)
+    with RealtimeLoop(full) as loop:             # rate_hz=0: free-running, no deadlines
+        loop.set_probe([0.02, 0.02, 0.045])
+        time.sleep(2.0)
+        print(loop.snapshot()["probe_force"], loop.stats()["rate_hz"])   # a few to ~100 Hz
+
+Free-running, each full step covers the wall time since the previous one (capped at
+``FullRuntime.max_dt``), so creep runs in real time while the steps are shorter than that cap.
 """
 
 from __future__ import annotations
@@ -26,20 +39,22 @@ from typing import Any
 import numpy as np
 
 from viscera._core import RealtimeLoop as _NativeLoop
-from viscera._core import ReducedRuntime, RomState
+from viscera._core import FullRuntime, FullState, ReducedRuntime, RomState
 
 
 class RealtimeLoop:
-    """A fixed-rate loop over a :class:`ReducedRuntime`; a context manager that starts the loop
-    on entry and stops it on exit.
+    """A loop over a :class:`ReducedRuntime` (fixed rate) or a :class:`FullRuntime` (as fast as
+    it goes); a context manager that starts the loop on entry and stops it on exit.
 
     Parameters
     ----------
-    runtime : ReducedRuntime
-        The reduced model to step.
-    rate_hz : float
-        Step rate [Hz] (default 1000; at most 100000, in practice what the machine holds: see
-        benchmarks/realtime_rate.py).
+    runtime : ReducedRuntime or FullRuntime
+        The model to step.
+    rate_hz : float, optional
+        Step rate [Hz], at most 100000, in practice what the machine holds (see
+        benchmarks/realtime_rate.py); 0 steps as fast as the model goes, without deadlines.
+        Default: 1000 for a ReducedRuntime, 0 for a FullRuntime (whose steps take milliseconds
+        to seconds; give it a rate it reaches, e.g. 20, to count its misses against that).
     probe_radius : float
         Probe sphere radius [m] (default 0.006).
     contact_stiffness : float, optional
@@ -56,15 +71,17 @@ class RealtimeLoop:
 
     def __init__(
         self,
-        runtime: ReducedRuntime,
-        rate_hz: float = 1000.0,
+        runtime: ReducedRuntime | FullRuntime,
+        rate_hz: float | None = None,
         probe_radius: float = 0.006,
         contact_stiffness: float | None = None,
         udp_bind: str | None = None,
         **options: Any,
     ) -> None:
-        if not isinstance(runtime, ReducedRuntime):
-            raise TypeError(f"runtime must be a viscera.realtime.ReducedRuntime, got {type(runtime).__name__}")
+        if not isinstance(runtime, (ReducedRuntime, FullRuntime)):
+            raise TypeError(
+                f"runtime must be a viscera.realtime.ReducedRuntime or FullRuntime, got {type(runtime).__name__}"
+            )
         self._loop = _NativeLoop(runtime, rate_hz, probe_radius, contact_stiffness, udp_bind, **options)
 
     def __enter__(self) -> RealtimeLoop:
@@ -126,12 +143,17 @@ class RealtimeLoop:
         return self._loop.contact_stiffness
 
     @property
-    def runtime(self) -> ReducedRuntime:
+    def runtime(self) -> ReducedRuntime | FullRuntime:
         """The model being stepped."""
         return self._loop.runtime
+
+    @property
+    def kind(self) -> str:
+        """``"reduced"`` or ``"full"``."""
+        return self._loop.kind
 
     def __repr__(self) -> str:
         return repr(self._loop)
 
 
-__all__ = ["RealtimeLoop", "ReducedRuntime", "RomState"]
+__all__ = ["FullRuntime", "FullState", "RealtimeLoop", "ReducedRuntime", "RomState"]

@@ -1,0 +1,132 @@
+"""The full nonlinear model stepped online (FullRuntime) and in the real-time loop, side by side with
+the reduced model of tests/realtime_model.py on the same block (6 x 6 x 3 cm, E = 5 kPa, nu = 0.3,
+tet4, base fixed) with the same surface rows.
+
+The full block is viscoelastic (Prony g = 0.3, 0.2 at tau = 0.5 s, 5 s; g_inf = 0.5, i.e. the long-term
+compliance is twice the instantaneous one, as the reduced block's creep terms 0.6 + 0.4 say).
+Rates are asserted loosely because the machine is shared; figures are in benchmarks/realtime_rate.py.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+import viscera as vc
+from realtime_model import LX, LZ, build_runtime, probe_above_centre
+from viscera.realtime import FullRuntime, RealtimeLoop, ReducedRuntime
+
+PRONY = [(0.3, 0.5), (0.2, 5.0)]
+
+
+@pytest.fixture(scope="module")
+def reduced() -> ReducedRuntime:
+    return build_runtime()
+
+
+@pytest.fixture(scope="module")
+def full(reduced) -> FullRuntime:
+    mesh = vc.Mesh.box_grid([6, 6, 3], [LX, LX, LZ])
+    fixed = np.flatnonzero(np.abs(mesh.points[:, 2]) < 1e-12)
+    model = vc.Model(mesh, vc.Material.neo_hookean_from_young_poisson(5000.0, 0.3), element="tet4",
+                     prony=vc.Prony(PRONY), fixed=fixed.tolist())
+    return FullRuntime(model, reduced.surface_nodes)
+
+
+def test_surface_rows_match_the_reduced_runtime(reduced, full):
+    assert np.array_equal(full.surface_nodes, reduced.surface_nodes)
+    assert np.array_equal(full.reference_surface, reduced.reference_surface)
+    assert full.surface_triangles.shape[1] == 3 and full.surface_triangles.max() < full.n_surface
+    assert full.default_contact_stiffness > 0
+
+
+def test_pushed_probe_gives_an_opposing_force_growing_with_depth(full):
+    fz = []
+    for depth in (0.5e-3, 1e-3, 2e-3, 4e-3):
+        state = full.new_state()
+        out = full.step(state, probe_above_centre(depth), 1e-3)
+        assert out["converged"] and out["contacts"] >= 1, out
+        f = out["probe_force"]
+        assert np.hypot(f[0], f[1]) < 0.1 * f[2], f
+        fz.append(f[2])
+    assert fz[0] > 0 and np.all(np.diff(fz) > 0), fz
+    away = full.step(full.new_state(), probe_above_centre(-1e-3), 1e-3)
+    assert away["contacts"] == 0 and np.all(away["probe_force"] == 0)
+
+
+def test_held_probe_force_relaxes(full):
+    state = full.new_state()
+    p = probe_above_centre(2e-3, radius=0.012)
+    first = full.step(state, p, 1e-3, radius=0.012)["probe_force"][2]
+    forces = [full.step(state, p, 0.5, radius=0.012)["probe_force"][2] for _ in range(12)]
+    assert state.time == pytest.approx(6.001)
+    assert np.all(np.diff(forces) <= 1e-9 * first), forces
+    # g_inf = 0.5 halves the organ's stiffness in the long run: the force drops clearly.
+    assert 0 < forces[-1] < 0.8 * first, (first, forces[-1])
+
+
+def test_reduced_and_full_agree_on_direction_and_magnitude_order(reduced, full):
+    k = reduced.default_contact_stiffness
+    p = probe_above_centre(2e-3)
+    fr = reduced.step(reduced.new_state(), p, 1e-3, stiffness=k)["probe_force"]
+    ff = full.step(full.new_state(), p, 1e-3, stiffness=k)["probe_force"]
+    cos = fr @ ff / (np.linalg.norm(fr) * np.linalg.norm(ff))
+    assert cos > 0.99, (fr, ff)
+    # The reduced basis constrains the surface, so it is stiffer, but within the same order.
+    assert 0.3 < np.linalg.norm(ff) / np.linalg.norm(fr) < 3.0, (fr, ff)
+
+
+def test_full_loop_runs_free_and_reports_its_own_rate(reduced, full):
+    with RealtimeLoop(full, log_overruns=False) as loop:
+        assert loop.kind == "full" and loop._loop.rate_hz == 0.0
+        loop.set_probe(probe_above_centre(2e-3))
+        time.sleep(1.0)
+        snap = loop.snapshot()
+        stats = loop.stats()
+    assert not loop.running
+    print(stats)
+    assert stats["steps"] >= 5 and stats["rate_hz"] > 0, stats
+    assert (stats["target_hz"], stats["deadline_misses"], stats["skipped_slots"]) == (0.0, 0, 0)
+    assert not stats["realtime_priority"]
+    assert snap["surface_positions"].shape == (reduced.n_surface, 3)
+    assert snap["probe_force"][2] > 0 and snap["contacts"] > 0, snap
+    # Each step covers the wall time since the last one, capped at max_dt.
+    assert 0 < snap["time"] <= min(1.1, snap["seq"] * full.max_dt + 1e-9)
+    # The same loop API with the reduced model and the same rows.
+    with RealtimeLoop(reduced, log_overruns=False) as loop:
+        assert loop.kind == "reduced" and loop._loop.rate_hz == 1000.0
+        loop.set_probe(probe_above_centre(2e-3))
+        time.sleep(0.2)
+        rsnap = loop.snapshot()
+    assert rsnap["surface_positions"].shape == snap["surface_positions"].shape
+
+
+def test_full_loop_at_a_target_rate_counts_misses_against_it(full):
+    with RealtimeLoop(full, rate_hz=5.0, log_overruns=False) as loop:
+        loop.set_probe(probe_above_centre(1e-3))
+        time.sleep(0.8)
+        stats = loop.stats()
+    assert stats["target_hz"] == 5.0 and stats["steps"] >= 3
+    # A small block holds 5 Hz easily: no flood of misses.
+    assert stats["deadline_misses"] <= 1, stats
+
+
+def test_bad_inputs_raise_named_errors(full):
+    model = full.model
+    with pytest.raises(vc.ParameterError, match="surface_nodes is empty"):
+        FullRuntime(model, np.zeros(0, np.int64))
+    with pytest.raises(vc.ParameterError, match="listed twice"):
+        FullRuntime(model, np.array([3, 3]))
+    with pytest.raises(vc.ParameterError, match="max_dt"):
+        FullRuntime(model, full.surface_nodes, max_dt=0.0)
+    with pytest.raises(vc.ParameterError, match="rtol"):
+        FullRuntime(model, full.surface_nodes, rtol=1.0)
+    with pytest.raises(vc.ParameterError, match="dt"):
+        full.step(full.new_state(), None, 0.0)
+    other = FullRuntime(model, full.surface_nodes)
+    with pytest.raises(vc.StateMismatchError):
+        other.step(full.new_state(), None, 1e-3)
+    with pytest.raises(TypeError, match="ReducedRuntime or FullRuntime"):
+        RealtimeLoop(model)
