@@ -11,6 +11,15 @@ Measures, with a 6 mm probe pressed 3 mm into the top of the liver: achieved rat
 median and 99.9th percentile and deadline misses at 1 kHz (median of 3 runs of 2 s), then the
 highest rate of 1, 2, 5, 10, 20, 50 kHz that the loop holds (rate within 2% of the target and
 fewer than 1% misses over 1.5 s). Table to stdout, JSON to benchmarks/results/realtime_rate.json.
+
+Full-model rows: ``FullRuntime`` on ``OrganProblem.default_liver(level)`` for level -1 (coarse,
+about 1000 nodes) and 0 (default, about 4055 nodes): the liver law with the paper's Prony series
+(QLV), the problem's element (tet4anp), both ends fixed, the same 6 mm probe pressed 3 mm into the
+top, in the same loop free-running (``rate_hz=0``: as fast as it goes, each step covering the
+elapsed wall time capped at max_dt = 0.05 s). Reports the achieved rate, step times, Newton
+iterations per step and the simulated/wall time ratio (below 1 once steps exceed max_dt; the
+level-0 row is repeated with max_dt = 1 s, where creep keeps up with the wall clock).
+``--full`` runs only these rows.
 """
 
 from __future__ import annotations
@@ -19,6 +28,7 @@ import json
 import os
 import pathlib
 import platform
+import sys
 import time
 
 import numpy as np
@@ -26,14 +36,15 @@ import scipy.sparse as sps
 import scipy.sparse.linalg as spla
 
 import viscera as vc
-from viscera.phantom import fixed_region, liver_like_mesh
-from viscera.realtime import RealtimeLoop, ReducedRuntime
+from viscera.realtime import FullRuntime, RealtimeLoop, ReducedRuntime
 
 OUT = pathlib.Path(__file__).resolve().parent / "results" / "realtime_rate.json"
 R = 8
 
 
 def liver_runtime() -> tuple[ReducedRuntime, str]:
+    from viscera.phantom import fixed_region, liver_like_mesh
+
     points, tets = liver_like_mesh()
     mesh = vc.Mesh(points, tets)
     n = mesh.n_nodes
@@ -86,7 +97,57 @@ def run(runtime: ReducedRuntime, rate: float, seconds: float, probe) -> dict:
     return s
 
 
+def full_rate(level: int, seconds: float, max_dt: float = 0.05) -> dict:
+    """The full viscoelastic liver of ``default_liver(level)`` free-running in the loop."""
+    from viscera.rom.problem import OrganProblem
+
+    t0 = time.perf_counter()
+    problem = OrganProblem.default_liver(level=level)
+    model = problem.model(viscoelastic=True)
+    surface = problem.surface_nodes()
+    runtime = FullRuntime(model, surface, max_dt=max_dt)
+    build_s = time.perf_counter() - t0
+    top = runtime.reference_surface[np.argmax(runtime.reference_surface[:, 2])]
+    probe = [top[0], top[1], top[2] + 0.006 - 0.003]
+    with RealtimeLoop(runtime, rate_hz=0.0, log_overruns=False) as loop:
+        loop.set_probe(probe)
+        # Warm up past the first steps (symbolic factorisation, initial contact).
+        while loop.snapshot()["seq"] < 2:
+            time.sleep(0.01)
+        loop.reset()
+        loop.set_probe(probe)
+        wall0 = time.perf_counter()
+        time.sleep(seconds)
+        snap = loop.snapshot()
+        s = loop.stats()
+        wall = time.perf_counter() - wall0
+    s.pop("udp")
+    return {
+        "model": f"full liver level {level}: {model.n_nodes} nodes, {problem.mesh.n_tets} {model.element}, max_dt {max_dt:g} s",
+        "n_surface": runtime.n_surface, "build_s": build_s, "contact_stiffness_N_per_m": runtime.default_contact_stiffness,
+        "rate_hz": s["rate_hz"], "steps": s["steps"], "step_median_s": s["step_median_s"], "step_max_s": s["step_max_s"],
+        "newton_limit_hits": s["newton_limit_hits"], "recoveries": s["recoveries"], "deadline_misses": s["deadline_misses"],
+        "iterations_last_step": snap["iterations"], "probe_force_z": float(snap["probe_force"][2]),
+        "contacts": int(snap["contacts"]), "sim_over_wall": snap["time"] / wall,
+    }
+
+
+def print_full(rows: list[dict]) -> None:
+    print(f"{'full model':<62} {'rate Hz':>8} {'median ms':>10} {'max ms':>8} {'steps':>6} {'Newton':>6} {'F_z N':>7} {'sim/wall':>8}")
+    for r in rows:
+        print(f"{r['model']:<62} {r['rate_hz']:>8.1f} {r['step_median_s']*1e3:>10.1f} {r['step_max_s']*1e3:>8.1f} "
+              f"{r['steps']:>6d} {r['iterations_last_step']:>6d} {r['probe_force_z']:>7.3f} {r['sim_over_wall']:>8.2f}")
+
+
 def main() -> None:
+    full_rows = [full_rate(-1, 4.0), full_rate(0, 8.0), full_rate(0, 8.0, max_dt=1.0)]
+    if "--full" in sys.argv[1:]:
+        print_full(full_rows)
+        OUT.parent.mkdir(parents=True, exist_ok=True)
+        old = json.loads(OUT.read_text()) if OUT.exists() else {}
+        old["full_model"] = full_rows
+        OUT.write_text(json.dumps(old, indent=2))
+        return
     t0 = time.perf_counter()
     runtime, kind = liver_runtime()
     build_s = time.perf_counter() - t0
@@ -116,6 +177,7 @@ def main() -> None:
         "at_1khz_median_of_3": med,
         "sweep": sweep,
         "max_rate_held_hz": best,
+        "full_model": full_rows,
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "load_avg": os.getloadavg()},
     }
     print(f"model: {kind}; s = {runtime.n_surface} surface nodes; SCHED_FIFO: {result['realtime_priority']}")
@@ -127,6 +189,7 @@ def main() -> None:
         print(f"{r['target_hz']:>10.0f} {r['rate_hz']:>10.1f} {r['step_median_s']*1e6:>10.1f} {r['step_p999_s']*1e6:>10.1f} "
               f"{r['deadline_misses']:>8d} {r['steps']:>8d} {r['held']}")
     print(f"max rate held: {best} Hz (load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)")
+    print_full(full_rows)
     OUT.parent.mkdir(parents=True, exist_ok=True)
     OUT.write_text(json.dumps(result, indent=2))
 
