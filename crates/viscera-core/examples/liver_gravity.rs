@@ -49,7 +49,11 @@ fn read_mesh(path: &str) -> AnyResult<MeshFile> {
     let n_tets: usize = next("n_tets")?.parse()?;
     let mut points = Vec::with_capacity(n_nodes);
     for _ in 0..n_nodes {
-        points.push([next("a node")?.parse()?, next("a node")?.parse()?, next("a node")?.parse()?]);
+        points.push([
+            next("a node")?.parse()?,
+            next("a node")?.parse()?,
+            next("a node")?.parse()?,
+        ]);
     }
     let mut tets = Vec::with_capacity(n_tets);
     for _ in 0..n_tets {
@@ -73,7 +77,10 @@ fn run(mesh: &MeshFile, verbose: bool) -> AnyResult<f64> {
     let material = Arc::new(CompressibleNeoHookean::from_young_poisson(5000.0, 0.3)?);
     let model = Model::builder(TetMesh::new(mesh.points.clone(), mesh.tets.clone())?, material)
         .fix(mesh.fixed.clone())
-        .load(Load::BodyForce { density: [0.0, 0.0, -9810.0], time: TimeFunction::Constant })
+        .load(Load::BodyForce {
+            density: [0.0, 0.0, -9810.0],
+            time: TimeFunction::Constant,
+        })
         .build()?;
     let t_model = t0.elapsed().as_secs_f64();
     let mut state = State::new(&model);
@@ -98,13 +105,20 @@ fn run(mesh: &MeshFile, verbose: bool) -> AnyResult<f64> {
         );
         println!("wall time      {:8.3} s  (model build {:.3} s)", wall, t_model);
         println!("  assembly     {:8.3} s", tm.assembly);
-        println!("  factorise    {:8.3} s  ({} factorisations, {} LU fallbacks)", tm.factorisation, tm.factorisations, tm.lu_fallbacks);
+        println!(
+            "  factorise    {:8.3} s  ({} factorisations, {} LU fallbacks)",
+            tm.factorisation, tm.factorisations, tm.lu_fallbacks
+        );
         println!("  solve        {:8.3} s", tm.solve);
         println!(
             "  other        {:8.3} s",
             wall - t_model - tm.assembly - tm.factorisation - tm.solve
         );
-        println!("Newton iterations per step: {:?} (total {})", iters, iters.iter().sum::<usize>());
+        println!(
+            "Newton iterations per step: {:?} (total {})",
+            iters,
+            iters.iter().sum::<usize>()
+        );
         println!("max |u| = {umax:.6} m");
     }
     Ok(wall)

@@ -28,7 +28,13 @@ impl Solver {
     /// increments (lambda = 1/n, ..., 1) from the current displacements. A viscoelastic material
     /// answers with its instantaneous or fully relaxed (g_inf) elastic response; no history is
     /// carried. Returns one `StepInfo` per converged increment (cut-backs add increments).
-    pub fn solve_static(&mut self, model: &Model, state: &mut State, n_steps: usize, limit: ElasticLimit) -> Result<Vec<StepInfo>> {
+    pub fn solve_static(
+        &mut self,
+        model: &Model,
+        state: &mut State,
+        n_steps: usize,
+        limit: ElasticLimit,
+    ) -> Result<Vec<StepInfo>> {
         state.check(model)?;
         if n_steps == 0 {
             return Err(Error::Parameter("n_steps must be at least 1".into()));
@@ -43,7 +49,12 @@ impl Solver {
         let mut u = Vec::new();
         while lambda < 1.0 - 1e-12 {
             let target_l = (lambda + dl).min(1.0);
-            let target = StepTarget { t, lambda: target_l, visc: ViscMode::Elastic(limit), dynamic: None };
+            let target = StepTarget {
+                t,
+                lambda: target_l,
+                visc: ViscMode::Elastic(limit),
+                dynamic: None,
+            };
             match self.newton(model, state, target, None, &mut u) {
                 Ok(info) => {
                     state.u.copy_from_slice(&u);
@@ -84,7 +95,11 @@ impl Solver {
         check_time(state.t, t_end, dt)?;
         self.bind(model);
         let mut u = Vec::new();
-        if state.t == 0.0 && state.ramp_lambda < 1.0 && ramp_steps > 0 && !self.ramp(model, state, ramp_steps, &mut u, &mut observer)? {
+        if state.t == 0.0
+            && state.ramp_lambda < 1.0
+            && ramp_steps > 0
+            && !self.ramp(model, state, ramp_steps, &mut u, &mut observer)?
+        {
             return Ok(());
         }
         self.march(model, state, t_end, dt, None, None, &mut u, &mut observer)
@@ -122,7 +137,13 @@ impl Solver {
     /// (at most `NewtonParams::max_cutbacks` halvings); on an error the state is left at the last
     /// converged substep (consistent, so stepping can go on). Returns the iterations and residuals
     /// of all substeps.
-    pub fn step_quasi_static(&mut self, model: &Model, state: &mut State, dt: f64, interaction: &Interaction) -> Result<StepInfo> {
+    pub fn step_quasi_static(
+        &mut self,
+        model: &Model,
+        state: &mut State,
+        dt: f64,
+        interaction: &Interaction,
+    ) -> Result<StepInfo> {
         state.check(model)?;
         check_time(state.t, state.t + dt, dt)?;
         interaction.validate(model)?;
@@ -131,11 +152,20 @@ impl Solver {
         let mut total = StepInfo::default();
         let extra = (!interaction.is_empty()).then_some(interaction);
         let t_end = state.t + dt;
-        self.march(model, state, t_end, dt, None, extra, &mut u, &mut |_: &State, info: &StepInfo| {
-            total.iterations += info.iterations;
-            total.residuals.extend_from_slice(&info.residuals);
-            true
-        })?;
+        self.march(
+            model,
+            state,
+            t_end,
+            dt,
+            None,
+            extra,
+            &mut u,
+            &mut |_: &State, info: &StepInfo| {
+                total.iterations += info.iterations;
+                total.residuals.extend_from_slice(&info.residuals);
+                true
+            },
+        )?;
         Ok(total)
     }
 
@@ -151,7 +181,12 @@ impl Solver {
         let (mut lambda, mut dl, mut cut) = (state.ramp_lambda, nominal, 0);
         while lambda < 1.0 - 1e-12 {
             let target_l = (lambda + dl).min(1.0);
-            let target = StepTarget { t: state.t, lambda: target_l, visc: ViscMode::History { dt: 0.0 }, dynamic: None };
+            let target = StepTarget {
+                t: state.t,
+                lambda: target_l,
+                visc: ViscMode::History { dt: 0.0 },
+                dynamic: None,
+            };
             match self.newton(model, state, target, None, u) {
                 Ok(info) => {
                     self.commit(model, state, u, state.t, 0.0, None);
@@ -192,7 +227,11 @@ impl Solver {
         let eps = 1e-9 * dt;
         while state.t < t_end - eps {
             let step = h.min(t_end - state.t);
-            let t_new = if t_end - (state.t + step) < eps { t_end } else { state.t + step };
+            let t_new = if t_end - (state.t + step) < eps {
+                t_end
+            } else {
+                state.t + step
+            };
             let step = t_new - state.t;
             let target = StepTarget {
                 t: t_new,
@@ -215,7 +254,10 @@ impl Solver {
                 Err(e) => {
                     cut += 1;
                     h *= 0.5;
-                    if !recoverable(&e) || cut > self.params.max_cutbacks || h < dt * cutback_factor(self.params.max_cutbacks + 1) {
+                    if !recoverable(&e)
+                        || cut > self.params.max_cutbacks
+                        || h < dt * cutback_factor(self.params.max_cutbacks + 1)
+                    {
                         return Err(give_up(e, t_new, cut - 1, h * 2.0));
                     }
                 }
@@ -225,7 +267,15 @@ impl Solver {
     }
 
     /// Accepts a converged step: QLV internal variables, elastic stress, kinematics, time.
-    fn commit(&mut self, model: &Model, state: &mut State, u: &[f64], t_new: f64, dt: f64, newmark: Option<(DynamicParams, f64)>) {
+    fn commit(
+        &mut self,
+        model: &Model,
+        state: &mut State,
+        u: &[f64],
+        t_new: f64,
+        dt: f64,
+        newmark: Option<(DynamicParams, f64)>,
+    ) {
         if let Some(p) = model.prony.as_ref() {
             let coeffs: Vec<(f64, f64)> = p.coefficients(dt).collect();
             let nk = coeffs.len();
@@ -303,7 +353,9 @@ fn check_time(t0: f64, t_end: f64, dt: f64) -> Result<()> {
         return Err(Error::Parameter(format!("time step dt = {dt} s must be positive")));
     }
     if !(t_end.is_finite() && t_end >= t0) {
-        return Err(Error::Parameter(format!("end time {t_end} s must not be before the state's time {t0} s")));
+        return Err(Error::Parameter(format!(
+            "end time {t_end} s must not be before the state's time {t0} s"
+        )));
     }
     Ok(())
 }
@@ -314,7 +366,12 @@ fn recoverable(e: &Error) -> bool {
 
 fn give_up(e: Error, time: f64, cutbacks: usize, dt: f64) -> Error {
     match e {
-        Error::NotConverged { reason, .. } => Error::NotConverged { time, cutbacks, dt, reason },
+        Error::NotConverged { reason, .. } => Error::NotConverged {
+            time,
+            cutbacks,
+            dt,
+            reason,
+        },
         Error::Inverted { element, jacobian, .. } => Error::NotConverged {
             time,
             cutbacks,
@@ -352,7 +409,9 @@ impl Model {
         let visc = match (self.prony.as_ref(), state.response) {
             (Some(p), Response::History) => {
                 let nk = p.len();
-                s_hist = (0..ne).map(|e| (0..nk).map(|k| state.h[e * nk + k]).fold(Mat3::zeros(), |a, b| a + b)).collect();
+                s_hist = (0..ne)
+                    .map(|e| (0..nk).map(|k| state.h[e * nk + k]).fold(Mat3::zeros(), |a, b| a + b))
+                    .collect();
                 Some(p.g_inf())
             }
             (Some(p), Response::Elastic(ElasticLimit::LongTerm)) => {
@@ -379,10 +438,22 @@ impl Model {
                 for i in 0..3 {
                     sig[(i, i)] += ev.pressure[e];
                 }
-                [sig[(0, 0)], sig[(1, 1)], sig[(2, 2)], sig[(0, 1)], sig[(1, 2)], sig[(0, 2)]]
+                [
+                    sig[(0, 0)],
+                    sig[(1, 1)],
+                    sig[(2, 2)],
+                    sig[(0, 1)],
+                    sig[(1, 2)],
+                    sig[(0, 2)],
+                ]
             })
             .collect();
-        Ok(Fields { cauchy, jacobian: ev.jacobian, strain_energy: ev.energy, reactions })
+        Ok(Fields {
+            cauchy,
+            jacobian: ev.jacobian,
+            strain_energy: ev.energy,
+            reactions,
+        })
     }
 }
 
@@ -435,20 +506,34 @@ impl Model {
     /// (B^T K B) and for checking the element against finite differences.
     pub fn assemble(&self, u: &[f64], tangent: bool) -> Result<Assembled> {
         if u.len() != self.n_dofs() {
-            return Err(Error::StateMismatch(format!("u has length {}, the model has {} dofs", u.len(), self.n_dofs())));
+            return Err(Error::StateMismatch(format!(
+                "u has length {}, the model has {} dofs",
+                u.len(),
+                self.n_dofs()
+            )));
         }
         if u.iter().any(|x| !x.is_finite()) {
-            return Err(Error::Parameter("the displacement field contains NaN or infinite values".into()));
+            return Err(Error::Parameter(
+                "the displacement field contains NaN or infinite values".into(),
+            ));
         }
         let mut ev = Evaluation::default();
         evaluate(self, u, None, tangent, 0.0, &mut ev)?;
         let values = if tangent { ev.k } else { Vec::new() };
-        let (col_ptr, row_idx) =
-            if tangent { (self.pattern.col_ptr.clone(), self.pattern.row_idx.clone()) } else { (vec![0; self.n_dofs() + 1], Vec::new()) };
+        let (col_ptr, row_idx) = if tangent {
+            (self.pattern.col_ptr.clone(), self.pattern.row_idx.clone())
+        } else {
+            (vec![0; self.n_dofs() + 1], Vec::new())
+        };
         Ok(Assembled {
             energy: ev.energy,
             internal_force: ev.f_int,
-            stiffness: SparseMatrix { n: self.n_dofs(), col_ptr, row_idx, values },
+            stiffness: SparseMatrix {
+                n: self.n_dofs(),
+                col_ptr,
+                row_idx,
+                values,
+            },
         })
     }
 }

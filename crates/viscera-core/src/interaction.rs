@@ -60,10 +60,7 @@ impl ProbeContact {
         let mut sorted = nodes.clone();
         sorted.sort_unstable();
         if let Some(w) = sorted.windows(2).find(|w| w[0] == w[1]) {
-            return Err(Error::Parameter(format!(
-                "probe contact lists node {} twice",
-                w[0]
-            )));
+            return Err(Error::Parameter(format!("probe contact lists node {} twice", w[0])));
         }
         for (a, n) in nodes.iter().zip(&normals) {
             let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
@@ -73,11 +70,7 @@ impl ProbeContact {
                 )));
             }
         }
-        Ok(Self {
-            probe,
-            nodes,
-            normals,
-        })
+        Ok(Self { probe, nodes, normals })
     }
 
     /// The contact at the positions of `state`: the nodes of `nodes` within
@@ -375,20 +368,12 @@ mod tests {
             contact: Some(ProbeContact::new(p, vec![10_000], vec![[0.0, 0.0, 1.0]]).unwrap()),
             force: vec![],
         };
-        assert!(far
-            .validate(&model)
-            .unwrap_err()
-            .to_string()
-            .contains("out of range"));
+        assert!(far.validate(&model).unwrap_err().to_string().contains("out of range"));
         let short = Interaction {
             contact: None,
             force: vec![0.0; 5],
         };
-        assert!(short
-            .validate(&model)
-            .unwrap_err()
-            .to_string()
-            .contains("3N"));
+        assert!(short.validate(&model).unwrap_err().to_string().contains("3N"));
         let state = State::new(&model);
         assert!(ProbeContact::frozen(&model, &state, p, &[0], Some(&[])).is_err());
     }

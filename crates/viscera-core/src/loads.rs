@@ -88,7 +88,12 @@ pub struct Dirichlet {
 impl Dirichlet {
     /// All directions of `nodes` held at zero displacement.
     pub fn fixed(nodes: Vec<usize>) -> Self {
-        Self { nodes, dofs: [true; 3], value: [0.0; 3], time: TimeFunction::Constant }
+        Self {
+            nodes,
+            dofs: [true; 3],
+            value: [0.0; 3],
+            time: TimeFunction::Constant,
+        }
     }
 }
 

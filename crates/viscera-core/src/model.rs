@@ -109,9 +109,19 @@ impl ModelBuilder {
 
     /// Validates the inputs and precomputes patterns, colouring and load vectors.
     pub fn build(self) -> Result<Model> {
-        let ModelBuilder { mesh, material, element, prony, density, dirichlet, loads } = self;
+        let ModelBuilder {
+            mesh,
+            material,
+            element,
+            prony,
+            density,
+            dirichlet,
+            loads,
+        } = self;
         if !(density.is_finite() && density > 0.0) {
-            return Err(Error::Material(format!("density {density} kg/m^3 must be positive and finite")));
+            return Err(Error::Material(format!(
+                "density {density} kg/m^3 must be positive and finite"
+            )));
         }
         let n = mesh.n_nodes();
         let element = element.unwrap_or_else(|| ElementKind::default_for(material.nearly_incompressible()));
@@ -121,7 +131,9 @@ impl ModelBuilder {
         for (k, bc) in dirichlet.iter().enumerate() {
             bc.time.validate()?;
             if bc.nodes.is_empty() {
-                return Err(Error::BoundaryCondition(format!("displacement constraint {k} has no nodes")));
+                return Err(Error::BoundaryCondition(format!(
+                    "displacement constraint {k} has no nodes"
+                )));
             }
             if let Some(&a) = bc.nodes.iter().find(|&&a| a >= n) {
                 return Err(Error::BoundaryCondition(format!(
@@ -129,7 +141,9 @@ impl ModelBuilder {
                 )));
             }
             if bc.value.iter().any(|v| !v.is_finite()) {
-                return Err(Error::BoundaryCondition(format!("displacement constraint {k} has a non-finite value")));
+                return Err(Error::BoundaryCondition(format!(
+                    "displacement constraint {k} has a non-finite value"
+                )));
             }
             for &a in &bc.nodes {
                 for i in 0..3 {
@@ -147,8 +161,9 @@ impl ModelBuilder {
             )));
         }
 
-        let geometry: Vec<Tet4Geometry> =
-            (0..mesh.n_tets()).map(|e| Tet4Geometry::new(&mesh.element_points(e))).collect();
+        let geometry: Vec<Tet4Geometry> = (0..mesh.n_tets())
+            .map(|e| Tet4Geometry::new(&mesh.element_points(e)))
+            .collect();
 
         // Node-to-element adjacency.
         let (elem_ptr, elems) = node_elements(&mesh);
@@ -232,7 +247,9 @@ impl ModelBuilder {
             match load {
                 Load::NodalForce { nodes, force, .. } => {
                     if force.iter().any(|v| !v.is_finite()) {
-                        return Err(Error::BoundaryCondition(format!("load {k}: non-finite force {force:?}")));
+                        return Err(Error::BoundaryCondition(format!(
+                            "load {k}: non-finite force {force:?}"
+                        )));
                     }
                     for &a in nodes {
                         if a >= n {

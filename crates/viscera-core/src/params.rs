@@ -22,7 +22,13 @@ pub struct NewtonParams {
 
 impl Default for NewtonParams {
     fn default() -> Self {
-        Self { max_iterations: 25, rtol: 1e-9, atol: 0.0, line_search: true, max_cutbacks: 10 }
+        Self {
+            max_iterations: 25,
+            rtol: 1e-9,
+            atol: 0.0,
+            line_search: true,
+            max_cutbacks: 10,
+        }
     }
 }
 
@@ -39,7 +45,10 @@ impl NewtonParams {
             )));
         }
         if !(self.atol >= 0.0 && self.atol.is_finite()) {
-            return Err(Error::Parameter(format!("atol = {} N must be a finite non-negative force", self.atol)));
+            return Err(Error::Parameter(format!(
+                "atol = {} N must be a finite non-negative force",
+                self.atol
+            )));
         }
         Ok(())
     }
@@ -62,7 +71,12 @@ pub struct DynamicParams {
 
 impl Default for DynamicParams {
     fn default() -> Self {
-        Self { beta: 0.25, gamma: 0.5, alpha_mass: 0.0, beta_stiffness: 0.0 }
+        Self {
+            beta: 0.25,
+            gamma: 0.5,
+            alpha_mass: 0.0,
+            beta_stiffness: 0.0,
+        }
     }
 }
 
@@ -71,19 +85,31 @@ impl DynamicParams {
     /// a = c0 (u - u_n) - c1 v_n - c2 a_n, with c0 = 1/(beta dt^2), c1 = 1/(beta dt),
     /// c2 = 1/(2 beta) - 1.
     pub(crate) fn newmark_coefficients(&self, dt: f64) -> (f64, f64, f64) {
-        (1.0 / (self.beta * dt * dt), 1.0 / (self.beta * dt), 1.0 / (2.0 * self.beta) - 1.0)
+        (
+            1.0 / (self.beta * dt * dt),
+            1.0 / (self.beta * dt),
+            1.0 / (2.0 * self.beta) - 1.0,
+        )
     }
 
     /// Checks ranges.
     pub fn validate(&self) -> Result<()> {
         if !(self.beta > 0.0 && self.beta <= 0.5) {
-            return Err(Error::Parameter(format!("Newmark beta = {} must be in (0, 0.5]", self.beta)));
+            return Err(Error::Parameter(format!(
+                "Newmark beta = {} must be in (0, 0.5]",
+                self.beta
+            )));
         }
         if !(self.gamma >= 0.5 && self.gamma <= 1.0) {
-            return Err(Error::Parameter(format!("Newmark gamma = {} must be in [0.5, 1]", self.gamma)));
+            return Err(Error::Parameter(format!(
+                "Newmark gamma = {} must be in [0.5, 1]",
+                self.gamma
+            )));
         }
         if !(self.alpha_mass >= 0.0 && self.beta_stiffness >= 0.0) {
-            return Err(Error::Parameter("Rayleigh damping coefficients must be non-negative".into()));
+            return Err(Error::Parameter(
+                "Rayleigh damping coefficients must be non-negative".into(),
+            ));
         }
         Ok(())
     }

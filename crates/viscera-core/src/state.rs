@@ -85,7 +85,11 @@ impl State {
     /// Sets the displacement field (3N) [m]; velocities and viscous history are kept.
     pub fn set_displacement(&mut self, u: &[f64]) -> Result<()> {
         if u.len() != self.u.len() {
-            return Err(Error::StateMismatch(format!("displacement has length {}, expected {}", u.len(), self.u.len())));
+            return Err(Error::StateMismatch(format!(
+                "displacement has length {}, expected {}",
+                u.len(),
+                self.u.len()
+            )));
         }
         self.u.copy_from_slice(u);
         Ok(())
@@ -104,7 +108,12 @@ impl State {
         let mut out = Vec::with_capacity(64 + 8 * (3 * self.u.len() + 9 * (self.s_elastic.len() + self.h.len())));
         out.extend_from_slice(MAGIC);
         out.extend_from_slice(&VERSION.to_le_bytes());
-        for v in [self.u.len() as u64, self.s_elastic.len() as u64, self.h.len() as u64, fingerprint(model)] {
+        for v in [
+            self.u.len() as u64,
+            self.s_elastic.len() as u64,
+            self.h.len() as u64,
+            fingerprint(model),
+        ] {
             out.extend_from_slice(&v.to_le_bytes());
         }
         let (tag, lim) = match self.response {
@@ -114,7 +123,12 @@ impl State {
         };
         out.extend_from_slice(&tag.to_le_bytes());
         out.extend_from_slice(&lim.to_le_bytes());
-        for x in [self.t, self.ramp_lambda].iter().chain(&self.u).chain(&self.v).chain(&self.a) {
+        for x in [self.t, self.ramp_lambda]
+            .iter()
+            .chain(&self.u)
+            .chain(&self.v)
+            .chain(&self.a)
+        {
             out.extend_from_slice(&x.to_le_bytes());
         }
         for m in self.s_elastic.iter().chain(&self.h) {
@@ -135,10 +149,18 @@ impl State {
         let u32_at = |k: usize| u32::from_le_bytes(bytes[k..k + 4].try_into().expect("4 bytes"));
         let u64_at = |k: usize| u64::from_le_bytes(bytes[k..k + 8].try_into().expect("8 bytes"));
         if u32_at(8) != VERSION {
-            return Err(bad(&format!("format version {} (this build reads {VERSION})", u32_at(8))));
+            return Err(bad(&format!(
+                "format version {} (this build reads {VERSION})",
+                u32_at(8)
+            )));
         }
         let mut state = State::new(model);
-        let (nu, ne, nh, fp) = (u64_at(12) as usize, u64_at(20) as usize, u64_at(28) as usize, u64_at(36));
+        let (nu, ne, nh, fp) = (
+            u64_at(12) as usize,
+            u64_at(20) as usize,
+            u64_at(28) as usize,
+            u64_at(36),
+        );
         if nu != state.u.len() || ne != state.s_elastic.len() || nh != state.h.len() || fp != fingerprint(model) {
             return Err(Error::StateMismatch(
                 "the saved state belongs to another model (mesh, elements or Prony terms differ)".into(),
@@ -146,7 +168,10 @@ impl State {
         }
         let expected = 52 + 8 * (2 + 3 * nu + 9 * (ne + nh));
         if bytes.len() != expected {
-            return Err(bad(&format!("{} bytes instead of {expected}: the file is truncated or corrupt", bytes.len())));
+            return Err(bad(&format!(
+                "{} bytes instead of {expected}: the file is truncated or corrupt",
+                bytes.len()
+            )));
         }
         state.response = match (u32_at(44), u32_at(48)) {
             (0, _) => Response::History,
@@ -154,7 +179,9 @@ impl State {
             (1, 1) => Response::Elastic(ElasticLimit::LongTerm),
             _ => return Err(bad("unknown response tag")),
         };
-        let mut vals = bytes[52..].chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")));
+        let mut vals = bytes[52..]
+            .chunks_exact(8)
+            .map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")));
         let mut next = || vals.next().expect("length checked");
         state.t = next();
         state.ramp_lambda = next();

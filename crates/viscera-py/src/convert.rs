@@ -47,11 +47,7 @@ fn shape_str(shape: &[usize]) -> String {
         [n] => format!("({n},)"),
         _ => format!(
             "({})",
-            shape
-                .iter()
-                .map(|d| d.to_string())
-                .collect::<Vec<_>>()
-                .join(", ")
+            shape.iter().map(|d| d.to_string()).collect::<Vec<_>>().join(", ")
         ),
     }
 }
@@ -154,9 +150,8 @@ pub fn node_indices(values: Vec<i64>, what: &str) -> PyResult<Vec<usize>> {
     values
         .into_iter()
         .map(|v| {
-            usize::try_from(v).map_err(|_| {
-                PyValueError::new_err(format!("{what} must hold non-negative node indices, got {v}"))
-            })
+            usize::try_from(v)
+                .map_err(|_| PyValueError::new_err(format!("{what} must hold non-negative node indices, got {v}")))
         })
         .collect()
 }

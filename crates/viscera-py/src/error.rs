@@ -92,13 +92,11 @@ macro_rules! create_value_exception {
         // BaseException whose instances have the plain `PyBaseExceptionObject` layout.
         unsafe impl pyo3::type_object::PyTypeInfo for $name {
             fn type_object_raw(py: Python<'_>) -> *mut pyo3::ffi::PyTypeObject {
-                static TYPE_OBJECT: pyo3::sync::PyOnceLock<Py<PyType>> =
-                    pyo3::sync::PyOnceLock::new();
+                static TYPE_OBJECT: pyo3::sync::PyOnceLock<Py<PyType>> = pyo3::sync::PyOnceLock::new();
                 TYPE_OBJECT
                     .get_or_init(py, || {
-                        new_value_exception_type(py, stringify!($name), $doc).unwrap_or_else(|e| {
-                            panic!("failed to create {}.{}: {e}", MODULE, stringify!($name))
-                        })
+                        new_value_exception_type(py, stringify!($name), $doc)
+                            .unwrap_or_else(|e| panic!("failed to create {}.{}: {e}", MODULE, stringify!($name)))
                     })
                     .as_ptr()
                     .cast()
@@ -110,10 +108,7 @@ macro_rules! create_value_exception {
 /// `type(name, (VisceraError, ValueError), {"__module__": MODULE, "__doc__": doc})`, which is what
 /// `PyErr_NewExceptionWithDoc` does for a tuple of bases.
 fn new_value_exception_type(py: Python<'_>, name: &str, doc: &str) -> PyResult<Py<PyType>> {
-    let bases = PyTuple::new(
-        py,
-        [py.get_type::<VisceraError>(), py.get_type::<PyValueError>()],
-    )?;
+    let bases = PyTuple::new(py, [py.get_type::<VisceraError>(), py.get_type::<PyValueError>()])?;
     let namespace = PyDict::new(py);
     namespace.set_item("__module__", MODULE)?;
     namespace.set_item("__doc__", doc)?;
@@ -125,10 +120,7 @@ create_value_exception!(
     MeshError,
     "The mesh is unusable as given (bad indices, NaN coordinates, unreferenced nodes ...)."
 );
-create_value_exception!(
-    MaterialError,
-    "A material parameter is out of its physical range."
-);
+create_value_exception!(MaterialError, "A material parameter is out of its physical range.");
 create_value_exception!(
     BoundaryConditionError,
     "A boundary condition or load refers to something that does not exist or is inconsistent."
@@ -137,10 +129,7 @@ create_value_exception!(
     ReducedModelError,
     "The arrays of a reduced model (basis, reduced stiffness, surface, creep terms) are inconsistent."
 );
-create_value_exception!(
-    ParameterError,
-    "Solver or analysis settings are out of range."
-);
+create_value_exception!(ParameterError, "Solver or analysis settings are out of range.");
 
 /// Converts a core error into the Python exception of its variant, with the core's message.
 pub fn to_pyerr(e: Error) -> PyErr {
@@ -155,10 +144,7 @@ pub fn to_pyerr(e: Error) -> PyErr {
         Error::ReducedModel(_) => ReducedModelError::new_err(message),
         Error::Io(_) => pyo3::exceptions::PyOSError::new_err(message),
         Error::BadElements {
-            kind,
-            count,
-            elements,
-            ..
+            kind, count, elements, ..
         } => with_attributes(BadElementsError::new_err(message), |err| {
             err.setattr("kind", kind)?;
             err.setattr("count", count)?;
@@ -206,10 +192,7 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("MeshError", py.get_type::<MeshError>())?;
     m.add("BadElementsError", py.get_type::<BadElementsError>())?;
     m.add("MaterialError", py.get_type::<MaterialError>())?;
-    m.add(
-        "BoundaryConditionError",
-        py.get_type::<BoundaryConditionError>(),
-    )?;
+    m.add("BoundaryConditionError", py.get_type::<BoundaryConditionError>())?;
     m.add("ParameterError", py.get_type::<ParameterError>())?;
     m.add("SingularError", py.get_type::<SingularError>())?;
     m.add("InvertedError", py.get_type::<InvertedError>())?;

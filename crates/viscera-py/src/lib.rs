@@ -27,10 +27,7 @@ fn _selftest_sum(py: Python<'_>, points: &Bound<'_, PyAny>) -> PyResult<f64> {
 }
 
 /// `(nodes (n, 3) float64, flattened tet indices (4 m,) float64)`.
-type Roundtrip<'py> = (
-    Bound<'py, numpy::PyArray2<f64>>,
-    Bound<'py, numpy::PyArray1<f64>>,
-);
+type Roundtrip<'py> = (Bound<'py, numpy::PyArray2<f64>>, Bound<'py, numpy::PyArray1<f64>>);
 
 /// Reads nodes `(n, 3)` float64 and tets `(m, 4)` int32/int64 and returns them as
 /// `(nodes (n, 3) float64, tet indices flattened to (4 m,) float64)`.
@@ -43,10 +40,7 @@ fn _selftest_roundtrip<'py>(
     let nodes = convert::read_points(nodes, "nodes")?;
     let tets = convert::read_tets(tets, "tets")?;
     let flat: Vec<f64> = tets.iter().flatten().map(|&i| i as f64).collect();
-    Ok((
-        convert::points_to_numpy(py, nodes),
-        convert::vec_to_numpy(py, flat),
-    ))
+    Ok((convert::points_to_numpy(py, nodes), convert::vec_to_numpy(py, flat)))
 }
 
 /// Raises the Python exception that `to_pyerr` maps the named `viscera_core::Error` variant to.

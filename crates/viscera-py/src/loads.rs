@@ -29,7 +29,9 @@ impl PyTimeFunction {
     /// 1 at all times (the default).
     #[staticmethod]
     fn constant() -> Self {
-        Self { inner: TimeFunction::Constant }
+        Self {
+            inner: TimeFunction::Constant,
+        }
     }
     /// 0 before t0 [s], 1 from t0 on: a load applied at once and held.
     #[staticmethod]
@@ -91,36 +93,68 @@ impl PyLoad {
     fn nodal_force(nodes: Vec<i64>, force: [f64; 3], time: Option<PyRef<'_, PyTimeFunction>>) -> PyResult<Self> {
         let nodes = crate::convert::node_indices(nodes, "nodes")?;
         if nodes.is_empty() {
-            return Err(to_pyerr(viscera_core::Error::BoundaryCondition("a nodal force needs at least one node".into())));
+            return Err(to_pyerr(viscera_core::Error::BoundaryCondition(
+                "a nodal force needs at least one node".into(),
+            )));
         }
-        Ok(Self { inner: Load::NodalForce { nodes, force, time: time_or_default(time) } })
+        Ok(Self {
+            inner: Load::NodalForce {
+                nodes,
+                force,
+                time: time_or_default(time),
+            },
+        })
     }
     /// Dead traction [Pa] (per reference area, fixed direction) on boundary triangles (f, 3).
     #[staticmethod]
     #[pyo3(signature = (faces, traction, time=None))]
     fn traction(faces: Vec<[i64; 3]>, traction: [f64; 3], time: Option<PyRef<'_, PyTimeFunction>>) -> PyResult<Self> {
-        Ok(Self { inner: Load::Traction { faces: faces_from(faces)?, traction, time: time_or_default(time) } })
+        Ok(Self {
+            inner: Load::Traction {
+                faces: faces_from(faces)?,
+                traction,
+                time: time_or_default(time),
+            },
+        })
     }
     /// Dead pressure [Pa] on outward-oriented boundary triangles (positive pushes inward).
     #[staticmethod]
     #[pyo3(signature = (faces, pressure, time=None))]
     fn pressure(faces: Vec<[i64; 3]>, pressure: f64, time: Option<PyRef<'_, PyTimeFunction>>) -> PyResult<Self> {
-        Ok(Self { inner: Load::Pressure { faces: faces_from(faces)?, pressure, time: time_or_default(time) } })
+        Ok(Self {
+            inner: Load::Pressure {
+                faces: faces_from(faces)?,
+                pressure,
+                time: time_or_default(time),
+            },
+        })
     }
     /// Body force per unit reference volume [N/m^3].
     #[staticmethod]
     #[pyo3(signature = (density, time=None))]
     fn body_force(density: [f64; 3], time: Option<PyRef<'_, PyTimeFunction>>) -> Self {
-        Self { inner: Load::BodyForce { density, time: time_or_default(time) } }
+        Self {
+            inner: Load::BodyForce {
+                density,
+                time: time_or_default(time),
+            },
+        }
     }
     /// Gravity: body force rho g with mass density ``rho`` [kg/m^3] and ``g`` [m/s^2].
     #[staticmethod]
     #[pyo3(signature = (rho, g=[0.0, 0.0, -9.81], time=None))]
     fn gravity(rho: f64, g: [f64; 3], time: Option<PyRef<'_, PyTimeFunction>>) -> PyResult<Self> {
         if !(rho > 0.0 && rho.is_finite()) {
-            return Err(to_pyerr(viscera_core::Error::Material(format!("density rho = {rho} kg/m^3 must be positive"))));
+            return Err(to_pyerr(viscera_core::Error::Material(format!(
+                "density rho = {rho} kg/m^3 must be positive"
+            ))));
         }
-        Ok(Self { inner: Load::BodyForce { density: g.map(|c| rho * c), time: time_or_default(time) } })
+        Ok(Self {
+            inner: Load::BodyForce {
+                density: g.map(|c| rho * c),
+                time: time_or_default(time),
+            },
+        })
     }
     fn __repr__(&self) -> String {
         match &self.inner {
@@ -172,9 +206,21 @@ impl PyDirichlet {
                 "dofs is empty: name the constrained directions, e.g. 'xyz' or 'z'".into(),
             )));
         }
-        Ok(Self { inner: Dirichlet { nodes, dofs: mask, value, time: time_or_default(time) } })
+        Ok(Self {
+            inner: Dirichlet {
+                nodes,
+                dofs: mask,
+                value,
+                time: time_or_default(time),
+            },
+        })
     }
     fn __repr__(&self) -> String {
-        format!("Dirichlet({} nodes, dofs={:?}, value={:?} m)", self.inner.nodes.len(), self.inner.dofs, self.inner.value)
+        format!(
+            "Dirichlet({} nodes, dofs={:?}, value={:?} m)",
+            self.inner.nodes.len(),
+            self.inner.dofs,
+            self.inner.value
+        )
     }
 }

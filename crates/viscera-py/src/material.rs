@@ -6,7 +6,9 @@ use numpy::ndarray::Array2;
 use numpy::{IntoPyArray, PyArray2, PyReadonlyArray2};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
-use viscera_core::material::{CompressibleNeoHookean, Hyperelastic, Mat3, MooneyRivlin, ReducedPolynomial, VolumetricLaw};
+use viscera_core::material::{
+    CompressibleNeoHookean, Hyperelastic, Mat3, MooneyRivlin, ReducedPolynomial, VolumetricLaw,
+};
 use viscera_core::Prony;
 
 use crate::error::to_pyerr;
@@ -33,6 +35,9 @@ pub struct PyMaterial {
     pub inner: Arc<dyn Hyperelastic>,
 }
 
+/// `(W [Pa], S (3, 3) [Pa], dS/dE (6, 6) [Pa])` as returned by `Material.evaluate`.
+type Evaluated<'py> = (f64, Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>);
+
 #[pymethods]
 impl PyMaterial {
     /// Reduced polynomial W = sum_i C_i0 (Ibar1 - 3)^i + U(J), 1 to 6 coefficients [Pa]
@@ -50,7 +55,9 @@ impl PyMaterial {
     /// 2.6918, 1.7575 kPa, kappa = 1000 mu.
     #[staticmethod]
     fn liver() -> Self {
-        Self { inner: Arc::new(ReducedPolynomial::liver()) }
+        Self {
+            inner: Arc::new(ReducedPolynomial::liver()),
+        }
     }
 
     /// Mooney-Rivlin W = C10 (Ibar1 - 3) + C01 (Ibar2 - 3) + U(J) [Pa].
@@ -65,13 +72,17 @@ impl PyMaterial {
     /// and SOFA call neo-Hookean).
     #[staticmethod]
     fn neo_hookean(mu: f64, lam: f64) -> PyResult<Self> {
-        Ok(Self { inner: Arc::new(CompressibleNeoHookean::new(mu, lam).map_err(to_pyerr)?) })
+        Ok(Self {
+            inner: Arc::new(CompressibleNeoHookean::new(mu, lam).map_err(to_pyerr)?),
+        })
     }
 
     /// Compressible neo-Hookean from Young's modulus E [Pa] and Poisson's ratio nu.
     #[staticmethod]
     fn neo_hookean_from_young_poisson(young: f64, poisson: f64) -> PyResult<Self> {
-        Ok(Self { inner: Arc::new(CompressibleNeoHookean::from_young_poisson(young, poisson).map_err(to_pyerr)?) })
+        Ok(Self {
+            inner: Arc::new(CompressibleNeoHookean::from_young_poisson(young, poisson).map_err(to_pyerr)?),
+        })
     }
 
     /// Law name.
@@ -97,19 +108,20 @@ impl PyMaterial {
 
     /// Energy density W [Pa], second Piola-Kirchhoff stress S (3, 3) [Pa] and tangent dS/dE
     /// (6, 6) in Voigt order [11, 22, 33, 12, 23, 13] at a deformation gradient F (3, 3).
-    fn evaluate<'py>(
-        &self,
-        py: Python<'py>,
-        f: PyReadonlyArray2<'py, f64>,
-    ) -> PyResult<(f64, Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>)> {
+    fn evaluate<'py>(&self, py: Python<'py>, f: PyReadonlyArray2<'py, f64>) -> PyResult<Evaluated<'py>> {
         let a = f.as_array();
         if a.shape() != [3, 3] {
-            return Err(PyValueError::new_err(format!("F must have shape (3, 3), got {:?}", a.shape())));
+            return Err(PyValueError::new_err(format!(
+                "F must have shape (3, 3), got {:?}",
+                a.shape()
+            )));
         }
         let fm = Mat3::from_fn(|i, j| a[[i, j]]);
         let j = fm.determinant();
-        if !(j > 0.0) {
-            return Err(PyValueError::new_err(format!("det F = {j} must be positive (no inversion)")));
+        if j.is_nan() || j <= 0.0 {
+            return Err(PyValueError::new_err(format!(
+                "det F = {j} must be positive (no inversion)"
+            )));
         }
         let r = self.inner.total(&(fm.transpose() * fm));
         let s = Array2::from_shape_fn((3, 3), |(i, k)| r.stress[(i, k)]).into_pyarray(py);
@@ -118,7 +130,12 @@ impl PyMaterial {
     }
 
     fn __repr__(&self) -> String {
-        format!("Material({}, mu={:.6e} Pa, kappa={:.6e} Pa)", self.inner.name(), self.inner.shear_modulus(), self.inner.bulk_modulus())
+        format!(
+            "Material({}, mu={:.6e} Pa, kappa={:.6e} Pa)",
+            self.inner.name(),
+            self.inner.shear_modulus(),
+            self.inner.bulk_modulus()
+        )
     }
 }
 
@@ -138,7 +155,9 @@ pub struct PyProny {
 impl PyProny {
     #[new]
     fn new(terms: Vec<(f64, f64)>) -> PyResult<Self> {
-        Ok(Self { inner: Prony::new(&terms).map_err(to_pyerr)? })
+        Ok(Self {
+            inner: Prony::new(&terms).map_err(to_pyerr)?,
+        })
     }
     /// Human liver: g1 = 0.5054, tau1 = 0.5784 s; g2 = 0.1485, tau2 = 6.8863 s.
     #[staticmethod]

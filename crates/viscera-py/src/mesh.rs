@@ -44,7 +44,9 @@ impl PyMesh {
     #[staticmethod]
     fn box_grid(cells: [i64; 3], lengths: [f64; 3]) -> PyResult<Self> {
         let c = convert::node_indices(cells.to_vec(), "cells")?;
-        Ok(Self { inner: TetMesh::box_grid([c[0], c[1], c[2]], lengths).map_err(to_pyerr)? })
+        Ok(Self {
+            inner: TetMesh::box_grid([c[0], c[1], c[2]], lengths).map_err(to_pyerr)?,
+        })
     }
 
     /// Node coordinates, shape (n, 3) [m] (a copy).
@@ -91,6 +93,11 @@ impl PyMesh {
     }
 
     fn __repr__(&self) -> String {
-        format!("Mesh(n_nodes={}, n_tets={}, volume={:.6e} m^3)", self.inner.n_nodes(), self.inner.n_tets(), self.inner.volume())
+        format!(
+            "Mesh(n_nodes={}, n_tets={}, volume={:.6e} m^3)",
+            self.inner.n_nodes(),
+            self.inner.n_tets(),
+            self.inner.volume()
+        )
     }
 }

@@ -22,7 +22,10 @@ pub fn nodal<'py>(py: Python<'py>, v: &[f64]) -> Bound<'py, PyArray2<f64>> {
 pub fn read_nodal(obj: &Bound<'_, PyAny>, what: &str, n_nodes: usize) -> PyResult<Vec<f64>> {
     let rows = convert::read_points(obj, what)?;
     if rows.len() != n_nodes {
-        return Err(PyValueError::new_err(format!("{what} must have shape ({n_nodes}, 3), got ({}, 3)", rows.len())));
+        return Err(PyValueError::new_err(format!(
+            "{what} must have shape ({n_nodes}, 3), got ({}, 3)",
+            rows.len()
+        )));
     }
     Ok(rows.into_iter().flatten().collect())
 }
@@ -130,7 +133,9 @@ impl PyModel {
     /// The mesh.
     #[getter]
     fn mesh(&self) -> PyMesh {
-        PyMesh { inner: self.inner.mesh().clone() }
+        PyMesh {
+            inner: self.inner.mesh().clone(),
+        }
     }
     /// Constrained directions, shape (n, 3), bool.
     #[getter]
@@ -147,12 +152,18 @@ impl PyModel {
     ///     The bytes are not a state of this model (other mesh, Prony terms), truncated or corrupt.
     fn state_from_bytes(&self, data: &[u8]) -> PyResult<PyState> {
         let inner = State::from_bytes(&self.inner, data).map_err(to_pyerr)?;
-        Ok(PyState { inner, model: self.inner.clone() })
+        Ok(PyState {
+            inner,
+            model: self.inner.clone(),
+        })
     }
 
     /// A new state at rest, undeformed, at t = 0.
     fn new_state(&self) -> PyState {
-        PyState { inner: State::new(&self.inner), model: self.inner.clone() }
+        PyState {
+            inner: State::new(&self.inner),
+            model: self.inner.clone(),
+        }
     }
 
     /// Energy [J], internal force (n, 3) [N] and, if ``tangent``, the tangent stiffness as CSC
@@ -169,8 +180,14 @@ impl PyModel {
         if tangent {
             let k = a.stiffness;
             d.set_item("data", k.values.into_pyarray(py))?;
-            d.set_item("indices", k.row_idx.iter().map(|&i| i as i64).collect::<Vec<_>>().into_pyarray(py))?;
-            d.set_item("indptr", k.col_ptr.iter().map(|&i| i as i64).collect::<Vec<_>>().into_pyarray(py))?;
+            d.set_item(
+                "indices",
+                k.row_idx.iter().map(|&i| i as i64).collect::<Vec<_>>().into_pyarray(py),
+            )?;
+            d.set_item(
+                "indptr",
+                k.col_ptr.iter().map(|&i| i as i64).collect::<Vec<_>>().into_pyarray(py),
+            )?;
             d.set_item("shape", (k.n, k.n))?;
         }
         Ok(d)
@@ -183,7 +200,10 @@ impl PyModel {
         let f = self.inner.fields(&state.inner).map_err(to_pyerr)?;
         let d = PyDict::new(py);
         let m = f.cauchy.len();
-        d.set_item("cauchy", Array2::from_shape_fn((m, 6), |(e, k)| f.cauchy[e][k]).into_pyarray(py))?;
+        d.set_item(
+            "cauchy",
+            Array2::from_shape_fn((m, 6), |(e, k)| f.cauchy[e][k]).into_pyarray(py),
+        )?;
         d.set_item("jacobian", PyArray1::from_vec(py, f.jacobian))?;
         d.set_item("strain_energy", f.strain_energy)?;
         d.set_item("reactions", nodal(py, &f.reactions))?;
@@ -248,10 +268,18 @@ impl PyState {
 
     /// An independent copy (to branch a simulation or keep a checkpoint).
     fn copy(&self) -> Self {
-        Self { inner: self.inner.clone(), model: self.model.clone() }
+        Self {
+            inner: self.inner.clone(),
+            model: self.model.clone(),
+        }
     }
     fn __repr__(&self) -> String {
-        let umax = self.inner.displacement().chunks(3).map(|c| (c[0] * c[0] + c[1] * c[1] + c[2] * c[2]).sqrt()).fold(0.0, f64::max);
+        let umax = self
+            .inner
+            .displacement()
+            .chunks(3)
+            .map(|c| (c[0] * c[0] + c[1] * c[1] + c[2] * c[2]).sqrt())
+            .fold(0.0, f64::max);
         format!("State(t={} s, max |u|={:.6e} m)", self.inner.time(), umax)
     }
 }

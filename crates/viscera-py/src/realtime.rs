@@ -405,7 +405,9 @@ impl PyFullRuntime {
             },
         };
         let m = model.get().inner.clone();
-        let inner = py.detach(move || FullRuntime::new(m, nodes, params)).map_err(to_pyerr)?;
+        let inner = py
+            .detach(move || FullRuntime::new(m, nodes, params))
+            .map_err(to_pyerr)?;
         Ok(Self {
             inner: Arc::new(inner),
             model,

@@ -1,6 +1,5 @@
 //! `Solver`: Newton settings plus a reusable workspace (symbolic factorisation, buffers).
 
-
 use numpy::ndarray::{Array1, Array3};
 use numpy::IntoPyArray;
 use pyo3::exceptions::PyValueError;
@@ -52,12 +51,20 @@ impl PySolver {
         record_nodes: Option<Vec<i64>>,
         record_fields: bool,
         callback: Option<Py<PyAny>>,
-        run: impl FnOnce(&mut Solver, &Model, &mut State, &mut dyn FnMut(&State, &StepInfo) -> bool) -> viscera_core::Result<()> + Send,
+        run: impl FnOnce(
+                &mut Solver,
+                &Model,
+                &mut State,
+                &mut dyn FnMut(&State, &StepInfo) -> bool,
+            ) -> viscera_core::Result<()>
+            + Send,
     ) -> PyResult<Bound<'py, PyDict>> {
         let n = model.inner.mesh().n_nodes();
         let nodes = crate::convert::node_indices(record_nodes.unwrap_or_default(), "record_nodes")?;
         if let Some(&a) = nodes.iter().find(|&&a| a >= n) {
-            return Err(PyValueError::new_err(format!("record_nodes names node {a}, but the mesh has {n} nodes")));
+            return Err(PyValueError::new_err(format!(
+                "record_nodes names node {a}, but the mesh has {n} nodes"
+            )));
         }
         let m = model.inner.clone();
         let solver = &mut self.inner;
@@ -85,7 +92,11 @@ impl PySolver {
                         // None (no return) continues; anything falsy (False, np.False_) stops.
                         match cb.call1(py, (s.time(), info.iterations)).and_then(|v| {
                             let v = v.bind(py);
-                            if v.is_none() { Ok(true) } else { v.is_truthy() }
+                            if v.is_none() {
+                                Ok(true)
+                            } else {
+                                v.is_truthy()
+                            }
                         }) {
                             Ok(go) => go,
                             Err(e) => {
@@ -107,8 +118,14 @@ impl PySolver {
         let k = rec.time.len();
         let d = PyDict::new(py);
         d.set_item("time", Array1::from(rec.time).into_pyarray(py))?;
-        d.set_item("iterations", Array1::from(rec.iterations.iter().map(|&i| i as i64).collect::<Vec<_>>()).into_pyarray(py))?;
-        d.set_item("nodes", Array1::from(nodes.iter().map(|&a| a as i64).collect::<Vec<_>>()).into_pyarray(py))?;
+        d.set_item(
+            "iterations",
+            Array1::from(rec.iterations.iter().map(|&i| i as i64).collect::<Vec<_>>()).into_pyarray(py),
+        )?;
+        d.set_item(
+            "nodes",
+            Array1::from(nodes.iter().map(|&a| a as i64).collect::<Vec<_>>()).into_pyarray(py),
+        )?;
         let nd = Array3::from_shape_vec((k, nodes.len(), 3), rec.nodes).expect("recorded sizes");
         d.set_item("displacement", nd.into_pyarray(py))?;
         if record_fields {
@@ -127,10 +144,21 @@ impl PySolver {
         let count = |v: i64, what: &str| {
             usize::try_from(v).map_err(|_| PyValueError::new_err(format!("{what} = {v} must be a non-negative count")))
         };
-        let (max_iterations, max_cutbacks) = (count(max_iterations, "max_iterations")?, count(max_cutbacks, "max_cutbacks")?);
-        let params = NewtonParams { max_iterations, rtol, atol, line_search, max_cutbacks };
+        let (max_iterations, max_cutbacks) = (
+            count(max_iterations, "max_iterations")?,
+            count(max_cutbacks, "max_cutbacks")?,
+        );
+        let params = NewtonParams {
+            max_iterations,
+            rtol,
+            atol,
+            line_search,
+            max_cutbacks,
+        };
         params.validate().map_err(to_pyerr)?;
-        Ok(Self { inner: Solver::new(params) })
+        Ok(Self {
+            inner: Solver::new(params),
+        })
     }
 
     /// Static equilibrium under the loads at the state's time, in ``n_steps`` equal load
@@ -149,12 +177,18 @@ impl PySolver {
         let limit = match limit {
             "instantaneous" => ElasticLimit::Instantaneous,
             "long_term" => ElasticLimit::LongTerm,
-            other => return Err(PyValueError::new_err(format!("limit must be 'instantaneous' or 'long_term', got {other:?}"))),
+            other => {
+                return Err(PyValueError::new_err(format!(
+                    "limit must be 'instantaneous' or 'long_term', got {other:?}"
+                )))
+            }
         };
         let m = model.inner.clone();
         let solver = &mut self.inner;
         let st = &mut state.inner;
-        let infos = py.detach(move || solver.solve_static(&m, st, n_steps, limit)).map_err(to_pyerr)?;
+        let infos = py
+            .detach(move || solver.solve_static(&m, st, n_steps, limit))
+            .map_err(to_pyerr)?;
         let out = PyList::empty(py);
         for info in infos {
             let d = PyDict::new(py);
@@ -187,9 +221,15 @@ impl PySolver {
         record_fields: bool,
         callback: Option<Py<PyAny>>,
     ) -> PyResult<Bound<'py, PyDict>> {
-        self.run_time(py, model, state, record_nodes, record_fields, callback, move |s, m, st, obs| {
-            s.run_quasi_static(m, st, t_end, dt, ramp_steps, obs)
-        })
+        self.run_time(
+            py,
+            model,
+            state,
+            record_nodes,
+            record_fields,
+            callback,
+            move |s, m, st, obs| s.run_quasi_static(m, st, t_end, dt, ramp_steps, obs),
+        )
     }
 
     /// Implicit dynamics (Newmark ``beta``, ``gamma``; consistent mass; Rayleigh damping
@@ -213,10 +253,21 @@ impl PySolver {
         record_fields: bool,
         callback: Option<Py<PyAny>>,
     ) -> PyResult<Bound<'py, PyDict>> {
-        let params = DynamicParams { beta, gamma, alpha_mass, beta_stiffness };
-        self.run_time(py, model, state, record_nodes, record_fields, callback, move |s, m, st, obs| {
-            s.run_dynamic(m, st, t_end, dt, params, obs)
-        })
+        let params = DynamicParams {
+            beta,
+            gamma,
+            alpha_mass,
+            beta_stiffness,
+        };
+        self.run_time(
+            py,
+            model,
+            state,
+            record_nodes,
+            record_fields,
+            callback,
+            move |s, m, st, obs| s.run_dynamic(m, st, t_end, dt, params, obs),
+        )
     }
 
     /// Accumulated wall-clock seconds per phase (``assembly``, ``factorisation``, ``solve``)

@@ -108,7 +108,11 @@ fn element(
     let f = geo.deformation_gradient(&x);
     let j = f.determinant();
     if !(j > 0.0) || !j.is_finite() {
-        return Err(Error::Inverted { element: e, jacobian: j, time });
+        return Err(Error::Inverted {
+            element: e,
+            jacobian: j,
+            time,
+        });
     }
     let c = f.transpose() * f;
     let resp = material.element_part(&c);
@@ -153,7 +157,14 @@ fn element(
             *k += h;
         }
     }
-    Ok(ElementOut { energy: w, fe, ke, stress: resp.stress, pressure, jacobian: j })
+    Ok(ElementOut {
+        energy: w,
+        fe,
+        ke,
+        stress: resp.stress,
+        pressure,
+        jacobian: j,
+    })
 }
 
 /// Inputs and output pointers of the element pass, shared by the parts.
@@ -255,7 +266,11 @@ pub(crate) fn evaluate(
             .map(|e| volume_and_gradient(&positions(model, u, e)).0)
             .collect();
         if let Some(e) = cur.iter().position(|&v| !(v > 0.0)) {
-            return Err(Error::Inverted { element: e, jacobian: cur[e] / model.mesh.volumes()[e], time });
+            return Err(Error::Inverted {
+                element: e,
+                jacobian: cur[e] / model.mesh.volumes()[e],
+                time,
+            });
         }
         let mut v_nodal = vec![0.0; model.mesh.n_nodes()];
         for (t, v) in model.mesh.tets().iter().zip(&cur) {
@@ -263,7 +278,11 @@ pub(crate) fn evaluate(
                 v_nodal[a] += v / 4.0;
             }
         }
-        let resp: Vec<_> = v_nodal.iter().zip(&anp.vol0).map(|(v, v0)| material.volumetric(v / v0)).collect();
+        let resp: Vec<_> = v_nodal
+            .iter()
+            .zip(&anp.vol0)
+            .map(|(v, v0)| material.volumetric(v / v0))
+            .collect();
         Some(resp)
     } else {
         None
@@ -298,9 +317,7 @@ pub(crate) fn evaluate(
     let first_error: Option<Error> = parts
         .par_iter()
         .enumerate()
-        .map(|(part, elems)| -> Option<Error> {
-            assemble_part(model, &cx, part, elems)
-        })
+        .map(|(part, elems)| -> Option<Error> { assemble_part(model, &cx, part, elems) })
         .reduce(
             || None,
             |a, b| match (a, b) {

@@ -44,7 +44,12 @@ impl Pattern {
                 col_ptr.push(row_idx.len());
             }
         }
-        Self { ptr, nbr, col_ptr, row_idx }
+        Self {
+            ptr,
+            nbr,
+            col_ptr,
+            row_idx,
+        }
     }
 
     /// Number of stored entries.
@@ -148,7 +153,16 @@ impl FreePattern {
             col_ptr.push(row_idx.len());
             debug_assert_eq!(row_idx.get(col_ptr[c]), Some(&c), "diagonal first in each lower column");
         }
-        Self { free, to_free, col_ptr, row_idx, src, full_col_ptr, full_row_idx, full_src }
+        Self {
+            free,
+            to_free,
+            col_ptr,
+            row_idx,
+            src,
+            full_col_ptr,
+            full_row_idx,
+            full_src,
+        }
     }
 
     /// Number of free dofs.

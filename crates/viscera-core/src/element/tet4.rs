@@ -73,7 +73,11 @@ impl Tet4Geometry {
         // B_a (6 x 3) per node: variation of the Green-Lagrange strain (engineering shear) with
         // the node's three displacements; then DB_a = D B_a. Plain arrays: the compiler keeps
         // them in registers and vectorises the small products.
-        let ff = [[f[(0, 0)], f[(0, 1)], f[(0, 2)]], [f[(1, 0)], f[(1, 1)], f[(1, 2)]], [f[(2, 0)], f[(2, 1)], f[(2, 2)]]];
+        let ff = [
+            [f[(0, 0)], f[(0, 1)], f[(0, 2)]],
+            [f[(1, 0)], f[(1, 1)], f[(1, 2)]],
+            [f[(2, 0)], f[(2, 1)], f[(2, 2)]],
+        ];
         let mut dm = [[0.0f64; 6]; 6];
         for p in 0..6 {
             for q in 0..6 {

@@ -33,7 +33,11 @@ pub(crate) fn volume_hessian(x: &[[f64; 3]; 4]) -> Mat12 {
     let e = [sub(x[1], x[0]), sub(x[2], x[0]), sub(x[3], x[0])];
     // He[a][b] = d^2 v / de_a de_b for a, b in 0..3 (edges), each a 3 x 3 block.
     let skew = |w: [f64; 3], s: f64| -> [[f64; 3]; 3] {
-        [[0.0, -w[2] * s, w[1] * s], [w[2] * s, 0.0, -w[0] * s], [-w[1] * s, w[0] * s, 0.0]]
+        [
+            [0.0, -w[2] * s, w[1] * s],
+            [w[2] * s, 0.0, -w[0] * s],
+            [-w[1] * s, w[0] * s, 0.0],
+        ]
     };
     let z = [[0.0; 3]; 3];
     let s = 1.0 / 6.0;

@@ -83,7 +83,13 @@ impl Invariants {
             c[(0, 0)] * c[(1, 1)] - c[(0, 1)] * c[(1, 0)],
         );
         let i3 = c[(0, 0)] * cof[(0, 0)] + c[(0, 1)] * cof[(0, 1)] + c[(0, 2)] * cof[(0, 2)];
-        Invariants { c: *c, c_inv: cof.transpose() / i3, i1: c.trace(), i2: cof.trace(), i3 }
+        Invariants {
+            c: *c,
+            c_inv: cof.transpose() / i3,
+            i1: c.trace(),
+            i2: cof.trace(),
+            i3,
+        }
     }
 
     /// Isochoric invariants (Ibar1, Ibar2) = (I3^-1/3 I1, I3^-2/3 I2) (Holzapfel 2000, ch. 6:
@@ -221,7 +227,11 @@ pub fn isochoric_to_invariant(inv: &Invariants, wbar: &IsochoricDerivatives) -> 
     second[1][2] += w2 * b2_23;
     second[2][1] += w2 * b2_23;
     second[2][2] += w1 * b1_33 + w2 * b2_33;
-    InvariantDerivatives { value: wbar.value, first, second }
+    InvariantDerivatives {
+        value: wbar.value,
+        first,
+        second,
+    }
 }
 
 /// Full response of an energy Psi(I1, I2, I3): `psi` receives the invariants of `c` and returns the
@@ -231,7 +241,11 @@ pub fn invariant_response(c: &Mat3, psi: impl FnOnce(&Invariants) -> InvariantDe
     let inv = Invariants::new(c);
     let d = psi(&inv);
     let (stress, tangent) = invariant_stress_tangent(&inv, &d);
-    ElasticResponse { energy: d.value, stress, tangent }
+    ElasticResponse {
+        energy: d.value,
+        stress,
+        tangent,
+    }
 }
 
 /// Full response of an isochoric energy Wbar(Ibar1, Ibar2): `wbar` receives (Ibar1, Ibar2) and
@@ -243,7 +257,11 @@ pub fn isochoric_response(c: &Mat3, wbar: impl FnOnce(f64, f64) -> IsochoricDeri
     let (ib1, ib2) = inv.isochoric();
     let d = isochoric_to_invariant(&inv, &wbar(ib1, ib2));
     let (stress, tangent) = invariant_stress_tangent(&inv, &d);
-    ElasticResponse { energy: d.value, stress, tangent }
+    ElasticResponse {
+        energy: d.value,
+        stress,
+        tangent,
+    }
 }
 
 #[cfg(test)]
@@ -295,7 +313,12 @@ mod tests {
         // Psi derivatives at arbitrary (I1, I2, I3); c and c_inv are not used by the chain rule.
         let base = Invariants::new(&spd());
         let psi = |x: [f64; 3]| {
-            let inv = Invariants { i1: x[0], i2: x[1], i3: x[2], ..base };
+            let inv = Invariants {
+                i1: x[0],
+                i2: x[1],
+                i3: x[2],
+                ..base
+            };
             let (b1, b2) = inv.isochoric();
             isochoric_to_invariant(&inv, &wbar(b1, b2))
         };
@@ -311,7 +334,10 @@ mod tests {
             assert!((fd - d.first[i]).abs() < 1e-7 * fd.abs().max(1.0), "first {i}");
             for j in 0..3 {
                 let fd2 = (dp.first[j] - dm.first[j]) / (2.0 * h);
-                assert!((fd2 - d.second[i][j]).abs() < 1e-6 * fd2.abs().max(1.0), "second {i}{j}");
+                assert!(
+                    (fd2 - d.second[i][j]).abs() < 1e-6 * fd2.abs().max(1.0),
+                    "second {i}{j}"
+                );
             }
         }
     }

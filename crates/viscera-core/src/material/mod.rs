@@ -67,7 +67,11 @@ pub trait Hyperelastic: Send + Sync + std::fmt::Debug {
         let j = c.determinant().sqrt();
         let v = self.volumetric(j);
         let (s_vol, d_vol) = invariants::volumetric_stress_tangent(c, j, v.first, v.second);
-        ElasticResponse { energy: e.energy + v.energy, stress: e.stress + s_vol, tangent: e.tangent + d_vol }
+        ElasticResponse {
+            energy: e.energy + v.energy,
+            stress: e.stress + s_vol,
+            tangent: e.tangent + d_vol,
+        }
     }
 }
 

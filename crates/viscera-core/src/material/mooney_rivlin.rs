@@ -30,7 +30,9 @@ impl MooneyRivlin {
     pub fn new(c10: f64, c01: f64, kappa: f64, volumetric: VolumetricLaw) -> Result<Self> {
         for (name, v) in [("C10", c10), ("C01", c01)] {
             if !v.is_finite() {
-                return Err(Error::Material(format!("{name} = {v} Pa is not a finite number: give it in Pa")));
+                return Err(Error::Material(format!(
+                    "{name} = {v} Pa is not a finite number: give it in Pa"
+                )));
             }
             if v < 0.0 {
                 return Err(Error::Material(format!(
@@ -48,7 +50,12 @@ impl MooneyRivlin {
             )));
         }
         check_kappa(kappa)?;
-        Ok(MooneyRivlin { c10, c01, kappa, volumetric })
+        Ok(MooneyRivlin {
+            c10,
+            c01,
+            kappa,
+            volumetric,
+        })
     }
 
     /// C10 \[Pa\].

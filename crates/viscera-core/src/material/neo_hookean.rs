@@ -29,10 +29,14 @@ impl CompressibleNeoHookean {
     /// lambda <= -2 mu / 3 (the bulk modulus kappa = lambda + 2 mu / 3 must be positive).
     pub fn new(mu: f64, lambda: f64) -> Result<Self> {
         if !(mu.is_finite() && mu > 0.0) {
-            return Err(Error::Material(format!("mu = {mu} Pa must be positive and finite: it is the shear modulus")));
+            return Err(Error::Material(format!(
+                "mu = {mu} Pa must be positive and finite: it is the shear modulus"
+            )));
         }
         if !lambda.is_finite() {
-            return Err(Error::Material(format!("lambda = {lambda} Pa is not a finite number: give it in Pa")));
+            return Err(Error::Material(format!(
+                "lambda = {lambda} Pa is not a finite number: give it in Pa"
+            )));
         }
         let kappa = lambda + 2.0 * mu / 3.0;
         if kappa <= 0.0 {
@@ -54,7 +58,9 @@ impl CompressibleNeoHookean {
     /// (-1, 0.5) (nu = 0.5 is incompressible: use [`super::ReducedPolynomial`] with a large kappa).
     pub fn from_young_poisson(e: f64, nu: f64) -> Result<Self> {
         if !(e.is_finite() && e > 0.0) {
-            return Err(Error::Material(format!("Young's modulus E = {e} Pa must be positive and finite")));
+            return Err(Error::Material(format!(
+                "Young's modulus E = {e} Pa must be positive and finite"
+            )));
         }
         if !(nu > -1.0 && nu < 0.5) {
             return Err(Error::Material(format!(

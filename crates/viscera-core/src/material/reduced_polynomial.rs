@@ -71,14 +71,22 @@ impl ReducedPolynomial {
 
         let mut c = [0.0; MAX_TERMS];
         c[..n].copy_from_slice(coefficients);
-        let law = ReducedPolynomial { c, n, kappa, volumetric };
+        let law = ReducedPolynomial {
+            c,
+            n,
+            kappa,
+            volumetric,
+        };
 
         // Drucker-type check along Ibar1: the energy must keep increasing with Ibar1.
         for k in 0..=STABILITY_STEPS {
             let x = STABILITY_RANGE * k as f64 / STABILITY_STEPS as f64;
             let (_, d1, _) = law.wbar(x);
             if d1 <= 0.0 || !d1.is_finite() {
-                let negative: Vec<String> = (0..n).filter(|&i| coefficients[i] < 0.0).map(coefficient_name).collect();
+                let negative: Vec<String> = (0..n)
+                    .filter(|&i| coefficients[i] < 0.0)
+                    .map(coefficient_name)
+                    .collect();
                 return Err(Error::Material(format!(
                     "unstable reduced polynomial: dW/dIbar1 = {d1:.4e} Pa <= 0 at Ibar1 = {:.3} \
                      (coefficients C10 .. C{n}0 = {coefficients:?} Pa); the energy must increase \
@@ -104,7 +112,12 @@ impl ReducedPolynomial {
         const C: [f64; 5] = [883.8, 1707.9, 1449.9, 2691.8, 1757.5];
         let mut c = [0.0; MAX_TERMS];
         c[..C.len()].copy_from_slice(&C);
-        ReducedPolynomial { c, n: C.len(), kappa: 1000.0 * 2.0 * C[0], volumetric: VolumetricLaw::default() }
+        ReducedPolynomial {
+            c,
+            n: C.len(),
+            kappa: 1000.0 * 2.0 * C[0],
+            volumetric: VolumetricLaw::default(),
+        }
     }
 
     /// C10 .. C_N0 \[Pa\].
@@ -149,7 +162,11 @@ impl Hyperelastic for ReducedPolynomial {
     fn element_part(&self, c: &Mat3) -> ElasticResponse {
         isochoric_response(c, |ib1, _| {
             let (w, d1, d2) = self.wbar(ib1 - 3.0);
-            IsochoricDerivatives { value: w, first: [d1, 0.0], second: [[d2, 0.0], [0.0, 0.0]] }
+            IsochoricDerivatives {
+                value: w,
+                first: [d1, 0.0],
+                second: [[d2, 0.0], [0.0, 0.0]],
+            }
         })
     }
 

@@ -34,7 +34,11 @@ impl VolumetricLaw {
         match self {
             VolumetricLaw::Quadratic => {
                 let d = j - 1.0;
-                VolumetricResponse { energy: 0.5 * kappa * d * d, first: kappa * d, second: kappa }
+                VolumetricResponse {
+                    energy: 0.5 * kappa * d * d,
+                    first: kappa * d,
+                    second: kappa,
+                }
             }
             VolumetricLaw::LogSquared => {
                 let l = j.ln();

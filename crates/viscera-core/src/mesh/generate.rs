@@ -5,7 +5,14 @@ use crate::error::{Error, Result};
 
 /// Kuhn split of a cube into 6 positively oriented tetrahedra, all sharing the diagonal 0-7,
 /// with corner k at offset ((k & 1), (k >> 1) & 1, (k >> 2) & 1). Conforming across cubes.
-const KUHN: [[usize; 4]; 6] = [[0, 1, 3, 7], [0, 3, 2, 7], [0, 2, 6, 7], [0, 6, 4, 7], [0, 4, 5, 7], [0, 5, 1, 7]];
+const KUHN: [[usize; 4]; 6] = [
+    [0, 1, 3, 7],
+    [0, 3, 2, 7],
+    [0, 2, 6, 7],
+    [0, 6, 4, 7],
+    [0, 4, 5, 7],
+    [0, 5, 1, 7],
+];
 
 impl TetMesh {
     /// A box [0, lx] x [0, ly] x [0, lz] [m] of nx x ny x nz cubes, each split into 6
@@ -23,7 +30,11 @@ impl TetMesh {
         for k in 0..=nz {
             for j in 0..=ny {
                 for i in 0..=nx {
-                    points.push([l[0] * i as f64 / nx as f64, l[1] * j as f64 / ny as f64, l[2] * k as f64 / nz as f64]);
+                    points.push([
+                        l[0] * i as f64 / nx as f64,
+                        l[1] * j as f64 / ny as f64,
+                        l[2] * k as f64 / nz as f64,
+                    ]);
                 }
             }
         }

@@ -99,12 +99,7 @@ impl LoopModel {
         }
     }
 
-    pub(crate) fn step(
-        &self,
-        st: &mut LoopState,
-        probe: Option<&Probe>,
-        dt: f64,
-    ) -> Result<StepOutput> {
+    pub(crate) fn step(&self, st: &mut LoopState, probe: Option<&Probe>, dt: f64) -> Result<StepOutput> {
         match (self, st) {
             (Self::Reduced(r), LoopState::Reduced(s)) => r.step(s, probe, dt),
             (Self::Full(r), LoopState::Full(s)) => r.step(s, probe, dt),
@@ -122,9 +117,7 @@ impl LoopModel {
         match (self, st) {
             (Self::Reduced(r), LoopState::Reduced(s)) => r.surface_positions(s, out),
             (Self::Full(r), LoopState::Full(s)) => r.surface_positions(s, out),
-            _ => Err(crate::Error::StateMismatch(
-                "loop state of another model kind".into(),
-            )),
+            _ => Err(crate::Error::StateMismatch("loop state of another model kind".into())),
         }
     }
 

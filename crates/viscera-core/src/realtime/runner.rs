@@ -88,7 +88,11 @@ impl LoopParams {
             }
         }
         check_scale(self.force_scale)?;
-        let period = if self.rate_hz > 0.0 { 1.0 / self.rate_hz } else { f64::INFINITY };
+        let period = if self.rate_hz > 0.0 {
+            1.0 / self.rate_hz
+        } else {
+            f64::INFINITY
+        };
         if !(self.spin_s.is_finite() && self.spin_s >= 0.0 && self.spin_s <= period) {
             return Err(Error::Parameter(format!(
                 "spin_s = {} must lie in [0, 1/rate_hz = {period}] seconds",
@@ -575,7 +579,9 @@ impl RateMeter {
         self.run_steps += 1;
         let in_window = end - self.window_start;
         if in_window >= Duration::from_secs(1) {
-            shared.stats.set_rate(self.window_steps as f64 / in_window.as_secs_f64());
+            shared
+                .stats
+                .set_rate(self.window_steps as f64 / in_window.as_secs_f64());
             self.window_start = end;
             self.window_steps = 0;
             self.have_window = true;

@@ -136,11 +136,7 @@ impl FullRuntime {
     ///
     /// Errors: an empty or repeated or out-of-range surface list ([`Error::Parameter`]), invalid
     /// parameters, or a model whose initial tangent cannot be factorised.
-    pub fn new(
-        model: Arc<Model>,
-        surface_nodes: Vec<usize>,
-        params: FullRuntimeParams,
-    ) -> Result<Self> {
+    pub fn new(model: Arc<Model>, surface_nodes: Vec<usize>, params: FullRuntimeParams) -> Result<Self> {
         params.validate()?;
         let n = model.mesh.n_nodes();
         if surface_nodes.is_empty() {
@@ -170,10 +166,7 @@ impl FullRuntime {
             .filter(|f| f.iter().all(|&a| local[a] != usize::MAX))
             .map(|f| [local[f[0]], local[f[1]], local[f[2]]])
             .collect();
-        let reference: Vec<f64> = surface_nodes
-            .iter()
-            .flat_map(|&a| model.mesh.points()[a])
-            .collect();
+        let reference: Vec<f64> = surface_nodes.iter().flat_map(|&a| model.mesh.points()[a]).collect();
         let normals = vertex_normals(&reference, &triangles);
         let default_stiffness = point_stiffness_median(&model, &surface_nodes)?.ok_or_else(|| {
             Error::Parameter("no surface node can move (all are fixed): the probe could never deform the model".into())
@@ -381,9 +374,7 @@ impl FullRuntime {
         let mut added = false;
         for i in 0..self.surface_nodes.len() {
             let a = self.surface_nodes[i];
-            if norm3(offset(&st.x[3 * i..3 * i + 3], &p.position)) < p.radius
-                && !c.nodes().contains(&a)
-            {
+            if norm3(offset(&st.x[3 * i..3 * i + 3], &p.position)) < p.radius && !c.nodes().contains(&a) {
                 let d = offset(&st.x_start[3 * i..3 * i + 3], &p.position);
                 c.push(a, d, norm3(d), self.normals[i]);
                 added = true;

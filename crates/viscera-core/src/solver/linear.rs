@@ -29,8 +29,7 @@ use std::time::Instant;
 use faer::dyn_stack::{MemBuffer, MemStack, StackReq};
 use faer::linalg::solvers::SolveCore;
 use faer::sparse::linalg::cholesky::{
-    factorize_symbolic_cholesky, CholeskySymbolicParams, LltRef, SymbolicCholesky,
-    SymmetricOrdering,
+    factorize_symbolic_cholesky, CholeskySymbolicParams, LltRef, SymbolicCholesky, SymmetricOrdering,
 };
 use faer::sparse::linalg::solvers::{Lu, SymbolicLu};
 use faer::sparse::{SparseColMatRef, SymbolicSparseColMatRef};
@@ -151,7 +150,14 @@ struct CgWork {
 
 impl CgWork {
     fn resize(&mut self, n: usize) {
-        for v in [&mut self.x, &mut self.r, &mut self.r_old, &mut self.z, &mut self.p, &mut self.q] {
+        for v in [
+            &mut self.x,
+            &mut self.r,
+            &mut self.r_old,
+            &mut self.z,
+            &mut self.p,
+            &mut self.q,
+        ] {
             v.resize(n, 0.0);
         }
     }
@@ -237,7 +243,10 @@ fn pcg(
         if r_norm <= tol {
             // Confirm with the true residual (the recursive one drifts by round-off).
             fp.sym_matvec(k, x, q);
-            r.iter_mut().zip(b).zip(q.iter()).for_each(|((ri, bi), qi)| *ri = bi - qi);
+            r.iter_mut()
+                .zip(b)
+                .zip(q.iter())
+                .for_each(|((ri, bi), qi)| *ri = bi - qi);
             r_norm = dot(r, r).sqrt();
             if r_norm <= tol {
                 return Cg::Converged(it);
@@ -249,7 +258,11 @@ fn pcg(
         // Predicted iterations at the average rate so far.
         if it >= 2 {
             let rate = (r_norm / b_norm).powf(1.0 / it as f64);
-            let needed = if rate < 1.0 { (tol / b_norm).ln() / rate.ln() } else { f64::INFINITY };
+            let needed = if rate < 1.0 {
+                (tol / b_norm).ln() / rate.ln()
+            } else {
+                f64::INFINITY
+            };
             if needed > (max_it + 1) as f64 {
                 return Cg::Failed;
             }
@@ -267,7 +280,6 @@ fn pcg(
     }
     Cg::Failed
 }
-
 
 impl LinearSolver {
     /// Solves K_ff x = b in place (b holds the right-hand side on entry, x on return), gathering
@@ -287,9 +299,13 @@ impl LinearSolver {
         // SAFETY: the free pattern is built sorted, without duplicates, indices in range.
         let sym = unsafe { SymbolicSparseColMatRef::new_unchecked(n, n, &fp.col_ptr, None, &fp.row_idx) };
         if self.symbolic.is_none() {
-            let symbolic =
-                factorize_symbolic_cholesky(sym, Side::Lower, SymmetricOrdering::Amd, CholeskySymbolicParams::default())
-                    .map_err(|e| Error::Singular(format!("symbolic factorisation failed: {e:?}")))?;
+            let symbolic = factorize_symbolic_cholesky(
+                sym,
+                Side::Lower,
+                SymmetricOrdering::Amd,
+                CholeskySymbolicParams::default(),
+            )
+            .map_err(|e| Error::Singular(format!("symbolic factorisation failed: {e:?}")))?;
             let par = Par::Seq;
             let numeric = StackReq::or(
                 symbolic.factorize_numeric_llt_scratch::<f32>(par, Default::default()),
@@ -313,7 +329,9 @@ impl LinearSolver {
             return Ok(());
         }
         if !b_norm.is_finite() {
-            return Err(Error::Singular("the right-hand side of the linear system is not finite".into()));
+            return Err(Error::Singular(
+                "the right-hand side of the linear system is not finite".into(),
+            ));
         }
         let tol = (REL_TOL * b_norm).max(abs_tol.min(SINGULAR_TOL * b_norm));
 
@@ -325,7 +343,11 @@ impl LinearSolver {
             let outcome = self.run_pcg(fp, b, tol, MAX_STALE_ITERATIONS);
             self.timings.solve += t.elapsed().as_secs_f64();
             if debug {
-                eprintln!("  linear: reused factor (drift {:.2e}): {}", self.drift, outcome.describe());
+                eprintln!(
+                    "  linear: reused factor (drift {:.2e}): {}",
+                    self.drift,
+                    outcome.describe()
+                );
             }
             match outcome {
                 Cg::Converged(_) => {
@@ -334,7 +356,11 @@ impl LinearSolver {
                     return Ok(());
                 }
                 Cg::Failed => {
-                    self.fail_drift = if self.fail_drift > 0.0 { self.fail_drift.min(self.drift) } else { self.drift };
+                    self.fail_drift = if self.fail_drift > 0.0 {
+                        self.fail_drift.min(self.drift)
+                    } else {
+                        self.drift
+                    };
                 }
             }
         }
@@ -423,7 +449,12 @@ impl LinearSolver {
         self.timings.factorisations += 1;
         let x = &mut self.cg.x;
         x.copy_from_slice(b);
-        factor.solve_in_place_with_conj(Conj::No, MatMut::from_column_major_slice_mut(x, n, 1), par, MemStack::new(&mut mem));
+        factor.solve_in_place_with_conj(
+            Conj::No,
+            MatMut::from_column_major_slice_mut(x, n, 1),
+            par,
+            MemStack::new(&mut mem),
+        );
         let q = &mut self.cg.q;
         fp.sym_matvec(&self.values, x, q);
         let r2: f64 = q.iter().zip(b.iter()).map(|(qi, bi)| (bi - qi) * (bi - qi)).sum();
@@ -447,7 +478,15 @@ impl LinearSolver {
                 self.l64.resize(symbolic.len_val(), 0.0);
                 let mat = SparseColMatRef::new(sym, &self.values);
                 symbolic
-                    .factorize_numeric_llt(&mut self.l64, mat, Side::Lower, Default::default(), Par::Seq, stack, Default::default())
+                    .factorize_numeric_llt(
+                        &mut self.l64,
+                        mat,
+                        Side::Lower,
+                        Default::default(),
+                        Par::Seq,
+                        stack,
+                        Default::default(),
+                    )
                     .is_ok()
             }
             Precision::F32 => {
@@ -459,7 +498,15 @@ impl LinearSolver {
                 }
                 let mat = SparseColMatRef::new(sym, &self.values32);
                 let ok = symbolic
-                    .factorize_numeric_llt(&mut self.l32, mat, Side::Lower, Default::default(), Par::Seq, stack, Default::default())
+                    .factorize_numeric_llt(
+                        &mut self.l32,
+                        mat,
+                        Side::Lower,
+                        Default::default(),
+                        Par::Seq,
+                        stack,
+                        Default::default(),
+                    )
                     .is_ok();
                 if ok && self.supernodal32.is_none() {
                     // Simplicial factor (small problems): solve with faer's f64 kernels.
@@ -477,9 +524,12 @@ impl LinearSolver {
 
     fn run_pcg(&mut self, fp: &FreePattern, b: &[f64], tol: f64, max_it: usize) -> Cg {
         let f32_solve = match (self.factor, self.supernodal32.as_ref()) {
-            (Some(Precision::F32), Some(sn)) => {
-                Some(F32Solve { structure: sn, l32: &self.l32, x: &mut self.x32, tmp: &mut self.tmp32 })
-            }
+            (Some(Precision::F32), Some(sn)) => Some(F32Solve {
+                structure: sn,
+                l32: &self.l32,
+                x: &mut self.x32,
+                tmp: &mut self.tmp32,
+            }),
             _ => None,
         };
         let mut pre = Preconditioner {
@@ -558,7 +608,9 @@ mod tests {
     }
 
     fn residual(k: &[[f64; 6]; 6], x: &[f64], b: &[f64; 6]) -> f64 {
-        (0..6).map(|r| (b[r] - (0..6).map(|c| k[r][c] * x[c]).sum::<f64>()).abs()).fold(0.0, f64::max)
+        (0..6)
+            .map(|r| (b[r] - (0..6).map(|c| k[r][c] * x[c]).sum::<f64>()).abs())
+            .fold(0.0, f64::max)
     }
 
     #[test]
@@ -582,7 +634,11 @@ mod tests {
         indef[2][2] = -3.0;
         indef[5][5] = -2.5;
         let (x, t) = solve(&indef, &b);
-        assert!(residual(&indef, &x, &b) < 1e-12, "residual {}", residual(&indef, &x, &b));
+        assert!(
+            residual(&indef, &x, &b) < 1e-12,
+            "residual {}",
+            residual(&indef, &x, &b)
+        );
         assert_eq!(t.lblt_fallbacks + t.lu_fallbacks, 1);
     }
 }

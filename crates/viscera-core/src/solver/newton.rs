@@ -76,7 +76,10 @@ pub struct Solver {
 impl Solver {
     /// A solver with the given Newton settings.
     pub fn new(params: NewtonParams) -> Self {
-        Self { params, ..Default::default() }
+        Self {
+            params,
+            ..Default::default()
+        }
     }
 
     /// Accumulated per-phase wall-clock timings.
@@ -115,8 +118,7 @@ impl Solver {
         let n = model.n_dofs();
         let fp = &model.free;
         // Viscous step data.
-        let visc_gamma;
-        match (target.visc, model.prony.as_ref()) {
+        let visc_gamma = match (target.visc, model.prony.as_ref()) {
             (ViscMode::History { dt }, Some(p)) => {
                 let coeffs: Vec<(f64, f64)> = p.coefficients(dt).collect();
                 let nk = coeffs.len();
@@ -128,16 +130,19 @@ impl Solver {
                     }
                     s
                 }));
-                visc_gamma = Some(p.gamma(dt));
+                Some(p.gamma(dt))
             }
             (ViscMode::Elastic(ElasticLimit::LongTerm), Some(p)) => {
                 self.s_hist.clear();
                 self.s_hist.resize(model.mesh.n_tets(), Mat3::zeros());
-                visc_gamma = Some(p.g_inf());
+                Some(p.g_inf())
             }
-            _ => visc_gamma = None,
-        }
-        let visc = visc_gamma.map(|gamma| Visc { gamma, s_hist: &self.s_hist });
+            _ => None,
+        };
+        let visc = visc_gamma.map(|gamma| Visc {
+            gamma,
+            s_hist: &self.s_hist,
+        });
 
         self.f_ext.resize(n, 0.0);
         model.external_force(target.t, target.lambda, &mut self.f_ext);
@@ -161,7 +166,9 @@ impl Solver {
         u.extend_from_slice(&state.u);
         let mut u_pres = state.u.clone();
         model.prescribe(target.t, target.lambda, &mut u_pres);
-        let du_c: Vec<f64> = (0..n).map(|d| if model.constrained[d] { u_pres[d] - u[d] } else { 0.0 }).collect();
+        let du_c: Vec<f64> = (0..n)
+            .map(|d| if model.constrained[d] { u_pres[d] - u[d] } else { 0.0 })
+            .collect();
         let has_du_c = du_c.iter().any(|&x| x != 0.0);
 
         let reusable = cacheable && self.eval_u.as_deref() == Some(&u[..]) && self.eval.k.len() == model.nnz();
@@ -178,7 +185,10 @@ impl Solver {
             + u.iter().fold(0.0f64, |a, b| a.max(b.abs()));
         self.kdiag_max = model.free.free.iter().fold(0.0f64, |a, &d| {
             let (lo, hi) = (model.pattern.col_ptr[d], model.pattern.col_ptr[d + 1]);
-            let k = lo + model.pattern.row_idx[lo..hi].binary_search(&d).expect("diagonal in pattern");
+            let k = lo
+                + model.pattern.row_idx[lo..hi]
+                    .binary_search(&d)
+                    .expect("diagonal in pattern");
             a.max(self.eval.k[k].abs())
         });
 
@@ -355,11 +365,19 @@ impl Solver {
         }
         let mut inertia_norm = 0.0;
         if let Some((c0, c1, c2, g, dt, p)) = newmark {
-            let acc: Vec<f64> = (0..n).map(|d| c0 * (u[d] - state.u[d]) - c1 * state.v[d] - c2 * state.a[d]).collect();
-            let vel: Vec<f64> = (0..n).map(|d| state.v[d] + dt * ((1.0 - g) * state.a[d] + g * acc[d])).collect();
+            let acc: Vec<f64> = (0..n)
+                .map(|d| c0 * (u[d] - state.u[d]) - c1 * state.v[d] - c2 * state.a[d])
+                .collect();
+            let vel: Vec<f64> = (0..n)
+                .map(|d| state.v[d] + dt * ((1.0 - g) * state.a[d] + g * acc[d]))
+                .collect();
             let ma = model.pattern.matvec(&self.mass, &acc);
             let cv_m = model.pattern.matvec(&self.mass, &vel);
-            let cv_k = if p.beta_stiffness > 0.0 { model.pattern.matvec(&self.k0, &vel) } else { vec![0.0; n] };
+            let cv_k = if p.beta_stiffness > 0.0 {
+                model.pattern.matvec(&self.k0, &vel)
+            } else {
+                vec![0.0; n]
+            };
             for d in 0..n {
                 let inertial = ma[d] + p.alpha_mass * cv_m[d] + p.beta_stiffness * cv_k[d];
                 r[d] += inertial;

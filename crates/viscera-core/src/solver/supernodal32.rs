@@ -26,7 +26,9 @@ pub(crate) struct SupernodalF32 {
 
 impl SupernodalF32 {
     pub(crate) fn new(symbolic: &SymbolicCholesky<usize>) -> Option<Self> {
-        let SymbolicCholeskyRaw::Supernodal(sn) = symbolic.raw() else { return None };
+        let SymbolicCholeskyRaw::Supernodal(sn) = symbolic.raw() else {
+            return None;
+        };
         let ns = sn.n_supernodes();
         let mut pattern_ptr = Vec::with_capacity(ns + 1);
         let mut pattern = Vec::new();

@@ -45,7 +45,9 @@ impl Prony {
 
     /// Human liver (the founding paper): g1 = 0.5054, tau1 = 0.5784 s; g2 = 0.1485, tau2 = 6.8863 s.
     pub fn liver() -> Self {
-        Self { terms: vec![(0.5054, 0.5784), (0.1485, 6.8863)] }
+        Self {
+            terms: vec![(0.5054, 0.5784), (0.1485, 6.8863)],
+        }
     }
 
     /// The (g_k, tau_k) pairs.
@@ -75,7 +77,11 @@ impl Prony {
             let x = dt / tau;
             let a = (-x).exp();
             // (1 - e^{-x})/x loses digits for small x: use its series there.
-            let phi = if x < 1e-6 { 1.0 - x / 2.0 + x * x / 6.0 } else { -(-x).exp_m1() / x };
+            let phi = if x < 1e-6 {
+                1.0 - x / 2.0 + x * x / 6.0
+            } else {
+                -(-x).exp_m1() / x
+            };
             (a, g * phi)
         })
     }

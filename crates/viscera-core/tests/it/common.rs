@@ -47,15 +47,26 @@ pub fn distorted_box(n: [usize; 3], l: [f64; 3], amp: f64, seed: u64) -> TetMesh
 pub fn materials() -> Vec<(&'static str, Arc<dyn Hyperelastic>)> {
     vec![
         ("liver reduced polynomial", Arc::new(ReducedPolynomial::liver())),
-        ("yeoh", Arc::new(ReducedPolynomial::new(&[500.0, 80.0, 10.0], 2.0e4, VolumetricLaw::LogSquared).unwrap())),
-        ("mooney-rivlin", Arc::new(MooneyRivlin::new(400.0, 150.0, 1.0e4, VolumetricLaw::Quadratic).unwrap())),
-        ("compressible neo-Hookean", Arc::new(CompressibleNeoHookean::from_young_poisson(5000.0, 0.3).unwrap())),
+        (
+            "yeoh",
+            Arc::new(ReducedPolynomial::new(&[500.0, 80.0, 10.0], 2.0e4, VolumetricLaw::LogSquared).unwrap()),
+        ),
+        (
+            "mooney-rivlin",
+            Arc::new(MooneyRivlin::new(400.0, 150.0, 1.0e4, VolumetricLaw::Quadratic).unwrap()),
+        ),
+        (
+            "compressible neo-Hookean",
+            Arc::new(CompressibleNeoHookean::from_young_poisson(5000.0, 0.3).unwrap()),
+        ),
     ]
 }
 
 /// Nodes with coordinate `axis` equal to `value` (within 1e-9).
 pub fn nodes_at(mesh: &TetMesh, axis: usize, value: f64) -> Vec<usize> {
-    (0..mesh.n_nodes()).filter(|&a| (mesh.points()[a][axis] - value).abs() < 1e-9).collect()
+    (0..mesh.n_nodes())
+        .filter(|&a| (mesh.points()[a][axis] - value).abs() < 1e-9)
+        .collect()
 }
 
 /// Relative difference ||a - b|| / ||b||.

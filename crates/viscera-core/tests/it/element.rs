@@ -5,8 +5,8 @@
 use std::sync::Arc;
 
 use viscera_core::material::Hyperelastic;
-use viscera_core::{ElasticLimit, ElementKind, Model, NewtonParams, Solver, State};
 use viscera_core::{Dirichlet, TimeFunction};
+use viscera_core::{ElasticLimit, ElementKind, Model, NewtonParams, Solver, State};
 
 use crate::common::{distorted_box, materials, rel_diff, Rng};
 
@@ -14,7 +14,11 @@ const ELEMENTS: [ElementKind; 2] = [ElementKind::Tet4, ElementKind::Tet4Anp];
 
 fn model(material: Arc<dyn Hyperelastic>, element: ElementKind) -> Model {
     let mesh = distorted_box([2, 2, 2], [1.0, 1.0, 1.0], 0.25, 7);
-    Model::builder(mesh, material).element(element).fix(vec![0, 1, 2]).build().unwrap()
+    Model::builder(mesh, material)
+        .element(element)
+        .fix(vec![0, 1, 2])
+        .build()
+        .unwrap()
 }
 
 /// A smooth large deformation (stretches ~1.3, shear ~0.3) plus a small random field.
@@ -47,7 +51,10 @@ fn internal_force_is_the_energy_gradient() {
                 fd[d] = (m.assemble(&up, false).unwrap().energy - m.assemble(&um, false).unwrap().energy) / (2.0 * h);
             }
             let err = rel_diff(&a.internal_force, &fd);
-            assert!(err < 1e-6, "{name} / {element:?}: |f_int - dPi/du| / |f_int| = {err:.2e}");
+            assert!(
+                err < 1e-6,
+                "{name} / {element:?}: |f_int - dPi/du| / |f_int| = {err:.2e}"
+            );
         }
     }
 }
@@ -90,8 +97,14 @@ fn tangent_is_the_internal_force_derivative() {
                 }
             }
             let kmax = k.values.iter().fold(0.0f64, |a, b| a.max(b.abs()));
-            assert!(asym < 1e-10 * kmax, "{name} / {element:?}: tangent not symmetric ({asym:.2e})");
-            assert!(pattern_miss < 1e-6 * kmax, "{name} / {element:?}: coupling outside the sparsity pattern");
+            assert!(
+                asym < 1e-10 * kmax,
+                "{name} / {element:?}: tangent not symmetric ({asym:.2e})"
+            );
+            assert!(
+                pattern_miss < 1e-6 * kmax,
+                "{name} / {element:?}: coupling outside the sparsity pattern"
+            );
         }
     }
 }
@@ -101,9 +114,21 @@ fn rotation(axis: [f64; 3], angle: f64) -> [[f64; 3]; 3] {
     let (s, c) = angle.sin_cos();
     let [x, y, z] = axis;
     [
-        [c + x * x * (1.0 - c), x * y * (1.0 - c) - z * s, x * z * (1.0 - c) + y * s],
-        [y * x * (1.0 - c) + z * s, c + y * y * (1.0 - c), y * z * (1.0 - c) - x * s],
-        [z * x * (1.0 - c) - y * s, z * y * (1.0 - c) + x * s, c + z * z * (1.0 - c)],
+        [
+            c + x * x * (1.0 - c),
+            x * y * (1.0 - c) - z * s,
+            x * z * (1.0 - c) + y * s,
+        ],
+        [
+            y * x * (1.0 - c) + z * s,
+            c + y * y * (1.0 - c),
+            y * z * (1.0 - c) - x * s,
+        ],
+        [
+            z * x * (1.0 - c) - y * s,
+            z * y * (1.0 - c) + x * s,
+            c + z * z * (1.0 - c),
+        ],
     ]
 }
 
@@ -132,16 +157,29 @@ fn rigid_rotation_gives_no_force_and_leaves_energy_unchanged() {
             let deformed = m.assemble(&u, false).unwrap();
             let scale = deformed.internal_force.iter().fold(0.0f64, |a, b| a.max(b.abs()));
             let fmax = rigid.internal_force.iter().fold(0.0f64, |a, b| a.max(b.abs()));
-            assert!(fmax < 1e-10 * scale, "{name} / {element:?}: rigid rotation produced force {fmax:.2e}");
-            assert!(rigid.energy.abs() < 1e-10 * deformed.energy, "{name} / {element:?}: rigid energy {}", rigid.energy);
+            assert!(
+                fmax < 1e-10 * scale,
+                "{name} / {element:?}: rigid rotation produced force {fmax:.2e}"
+            );
+            assert!(
+                rigid.energy.abs() < 1e-10 * deformed.energy,
+                "{name} / {element:?}: rigid energy {}",
+                rigid.energy
+            );
             // Superposed rotation of a deformed state: same energy, forces rotated.
             let rotated = m.assemble(&rotate_field(&m, &u, &r), false).unwrap();
-            assert!((rotated.energy - deformed.energy).abs() < 1e-10 * deformed.energy, "{name} / {element:?}");
+            assert!(
+                (rotated.energy - deformed.energy).abs() < 1e-10 * deformed.energy,
+                "{name} / {element:?}"
+            );
             for a in 0..m.mesh().n_nodes() {
                 let f = &deformed.internal_force[3 * a..3 * a + 3];
                 for i in 0..3 {
                     let rf = r[i][0] * f[0] + r[i][1] * f[1] + r[i][2] * f[2];
-                    assert!((rotated.internal_force[3 * a + i] - rf).abs() < 1e-9 * scale, "{name} / {element:?}");
+                    assert!(
+                        (rotated.internal_force[3 * a + i] - rf).abs() < 1e-9 * scale,
+                        "{name} / {element:?}"
+                    );
                 }
             }
         }
@@ -175,8 +213,13 @@ fn patch_test_reproduces_a_linear_displacement_field() {
             }
             let m = builder.build().unwrap();
             let mut state = State::new(&m);
-            let mut solver = Solver::new(NewtonParams { rtol: 1e-12, ..Default::default() });
-            solver.solve_static(&m, &mut state, 2, ElasticLimit::Instantaneous).unwrap();
+            let mut solver = Solver::new(NewtonParams {
+                rtol: 1e-12,
+                ..Default::default()
+            });
+            solver
+                .solve_static(&m, &mut state, 2, ElasticLimit::Instantaneous)
+                .unwrap();
             let u = state.displacement();
             let mut err: f64 = 0.0;
             for (k, x) in p.iter().enumerate() {

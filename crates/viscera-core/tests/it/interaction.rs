@@ -27,13 +27,7 @@ fn box_model(prony: Option<Prony>) -> Model {
 }
 
 fn surface(model: &Model) -> Vec<usize> {
-    let mut s: Vec<usize> = model
-        .mesh()
-        .boundary_faces()
-        .iter()
-        .flatten()
-        .copied()
-        .collect();
+    let mut s: Vec<usize> = model.mesh().boundary_faces().iter().flatten().copied().collect();
     s.sort_unstable();
     s.dedup();
     s
@@ -64,22 +58,13 @@ fn static_probe_push_is_balanced_by_the_support_reactions() {
             contact: Some(contact),
             force: Vec::new(),
         };
-        let info = solver
-            .step_quasi_static(&model, &mut state, 0.1, &step)
-            .unwrap();
+        let info = solver.step_quasi_static(&model, &mut state, 0.1, &step).unwrap();
         assert!(info.iterations >= 1);
-        let (r, contacts) = step
-            .contact
-            .as_ref()
-            .unwrap()
-            .reaction(&model, state.displacement());
+        let (r, contacts) = step.contact.as_ref().unwrap().reaction(&model, state.displacement());
         assert!(contacts >= 1);
         reaction = r;
     }
-    assert!(
-        reaction[2] > 0.0,
-        "the probe is pushed back up: {reaction:?}"
-    );
+    assert!(reaction[2] > 0.0, "the probe is pushed back up: {reaction:?}");
     // Mostly normal (the Kuhn-cell mesh is not mirror symmetric, so not exactly).
     assert!(
         reaction[0].abs() < 0.05 * reaction[2] && reaction[1].abs() < 0.05 * reaction[2],
@@ -105,15 +90,7 @@ fn static_probe_push_is_balanced_by_the_support_reactions() {
     });
     force[3 * c.unwrap() + 2] = -reaction[2];
     solver
-        .step_quasi_static(
-            &model,
-            &mut state2,
-            0.1,
-            &Interaction {
-                contact: None,
-                force,
-            },
-        )
+        .step_quasi_static(&model, &mut state2, 0.1, &Interaction { contact: None, force })
         .unwrap();
     let f2 = model.fields(&state2).unwrap();
     let support2: f64 = fixed.iter().map(|&a| f2.reactions[3 * a + 2]).sum();
@@ -122,9 +99,7 @@ fn static_probe_push_is_balanced_by_the_support_reactions() {
 
 #[test]
 fn full_runtime_force_grows_with_depth_and_relaxes_when_held() {
-    let model = Arc::new(box_model(Some(
-        Prony::new(&[(0.5, 0.2), (0.2, 2.0)]).unwrap(),
-    )));
+    let model = Arc::new(box_model(Some(Prony::new(&[(0.5, 0.2), (0.2, 2.0)]).unwrap())));
     let s = surface(&model);
     let rt = FullRuntime::new(model, s.clone(), FullRuntimeParams::default()).unwrap();
     let k = rt.default_contact_stiffness();
@@ -134,10 +109,7 @@ fn full_runtime_force_grows_with_depth_and_relaxes_when_held() {
         let mut st = rt.new_state();
         let out = rt.step(&mut st, Some(&probe(depth, k)), 1e-3).unwrap();
         assert!(out.converged && out.contacts >= 1, "{out:?}");
-        assert!(
-            out.probe_force[2] > last,
-            "depth {depth}: {out:?} after {last}"
-        );
+        assert!(out.probe_force[2] > last, "depth {depth}: {out:?} after {last}");
         last = out.probe_force[2];
     }
     // Held at 2 mm: the organ creeps in, the force relaxes towards g_inf-softened equilibrium.
@@ -157,17 +129,13 @@ fn full_runtime_force_grows_with_depth_and_relaxes_when_held() {
     rt.surface_positions(&st, &mut x).unwrap();
     assert_eq!(x.len(), 3 * rt.n_surface());
     // Probe away: no contact; bad dt and foreign states are errors, not panics.
-    let out = rt
-        .step(&mut rt.new_state(), Some(&probe(-2e-3, k)), 1e-3)
-        .unwrap();
+    let out = rt.step(&mut rt.new_state(), Some(&probe(-2e-3, k)), 1e-3).unwrap();
     assert_eq!((out.contacts, out.probe_force), (0, [0.0; 3]));
     assert!(rt.step(&mut st, None, 0.0).is_err());
     let other = FullRuntime::new(rt.model().clone(), s, FullRuntimeParams::default()).unwrap();
     assert!(other.step(&mut st, None, 1e-3).is_err());
     assert!(FullRuntime::new(rt.model().clone(), vec![], FullRuntimeParams::default()).is_err());
-    assert!(
-        FullRuntime::new(rt.model().clone(), vec![0, 0], FullRuntimeParams::default()).is_err()
-    );
+    assert!(FullRuntime::new(rt.model().clone(), vec![0, 0], FullRuntimeParams::default()).is_err());
 }
 
 #[test]

@@ -1,4 +1,5 @@
 //! Integration tests, one binary; modules mirror `src/`.
+#![allow(clippy::needless_range_loop)] // index loops mirror the index notation of the formulas
 
 mod common;
 
@@ -8,5 +9,5 @@ mod interaction;
 mod locking;
 mod material;
 mod mesh;
-mod viscous;
 mod realtime;
+mod viscous;

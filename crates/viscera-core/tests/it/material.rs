@@ -16,8 +16,15 @@ const LIVER: [f64; 5] = [883.8, 1707.9, 1449.9, 2691.8, 1757.5];
 /// Every law under test, each volumetric law at least once, with a label for failure messages.
 fn materials() -> Vec<(String, Box<dyn Hyperelastic>)> {
     let mut m: Vec<(String, Box<dyn Hyperelastic>)> = vec![("liver".into(), Box::new(ReducedPolynomial::liver()))];
-    for law in [VolumetricLaw::Quadratic, VolumetricLaw::LogSquared, VolumetricLaw::SimoTaylor] {
-        m.push((format!("liver coefficients, {law:?}"), Box::new(ReducedPolynomial::new(&LIVER, 2.0e5, law).unwrap())));
+    for law in [
+        VolumetricLaw::Quadratic,
+        VolumetricLaw::LogSquared,
+        VolumetricLaw::SimoTaylor,
+    ] {
+        m.push((
+            format!("liver coefficients, {law:?}"),
+            Box::new(ReducedPolynomial::new(&LIVER, 2.0e5, law).unwrap()),
+        ));
     }
     // Yeoh with a (stable) negative C20, as rubber fits often have.
     m.push((
@@ -42,7 +49,10 @@ fn materials() -> Vec<(String, Box<dyn Hyperelastic>)> {
         "mooney-rivlin, C01 only".into(),
         Box::new(MooneyRivlin::new(0.0, 150.0, 3.0e3, VolumetricLaw::Quadratic).unwrap()),
     ));
-    m.push(("compressible neo-Hookean".into(), Box::new(CompressibleNeoHookean::new(1500.0, 6000.0).unwrap())));
+    m.push((
+        "compressible neo-Hookean".into(),
+        Box::new(CompressibleNeoHookean::new(1500.0, 6000.0).unwrap()),
+    ));
     m.push((
         "compressible neo-Hookean, nu < 0".into(),
         Box::new(CompressibleNeoHookean::from_young_poisson(4000.0, -0.3).unwrap()),
@@ -63,7 +73,10 @@ fn deformed() -> Vec<M3> {
             let j = f.determinant();
             let max_stretch = c.symmetric_eigenvalues().max().sqrt();
             assert!((0.8..=1.3).contains(&j), "test F has J = {j}");
-            assert!((1.3..=1.65).contains(&max_stretch), "test F has max stretch {max_stretch}");
+            assert!(
+                (1.3..=1.65).contains(&max_stretch),
+                "test F has max stretch {max_stretch}"
+            );
             c
         })
         .collect()
@@ -115,11 +128,19 @@ fn check_derivatives(label: &str, eval: impl Fn(&M3) -> ElasticResponse, c: &M3)
     let r = eval(c);
     let s_fd = fd_stress(|x| eval(x).energy, c);
     let e = rel((s_fd - r.stress).norm(), r.stress.norm());
-    assert!(e < 1e-6, "{label}: S vs 2 dW/dC relative error {e:.2e}\nS = {}\nfd = {s_fd}", r.stress);
+    assert!(
+        e < 1e-6,
+        "{label}: S vs 2 dW/dC relative error {e:.2e}\nS = {}\nfd = {s_fd}",
+        r.stress
+    );
 
     let d_fd = fd_tangent(|x| eval(x).stress, c);
     let e = rel((d_fd - r.tangent).norm(), r.tangent.norm());
-    assert!(e < 1e-6, "{label}: D vs dS/dE relative error {e:.2e}\nD = {}\nfd = {d_fd}", r.tangent);
+    assert!(
+        e < 1e-6,
+        "{label}: D vs dS/dE relative error {e:.2e}\nD = {}\nfd = {d_fd}",
+        r.tangent
+    );
 
     // Major symmetry D_IJKL = D_KLIJ; minor symmetry in IJ shows as a symmetric S (in KL it is
     // the Voigt storage itself, checked against the index formula in invariants' unit tests).
@@ -141,7 +162,11 @@ fn stress_and_tangent_match_finite_differences() {
                 let j = x.determinant().sqrt();
                 let v = m.volumetric(j);
                 let (stress, tangent) = volumetric_stress_tangent(x, j, v.first, v.second);
-                ElasticResponse { energy: v.energy, stress, tangent }
+                ElasticResponse {
+                    energy: v.energy,
+                    stress,
+                    tangent,
+                }
             };
             check_derivatives(&format!("{name}, C #{k}, volumetric part"), vol, c);
         }
@@ -169,17 +194,28 @@ fn small_strain_limit_is_hooke_with_the_reported_moduli() {
         assert!(r.energy.abs() < 1e-9 * mu, "{name}: W(I) = {} is not zero", r.energy);
         let expected = hooke(kappa - 2.0 * mu / 3.0, mu);
         let e = rel((r.tangent - expected).norm(), expected.norm());
-        assert!(e < 1e-9, "{name}: D(I) relative error {e:.2e}\nD = {}\nexpected = {expected}", r.tangent);
+        assert!(
+            e < 1e-9,
+            "{name}: D(I) relative error {e:.2e}\nD = {}\nexpected = {expected}",
+            r.tangent
+        );
 
         // The element part alone carries all of mu and whatever bulk stiffness U''(1) does not.
         let v = m.volumetric(1.0);
-        assert!(v.energy.abs() < 1e-12 * kappa && v.first.abs() < 1e-12 * kappa, "{name}: U(1), U'(1) not zero");
+        assert!(
+            v.energy.abs() < 1e-12 * kappa && v.first.abs() < 1e-12 * kappa,
+            "{name}: U(1), U'(1) not zero"
+        );
         let expected_e = hooke(kappa - v.second - 2.0 * mu / 3.0, mu);
         let e = rel((m.element_part(&id).tangent - expected_e).norm(), expected_e.norm());
         assert!(e < 1e-9, "{name}: element D(I) relative error {e:.2e}");
     }
     // Each volumetric law gives U''(1) = kappa, so kappa is the bulk modulus whichever is used.
-    for law in [VolumetricLaw::Quadratic, VolumetricLaw::LogSquared, VolumetricLaw::SimoTaylor] {
+    for law in [
+        VolumetricLaw::Quadratic,
+        VolumetricLaw::LogSquared,
+        VolumetricLaw::SimoTaylor,
+    ] {
         let m = ReducedPolynomial::new(&[100.0], 7.0e4, law).unwrap();
         assert!((m.volumetric(1.0).second - 7.0e4).abs() < 1e-9 * 7.0e4, "{law:?}");
     }
@@ -188,14 +224,26 @@ fn small_strain_limit_is_hooke_with_the_reported_moduli() {
 #[test]
 fn volumetric_laws_derivatives_and_shape() {
     let kappa = 2.5e4;
-    for law in [VolumetricLaw::Quadratic, VolumetricLaw::LogSquared, VolumetricLaw::SimoTaylor] {
+    for law in [
+        VolumetricLaw::Quadratic,
+        VolumetricLaw::LogSquared,
+        VolumetricLaw::SimoTaylor,
+    ] {
         for j in [0.3, 0.7, 0.95, 1.0, 1.2, 1.8] {
             let h = 1e-6;
             let (v, vp, vm) = (law.eval(kappa, j), law.eval(kappa, j + h), law.eval(kappa, j - h));
             let d1 = (vp.energy - vm.energy) / (2.0 * h);
             let d2 = (vp.first - vm.first) / (2.0 * h);
-            assert!((d1 - v.first).abs() < 1e-7 * kappa, "{law:?} U' at J = {j}: {} vs fd {d1}", v.first);
-            assert!((d2 - v.second).abs() < 1e-7 * kappa, "{law:?} U'' at J = {j}: {} vs fd {d2}", v.second);
+            assert!(
+                (d1 - v.first).abs() < 1e-7 * kappa,
+                "{law:?} U' at J = {j}: {} vs fd {d1}",
+                v.first
+            );
+            assert!(
+                (d2 - v.second).abs() < 1e-7 * kappa,
+                "{law:?} U'' at J = {j}: {} vs fd {d2}",
+                v.second
+            );
             assert!(v.energy >= 0.0, "{law:?}: U({j}) < 0");
             // Pressure sign: compression gives negative U', expansion positive.
             assert!(v.first * (j - 1.0) >= 0.0, "{law:?}: U'({j}) has the wrong sign");
@@ -208,9 +256,14 @@ fn volumetric_laws_derivatives_and_shape() {
         let j = 0.01 * k as f64;
         assert!(VolumetricLaw::SimoTaylor.eval(kappa, j).second > 0.0);
     }
-    let (u4, u8) =
-        (VolumetricLaw::SimoTaylor.eval(kappa, 1e-4).energy, VolumetricLaw::SimoTaylor.eval(kappa, 1e-8).energy);
-    assert!(u8 > u4 && u4 > 4.0 * kappa, "Simo-Taylor U must grow without bound as J -> 0");
+    let (u4, u8) = (
+        VolumetricLaw::SimoTaylor.eval(kappa, 1e-4).energy,
+        VolumetricLaw::SimoTaylor.eval(kappa, 1e-8).energy,
+    );
+    assert!(
+        u8 > u4 && u4 > 4.0 * kappa,
+        "Simo-Taylor U must grow without bound as J -> 0"
+    );
     assert!(VolumetricLaw::LogSquared.eval(kappa, 3.0).second < 0.0);
 }
 
@@ -237,11 +290,21 @@ fn liver_uniaxial_cauchy_stress_matches_closed_form() {
 
     for (l, tabulated) in [(0.8_f64, -1805.8), (1.2, 1591.7), (1.5, 23785.0)] {
         let x = l * l + 2.0 / l - 3.0;
-        let dw: f64 = LIVER.iter().enumerate().map(|(i, c)| (i + 1) as f64 * c * x.powi(i as i32)).sum();
+        let dw: f64 = LIVER
+            .iter()
+            .enumerate()
+            .map(|(i, c)| (i + 1) as f64 * c * x.powi(i as i32))
+            .sum();
         let closed = 2.0 * (l * l - 1.0 / l) * dw;
         let fe = uniaxial(&liver, l);
-        assert!((fe - closed).abs() < 1e-3 * closed.abs(), "l = {l}: {fe} vs closed form {closed}");
-        assert!((fe - tabulated).abs() < 1e-3 * tabulated.abs(), "l = {l}: {fe} vs tabulated {tabulated} Pa");
+        assert!(
+            (fe - closed).abs() < 1e-3 * closed.abs(),
+            "l = {l}: {fe} vs closed form {closed}"
+        );
+        assert!(
+            (fe - tabulated).abs() < 1e-3 * tabulated.abs(),
+            "l = {l}: {fe} vs tabulated {tabulated} Pa"
+        );
     }
     // The liver law stiffens: the tangent modulus at l = 1.5 is far above 3 mu.
     let slope = (uniaxial(&liver, 1.5 + 1e-4) - uniaxial(&liver, 1.5 - 1e-4)) / 2e-4;
@@ -252,7 +315,10 @@ fn liver_uniaxial_cauchy_stress_matches_closed_form() {
 fn reported_moduli() {
     let mr = MooneyRivlin::new(400.0, 150.0, 1.0e5, VolumetricLaw::Quadratic).unwrap();
     assert_eq!((mr.shear_modulus(), mr.bulk_modulus()), (1100.0, 1.0e5));
-    assert_eq!((mr.c10(), mr.c01(), mr.kappa(), mr.volumetric_law()), (400.0, 150.0, 1.0e5, VolumetricLaw::Quadratic));
+    assert_eq!(
+        (mr.c10(), mr.c01(), mr.kappa(), mr.volumetric_law()),
+        (400.0, 150.0, 1.0e5, VolumetricLaw::Quadratic)
+    );
     let nh = CompressibleNeoHookean::new(1500.0, 6000.0).unwrap();
     assert_eq!(nh.shear_modulus(), 1500.0);
     assert!((nh.bulk_modulus() - 7000.0).abs() < 1e-9);
@@ -263,7 +329,10 @@ fn reported_moduli() {
     assert!((nh.lambda() - e * nu / ((1.0 + nu) * (1.0 - 2.0 * nu))).abs() < 1e-9);
     assert!((nh.bulk_modulus() - e / (3.0 * (1.0 - 2.0 * nu))).abs() < 1e-9);
     let rp = ReducedPolynomial::new(&[500.0, -5.0, 1.0], 5.0e4, VolumetricLaw::Quadratic).unwrap();
-    assert_eq!((rp.shear_modulus(), rp.bulk_modulus(), rp.kappa()), (1000.0, 5.0e4, 5.0e4));
+    assert_eq!(
+        (rp.shear_modulus(), rp.bulk_modulus(), rp.kappa()),
+        (1000.0, 5.0e4, 5.0e4)
+    );
     assert_eq!(rp.coefficients(), &[500.0, -5.0, 1.0]);
 }
 
@@ -286,15 +355,27 @@ fn invalid_parameters_are_rejected_with_named_messages() {
     expect_err(ReducedPolynomial::new(&[1.0; 7], 1e5, st), &["C60", "got 7"]);
     expect_err(ReducedPolynomial::new(&[f64::NAN], 1e5, st), &["C10", "NaN"]);
     expect_err(ReducedPolynomial::new(&[1.0, f64::INFINITY], 1e5, st), &["C20", "inf"]);
-    expect_err(ReducedPolynomial::new(&[-1.0], 1e5, st), &["C10 = -1 Pa", "positive", "shear modulus"]);
+    expect_err(
+        ReducedPolynomial::new(&[-1.0], 1e5, st),
+        &["C10 = -1 Pa", "positive", "shear modulus"],
+    );
     expect_err(ReducedPolynomial::new(&[0.0, 100.0], 1e5, st), &["C10 = 0 Pa"]);
-    expect_err(ReducedPolynomial::new(&[100.0], 0.0, st), &["kappa = 0 Pa", "bulk modulus"]);
+    expect_err(
+        ReducedPolynomial::new(&[100.0], 0.0, st),
+        &["kappa = 0 Pa", "bulk modulus"],
+    );
     expect_err(ReducedPolynomial::new(&[100.0], -5.0, st), &["kappa"]);
     expect_err(ReducedPolynomial::new(&[100.0], f64::NAN, st), &["kappa"]);
     // dW/dIbar1 = 1000 - 600 x < 0 beyond Ibar1 = 4.67.
-    expect_err(ReducedPolynomial::new(&[1000.0, -300.0], 1e5, st), &["dW/dIbar1", "C20", "Ibar1 = 4.67"]);
+    expect_err(
+        ReducedPolynomial::new(&[1000.0, -300.0], 1e5, st),
+        &["dW/dIbar1", "C20", "Ibar1 = 4.67"],
+    );
     // dW/dIbar1 = 1000 - 3 x^2 < 0 beyond Ibar1 = 21.3: only a check over the whole range catches it.
-    expect_err(ReducedPolynomial::new(&[1000.0, 0.0, -1.0], 1e5, st), &["dW/dIbar1", "C30"]);
+    expect_err(
+        ReducedPolynomial::new(&[1000.0, 0.0, -1.0], 1e5, st),
+        &["dW/dIbar1", "C30"],
+    );
     // ... and a negative coefficient that keeps dW/dIbar1 > 0 is accepted.
     assert!(ReducedPolynomial::new(&[1000.0, -20.0, 1.0], 1e5, st).is_ok());
 
@@ -309,13 +390,22 @@ fn invalid_parameters_are_rejected_with_named_messages() {
     // Compressible neo-Hookean.
     expect_err(CompressibleNeoHookean::new(0.0, 1000.0), &["mu = 0 Pa"]);
     expect_err(CompressibleNeoHookean::new(f64::NAN, 1000.0), &["mu"]);
-    expect_err(CompressibleNeoHookean::new(300.0, -200.0), &["lambda = -200 Pa", "-2 mu / 3"]);
+    expect_err(
+        CompressibleNeoHookean::new(300.0, -200.0),
+        &["lambda = -200 Pa", "-2 mu / 3"],
+    );
     expect_err(CompressibleNeoHookean::new(300.0, f64::INFINITY), &["lambda"]);
-    assert!(CompressibleNeoHookean::new(300.0, -150.0).is_ok(), "lambda in (-2mu/3, 0) is physical (nu < 0)");
+    assert!(
+        CompressibleNeoHookean::new(300.0, -150.0).is_ok(),
+        "lambda in (-2mu/3, 0) is physical (nu < 0)"
+    );
     expect_err(CompressibleNeoHookean::from_young_poisson(-1.0, 0.3), &["E = -1 Pa"]);
     expect_err(CompressibleNeoHookean::from_young_poisson(f64::NAN, 0.3), &["E"]);
     for nu in [0.5, 0.7, -1.0, -1.5, f64::NAN] {
-        expect_err(CompressibleNeoHookean::from_young_poisson(1000.0, nu), &["nu", "(-1, 0.5)"]);
+        expect_err(
+            CompressibleNeoHookean::from_young_poisson(1000.0, nu),
+            &["nu", "(-1, 0.5)"],
+        );
     }
 }
 
@@ -328,14 +418,23 @@ fn objectivity_and_isotropy() {
         for c in deformed() {
             let r = m.total(&c);
             let rq = m.total(&(q.transpose() * c * q));
-            assert!((rq.energy - r.energy).abs() < 1e-10 * r.energy.abs(), "{name}: energy not isotropic");
+            assert!(
+                (rq.energy - r.energy).abs() < 1e-10 * r.energy.abs(),
+                "{name}: energy not isotropic"
+            );
             let e = rel((rq.stress - q.transpose() * r.stress * q).norm(), r.stress.norm());
             assert!(e < 1e-10, "{name}: stress not isotropic ({e:.2e})");
             // Tangent: D(Q^T C Q) applied to Q^T dE Q equals Q^T (D(C) dE) Q.
             let de = M3::new(0.3, -0.1, 0.2, -0.1, 0.5, 0.05, 0.2, 0.05, -0.4);
             let apply = |d: &M6, e: &M3| {
-                let g =
-                    Vector6::new(e[(0, 0)], e[(1, 1)], e[(2, 2)], 2.0 * e[(0, 1)], 2.0 * e[(1, 2)], 2.0 * e[(0, 2)]);
+                let g = Vector6::new(
+                    e[(0, 0)],
+                    e[(1, 1)],
+                    e[(2, 2)],
+                    2.0 * e[(0, 1)],
+                    2.0 * e[(1, 2)],
+                    2.0 * e[(0, 2)],
+                );
                 let s = d * g;
                 M3::new(s[0], s[3], s[5], s[3], s[1], s[4], s[5], s[4], s[2])
             };

@@ -23,7 +23,11 @@ fn box_grid_has_expected_counts_volume_and_boundary() {
         let (a, b, c) = (p[f[0]], p[f[1]], p[f[2]]);
         let u = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
         let v = [c[0] - a[0], c[1] - a[1], c[2] - a[2]];
-        let n = [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]];
+        let n = [
+            u[1] * v[2] - u[2] * v[1],
+            u[2] * v[0] - u[0] * v[2],
+            u[0] * v[1] - u[1] * v[0],
+        ];
         let centroid: Vec<f64> = (0..3).map(|i| (a[i] + b[i] + c[i]) / 3.0).collect();
         // Divergence theorem: sum of x . n dA / 3 over the surface is the volume.
         outward += (0..3).map(|i| centroid[i] * n[i] / 2.0).sum::<f64>() / 3.0;
@@ -32,7 +36,10 @@ fn box_grid_has_expected_counts_volume_and_boundary() {
         }
     }
     assert!(sum.iter().all(|s| s.abs() < 1e-12));
-    assert!((outward - m.volume()).abs() < 1e-12, "boundary faces are not outward: {outward}");
+    assert!(
+        (outward - m.volume()).abs() < 1e-12,
+        "boundary faces are not outward: {outward}"
+    );
 }
 
 #[test]
@@ -53,7 +60,10 @@ fn inverted_elements_are_reported_with_indices() {
 #[test]
 fn degenerate_nan_out_of_range_and_unreferenced_are_refused() {
     let flat = vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 1.0, 0.0]];
-    assert!(matches!(TetMesh::new(flat, vec![[0, 1, 2, 3]]), Err(Error::BadElements { kind: "degenerate", .. })));
+    assert!(matches!(
+        TetMesh::new(flat, vec![[0, 1, 2, 3]]),
+        Err(Error::BadElements { kind: "degenerate", .. })
+    ));
     let mut nan = unit_tet();
     nan[2][1] = f64::NAN;
     let e = TetMesh::new(nan, vec![[0, 1, 2, 3]]).unwrap_err().to_string();

@@ -14,7 +14,12 @@ fn symmetric_cube(mesh: &TetMesh) -> Vec<Dirichlet> {
         .map(|axis| {
             let mut dofs = [false; 3];
             dofs[axis] = true;
-            Dirichlet { nodes: nodes_at(mesh, axis, 0.0), dofs, value: [0.0; 3], time: TimeFunction::Constant }
+            Dirichlet {
+                nodes: nodes_at(mesh, axis, 0.0),
+                dofs,
+                value: [0.0; 3],
+                time: TimeFunction::Constant,
+            }
         })
         .collect()
 }
@@ -37,7 +42,10 @@ fn relaxation(dt: f64, t_end: f64) -> Vec<(f64, f64)> {
         .unwrap();
     let mut state = State::new(&model);
     let mut out = Vec::new();
-    let mut solver = Solver::new(NewtonParams { rtol: 1e-11, ..Default::default() });
+    let mut solver = Solver::new(NewtonParams {
+        rtol: 1e-11,
+        ..Default::default()
+    });
     solver
         .run_quasi_static(&model, &mut state, t_end, dt, 4, |s, _| {
             let f = model.fields(s).unwrap();
@@ -55,14 +63,23 @@ fn step_stretch_relaxation_follows_the_prony_series_for_any_step_size() {
     assert!((g.g_inf() - 0.3461).abs() < 1e-12);
     for dt in [0.05, 0.5, 2.5] {
         let history = relaxation(dt, 30.0);
-        let sigma0 = history.iter().rev().find(|(t, _)| *t == 0.0).expect("instantaneous response at t = 0").1;
+        let sigma0 = history
+            .iter()
+            .rev()
+            .find(|(t, _)| *t == 0.0)
+            .expect("instantaneous response at t = 0")
+            .1;
         // Instantaneous stress of the elastic law (compressible, kappa = 1000 mu) at l = 1.2.
         assert!((sigma0 / 1589.56 - 1.0).abs() < 1e-3, "sigma(0+) = {sigma0}");
         let mut checked = 0;
         for &(t, s) in history.iter().filter(|(t, _)| *t > 0.0) {
             let expected = g.relaxation(t);
             let err = (s / sigma0 - expected).abs() / expected;
-            assert!(err < 5e-3, "dt = {dt}: t = {t}: sigma/sigma0 = {:.5} vs G(t) = {expected:.5}", s / sigma0);
+            assert!(
+                err < 5e-3,
+                "dt = {dt}: t = {t}: sigma/sigma0 = {:.5} vs G(t) = {expected:.5}",
+                s / sigma0
+            );
             checked += 1;
         }
         assert!(checked >= 12, "dt = {dt}: only {checked} samples");
@@ -73,15 +90,22 @@ fn step_stretch_relaxation_follows_the_prony_series_for_any_step_size() {
 #[test]
 fn creep_under_constant_load_tends_to_the_long_term_elastic_solution() {
     let mesh = distorted_box([2, 2, 2], [1.0, 1.0, 1.0], 0.2, 9);
-    let faces: Vec<[usize; 3]> =
-        mesh.boundary_faces().into_iter().filter(|f| f.iter().all(|&a| (mesh.points()[a][0] - 1.0).abs() < 1e-12)).collect();
+    let faces: Vec<[usize; 3]> = mesh
+        .boundary_faces()
+        .into_iter()
+        .filter(|f| f.iter().all(|&a| (mesh.points()[a][0] - 1.0).abs() < 1e-12))
+        .collect();
     let mut b = Model::builder(mesh.clone(), Arc::new(ReducedPolynomial::liver())).viscoelastic(Prony::liver());
     for bc in symmetric_cube(&mesh) {
         b = b.dirichlet(bc);
     }
     // 20 Pa: a small load (strain ~ 0.4% instantaneously, ~1.1% relaxed).
     let model = b
-        .load(Load::Traction { faces, traction: [20.0, 0.0, 0.0], time: TimeFunction::Step { t0: 0.0 } })
+        .load(Load::Traction {
+            faces,
+            traction: [20.0, 0.0, 0.0],
+            time: TimeFunction::Step { t0: 0.0 },
+        })
         .build()
         .unwrap();
     let tip = nodes_at(&mesh, 0, 1.0);
@@ -96,9 +120,13 @@ fn creep_under_constant_load_tends_to_the_long_term_elastic_solution() {
         })
         .unwrap();
     let mut long_term = State::new(&model);
-    Solver::default().solve_static(&model, &mut long_term, 2, ElasticLimit::LongTerm).unwrap();
+    Solver::default()
+        .solve_static(&model, &mut long_term, 2, ElasticLimit::LongTerm)
+        .unwrap();
     let mut instantaneous = State::new(&model);
-    Solver::default().solve_static(&model, &mut instantaneous, 2, ElasticLimit::Instantaneous).unwrap();
+    Solver::default()
+        .solve_static(&model, &mut instantaneous, 2, ElasticLimit::Instantaneous)
+        .unwrap();
 
     // Creep is monotonic and starts at the instantaneous response.
     let u0 = history.iter().rev().find(|(t, _)| *t == 0.0).unwrap().1;
@@ -108,10 +136,17 @@ fn creep_under_constant_load_tends_to_the_long_term_elastic_solution() {
     }
     // After 80 s (11.6 tau_2) it has reached the long-term solution.
     let u_end = ux(&state);
-    assert!((u_end / ux(&long_term) - 1.0).abs() < 2e-3, "u(80 s) = {u_end} vs long-term {}", ux(&long_term));
+    assert!(
+        (u_end / ux(&long_term) - 1.0).abs() < 2e-3,
+        "u(80 s) = {u_end} vs long-term {}",
+        ux(&long_term)
+    );
     // Nearly incompressible and small strain: the ratio approaches 1/g_inf = 2.89.
     let ratio = u_end / u0;
-    assert!((ratio * Prony::liver().g_inf() - 1.0).abs() < 0.03, "creep ratio {ratio}");
+    assert!(
+        (ratio * Prony::liver().g_inf() - 1.0).abs() < 0.03,
+        "creep ratio {ratio}"
+    );
 }
 
 #[test]
@@ -127,24 +162,48 @@ fn a_saved_state_resumes_a_creep_run_exactly_and_refuses_another_model() {
         for bc in symmetric_cube(&mesh) {
             b = b.dirichlet(bc);
         }
-        b.load(Load::Traction { faces, traction: [traction, 0.0, 0.0], time: TimeFunction::Step { t0: 0.0 } }).build().unwrap()
+        b.load(Load::Traction {
+            faces,
+            traction: [traction, 0.0, 0.0],
+            time: TimeFunction::Step { t0: 0.0 },
+        })
+        .build()
+        .unwrap()
     };
     let model = build(20.0);
     let mut straight = State::new(&model);
-    Solver::default().run_quasi_static(&model, &mut straight, 4.0, 0.5, 2, |_, _| true).unwrap();
+    Solver::default()
+        .run_quasi_static(&model, &mut straight, 4.0, 0.5, 2, |_, _| true)
+        .unwrap();
     // Stop at t = 1.5 s, save, restore into a fresh process-like state, continue.
     let mut first = State::new(&model);
-    Solver::default().run_quasi_static(&model, &mut first, 4.0, 0.5, 2, |s, _| s.time() < 1.5).unwrap();
+    Solver::default()
+        .run_quasi_static(&model, &mut first, 4.0, 0.5, 2, |s, _| s.time() < 1.5)
+        .unwrap();
     assert!((first.time() - 1.5).abs() < 1e-12);
     let bytes = first.to_bytes(&model);
     let mut resumed = State::from_bytes(&model, &bytes).unwrap();
     assert_eq!(resumed, first);
-    Solver::default().run_quasi_static(&model, &mut resumed, 4.0, 0.5, 2, |_, _| true).unwrap();
-    let diff = resumed.displacement().iter().zip(straight.displacement()).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+    Solver::default()
+        .run_quasi_static(&model, &mut resumed, 4.0, 0.5, 2, |_, _| true)
+        .unwrap();
+    let diff = resumed
+        .displacement()
+        .iter()
+        .zip(straight.displacement())
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max);
     assert!(diff < 1e-12, "resumed run differs by {diff}");
     // Truncated files and states of a different model are refused.
     assert!(State::from_bytes(&model, &bytes[..bytes.len() - 8]).is_err());
     let mesh = TetMesh::box_grid([2, 2, 2], [1.0, 1.0, 1.0]).unwrap();
-    let other = Model::builder(mesh, Arc::new(ReducedPolynomial::liver())).viscoelastic(Prony::liver()).fix(vec![0, 1, 2]).build().unwrap();
-    assert!(matches!(State::from_bytes(&other, &bytes), Err(viscera_core::Error::StateMismatch(_))));
+    let other = Model::builder(mesh, Arc::new(ReducedPolynomial::liver()))
+        .viscoelastic(Prony::liver())
+        .fix(vec![0, 1, 2])
+        .build()
+        .unwrap();
+    assert!(matches!(
+        State::from_bytes(&other, &bytes),
+        Err(viscera_core::Error::StateMismatch(_))
+    ));
 }
