@@ -1,17 +1,20 @@
 """Unit tests of the viewer: colour scale, picking, pacing, probe control, surface bookkeeping,
-and the app itself (server side, without a browser) on the linear stand-in loop."""
+and the app itself (server side, without a browser) on the real loop over a small saved reduced
+model (tests/viewer_support.py). The app tests assert physics, not timing: the machine may be
+loaded, so every wait is generous and no rate or delay is checked."""
 
 from __future__ import annotations
 
 import asyncio
 import socket
 import time
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
-from viewer_support import LinearLoop, box_surface, linear_catalog
+from viewer_support import TOP_CENTRE, box_model
 from viscera.viewer.colormap import DisplacementColors, colormap_rgb, nice_ceiling
 from viscera.viewer.picking import pick, ray_triangle_distances, vertex_normals
 from viscera.viewer.probe import ForceHold, depth_from_drag, place
@@ -221,6 +224,70 @@ def test_surface_geometry_orders_live_rows_first_and_flips_inward_triangles():
         SurfaceGeometry.from_nodes(x, free, tri, fixed[:2])
 
 
+# ----------------------------------------------------------------------------- the catalog
+
+@pytest.fixture(scope="module")
+def model_file(tmp_path_factory) -> Path:
+    return box_model(tmp_path_factory)
+
+
+def test_catalog_serves_every_boundary_node_and_marks_the_fixed_ones(model_file):
+    import viscera._core as core
+    from viscera.rom.reduced_model import ReducedModel
+    from viscera.viewer.sources import reduced_model_catalog
+
+    model = ReducedModel.load(model_file)
+    catalog = reduced_model_catalog({"liver": model_file})
+    try:
+        scenario = catalog.open("reduced", "liver")
+        g = scenario.geometry
+        boundary = np.unique(model.surface_triangles)
+        assert g.n_moving == len(g.reference) == boundary.size  # free and fixed boundary nodes
+        np.testing.assert_array_equal(g.reference, model.points[boundary])
+        assert len(g.fixed) == model.fixed.size and (np.isin(g.fixed[:, 0], [0.0, 0.08])).all()
+        assert catalog.open("reduced", "liver") is scenario  # kept, not reloaded
+        if not hasattr(core, "FullRuntime"):
+            assert "no FullRuntime" in catalog.kinds["full"]
+            with pytest.raises(ValueError, match="no FullRuntime"):
+                catalog.open("full", "liver")
+        with pytest.raises(ValueError, match="no reduced model"):
+            catalog.open("reduced", "soft")
+    finally:
+        catalog.close()
+
+
+def test_full_model_path_builds_the_viscoelastic_model_on_the_same_surface(model_file, monkeypatch):
+    """With a ``FullRuntime`` in ``viscera._core`` (here a recorder that answers with a reduced
+    runtime, so the loop is real), the "full" kind is offered and built from the .vrom."""
+    import viscera as vc
+    import viscera._core as core
+    from viscera.rom.reduced_model import ReducedModel
+    from viscera.viewer.app import ViewerApp
+    from viscera.viewer.sources import reduced_model_catalog, reduced_runtime
+
+    model = ReducedModel.load(model_file)
+    calls = []
+
+    def full_runtime(full_model, surface_nodes):
+        calls.append((full_model, np.asarray(surface_nodes)))
+        return reduced_runtime(model)
+
+    monkeypatch.setattr(core, "FullRuntime", full_runtime, raising=False)
+    catalog = reduced_model_catalog({"liver": model_file})
+    assert catalog.kinds["full"] is None
+    with ViewerApp(catalog, port=free_port()) as a:
+        reduced_loop = a._scenario.loop
+        a._switch("full", "liver", None)
+        assert a._kind == "full" and a._scenario.loop is not reduced_loop
+        (full_model, nodes), = calls
+        assert isinstance(full_model, vc.Model) and full_model.n_nodes == model.n_nodes
+        assert full_model.constrained[model.fixed].all() and not full_model.constrained[model.surface_nodes].any()
+        np.testing.assert_array_equal(nodes, np.unique(model.surface_triangles))
+        assert wait_for(lambda: a._scenario.loop.running) and not reduced_loop.running
+        a._switch("reduced", "liver", None)
+        assert a._scenario.loop is reduced_loop and reduced_loop.running and len(calls) == 1
+
+
 # ----------------------------------------------------------------------------- the app, server side
 
 def free_port() -> int:
@@ -230,99 +297,167 @@ def free_port() -> int:
 
 
 @pytest.fixture()
-def app():
+def app(model_file):
     from viscera.viewer.app import ViewerApp
+    from viscera.viewer.sources import reduced_model_catalog
 
-    catalog, loops = linear_catalog()
-    a = ViewerApp(catalog, port=free_port(), gui_hz=30.0)
+    a = ViewerApp(reduced_model_catalog({"liver": model_file, "soft": model_file}), port=free_port(), gui_hz=30.0)
     a.start()
-    a.loops = loops
     yield a
     a.stop()
 
 
-def wait_for(predicate, timeout: float = 5.0) -> bool:
+def wait_for(predicate, timeout: float = 20.0) -> bool:
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         if predicate():
             return True
         time.sleep(0.02)
-    return False
+    return predicate()
 
 
-def test_app_click_push_hold_and_reset(app):
+def click_top(app, depth_mm: float) -> None:
+    """A click from straight above onto the top face's centre, pushed ``depth_mm`` in."""
+    app._gui["depth"].value = depth_mm
+    x, y, z = (v * 1000.0 for v in TOP_CENTRE)
+    app._on_click(SimpleNamespace(ray_origin=(x, y, z + 200.0), ray_direction=(0.0, 0.0, -1.0)))
+
+
+def settled_push(app, depth: float) -> tuple[np.ndarray, float]:
+    """Waits until the probe is at ``depth`` and the loop answers it with a force; returns the
+    force on the probe (3,) [N] and the loaded node's |u| [m] of that moment."""
+    assert wait_for(lambda: app._settled >= 3 and app.readout().depth == pytest.approx(depth)
+                    and app.readout().force > 1e-3), "the push never reached the loop"
+    return np.asarray(app._scenario.loop.snapshot()["probe_force"]), app.readout().node_displacement
+
+
+def test_force_opposes_the_push_and_grows_with_depth(app):
     assert app.url.startswith("http://127.0.0.1:")
     assert wait_for(lambda: app.readout() is not None)
     assert app.readout().force == 0.0 and app.readout().depth is None
-    # A click from above onto the free end's top face, pushed 5 mm.
-    app._on_click(SimpleNamespace(ray_origin=(70.0, 20.0, 200.0), ray_direction=(0.0, 0.0, -1.0)))
-    assert wait_for(lambda: app.readout().force > 0.05)
-    r = app.readout()
-    assert r.depth == pytest.approx(0.005) and r.node_displacement > 1e-3
-    probe = [v for name, v in app.loops[0].calls if name == "set_probe"][-1]
-    assert probe[2] > 0.04  # above the top face z = 0.04, pushed down along -z
-    # Force hold: it starts once the probe has arrived; the stand-in creeps, so the probe sinks
-    # deeper at about the force it had then.
-    assert wait_for(lambda: app.readout().hold_force is not None)
-    f0 = app.readout().hold_force
-    assert f0 == pytest.approx(app.readout().force, rel=0.1)
-    assert wait_for(lambda: app.readout().depth > 0.0055, timeout=5.0)
-    time.sleep(1.0)  # most of the stand-in's creep (tau = 0.5 s) is over
-    # about the held force (the stand-in creeps fast and the machine may be busy) while the
-    # probe went much deeper than the 5 mm it was pushed to
-    assert app.readout().force == pytest.approx(f0, rel=0.2) and app.readout().depth > 0.0065
+    app._gui["hold"].value = "position"
+    click_top(app, 2.0)
+    f2, u2 = settled_push(app, 0.002)
+    assert f2[2] > 0.5 * np.linalg.norm(f2)  # pushed down (-z): the tissue pushes the probe up
+    assert u2 > 1e-3  # the loaded node follows the probe (penalty contact: nearly all the depth)
     app.reset()
-    assert ("reset", None) in app.loops[0].calls
     assert wait_for(lambda: app.readout().depth is None and app.readout().force == 0.0)
+    assert app.readout().max_displacement < 1e-6  # back at rest
+    click_top(app, 5.0)
+    f5, u5 = settled_push(app, 0.005)
+    # both are read soon after arrival; relaxation over a (loaded machine's) delay is much less
+    # than the factor 2.5 in depth
+    assert np.linalg.norm(f5) > 1.3 * np.linalg.norm(f2) and u5 > u2 + 2e-3
+    assert f5[2] > 0.5 * np.linalg.norm(f5)
 
 
-def test_app_drag_sets_depth_from_the_drag_length(app):
+def test_position_hold_relaxes_the_force_and_force_hold_lets_the_tissue_creep(app):
     assert wait_for(lambda: app.readout() is not None)
-    client = SimpleNamespace(camera=SimpleNamespace(position=(40.0, -300.0, 20.0)))
+    app._gui["hold"].value = "position"
+    click_top(app, 4.0)
+    f0 = float(np.linalg.norm(settled_push(app, 0.004)[0]))
+    # the liver's Prony series (g1 = 0.51, tau1 = 0.58 s): the force at a fixed depth falls
+    assert wait_for(lambda: app.readout().force < 0.9 * f0), "the force did not relax at a fixed depth"
+    assert app.readout().depth == pytest.approx(0.004) and app.readout().hold_force is None
+    app.reset()
+    assert wait_for(lambda: app.readout().depth is None and app.readout().force == 0.0)
+    app._gui["hold"].value = "force"
+    click_top(app, 4.0)
+    assert wait_for(lambda: app.readout().hold_force is not None), "the force hold never started"
+    target = app.readout().hold_force
+    # the tissue creeps under the held force, so the probe sinks deeper at about that force
+    assert wait_for(lambda: app.readout().depth > 0.0044), "the probe did not sink under a held force"
+    assert app.readout().hold_force == target
+    assert app.readout().force == pytest.approx(target, rel=0.5)
+
+
+def test_drag_sets_depth_from_the_drag_length(app):
+    assert wait_for(lambda: app.readout() is not None)
+    x, y, z = (v * 1000.0 for v in TOP_CENTRE)
+    client = SimpleNamespace(camera=SimpleNamespace(position=(x, y, z + 300.0)))
 
     def drag(phase, end):
-        return SimpleNamespace(phase=phase, start_position=(40.0, 0.0, 20.0), end_position=end, client=client)
+        return SimpleNamespace(phase=phase, start_position=(x, y, z), end_position=end, client=client)
 
     async def gesture():
-        await app._on_drag(drag("start", (40.0, 0.0, 20.0)))
-        await app._on_drag(drag("update", (40.0, 0.0, 0.0)))  # dragged 20 mm: 5 mm deep
-        await app._on_drag(drag("end", (40.0, 0.0, 0.0)))
+        await app._on_drag(drag("start", (x, y, z)))
+        await app._on_drag(drag("update", (x, y - 20.0, z)))  # dragged 20 mm: 5 mm deep
+        await app._on_drag(drag("end", (x, y - 20.0, z)))
 
     asyncio.run(gesture())
-    assert app.readout() is not None
-    assert wait_for(lambda: (app.readout().depth or 0.0) >= 0.005 and app.readout().force > 0.0)
     assert float(app._gui["depth"].value) == pytest.approx(5.0)
+    assert wait_for(lambda: (app.readout().depth or 0.0) >= 0.004 and app.readout().force > 1e-3
+                    and app.readout().max_displacement > 1e-3)
 
 
-def test_app_switches_material_and_refuses_unavailable_ones():
+def test_app_switches_material_and_refuses_unavailable_ones(app, model_file):
     from viscera.viewer.app import ViewerApp
+    from viscera.viewer.sources import reduced_model_catalog
 
-    catalog, loops = linear_catalog()
     with pytest.raises(ValueError, match="not available"):
-        ViewerApp(catalog, preset="liver-elastic")
+        ViewerApp(reduced_model_catalog({"liver": model_file}, missing={"soft": "no model"}), preset="soft")
+    first = app._scenario.loop
+    assert wait_for(lambda: app.readout() is not None)
+    click_top(app, 3.0)
+    assert wait_for(lambda: app.readout().force > 1e-3)
+    app._switch("reduced", "soft", None)
+    assert app._preset == "soft" and app._scenario.loop is not first
+    assert not first.running and app._scenario.loop.running  # only the shown loop runs
+    app._switch("full", "soft", None)  # refused without FullRuntime: the scenario keeps running
+    import viscera._core as core
+
+    if not hasattr(core, "FullRuntime"):
+        assert app._kind == "reduced" and app._scenario.loop.running
+    app._switch("reduced", "liver", None)  # back to the kept loop, from rest
+    assert app._scenario.loop is first and first.running
+    assert wait_for(lambda: app.readout().depth is None and app.readout().force == 0.0
+                    and app.readout().max_displacement < 1e-6)
+
+
+def test_serve_with_udp_lets_a_haptic_client_push(model_file):
+    from viscera.haptics import HapticClient
+    from viscera.viewer.app import ViewerApp
+    from viscera.viewer.sources import reduced_model_catalog
+
+    catalog = reduced_model_catalog({"liver": model_file}, udp_bind="127.0.0.1:0")
     with ViewerApp(catalog, port=free_port()) as a:
-        a._switch("reduced", "soft", None)
-        assert len(loops) == 2 and a._preset == "soft"
-        assert loops[0]._thread is None  # the old loop was stopped
-        a._switch("full", "soft", None)  # refused: the old scenario keeps running
-        assert a._kind == "reduced" and len(loops) == 2 and loops[-1]._thread is not None
+        assert wait_for(lambda: a.readout() is not None)
+        address = a._scenario.loop.udp_address
+        assert address and address.startswith("127.0.0.1:") and not a._gui["force_scale"].disabled
+        x, y, z = TOP_CENTRE
+        with HapticClient(address) as client:
+            def pushed() -> bool:
+                client.send_pose([x, y, z + 0.006 - 0.003])  # 3 mm in
+                m = client.recv_force(timeout=0.2)
+                return m is not None and m.force[2] > 0.0
+            assert wait_for(pushed), "no force came back for a pose 3 mm into the top face"
+            assert wait_for(lambda: a.readout().max_displacement > 1e-3)  # the viewer shows it
+            client.send_pose(None)
 
 
-def test_run_viewer_prints_the_url_and_the_loop_rate_then_stops():
+def test_run_viewer_prints_the_url_and_the_loop_rate_then_stops(model_file):
     import io
     import threading
 
     from viscera.viewer.app import ViewerApp, run_viewer
+    from viscera.viewer.sources import reduced_model_catalog
 
-    catalog, loops = linear_catalog()
-    app = ViewerApp(catalog, port=free_port())
+    app = ViewerApp(reduced_model_catalog({"liver": model_file}, rate_hz=500.0), port=free_port())
+    loops = []
     out, stop = io.StringIO(), threading.Event()
-    threading.Timer(1.5, stop.set).start()
+
+    def watch():
+        assert wait_for(lambda: app._scenario is not None)
+        loops.append(app._scenario.loop)
+        wait_for(lambda: out.getvalue().count(" Hz (target 500)") >= 1, timeout=30.0)
+        stop.set()
+
+    threading.Thread(target=watch, daemon=True).start()
     assert run_viewer(app, open_browser=False, report_every_s=0.5, stream=out, stop=stop) == 0
     text = out.getvalue()
     assert "Viscera viewer: http://127.0.0.1:" in text
     assert " Hz (target 500)" in text and "probe force 0.000 N" in text
-    assert app.server is None and loops[0]._thread is None  # everything stopped
+    assert app.server is None and not loops[0].running  # everything stopped
 
 
 def test_cli_checks_its_options_before_doing_anything_slow(capsys):

@@ -1,7 +1,9 @@
 """The viewer in a real browser: Debian's chromium, headless, driven by Playwright.
 
-The page must load and show the organ (a canvas screenshot that is not blank), and a mouse drag on
-the organ must place and push the probe: the force readout in the GUI and the drawn shape change.
+The viewer runs the real loop on a small saved reduced model (tests/viewer_support.py). The page
+must load and show the organ (a canvas screenshot that is not blank) and the loop's rate, and a
+mouse drag on the organ must place and push the probe: the force readout in the GUI and the drawn
+shape change.
 Skipped, with the reason, only when chromium is not installed (``.ci/install-chromium`` installs it).
 """
 
@@ -19,7 +21,7 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from viewer_support import linear_catalog
+from viewer_support import box_model
 
 CHROMIUM = next((p for p in (os.environ.get("VISCERA_CHROMIUM"), "/usr/bin/chromium", shutil.which("chromium"))
                  if p and os.path.exists(p)), None)
@@ -27,6 +29,7 @@ FLAGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--
          "--disable-sync", "--no-first-run"]
 VIEWPORT = {"width": 1024, "height": 600}
 FORCE = re.compile(r"Probe force: ([0-9.]+) N")
+RATE = re.compile(r"Loop rate: ([0-9.]+) Hz")
 
 pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="chromium is not installed (run .ci/install-chromium)")
 
@@ -53,13 +56,13 @@ def force_readout(page) -> float:
 
 
 @pytest.fixture(scope="module")
-def viewer() -> Iterator:
+def viewer(tmp_path_factory) -> Iterator:
     from viscera.viewer.app import ViewerApp
+    from viscera.viewer.sources import reduced_model_catalog
 
-    catalog, loops = linear_catalog()
-    app = ViewerApp(catalog, port=free_port())
+    app = ViewerApp(reduced_model_catalog({"liver": box_model(tmp_path_factory)}), port=free_port())
     app.start()
-    yield app, loops
+    yield app
     app.stop()
 
 
@@ -67,7 +70,7 @@ def viewer() -> Iterator:
 def page(viewer) -> Iterator:
     from playwright.sync_api import sync_playwright
 
-    app, _ = viewer
+    app = viewer
     with tempfile.TemporaryDirectory() as profile, sync_playwright() as p:
         # A persistent context on a fresh directory: Playwright's way of passing --user-data-dir.
         context = p.chromium.launch_persistent_context(profile, executable_path=CHROMIUM, headless=True,
@@ -112,12 +115,14 @@ def test_page_shows_the_organ_and_the_loop_rate(page, first_view):
     # The organ is drawn: the view is not blank (pixel variance) and much of it has organ colours.
     assert float(first_view.std(axis=(0, 1)).max()) > 0.05, "the 3-D view is blank"
     assert organ_fraction(first_view) > 0.02, "the organ is not in the 3-D view"
-    assert wait_until(lambda: "Loop rate" in page.inner_text("body")), "the loop's rate is not shown"
+    assert wait_until(lambda: RATE.search(page.inner_text("body")) is not None), "the loop's rate is not shown"
+    assert float(RATE.search(page.inner_text("body")).group(1)) > 0.0
+    assert "[mm]" in page.inner_text("body"), "the colour bar has no unit"
     assert force_readout(page) == 0.0
 
 
 def test_drag_on_the_organ_pushes_it(page, viewer, first_view):
-    app, loops = viewer
+    app = viewer
     box = page.locator("canvas").first.bounding_box()
     # The camera looks at the organ's centre, so the canvas centre is on the organ.
     x, y = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
@@ -128,8 +133,7 @@ def test_drag_on_the_organ_pushes_it(page, viewer, first_view):
         page.wait_for_timeout(50)
     page.wait_for_timeout(300)
     page.mouse.up()
-    assert any(name == "set_probe" and value is not None for name, value in loops[-1].calls), \
-        "the drag did not reach the loop"
+    assert app._scenario.loop.snapshot()["probe"] is not None, "the drag did not reach the loop"
     assert wait_until(lambda: force_readout(page) > 0.0), "the force readout did not change"
     assert app.readout().depth > 0.0 and app.readout().max_displacement > 0.0
     after = view_pixels(page)

@@ -120,6 +120,7 @@ class ViewerApp:
         self._band_handles: list[Any] = []
         self._readout: Readout | None = None
         self._stats: dict[str, Any] = {}
+        self._haptic: str | None = None  # the current loop's haptic UDP address
         self.frames = 0
         """Number of viewer frames drawn so far."""
 
@@ -161,6 +162,8 @@ class ViewerApp:
             self._thread = None
         with self._lock:
             self._close_scenario()
+            if self.catalog.close is not None:
+                self.catalog.close()
         if self.server is not None:
             self.server.stop()
             self.server = None
@@ -172,14 +175,22 @@ class ViewerApp:
     # ---------------------------------------------------------------- scenarios
 
     def _open(self, kind: str, preset: str) -> None:
-        """Replaces the current scenario by ``catalog.open(kind, preset)`` and starts its loop."""
+        """Replaces the current scenario by ``catalog.open(kind, preset)`` and starts its loop from
+        rest (a loop the catalog kept from an earlier visit is reset first)."""
         scenario = self.catalog.open(kind, preset)
         with self._lock:
             self._close_scenario()
             self._scenario, self._kind, self._preset = scenario, kind, preset
-            scenario.loop.set_probe_radius(self._probe_radius)
-            scenario.loop.set_force_scale(float(self._gui["force_scale"].value))
-            scenario.loop.start()
+            loop = scenario.loop
+            loop.set_probe(None)
+            loop.reset()
+            loop.set_probe_radius(self._probe_radius)
+            loop.set_force_scale(float(self._gui["force_scale"].value))
+            loop.start()
+            haptic = getattr(loop, "udp_address", None)
+            self._gui["force_scale"].disabled = haptic is None
+            self._haptic = haptic
+            self._stats = {}
             self._positions = scenario.geometry.reference.copy()
             self._normals = vertex_normals(self._positions, scenario.geometry.triangles)
             self._placement, self._hold, self._hold_pending, self._dragging = None, None, False, False
@@ -272,9 +283,12 @@ class ViewerApp:
         c = self.catalog
         g: dict[str, Any] = {}
         g["title"] = gui.add_markdown("**Viscera**")
+        # the loop's rate and the colour scale first: they must be on screen without scrolling
+        g["stats"] = gui.add_markdown("Loop: starting")
         g["help"] = gui.add_markdown(
-            "Press on the organ and drag to push (further is deeper); a click pushes by the "
-            "*push depth*. On release the probe holds its force (creep) or its position (relaxation).")
+            "Press on the organ and drag to push (further is deeper). On release the probe holds "
+            "its force (creep) or its position (relaxation).")
+        g["colorbar"] = gui.add_html(self.colors.colorbar_html())
         with gui.add_folder("Probe"):
             g["probe_text"] = gui.add_markdown(self._probe_markdown(None, 0.0, 0.0))
             g["depth"] = gui.add_slider("Push depth [mm]", 0.0, self.max_depth * MM, 0.1, self.push_depth * MM,
@@ -297,10 +311,10 @@ class ViewerApp:
                                            hint="Presets with a reduced model. " + " ".join(missing))
             if missing:
                 g["missing"] = gui.add_markdown("Other presets: " + "; ".join(missing))
-            g["force_scale"] = gui.add_slider("Force scale [x]", 0.1, 5.0, 0.1, 1.0,
-                                              hint="Multiplies the contact force the loop applies.")
+            g["force_scale"] = gui.add_slider("Haptic force scale [x]", 0.1, 5.0, 0.1, 1.0, disabled=True,
+                                              hint="Factor on the force sent to a haptic device over UDP "
+                                                   "(serve --udp); the physics and the readout are unaffected.")
             g["reset"] = gui.add_button("Reset")
-        g["colorbar"] = gui.add_html(self.colors.colorbar_html())
         series_t = viser.uplot.Series(label="t [s]")
         empty = (np.zeros(1), np.zeros(1))
         g["force_plot"] = gui.add_uplot(
@@ -309,7 +323,6 @@ class ViewerApp:
         g["disp_plot"] = gui.add_uplot(
             empty, (series_t, viser.uplot.Series(label="|u| [mm]", stroke="#1f77b4", width=2)),
             title="Loaded node |u| [mm]", scales={"x": viser.uplot.Scale(time=False, auto=True)}, aspect=2.2)
-        g["stats"] = gui.add_markdown("Loop: starting")
         self._gui = g
 
         g["depth"].on_update(self._on_depth)
@@ -331,25 +344,39 @@ class ViewerApp:
                 f"Probe: {where}")
 
     @staticmethod
-    def _stats_markdown(stats: dict[str, Any], viewer_hz: float) -> str:
+    def _stats_markdown(stats: dict[str, Any], viewer_hz: float, haptic: str | None = None) -> str:
         if not stats:
             return "Loop: starting"
         med = float(stats.get("step_median_s", math.nan)) * 1e6
         p999 = float(stats.get("step_p999_s", math.nan)) * 1e6
-        return (f"Loop rate: {float(stats.get('rate_hz', math.nan)):.0f} Hz "
+        text = (f"**Loop rate: {float(stats.get('rate_hz', math.nan)):.0f} Hz** "
                 f"(target {float(stats.get('target_hz', math.nan)):.0f} Hz)  \n"
                 f"Step median {med:.0f} µs, p99.9 {p999:.0f} µs  \n"
-                f"Deadline misses {int(stats.get('deadline_misses', 0))} of {int(stats.get('steps', 0))} steps  \n"
-                f"Viewer {viewer_hz:.0f} Hz")
+                f"Deadline misses {int(stats.get('deadline_misses', 0))} of {int(stats.get('steps', 0))} steps")
+        if "realtime_priority" in stats:
+            text += f"  \nReal-time priority: {'SCHED_FIFO' if stats['realtime_priority'] else 'no (normal)'}"
+        if haptic is not None:
+            udp = stats.get("udp") or {}
+            count = udp.get("accepted") if isinstance(udp, dict) else None
+            text += f"  \nHaptic UDP: {haptic}" + (f", {int(count)} poses accepted" if count is not None else "")
+        return text + f"  \nViewer {viewer_hz:.0f} Hz"
 
     # ---------------------------------------------------------------- actions
 
     def place_probe(self, hit: Hit, depth: float) -> None:
-        """Places the probe at ``hit`` (on the current surface, metres) pushed to ``depth`` [m]."""
+        """Places the probe on the surface node nearest to ``hit`` (the loaded node; on the current
+        surface, metres), along that node's inverse normal, pushed to ``depth`` [m].
+
+        The loop's contact acts on surface nodes, so a probe put down between nodes that are
+        further apart than its radius would sink in without touching any; snapping to the node
+        makes every push load at least that node (the paper's single-node load at a small radius).
+        """
         with self._lock:
             self._hold, self._hold_pending = None, False
-            self._placement = place(hit.point, hit.normal, self._probe_radius, 0.0, hit.node).with_depth(
-                depth, self.max_depth)
+            point, normal = hit.point, hit.normal
+            if self._positions is not None and self._normals is not None and 0 <= hit.node < len(self._positions):
+                point, normal = self._positions[hit.node], self._normals[hit.node]
+            self._placement = place(point, normal, self._probe_radius, 0.0, hit.node).with_depth(depth, self.max_depth)
             self._send_probe()
 
     def push_to(self, depth: float) -> None:
@@ -386,7 +413,7 @@ class ViewerApp:
         touching = p.anchor + p.normal * p.radius
         if self._commanded is None or self._commanded_anchor is not p.anchor:
             self._commanded, self._commanded_anchor = touching, p.anchor
-            self._scenario.loop.set_probe(touching)
+            self._scenario.loop.set_probe(_vec(touching))
 
     def _slew_probe(self, dt: float) -> None:
         """Moves the commanded probe towards its target by at most PROBE_SPEED dt and r / 2."""
@@ -399,7 +426,7 @@ class ViewerApp:
             return
         limit = min(PROBE_SPEED * dt, 0.5 * p.radius)
         self._commanded = p.center.copy() if dist <= limit else self._commanded + step * (limit / dist)
-        self._scenario.loop.set_probe(self._commanded)
+        self._scenario.loop.set_probe(_vec(self._commanded))
 
     def _release(self) -> None:
         """End of a push (drag released, click, slider): the chosen hold starts with the next frame
@@ -575,12 +602,17 @@ class ViewerApp:
             self._set_text("probe_text", self._probe_markdown(None if p is None else p.depth, force, u_node,
                                                               self._readout.hold_force))
             if stats:
-                self._set_text("stats", self._stats_markdown(self._stats, viewer_hz))
+                self._set_text("stats", self._stats_markdown(self._stats, viewer_hz, self._haptic))
             if plots and len(self.history) >= 2:
                 t_s, f_n, u_hist = self.history.arrays()
                 self._gui["force_plot"].data = (t_s, f_n)
                 self._gui["disp_plot"].data = (t_s, u_hist)
             self.frames += 1
+
+
+def _vec(x: NDArray[np.float64]) -> list[float]:
+    """A probe position as the loops take it (the native loop wants a sequence of 3 floats)."""
+    return [float(v) for v in np.asarray(x, dtype=np.float64).reshape(3)]
 
 
 def run_viewer(app: ViewerApp, *, open_browser: bool = True, report_every_s: float = 5.0,

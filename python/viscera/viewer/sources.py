@@ -3,7 +3,7 @@
 The viewer never builds physics itself: it is handed a :class:`Catalog` whose ``open`` returns a
 :class:`Scenario` (a surface and a not-yet-started :class:`PhysicsLoop`) for a (model, material)
 choice. The shipped catalog, :func:`reduced_model_catalog`, serves saved reduced models through
-:class:`viscera.realtime.RealtimeLoop`; tests pass a small stand-in with the same methods.
+:class:`viscera.realtime.RealtimeLoop` (and a full model, when the build has ``FullRuntime``).
 """
 
 from __future__ import annotations
@@ -138,32 +138,75 @@ class Catalog:
 
     ``kinds`` and ``presets`` map each model kind ("reduced", "full") and material preset to
     ``None`` if it can be opened, else to the reason it cannot (shown as the control's hint);
-    ``open(kind, preset)`` returns a new :class:`Scenario`.
+    ``open(kind, preset)`` returns a :class:`Scenario` (the same one again for the same choice if
+    the catalog keeps them; the viewer stops a scenario's loop when it leaves it and resets and
+    starts it when it comes back); ``close()``, if given, releases everything at the end.
     """
 
     open: Callable[[str, str], Scenario]
     kinds: Mapping[str, str | None]
     presets: Mapping[str, str | None]
+    close: Callable[[], None] | None = None
 
     def available(self, mapping: Mapping[str, str | None]) -> list[str]:
         """The keys of ``mapping`` that can be opened."""
         return [k for k, why in mapping.items() if why is None]
 
 
-def full_model_unavailable_reason() -> str:
-    """Why the viewer offers no full (unreduced) model in this build."""
+def full_model_unavailable_reason() -> str | None:
+    """Why the viewer offers no full (unreduced) model in this build, or ``None`` if it does
+    (``viscera._core.FullRuntime`` exists)."""
     import viscera._core as core
 
     if not hasattr(core, "FullRuntime"):
         return "Full model unavailable: this build of viscera._core has no FullRuntime."
-    return ("Full model unavailable: FullRuntime exists, but saved reduced models do not yet say how "
-            "to build the full model they came from.")
+    return None
+
+
+def reduced_runtime(model: Any) -> Any:
+    """``viscera._core.ReducedRuntime`` of a loaded ``ReducedModel`` (``ReducedModel.runtime()``:
+    on every surface-triangle node, free and fixed, with each node's creep terms from the nearest
+    recorded creep node)."""
+    return model.runtime()
+
+
+def full_problem(model: Any) -> Any:
+    """The ``OrganProblem`` a reduced model was built from: its points, tetrahedra, fixed nodes,
+    material and element (the ``.vrom`` holds them all)."""
+    from viscera.materials import from_dict
+    from viscera.meshing.data import MeshData
+    from viscera.rom.problem import OrganProblem
+
+    prov = model.provenance or {}
+    element = prov.get("element") or (prov.get("fingerprint") or {}).get("element") or "tet4anp"
+    return OrganProblem(MeshData(model.points, model.tets), from_dict(model.material, "<reduced model>"),
+                        model.fixed, element=str(element))
+
+
+def full_runtime(model: Any, surface_nodes: NDArray[np.int64]) -> Any:
+    """``viscera._core.FullRuntime`` of the full viscoelastic model behind a reduced model, with
+    the same surface rows as the reduced loop (so both draw on one :class:`SurfaceGeometry`)."""
+    import viscera._core as core
+
+    return core.FullRuntime(full_problem(model).model(viscoelastic=True), surface_nodes)
+
+
+def make_loop(runtime: Any, **options: Any) -> PhysicsLoop:
+    """``viscera.realtime.RealtimeLoop`` over either runtime (``ReducedRuntime`` at a fixed rate,
+    ``FullRuntime`` free-running unless ``rate_hz`` is given); ``rate_hz=None`` takes the loop's
+    default for that runtime."""
+    from viscera.realtime import RealtimeLoop
+
+    if options.get("rate_hz", 0) is None:
+        options.pop("rate_hz")
+    return RealtimeLoop(runtime, **options)
 
 
 def reduced_model_catalog(
     models: Mapping[str, Path],
     *,
     rate_hz: float = 1000.0,
+    full_rate_hz: float | None = None,
     probe_radius: float = 0.006,
     udp_bind: str | None = None,
     missing: Mapping[str, str] | None = None,
@@ -171,30 +214,63 @@ def reduced_model_catalog(
     """A :class:`Catalog` of saved reduced models: ``models`` maps a material preset's name to its
     reduced-model file; ``missing`` maps presets without a model to the reason (shown as a hint).
 
-    The loop is ``viscera.realtime.RealtimeLoop`` at ``rate_hz`` [Hz] with a probe of radius
-    ``probe_radius`` [m]; ``udp_bind`` ("HOST:PORT") also serves it to a haptic device over UDP.
+    The "reduced" kind runs ``viscera.realtime.RealtimeLoop`` at ``rate_hz`` [Hz] with a probe of
+    radius ``probe_radius`` [m]; ``udp_bind`` ("HOST:PORT") also serves it to a haptic device over
+    UDP. The "full" kind, offered when ``viscera._core.FullRuntime`` exists, runs a second loop at
+    ``full_rate_hz`` (default: the loop's own, free-running for a full model) on the full
+    viscoelastic model rebuilt from the same file
+    (no UDP: a port serves one loop, and the haptic device stays on the reduced one).
+
+    Each (kind, preset) is loaded once and its loop kept: switching back and forth swaps which
+    loop the viewer drives (the viewer stops the other one). Call ``catalog.close()`` at the end
+    (:class:`ViewerApp` does).
     """
     if not models:
         raise ValueError("reduced_model_catalog needs at least one model file")
     presets: dict[str, str | None] = {name: None for name in models}
     presets.update({name: why for name, why in (missing or {}).items() if name not in models})
+    loaded: dict[str, tuple[Any, Any]] = {}  # preset => (ReducedModel, ReducedRuntime)
+    opened: dict[tuple[str, str], Scenario] = {}
+
+    def reduced(preset_name: str) -> tuple[Any, Any]:
+        if preset_name not in loaded:
+            from viscera.rom.reduced_model import ReducedModel
+
+            model = ReducedModel.load(Path(models[preset_name]))
+            loaded[preset_name] = (model, reduced_runtime(model))
+        return loaded[preset_name]
 
     def open_scenario(kind: str, preset_name: str) -> Scenario:
-        if kind != "reduced":
-            raise ValueError(full_model_unavailable_reason())
+        if kind not in ("reduced", "full"):
+            raise ValueError(f"unknown model kind {kind!r}; use 'reduced' or 'full'")
+        if kind == "full" and (why := full_model_unavailable_reason()) is not None:
+            raise ValueError(why)
         if preset_name not in models:
             raise ValueError(presets.get(preset_name) or f"no reduced model for material {preset_name!r}")
-        from viscera.realtime import RealtimeLoop
-        from viscera.rom.reduced_model import ReducedModel
-
+        if (kind, preset_name) in opened:
+            return opened[(kind, preset_name)]
         path = Path(models[preset_name])
-        model = ReducedModel.load(path)
-        geometry = SurfaceGeometry.from_nodes(model.points, model.surface_nodes, model.surface_triangles, model.fixed)
-        loop = RealtimeLoop(model.runtime(), rate_hz=rate_hz, probe_radius=probe_radius, udp_bind=udp_bind)
-        return Scenario(label=f"reduced model {path.name}", geometry=geometry, loop=loop, material=preset_name)
+        model, runtime = reduced(preset_name)
+        nodes = np.asarray(runtime.surface_nodes, dtype=np.int64)
+        geometry = SurfaceGeometry.from_nodes(model.points, nodes, model.surface_triangles, model.fixed)
+        if kind == "reduced":
+            loop = make_loop(runtime, rate_hz=rate_hz, probe_radius=probe_radius, udp_bind=udp_bind)
+            label = f"reduced model {path.name} ({model.n_modes} modes)"
+        else:
+            loop = make_loop(full_runtime(model, nodes), rate_hz=full_rate_hz, probe_radius=probe_radius)
+            label = f"full model of {path.name} ({model.n_nodes} nodes)"
+        scenario = Scenario(label=label, geometry=geometry, loop=loop, material=preset_name)
+        opened[(kind, preset_name)] = scenario
+        return scenario
+
+    def close() -> None:
+        for scenario in opened.values():
+            scenario.loop.stop()
+        opened.clear()
+        loaded.clear()
 
     return Catalog(open=open_scenario, kinds={"reduced": None, "full": full_model_unavailable_reason()},
-                   presets=presets)
+                   presets=presets, close=close)
 
 
 def material_name(material: Mapping[str, Any] | None, fallback: str) -> str:
