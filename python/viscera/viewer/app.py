@@ -239,6 +239,12 @@ class ViewerApp:
         else:
             scene.add_point_cloud("/fixed", points=np.zeros((1, 3), np.float32), colors=(220, 40, 40),
                                   point_size=0.1, visible=False)
+        if len(g.trained):
+            scene.add_point_cloud("/trained", points=(g.trained * MM).astype(np.float32), colors=(255, 255, 255),
+                                  point_size=max(0.003 * size_mm, 0.4), point_shape="circle")
+        else:
+            scene.add_point_cloud("/trained", points=np.zeros((1, 3), np.float32), colors=(255, 255, 255),
+                                  point_size=0.1, visible=False)
         self._probe = scene.add_icosphere("/probe", radius=self._probe_radius * MM, color=(240, 240, 245),
                                           subdivisions=3, visible=False, cast_shadow=False)
         centre = 0.5 * (g.reference.min(axis=0) + g.reference.max(axis=0)) * MM
@@ -287,7 +293,9 @@ class ViewerApp:
         g["stats"] = gui.add_markdown("Loop: starting")
         g["help"] = gui.add_markdown(
             "Press on the organ and drag to push (further is deeper). On release the probe holds "
-            "its force (creep) or its position (relaxation).")
+            "its force (creep) or its position (relaxation). Red dots: the fixed ends; white dots "
+            "(where shown): the region the reduced model was trained on; push there, elsewhere "
+            "its error is large.")
         g["colorbar"] = gui.add_html(self.colors.colorbar_html())
         with gui.add_folder("Probe"):
             g["probe_text"] = gui.add_markdown(self._probe_markdown(None, 0.0, 0.0))

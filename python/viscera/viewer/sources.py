@@ -9,7 +9,7 @@ choice. The shipped catalog, :func:`reduced_model_catalog`, serves saved reduced
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -44,14 +44,17 @@ class SurfaceGeometry:
     ``reference`` ``(s + e, 3)`` [m]: first the ``s = n_moving`` rows in the order of the loop's
     ``surface_positions``, then ``e`` boundary nodes the loop does not report because they never
     move (fixed nodes on the surface); ``triangles`` ``(k, 3)`` rows of ``reference``, outward
-    oriented; ``fixed`` ``(f, 3)`` [m], the positions of the fixed nodes (drawn as markers).
-    ``n_moving`` defaults to every row.
+    oriented; ``fixed`` ``(f, 3)`` [m], the positions of the fixed nodes (drawn as markers);
+    ``trained`` ``(t, 3)`` [m], the surface nodes of the region the reduced model was trained on
+    (drawn as markers: outside it the reduced model's error is large). ``n_moving`` defaults to
+    every row.
     """
 
     reference: NDArray[np.float64]
     triangles: NDArray[np.int64]
     fixed: NDArray[np.float64] = field(default_factory=lambda: np.empty((0, 3)))
     n_moving: int = -1
+    trained: NDArray[np.float64] = field(default_factory=lambda: np.empty((0, 3)))
 
     def __post_init__(self) -> None:
         x = np.ascontiguousarray(self.reference, dtype=np.float64)
@@ -66,6 +69,7 @@ class SurfaceGeometry:
         object.__setattr__(self, "reference", x)
         object.__setattr__(self, "triangles", _outward(x, t))
         object.__setattr__(self, "fixed", f)
+        object.__setattr__(self, "trained", np.ascontiguousarray(self.trained, dtype=np.float64).reshape(-1, 3))
         n_moving = len(x) if self.n_moving < 0 else int(self.n_moving)
         if not 0 < n_moving <= len(x):
             raise ValueError(f"n_moving = {self.n_moving} must be in 1..{len(x)}")
@@ -253,6 +257,9 @@ def reduced_model_catalog(
         model, runtime = reduced(preset_name)
         nodes = np.asarray(runtime.surface_nodes, dtype=np.int64)
         geometry = SurfaceGeometry.from_nodes(model.points, nodes, model.surface_triangles, model.fixed)
+        region = ((model.provenance or {}).get("region") or {}).get("nodes")
+        if region:  # the training region recorded by the build (viscera.rom.build, BuildConfig.region)
+            geometry = replace(geometry, trained=model.points[np.asarray(region, dtype=np.int64)])
         if kind == "reduced":
             loop = make_loop(runtime, rate_hz=rate_hz, probe_radius=probe_radius, udp_bind=udp_bind)
             label = f"reduced model {path.name} ({model.n_modes} modes)"
