@@ -90,6 +90,16 @@ fn read_index(obj: &Bound<'_, PyAny>, what: &str, ndim: usize) -> PyResult<(Vec<
     Ok((shape, values))
 }
 
+/// Node indices as an int64 numpy array (both runtimes' `surface_nodes`).
+fn indices_to_numpy<'py>(py: Python<'py>, v: &[usize]) -> Bound<'py, PyArray1<i64>> {
+    v.iter().map(|&a| a as i64).collect::<Vec<_>>().into_pyarray(py)
+}
+
+/// Triangles as a (k, 3) int64 numpy array (both runtimes' `surface_triangles`).
+fn triangles_to_numpy<'py>(py: Python<'py>, t: &[[usize; 3]]) -> Bound<'py, PyArray2<i64>> {
+    Array2::from_shape_fn((t.len(), 3), |(e, k)| t[e][k] as i64).into_pyarray(py)
+}
+
 fn rows3(v: &[f64]) -> Array2<f64> {
     Array2::from_shape_fn((v.len() / 3, 3), |(a, i)| v[3 * a + i])
 }
@@ -227,18 +237,12 @@ impl PyReducedRuntime {
     /// Surface node indices (s,).
     #[getter]
     fn surface_nodes<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<i64>> {
-        self.inner
-            .surface_nodes()
-            .iter()
-            .map(|&a| a as i64)
-            .collect::<Vec<_>>()
-            .into_pyarray(py)
+        indices_to_numpy(py, self.inner.surface_nodes())
     }
     /// Surface triangles (k, 3) in surface-local indices (rows of ``surface_positions``).
     #[getter]
     fn surface_triangles<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<i64>> {
-        let t = self.inner.surface_triangles();
-        Array2::from_shape_fn((t.len(), 3), |(e, k)| t[e][k] as i64).into_pyarray(py)
+        triangles_to_numpy(py, self.inner.surface_triangles())
     }
     /// Reference surface positions (s, 3) [m].
     #[getter]
@@ -432,18 +436,12 @@ impl PyFullRuntime {
     /// Surface node indices (s,): the row order of every surface array.
     #[getter]
     fn surface_nodes<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<i64>> {
-        self.inner
-            .surface_nodes()
-            .iter()
-            .map(|&a| a as i64)
-            .collect::<Vec<_>>()
-            .into_pyarray(py)
+        indices_to_numpy(py, self.inner.surface_nodes())
     }
     /// Boundary triangles (k, 3) whose nodes are all surface nodes, in surface-local indices.
     #[getter]
     fn surface_triangles<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<i64>> {
-        let t = self.inner.surface_triangles();
-        Array2::from_shape_fn((t.len(), 3), |(e, k)| t[e][k] as i64).into_pyarray(py)
+        triangles_to_numpy(py, self.inner.surface_triangles())
     }
     /// Reference surface positions (s, 3) [m].
     #[getter]
