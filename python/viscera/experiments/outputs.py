@@ -31,7 +31,6 @@ from __future__ import annotations
 import csv
 import io
 import json
-import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,6 +39,8 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 from numpy.typing import NDArray
+
+from viscera.jsonvalue import to_json_value
 
 HISTORY_FORMAT = "viscera-experiment-history"
 SUMMARY_FORMAT = "viscera-experiment-summary"
@@ -162,23 +163,7 @@ def history_json(h: History, kind: str, positions_mm: NDArray[np.float64]) -> di
 
 def write_json(path: str | Path, data: dict[str, Any]) -> Path:
     """Atomic, indented JSON (NaN written as null)."""
-    return write_atomic(path, json.dumps(_json_safe(data), indent=2) + "\n")
-
-
-def _json_safe(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {str(k): _json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _json_safe(x.tolist())
-    if isinstance(x, np.generic):
-        return _json_safe(x.item())
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, Path):
-        return str(x)
-    return x
+    return write_atomic(path, json.dumps(to_json_value(data), indent=2) + "\n")
 
 
 # ----------------------------------------------------------------------------------------------

@@ -33,6 +33,7 @@ import scipy.linalg as sla
 from numpy.typing import NDArray
 
 import viscera as vc
+from viscera.jsonvalue import to_json_value
 from viscera.meshing.data import MeshData
 from viscera.rom.creep import CreepTable
 from viscera.rom.levels import LoadLevels
@@ -266,7 +267,7 @@ class ReducedModel:
                 "levels/xi_unit": lv.xi_unit, "levels/factors": lv.factors, "levels/positions": lv.positions,
             })
             meta["levels"] = {"info": lv.info}
-        arrays["meta"] = np.frombuffer(json.dumps(_jsonable(meta)).encode(), dtype=np.uint8)
+        arrays["meta"] = np.frombuffer(json.dumps(to_json_value(meta)).encode(), dtype=np.uint8)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(path.name + ".tmp")
         with open(tmp, "wb") as fh:
@@ -370,21 +371,6 @@ def _read(path: Path) -> tuple[dict[str, NDArray], dict[str, Any]]:
     if missing:
         raise ReducedModelFileError(f"{path}: missing arrays {sorted(missing)}; the file is damaged, rebuild it")
     return arrays, meta
-
-
-def _jsonable(x: Any) -> Any:
-    """Nested dicts/lists with numpy scalars and arrays as plain JSON types."""
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, Path):
-        return str(x)
-    return x
 
 
 def describe(path: str | Path) -> str:

@@ -53,6 +53,7 @@ import scipy.sparse as sps
 from numpy.typing import NDArray
 
 import viscera as vc
+from viscera.jsonvalue import to_json_value
 from viscera.rom.design import LoadCase
 from viscera.rom.problem import OrganProblem, identity_differences
 
@@ -335,7 +336,7 @@ class SnapshotStore:
                              for k in incs])
             arrays["tangent_increments"] = np.asarray(incs, dtype=np.int64)
             arrays["tangent_data"] = data
-        attrs = {"index": int(index), "case": case.to_dict(), "stats": _jsonable(dict(stats or {}))}
+        attrs = {"index": int(index), "case": case.to_dict(), "stats": to_json_value(dict(stats or {}))}
         self._commit(self.path / "cases" / f"{index:06d}", arrays, attrs, "complete", overwrite_complete=False)
 
     def mark_failed(self, index: int, reason: str) -> None:
@@ -473,7 +474,7 @@ class SnapshotStore:
         no group, or the new one, never a half-written one. Do not nest a group under another
         group's name."""
         self._commit(self._group_path(name), {k: np.asarray(v) for k, v in arrays.items()},
-                     {"attrs": _jsonable(dict(attrs or {}))}, "complete", overwrite_complete=True)
+                     {"attrs": to_json_value(dict(attrs or {}))}, "complete", overwrite_complete=True)
 
     def read_group(self, name: str) -> tuple[dict[str, NDArray], dict[str, Any]]:
         """(arrays, attrs) of a complete group (:class:`StoreError` if absent or incomplete)."""
@@ -588,7 +589,7 @@ def _write_new_store(build: Path, problem: OrganProblem, cases: list[LoadCase], 
         "n_cases": len(cases),
         "n_increments": int(n_increments),
         "tangents": tangents,
-        "meta": _jsonable(meta),
+        "meta": to_json_value(meta),
     })
     p = root.create_group("problem", attributes={"material": problem.material.to_dict(), "element": problem.element,
                                                  "mesh_info": _jsonable_or_empty(problem.mesh.info)})
@@ -685,23 +686,9 @@ def _remove_dead_builds(path: Path) -> None:
             continue
 
 
-def _jsonable(d: Any) -> Any:
-    """``d`` with numpy scalars and arrays as plain JSON types."""
-    def default(o: Any) -> Any:
-        if isinstance(o, np.ndarray):
-            return o.tolist()
-        if isinstance(o, np.generic):
-            return o.item()
-        if isinstance(o, (set, tuple)):
-            return list(o)
-        raise TypeError(f"{type(o).__name__} is not JSON-serialisable; store numbers, strings, lists and dicts")
-
-    return json.loads(json.dumps(d, default=default))
-
-
 def _jsonable_or_empty(d: dict[str, Any]) -> dict[str, Any]:
     try:
-        return _jsonable(d)
+        return to_json_value(d)
     except (TypeError, ValueError):
         return {}
 
