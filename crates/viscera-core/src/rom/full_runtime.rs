@@ -25,7 +25,7 @@
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 
-use super::runtime::{Probe, StepOutput, CONTACT_MARGIN, DEFAULT_STIFFNESS_FACTOR};
+use super::runtime::{vertex_normals, Probe, StepOutput, CONTACT_MARGIN, DEFAULT_STIFFNESS_FACTOR};
 use crate::assembly::global::{evaluate, Evaluation};
 use crate::error::{Error, Result};
 use crate::interaction::{Interaction, ProbeContact};
@@ -167,7 +167,10 @@ impl FullRuntime {
             .map(|f| [local[f[0]], local[f[1]], local[f[2]]])
             .collect();
         let reference: Vec<f64> = surface_nodes.iter().flat_map(|&a| model.mesh.points()[a]).collect();
-        let normals = vertex_normals(&reference, &triangles);
+        let normals: Vec<[f64; 3]> = vertex_normals(&reference, &triangles)
+            .chunks_exact(3)
+            .map(|c| [c[0], c[1], c[2]])
+            .collect();
         let default_stiffness = point_stiffness_median(&model, &surface_nodes)?.ok_or_else(|| {
             Error::Parameter("no surface node can move (all are fixed): the probe could never deform the model".into())
         })? * DEFAULT_STIFFNESS_FACTOR;
@@ -390,36 +393,6 @@ fn offset(x: &[f64], p: &[f64; 3]) -> [f64; 3] {
 
 fn norm3(d: [f64; 3]) -> f64 {
     (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt()
-}
-
-/// Area-weighted outward vertex normals (+z for nodes in no triangle).
-fn vertex_normals(x: &[f64], triangles: &[[usize; 3]]) -> Vec<[f64; 3]> {
-    let mut nrm = vec![[0.0; 3]; x.len() / 3];
-    for t in triangles {
-        let p = |a: usize| [x[3 * a], x[3 * a + 1], x[3 * a + 2]];
-        let (a, b, c) = (p(t[0]), p(t[1]), p(t[2]));
-        let e1 = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
-        let e2 = [c[0] - a[0], c[1] - a[1], c[2] - a[2]];
-        let cr = [
-            e1[1] * e2[2] - e1[2] * e2[1],
-            e1[2] * e2[0] - e1[0] * e2[2],
-            e1[0] * e2[1] - e1[1] * e2[0],
-        ];
-        for &v in t {
-            for k in 0..3 {
-                nrm[v][k] += cr[k];
-            }
-        }
-    }
-    for v in &mut nrm {
-        let l = norm3(*v);
-        *v = if l > 0.0 {
-            [v[0] / l, v[1] / l, v[2] / l]
-        } else {
-            [0.0, 0.0, 1.0]
-        };
-    }
-    nrm
 }
 
 /// Median over up to [`STIFFNESS_SAMPLES`] movable nodes of 1 / max_d C_a,dd (initial tangent).

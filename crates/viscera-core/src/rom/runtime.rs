@@ -940,7 +940,7 @@ fn distance(x: &[f64], p: &[f64; 3]) -> f64 {
 
 /// Area-weighted vertex normals of the triangles (3s); nodes in no triangle get +z (any unit vector
 /// serves: it is only used when a node sits exactly at the probe centre).
-fn vertex_normals(x: &[f64], triangles: &[[usize; 3]]) -> Vec<f64> {
+pub(crate) fn vertex_normals(x: &[f64], triangles: &[[usize; 3]]) -> Vec<f64> {
     let s = x.len() / 3;
     let mut nrm = vec![0.0; 3 * s];
     for t in triangles {
