@@ -10,7 +10,7 @@
 
 use numpy::ndarray::{Array2, ArrayView2};
 use numpy::prelude::*;
-use numpy::{PyArray1, PyArray2, PyUntypedArray};
+use numpy::{PyArray1, PyArray2, PyArrayDyn, PyUntypedArray};
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
 
@@ -42,7 +42,7 @@ fn two_d<'a, 'py>(
 }
 
 /// `(10, 2)`, `(5,)`, `()` as Python prints shapes.
-fn shape_str(shape: &[usize]) -> String {
+pub(crate) fn shape_str(shape: &[usize]) -> String {
     match shape {
         [n] => format!("({n},)"),
         _ => format!(
@@ -154,4 +154,76 @@ pub fn node_indices(values: Vec<i64>, what: &str) -> PyResult<Vec<usize>> {
                 .map_err(|_| PyValueError::new_err(format!("{what} must hold non-negative node indices, got {v}")))
         })
         .collect()
+}
+
+// ---- N-D readers and index writers (the real-time bindings) ----
+
+/// `obj` as a numpy array of `ndim` dimensions (any dtype), or a TypeError / ValueError naming it.
+fn as_array<'a, 'py>(obj: &'a Bound<'py, PyAny>, what: &str, ndim: usize) -> PyResult<&'a Bound<'py, PyUntypedArray>> {
+    let array = obj.cast::<PyUntypedArray>().map_err(|_| {
+        PyTypeError::new_err(format!(
+            "{what} must be a {ndim}-D numpy.ndarray; convert with np.asarray({what})"
+        ))
+    })?;
+    if array.ndim() != ndim {
+        return Err(PyValueError::new_err(format!(
+            "{what} must be {ndim}-D, got shape {}",
+            shape_str(array.shape())
+        )));
+    }
+    Ok(array)
+}
+
+/// A float64 array of `ndim` dimensions as (shape, values in C order).
+pub(crate) fn read_f64(obj: &Bound<'_, PyAny>, what: &str, ndim: usize) -> PyResult<(Vec<usize>, Vec<f64>)> {
+    let array = as_array(obj, what, ndim)?;
+    let shape = array.shape().to_vec();
+    let typed = array.cast::<PyArrayDyn<f64>>().map_err(|_| {
+        PyValueError::new_err(format!(
+            "{what} must have dtype float64; convert with np.asarray({what}, dtype=np.float64)"
+        ))
+    })?;
+    let ro = typed
+        .try_readonly()
+        .map_err(|e| PyValueError::new_err(format!("{what}: {e}")))?;
+    Ok((shape, ro.as_array().iter().copied().collect()))
+}
+
+/// An int32/int64 array of `ndim` dimensions as (shape, non-negative indices in C order).
+pub(crate) fn read_index(obj: &Bound<'_, PyAny>, what: &str, ndim: usize) -> PyResult<(Vec<usize>, Vec<usize>)> {
+    let array = as_array(obj, what, ndim)?;
+    let shape = array.shape().to_vec();
+    let signed: Vec<i64> = if let Ok(a) = array.cast::<PyArrayDyn<i64>>() {
+        let ro = a
+            .try_readonly()
+            .map_err(|e| PyValueError::new_err(format!("{what}: {e}")))?;
+        ro.as_array().iter().copied().collect()
+    } else if let Ok(a) = array.cast::<PyArrayDyn<i32>>() {
+        let ro = a
+            .try_readonly()
+            .map_err(|e| PyValueError::new_err(format!("{what}: {e}")))?;
+        ro.as_array().iter().map(|&v| i64::from(v)).collect()
+    } else {
+        return Err(PyValueError::new_err(format!(
+            "{what} must have an integer dtype (int32 or int64); convert with np.asarray({what}, dtype=np.int64)"
+        )));
+    };
+    let values = signed
+        .into_iter()
+        .map(|v| {
+            usize::try_from(v)
+                .map_err(|_| PyValueError::new_err(format!("{what} must hold non-negative node indices, got {v}")))
+        })
+        .collect::<PyResult<Vec<_>>>()?;
+    Ok((shape, values))
+}
+
+/// Node indices as an int64 numpy array (both runtimes' `surface_nodes`).
+pub(crate) fn indices_to_numpy<'py>(py: Python<'py>, v: &[usize]) -> Bound<'py, PyArray1<i64>> {
+    v.iter().map(|&a| a as i64).collect::<Vec<_>>().into_pyarray(py)
+}
+
+/// Triangles as a (k, 3) int64 numpy array (both runtimes' `surface_triangles`).
+pub(crate) fn triangles_to_numpy<'py>(py: Python<'py>, t: &[[usize; 3]]) -> Bound<'py, PyArray2<i64>> {
+    Array2::from_shape_fn((t.len(), 3), |(e, k)| t[e][k] as i64).into_pyarray(py)
 }
