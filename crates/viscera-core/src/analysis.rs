@@ -26,8 +26,12 @@ const fn cutback_factor(n: usize) -> f64 {
 impl Solver {
     /// Static equilibrium under the loads at the state's time, applied in `n_steps` equal load
     /// increments (lambda = 1/n, ..., 1) from the current displacements. A viscoelastic material
-    /// answers with its instantaneous or fully relaxed (g_inf) elastic response; no history is
-    /// carried. Returns one `StepInfo` per converged increment (cut-backs add increments).
+    /// answers with its instantaneous or fully relaxed (g_inf) elastic response; no earlier
+    /// history is carried. On success the QLV history is set to the one that produces this
+    /// equilibrium, so a following quasi-static or dynamic run continues from it (see
+    /// [`seed_history`]): `Instantaneous` is the state just after a step load (h_k = g_k S_e, the
+    /// material creeps from here), `LongTerm` the fully relaxed state (h_k = 0, no creep).
+    /// Returns one `StepInfo` per converged increment (cut-backs add increments).
     pub fn solve_static(
         &mut self,
         model: &Model,
@@ -73,6 +77,8 @@ impl Solver {
                 }
             }
         }
+        // `self.eval` holds the evaluation at the last converged increment, i.e. at state.u.
+        seed_history(model, state, &self.eval.s_elastic, limit);
         Ok(infos)
     }
 
@@ -80,8 +86,11 @@ impl Solver {
     /// [s], carrying the QLV history. When the state is at t = 0 and its loads are not yet fully
     /// applied, the loads present at t = 0 are first applied (or their application resumed)
     /// instantaneously in `ramp_steps` increments (viscous dt = 0, the exact
-    /// response to a step load). `observer` is called after every converged step; returning
-    /// false stops the run there (the state stays consistent, so a later call resumes).
+    /// response to a step load). After [`Solver::solve_static`] the loads count as applied and
+    /// the run continues from the history that static solve left (its `ElasticLimit`).
+    /// `observer` is called after every converged ramp increment and at every point of the time
+    /// grid t0 + k dt (and t_end), also after cut-backs (sub-steps are summed into the call);
+    /// returning false stops the run there (the state stays consistent, so a later call resumes).
     pub fn run_quasi_static<F: FnMut(&State, &StepInfo) -> bool>(
         &mut self,
         model: &Model,
@@ -225,10 +234,18 @@ impl Solver {
         let mut h = dt;
         let mut cut = 0;
         let eps = 1e-9 * dt;
+        // Records land on the caller's grid t0 + k dt (and t_end): a cut-back step is split into
+        // sub-steps that end on the next grid point, and the observer sees one call per grid
+        // point with the sub-steps' iterations and residuals summed.
+        let t0 = state.t;
+        let mut k: u64 = 1;
+        let mut done = StepInfo::default();
         while state.t < t_end - eps {
-            let step = h.min(t_end - state.t);
-            let t_new = if t_end - (state.t + step) < eps {
-                t_end
+            let grid = t0 + k as f64 * dt;
+            let grid = if t_end - grid < eps { t_end } else { grid };
+            let step = h.min(grid - state.t);
+            let t_new = if grid - (state.t + step) < eps {
+                grid
             } else {
                 state.t + step
             };
@@ -243,8 +260,13 @@ impl Solver {
                 Ok(info) => {
                     let newmark = dynamic.map(|p| (p, step));
                     self.commit(model, state, u, t_new, step, newmark);
-                    if !observer(state, &info) {
-                        return Ok(());
+                    done.iterations += info.iterations;
+                    done.residuals.extend_from_slice(&info.residuals);
+                    if t_new == grid {
+                        k += 1;
+                        if !observer(state, &std::mem::take(&mut done)) {
+                            return Ok(());
+                        }
                     }
                     if cut > 0 {
                         cut -= 1;
@@ -345,6 +367,30 @@ impl Solver {
             state.a[d] = a;
         }
         Ok(())
+    }
+}
+
+/// The QLV history of an elastic equilibrium reached by a static solve with elastic stress `s_e`
+/// (per element): S_e^n = S_e, and h_k = g_k S_e for the instantaneous response (the history
+/// just after a step load: S = g_inf S_e + sum_k h_k = G(0) S_e = S_e) or h_k = 0 for the
+/// long-term response (fully relaxed: S = g_inf S_e). The loads at the state's time count as
+/// fully applied, so a quasi-static run does not ramp them again. Without this, the history
+/// stayed at the undeformed state (S_e^n = 0) and the first viscous step treated the whole
+/// static deformation as a new jump on top of an unloaded history.
+fn seed_history(model: &Model, state: &mut State, s_e: &[Mat3], limit: ElasticLimit) {
+    state.ramp_lambda = 1.0;
+    let Some(p) = model.prony.as_ref() else {
+        return;
+    };
+    let nk = p.len();
+    for (e, s) in s_e.iter().enumerate().take(model.mesh.n_tets()) {
+        state.s_elastic[e] = *s;
+        for (k, &(g, _)) in p.terms().iter().enumerate() {
+            state.h[e * nk + k] = match limit {
+                ElasticLimit::Instantaneous => *s * g,
+                ElasticLimit::LongTerm => Mat3::zeros(),
+            };
+        }
     }
 }
 

@@ -5,7 +5,9 @@ use std::sync::Arc;
 
 use viscera_core::material::ReducedPolynomial;
 use viscera_core::mesh::TetMesh;
-use viscera_core::{Dirichlet, ElasticLimit, Load, Model, NewtonParams, Prony, Solver, State, TimeFunction};
+use viscera_core::{
+    Dirichlet, ElasticLimit, ElementKind, Load, Model, NewtonParams, Prony, Solver, State, TimeFunction,
+};
 
 use crate::common::{distorted_box, nodes_at};
 
@@ -206,4 +208,143 @@ fn a_saved_state_resumes_a_creep_run_exactly_and_refuses_another_model() {
         State::from_bytes(&other, &bytes),
         Err(viscera_core::Error::StateMismatch(_))
     ));
+}
+
+/// A 40 x 10 x 10 mm liver block (T4ANP, QLV) under `force` [N] at the nodes of face x = 40 mm,
+/// fixed at x = 0 and, if `both_ends`, at x = 40 mm too (then the force acts at mid-span).
+fn liver_block(force: f64, both_ends: bool, time: TimeFunction) -> (Model, Vec<usize>) {
+    let (l, w) = (0.04, 0.01);
+    let mesh = TetMesh::box_grid([8, 2, 2], [l, w, w]).unwrap();
+    let mut fixed = nodes_at(&mesh, 0, 0.0);
+    let loaded = if both_ends {
+        fixed.extend(nodes_at(&mesh, 0, l));
+        nodes_at(&mesh, 0, l / 2.0)
+    } else {
+        nodes_at(&mesh, 0, l)
+    };
+    let model = Model::builder(mesh, Arc::new(ReducedPolynomial::liver()))
+        .element(ElementKind::Tet4Anp)
+        .viscoelastic(Prony::liver())
+        .fix(fixed)
+        .load(Load::NodalForce {
+            nodes: loaded.clone(),
+            force: [0.0, 0.0, -force / loaded.len() as f64],
+            time,
+        })
+        .build()
+        .unwrap();
+    (model, loaded)
+}
+
+fn mean_uz(s: &State, nodes: &[usize]) -> f64 {
+    nodes.iter().map(|&a| s.displacement()[3 * a + 2]).sum::<f64>() / nodes.len() as f64
+}
+
+#[test]
+fn an_instantaneous_static_solve_followed_by_quasi_static_creeps_exactly_as_a_step_load() {
+    // The loads that failed at t = 0 before the static solve seeded the QLV history.
+    for (force, both_ends) in [(1.0, true), (0.1, false), (0.02, false)] {
+        let (model, loaded) = liver_block(force, both_ends, TimeFunction::Step { t0: 0.0 });
+        let params = NewtonParams {
+            rtol: 1e-10,
+            ..Default::default()
+        };
+        // Reference: quasi-static alone (instantaneous ramp at t = 0, then creep).
+        let mut alone = State::new(&model);
+        let mut reference = Vec::new();
+        Solver::new(params)
+            .run_quasi_static(&model, &mut alone, 4.0, 0.25, 4, |s, _| {
+                if s.time() > 0.0 {
+                    reference.push((s.time(), mean_uz(s, &loaded)));
+                }
+                true
+            })
+            .unwrap();
+        // Static (instantaneous) first, then the same hold: no ramp, the same creep.
+        let mut state = State::new(&model);
+        let mut solver = Solver::new(params);
+        solver
+            .solve_static(&model, &mut state, 10, ElasticLimit::Instantaneous)
+            .unwrap();
+        let u_static = mean_uz(&state, &loaded);
+        let mut after = Vec::new();
+        solver
+            .run_quasi_static(&model, &mut state, 4.0, 0.25, 4, |s, _| {
+                after.push((s.time(), mean_uz(s, &loaded)));
+                true
+            })
+            .unwrap();
+        assert_eq!(
+            after.len(),
+            reference.len(),
+            "F = {force}: the static solve must not ramp again"
+        );
+        let scale = reference.last().unwrap().1.abs();
+        for (&(t, u), &(tr, ur)) in after.iter().zip(&reference) {
+            assert!((t - tr).abs() < 1e-12);
+            assert!((u - ur).abs() < 1e-6 * scale, "F = {force}, t = {t}: {u} vs {ur}");
+        }
+        // It does creep: the deflection grows from the static one (least at 1 N between fixed
+        // ends, where the stiffening law limits it).
+        let first = after[0].1.abs();
+        assert!(
+            first > u_static.abs() && scale > 1.05 * u_static.abs(),
+            "F = {force}: static {u_static}, 0.25 s {first}, 4 s {scale}"
+        );
+    }
+}
+
+#[test]
+fn a_long_term_static_solve_is_fully_relaxed_and_does_not_creep() {
+    let (model, loaded) = liver_block(0.02, false, TimeFunction::Step { t0: 0.0 });
+    let mut state = State::new(&model);
+    let mut solver = Solver::new(NewtonParams {
+        rtol: 1e-10,
+        ..Default::default()
+    });
+    solver
+        .solve_static(&model, &mut state, 10, ElasticLimit::LongTerm)
+        .unwrap();
+    let u_relaxed = mean_uz(&state, &loaded);
+    let mut drift: f64 = 0.0;
+    solver
+        .run_quasi_static(&model, &mut state, 10.0, 1.0, 4, |s, _| {
+            drift = drift.max((mean_uz(s, &loaded) - u_relaxed).abs());
+            true
+        })
+        .unwrap();
+    assert!(drift < 1e-6 * u_relaxed.abs(), "drift {drift} of {u_relaxed}");
+}
+
+#[test]
+fn records_land_on_the_time_grid_after_a_first_step_cut_back() {
+    // A load ramped over the first step with few Newton iterations allowed: the first step
+    // of 0.2 s is cut back into sub-steps, the records stay on 0.2, 0.4, ...
+    let (model, _) = liver_block(0.05, false, TimeFunction::Ramp { t0: 0.0, t1: 0.2 });
+    let mut state = State::new(&model);
+    let mut times = Vec::new();
+    let mut first_iterations = 0;
+    Solver::new(NewtonParams {
+        max_iterations: 4,
+        ..Default::default()
+    })
+    .run_quasi_static(&model, &mut state, 1.0, 0.2, 4, |s, info| {
+        if s.time() > 0.0 {
+            if times.is_empty() {
+                first_iterations = info.iterations;
+            }
+            times.push(s.time());
+        }
+        true
+    })
+    .unwrap();
+    assert_eq!(times.len(), 5, "{times:?}");
+    for (k, t) in times.iter().enumerate() {
+        assert!((t - 0.2 * (k + 1) as f64).abs() < 1e-12, "{times:?}");
+    }
+    // The first record sums its sub-steps: more iterations than one step may take.
+    assert!(
+        first_iterations > 4,
+        "{first_iterations}: the first step was not cut back"
+    );
 }
