@@ -1,6 +1,11 @@
-"""The built-in liver phantom: size against the founding paper, shape, quality, determinism."""
+"""The built-in liver phantom: size against the founding paper, shape, quality; the shipped levels
+(checked by their sha256 on load) and the generator (tested by its properties, never by a hash:
+netgen's output depends on the CPU)."""
 
 from __future__ import annotations
+
+import json
+import shutil
 
 import numpy as np
 import pytest
@@ -18,7 +23,8 @@ from viscera.meshing import (
     quality_report,
     tet_volumes,
 )
-from viscera.meshing.phantom import PINNED_SHA256, PINNED_SHA256_COARSE, LiverShape
+from viscera.meshing import phantom
+from viscera.meshing.phantom import LiverShape
 
 PAPER_NODES, PAPER_TETS = 4055, 9126
 
@@ -43,7 +49,6 @@ def test_coarse_level_is_small_and_coarser_than_default(coarse, level0):
     assert coarse.n_nodes < level0.n_nodes and coarse.n_tets < level0.n_tets
 
 
-@pytest.mark.slow
 def test_finer_level_has_about_twice_the_nodes(level0):
     fine = liver_phantom(1)
     assert 1.6 < fine.n_nodes / level0.n_nodes < 2.6
@@ -73,6 +78,7 @@ def test_right_lobe_is_thick_and_left_lobe_tapers_to_a_thin_edge(level0):
 
 
 def test_all_tetrahedra_positive_with_good_dihedral_angles(level0, coarse):
+    assert quality_report(level0).min_dihedral_deg >= 8.0  # the shipped mesh keeps what docs/meshing.md says
     for mesh in (level0, coarse):
         assert (tet_volumes(mesh.points, mesh.tets) > 0).all()
         report = quality_report(mesh)
@@ -98,15 +104,88 @@ def test_engine_accepts_the_phantom(coarse):
     assert mesh.volume == pytest.approx(float(tet_volumes(coarse.points, coarse.tets).sum()))
 
 
-def test_generation_is_deterministic_and_hash_is_pinned(coarse, level0):
-    from viscera.meshing.phantom import _build
+def test_every_level_is_shipped_with_its_manifest_entry():
+    manifest = json.loads(phantom.MANIFEST.read_text())
+    assert sorted(int(k) for k in manifest["levels"]) == sorted(phantom.LEVELS)
+    for level in phantom.LEVELS:
+        entry = manifest["levels"][str(level)]
+        mesh = liver_phantom(level)
+        assert (mesh.n_nodes, mesh.n_tets) == (entry["nodes"], entry["tets"])
+        assert mesh.info["source"] == "shipped" and mesh.info["level"] == level
+    # the reference this machine produced: level 0 keeps exactly the counts everything is keyed to
+    assert (manifest["levels"]["0"]["nodes"], manifest["levels"]["0"]["tets"]) == (3711, 9829)
+    total = sum((phantom.PHANTOM_DIR / e["file"]).stat().st_size for e in manifest["levels"].values())
+    assert total < 2_000_000, total
 
-    points, tets, _ = _build.__wrapped__(-1)  # a second generation, bypassing the in-memory cache
-    again = MeshData(points, tets)
-    assert again.sha256() == coarse.sha256()
-    np.testing.assert_array_equal(again.tets, coarse.tets)
-    assert coarse.sha256() == PINNED_SHA256_COARSE
-    assert level0.sha256() == PINNED_SHA256
+
+def test_returned_meshes_are_copies_of_the_cached_data(coarse):
+    mesh = liver_phantom(-1)
+    mesh.points[0] += 1.0
+    assert np.array_equal(liver_phantom(-1).points, coarse.points)
+
+
+@pytest.fixture()
+def shipped_copy(tmp_path, monkeypatch):
+    """The shipped phantom folder copied to tmp_path and used instead of the package's."""
+    folder = tmp_path / "phantoms"
+    shutil.copytree(phantom.PHANTOM_DIR, folder)
+    monkeypatch.setattr(phantom, "PHANTOM_DIR", folder)
+    monkeypatch.setattr(phantom, "MANIFEST", folder / "manifest.json")
+    phantom._load_shipped.cache_clear()
+    yield folder
+    phantom._load_shipped.cache_clear()
+
+
+def test_a_damaged_shipped_file_is_refused_naming_the_file_and_the_fix(shipped_copy):
+    path = shipped_copy / "level_-1.npz"
+    raw = bytearray(path.read_bytes())
+    raw[len(raw) // 2] ^= 0x01
+    path.write_bytes(bytes(raw))
+    with pytest.raises(vc.MeshError, match=r"level_-1\.npz is damaged.*reinstall viscera.*--regenerate"):
+        liver_phantom(-1)
+    path.unlink()
+    with pytest.raises(vc.MeshError, match=r"level_-1\.npz cannot be read.*reinstall viscera"):
+        liver_phantom(-1)
+    (shipped_copy / "manifest.json").write_text("{not json")
+    with pytest.raises(vc.MeshError, match="manifest.*reinstall viscera"):
+        liver_phantom(0)
+
+
+@pytest.fixture(scope="module")
+def regenerated():
+    """Level -1 generated on this machine (not the shipped data)."""
+    return liver_phantom(-1, regenerate=True)
+
+
+def _generator_properties(mesh: MeshData, shipped: MeshData, min_dihedral_deg: float) -> None:
+    """What the generator must give on any machine: the shipped mesh's size within a few percent,
+    quality bounds, a closed manifold surface on the analytic shape and the analytic volume."""
+    assert mesh.info["source"] == "regenerated"
+    assert abs(mesh.n_nodes / shipped.n_nodes - 1) < 0.03, (mesh.n_nodes, shipped.n_nodes)
+    assert abs(mesh.n_tets / shipped.n_tets - 1) < 0.03, (mesh.n_tets, shipped.n_tets)
+    report = quality_report(mesh)
+    assert report.ok, report.problems
+    assert report.min_dihedral_deg > min_dihedral_deg and report.max_dihedral_deg < 175.0
+    # shipped: min 0.074 / 0.045, 1st percentile 0.16 / 0.15, median 0.41 / 0.48 (levels -1 / 0)
+    rr = report.radius_ratio_percentiles
+    assert rr[0] > 0.02 and rr[1] > 0.1 and rr[50] > 0.35, rr
+    tri = boundary_triangles(mesh)
+    assert check_surface(mesh.points, tri) == []
+    u = LiverShape().inverse(mesh.points[np.unique(tri)])
+    np.testing.assert_allclose(np.linalg.norm(u, axis=1), 1.0, atol=1e-9)
+    v, f = liver_surface(6)
+    vol = float(tet_volumes(mesh.points, mesh.tets).sum())
+    assert vol == pytest.approx(enclosed_volume(v, f), rel=0.01)
+
+
+def test_generator_gives_the_shipped_size_and_quality_on_this_machine(regenerated, coarse):
+    _generator_properties(regenerated, coarse, min_dihedral_deg=5.0)
+
+
+@pytest.mark.slow
+def test_generator_level0_properties(level0):
+    # another x86-64 machine gave 6.9 deg here (8.0 deg on the shipped mesh)
+    _generator_properties(liver_phantom(0, regenerate=True), level0, min_dihedral_deg=6.0)
 
 
 def test_info_records_generator_level_and_parameters(level0):
@@ -114,6 +193,7 @@ def test_info_records_generator_level_and_parameters(level0):
     assert level0.info["level"] == 0
     assert level0.info["mesher"] == "netgen"
     assert level0.info["shape"]["a"] == 0.1
+    assert level0.info["source"] == "shipped" and level0.info["file"] == "level_0.npz"
 
 
 @pytest.mark.parametrize("bad", [3, -2, 0.5, "0", True])

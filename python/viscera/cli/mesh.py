@@ -1,6 +1,6 @@
 """`viscera mesh`: make the liver phantom, import, check and convert meshes.
 
-    viscera mesh phantom [--level N] -o OUT [--units mm]
+    viscera mesh phantom [--level N] [--regenerate] -o OUT [--units mm]
     viscera mesh import IN -o OUT [--units mm] [--size S] [--mesher netgen|gmsh]
                         [--reorient] [--drop-unreferenced] [--keep-largest]
     viscera mesh check IN [--units mm]          (exit code 1 when the mesh has errors)
@@ -27,9 +27,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                        "surfaces (tetrahedralised), quality checks with explicit repairs, format conversion.")
     acts = p.add_subparsers(dest="action", metavar="ACTION", required=True)
 
-    ph = acts.add_parser("phantom", help="write the built-in liver phantom")
+    ph = acts.add_parser("phantom", help="write the built-in liver phantom (the shipped mesh, or --regenerate)")
     ph.add_argument("--level", type=int, default=0,
                     help="resolution [-]: -1 coarse (~1000 nodes), 0 paper size (default, ~3700 nodes), 1 and 2 finer")
+    ph.add_argument("--regenerate", action="store_true",
+                    help="run the netgen generator instead of writing the shipped mesh [-] (seconds to a minute; "
+                    "the result can differ slightly between machines)")
     ph.add_argument("-o", "--output", required=True, help="output mesh file [path]; format from the extension "
                     "(.vtu, .msh, .vtk, .mesh, .inp; .stl/.obj/.ply write the surface)")
     ph.add_argument("--units", default="mm", choices=_UNITS, help="length unit of the output file [mm|cm|m]")
@@ -66,7 +69,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     cv.set_defaults(func=run)
 
 
-#: rough duration [s] of each phantom level on one idle core, for the progress bar
+#: rough duration [s] of generating each phantom level on one idle core, for the progress bar
 _EXPECTED_S = {-1: 4.0, 0: 10.0, 1: 25.0, 2: 60.0}
 
 
@@ -119,7 +122,11 @@ def run(args: argparse.Namespace) -> int:
         if args.level not in _EXPECTED_S:
             raise CliError(f"phantom level {args.level} does not exist; use one of {sorted(_EXPECTED_S)}",
                            hint="-1 coarse (fast tests), 0 the paper's size, 1 and 2 finer")
-        mesh = _with_progress(f"liver phantom level {args.level}", _EXPECTED_S[args.level], liver_phantom, args.level)
+        if args.regenerate:
+            mesh = _with_progress(f"generating liver phantom level {args.level}", _EXPECTED_S[args.level],
+                                  liver_phantom, args.level, regenerate=True)
+        else:
+            mesh = liver_phantom(args.level)  # the shipped mesh: read, no meshing
         write_mesh(args.output, mesh, units=args.units)
         print(f"wrote {args.output}: {_summary(mesh, args.units)} (sha256 {mesh.sha256()[:16]})")
         return 0

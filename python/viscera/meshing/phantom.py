@@ -32,16 +32,28 @@ Mesh
    coarse interior: 4055 nodes and 9126 tetrahedra there (1.8 surface nodes per interior node);
    level 0 has 3711 nodes and 9829 tetrahedra (-8.5%, +7.7%), min dihedral angle 8.0 deg.
 
-Netgen runs serially (no ``TaskManager``), so the mesh is identical from run to run;
-:data:`PINNED_SHA256` records the hash of level 0 and the test suite checks it.
+Shipped data
+------------
+Netgen runs serially and gives the same mesh from run to run on one machine, but not on every
+machine: its floating-point results depend on the CPU (another x86-64 gave 9853 tetrahedra for
+level 0 instead of 9829). So the levels are data: they were generated once with
+``liver_phantom(level, regenerate=True)`` and are shipped in ``viscera/meshing/phantoms/``
+(``level_<n>.npz``: points float64 [m], tets int32; about 1.2 MB for the four levels), listed with
+their sha256 in ``manifest.json``. :func:`liver_phantom` loads them and checks the hash, so every
+machine simulates the same mesh. ``regenerate=True`` (``viscera mesh phantom --regenerate``) runs
+the generator instead; its result is tested by its properties (size, quality, closed surface,
+volume), never by a hash.
 """
 
 from __future__ import annotations
 
 import copy
 import functools
+import hashlib
+import json
 import math
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -104,10 +116,10 @@ LEVELS: dict[int, tuple[float, float, str, int]] = {
     2: (0.0030, 0.5, "cscscsmsm", 6),
 }
 
-#: sha256 of ``liver_phantom(0)`` (MeshData.sha256), checked by tests/test_meshing_phantom.py
-PINNED_SHA256: str = "dd687b06ee61c2440bc2d8f0c6738633fddec964098bbf247cebeb4dc39f0d13"
-#: sha256 of ``liver_phantom(-1)``
-PINNED_SHA256_COARSE: str = "67d4cffdb7c0f3d07d3b1a2d170a8329cd1c983b1f3225775e8e95b569c726c4"
+#: folder of the shipped phantom levels and their manifest (package data)
+PHANTOM_DIR: Path = Path(__file__).resolve().parent / "phantoms"
+#: manifest of the shipped levels: file name, sha256 of the file, node and tet counts, generator info
+MANIFEST: Path = PHANTOM_DIR / "manifest.json"
 
 
 def icosphere(subdivisions: int) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
@@ -157,27 +169,89 @@ def _project(points: NDArray[np.float64], shape: LiverShape) -> NDArray[np.float
     return shape.map(u / np.linalg.norm(u, axis=1)[:, None])
 
 
-def liver_phantom(level: int = 0) -> MeshData:
+def liver_phantom(level: int = 0, *, regenerate: bool = False) -> MeshData:
     """The liver phantom at resolution ``level`` (coordinates in metres, x the long axis, z up).
 
-    * ``-1``: coarse (about 1000 nodes), for fast tests;
+    * ``-1``: coarse (930 nodes, 2212 tetrahedra), for fast tests;
     * ``0``: the default, the founding paper's size (3711 nodes, 9829 tetrahedra vs 4055 / 9126);
     * ``1``, ``2``: successively finer (6977 and 11809 nodes) for convergence studies.
 
-    Takes a few seconds (level 2 longer); the result is identical on every run (see
-    :data:`PINNED_SHA256`). ``info`` records the generator, level, shape and mesher parameters.
+    By default the shipped mesh of the level is loaded (the same on every machine; its sha256 is
+    checked against ``phantoms/manifest.json``). ``regenerate=True`` runs the netgen generator
+    instead (a few seconds, level 2 about half a minute); its result can differ slightly from
+    machine to machine (CPU-dependent floating point in netgen). ``info`` records the generator,
+    level, shape and mesher parameters, and ``source`` ("shipped" or "regenerated").
     """
     if not isinstance(level, (int, np.integer)) or isinstance(level, bool) or int(level) not in LEVELS:
         raise ValueError(f"phantom level {level!r} does not exist; use one of {sorted(LEVELS)} "
                          "(-1 coarse, 0 paper size, 1 and 2 finer)")
-    points, tets, info = _build(int(level))
+    points, tets, info = _build(int(level)) if regenerate else _load_shipped(int(level))
     # fresh copies: the cached arrays must not be changed through a returned mesh
     return MeshData(points.copy(), tets.copy(), copy.deepcopy(info))
 
 
+def _manifest() -> dict[str, Any]:
+    """The shipped levels' manifest (``phantoms/manifest.json``)."""
+    from viscera.exceptions import MeshError
+
+    try:
+        return json.loads(MANIFEST.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as e:
+        raise MeshError(f"cannot read the phantom manifest {MANIFEST}: {e}; the viscera installation is "
+                        "incomplete: reinstall viscera") from None
+
+
+@functools.lru_cache(maxsize=4)
+def _load_shipped(level: int) -> tuple[NDArray[np.float64], NDArray[np.int64], dict[str, Any]]:
+    """Reads the shipped level after checking its sha256 against the manifest (cached per process)."""
+    from viscera.exceptions import MeshError
+
+    entry = _manifest()["levels"][str(level)]
+    path = PHANTOM_DIR / entry["file"]
+    fix = (f"reinstall viscera to restore it, or generate the level on this machine with "
+           f"`viscera mesh phantom --level {level} --regenerate` / liver_phantom({level}, regenerate=True)")
+    try:
+        raw = path.read_bytes()
+    except OSError as e:
+        raise MeshError(f"the shipped phantom file {path} cannot be read ({e.strerror or e}); {fix}") from None
+    digest = hashlib.sha256(raw).hexdigest()
+    if digest != entry["sha256"]:
+        raise MeshError(f"the shipped phantom file {path} is damaged or was changed: sha256 {digest[:16]}... "
+                        f"instead of {entry['sha256'][:16]}... (phantoms/manifest.json); {fix}")
+    import io
+
+    with np.load(io.BytesIO(raw), allow_pickle=False) as data:
+        points = np.ascontiguousarray(data["points"], dtype=np.float64)
+        tets = np.ascontiguousarray(data["tets"], dtype=np.int64)
+    info = dict(entry["info"], source="shipped", file=entry["file"])
+    return points, tets, info
+
+
+def _write_shipped(levels: tuple[int, ...] = tuple(LEVELS), directory: Path = PHANTOM_DIR) -> dict[str, Any]:
+    """Regenerates ``levels`` and writes them, with ``manifest.json``, into ``directory`` (how the
+    shipped data were made; run it only to replace them on purpose)."""
+    directory.mkdir(parents=True, exist_ok=True)
+    levels_doc: dict[str, Any] = {}
+    for level in levels:
+        points, tets, info = _build.__wrapped__(int(level))
+        name = f"level_{level}.npz"
+        np.savez_compressed(directory / name, points=points, tets=tets.astype("<i4"))
+        levels_doc[str(level)] = {
+            "file": name,
+            "sha256": hashlib.sha256((directory / name).read_bytes()).hexdigest(),
+            "nodes": int(points.shape[0]),
+            "tets": int(tets.shape[0]),
+            "mesh_sha256": MeshData(points, tets).sha256(),
+            "info": {k: v for k, v in info.items() if k != "source"},
+        }
+    doc = {"format": 1, "levels": levels_doc}
+    (directory / "manifest.json").write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
+    return doc
+
+
 @functools.lru_cache(maxsize=4)
 def _build(level: int) -> tuple[NDArray[np.float64], NDArray[np.int64], dict[str, Any]]:
-    """Generates the phantom's arrays (cached in memory for the process: it is deterministic)."""
+    """Generates the phantom's arrays with netgen (cached in memory for the process)."""
     import netgen
 
     from viscera.meshing.tetrahedralise import netgen_surface, netgen_volume
@@ -200,5 +274,6 @@ def _build(level: int) -> tuple[NDArray[np.float64], NDArray[np.int64], dict[str
         "optimize3d": strategy,
         "optsteps3d": passes,
         "reference_triangulation": "icosphere(5) mapped",
+        "source": "regenerated",
     }
     return pts, tets, info
