@@ -238,6 +238,56 @@ def test_creep_under_a_step_load_ends_at_the_long_term_response(viscous_bar):
     assert 2.0 < ratio <= 1 / vc.Prony.liver().g_inf
 
 
+def _liver_block(force: float, both_ends: bool, time: vc.TimeFunction | None = None) -> tuple[vc.Model, list[int]]:
+    """A 40 x 10 x 10 mm QLV liver block (tet4anp) fixed at x = 0 (and x = 40 mm if ``both_ends``),
+    ``force`` [N] down on the nodes of the free end (mid-span if both ends are fixed)."""
+    bar = vc.Mesh.box_grid([8, 2, 2], [0.04, 0.01, 0.01])
+    fixed = nodes_at(bar, 0, 0.0) + (nodes_at(bar, 0, 0.04) if both_ends else [])
+    loaded = nodes_at(bar, 0, 0.02 if both_ends else 0.04)
+    load = vc.Load.nodal_force(loaded, [0.0, 0.0, -force / len(loaded)], time or vc.TimeFunction.step(0.0))
+    return vc.Model(bar, LIVER, prony=vc.Prony.liver(), fixed=fixed, loads=[load]), loaded
+
+
+@pytest.mark.parametrize(("force", "both_ends"), [(1.0, True), (0.1, False), (0.02, False)])
+def test_static_then_quasi_static_continues_as_the_step_load(force, both_ends):
+    """The most natural use: a static (instantaneous) solve, then a viscous hold on the same state.
+    The static solve leaves the QLV history of a step load (h_k = g_k S_e), so the hold creeps
+    exactly as quasi_static alone does after its instantaneous ramp (these cases used to raise
+    NotConvergedError at t = 0)."""
+    model, loaded = _liver_block(force, both_ends)
+    alone = vc.Solver(rtol=1e-10).quasi_static(model, model.new_state(), 4.0, 0.5, record_nodes=loaded)
+    state = model.new_state()
+    solver = vc.Solver(rtol=1e-10)
+    solver.static(model, state, n_steps=10)
+    u_static = state.displacement[loaded, 2].mean()
+    after = solver.quasi_static(model, state, 4.0, 0.5, record_nodes=loaded)
+    on = alone["time"] > 0  # quasi_static alone also records its ramp at t = 0; after a static solve: none
+    np.testing.assert_allclose(after["time"], alone["time"][on], rtol=1e-14)
+    w, w_ref = after["displacement"][:, :, 2].mean(axis=1), alone["displacement"][on][:, :, 2].mean(axis=1)
+    np.testing.assert_allclose(w, w_ref, rtol=1e-6)
+    assert np.all(np.diff(w) < 0) and w[0] < u_static < 0  # it creeps downwards from the static deflection
+
+
+def test_long_term_static_then_quasi_static_does_not_creep():
+    model, loaded = _liver_block(0.02, False)
+    state = model.new_state()
+    solver = vc.Solver(rtol=1e-10)
+    solver.static(model, state, n_steps=10, limit="long_term")
+    relaxed = state.displacement.copy()
+    solver.quasi_static(model, state, 10.0, 1.0)
+    assert np.abs(state.displacement - relaxed).max() < 1e-6 * np.abs(relaxed).max()
+
+
+def test_records_land_on_multiples_of_dt_after_a_first_step_cut_back():
+    # A load ramped over the first step, few Newton iterations allowed: the first 0.2 s step is
+    # cut back into sub-steps; the records stay on 0.2, 0.4, ... (they came out at 0.1, 0.3, ...).
+    model, loaded = _liver_block(0.05, False, vc.TimeFunction.ramp(0.0, 0.2))
+    rec = vc.Solver(max_iterations=4).quasi_static(model, model.new_state(), 1.0, 0.2, record_nodes=loaded)
+    t = rec["time"][rec["time"] > 0]
+    np.testing.assert_allclose(t, 0.2 * np.arange(1, 6), rtol=1e-12)
+    assert rec["iterations"][rec["time"] > 0][0] > 4  # the first record sums its cut-back sub-steps
+
+
 def test_stopping_and_resuming_matches_an_uninterrupted_run(viscous_bar):
     model = viscous_bar
     solver = vc.Solver()
