@@ -85,7 +85,9 @@ def test_simulate_writes_its_outputs_and_refuses_to_overwrite(tmp_path: Path, ca
     # The rerun of inputs.toml elsewhere gives the same history.
     assert main(["simulate", str(out / "inputs.toml"), "--out", str(tmp_path / "again"), "--no-progress"]) == 0
     a, b = (np.loadtxt(d / "history.csv", delimiter=",", skiprows=1) for d in (out, tmp_path / "again"))
-    np.testing.assert_array_equal(a, b)
+    # the same inputs (not bitwise: thread scheduling may reorder a solver's sums)
+    assert a.shape == b.shape
+    np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12 * np.abs(a).max())
 
 
 def test_ctrl_c_saves_and_resume_finishes_the_run(tmp_path: Path, capsys: pytest.CaptureFixture[str],

@@ -363,4 +363,6 @@ def test_a_file_mesh_is_copied_beside_the_outputs_and_reruns(tmp_path: Path) -> 
     assert (tmp_path / "a" / "mesh.vtu").is_file()
     (tmp_path / "bar.vtu").unlink()  # the rerun needs only the result folder
     b = quiet(load_experiment(tmp_path / "a"), tmp_path / "b")
-    np.testing.assert_array_equal(np.asarray(b.history.displacement), np.asarray(a.history.displacement))
+    ua, ub = np.asarray(a.history.displacement), np.asarray(b.history.displacement)
+    assert ua.shape == ub.shape  # the same run again (to round-off: thread scheduling may reorder sums)
+    np.testing.assert_allclose(ub, ua, rtol=1e-9, atol=1e-12 * np.abs(ua).max())

@@ -200,3 +200,15 @@ def test_info_records_generator_level_and_parameters(level0):
 def test_unknown_level_is_refused_naming_the_levels(bad):
     with pytest.raises(ValueError, match="use one of"):
         liver_phantom(bad)
+
+
+def test_cli_writes_the_shipped_mesh_or_regenerates_it(tmp_path, capsys, coarse):
+    from viscera.cli import main
+    from viscera.meshing import read_mesh
+
+    assert main(["mesh", "phantom", "--level", "-1", "-o", str(tmp_path / "shipped.vtu"), "--units", "m"]) == 0
+    assert "930 nodes, 2212 tetrahedra" in capsys.readouterr().out
+    np.testing.assert_allclose(read_mesh(tmp_path / "shipped.vtu", units="m").points, coarse.points, atol=1e-12)
+    assert main(["mesh", "phantom", "--level", "-1", "--regenerate", "-o", str(tmp_path / "new.vtu")]) == 0
+    again = read_mesh(tmp_path / "new.vtu", units="mm")
+    assert abs(again.n_nodes / coarse.n_nodes - 1) < 0.03

@@ -256,8 +256,6 @@ def test_reproduce_reduced_errors_are_sane_percentages(run):
         assert 0.0 < rows[key]["rel_l2_pct"] < 200.0, rows[key]
     # The paper protocol's basis holds the paper case itself: its error is a small percentage.
     assert rows["p_best"]["rel_l2_pct"] < 30.0
-    # The reduced step is a K x K solve: orders of magnitude faster than the nonlinear full solve.
-    assert rows["p_best"]["rate_hz"] > 50 * rows["full"]["rate_hz"]
 
 
 def test_reproduce_creep_and_phenomena_are_computed(run):

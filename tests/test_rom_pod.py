@@ -52,7 +52,11 @@ def test_eigenvalues_are_squared_singular_values_over_n():
     pod = method_of_snapshots(Q)
     sv = np.linalg.svd(Q, compute_uv=False)
     assert pod.n_modes == 12 and pod.n_snapshots == 12
-    np.testing.assert_allclose(pod.eigenvalues, sv**2 / Q.shape[1], rtol=1e-9)
+    # eigh of the Gram matrix errs by about eps * lambda_1 in absolute terms (BLAS rounding varies by
+    # CPU): 1e-13 lambda_1 holds everywhere (3e-17 lambda_1 measured), a wrong formula (N - 1, no
+    # square) is off by percents.
+    lam = sv**2 / Q.shape[1]
+    np.testing.assert_allclose(pod.eigenvalues, lam, rtol=1e-9, atol=1e-13 * lam[0])
     assert np.all(np.diff(pod.eigenvalues) < 0)
 
 
@@ -61,8 +65,12 @@ def test_modes_span_the_left_singular_subspaces():
     Q = _synthetic(200, s, seed=1)
     pod = method_of_snapshots(Q)
     U = np.linalg.svd(Q, full_matrices=False)[0]
+    lam = np.append(s**2, 0.0)
     for r in (1, 3, 6, 10):
-        assert _projector_distance(pod.modes(r), U[:, :r]) < 1e-9
+        # A subspace computed from the Gram matrix is perturbed by about eps lambda_1 / gap_r
+        # (Davis-Kahan); 100 times that holds on any BLAS (measured 4e-11 for r = 10, bound 2e-8).
+        bound = 100 * np.finfo(float).eps * lam[0] / (lam[r - 1] - lam[r])
+        assert _projector_distance(pod.modes(r), U[:, :r]) < bound, r
     # Distinct singular values: each mode is the singular vector itself, up to sign.
     np.testing.assert_allclose(np.abs(np.sum(pod.basis * U, axis=0)), 1.0, atol=1e-9)
 
@@ -135,7 +143,8 @@ def test_centering_decomposes_the_fluctuations():
     sv = np.linalg.svd(Q - Q.mean(axis=1, keepdims=True), compute_uv=False)
     # Centering removes one dimension: seven non-null modes from eight snapshots.
     assert pod.n_modes == 7
-    np.testing.assert_allclose(pod.eigenvalues, sv[:7] ** 2 / 8, rtol=1e-9)
+    lam = sv[:7] ** 2 / 8
+    np.testing.assert_allclose(pod.eigenvalues, lam, rtol=1e-9, atol=1e-13 * lam[0])
 
 
 @pytest.mark.parametrize(

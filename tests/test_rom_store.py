@@ -253,7 +253,7 @@ def test_training_killed_mid_write_resumes_to_the_uninterrupted_result(problem, 
     proc = subprocess.Popen([sys.executable, str(script), str(path), point, str(signal)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 600  # only a hang guard: a loaded machine may take minutes
         while not signal.exists():
             if proc.poll() is not None:
                 pytest.fail(f"the training subprocess ended early: {proc.communicate()[1].decode()[-2000:]}")

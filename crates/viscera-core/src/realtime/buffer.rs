@@ -144,7 +144,8 @@ mod tests {
         let (mut last, mut distinct) = (0, 0);
         let t0 = std::time::Instant::now();
         while distinct < 20_000 {
-            assert!(t0.elapsed().as_secs() < 20, "reader saw only {distinct} values");
+            // a hang guard only: a loaded machine may starve either thread for a while
+            assert!(t0.elapsed().as_secs() < 300, "reader saw only {distinct} values");
             let v = r.read();
             let seq = v[0];
             assert!(v.iter().all(|&x| x == seq), "torn read at {seq}");

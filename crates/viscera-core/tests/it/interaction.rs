@@ -154,7 +154,11 @@ fn free_running_loop_steps_the_full_model_without_counting_misses() {
     let t0 = std::time::Instant::now();
     lp.start().unwrap();
     lp.set_probe(Some(probe(2e-3, 1.0).position)).unwrap();
-    std::thread::sleep(Duration::from_millis(700));
+    // Wait for three steps however slow the machine is (the deadline only guards against a hang).
+    let deadline = std::time::Instant::now() + Duration::from_secs(120);
+    while lp.stats().steps < 3 && std::time::Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(50));
+    }
     let snap = lp.snapshot();
     let wall = t0.elapsed().as_secs_f64();
     let stats = lp.stats();
