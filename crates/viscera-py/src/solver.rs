@@ -163,8 +163,11 @@ impl PySolver {
 
     /// Static equilibrium under the loads at the state's time, in ``n_steps`` equal load
     /// increments (cut back automatically on failure). ``limit`` picks the elastic response of
-    /// a viscoelastic material: "instantaneous" (default) or "long_term" (g_inf-scaled). Returns
-    /// one dict per converged increment with ``iterations`` and ``residuals`` [N].
+    /// a viscoelastic material: "instantaneous" (default) or "long_term" (g_inf-scaled). The
+    /// state then holds the matching viscoelastic history, so ``quasi_static`` continues from it:
+    /// after "instantaneous" the material creeps as after a step load, after "long_term" it is
+    /// fully relaxed (docs/theory.md). Returns one dict per converged increment with
+    /// ``iterations`` and ``residuals`` [N].
     #[pyo3(name = "static", signature = (model, state, n_steps=10, limit="instantaneous"))]
     fn static_solve<'py>(
         &mut self,
@@ -201,8 +204,9 @@ impl PySolver {
 
     /// Quasi-static analysis in time from the state's time to ``t_end`` [s] with step ``dt``
     /// [s], carrying the viscoelastic history. At t = 0 the loads present at t = 0 are applied
-    /// instantaneously in ``ramp_steps`` increments. Records the displacement of
-    /// ``record_nodes`` (and every node if ``record_fields``) after each step. ``callback(t,
+    /// instantaneously in ``ramp_steps`` increments (not again after ``static``). Records the
+    /// displacement of ``record_nodes`` (and every node if ``record_fields``) after each ramp
+    /// increment and at every t0 + k dt (cut-back sub-steps are not recorded). ``callback(t,
     /// iterations)`` is called after each step; returning False stops (the state stays
     /// consistent, so calling again resumes). Ctrl-C stops the same way and raises
     /// KeyboardInterrupt. Returns a dict: ``time`` (k,), ``iterations`` (k,), ``nodes``,
