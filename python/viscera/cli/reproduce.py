@@ -27,7 +27,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default="results/reproduce", metavar="DIR",
                    help="output directory [path] (default: %(default)s)")
     p.add_argument("--level", type=int, default=None, metavar="N",
-                   help=f"liver phantom refinement level (0: about 4000 nodes, the paper's size; -1: about 1000) "
+                   help=f"liver phantom refinement level (0: 3711 nodes, the paper's size; -1: 930) "
                         f"[dimensionless] (default: {d.level}; -1 with --quick)")
     p.add_argument("--cases", type=int, default=None, metavar="N",
                    help=f"training load cases of the design protocol [count] (default: {d.n_cases})")

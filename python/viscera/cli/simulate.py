@@ -43,7 +43,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--duration", type=float, metavar="S", help="[s] simulated time")
     g.add_argument("--dt", type=float, metavar="S", help="[s] time step")
     g.add_argument("--level", type=int, metavar="N",
-                   help="[integer, -3..3] liver phantom refinement level (0: ~4055 nodes; -1: coarse)")
+                   help="[integer, -1..2] liver phantom refinement level (0: 3711 nodes, the paper's size; -1: 930, coarse; 1, 2 finer)")
     g.add_argument("--element", choices=["tet4anp", "tet4"],
                    help="[-] element: tet4anp (locking-free) or tet4 (plain linear tetrahedron)")
     g.add_argument("--material", metavar="NAME|PATH",

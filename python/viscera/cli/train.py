@@ -23,8 +23,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     g = p.add_argument_group("problem")
     g.add_argument("--level", type=int, default=0, metavar="N",
-                   help="[integer] liver phantom refinement level (0: about 4055 nodes, as in the paper; -1: about "
-                        "1000 nodes, quick) (default: %(default)s)")
+                   help="[integer] liver phantom refinement level (0: 3711 nodes, the paper's size; -1: 930 "
+                        "nodes, quick; 1, 2 finer) (default: %(default)s)")
     g.add_argument("--material", default="liver", metavar="NAME|PATH",
                    help="[-] material preset name or material file (.toml, SI units inside) (default: %(default)s)")
     g.add_argument("--end-fraction", type=float, default=0.1, metavar="F",

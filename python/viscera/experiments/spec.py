@@ -11,7 +11,7 @@ lengths in files are in mm)::
     dt_s = 0.25                     # time step [s]
 
     [mesh]                          # exactly one of phantom / file / box
-    phantom = 0                     # liver phantom refinement level (0: ~4055 nodes; -1: coarse)
+    phantom = 0                     # liver phantom refinement level (0: 3711 nodes; -1: 930, coarse)
     # file = "liver.vtu"            # a mesh file (relative paths: from this file's folder)
     # units = "mm"                  # length unit of that file: mm | cm | m
     # box = { cells = [8, 2, 2], size_mm = [40, 10, 10] }

@@ -104,7 +104,7 @@ class ReproduceConfig:
     2-core machine, see docs/reproduce.md for the measured phase times).
 
     Attributes:
-        level: liver phantom refinement level (0: paper size, about 4000 nodes; -1: about 1000).
+        level: liver phantom refinement level (0: paper size, 3711 nodes; -1: 930).
         n_cases: training load cases (snapshots: ``n_cases x n_increments``), >= 1.
         validation_cases: held-out cases the stiffness is chosen on (and validated on), >= 1.
         n_increments: load increments per case (one snapshot each), >= 1.

@@ -50,7 +50,7 @@ class BuildConfig:
     """Settings of :func:`build_reduced_model` (SI units).
 
     Attributes:
-        level: liver phantom refinement level (0: about 4055 nodes, the paper's size; -1 for tests).
+        level: liver phantom refinement level (0: 3711 nodes, the paper's size; -1 for tests).
         n_cases: training load cases (default 24), ``>= 1``.
         n_increments: load increments per case (each one snapshot; default 5).
         n_modes: modes kept (default 8, the paper's); ``None`` to use ``energy``.

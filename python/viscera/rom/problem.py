@@ -173,7 +173,7 @@ class OrganProblem:
     @classmethod
     def default_liver(cls, level: int = 0, end_fraction: float = 0.1, material: str = "liver") -> OrganProblem:
         """The founding paper's problem: the liver phantom (``viscera.meshing.liver_phantom``;
-        level 0 has about 4055 nodes, level -1 about 1000 for tests) with the nodes within
+        level 0 has 3711 nodes, level -1 930 for tests) with the nodes within
         ``end_fraction`` of its length at both ends of its long axis fixed in all directions.
 
         ``material`` is a preset name or a material file path (``viscera.materials.resolve``).
