@@ -3,12 +3,13 @@
 A RealtimeLoop at 1 kHz over the small reduced block of tests/realtime_model.py serves UDP on
 127.0.0.1; a ``viscera.haptics.HapticClient`` sends poses at 1 kHz for 3 s (pressing in, then
 holding) and times every reply. Reports the median over 3 runs of: round-trip latency median,
-p99, p99.9, max, loss and the client's achieved send rate. Table to stdout, JSON to
-benchmarks/results/haptics_latency.json.
+p99, p99.9, max, loss and the client's achieved send rate. Table to stdout, JSON to ``--out``
+(default benchmarks/results/haptics_latency.json).
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import pathlib
@@ -27,6 +28,10 @@ KEYS = ("rtt_median_s", "rtt_p99_s", "rtt_p999_s", "rtt_max_s", "loss", "lost", 
 
 
 def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=pathlib.Path, default=OUT, metavar="PATH",
+                    help="results JSON [path] (default: benchmarks/results/haptics_latency.json)")
+    out: pathlib.Path = ap.parse_args().out
     runtime = build_runtime()
     runs = []
     with RealtimeLoop(runtime, rate_hz=1000.0, udp_bind="127.0.0.1:0", log_overruns=False) as loop:
@@ -45,8 +50,8 @@ def main() -> None:
     print(f"server counters: {udp}")
     print(f"loop: {loop_stats['rate_hz']:.1f} Hz, {loop_stats['deadline_misses']} misses, SCHED_FIFO {loop_stats['realtime_priority']}; "
           f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
-    OUT.parent.mkdir(parents=True, exist_ok=True)
-    OUT.write_text(json.dumps({"runs": runs, "median_of_3": med, "server": udp, "loop": loop_stats,
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"runs": runs, "median_of_3": med, "server": udp, "loop": loop_stats,
                                "load_avg": os.getloadavg()}, indent=2))
 
 

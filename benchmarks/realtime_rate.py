@@ -8,7 +8,8 @@ Karhunen-Loeve modes of training solves around the top of the liver, creep table
 Measures, with a 6 mm probe pressed 3 mm into the top of the liver: achieved rate, step-time
 median and 99.9th percentile and deadline misses at 1 kHz (median of 3 runs of 2 s), then the
 highest rate of 1, 2, 5, 10, 20, 50 kHz that the loop holds (rate within 2% of the target and
-fewer than 1% misses over 1.5 s). Table to stdout, JSON to benchmarks/results/realtime_rate.json.
+fewer than 1% misses over 1.5 s). Table to stdout, JSON to ``--out`` (default
+benchmarks/results/realtime_rate.json).
 
 Full-model rows: ``FullRuntime`` on ``OrganProblem.default_liver(level)`` for level -1 (coarse,
 about 1000 nodes) and 0 (default, 3711 nodes): the liver law with the paper's Prony series
@@ -108,14 +109,17 @@ def main() -> None:
     ap.add_argument("--model", type=pathlib.Path, default=None,
                     help="reduced model file (.vrom) [path] (default: the cached default reduced liver)")
     ap.add_argument("--full", action="store_true", help="run only the full-model rows")
+    ap.add_argument("--out", type=pathlib.Path, default=OUT, metavar="PATH",
+                    help="results JSON [path] (default: benchmarks/results/realtime_rate.json)")
     args = ap.parse_args()
+    out: pathlib.Path = args.out
     full_rows = [full_rate(-1, 4.0), full_rate(0, 8.0), full_rate(0, 8.0, max_dt=1.0)]
     if args.full:
         print_full(full_rows)
-        OUT.parent.mkdir(parents=True, exist_ok=True)
-        old = json.loads(OUT.read_text()) if OUT.exists() else {}
+        out.parent.mkdir(parents=True, exist_ok=True)
+        old = json.loads(out.read_text()) if out.exists() else {}
         old["full_model"] = full_rows
-        OUT.write_text(json.dumps(old, indent=2))
+        out.write_text(json.dumps(old, indent=2))
         return
     t0 = time.perf_counter()
     runtime, kind = liver_runtime(args.model)
@@ -159,8 +163,8 @@ def main() -> None:
               f"{r['deadline_misses']:>8d} {r['steps']:>8d} {r['held']}")
     print(f"max rate held: {best} Hz (load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)")
     print_full(full_rows)
-    OUT.parent.mkdir(parents=True, exist_ok=True)
-    OUT.write_text(json.dumps(result, indent=2))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2))
 
 
 if __name__ == "__main__":

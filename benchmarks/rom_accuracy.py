@@ -32,7 +32,8 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--level", type=int, default=0)
     ap.add_argument("--modes", type=int, nargs="+", default=[8, 16, 32])
-    ap.add_argument("--out", default="benchmarks/results/rom_accuracy.json")
+    ap.add_argument("--out", default="benchmarks/results/rom_accuracy.json", metavar="PATH",
+                    help="results JSON [path] (default: benchmarks/results/rom_accuracy.json)")
     args = ap.parse_args()
     problem = OrganProblem.default_liver(args.level)
     rows = []
