@@ -48,6 +48,24 @@ def test_extension_is_inside_the_package():
     assert pathlib.Path(_core.__file__).parent == pathlib.Path(viscera.__file__).parent
 
 
+def test_shipped_phantoms_are_package_data_tracked_by_git():
+    """The phantom levels live inside the package (maturin puts everything under python/viscera
+    into the wheel), and every file the manifest names is committed."""
+    import importlib.resources
+    import json
+    import subprocess
+
+    folder = importlib.resources.files("viscera.meshing") / "phantoms"
+    manifest = json.loads((folder / "manifest.json").read_text())
+    names = ["manifest.json"] + [e["file"] for e in manifest["levels"].values()]
+    for name in names:
+        assert (folder / name).is_file(), name
+    tracked = subprocess.run(["git", "ls-files", "python/viscera/meshing/phantoms"], cwd=ROOT,
+                             capture_output=True, text=True, check=False)
+    if tracked.returncode == 0 and tracked.stdout:  # inside a git checkout
+        assert sorted(pathlib.Path(p).name for p in tracked.stdout.split()) == sorted(names)
+
+
 def test_all_is_explicit_and_importable():
     for name in viscera.__all__:
         assert hasattr(viscera, name), name

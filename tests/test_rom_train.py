@@ -47,6 +47,13 @@ def serial(problem, tmp_path_factory) -> SnapshotStore:
     return store
 
 
+def _same_to_round_off(a: np.ndarray, b: np.ndarray) -> None:
+    """Snapshots solved by single-threaded Dask workers against the serial run in this process: the
+    same solves, equal up to the summation order a different thread count may give."""
+    assert a.shape == b.shape
+    np.testing.assert_allclose(a, b, rtol=0, atol=1e-10 * np.abs(b).max())
+
+
 def test_dask_cluster_computes_the_serial_snapshots(cluster, problem, serial, tmp_path):
     client, address = cluster
     store = SnapshotStore.create(tmp_path / "d.zarr", problem, serial.cases, n_increments=N_INC)
@@ -75,7 +82,7 @@ def test_unsolvable_cases_are_recorded_with_their_reason_and_excluded(cluster, p
     assert summary.done == 2 and list(summary.failed) == [1]
     assert list(store.failed()) == [1] and "NotConvergedError" in store.failed()[1]
     assert store.completed() == [0, 2] and store.pending() == []
-    assert np.array_equal(store.snapshot_matrix(), serial.snapshot_matrix([0, 2]))
+    _same_to_round_off(store.snapshot_matrix(), serial.snapshot_matrix([0, 2]))
     # a rerun leaves the failed case alone
     assert train(store, scheduler=address, progress=False).skipped == 3
 
@@ -99,7 +106,7 @@ def test_default_local_cluster_runs_the_pending_cases(problem, serial, tmp_path)
     summary = train(store, n_workers=2, progress=False)
     # one case pending: the local cluster is sized to it
     assert (summary.done, summary.skipped, summary.scheduler, summary.n_workers) == (1, 1, "local", 1)
-    assert np.array_equal(store.snapshot_matrix(), serial.snapshot_matrix([0, 1]))
+    _same_to_round_off(store.snapshot_matrix(), serial.snapshot_matrix([0, 1]))
 
 
 def test_cli_trains_resumes_and_refuses_another_design(monkeypatch, problem, tmp_path, capsys):
