@@ -170,7 +170,7 @@ def build(spec: ExperimentSpec, mesh: MeshData | None = None) -> Setup:
         )
     direction = np.asarray(spec.load.direction, dtype=np.float64)
 
-    # A probe tip: the boundary triangles whose centroid lies within the radius (PAPER.md: a
+    # A probe tip: the boundary triangles whose centroid lies within the radius (docs/paper.md: a
     # single-node load is mesh-dependent; a patch converges under refinement).
     faces, area = None, 0.0
     loaded = np.array([node], dtype=np.int64)

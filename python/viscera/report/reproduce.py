@@ -66,7 +66,7 @@ SCHEMA = "viscera.reproduce/1"
 TABLE_KEYS = ("rel_l2_pct", "max_nodal_error_mm", "max_displacement_mm", "loaded_node_mm", "time_per_solve_s",
               "rate_hz", "validation_l2_pct")
 
-#: The paper's numbers, restated for the phenomena table (PAPER.md).
+#: The paper's numbers, restated for the phenomena table (docs/paper.md).
 PAPER = {
     "eigenvalues": (8e5, 352.0, 0.21),
     "l2_initial_pct": 22.0,
@@ -392,7 +392,7 @@ def assess_phenomena(r: dict[str, Any]) -> list[dict[str, Any]]:
         rl = c.get("ratio_loaded_full")
         if rl is not None:
             add("creep_nonlinear", f"At the paper's {c.get('force_n', 1):g} N the nonlinear material creeps less",
-                "PAPER.md caution: about 1.6 on a locked mesh, below 1/g_inf = 2.89",
+                "docs/paper.md caution: about 1.6 on a locked mesh, below 1/g_inf = 2.89",
                 f"{c.get('force_n', 1):g} N: {rl:.3g}; {small['force_n']:g} N: {rs:.3g}", bool(rl < rs),
                 "ratio at the paper's force < ratio at the small force")
     nodes = c.get("nodes", [])

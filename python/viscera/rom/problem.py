@@ -44,7 +44,7 @@ class OrganProblem:
         material: the constitutive law; its Prony series is used only by
             ``model(viscoelastic=True)`` (training solves the elastic law).
         fixed: nodes fixed in x, y and z (sorted, unique, int64).
-        element: ``"tet4"`` or ``"tet4anp"`` (locking-free; the default, see PAPER.md's caution
+        element: ``"tet4"`` or ``"tet4anp"`` (locking-free; the default, see docs/paper.md's caution
             about volumetric locking).
 
     Equality is identity (arrays have no single truth value); compare :meth:`fingerprint` s.
