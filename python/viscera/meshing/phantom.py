@@ -1,4 +1,4 @@
-"""The built-in liver phantom: an analytic liver-shaped solid meshed by netgen, deterministically.
+"""The built-in liver phantom: an analytic liver-shaped solid meshed by netgen once and shipped as data.
 
 Shape
 -----
