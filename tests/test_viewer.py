@@ -17,7 +17,7 @@ import pytest
 from viewer_support import TOP_CENTRE, box_model
 from viscera.viewer.colormap import DisplacementColors, colormap_rgb, nice_ceiling
 from viscera.viewer.picking import pick, ray_triangle_distances, vertex_normals
-from viscera.viewer.probe import ForceHold, depth_from_drag, place
+from viscera.viewer.probe import ForceHold, depth_from_drag, place, push_stiffness
 from viscera.viewer.sources import SurfaceGeometry
 from viscera.viewer.timing import RollingHistory, Ticker
 
@@ -35,13 +35,30 @@ def test_nice_ceiling_rejects_non_positive():
         nice_ceiling(0.0)
 
 
-def test_colour_range_only_expands_until_reset():
+def test_colour_range_follows_the_field_up_at_once_and_down_smoothly():
+    c = DisplacementColors(n_bands=10, initial_max_mm=1.0, decay_s=1.0)
+    assert not c.follow([0.2, 0.9], dt_s=0.03) and c.vmax_mm == 1.0
+    assert c.follow([3.1], dt_s=0.03) and c.vmax_mm == 5.0  # up at once
+    assert not c.follow([0.1], dt_s=0.03) and c.vmax_mm == 5.0  # not every frame
+    for _ in range(300):  # 9 s at a tenth of the deep push: the range comes down to that
+        c.follow([0.3], dt_s=0.03)
+    assert c.vmax_mm == 0.5
+    c.lock()
+    assert not c.follow([40.0], dt_s=0.03) and not c.expand([40.0]) and c.vmax_mm == 0.5
+    c.lock(False)
+    assert c.follow([40.0], dt_s=0.03) and c.vmax_mm == 50.0
+    for _ in range(2000):  # at rest the range stops at its floor, it does not show round-off
+        c.follow([0.0], dt_s=0.03)
+    assert c.vmax_mm == pytest.approx(0.1)
+    c.reset()
+    assert c.vmax_mm == 1.0
+
+
+def test_expand_only_grows_the_range():
     c = DisplacementColors(n_bands=10, initial_max_mm=1.0)
     assert not c.expand([0.2, 0.9])
     assert c.expand([3.1]) and c.vmax_mm == 5.0
-    assert not c.expand([0.1]) and c.vmax_mm == 5.0  # never shrinks on its own
-    c.reset()
-    assert c.vmax_mm == 1.0
+    assert not c.expand([0.1]) and c.vmax_mm == 5.0
 
 
 def test_bands_split_the_range_evenly_and_clip():
@@ -192,17 +209,77 @@ def test_probe_touches_at_zero_depth_and_pushes_along_the_inverse_normal():
         place([0, 0, 0], [0, 0, 0], 0.1, 0.0, 0)
 
 
-def test_force_hold_converges_on_a_spring_and_sinks_as_the_spring_creeps():
+def test_force_hold_converges_monotonically_on_a_spring_and_sinks_as_the_spring_creeps():
     k = 100.0  # N/m
     depth = 0.01
-    hold = ForceHold(target_n=k * depth, depth=depth)
-    for _ in range(40):
-        depth = hold.step(depth, k * depth)
-    assert k * depth == pytest.approx(1.0, rel=1e-6)
-    k_relaxed = 50.0  # the tissue has crept: half as stiff
+    hold = ForceHold(target_n=0.5, stiffness_n_per_m=k)
+    forces = []
     for _ in range(60):
+        depth = hold.step(depth, k * depth)
+        forces.append(k * depth)
+    assert forces[-1] == pytest.approx(0.5, rel=1e-6)
+    assert np.all(np.diff(forces) <= 1e-12)  # from above, never past the target
+    k_relaxed = 40.0  # the tissue has crept: the secant stiffness fell to 40 %
+    forces = []
+    for _ in range(200):
         depth = hold.step(depth, k_relaxed * depth)
-    assert depth == pytest.approx(0.02, rel=1e-3) and k_relaxed * depth == pytest.approx(1.0, rel=1e-3)
+        forces.append(k_relaxed * depth)
+    assert depth == pytest.approx(0.5 / k_relaxed, rel=1e-6)
+    assert np.all(np.diff(forces) >= -1e-12)  # climbs back to the target without overshoot
+
+
+def monotone_within(f: np.ndarray, tol: float) -> bool:
+    """Whether ``f`` only rises or only falls, allowing back-steps of at most ``tol``."""
+    rise = np.maximum.accumulate(f) - f  # how far below its running maximum
+    fall = f - np.minimum.accumulate(f)  # how far above its running minimum
+    return bool(rise.max() <= tol or fall.max() <= tol)
+
+
+def test_force_hold_is_monotone_on_a_creeping_stiffening_tissue_where_a_secant_controller_rings():
+    """A probe on a tissue that stiffens (F grows as d^2: tangent = 2 x secant) and creeps (two
+    Maxwell branches with liver's times, 0.58 s and 6.9 s, relaxing to 30 % of the instantaneous
+    stiffness), read once per 30 Hz frame. The hold on the push's stiffness brings the force back
+    to the target monotonically; the earlier controller on the secant compliance ``d / F`` (gain
+    0.5) sees its loop gain grow to 0.5 x 2 / 0.3 = 3.3 as the tissue creeps and oscillates."""
+    a, d0, dt = 2e4, 0.005, 1.0 / 30.0  # N/m^2, m, s
+    w_inf, branches = 0.3, ((0.5, 0.58), (0.2, 6.9))  # (weight, tau [s])
+    target = a * d0 * d0  # 0.5 N at the release, before any creep
+
+    def run(step, seconds: float = 8.0) -> np.ndarray:
+        d, q = d0, [d0 * d0 for _ in branches]  # at release: pushed quickly, nothing relaxed yet
+        out = []
+        for _ in range(int(seconds / dt)):
+            e = d * d
+            f = a * (w_inf * e + sum(w * (e - qi) for (w, _), qi in zip(branches, q)))
+            out.append(f)
+            d = step(d, f)
+            e = d * d  # the Maxwell branches relax towards the new strain measure over the frame
+            q = [e + (qi - e) * np.exp(-dt / tau) for (_, tau), qi in zip(branches, q)]
+        return np.array(out)
+
+    depths = np.linspace(0.5 * d0, d0, 8)  # the push, fast next to the creep: instantaneous
+    hold = ForceHold(target, push_stiffness(depths, a * depths**2, d0, target))
+    f = run(hold.step)
+    assert f[-1] == pytest.approx(target, rel=0.02)
+    settled = f[int(1.0 / dt):]  # after the first second (the dip as the tissue starts to creep)
+    assert monotone_within(settled, 0.002 * target)
+    assert (np.diff(np.sign(settled - target)) != 0).sum() <= 1
+
+    def secant(d: float, force: float) -> float:
+        return d + float(np.clip(0.5 * d / force * (target - force), -5e-4, 5e-4))
+
+    g = run(secant)[int(1.0 / dt):]
+    assert not monotone_within(g, 0.05 * target)
+    assert (np.diff(np.sign(g - target)) != 0).sum() > 5  # keeps crossing the target
+
+
+def test_push_stiffness_is_the_tangent_and_never_below_the_secant():
+    d = np.linspace(0.001, 0.004, 10)
+    assert push_stiffness(d, 3.0 * d - 0.002, 0.004, 0.010) == pytest.approx(3.0)
+    assert push_stiffness([], [], 0.004, 0.4) == pytest.approx(100.0)  # a click: only the end point
+    assert push_stiffness(d, np.full_like(d, 0.4), 0.004, 0.4) == pytest.approx(100.0)  # flat: secant
+    with pytest.raises(ValueError, match="positive"):
+        push_stiffness(d, d, 0.0, 1.0)
 
 
 # ----------------------------------------------------------------------------- surface bookkeeping
@@ -326,7 +403,7 @@ def click_top(app, depth_mm: float) -> None:
 def settled_push(app, depth: float) -> tuple[np.ndarray, float]:
     """Waits until the probe is at ``depth`` and the loop answers it with a force; returns the
     force on the probe (3,) [N] and the loaded node's |u| [m] of that moment."""
-    assert wait_for(lambda: app._settled >= 3 and app.readout().depth == pytest.approx(depth)
+    assert wait_for(lambda: app.probe.settled >= 3 and app.readout().depth == pytest.approx(depth)
                     and app.readout().force > 1e-3), "the push never reached the loop"
     return np.asarray(app._scenario.loop.snapshot()["probe_force"]), app.readout().node_displacement
 

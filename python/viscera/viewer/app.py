@@ -1,5 +1,11 @@
 """The browser viewer: a viser server that shows a running physics loop and lets the mouse push it.
 
+This module puts the parts together; each concern has its own module: the panel's layout and
+texts (:mod:`~viscera.viewer.panel`), the probe's handling (:mod:`~viscera.viewer.interaction`),
+the scene and camera (:mod:`~viscera.viewer.scene`), colouring (:mod:`~viscera.viewer.colormap`,
+:mod:`~viscera.viewer.indicator`), the plots (:mod:`~viscera.viewer.plots`) and model switching
+(:mod:`~viscera.viewer.switching`).
+
 Threads:
 
 * the physics loop steps at haptic rate on its own thread (inside ``RealtimeLoop``);
@@ -9,8 +15,9 @@ Threads:
 * viser's event loop and thread pool run the mouse and GUI callbacks, which pick on the latest
   deformed surface and move the probe.
 
-Units: everything held here is SI; the scene is drawn in millimetres (``MM`` per metre) because
-that is what the user reads, and converted back at every callback.
+When the last browser disconnects the probe is lifted (a hold must not keep pushing an organ
+nobody watches). Units: everything held here is SI; the scene is drawn in millimetres (``MM`` per
+metre) because that is what the user reads, and converted back at every callback.
 """
 
 from __future__ import annotations
@@ -23,34 +30,31 @@ from typing import Any
 
 import numpy as np
 import viser
-import viser.uplot
 from numpy.typing import NDArray
 
-from viscera.viewer.colormap import DisplacementColors
-from viscera.viewer.picking import Hit, pick, vertex_normals
-from viscera.viewer.probe import ForceHold, ProbePlacement, depth_from_drag, place
+from viscera.viewer.colormap import DisplacementColors, ErrorColors
+from viscera.viewer.indicator import NOT_AVAILABLE, ErrorReading, badge_html, read_error
+from viscera.viewer.interaction import ProbeControl
+from viscera.viewer.panel import COLOUR_BY, build_panel, hint_markdown, probe_markdown, stats_markdown
+from viscera.viewer.picking import Hit, vertex_normals
+from viscera.viewer.plots import PLOT_HZ
+from viscera.viewer.scene import MM, OrganScene
 from viscera.viewer.sources import Catalog, Scenario
-from viscera.viewer.timing import RollingHistory, Ticker
+from viscera.viewer.switching import ModelSwitcher
+from viscera.viewer.timing import Ticker
 
-#: scene units (mm) per metre
-MM = 1000.0
-#: how the probe is held after the mouse is released
-HOLD_MODES = ("force", "position")
-#: plots are refreshed at this rate [Hz] (less often than the surface: they are for reading)
-PLOT_HZ = 10.0
 #: loop statistics are read at this rate [Hz]
 STATS_HZ = 4.0
-#: fastest probe motion the viewer commands [m/s]; per frame it also moves at most half the
-#: probe's radius, so a penalty contact cannot jump past surface nodes (tunnelling)
-PROBE_SPEED = 0.1
 
 
 @dataclass(frozen=True)
 class Readout:
     """What the viewer last displayed (SI): loop ``time`` [s], probe ``force`` magnitude [N], the
     loaded node's ``node_displacement`` [m], the largest surface displacement ``max_displacement``
-    [m], push ``depth`` [m] (``None`` without a probe), the force being held ``hold_force`` [N]
-    (``None`` unless a force hold runs), and the loop's ``stats()``."""
+    [m], the probe's ``depth`` [m] where it is now (``None`` without a probe) and
+    ``target_depth`` [m] where it is going, the surface nodes in ``contacts``, the force being held
+    ``hold_force`` [N] (``None`` unless a force hold runs), the model's ``error_estimate`` and
+    ``error_flag`` (``None`` when the model reports none), and the loop's ``stats()``."""
 
     time: float
     force: float
@@ -59,6 +63,10 @@ class Readout:
     depth: float | None
     hold_force: float | None
     stats: dict[str, Any]
+    target_depth: float | None = None
+    contacts: int = 0
+    error_estimate: float | None = None
+    error_flag: bool | None = None
 
 
 class ViewerApp:
@@ -84,43 +92,25 @@ class ViewerApp:
         n_bands: int = 12,
         history_s: float = 10.0,
     ):
-        kinds, presets = catalog.available(catalog.kinds), catalog.available(catalog.presets)
-        if not kinds or not presets:
-            raise ValueError("the catalog offers no model that can be opened: "
-                             + "; ".join(w for w in [*catalog.kinds.values(), *catalog.presets.values()] if w))
+        self.models = ModelSwitcher(catalog, kind, preset)
         self.catalog = catalog
-        self._kind = kind or kinds[0]
-        self._preset = preset or presets[0]
-        for name, options, what in ((self._kind, kinds, "model kind"), (self._preset, presets, "material preset")):
-            if name not in options:
-                raise ValueError(f"{what} {name!r} is not available; available: {', '.join(options)}")
         self.host, self._port, self.gui_hz = host, port, float(gui_hz)
-        self.max_depth, self.push_depth = float(max_depth), float(push_depth)
+        self.max_depth, self.push_depth, self.history_s = float(max_depth), float(push_depth), float(history_s)
         self.colors = DisplacementColors(n_bands=n_bands)
-        self.history = RollingHistory(2, window_s=history_s)
+        self.error_colors = ErrorColors(n_bands=n_bands)
         self._lock = threading.RLock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.server: viser.ViserServer | None = None
-        self._scenario: Scenario | None = None
-        self._placement: ProbePlacement | None = None
-        self._probe_radius = 0.006
-        self._hold: ForceHold | None = None
-        self._hold_pending = False
-        self._commanded: NDArray[np.float64] | None = None  # the probe centre last sent to the loop [m]
-        self._commanded_anchor: NDArray[np.float64] | None = None  # the anchor it was started from
-        self._last_frame = 0.0
-        self._settled = 0  # frames since the commanded probe reached its target
-        self._dragging = False
-        self._drag_start_mm: NDArray[np.float64] | None = None
-        self._positions: NDArray[np.float64] | None = None
-        self._normals: NDArray[np.float64] | None = None
-        self._last_drawn: NDArray[np.float64] | None = None
-        self._last_bands: NDArray[np.int64] | None = None
-        self._band_handles: list[Any] = []
+        self._gui: dict[str, Any] = {}
+        self.probe = ProbeControl(self._gui, self._lock, self.max_depth, radius=0.006)
+        self.scene: OrganScene | None = None
+        self.plots: Any = None
         self._readout: Readout | None = None
         self._stats: dict[str, Any] = {}
         self._haptic: str | None = None  # the current loop's haptic UDP address
+        self._colorbar_key: tuple[Any, ...] | None = None
+        self._last_frame = 0.0
         self.frames = 0
         """Number of viewer frames drawn so far."""
 
@@ -140,6 +130,18 @@ class ViewerApp:
             raise RuntimeError("the viewer is not running; call start() first")
         return f"http://{self.host}:{self.server.get_port()}"
 
+    @property
+    def _scenario(self) -> Scenario | None:
+        return self.models.scenario
+
+    @property
+    def _kind(self) -> str:
+        return self.models.kind
+
+    @property
+    def _preset(self) -> str:
+        return self.models.preset
+
     def start(self) -> None:
         """Opens the first scenario, starts its loop, the web server and the update thread."""
         if self.server is not None:
@@ -147,9 +149,11 @@ class ViewerApp:
         self.server = viser.ViserServer(host=self.host, port=self._port, label="Viscera", verbose=False)
         self.server.scene.set_up_direction("+z")
         self.server.gui.configure_theme(control_width="large", dark_mode=False, show_logo=False)
+        self.scene = OrganScene(self.server, self.colors.n_bands)
         self._build_gui()
-        self._open(self._kind, self._preset)
-        self.server.scene.on_click()(self._on_click)
+        self._open(self.models.kind, self.models.preset)
+        self.server.scene.on_click()(self.probe.on_click)
+        self.server.on_client_disconnect(self._on_disconnect)
         self._stop.clear()
         self._thread = threading.Thread(target=self._update_thread, name="viscera-viewer", daemon=True)
         self._thread.start()
@@ -161,9 +165,7 @@ class ViewerApp:
             self._thread.join(timeout=5.0)
             self._thread = None
         with self._lock:
-            self._close_scenario()
-            if self.catalog.close is not None:
-                self.catalog.close()
+            self.models.close()
         if self.server is not None:
             self.server.stop()
             self.server = None
@@ -175,339 +177,91 @@ class ViewerApp:
     # ---------------------------------------------------------------- scenarios
 
     def _open(self, kind: str, preset: str) -> None:
-        """Replaces the current scenario by ``catalog.open(kind, preset)`` and starts its loop from
-        rest (a loop the catalog kept from an earlier visit is reset first)."""
-        scenario = self.catalog.open(kind, preset)
+        """Shows ``(kind, preset)``: its loop from rest, its surface, a fresh panel state."""
+        assert self.scene is not None
         with self._lock:
-            self._close_scenario()
-            self._scenario, self._kind, self._preset = scenario, kind, preset
-            loop = scenario.loop
-            loop.set_probe(None)
-            loop.reset()
-            loop.set_probe_radius(self._probe_radius)
-            loop.set_force_scale(float(self._gui["force_scale"].value))
-            loop.start()
-            haptic = getattr(loop, "udp_address", None)
+            scenario = self.models.open(kind, preset, probe_radius=self.probe.radius,
+                                        force_scale=float(self._gui["force_scale"].value))
+            haptic = getattr(scenario.loop, "udp_address", None)
             self._gui["force_scale"].disabled = haptic is None
             self._haptic = haptic
             self._stats = {}
-            self._positions = scenario.geometry.reference.copy()
-            self._normals = vertex_normals(self._positions, scenario.geometry.triangles)
-            self._placement, self._hold, self._hold_pending, self._dragging = None, None, False, False
-            self._commanded = self._commanded_anchor = None
+            g = scenario.geometry
+            positions = g.reference.copy()
+            self.probe.attach(scenario.loop, positions, vertex_normals(positions, g.triangles), g.triangles)
             self.colors.reset()
-            self.history.clear()
-            self._build_scene(scenario)
+            self.plots.clear()
+            self._colorbar_key = None
+            self.scene.build(g, self.colors, self.probe.radius, self.probe.on_drag)
+            self.scene.draw(g.reference, g.triangles, np.zeros(len(g.triangles), np.int64), self.colors.band_colors)
             self._gui["title"].content = f"**Viscera** · {scenario.label} · material `{scenario.material}`"
+            self._gui["hint"].content = hint_markdown(len(g.trained) > 0)
 
-    def _close_scenario(self) -> None:
-        if self._scenario is None:
-            return
-        scenario, self._scenario = self._scenario, None
+    def _switch(self, kind: str, preset: str, client: viser.ClientHandle | None) -> None:
         try:
-            scenario.loop.stop()
-        finally:
-            if scenario.close is not None:
-                scenario.close()
-
-    # ---------------------------------------------------------------- scene
-
-    def _build_scene(self, scenario: Scenario) -> None:
-        """(Re)creates the organ's band meshes, the fixed-node markers, the probe and the camera."""
-        assert self.server is not None
-        scene = self.server.scene
-        for h in self._band_handles:
-            h.remove()
-        self._band_handles = []
-        g = scenario.geometry
-        x_mm = g.reference * MM
-        for b in range(self.colors.n_bands):
-            h = scene.add_mesh_simple(
-                f"/organ/band_{b:02d}", vertices=x_mm[:3], faces=np.array([[0, 1, 2]]),
-                # flat: each band is its own mesh, so smooth normals would break at band edges
-                color=tuple(int(c) for c in self.colors.band_colors[b]), side="double", visible=False,
-                flat_shading=True,
-                cast_shadow=False, receive_shadow=False,
-            )
-            h.on_drag("left")(self._on_drag)
-            self._band_handles.append(h)
-        self._last_drawn, self._last_bands = None, None
-        size_mm = g.size * MM
-        if len(g.fixed):
-            scene.add_point_cloud("/fixed", points=(g.fixed * MM).astype(np.float32), colors=(220, 40, 40),
-                                  point_size=max(0.004 * size_mm, 0.5), point_shape="circle")
-        else:
-            scene.add_point_cloud("/fixed", points=np.zeros((1, 3), np.float32), colors=(220, 40, 40),
-                                  point_size=0.1, visible=False)
-        if len(g.trained):
-            scene.add_point_cloud("/trained", points=(g.trained * MM).astype(np.float32), colors=(255, 255, 255),
-                                  point_size=max(0.003 * size_mm, 0.4), point_shape="circle")
-        else:
-            scene.add_point_cloud("/trained", points=np.zeros((1, 3), np.float32), colors=(255, 255, 255),
-                                  point_size=0.1, visible=False)
-        self._probe = scene.add_icosphere("/probe", radius=self._probe_radius * MM, color=(240, 240, 245),
-                                          subdivisions=3, visible=False, cast_shadow=False)
-        centre = 0.5 * (g.reference.min(axis=0) + g.reference.max(axis=0)) * MM
-        cam = self.server.initial_camera
-        cam.look_at = tuple(centre)
-        cam.position = tuple(centre + np.array([0.2, -0.75, 0.55]) * size_mm)
-        cam.near, cam.far = max(size_mm * 1e-3, 0.1), size_mm * 50.0
-        for client in self.server.get_clients().values():
-            client.camera.look_at = tuple(centre)
-            client.camera.position = tuple(centre + np.array([0.2, -0.75, 0.55]) * size_mm)
-        self._draw(g.reference, np.zeros(len(g.reference)))
-
-    def _draw(self, x: NDArray[np.float64], u_mm: NDArray[np.float64]) -> None:
-        """Sends the surface at positions ``x`` [m] coloured by nodal |u| ``u_mm`` [mm]: one mesh per
-        colour band, each with only the vertices its triangles use."""
-        assert self._scenario is not None and self.server is not None
-        tri = self._scenario.geometry.triangles
-        face_bands = self.colors.bands(u_mm[tri].mean(axis=1))
-        moved = self._last_drawn is None or float(np.max(np.abs(x - self._last_drawn))) > 1e-7
-        if not moved and self._last_bands is not None and np.array_equal(face_bands, self._last_bands):
-            return
-        x_mm = (x * MM).astype(np.float32)
-        with self.server.atomic():
-            for b, h in enumerate(self._band_handles):
-                faces = tri[face_bands == b]
-                if len(faces) == 0:
-                    if h.visible:
-                        h.visible = False
-                    continue
-                nodes, local = np.unique(faces, return_inverse=True)
-                h.vertices = x_mm[nodes]
-                h.faces = local.reshape(-1, 3).astype(np.uint32)
-                if not h.visible:
-                    h.visible = True
-        self._last_drawn, self._last_bands = x.copy(), face_bands
+            self._open(kind, preset)
+        except Exception as e:  # noqa: BLE001 - shown to the user; the old scenario keeps running
+            if client is not None:
+                client.add_notification("Cannot open that model", str(e), color="red", auto_close_seconds=8.0)
+            self._gui["preset"].value, self._gui["kind"].value = self._preset, self._kind
 
     # ---------------------------------------------------------------- GUI
 
     def _build_gui(self) -> None:
         assert self.server is not None
-        gui = self.server.gui
-        c = self.catalog
-        g: dict[str, Any] = {}
-        g["title"] = gui.add_markdown("**Viscera**")
-        # the loop's rate and the colour scale first: they must be on screen without scrolling
-        g["stats"] = gui.add_markdown("Loop: starting")
-        g["help"] = gui.add_markdown(
-            "Press on the organ and drag to push (further is deeper). On release the probe holds "
-            "its force (creep) or its position (relaxation). Red dots: the fixed ends; white dots "
-            "(where shown): the region the reduced model was trained on; push there, elsewhere "
-            "its error is large.")
-        g["colorbar"] = gui.add_html(self.colors.colorbar_html())
-        with gui.add_folder("Probe"):
-            g["probe_text"] = gui.add_markdown(self._probe_markdown(None, 0.0, 0.0))
-            g["depth"] = gui.add_slider("Push depth [mm]", 0.0, self.max_depth * MM, 0.1, self.push_depth * MM,
-                                        hint="How far the probe is pushed in along the inverse surface normal.")
-            g["radius"] = gui.add_slider("Probe radius [mm]", 1.0, 20.0, 0.5, self._probe_radius * MM)
-            g["hold"] = gui.add_dropdown("Hold after release", HOLD_MODES, initial_value=HOLD_MODES[0],
-                                         hint="force: keep the force of the release (the tissue creeps); "
-                                              "position: keep the probe still (the force relaxes).")
-            g["lift"] = gui.add_button("Lift probe")
-        with gui.add_folder("Model"):
-            kinds = list(c.kinds)
-            kind_reasons = [w for w in c.kinds.values() if w]
-            g["kind"] = gui.add_dropdown("Model", kinds, initial_value=self._kind,
-                                         disabled=len(c.available(c.kinds)) < 2,
-                                         hint=" ".join(kind_reasons) or "Reduced (real-time) or full model.")
-            presets = c.available(c.presets)
-            missing = [f"{k}: {w}" for k, w in c.presets.items() if w]
-            g["preset"] = gui.add_dropdown("Material", presets, initial_value=self._preset,
-                                           disabled=len(presets) < 2,
-                                           hint="Presets with a reduced model. " + " ".join(missing))
-            if missing:
-                g["missing"] = gui.add_markdown("Other presets: " + "; ".join(missing))
-            g["force_scale"] = gui.add_slider("Haptic force scale [x]", 0.1, 5.0, 0.1, 1.0, disabled=True,
-                                              hint="Factor on the force sent to a haptic device over UDP "
-                                                   "(serve --udp); the physics and the readout are unaffected.")
-            g["reset"] = gui.add_button("Reset")
-        series_t = viser.uplot.Series(label="t [s]")
-        empty = (np.zeros(1), np.zeros(1))
-        g["force_plot"] = gui.add_uplot(
-            empty, (series_t, viser.uplot.Series(label="|F| [N]", stroke="#d62728", width=2)),
-            title="Probe force [N]", scales={"x": viser.uplot.Scale(time=False, auto=True)}, aspect=2.2)
-        g["disp_plot"] = gui.add_uplot(
-            empty, (series_t, viser.uplot.Series(label="|u| [mm]", stroke="#1f77b4", width=2)),
-            title="Loaded node |u| [mm]", scales={"x": viser.uplot.Scale(time=False, auto=True)}, aspect=2.2)
-        self._gui = g
-
-        g["depth"].on_update(self._on_depth)
+        g, self.plots = build_panel(self.server, self.catalog, kind=self.models.kind, preset=self.models.preset,
+                                    max_depth=self.max_depth, push_depth=self.push_depth,
+                                    probe_radius=self.probe.radius, scale=self.colors, history_s=self.history_s)
+        self._gui.update(g)
+        g["depth"].on_update(self.probe.on_depth)
         g["radius"].on_update(self._on_radius)
-        g["hold"].on_update(self._on_hold_mode)
+        g["hold"].on_update(lambda _: self.probe.release())
         g["lift"].on_click(lambda _: self.lift())
-        g["force_scale"].on_update(self._on_force_scale)
         g["reset"].on_click(lambda _: self.reset())
+        g["force_scale"].on_update(self._on_force_scale)
         g["preset"].on_update(self._on_preset)
         g["kind"].on_update(self._on_kind)
-
-    @staticmethod
-    def _probe_markdown(depth: float | None, force: float, u_node: float, hold: float | None = None) -> str:
-        where = "lifted" if depth is None else f"depth {depth * MM:.1f} mm"
-        if hold is not None:
-            where += f", holding {hold:.3f} N"
-        return (f"Probe force: {force:.3f} N  \n"
-                f"Loaded node |u|: {u_node * MM:.2f} mm  \n"
-                f"Probe: {where}")
-
-    @staticmethod
-    def _stats_markdown(stats: dict[str, Any], viewer_hz: float, haptic: str | None = None) -> str:
-        if not stats:
-            return "Loop: starting"
-        med = float(stats.get("step_median_s", math.nan)) * 1e6
-        p999 = float(stats.get("step_p999_s", math.nan)) * 1e6
-        text = (f"**Loop rate: {float(stats.get('rate_hz', math.nan)):.0f} Hz** "
-                f"(target {float(stats.get('target_hz', math.nan)):.0f} Hz)  \n"
-                f"Step median {med:.0f} µs, p99.9 {p999:.0f} µs  \n"
-                f"Deadline misses {int(stats.get('deadline_misses', 0))} of {int(stats.get('steps', 0))} steps")
-        if "realtime_priority" in stats:
-            text += f"  \nReal-time priority: {'SCHED_FIFO' if stats['realtime_priority'] else 'no (normal)'}"
-        if haptic is not None:
-            udp = stats.get("udp") or {}
-            count = udp.get("accepted") if isinstance(udp, dict) else None
-            text += f"  \nHaptic UDP: {haptic}" + (f", {int(count)} poses accepted" if count is not None else "")
-        return text + f"  \nViewer {viewer_hz:.0f} Hz"
+        g["lock_scale"].on_update(lambda e: self.colors.lock(bool(e.target.value)))
+        g["colour_by"].on_update(self._on_colour_by)
 
     # ---------------------------------------------------------------- actions
 
     def place_probe(self, hit: Hit, depth: float) -> None:
-        """Places the probe on the surface node nearest to ``hit`` (the loaded node; on the current
-        surface, metres), along that node's inverse normal, pushed to ``depth`` [m].
-
-        The loop's contact acts on surface nodes, so a probe put down between nodes that are
-        further apart than its radius would sink in without touching any; snapping to the node
-        makes every push load at least that node (the paper's single-node load at a small radius).
-        """
-        with self._lock:
-            self._hold, self._hold_pending = None, False
-            point, normal = hit.point, hit.normal
-            if self._positions is not None and self._normals is not None and 0 <= hit.node < len(self._positions):
-                point, normal = self._positions[hit.node], self._normals[hit.node]
-            self._placement = place(point, normal, self._probe_radius, 0.0, hit.node).with_depth(depth, self.max_depth)
-            self._send_probe()
+        """Places the probe at ``hit`` (on the current surface, metres), pushed to ``depth`` [m]
+        (see :meth:`ProbeControl.place_probe`)."""
+        self.probe.place_probe(hit, depth)
 
     def push_to(self, depth: float) -> None:
         """Sets the current probe's push depth [m] (no effect without a probe)."""
-        with self._lock:
-            if self._placement is None:
-                return
-            self._placement = self._placement.with_depth(depth, self.max_depth)
-            self._send_probe()
+        self.probe.push_to(depth)
 
     def lift(self) -> None:
         """Removes the probe from the tissue."""
-        with self._lock:
-            self._placement, self._hold, self._hold_pending = None, None, False
-            self._commanded = None
-            if self._scenario is not None:
-                self._scenario.loop.set_probe(None)
+        self.probe.lift()
 
     def reset(self) -> None:
         """Lifts the probe, resets the loop's state and time, clears the plots and the colour range."""
         with self._lock:
-            self.lift()
+            self.probe.lift()
             if self._scenario is not None:
                 self._scenario.loop.reset()
             self.colors.reset()
-            self.history.clear()
-            self._gui["colorbar"].content = self.colors.colorbar_html()
-
-    def _send_probe(self) -> None:
-        """A new target for the probe: a new anchor starts touching the surface there; the update
-        thread then slews the probe to the target (see :data:`PROBE_SPEED`)."""
-        assert self._placement is not None and self._scenario is not None
-        p = self._placement
-        touching = p.anchor + p.normal * p.radius
-        if self._commanded is None or self._commanded_anchor is not p.anchor:
-            self._commanded, self._commanded_anchor = touching, p.anchor
-            self._scenario.loop.set_probe(_vec(touching))
-
-    def _slew_probe(self, dt: float) -> None:
-        """Moves the commanded probe towards its target by at most PROBE_SPEED dt and r / 2."""
-        p = self._placement
-        if p is None or self._commanded is None or self._scenario is None:
-            return
-        step = p.center - self._commanded
-        dist = float(np.linalg.norm(step))
-        if dist == 0.0:
-            return
-        limit = min(PROBE_SPEED * dt, 0.5 * p.radius)
-        self._commanded = p.center.copy() if dist <= limit else self._commanded + step * (limit / dist)
-        self._scenario.loop.set_probe(_vec(self._commanded))
-
-    def _release(self) -> None:
-        """End of a push (drag released, click, slider): the chosen hold starts with the next frame
-        that measures a force (the loop needs a step or two to answer a new probe position)."""
-        with self._lock:
-            self._dragging = False
-            self._hold = None
-            self._hold_pending = self._placement is not None and self._gui["hold"].value == "force"
+            self.plots.clear()
+            self._colorbar_key = None
 
     # ---------------------------------------------------------------- callbacks
 
-    def _pick_ray(self, origin_mm: Any, direction: Any) -> Hit | None:
-        with self._lock:
-            if self._positions is None or self._scenario is None:
-                return None
-            x, normals, tri = self._positions, self._normals, self._scenario.geometry.triangles
-        return pick(np.asarray(origin_mm) / MM, direction, x, tri, normals)
-
     def _on_click(self, event: viser.SceneClickEvent) -> None:
-        hit = self._pick_ray(event.ray_origin, event.ray_direction)
-        if hit is None or self._dragging:
-            return
-        self.place_probe(hit, float(self._gui["depth"].value) / MM)
-        self._release()
+        self.probe.on_click(event)
 
     async def _on_drag(self, event: Any) -> None:
-        # async: viser awaits these on its event loop, so start/update/end arrive in order
-        start_mm = np.asarray(event.start_position, dtype=np.float64)
-        if event.phase == "start":
-            cam = np.asarray(event.client.camera.position, dtype=np.float64)
-            hit = self._pick_ray(cam, start_mm - cam)
-            if hit is None:  # the grab point is on the mesh, so only round-off gets here
-                hit = self._nearest(start_mm / MM)
-            with self._lock:
-                self._dragging = True
-                self._drag_start_mm = start_mm
-            self.place_probe(hit, 0.0)
-        elif event.phase == "update" and self._drag_start_mm is not None:
-            depth = depth_from_drag(self._drag_start_mm, event.end_position) / MM
-            self.push_to(depth)
-            with self._lock:
-                if self._placement is not None:
-                    self._gui["depth"].value = round(self._placement.depth * MM, 1)
-        elif event.phase == "end":
-            self._drag_start_mm = None
-            self._release()
-
-    def _nearest(self, point: NDArray[np.float64]) -> Hit:
-        with self._lock:
-            assert self._positions is not None and self._normals is not None
-            k = int(np.argmin(np.linalg.norm(self._positions - point, axis=1)))
-            return Hit(point=self._positions[k].copy(), triangle=-1, node=k, normal=self._normals[k].copy(),
-                       distance=0.0)
-
-    def _on_depth(self, event: Any) -> None:
-        if event.client is None:  # set by the viewer itself while dragging
-            return
-        self.push_to(float(event.target.value) / MM)
-        self._release()
+        await self.probe.on_drag(event)
 
     def _on_radius(self, event: Any) -> None:
         with self._lock:
-            self._probe_radius = float(event.target.value) / MM
-            if self._scenario is not None:
-                self._scenario.loop.set_probe_radius(self._probe_radius)
-            self._probe.radius = self._probe_radius * MM
-            if self._placement is not None:
-                self._placement = place(self._placement.anchor, self._placement.normal, self._probe_radius,
-                                        self._placement.depth, self._placement.node)
-                self._send_probe()
-
-    def _on_hold_mode(self, _: Any) -> None:
-        self._release()
+            self.probe.set_radius(float(event.target.value) / MM)
+            if self.scene is not None:
+                self.scene.set_probe_radius(self.probe.radius)
 
     def _on_force_scale(self, event: Any) -> None:
         with self._lock:
@@ -522,17 +276,25 @@ class ViewerApp:
         if event.target.value != self._kind:
             self._switch(str(event.target.value), self._preset, event.client)
 
-    def _switch(self, kind: str, preset: str, client: viser.ClientHandle | None) -> None:
-        try:
-            self._open(kind, preset)
-        except Exception as e:  # noqa: BLE001 - shown to the user; the old scenario keeps running
-            if client is not None:
-                client.add_notification("Cannot open that model", str(e), color="red", auto_close_seconds=8.0)
-            self._gui["preset"].value, self._gui["kind"].value = self._preset, self._kind
+    def _on_colour_by(self, event: Any) -> None:
+        r = self._readout
+        if event.target.value != COLOUR_BY[0] and (r is None or r.error_estimate is None):
+            if event.client is not None:
+                event.client.add_notification("Error estimate", f"The error estimate is {NOT_AVAILABLE}.",
+                                              color="yellow", auto_close_seconds=6.0)
+            event.target.value = COLOUR_BY[0]
+
+    def _on_disconnect(self, client: viser.ClientHandle) -> None:
+        """The last browser went away: lift the probe, so no hold keeps pushing."""
+        if self.server is None:
+            return
+        others = [cid for cid in self.server.get_clients() if cid != client.client_id]
+        if not others:
+            self.probe.lift()
 
     def _set_text(self, key: str, content: str) -> None:
-        """Updates a markdown element only when its text changed (each update re-renders the panel
-        in every browser)."""
+        """Updates a markdown or HTML element only when its text changed (each update re-renders
+        the panel in every browser)."""
         handle = self._gui[key]
         if handle.content != content:
             handle.content = content
@@ -564,7 +326,7 @@ class ViewerApp:
         """One viewer frame: read the loop, hold the force, draw, refresh text and plots."""
         with self._lock:
             scenario = self._scenario
-            if scenario is None:
+            if scenario is None or self.scene is None:
                 return
             snap = scenario.loop.snapshot()
             if stats:
@@ -573,54 +335,65 @@ class ViewerApp:
             x = g.full_field(snap["surface_positions"], g.reference)
             u = g.full_field(snap["displacement"])
             force = float(np.linalg.norm(np.asarray(snap["probe_force"], dtype=np.float64)))
+            contacts = int(snap.get("contacts", 0) or 0)
             u_mm = np.linalg.norm(u, axis=1) * MM
-            self._positions = x
-            self._normals = vertex_normals(x, g.triangles)
-            p = self._placement
+            try:
+                error = read_error(snap, g.n_moving)
+            except ValueError as e:  # malformed: say so, draw nothing made up
+                error = None
+                self._set_text("badge", f'<div style="padding:2px 12px;color:#c62828">Error estimate: {e}</div>')
+            else:
+                self._set_text("badge", badge_html(error))
+            p = self.probe
+            p.positions, p.normals = x, vertex_normals(x, g.triangles)
             now = time.monotonic()
             # the real frame time (a late frame may move further), but never a big jump
-            self._slew_probe(min(now - self._last_frame, 0.1) if self._last_frame else 1.0 / self.gui_hz)
+            dt = min(now - self._last_frame, 0.1) if self._last_frame else 1.0 / self.gui_hz
             self._last_frame = now
-            arrived = p is not None and self._commanded is not None and bool(np.allclose(self._commanded, p.center))
-            self._settled = self._settled + 1 if arrived else 0
-            # the hold's target is the force once the probe has reached its depth and the loop has
-            # answered it (two frames later), not a force measured on the way in
-            if (self._hold_pending and p is not None and not self._dragging and self._settled >= 3
-                    and force > 0.0 and p.depth > 0.0):
-                self._hold, self._hold_pending = ForceHold(force, p.depth), False
-            elif p is not None and self._hold is not None and not self._dragging:
-                self._placement = p = p.with_depth(self._hold.step(p.depth, force), self.max_depth)
-                self._send_probe()
-            if self.colors.expand(u_mm):
-                self._gui["colorbar"].content = self.colors.colorbar_html()
-            self._draw(x, u_mm)
-            if p is not None and self._commanded is not None:
-                self._probe.position = tuple(self._commanded * MM)
-                if not self._probe.visible:
-                    self._probe.visible = True
-            elif self._probe.visible:
-                self._probe.visible = False
-            u_node = float(np.linalg.norm(u[p.node])) if p is not None else 0.0
+            p.frame(force, dt)
+            self._colour(x, u_mm, error, dt)
+            placement = p.placement
+            self.scene.show_probe(p.commanded if placement is not None else None,
+                                  None if placement is None else placement.normal, p.radius)
+            u_node = float(np.linalg.norm(u[placement.node])) if placement is not None else 0.0
             t = float(snap["time"])
-            self.history.append(t, force, u_node * MM)
-            self._readout = Readout(time=t, force=force, node_displacement=u_node,
-                                    max_displacement=float(u_mm.max()) / MM if u_mm.size else 0.0,
-                                    depth=None if p is None else p.depth,
-                                    hold_force=None if self._hold is None else self._hold.target_n, stats=self._stats)
-            self._set_text("probe_text", self._probe_markdown(None if p is None else p.depth, force, u_node,
-                                                              self._readout.hold_force))
+            self.plots.append(t, force, u_node * MM)
+            depth = p.commanded_depth
+            self._readout = Readout(
+                time=t, force=force, node_displacement=u_node,
+                max_displacement=float(u_mm.max()) / MM if u_mm.size else 0.0, depth=depth,
+                hold_force=None if p.hold is None else p.hold.target_n, stats=self._stats,
+                target_depth=None if placement is None else placement.depth, contacts=contacts,
+                error_estimate=None if error is None else error.estimate, error_flag=None if error is None else error.flag)
+            self._set_text("probe_text", probe_markdown(depth, force, u_node, self._readout.hold_force, contacts,
+                                                        self._readout.target_depth))
             if stats:
-                self._set_text("stats", self._stats_markdown(self._stats, viewer_hz, self._haptic))
-            if plots and len(self.history) >= 2:
-                t_s, f_n, u_hist = self.history.arrays()
-                self._gui["force_plot"].data = (t_s, f_n)
-                self._gui["disp_plot"].data = (t_s, u_hist)
+                self._set_text("stats", stats_markdown(self._stats, viewer_hz, self._haptic))
+            if plots:
+                self.plots.refresh()
             self.frames += 1
 
-
-def _vec(x: NDArray[np.float64]) -> list[float]:
-    """A probe position as the loops take it (the native loop wants a sequence of 3 floats)."""
-    return [float(v) for v in np.asarray(x, dtype=np.float64).reshape(3)]
+    def _colour(self, x: NDArray[np.float64], u_mm: NDArray[np.float64], error: ErrorReading | None,
+                dt: float) -> None:
+        """Colours the surface by |u| (range following the field) or by the error estimate."""
+        assert self._scenario is not None and self.scene is not None
+        tri = self._scenario.geometry.triangles
+        by_error = self._gui["colour_by"].value != COLOUR_BY[0] and error is not None
+        if by_error:
+            assert error is not None
+            scale = self.error_colors
+            per_row = (np.full(len(x), error.estimate) if error.per_row is None
+                       else self._scenario.geometry.full_field(np.repeat(error.per_row[:, None], 3, axis=1))[:, 0])
+            face_values = 100.0 * per_row[tri].mean(axis=1)
+        else:
+            scale = self.colors
+            self.colors.follow(u_mm, dt)
+            face_values = u_mm[tri].mean(axis=1)
+        key = (scale.title, scale.vmax_mm)
+        if key != self._colorbar_key:
+            self._gui["colorbar"].content = scale.colorbar_html()
+            self._colorbar_key = key
+        self.scene.draw(x, tri, scale.bands(face_values), scale.band_colors)
 
 
 def run_viewer(app: ViewerApp, *, open_browser: bool = True, report_every_s: float = 5.0,

@@ -1,9 +1,13 @@
-"""Colouring the surface by displacement magnitude |u| [mm], with a colour bar.
+"""Colouring the surface: by displacement magnitude |u| [mm] or by the reduced model's estimated
+error, with a colour bar.
 
-The colour scale runs from 0 to a "nice" maximum (1, 2, 2.5 or 5 times a power of ten, in mm) that
-only grows: a fixed range makes colours comparable from frame to frame, and expanding it when the
-tissue moves further keeps the picture from saturating. :meth:`DisplacementColors.reset` shrinks
-it again (the viewer's Reset button).
+The |u| scale runs from 0 to a "nice" maximum (1, 2, 2.5 or 5 times a power of ten, in mm) that
+follows the current field: it rises at once to cover the largest |u| on screen and, once the
+tissue has come back, falls again with a time constant of :data:`SCALE_DECAY_S` (a peak follower),
+so a later, smaller push is not drawn in the bottom band of a range set by an earlier deep one.
+Rounding to nice values keeps it from changing every frame. :meth:`DisplacementColors.lock`
+freezes the range (to compare pushes), :meth:`DisplacementColors.reset` goes back to the initial
+one (the viewer's Reset button).
 
 viser 1.1 meshes take one colour each, so the viewer draws the surface as ``n_bands`` meshes, one
 per colour band (a banded contour plot, the classic finite-element picture); the colour bar shows
@@ -43,34 +47,25 @@ def colormap_rgb(name: str, n: int) -> NDArray[np.uint8]:
     return np.round(rgba[:, :3] * 255.0).astype(np.uint8)
 
 
-class DisplacementColors:
-    """A banded colour scale for |u| in mm, from 0 to :attr:`vmax_mm` (auto-expanding).
+#: time constant [s] with which the |u| range falls back after the field has shrunk
+SCALE_DECAY_S = 1.5
+#: the smallest |u| range [mm]: below it the colours would show round-off, not motion
+MIN_RANGE_MM = 0.1
 
-    ``n_bands`` colour bands of the colormap ``name``; ``initial_max_mm`` is the range shown before
-    anything moves (and after :meth:`reset`).
-    """
 
-    def __init__(self, n_bands: int = 12, initial_max_mm: float = 1.0, name: str = "viridis"):
+class BandScale:
+    """A banded colour scale from 0 to :attr:`vmax_mm` (in the scale's own unit, here called mm for
+    |u|): ``n_bands`` colour bands of the colormap ``name``, a colour bar titled ``title``."""
+
+    def __init__(self, n_bands: int, vmax: float, name: str, title: str):
         if n_bands < 2:
             raise ValueError(f"n_bands must be >= 2, got {n_bands}")
+        if not (vmax > 0.0 and math.isfinite(vmax)):
+            raise ValueError(f"the colour range must be positive and finite, got {vmax!r}")
         self.n_bands = int(n_bands)
-        self.initial_max_mm = nice_ceiling(initial_max_mm)
-        self.vmax_mm = self.initial_max_mm
-        self.name = name
+        self.vmax_mm = float(vmax)
+        self.name, self.title = name, title
         self.band_colors: NDArray[np.uint8] = colormap_rgb(name, self.n_bands)
-
-    def reset(self) -> None:
-        """Back to the initial range."""
-        self.vmax_mm = self.initial_max_mm
-
-    def expand(self, values_mm: ArrayLike) -> bool:
-        """Grows the range to cover ``values_mm`` (never shrinks it); returns whether it changed."""
-        v = np.asarray(values_mm, dtype=np.float64)
-        top = float(np.max(v)) if v.size else 0.0
-        if not math.isfinite(top) or top <= self.vmax_mm:
-            return False
-        self.vmax_mm = nice_ceiling(top)
-        return True
 
     def bands(self, values_mm: ArrayLike) -> NDArray[np.int64]:
         """The band (0 .. n_bands-1) of each value; values outside [0, vmax] go to the end bands."""
@@ -86,11 +81,13 @@ class DisplacementColors:
         """``n`` evenly spaced tick values from 0 to vmax [mm]."""
         return np.linspace(0.0, self.vmax_mm, n)
 
-    def colorbar_html(self, title: str = "|u| [mm]") -> str:
-        """The colour bar as HTML: the bands as hard-stop CSS gradient stops, with labelled ticks.
+    def colorbar_html(self, title: str | None = None) -> str:
+        """The colour bar as HTML: the bands as hard-stop CSS gradient stops, with labelled ticks
+        (``title`` defaults to the scale's own).
 
         Rendered by viser's ``gui.add_html``; it is regenerated whenever the range changes.
         """
+        title = self.title if title is None else title
         stops = []
         for i, (r, g, b) in enumerate(self.band_colors.tolist()):
             lo, hi = 100.0 * i / self.n_bands, 100.0 * (i + 1) / self.n_bands
@@ -106,6 +103,73 @@ class DisplacementColors:
             f'<div style="height:14px;border-radius:2px;background:linear-gradient(to right,{",".join(stops)})"></div>'
             f'<div style="position:relative;height:1.2em">{labels}</div></div>'
         )
+
+
+class DisplacementColors(BandScale):
+    """The banded colour scale for |u| in mm, from 0 to :attr:`vmax_mm`, following the field.
+
+    ``n_bands`` colour bands of the colormap ``name``; ``initial_max_mm`` is the range shown before
+    anything moves (and after :meth:`reset`); ``decay_s`` the time constant of the fall-back.
+    """
+
+    def __init__(self, n_bands: int = 12, initial_max_mm: float = 1.0, name: str = "viridis",
+                 decay_s: float = SCALE_DECAY_S):
+        super().__init__(n_bands, nice_ceiling(initial_max_mm), name, "|u| [mm]")
+        if not decay_s > 0.0:
+            raise ValueError(f"decay_s must be > 0 s, got {decay_s}")
+        self.initial_max_mm = self.vmax_mm
+        self.decay_s = float(decay_s)
+        self.locked = False
+        """While True, :meth:`follow` and :meth:`expand` leave the range alone."""
+        self._peak_mm = 0.0  # the smoothed maximum the range follows
+
+    def reset(self) -> None:
+        """Back to the initial range (a lock is kept: the user set it)."""
+        self.vmax_mm = self.initial_max_mm
+        self._peak_mm = 0.0
+
+    def lock(self, locked: bool = True) -> None:
+        """Freezes (or releases) the current range."""
+        self.locked = bool(locked)
+
+    def expand(self, values_mm: ArrayLike) -> bool:
+        """Grows the range to cover ``values_mm`` (never shrinks it); returns whether it changed."""
+        top = _top(values_mm)
+        if self.locked or not math.isfinite(top) or top <= self.vmax_mm:
+            return False
+        self.vmax_mm = nice_ceiling(top)
+        return True
+
+    def follow(self, values_mm: ArrayLike, dt_s: float) -> bool:
+        """Lets the range follow the field ``values_mm`` seen ``dt_s`` [s] after the previous call:
+        a peak follower (up at once, down as ``exp(-dt/decay_s)``), rounded up to a nice value,
+        never below :data:`MIN_RANGE_MM`. Returns whether the range changed."""
+        top = _top(values_mm)
+        if self.locked or not math.isfinite(top):
+            return False
+        self._peak_mm = max(top, self._peak_mm * math.exp(-max(float(dt_s), 0.0) / self.decay_s))
+        vmax = nice_ceiling(max(self._peak_mm, MIN_RANGE_MM))
+        if vmax == self.vmax_mm:
+            return False
+        self.vmax_mm = vmax
+        return True
+
+
+#: the error-indicator colour range: 0 to this estimated relative error [%]
+ERROR_RANGE_PERCENT = 20.0
+
+
+class ErrorColors(BandScale):
+    """A fixed banded scale for the reduced model's estimated relative error, 0 to
+    :data:`ERROR_RANGE_PERCENT` % (larger errors take the top band)."""
+
+    def __init__(self, n_bands: int = 10, name: str = "magma"):
+        super().__init__(n_bands, ERROR_RANGE_PERCENT, name, "estimated relative error [%]")
+
+
+def _top(values: ArrayLike) -> float:
+    v = np.asarray(values, dtype=np.float64)
+    return float(np.max(v)) if v.size else 0.0
 
 
 def _fmt(x: float) -> str:

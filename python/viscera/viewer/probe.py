@@ -11,8 +11,8 @@ predictable from every camera angle; the "push depth" slider sets it directly.
 
 After the mouse is released the probe is held either in *position* (the tissue relaxes: the force
 decays) or at the *force* it had at release (the tissue creeps: the probe sinks in), by
-:class:`ForceHold`, a slow integral controller run at the viewer's rate (30 Hz is fast next to the
-creep times of liver, 0.58 s and 6.9 s).
+:class:`ForceHold`, an integral controller on the stiffness measured during the push, run at the
+viewer's rate (30 Hz is fast next to the creep times of liver, 0.58 s and 6.9 s).
 """
 
 from __future__ import annotations
@@ -68,28 +68,62 @@ def depth_from_drag(start: ArrayLike, end: ArrayLike, gain: float = DRAG_GAIN) -
     return gain * float(np.linalg.norm(d))
 
 
+def push_stiffness(depths: ArrayLike, forces: ArrayLike, depth: float, force: float) -> float:
+    """The tissue's stiffness under the probe [N/m] for a force hold, from the push that led to
+    (``depth`` [m], ``force`` [N]): the least-squares slope dF/dd of the samples (``depths``,
+    ``forces``) taken on the way in over the deeper half of the push, and never less than the
+    secant ``force / depth``.
+
+    Both are measured within a fraction of a second, before the tissue creeps, so they are its
+    instantaneous (unrelaxed) stiffness: the largest it will show under the hold. A controller
+    dividing by it can only be slower than planned, never unstable (see :class:`ForceHold`).
+    """
+    if not (force > 0.0 and depth > 0.0):
+        raise ValueError("a push stiffness needs a positive force and depth")
+    secant = force / depth
+    d = np.asarray(depths, dtype=np.float64).ravel()
+    f = np.asarray(forces, dtype=np.float64).ravel()
+    keep = np.isfinite(d) & np.isfinite(f) & (f > 0.0) & (d >= 0.5 * depth)
+    if int(keep.sum()) >= 3 and float(np.ptp(d[keep])) > 0.05 * depth:
+        slope = float(np.polyfit(d[keep], f[keep], 1)[0])
+        if math.isfinite(slope):
+            return max(slope, secant)
+    return secant
+
+
 class ForceHold:
     """Keeps the probe force at ``target_n`` [N] by moving the probe along its normal.
 
-    Integral control on the depth with the current secant compliance ``c = depth / |F|`` (it grows
-    as the tissue creeps, so the controller keeps up with it): each call moves the depth by
-    ``gain c (F* - |F|)``, at most ``max_step`` [m]. On a linear spring this converges by a factor
-    ``1 - gain`` per call; ``gain = 0.5`` leaves room for the tissue's stiffening (its tangent
-    compliance is below the secant one, which raises the effective gain, stable below 2).
+    Integral control on the depth with a *fixed* stiffness ``k`` [N/m] measured during the push
+    (:func:`push_stiffness`): each call moves the depth by ``gain (F* - |F|) / k``, at most
+    ``max_step`` [m]; errors within ``deadband`` x F* move nothing (default 0: under creep a
+    deadband turns into a saw-tooth of its own width).
+
+    On a tissue of tangent stiffness ``k_t`` the error shrinks by ``1 - gain k_t / k`` per call:
+    monotone (no overshoot) while ``gain k_t / k < 1``. ``k`` is the instantaneous stiffness and
+    creep only lowers what the tissue shows afterwards, so with ``gain = 0.3`` the hold stays
+    monotone even if the contact stiffens three-fold. (An earlier controller divided by the
+    secant compliance ``depth / |F|``, which grows as the tissue creeps: its loop gain rose past 2
+    and the force oscillated around the target.) At the viewer's 30 Hz the error falls by 0.7 per
+    frame at worst, a time constant of 0.1 s, fast next to liver's creep times (0.58 s, 6.9 s).
     """
 
-    def __init__(self, target_n: float, depth: float, gain: float = 0.5, max_step: float = 5e-4):
-        if not (target_n > 0.0 and depth > 0.0):
-            raise ValueError("a force hold needs a positive force and depth to start from")
+    def __init__(self, target_n: float, stiffness_n_per_m: float, gain: float = 0.3, max_step: float = 2e-4,
+                 deadband: float = 0.0):
+        if not (target_n > 0.0 and stiffness_n_per_m > 0.0):
+            raise ValueError("a force hold needs a positive force and stiffness to start from")
+        if not 0.0 < gain < 1.0:
+            raise ValueError(f"gain must be in (0, 1) for a monotone hold, got {gain}")
         self.target_n = float(target_n)
-        self.compliance = depth / target_n
-        self.gain, self.max_step = float(gain), float(max_step)
+        self.stiffness = float(stiffness_n_per_m)
+        self.gain, self.max_step, self.deadband = float(gain), float(max_step), float(deadband)
 
     def step(self, depth: float, force_n: float) -> float:
         """The next depth [m] given the current ``depth`` [m] and measured force magnitude [N]."""
         if not math.isfinite(force_n):
             return depth
-        if force_n > 0.05 * self.target_n and depth > 0.0:
-            self.compliance = depth / force_n
-        delta = self.gain * self.compliance * (self.target_n - force_n)
+        error = self.target_n - force_n
+        if abs(error) <= self.deadband * self.target_n:
+            return depth
+        delta = self.gain * error / self.stiffness
         return depth + float(np.clip(delta, -self.max_step, self.max_step))
