@@ -519,7 +519,8 @@ def test_run_viewer_prints_the_url_and_the_loop_rate_then_stops(model_file):
     from viscera.viewer.app import ViewerApp, run_viewer
     from viscera.viewer.sources import reduced_model_catalog
 
-    app = ViewerApp(reduced_model_catalog({"liver": model_file}, rate_hz=500.0), port=free_port())
+    app = ViewerApp(reduced_model_catalog({"liver": model_file}, rate_hz=500.0, udp_bind="127.0.0.1:0"),
+                    port=free_port())
     loops = []
     out, stop = io.StringIO(), threading.Event()
 
@@ -533,6 +534,7 @@ def test_run_viewer_prints_the_url_and_the_loop_rate_then_stops(model_file):
     assert run_viewer(app, open_browser=False, report_every_s=0.5, stream=out, stop=stop) == 0
     text = out.getvalue()
     assert "Viscera viewer: http://127.0.0.1:" in text
+    assert f"haptic UDP server: {loops[0].udp_address}" in text and loops[0].udp_address.startswith("127.0.0.1:")
     assert " Hz (target 500)" in text and "probe force 0.000 N" in text
     assert app.server is None and not loops[0].running  # everything stopped
 
@@ -541,8 +543,33 @@ def test_cli_checks_its_options_before_doing_anything_slow(capsys):
     from viscera.cli import main
 
     assert main(["serve", "/no/such/model.vrom", "--no-browser"]) == 2
-    assert "no reduced model at" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "no reduced model at" in err and "viscera demo" in err and "viscera train" not in err
+    assert main(["serve", "x.vrom", "--host", "999.1.1.1"]) == 2  # at once, not after minutes of retries
+    assert "--host '999.1.1.1'" in capsys.readouterr().err
+    assert main(["serve", "x.vrom", "--host", "192.0.2.7"]) == 2  # TEST-NET-1: not this machine's
+    assert "not an address of this machine" in capsys.readouterr().err
     assert main(["serve", "x.vrom", "--udp", "nohostport"]) == 2
     assert "HOST:PORT" in capsys.readouterr().err
     assert main(["demo", "--port", "0"]) == 2
     assert "--port 0" in capsys.readouterr().err
+
+
+def test_udp_and_host_accept_names_that_resolve_and_say_when_they_leave_loopback(capsys):
+    from viscera.cli.serve import parse_udp, resolve_host
+
+    assert parse_udp("localhost:9870") == "127.0.0.1:9870"
+    assert parse_udp("127.0.0.1:9870") == "127.0.0.1:9870"
+    assert resolve_host("localhost", "--host") == "127.0.0.1" and capsys.readouterr().err == ""
+    assert resolve_host("0.0.0.0", "--host") == "0.0.0.0"
+    assert "reachable from other machines" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("command", ["serve", "demo"])
+def test_help_is_plain_text(command, capsys):
+    from viscera.cli import main
+
+    with pytest.raises(SystemExit):
+        main([command, "--help"])
+    out = capsys.readouterr().out
+    assert "``" not in out and "--rate-hz" in out

@@ -1,8 +1,8 @@
 """`viscera demo`: push the default reduced liver in your browser.
 
-Builds the default reduced liver once (several minutes the first time, with progress; reused from
-``--cache-dir`` afterwards), starts the real-time loop at ``--rate-hz`` and serves the viewer at
-http://HOST:PORT (127.0.0.1 unless ``--host`` says otherwise). Press on the organ and drag to push
+Builds the default reduced liver once (several minutes the first time, with progress and time
+left; reused from --cache-dir afterwards), starts the real-time loop at --rate-hz and serves the
+viewer at http://HOST:PORT (127.0.0.1 unless --host says otherwise). Press on the organ and drag to push
 it; the loop's achieved rate is printed every few seconds and shown in the viewer. Ctrl-C stops.
 """
 
@@ -11,13 +11,13 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from viscera.cli.serve import add_server_options, check_server_options
+from viscera.cli.serve import add_server_options, check_server_options, plain_help
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Adds the `demo` subcommand."""
     p = sub.add_parser("demo", help="build (or reuse) the reduced liver and push it in the browser viewer",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                       description=plain_help(__doc__), formatter_class=argparse.RawDescriptionHelpFormatter)
     add_server_options(p)
     p.add_argument("--level", type=int, default=0,
                    help="liver phantom refinement level (default 0: about 4000 nodes, the paper's size; "

@@ -1,20 +1,27 @@
 """`viscera serve MODEL_FILE`: the browser viewer for a saved reduced model.
 
-Loads the reduced model (``.vrom``), starts the real-time loop on it at ``--rate-hz`` and serves
-the viewer at http://HOST:PORT (127.0.0.1 unless ``--host`` says otherwise). ``--udp HOST:PORT``
-also serves the loop to a haptic device over UDP. Ctrl-C stops cleanly.
+Loads the reduced model (.vrom), starts the real-time loop on it at --rate-hz and serves the
+viewer at http://HOST:PORT (127.0.0.1 unless --host says otherwise). --udp HOST:PORT also serves
+the loop to a haptic device over UDP and prints the address it listens on. Host names that
+resolve are accepted (e.g. localhost); an address other than loopback must be asked for
+explicitly and is reported as reachable from the network (there is no authentication).
+Ctrl-C stops cleanly.
 """
 
 from __future__ import annotations
 
 import argparse
+import ipaddress
+import socket
+import sys
 from pathlib import Path
 
 
 def add_server_options(p: argparse.ArgumentParser) -> None:
     """The options `demo` and `serve` share."""
     p.add_argument("--host", default="127.0.0.1",
-                   help="address to bind (default 127.0.0.1: this machine only; 0.0.0.0 for every interface)")
+                   help="address or host name to bind (default 127.0.0.1: this machine only; 0.0.0.0 for "
+                        "every interface, reachable from the network without authentication)")
     p.add_argument("--port", type=int, default=8080, help="TCP port of the viewer (default 8080; the next free "
                    "one is used if it is taken)")
     p.add_argument("--rate-hz", type=float, default=1000.0, help="physics loop rate [Hz] (default 1000)")
@@ -33,28 +40,69 @@ def check_server_options(args: argparse.Namespace) -> None:
         raise CliError(f"--rate-hz {args.rate_hz} must be positive", hint="haptics wants 500-1000, e.g. --rate-hz 1000")
     if not args.report_every_s > 0:
         raise CliError(f"--report-every-s {args.report_every_s} must be positive")
+    args.host = resolve_host(args.host, "--host")
+
+
+def resolve_host(host: str, option: str) -> str:
+    """The IP address (literal) to bind for ``host`` (an IP literal or a host name that resolves),
+    or CliError at once; says on stderr when the address is not loopback (reachable from the
+    network), which the user asked for explicitly by giving it."""
+    from viscera.cli import CliError
+
+    name = host.strip("[]")
+    try:
+        ip = ipaddress.ip_address(name)
+    except ValueError:
+        try:
+            infos = socket.getaddrinfo(name, None, socket.AF_INET, socket.SOCK_STREAM)
+        except (socket.gaierror, UnicodeError, ValueError) as e:
+            raise CliError(f"{option} {host!r} is neither an IP address nor a host name that resolves ({e})",
+                           hint=f"use an address of this machine, e.g. {option} 127.0.0.1") from None
+        if not infos:
+            raise CliError(f"{option} {host!r} resolves to no IPv4 address", hint=f"e.g. {option} 127.0.0.1")
+        ip = ipaddress.ip_address(infos[0][4][0])
+    family = socket.AF_INET6 if ip.version == 6 else socket.AF_INET
+    try:  # an address of another machine would make the server retry ports for minutes
+        with socket.socket(family, socket.SOCK_DGRAM) as probe:
+            probe.bind((str(ip), 0))
+    except OSError as e:
+        raise CliError(f"{option} {host}: cannot listen on {ip}, it is not an address of this machine ({e.strerror})",
+                       hint="use 127.0.0.1 (this machine only) or an address of one of its interfaces") from None
+    if not ip.is_loopback:
+        where = "every interface" if ip.is_unspecified else f"{ip}"
+        print(f"warning: {option} {host}: listening on {where}, reachable from other machines (no "
+              "authentication); leave it out to stay on 127.0.0.1", file=sys.stderr, flush=True)
+    return str(ip)
 
 
 def parse_udp(text: str | None) -> str | None:
-    """Checks a ``HOST:PORT`` UDP address (returned unchanged) or raises CliError."""
+    """Checks a ``HOST:PORT`` UDP address and returns it as ``IP:PORT`` (a host name is resolved:
+    the loop binds IP literals), or raises CliError."""
     from viscera.cli import CliError
 
     if text is None:
         return None
     host, sep, port = text.rpartition(":")
     if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
-        raise CliError(f"--udp {text!r} is not HOST:PORT", hint="e.g. --udp 127.0.0.1:9870")
-    return text
+        raise CliError(f"--udp {text!r} is not HOST:PORT", hint="e.g. --udp 127.0.0.1:9870 or --udp localhost:9870")
+    ip = resolve_host(host, "--udp")
+    return f"[{ip}]:{port}" if ":" in ip else f"{ip}:{port}"
+
+
+def plain_help(doc: str | None) -> str:
+    """A module docstring as ``--help`` text: without reST's double backticks."""
+    return (doc or "").replace("``", "")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Adds the `serve` subcommand."""
     p = sub.add_parser("serve", help="serve a saved reduced model in the browser viewer",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                       description=plain_help(__doc__), formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("model_file", metavar="MODEL_FILE", type=Path, help="a saved reduced model (.vrom)")
     add_server_options(p)
     p.add_argument("--udp", metavar="HOST:PORT", default=None,
-                   help="also serve the loop to a haptic device over UDP at this address")
+                   help="also serve the loop to a haptic device over UDP at this address (IP or host name; "
+                        "the address actually bound is printed)")
     p.set_defaults(func=run)
 
 
@@ -68,8 +116,9 @@ def run(args: argparse.Namespace) -> int:
     udp = parse_udp(args.udp)
     path: Path = args.model_file
     if not path.is_file():
-        raise CliError(f"no reduced model at {path}", hint="build one with `viscera demo` (cached under "
-                       "results/cache) or `viscera train`, then pass its .vrom file")
+        raise CliError(f"no reduced model at {path}", hint="`viscera demo` builds and saves one as "
+                       "results/cache/liver-l0-<hash>.vrom (`viscera demo --level -1`: a coarse one in about "
+                       "a minute); pass that file (or one saved by viscera.rom.build.build_reduced_model)")
     try:
         require_realtime()
     except RuntimeError as e:

@@ -131,6 +131,11 @@ class ViewerApp:
         return f"http://{self.host}:{self.server.get_port()}"
 
     @property
+    def haptic_address(self) -> str | None:
+        """The "host:port" the shown loop serves haptic devices on over UDP, or ``None``."""
+        return self._haptic
+
+    @property
     def _scenario(self) -> Scenario | None:
         return self.models.scenario
 
@@ -408,6 +413,8 @@ def run_viewer(app: ViewerApp, *, open_browser: bool = True, report_every_s: flo
     app.start()
     try:
         print(f"Viscera viewer: {app.url}", file=out, flush=True)
+        if app.haptic_address is not None:
+            print(f"  haptic UDP server: {app.haptic_address} (docs/haptics-protocol.md)", file=out, flush=True)
         print("  press on the organ and drag to push it; Ctrl-C stops", file=out, flush=True)
         if open_browser:
             threading.Thread(target=webbrowser.open, args=(app.url,), daemon=True).start()
