@@ -50,8 +50,13 @@ $(BENCH_STAMP): $(BENCH_REQUIREMENTS) $(REQ_STAMP)
 	else echo "warning: installing $(BENCH_REQUIREMENTS) failed; benchmarks run without SfePy" >&2; fi
 
 # Always handed to maturin: cargo decides what is stale (a no-op build takes a second or two).
+# Not --quiet: cargo's own progress (a bar on a terminal, a "Compiling" line per crate in a log)
+# is what shows a first build moving.
 build: venv
-	PIP_QUIET=1 $(VENV)/bin/maturin develop --release --quiet
+	@echo "make build: the Rust extension (release). A first build compiles about 200 crates:" \
+	  "5-10 min on 2 cores (longer on a busy machine); later builds take seconds. Cargo's progress follows."
+	@start=$$(date +%s); PIP_QUIET=1 $(VENV)/bin/maturin develop --release; \
+	  echo "make build: done in $$(( $$(date +%s) - start )) s"
 
 # Debian's chromium for tests/test_viewer_browser.py (reused when present; never a downloaded browser).
 chromium:

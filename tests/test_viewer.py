@@ -333,36 +333,40 @@ def test_catalog_serves_every_boundary_node_and_marks_the_fixed_ones(model_file)
         catalog.close()
 
 
-def test_full_model_path_builds_the_viscoelastic_model_on_the_same_surface(model_file, monkeypatch):
-    """With a ``FullRuntime`` in ``viscera._core`` (here a recorder that answers with a reduced
-    runtime, so the loop is real), the "full" kind is offered and built from the .vrom."""
-    import viscera as vc
+def test_full_model_path_runs_the_real_full_runtime_on_the_same_surface(model_file):
+    """The "full" kind runs ``viscera._core.FullRuntime`` on the viscoelastic model rebuilt from
+    the .vrom (here the 225-node block): same surface rows as the reduced loop, and a push on the
+    top face's centre gives an upward force, no larger than the reduced model's at the same depth
+    (Rayleigh-Ritz: restricting the displacement to a subspace can only stiffen the body under a
+    prescribed push)."""
     import viscera._core as core
     from viscera.rom.reduced_model import ReducedModel
     from viscera.viewer.app import ViewerApp
-    from viscera.viewer.sources import reduced_model_catalog, reduced_runtime
+    from viscera.viewer.sources import reduced_model_catalog
 
+    assert hasattr(core, "FullRuntime"), "this build has no FullRuntime"
     model = ReducedModel.load(model_file)
-    calls = []
-
-    def full_runtime(full_model, surface_nodes):
-        calls.append((full_model, np.asarray(surface_nodes)))
-        return reduced_runtime(model)
-
-    monkeypatch.setattr(core, "FullRuntime", full_runtime, raising=False)
     catalog = reduced_model_catalog({"liver": model_file})
     assert catalog.kinds["full"] is None
     with ViewerApp(catalog, port=free_port()) as a:
         reduced_loop = a._scenario.loop
+        a._gui["hold"].value = "position"
+        click_top(a, 2.0)
+        f_reduced, _ = settled_push(a, 0.002)
         a._switch("full", "liver", None)
         assert a._kind == "full" and a._scenario.loop is not reduced_loop
-        (full_model, nodes), = calls
-        assert isinstance(full_model, vc.Model) and full_model.n_nodes == model.n_nodes
-        assert full_model.constrained[model.fixed].all() and not full_model.constrained[model.surface_nodes].any()
-        np.testing.assert_array_equal(nodes, np.unique(model.surface_triangles))
-        assert wait_for(lambda: a._scenario.loop.running) and not reduced_loop.running
+        full_loop = a._scenario.loop
+        assert full_loop.kind == "full" and isinstance(full_loop.runtime, core.FullRuntime)
+        np.testing.assert_array_equal(full_loop.runtime.surface_nodes, np.unique(model.surface_triangles))
+        assert wait_for(lambda: full_loop.running) and not reduced_loop.running
+        assert wait_for(lambda: a.readout().depth is None and a.readout().force == 0.0)  # from rest
+        click_top(a, 2.0)
+        f_full, u_full = settled_push(a, 0.002)
+        assert f_full[2] > 0.5 * np.linalg.norm(f_full) and u_full > 1e-3  # pushed down, pushes back up
+        # 10 % for the readings' different moments of relaxation
+        assert np.linalg.norm(f_full) <= 1.1 * np.linalg.norm(f_reduced)
         a._switch("reduced", "liver", None)
-        assert a._scenario.loop is reduced_loop and reduced_loop.running and len(calls) == 1
+        assert a._scenario.loop is reduced_loop and reduced_loop.running and not full_loop.running
 
 
 # ----------------------------------------------------------------------------- the app, server side

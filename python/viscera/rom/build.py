@@ -20,9 +20,13 @@ store and are not recomputed when the build is run again):
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
+import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -131,6 +135,20 @@ class BuildConfig:
         return json.loads(json.dumps(d))
 
 
+def _closes_phases(fn):
+    """Ends the phases :func:`_open_phase` left open when ``fn`` leaves by an exception."""
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        depth = len(_OPEN_PHASES)
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            while len(_OPEN_PHASES) > depth:
+                _OPEN_PHASES.pop().close()
+    return wrapper
+
+
+@_closes_phases
 def build_reduced_model(config: BuildConfig, store_path: str | Path, out_path: str | Path, *,
                         progress: bool = True, problem=None) -> tuple[ReducedModel, dict[str, Any]]:
     """Builds (or resumes building) a reduced model and saves it to ``out_path``.
@@ -167,7 +185,9 @@ def build_reduced_model(config: BuildConfig, store_path: str | Path, out_path: s
         clock = now
 
     if problem is None:
-        problem = OrganProblem.default_liver(level=config.level)
+        with _phase("liver phantom", progress):
+            problem = OrganProblem.default_liver(level=config.level)
+    _open_phase("setup: load cases and snapshot store", progress)
     n_total = config.n_cases + config.validation_cases
     roi, region = region_nodes(problem, config.region)
     cases = design_cases(problem, n_total, magnitude_n=config.magnitude_n, seed=config.seed,
@@ -178,6 +198,7 @@ def build_reduced_model(config: BuildConfig, store_path: str | Path, out_path: s
     store = SnapshotStore.open_or_create(store_path, problem, plain, n_increments=config.n_increments,
                                          tangents="none" if config.probe_radius_m > 0 else "final",
                                          meta={"probe_radius_m": config.probe_radius_m} if config.probe_radius_m > 0 else None)
+    _close_phase()
     lap("setup")
 
     # 1. train => snapshots and tangents in the store
@@ -197,6 +218,7 @@ def build_reduced_model(config: BuildConfig, store_path: str | Path, out_path: s
     lap("train")
 
     # 2. pod => B (snapshots of the training cases, and the linear enrichment)
+    _open_phase("POD: reduced basis", progress)
     k0 = store.initial_stiffness()
     Q = np.hstack([data.displacements(i).T for i in train_idx])
     enrich = None
@@ -216,6 +238,7 @@ def build_reduced_model(config: BuildConfig, store_path: str | Path, out_path: s
                               "non-null modes; add training cases or ask for fewer modes")
     free = ~problem.model().constrained.ravel()
     B = pod.modes(r) * free[:, None]
+    _close_phase()
     lap("pod")
 
     # 3. stiffness => K_r, chosen on the validation cases
@@ -224,7 +247,8 @@ def build_reduced_model(config: BuildConfig, store_path: str | Path, out_path: s
         for name, K in data.tangents(i):
             candidates[name] = K
     validation = [data.validation(i) for i in val_idx]
-    sel = select_stiffness(B, candidates, validation, free)
+    with _phase(f"reduced stiffness: {len(candidates)} candidates", progress):
+        sel = select_stiffness(B, candidates, validation, free)
     k_r = sel.reduced[sel.best]
     lap("stiffness")
 
@@ -274,7 +298,8 @@ def build_reduced_model(config: BuildConfig, store_path: str | Path, out_path: s
     }
     model = ReducedModel.create(problem, B, k_r, stiffness_name=sel.best, eigenvalues=pod.eigenvalues,
                                 creep=creep, levels=levels, provenance=provenance)
-    model.save(out_path)
+    with _phase("save", progress):
+        model.save(out_path)
     lap("save")
     results = {
         "out": str(out_path),
@@ -440,6 +465,34 @@ def _farthest_points(points, nodes, m: int):
     return np.sort(nodes[chosen])
 
 
+_OPEN_PHASES: list[Any] = []  # the one-unit bars of :func:`_open_phase`, innermost last
+
+
+def _open_phase(name: str, enabled: bool) -> None:
+    """Starts a one-step build phase's bar (see :func:`_phase`); :func:`_close_phase` ends it."""
+    from viscera.progress import Progress
+
+    _OPEN_PHASES.append(Progress(1, name, "phase", sys.stderr, enabled))
+
+
+def _close_phase() -> None:
+    """Ends the innermost phase of :func:`_open_phase`, done."""
+    bar = _OPEN_PHASES.pop()
+    bar.update(1)
+    bar.close()
+
+
+@contextmanager
+def _phase(name: str, enabled: bool) -> Iterator[None]:
+    """A build phase that is one step (no units to count) shown as a one-unit progress bar, so
+    its elapsed time keeps moving (the bar's heartbeat) instead of a silent pause."""
+    from viscera.progress import progress as progress_bar
+
+    with progress_bar(1, name, "phase", enabled=enabled) as bar:
+        yield
+        bar.update(1)
+
+
 def config_key(problem, config: BuildConfig) -> str:
     """Hash of what determines the model: the problem's identity and the physical settings."""
     fp = problem.fingerprint()
@@ -464,7 +517,8 @@ def default_reduced_liver(cache_dir: str | Path = "results/cache", level: int = 
     config = config or BuildConfig(level=level, probe_radius_m=0.006, n_modes=16)
     if config.level != level:
         config = BuildConfig(**{**asdict(config), "level": level})
-    problem = OrganProblem.default_liver(level=level)
+    with _phase(f"liver phantom (level {level})", progress):
+        problem = OrganProblem.default_liver(level=level)
     key = config_key(problem, config)
     cache = Path(cache_dir)
     out = cache / f"liver-l{level}-{key[:16]}.vrom"
