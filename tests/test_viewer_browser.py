@@ -48,7 +48,7 @@ def view_pixels(page) -> np.ndarray:
     between viser's notification (top left) and its control panel (right), where the organ is."""
     from matplotlib.image import imread
 
-    png = page.screenshot()
+    png = page.screenshot(timeout=120_000)  # software WebGL on a busy machine is slow
     return imread(io.BytesIO(png), format="png")[:, 320:820, :3]
 
 

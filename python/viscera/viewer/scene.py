@@ -129,9 +129,9 @@ class OrganScene:
         assert self.look_at is not None and self.eye is not None
         t = self.look_at if target is None else np.asarray(target, dtype=np.float64)
         eye = t + (self.eye - self.look_at)
-        with client.atomic():
-            client.camera.look_at = tuple(t * MM)
+        with client.atomic():  # position first: setting it shifts look_at along with it
             client.camera.position = tuple(eye * MM)
+            client.camera.look_at = tuple(t * MM)
 
     def draw(self, x: NDArray[np.float64], triangles: NDArray[np.int64], face_bands: NDArray[np.int64],
              colors: NDArray[np.uint8]) -> None:
