@@ -94,7 +94,8 @@ def probe_markdown(depth: float | None, force: float, u_node: float, hold: float
             where += f" (moving to {target * MM:.1f} mm)"
     if hold is not None:
         where += f", holding {hold:.3f} N"
-    touching = "" if contacts is None or depth is None else f" ({contacts} surface contacts)"
+    touching = ("" if contacts is None or depth is None
+                else f" ({contacts} surface contact{'' if contacts == 1 else 's'})")
     return (f"Probe force: {force:.3f} N{touching}  \n"
             f"Loaded node |u|: {u_node * MM:.2f} mm  \n"
             f"Probe: {where}")

@@ -22,7 +22,7 @@ MM = 1000.0
 #: in front of and above the organ, then more and more overhead
 VIEW_DIRECTIONS = ((0.2, -0.75, 0.55), (0.1, -0.5, 0.85), (0.0, -0.2, 1.0), (0.0, 0.0, 1.0))
 #: camera distance from its target, in bounding-box diagonals
-VIEW_DISTANCE = 0.95
+VIEW_DISTANCE = 0.75
 #: the probe's shaft, drawn from the sphere's centre outward along the push normal, in probe radii
 SHAFT_RADII = 6.0
 
