@@ -259,7 +259,8 @@ def build_reduced_model(config: BuildConfig, store_path: str | Path, out_path: s
                        else sample_creep_nodes(problem, int(config.creep_nodes), seed=config.seed))
         creep = record_creep(problem, creep_nodes, duration_s=config.creep_duration_s, dt_s=config.creep_dt_s,
                              force_n=config.creep_force_n, roi_radius_m=config.roi_radius_m, store=store,
-                             scheduler=config.scheduler, n_workers=config.n_workers, progress=progress)
+                             scheduler=config.scheduler, n_workers=config.n_workers, progress=progress,
+                             expected_s_per_node=_creep_estimate(summary, config))
     lap("creep")
 
     # 5. load levels at the creep nodes (or a fresh sample)
@@ -463,6 +464,21 @@ def _farthest_points(points, nodes, m: int):
         chosen.append(k)
         d = np.minimum(d, np.linalg.norm(x - x[k], axis=1))
     return np.sort(nodes[chosen])
+
+
+def _creep_estimate(summary, config: BuildConfig) -> float | None:
+    """A rough time of one creep run [s] for its progress bar, before a run has finished: one
+    training case's time per load increment (each a Newton solve on the full model) times the
+    creep run's time steps (each one too). ``None`` when training solved nothing here (resumed)."""
+    done = int(getattr(summary, "done", 0) or 0)
+    seconds = float(getattr(summary, "seconds", 0.0) or 0.0)
+    if done <= 0 or not seconds > 0:
+        return None
+    from dask.system import CPU_COUNT
+
+    workers = 1 if config.scheduler == "serial" else int(config.n_workers or CPU_COUNT)
+    per_increment = seconds * min(workers, done) / done / max(config.n_increments, 1)
+    return per_increment * config.creep_duration_s / config.creep_dt_s
 
 
 _OPEN_PHASES: list[Any] = []  # the one-unit bars of :func:`_open_phase`, innermost last

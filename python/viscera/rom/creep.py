@@ -248,7 +248,8 @@ def _ratios(run: dict[str, NDArray]) -> tuple[NDArray, NDArray]:
 
 def record_creep(problem, nodes: Sequence[int] | NDArray, *, duration_s: float = 20.0, dt_s: float = 0.25,
                  force_n: float = 1.0, roi_radius_m: float = 0.015, store=None, scheduler=None,
-                 n_workers: int | None = None, n_terms: int = DEFAULT_TERMS, progress: bool = True) -> CreepTable:
+                 n_workers: int | None = None, n_terms: int = DEFAULT_TERMS, progress: bool = True,
+                 expected_s_per_node: float | None = None) -> CreepTable:
     """Records the creep of each of ``nodes`` under a step force with the full viscoelastic model.
 
     For each node: a force of ``force_n`` [N] along the inward surface normal, applied at ``t = 0``
@@ -264,7 +265,8 @@ def record_creep(problem, nodes: Sequence[int] | NDArray, *, duration_s: float =
     recording resumes where it stopped.
 
     Nodes whose run fails (e.g. ``NotConvergedError``) are left out and listed in
-    ``info["failed"]``; if every run fails the first error is raised.
+    ``info["failed"]``; if every run fails the first error is raised. ``expected_s_per_node``
+    [s], an estimate of one run, gives the progress bar a time left before the first run ends.
     """
     nodes = np.asarray(nodes, dtype=np.int64).ravel()
     if nodes.size == 0:
@@ -303,7 +305,8 @@ def record_creep(problem, nodes: Sequence[int] | NDArray, *, duration_s: float =
 
     failed: dict[int, str] = {}
     if todo:
-        failed = _run_all(todo, keep, scheduler=scheduler, n_workers=n_workers, progress=progress)
+        failed = _run_all(todo, keep, scheduler=scheduler, n_workers=n_workers, progress=progress,
+                          expected_s_per_node=expected_s_per_node)
     ok = [a for a in nodes.tolist() if a in runs]
     if not ok:
         raise vc.VisceraError(f"every creep run failed; first failure: {next(iter(failed.values()))}")
@@ -331,7 +334,8 @@ def record_creep(problem, nodes: Sequence[int] | NDArray, *, duration_s: float =
     )
 
 
-def _run_all(todo: list[tuple], keep, *, scheduler, n_workers, progress: bool) -> dict[int, str]:
+def _run_all(todo: list[tuple], keep, *, scheduler, n_workers, progress: bool,
+             expected_s_per_node: float | None = None) -> dict[int, str]:
     """Runs the creep tasks through ``viscera.rom.train.map_tasks`` (``scheduler``: ``None`` a
     local Dask cluster, an address, or ``"serial"``); ``keep(item, run)`` stores each result as it
     arrives. Returns ``node -> reason`` for the failed runs."""
@@ -341,8 +345,10 @@ def _run_all(todo: list[tuple], keep, *, scheduler, n_workers, progress: bool) -
         from dask.system import CPU_COUNT
 
         n_workers = min(int(n_workers or CPU_COUNT), len(todo))
+    parallel = 1 if scheduler == "serial" else max(int(n_workers or 1), 1)
+    expected = None if expected_s_per_node is None else expected_s_per_node * -(-len(todo) // parallel)
     _, failures = map_tasks(_creep_task, todo, scheduler=scheduler, n_workers=n_workers, desc="creep runs",
-                            unit="node", on_result=keep, progress=progress)
+                            unit="node", on_result=keep, progress=progress, expected_s=expected)
     return {int(todo[i][1]): reason for i, reason in failures.items()}
 
 

@@ -152,6 +152,7 @@ def map_tasks(
     progress: bool = True,
     unit: str = "task",
     on_start: Callable[[str, int], None] | None = None,
+    expected_s: float | None = None,
 ) -> tuple[list[Any], dict[int, str]]:
     """``fn`` over ``items`` as Dask tasks, with a progress bar (done, failed, time left).
 
@@ -169,6 +170,8 @@ def map_tasks(
         unit: unit shown on the bar.
         on_start: ``on_start(label, n_workers)`` once the workers are ready (label: ``"serial"``,
             ``"local"`` or the scheduler address).
+        expected_s: an estimate of the whole call [s], shown as the time left until the first
+            item finishes (:func:`viscera.progress.progress`).
 
     Returns:
         (results aligned with ``items``, ``None`` where failed; {position in items: reason}).
@@ -181,7 +184,7 @@ def map_tasks(
     if not items:
         return results, failures
 
-    with progress_bar(len(items), desc, unit, enabled=progress) as bar:
+    with progress_bar(len(items), desc, unit, enabled=progress, expected_s=expected_s) as bar:
         counts = {"done": 0, "failed": 0}
 
         def record(i: int, res: Any, error: str | None) -> None:
