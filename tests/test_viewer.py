@@ -577,3 +577,84 @@ def test_help_is_plain_text(command, capsys):
         main([command, "--help"])
     out = capsys.readouterr().out
     assert "``" not in out and "--rate-hz" in out
+
+
+# ----------------------------------------------------------------------------- error indicator
+
+def test_error_indicator_is_read_from_the_step_output_and_never_invented():
+    from viscera.viewer.indicator import NOT_AVAILABLE, badge_html, read_error
+
+    assert read_error({"time": 0.0}, 4) is None
+    assert NOT_AVAILABLE in badge_html(None)
+    r = read_error({"error_estimate": 0.07, "error_flag": False}, 4)
+    assert r.estimate == 0.07 and r.per_row is None and r.flag is False
+    assert "7.0 %" in badge_html(r) and "flagged" not in badge_html(r)
+    r = read_error({"error_estimate": [0.01, 0.3, 0.0, 0.02], "error_flag": True}, 4)
+    assert r.estimate == 0.3 and r.per_row.tolist() == [0.01, 0.3, 0.0, 0.02] and r.flag
+    assert "30.0 %" in badge_html(r) and "flagged" in badge_html(r)
+    for bad in (-0.1, float("nan"), [0.1, 0.2]):
+        with pytest.raises(ValueError, match="error_estimate"):
+            read_error({"error_estimate": bad}, 4)
+
+
+class ErrorReportingLoop:
+    """A real loop whose snapshots also carry an error estimate, as a runtime with an error
+    indicator reports it (``error_estimate``, ``error_flag``)."""
+
+    def __init__(self, loop, estimate: float, flag: bool):
+        self._loop, self.estimate, self.flag = loop, estimate, flag
+
+    def __getattr__(self, name):
+        return getattr(self._loop, name)
+
+    def snapshot(self):
+        return {**self._loop.snapshot(), "error_estimate": self.estimate, "error_flag": self.flag}
+
+
+def test_app_shows_the_error_badge_and_colours_by_the_error_when_the_model_reports_it(model_file):
+    from dataclasses import replace
+
+    from viscera.viewer.app import ViewerApp
+    from viscera.viewer.sources import Catalog, reduced_model_catalog
+
+    inner = reduced_model_catalog({"liver": model_file})
+
+    def open_with_error(kind: str, preset: str):
+        s = inner.open(kind, preset)
+        return s if isinstance(s.loop, ErrorReportingLoop) else replace(s, loop=ErrorReportingLoop(s.loop, 0.12, True))
+
+    opened = {}
+
+    def cached(kind, preset):
+        if (kind, preset) not in opened:
+            opened[(kind, preset)] = open_with_error(kind, preset)
+        return opened[(kind, preset)]
+
+    catalog = Catalog(open=cached, kinds={"reduced": None}, presets={"liver": None}, close=inner.close)
+    with ViewerApp(catalog, port=free_port()) as a:
+        assert wait_for(lambda: a.readout() is not None and a.readout().error_estimate is not None)
+        assert a.readout().error_estimate == pytest.approx(0.12) and a.readout().error_flag is True
+        assert "12.0 %" in a._gui["badge"].content and "flagged" in a._gui["badge"].content
+        a._gui["colour_by"].value = "error estimate"
+        assert wait_for(lambda: "estimated relative error" in a._gui["colorbar"].content)
+        a._gui["colour_by"].value = "|u|"
+        assert wait_for(lambda: "|u| [mm]" in a._gui["colorbar"].content)
+
+
+def test_app_without_an_error_estimate_says_so_and_keeps_colouring_by_displacement(app):
+    assert wait_for(lambda: app.readout() is not None)
+    assert app.readout().error_estimate is None and app.readout().error_flag is None
+    assert "not available for this model" in app._gui["badge"].content
+    app._gui["colour_by"].value = "error estimate"  # no estimate: drawn by |u|, said in the badge
+    time.sleep(0.3)
+    assert "|u| [mm]" in app._gui["colorbar"].content
+
+
+def test_the_last_browser_leaving_lifts_the_probe(app):
+    assert wait_for(lambda: app.readout() is not None)
+    app._gui["hold"].value = "force"
+    click_top(app, 3.0)
+    assert wait_for(lambda: app.readout().force > 1e-3)
+    app._on_disconnect(SimpleNamespace(client_id=-1))  # no browser is connected in this test
+    assert wait_for(lambda: app.readout().depth is None and app.readout().hold_force is None)
+    assert app._scenario.loop.snapshot()["probe"] is None

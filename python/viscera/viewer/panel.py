@@ -94,6 +94,8 @@ def probe_markdown(depth: float | None, force: float, u_node: float, hold: float
             where += f" (moving to {target * MM:.1f} mm)"
     if hold is not None:
         where += f", holding {hold:.3f} N"
+    if depth is not None and depth > 0.0 and contacts == 0:
+        where += " · no surface contact: the model's contact found no surface inside the probe"
     touching = ("" if contacts is None or depth is None
                 else f" ({contacts} surface contact{'' if contacts == 1 else 's'})")
     return (f"Probe force: {force:.3f} N{touching}  \n"
