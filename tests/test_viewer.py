@@ -17,7 +17,7 @@ import pytest
 from viewer_support import TOP_CENTRE, box_model
 from viscera.viewer.colormap import DisplacementColors, colormap_rgb, nice_ceiling
 from viscera.viewer.picking import pick, ray_triangle_distances, vertex_normals
-from viscera.viewer.probe import ForceHold, depth_from_drag, place
+from viscera.viewer.probe import ForceHold, depth_from_drag, place, push_stiffness
 from viscera.viewer.sources import SurfaceGeometry
 from viscera.viewer.timing import RollingHistory, Ticker
 
@@ -35,13 +35,30 @@ def test_nice_ceiling_rejects_non_positive():
         nice_ceiling(0.0)
 
 
-def test_colour_range_only_expands_until_reset():
+def test_colour_range_follows_the_field_up_at_once_and_down_smoothly():
+    c = DisplacementColors(n_bands=10, initial_max_mm=1.0, decay_s=1.0)
+    assert not c.follow([0.2, 0.9], dt_s=0.03) and c.vmax_mm == 1.0
+    assert c.follow([3.1], dt_s=0.03) and c.vmax_mm == 5.0  # up at once
+    assert not c.follow([0.1], dt_s=0.03) and c.vmax_mm == 5.0  # not every frame
+    for _ in range(300):  # 9 s at a tenth of the deep push: the range comes down to that
+        c.follow([0.3], dt_s=0.03)
+    assert c.vmax_mm == 0.5
+    c.lock()
+    assert not c.follow([40.0], dt_s=0.03) and not c.expand([40.0]) and c.vmax_mm == 0.5
+    c.lock(False)
+    assert c.follow([40.0], dt_s=0.03) and c.vmax_mm == 50.0
+    for _ in range(2000):  # at rest the range stops at its floor, it does not show round-off
+        c.follow([0.0], dt_s=0.03)
+    assert c.vmax_mm == pytest.approx(0.1)
+    c.reset()
+    assert c.vmax_mm == 1.0
+
+
+def test_expand_only_grows_the_range():
     c = DisplacementColors(n_bands=10, initial_max_mm=1.0)
     assert not c.expand([0.2, 0.9])
     assert c.expand([3.1]) and c.vmax_mm == 5.0
-    assert not c.expand([0.1]) and c.vmax_mm == 5.0  # never shrinks on its own
-    c.reset()
-    assert c.vmax_mm == 1.0
+    assert not c.expand([0.1]) and c.vmax_mm == 5.0
 
 
 def test_bands_split_the_range_evenly_and_clip():
@@ -192,17 +209,77 @@ def test_probe_touches_at_zero_depth_and_pushes_along_the_inverse_normal():
         place([0, 0, 0], [0, 0, 0], 0.1, 0.0, 0)
 
 
-def test_force_hold_converges_on_a_spring_and_sinks_as_the_spring_creeps():
+def test_force_hold_converges_monotonically_on_a_spring_and_sinks_as_the_spring_creeps():
     k = 100.0  # N/m
     depth = 0.01
-    hold = ForceHold(target_n=k * depth, depth=depth)
-    for _ in range(40):
-        depth = hold.step(depth, k * depth)
-    assert k * depth == pytest.approx(1.0, rel=1e-6)
-    k_relaxed = 50.0  # the tissue has crept: half as stiff
+    hold = ForceHold(target_n=0.5, stiffness_n_per_m=k)
+    forces = []
     for _ in range(60):
+        depth = hold.step(depth, k * depth)
+        forces.append(k * depth)
+    assert forces[-1] == pytest.approx(0.5, rel=1e-6)
+    assert np.all(np.diff(forces) <= 1e-12)  # from above, never past the target
+    k_relaxed = 40.0  # the tissue has crept: the secant stiffness fell to 40 %
+    forces = []
+    for _ in range(200):
         depth = hold.step(depth, k_relaxed * depth)
-    assert depth == pytest.approx(0.02, rel=1e-3) and k_relaxed * depth == pytest.approx(1.0, rel=1e-3)
+        forces.append(k_relaxed * depth)
+    assert depth == pytest.approx(0.5 / k_relaxed, rel=1e-6)
+    assert np.all(np.diff(forces) >= -1e-12)  # climbs back to the target without overshoot
+
+
+def monotone_within(f: np.ndarray, tol: float) -> bool:
+    """Whether ``f`` only rises or only falls, allowing back-steps of at most ``tol``."""
+    rise = np.maximum.accumulate(f) - f  # how far below its running maximum
+    fall = f - np.minimum.accumulate(f)  # how far above its running minimum
+    return bool(rise.max() <= tol or fall.max() <= tol)
+
+
+def test_force_hold_is_monotone_on_a_creeping_stiffening_tissue_where_a_secant_controller_rings():
+    """A probe on a tissue that stiffens (F grows as d^2: tangent = 2 x secant) and creeps (two
+    Maxwell branches with liver's times, 0.58 s and 6.9 s, relaxing to 30 % of the instantaneous
+    stiffness), read once per 30 Hz frame. The hold on the push's stiffness brings the force back
+    to the target monotonically; the earlier controller on the secant compliance ``d / F`` (gain
+    0.5) sees its loop gain grow to 0.5 x 2 / 0.3 = 3.3 as the tissue creeps and oscillates."""
+    a, d0, dt = 2e4, 0.005, 1.0 / 30.0  # N/m^2, m, s
+    w_inf, branches = 0.3, ((0.5, 0.58), (0.2, 6.9))  # (weight, tau [s])
+    target = a * d0 * d0  # 0.5 N at the release, before any creep
+
+    def run(step, seconds: float = 8.0) -> np.ndarray:
+        d, q = d0, [d0 * d0 for _ in branches]  # at release: pushed quickly, nothing relaxed yet
+        out = []
+        for _ in range(int(seconds / dt)):
+            e = d * d
+            f = a * (w_inf * e + sum(w * (e - qi) for (w, _), qi in zip(branches, q)))
+            out.append(f)
+            d = step(d, f)
+            e = d * d  # the Maxwell branches relax towards the new strain measure over the frame
+            q = [e + (qi - e) * np.exp(-dt / tau) for (_, tau), qi in zip(branches, q)]
+        return np.array(out)
+
+    depths = np.linspace(0.5 * d0, d0, 8)  # the push, fast next to the creep: instantaneous
+    hold = ForceHold(target, push_stiffness(depths, a * depths**2, d0, target))
+    f = run(hold.step)
+    assert f[-1] == pytest.approx(target, rel=0.02)
+    settled = f[int(1.0 / dt):]  # after the first second (the dip as the tissue starts to creep)
+    assert monotone_within(settled, 0.002 * target)
+    assert (np.diff(np.sign(settled - target)) != 0).sum() <= 1
+
+    def secant(d: float, force: float) -> float:
+        return d + float(np.clip(0.5 * d / force * (target - force), -5e-4, 5e-4))
+
+    g = run(secant)[int(1.0 / dt):]
+    assert not monotone_within(g, 0.05 * target)
+    assert (np.diff(np.sign(g - target)) != 0).sum() > 5  # keeps crossing the target
+
+
+def test_push_stiffness_is_the_tangent_and_never_below_the_secant():
+    d = np.linspace(0.001, 0.004, 10)
+    assert push_stiffness(d, 3.0 * d - 0.002, 0.004, 0.010) == pytest.approx(3.0)
+    assert push_stiffness([], [], 0.004, 0.4) == pytest.approx(100.0)  # a click: only the end point
+    assert push_stiffness(d, np.full_like(d, 0.4), 0.004, 0.4) == pytest.approx(100.0)  # flat: secant
+    with pytest.raises(ValueError, match="positive"):
+        push_stiffness(d, d, 0.0, 1.0)
 
 
 # ----------------------------------------------------------------------------- surface bookkeeping
@@ -256,36 +333,40 @@ def test_catalog_serves_every_boundary_node_and_marks_the_fixed_ones(model_file)
         catalog.close()
 
 
-def test_full_model_path_builds_the_viscoelastic_model_on_the_same_surface(model_file, monkeypatch):
-    """With a ``FullRuntime`` in ``viscera._core`` (here a recorder that answers with a reduced
-    runtime, so the loop is real), the "full" kind is offered and built from the .vrom."""
-    import viscera as vc
+def test_full_model_path_runs_the_real_full_runtime_on_the_same_surface(model_file):
+    """The "full" kind runs ``viscera._core.FullRuntime`` on the viscoelastic model rebuilt from
+    the .vrom (here the 225-node block): same surface rows as the reduced loop, and a push on the
+    top face's centre gives an upward force, no larger than the reduced model's at the same depth
+    (Rayleigh-Ritz: restricting the displacement to a subspace can only stiffen the body under a
+    prescribed push)."""
     import viscera._core as core
     from viscera.rom.reduced_model import ReducedModel
     from viscera.viewer.app import ViewerApp
-    from viscera.viewer.sources import reduced_model_catalog, reduced_runtime
+    from viscera.viewer.sources import reduced_model_catalog
 
+    assert hasattr(core, "FullRuntime"), "this build has no FullRuntime"
     model = ReducedModel.load(model_file)
-    calls = []
-
-    def full_runtime(full_model, surface_nodes):
-        calls.append((full_model, np.asarray(surface_nodes)))
-        return reduced_runtime(model)
-
-    monkeypatch.setattr(core, "FullRuntime", full_runtime, raising=False)
     catalog = reduced_model_catalog({"liver": model_file})
     assert catalog.kinds["full"] is None
     with ViewerApp(catalog, port=free_port()) as a:
         reduced_loop = a._scenario.loop
+        a._gui["hold"].value = "position"
+        click_top(a, 2.0)
+        f_reduced, _ = settled_push(a, 0.002)
         a._switch("full", "liver", None)
         assert a._kind == "full" and a._scenario.loop is not reduced_loop
-        (full_model, nodes), = calls
-        assert isinstance(full_model, vc.Model) and full_model.n_nodes == model.n_nodes
-        assert full_model.constrained[model.fixed].all() and not full_model.constrained[model.surface_nodes].any()
-        np.testing.assert_array_equal(nodes, np.unique(model.surface_triangles))
-        assert wait_for(lambda: a._scenario.loop.running) and not reduced_loop.running
+        full_loop = a._scenario.loop
+        assert full_loop.kind == "full" and isinstance(full_loop.runtime, core.FullRuntime)
+        np.testing.assert_array_equal(full_loop.runtime.surface_nodes, np.unique(model.surface_triangles))
+        assert wait_for(lambda: full_loop.running) and not reduced_loop.running
+        assert wait_for(lambda: a.readout().depth is None and a.readout().force == 0.0)  # from rest
+        click_top(a, 2.0)
+        f_full, u_full = settled_push(a, 0.002)
+        assert f_full[2] > 0.5 * np.linalg.norm(f_full) and u_full > 1e-3  # pushed down, pushes back up
+        # 10 % for the readings' different moments of relaxation
+        assert np.linalg.norm(f_full) <= 1.1 * np.linalg.norm(f_reduced)
         a._switch("reduced", "liver", None)
-        assert a._scenario.loop is reduced_loop and reduced_loop.running and len(calls) == 1
+        assert a._scenario.loop is reduced_loop and reduced_loop.running and not full_loop.running
 
 
 # ----------------------------------------------------------------------------- the app, server side
@@ -326,7 +407,7 @@ def click_top(app, depth_mm: float) -> None:
 def settled_push(app, depth: float) -> tuple[np.ndarray, float]:
     """Waits until the probe is at ``depth`` and the loop answers it with a force; returns the
     force on the probe (3,) [N] and the loaded node's |u| [m] of that moment."""
-    assert wait_for(lambda: app._settled >= 3 and app.readout().depth == pytest.approx(depth)
+    assert wait_for(lambda: app.probe.settled >= 3 and app.readout().depth == pytest.approx(depth)
                     and app.readout().force > 1e-3), "the push never reached the loop"
     return np.asarray(app._scenario.loop.snapshot()["probe_force"]), app.readout().node_displacement
 
@@ -442,7 +523,8 @@ def test_run_viewer_prints_the_url_and_the_loop_rate_then_stops(model_file):
     from viscera.viewer.app import ViewerApp, run_viewer
     from viscera.viewer.sources import reduced_model_catalog
 
-    app = ViewerApp(reduced_model_catalog({"liver": model_file}, rate_hz=500.0), port=free_port())
+    app = ViewerApp(reduced_model_catalog({"liver": model_file}, rate_hz=500.0, udp_bind="127.0.0.1:0"),
+                    port=free_port())
     loops = []
     out, stop = io.StringIO(), threading.Event()
 
@@ -456,6 +538,7 @@ def test_run_viewer_prints_the_url_and_the_loop_rate_then_stops(model_file):
     assert run_viewer(app, open_browser=False, report_every_s=0.5, stream=out, stop=stop) == 0
     text = out.getvalue()
     assert "Viscera viewer: http://127.0.0.1:" in text
+    assert f"haptic UDP server: {loops[0].udp_address}" in text and loops[0].udp_address.startswith("127.0.0.1:")
     assert " Hz (target 500)" in text and "probe force 0.000 N" in text
     assert app.server is None and not loops[0].running  # everything stopped
 
@@ -464,8 +547,114 @@ def test_cli_checks_its_options_before_doing_anything_slow(capsys):
     from viscera.cli import main
 
     assert main(["serve", "/no/such/model.vrom", "--no-browser"]) == 2
-    assert "no reduced model at" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "no reduced model at" in err and "viscera demo" in err and "viscera train" not in err
+    assert main(["serve", "x.vrom", "--host", "999.1.1.1"]) == 2  # at once, not after minutes of retries
+    assert "--host '999.1.1.1'" in capsys.readouterr().err
+    assert main(["serve", "x.vrom", "--host", "192.0.2.7"]) == 2  # TEST-NET-1: not this machine's
+    assert "not an address of this machine" in capsys.readouterr().err
     assert main(["serve", "x.vrom", "--udp", "nohostport"]) == 2
     assert "HOST:PORT" in capsys.readouterr().err
     assert main(["demo", "--port", "0"]) == 2
     assert "--port 0" in capsys.readouterr().err
+
+
+def test_udp_and_host_accept_names_that_resolve_and_say_when_they_leave_loopback(capsys):
+    from viscera.cli.serve import parse_udp, resolve_host
+
+    assert parse_udp("localhost:9870") == "127.0.0.1:9870"
+    assert parse_udp("127.0.0.1:9870") == "127.0.0.1:9870"
+    assert resolve_host("localhost", "--host") == "127.0.0.1" and capsys.readouterr().err == ""
+    assert resolve_host("0.0.0.0", "--host") == "0.0.0.0"
+    assert "reachable from other machines" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("command", ["serve", "demo"])
+def test_help_is_plain_text(command, capsys):
+    from viscera.cli import main
+
+    with pytest.raises(SystemExit):
+        main([command, "--help"])
+    out = capsys.readouterr().out
+    assert "``" not in out and "--rate-hz" in out
+
+
+# ----------------------------------------------------------------------------- error indicator
+
+def test_error_indicator_is_read_from_the_step_output_and_never_invented():
+    from viscera.viewer.indicator import NOT_AVAILABLE, badge_html, read_error
+
+    assert read_error({"time": 0.0}, 4) is None
+    assert NOT_AVAILABLE in badge_html(None)
+    r = read_error({"error_estimate": 0.07, "error_flag": False}, 4)
+    assert r.estimate == 0.07 and r.per_row is None and r.flag is False
+    assert "7.0 %" in badge_html(r) and "flagged" not in badge_html(r)
+    r = read_error({"error_estimate": [0.01, 0.3, 0.0, 0.02], "error_flag": True}, 4)
+    assert r.estimate == 0.3 and r.per_row.tolist() == [0.01, 0.3, 0.0, 0.02] and r.flag
+    assert "30.0 %" in badge_html(r) and "flagged" in badge_html(r)
+    for bad in (-0.1, float("nan"), [0.1, 0.2]):
+        with pytest.raises(ValueError, match="error_estimate"):
+            read_error({"error_estimate": bad}, 4)
+
+
+class ErrorReportingLoop:
+    """A real loop whose snapshots also carry an error estimate, as a runtime with an error
+    indicator reports it (``error_estimate``, ``error_flag``)."""
+
+    def __init__(self, loop, estimate: float, flag: bool):
+        self._loop, self.estimate, self.flag = loop, estimate, flag
+
+    def __getattr__(self, name):
+        return getattr(self._loop, name)
+
+    def snapshot(self):
+        return {**self._loop.snapshot(), "error_estimate": self.estimate, "error_flag": self.flag}
+
+
+def test_app_shows_the_error_badge_and_colours_by_the_error_when_the_model_reports_it(model_file):
+    from dataclasses import replace
+
+    from viscera.viewer.app import ViewerApp
+    from viscera.viewer.sources import Catalog, reduced_model_catalog
+
+    inner = reduced_model_catalog({"liver": model_file})
+
+    def open_with_error(kind: str, preset: str):
+        s = inner.open(kind, preset)
+        return s if isinstance(s.loop, ErrorReportingLoop) else replace(s, loop=ErrorReportingLoop(s.loop, 0.12, True))
+
+    opened = {}
+
+    def cached(kind, preset):
+        if (kind, preset) not in opened:
+            opened[(kind, preset)] = open_with_error(kind, preset)
+        return opened[(kind, preset)]
+
+    catalog = Catalog(open=cached, kinds={"reduced": None}, presets={"liver": None}, close=inner.close)
+    with ViewerApp(catalog, port=free_port()) as a:
+        assert wait_for(lambda: a.readout() is not None and a.readout().error_estimate is not None)
+        assert a.readout().error_estimate == pytest.approx(0.12) and a.readout().error_flag is True
+        assert "12.0 %" in a._gui["badge"].content and "flagged" in a._gui["badge"].content
+        a._gui["colour_by"].value = "error estimate"
+        assert wait_for(lambda: "estimated relative error" in a._gui["colorbar"].content)
+        a._gui["colour_by"].value = "|u|"
+        assert wait_for(lambda: "|u| [mm]" in a._gui["colorbar"].content)
+
+
+def test_app_without_an_error_estimate_says_so_and_keeps_colouring_by_displacement(app):
+    assert wait_for(lambda: app.readout() is not None)
+    assert app.readout().error_estimate is None and app.readout().error_flag is None
+    assert "not available for this model" in app._gui["badge"].content
+    app._gui["colour_by"].value = "error estimate"  # no estimate: drawn by |u|, said in the badge
+    time.sleep(0.3)
+    assert "|u| [mm]" in app._gui["colorbar"].content
+
+
+def test_the_last_browser_leaving_lifts_the_probe(app):
+    assert wait_for(lambda: app.readout() is not None)
+    app._gui["hold"].value = "force"
+    click_top(app, 3.0)
+    assert wait_for(lambda: app.readout().force > 1e-3)
+    app._on_disconnect(SimpleNamespace(client_id=-1))  # no browser is connected in this test
+    assert wait_for(lambda: app.readout().depth is None and app.readout().hold_force is None)
+    assert app._scenario.loop.snapshot()["probe"] is None
