@@ -23,7 +23,7 @@ from __future__ import annotations
 import hashlib
 import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -79,6 +79,10 @@ class BuildConfig:
             are added to the snapshots (default 48; 0 for none).
         enrich_weight: each linear snapshot is scaled to ``enrich_weight`` times the mean norm of
             the training cases' full-load snapshots (default 1).
+        holdout_nodes: nodes that carry no training or validation load and no linear enrichment
+            (default none): the load nodes of test cases kept apart for an honest test.
+        disjoint_validation: draw the validation cases at nodes that carry no training load
+            (default False: both from one design, so a node may carry both).
         seed: seed of the load design and of the creep-node sampling.
         scheduler: Dask scheduler (``None``: local cluster; an address; ``"serial"``).
         n_workers: local cluster size (default: all cores).
@@ -101,6 +105,8 @@ class BuildConfig:
     probe_radius_m: float = 0.0
     enrich_nodes: int | str = 48
     enrich_weight: float = 1.0
+    holdout_nodes: tuple[int, ...] = ()
+    disjoint_validation: bool = False
     seed: int = 0
     scheduler: str | None = None
     n_workers: int | None = None
@@ -128,6 +134,9 @@ class BuildConfig:
         d = asdict(self)
         d.pop("scheduler")
         d.pop("n_workers")
+        for key in ("holdout_nodes", "disjoint_validation"):
+            if not d[key]:
+                d.pop(key)  # models built before these settings existed keep their key
         return json.loads(json.dumps(d))
 
 
@@ -170,8 +179,25 @@ def build_reduced_model(config: BuildConfig, store_path: str | Path, out_path: s
         problem = OrganProblem.default_liver(level=config.level)
     n_total = config.n_cases + config.validation_cases
     roi, region = region_nodes(problem, config.region)
-    cases = design_cases(problem, n_total, magnitude_n=config.magnitude_n, seed=config.seed,
-                         nodes=None if config.region is None else roi, probe_radius_m=config.probe_radius_m)
+    if config.holdout_nodes:
+        roi = np.setdiff1d(roi, np.asarray(config.holdout_nodes, dtype=np.int64))
+        if roi.size == 0:
+            raise vc.ParameterError(f"holdout_nodes {list(config.holdout_nodes)[:10]} cover the whole training "
+                                    "region: hold out fewer nodes or enlarge the region")
+    candidates = None if config.region is None and not config.holdout_nodes else roi
+    if config.disjoint_validation:
+        cases = design_cases(problem, config.n_cases, magnitude_n=config.magnitude_n, seed=config.seed,
+                             nodes=candidates, probe_radius_m=config.probe_radius_m)
+        rest = np.setdiff1d(roi, [c.node for c in cases])
+        if rest.size == 0:
+            raise vc.ParameterError("every node of the training region carries a training load: no node is left "
+                                    "for disjoint validation cases; use fewer cases or a larger region")
+        cases += [replace(c, index=config.n_cases + c.index)
+                  for c in design_cases(problem, config.validation_cases, magnitude_n=config.magnitude_n,
+                                        seed=config.seed + 1, nodes=rest, probe_radius_m=config.probe_radius_m)]
+    else:
+        cases = design_cases(problem, n_total, magnitude_n=config.magnitude_n, seed=config.seed,
+                             nodes=candidates, probe_radius_m=config.probe_radius_m)
     # The store's design is the single-node form of the cases (its format has no patch); probe
     # cases are solved here and kept in the store's groups.
     plain = [LoadCase(c.index, c.node, c.direction, c.magnitude_n) for c in cases]
@@ -201,7 +227,10 @@ def build_reduced_model(config: BuildConfig, store_path: str | Path, out_path: s
     Q = np.hstack([data.displacements(i).T for i in train_idx])
     enrich = None
     if config.enrich_nodes:
-        nodes_e = roi if config.enrich_nodes == "all" else _farthest_points(problem.mesh.points, roi,
+        pool = roi
+        if config.disjoint_validation:  # the validation nodes stay unseen by the basis, too
+            pool = np.setdiff1d(roi, [cases[i].node for i in val_idx])
+        nodes_e = pool if config.enrich_nodes == "all" else _farthest_points(problem.mesh.points, pool,
                                                                                  int(config.enrich_nodes))
         ref = float(np.mean([np.linalg.norm(data.displacements(i)[-1]) for i in train_idx]))
         L = linear_enrichment(problem, k0, nodes_e, probe_radius_m=config.probe_radius_m)

@@ -259,7 +259,7 @@ def solve_case(problem: OrganProblem, case: LoadCase, *, n_increments: int = 5, 
     if tangents not in ("final", "none", "all"):
         raise vc.ParameterError(f"tangents = {tangents!r}; use final, none or all")
     t0 = time.perf_counter()
-    model = problem.model([case.load()])
+    model = problem.model(case.loads())  # one load per node of a probe patch
     state = model.new_state()
     solver = solver or vc.Solver()
     n = problem.mesh.n_nodes
