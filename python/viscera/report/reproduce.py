@@ -3,24 +3,22 @@
 Phases (each timed and listed in the report; the expensive ones resume from ``OUT``):
 
 1. **problem**: the liver phantom, both ends fixed; the paper's load node (the top surface node)
-   and its inward normal.
-2. **training**: ``n_cases`` training and ``validation_cases`` held-out load cases, full nonlinear
-   elastic solves, in the resumable snapshot store ``OUT/train.zarr``.
-3. **reduction**: Karhunen-Loeve basis of the training snapshots (method of snapshots, Figure 3).
-4. **validation**: the stiffness candidates (initial K and every stored tangent) ranked by their
-   relative L2 error on the held-out cases; the best is kept.
-5. **creep**: the full viscoelastic model under a step force held ``creep_duration_s`` at the top
-   node (and at ``creep_nodes - 1`` more nodes spread over the surface), with the ROI neighbours
-   recorded (Figures 2 and 6); the same at a small force, where linear viscoelasticity predicts
-   the creep ratio ``J(T) / J(0)`` (-> ``1 / g_inf``).
-6. **load levels**: full elastic solves at ``levels_n`` for the level-interpolated reduced model.
-7. **paper case**: the full model under 1 N at the top node (static) against the reduced model with
-   initial and best K (Figures 4 and 5, the results table).
-8. **half load**: 0.5 N, full viscoelastic against the reduced model scaled linearly and
-   interpolated between load levels (Figure 7).
-9. **timing**: the full model's time per solve, the reduced model's median time per step.
-10. **report**: ``OUT/report.html``, ``OUT/figures/*.png``, ``OUT/results.json``
-    (schema :data:`SCHEMA`), and the reduced model ``OUT/liver.vrom``.
+   and its inward normal; the test nodes (:mod:`viscera.report.protocols`), chosen first so that
+   no training, selection or enrichment load touches them.
+2. **design model**: :func:`viscera.rom.build.build_reduced_model` on the training patch: train
+   cases, linear enrichment, POD, the stiffness chosen on the select cases, creep and levels.
+3. **paper protocol model**: the paper's own experiment (1 N at the top node) solved in full; its
+   increments are the snapshots, its tangents the candidates, chosen on the same increments
+   (in-sample, as the paper did).
+4. **test sets**: full nonlinear solves of the test cases (patch, rest of the surface) and of a
+   probe case (the paper's force over a ``probe_radius_m`` patch at the top node).
+5. **creep**, **load levels**, **half load**: the full viscoelastic model (Figures 2, 6, 7).
+6. **evaluation**: every model of :func:`evaluated_models` (plus ``extra_models``) on every set,
+   with the four errors of :mod:`viscera.report.metrics`, each labelled in-sample / select / test.
+7. **timing**: :mod:`viscera.report.timing`: the baselines and each model's online step.
+8. **report**: ``OUT/report.html``, ``OUT/figures/*.png``, ``OUT/results.json`` (schema
+   :data:`viscera.report.results_json.SCHEMA`), the reduced models ``OUT/liver.vrom`` and
+   ``OUT/liver_paper.vrom``.
 
 Everything inside is SI; the report shows mm, N, s, Hz.
 """
@@ -28,14 +26,11 @@ Everything inside is SI; the report shows mm, N, s, Hz.
 from __future__ import annotations
 
 import json
-import math
-import os
-import platform
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -44,52 +39,26 @@ import numpy as np
 from numpy.typing import NDArray
 
 import viscera as vc
+from viscera.report.claims import PAPER, assess_phenomena, linear_creep_ratio, remaining_creep_fraction
+from viscera.report.metrics import case_errors, summarise
+from viscera.report.protocols import EvalCase, EvalSet
+from viscera.report.results_json import SCHEMA, write_results
+from viscera.report.timing import lean_step, reduced_step_timings, time_calls
 
 __all__ = [
     "SCHEMA",
     "ReproduceConfig",
+    "ModelUnderTest",
+    "galerkin_model",
+    "evaluate",
     "reproduce",
-    "linear_creep_ratio",
-    "assess_phenomena",
-    "time_calls",
-    "reduced_step_timings",
     "full_static_solve",
     "write_results",
-    "TABLE_KEYS",
+    "assess_phenomena",
+    "linear_creep_ratio",
+    "time_calls",
+    "reduced_step_timings",
 ]
-
-#: Identifier of the results document (``results.json``); bump when a key changes meaning.
-SCHEMA = "viscera.reproduce/1"
-
-#: Keys of every row of ``results["table"]`` (the report's full-versus-reduced table); all are
-#: finite numbers in a successful run.
-TABLE_KEYS = ("rel_l2_pct", "max_nodal_error_mm", "max_displacement_mm", "loaded_node_mm", "time_per_solve_s",
-              "rate_hz", "validation_l2_pct")
-
-#: The paper's numbers, restated for the phenomena table (PAPER.md).
-PAPER = {
-    "eigenvalues": (8e5, 352.0, 0.21),
-    "l2_initial_pct": 22.0,
-    "l2_best_pct": 17.0,
-    "full_mm": 4.5,
-    "reduced_mm": 5.28,
-    "half_linear_mm": 2.7,
-    "half_interp_mm": 2.25,
-    "half_full_mm": 2.1,
-    "rate_hz": 500.0,
-}
-
-#: Verdict thresholds (stated in the report next to each verdict).
-#: eigenvalue decay: each of lambda_1/lambda_2 and lambda_2/lambda_3 at least this factor
-EIGEN_DECAY_MIN = 10.0
-#: small-load creep: the ratio within this relative distance of linear viscoelasticity's J(T)/J(0)
-SMALL_LOAD_TOL = 0.10
-#: neighbours: every neighbour's creep growth rho_j(T) - 1 within this fraction of the loaded node's
-NEIGHBOUR_TOL = 0.25
-#: creep scaling: the creep ratio at the half load within this relative distance of the unit-force ratio
-SCALE_TOL = 0.10
-#: creep over by the end of the hold: growth over the last 10 % of the hold below this share of the total
-CREEP_OVER_TOL = 0.05
 
 _MM = 1e3
 
@@ -100,13 +69,20 @@ _MM = 1e3
 
 @dataclass(frozen=True)
 class ReproduceConfig:
-    """Settings of a reproduction run (SI units; defaults chosen to finish in a few minutes on a
-    2-core machine, see docs/reproduce.md for the measured phase times).
+    """Settings of a reproduction run (SI units; the expected wall time of the defaults comes from
+    measured phases: :data:`viscera.report.timing.MEASURED_PHASES_S`, docs/reproduce.md).
 
     Attributes:
         level: liver phantom refinement level (0: paper size, about 4000 nodes; -1: about 1000).
         n_cases: training load cases (snapshots: ``n_cases x n_increments``), >= 1.
-        validation_cases: held-out cases the stiffness is chosen on (and validated on), >= 1.
+        validation_cases: the **select** set: held-out cases (at nodes without a training load) the
+            stiffness is chosen on, >= 1; never used to report an error as a test.
+        test_patch_cases: **test** cases in the training patch, at nodes that carry no training or
+            selection load and no linear enrichment, >= 1.
+        test_surface_cases: **test** cases on the free surface outside the patch (the patch
+            models' domain ends there; shown so that it is visible), >= 0.
+        probe_radius_m: radius of the probe case [m] (the paper's force spread over the surface
+            nodes within it at the top node), > 0.
         n_increments: load increments per case (one snapshot each), >= 1.
         n_modes: reduced basis size K, >= 1 (capped by the number of non-null modes).
         creep_nodes: surface nodes sampled over the organ for the design model's creep table
@@ -124,7 +100,7 @@ class ReproduceConfig:
             node), whose solutions are the snapshots of the paper-protocol basis (the paper sampled
             its experiment's solution into Q and computed eight eigenvalues), >= 2.
         timing_steps: reduced-model steps timed for the medians (>= 10).
-        full_repeats: full static solves timed for the full model's time per solve (>= 1).
+        full_repeats: full nonlinear static solves timed for the full model's median (>= 1).
         seed: seed of the design and the creep-node sampling.
         scheduler: Dask scheduler address, ``"serial"`` (in this process) or ``None`` (a local
             cluster of ``n_workers`` processes).
@@ -134,6 +110,9 @@ class ReproduceConfig:
     level: int = 0
     n_cases: int = 12
     validation_cases: int = 3
+    test_patch_cases: int = 3
+    test_surface_cases: int = 3
+    probe_radius_m: float = 0.006
     n_increments: int = 4
     n_modes: int = 8
     creep_nodes: int = 1
@@ -147,17 +126,19 @@ class ReproduceConfig:
     magnitude_n: tuple[float, float] = (0.2, 1.0)
     paper_increments: int = 8
     timing_steps: int = 2000
-    full_repeats: int = 1
+    full_repeats: int = 3
     seed: int = 0
     scheduler: str | None = None
     n_workers: int | None = None
 
     @classmethod
     def quick(cls, **overrides: Any) -> ReproduceConfig:
-        """A coarse, small study (level -1, 8 + 2 cases, 4 modes, 1 creep node, 10 s of creep):
-        about a minute; the phenomena are weaker but all of them are computed."""
-        base = dict(level=-1, n_cases=8, validation_cases=2, n_increments=3, n_modes=4, creep_nodes=1,
-                    creep_duration_s=10.0, creep_dt_s=0.5, timing_steps=500)
+        """A coarse, small study (level -1, 8 train + 2 select + 2 + 2 test cases, 4 modes,
+        1 creep node, 10 s of creep): about a minute; the phenomena are weaker but all of them are
+        computed."""
+        base = dict(level=-1, n_cases=8, validation_cases=2, test_patch_cases=2, test_surface_cases=2,
+                    n_increments=3, n_modes=4, creep_nodes=1, creep_duration_s=10.0, creep_dt_s=0.5,
+                    timing_steps=500, full_repeats=2)
         base.update(overrides)
         return cls(**base)
 
@@ -166,6 +147,9 @@ class ReproduceConfig:
         checks = [
             (self.n_cases >= 1, f"n_cases = {self.n_cases}: need at least one training case"),
             (self.validation_cases >= 1, f"validation_cases = {self.validation_cases}: need at least one held-out case"),
+            (self.test_patch_cases >= 1 and self.test_surface_cases >= 0,
+             f"test_patch_cases = {self.test_patch_cases} (>= 1) and test_surface_cases = {self.test_surface_cases} (>= 0)"),
+            (self.probe_radius_m > 0, f"probe_radius_m = {self.probe_radius_m} m must be positive"),
             (self.n_increments >= 1, f"n_increments = {self.n_increments}: need at least one load increment"),
             (self.n_modes >= 1, f"n_modes = {self.n_modes}: need at least one mode"),
             (self.creep_nodes >= 0, f"creep_nodes = {self.creep_nodes}: a count of sampled creep nodes (>= 0)"),
@@ -194,302 +178,88 @@ class ReproduceConfig:
 
 
 # ----------------------------------------------------------------------------------------------
-# pure helpers (tested on synthetic data)
+# models under test: one row each; a further model is one more entry of the list
 
 
-def linear_creep_ratio(terms: Sequence[tuple[float, float]], times_s: NDArray | float) -> NDArray[np.float64]:
-    """Creep ratio ``J(t) / J(0)`` of a linear viscoelastic solid with the normalised relaxation
-    function ``G(t) = g_inf + sum_k g_k exp(-t / tau_k)`` (``G(0) = 1``) under a stress step.
+@dataclass
+class ModelUnderTest:
+    """A model the report evaluates on every set and times.
 
-    ``J`` solves ``int_0^t G(t - s) dJ(s) = 1``; in Laplace space ``J(s) = 1 / (s^2 G(s))``. With
-    ``a_k = 1 / tau_k`` and ``P(s) = g_inf prod_k (s + a_k) + sum_k g_k s prod_{m != k} (s + a_m)``,
-    ``J(s) = prod_k (s + a_k) / (s P(s))``: partial fractions over the roots ``-b_j`` of ``P``
-    (the retardation rates) give ``J(t) = 1 / g_inf + sum_j c_j exp(-b_j t)``, ``J(0) = 1`` and
-    ``J(inf) = 1 / g_inf``. A small load on a nonlinear material creeps by this ratio; a stiffening
-    material creeps less at larger loads.
-
-    Args:
-        terms: ``(g_k, tau_k [s])`` pairs (``viscera.Prony.terms``), ``g_k > 0``, ``sum g_k < 1``.
-        times_s: time(s) after the step [s], ``>= 0``.
+    Attributes:
+        key: identifier (``"p_best"``, ``"d_best"``, ...).
+        label: what the report prints.
+        trained_on: the data its basis (or fit) came from.
+        selected_on: the set its stiffness (or any other choice) was made on.
+        roles: ``set key -> "in-sample" | "select" | "test"``; a set not named is ``"test"``.
+        solve: ``f (3n,) [N] -> u (n, 3) [m]``, the model's static answer to a force.
+        step: the timed online step ``step(i)`` (one call per haptic tick), or None.
+        step_includes: what one timed step computes.
+        stiffness: the stiffness used (``"initial"``, a tangent's name, ``"Newton"``, ...).
+        n_modes: reduced dimension (None for a full model).
+        reduced: whether it is a reduced model (the rate claim covers those).
+        info: anything else to record (JSON values).
     """
-    g = np.array([float(a) for a, _ in terms])
-    tau = np.array([float(b) for _, b in terms])
-    if g.size == 0:
-        return np.ones_like(np.asarray(times_s, dtype=np.float64))
-    if np.any(g <= 0) or np.any(tau <= 0) or g.sum() >= 1.0:
-        raise ValueError(f"Prony terms {list(terms)} must have g_k > 0, tau_k > 0 and sum g_k < 1")
-    g_inf = 1.0 - g.sum()
-    a = 1.0 / tau
-    P = np.polynomial.Polynomial
-    num = P([1.0])
-    for ak in a:
-        num = num * P([ak, 1.0])
-    poly = g_inf * num
-    for k in range(a.size):
-        term = P([0.0, g[k]])
-        for m in range(a.size):
-            if m != k:
-                term = term * P([a[m], 1.0])
-        poly = poly + term
-    roots = poly.roots()  # -b_j: real and negative for a positive Prony series
-    dpoly = poly.deriv()
-    t = np.asarray(times_s, dtype=np.float64)
-    j = np.full(t.shape, 1.0 / g_inf)
-    for s in roots:
-        s = float(np.real(s))
-        c = num(s) / (s * dpoly(s))
-        j = j + c * np.exp(s * t)
-    return j
+
+    key: str
+    label: str
+    trained_on: str
+    selected_on: str
+    roles: dict[str, str]
+    solve: Callable[[NDArray], NDArray]
+    step: Callable[[int], Any] | None = None
+    step_includes: str = ""
+    stiffness: str = ""
+    n_modes: int | None = None
+    reduced: bool = True
+    info: dict[str, Any] = field(default_factory=dict)
 
 
-def time_calls(fn: Callable[[int], Any], n: int, *, warmup: int = 20) -> dict[str, float]:
-    """Times ``fn(i)`` for ``i = 0..n-1`` one call at a time (``perf_counter_ns``), after ``warmup``
-    untimed calls. Returns median, 10th and 90th percentile and mean [s], rate = 1 / median [Hz]."""
-    if n < 1:
-        raise ValueError(f"time at least one call (n = {n})")
-    for i in range(warmup):
-        fn(i)
-    dt = np.empty(n)
-    clock = time.perf_counter_ns
-    for i in range(n):
-        t0 = clock()
-        fn(i)
-        dt[i] = clock() - t0
-    dt *= 1e-9
-    med = float(np.median(dt))
-    return {"median_s": med, "p10_s": float(np.percentile(dt, 10)), "p90_s": float(np.percentile(dt, 90)),
-            "mean_s": float(dt.mean()), "rate_hz": 1.0 / med if med > 0 else float("inf"), "n": int(n)}
-
-
-def reduced_step_timings(rom, node: int, force_n: NDArray, *, n_steps: int, dt_s: float = 1e-3,
-                         progress: bool = False) -> list[dict[str, Any]]:
-    """The reduced model's online step, timed: median over ``n_steps`` steps of each variant.
-
-    The force ``force_n`` [N] ``(3,)`` on ``node`` is held from ``t = 0``; step ``i`` is at
-    ``t = i dt_s`` (a haptic loop at ``1 / dt_s`` Hz), so every step evaluates the creep ratio.
-
-    Variants (rows, with ``what``, ``median_s``, ``p90_s``, ``rate_hz``, ``n``):
-
-    * ``api``: ``ReducedModel.solve_nodal(node, f, t=t)``: assembles ``f`` over all dofs, ``B^T f``,
-      the ``K x K`` Cholesky solve, creep ratio, ``u = B xi`` for every node;
-    * ``all``: the lean online step: ``xi = rho(t) K_r^{-1} (B_a^T f)`` with ``B_a`` the loaded
-      node's 3 rows of ``B``, then ``u = B xi`` for every node;
-    * ``surface``: the same, reconstructing only the surface nodes (what a renderer or haptic
-      device needs);
-    * ``solve``: the ``K x K`` solve and the creep ratio only.
-    """
+def galerkin_model(key: str, label: str, basis: NDArray, k_r: NDArray, *, node: int, force: NDArray,
+                   trained_on: str, selected_on: str, roles: dict[str, str], stiffness: str,
+                   creep_ratio: Callable[[float], float] | None = None) -> ModelUnderTest:
+    """A Galerkin reduced model ``u = B K_r^-1 B^T f`` as a :class:`ModelUnderTest`; its timed step
+    is :func:`viscera.report.timing.lean_step` with the force at ``node``."""
     import scipy.linalg as sla
 
-    node = int(node)
-    f = np.asarray(force_n, dtype=np.float64).reshape(3)
-    B = rom.basis
-    cho = sla.cho_factor(rom.k_r)
-    rows_a = B[3 * node: 3 * node + 3]
-    surf = np.asarray(rom.surface_nodes, dtype=np.int64)
-    B_s = np.ascontiguousarray(B[(3 * surf[:, None] + np.arange(3)).ravel()])
-    creep = rom.creep
+    B = np.asarray(basis, dtype=np.float64)
+    cho = sla.cho_factor(np.asarray(k_r, dtype=np.float64))
 
-    def rho(t: float) -> float:
-        return 1.0 if creep is None else float(creep.ratio_at(node, t, rom.points))
+    def solve(f: NDArray) -> NDArray:
+        return (B @ sla.cho_solve(cho, B.T @ np.asarray(f, dtype=np.float64))).reshape(-1, 3)
 
-    def api(i: int):
-        return rom.solve_nodal(node, f, t=i * dt_s if creep is not None else None)
+    return ModelUnderTest(key, label, trained_on, selected_on, roles, solve,
+                          step=lean_step(B, k_r, node, force, creep_ratio=creep_ratio),
+                          step_includes=f"{B.shape[1]} x {B.shape[1]} Cholesky solve"
+                                        + (" + creep ratio" if creep_ratio is not None else "")
+                                        + f" + u = B xi at all {B.shape[0] // 3} nodes",
+                          stiffness=stiffness, n_modes=int(B.shape[1]))
 
-    def lean_all(i: int):
-        xi = sla.cho_solve(cho, rows_a.T @ f) * rho(i * dt_s)
-        return B @ xi
 
-    def lean_surface(i: int):
-        xi = sla.cho_solve(cho, rows_a.T @ f) * rho(i * dt_s)
-        return B_s @ xi
-
-    def solve_only(i: int):
-        return sla.cho_solve(cho, rows_a.T @ f) * rho(i * dt_s)
-
-    # The lean step must give the API's answer (same basis, same stiffness, same creep ratio).
-    u_api = api(7)
-    u_lean = lean_all(7).reshape(-1, 3)
-    scale = max(float(np.abs(u_api).max()), 1e-300)
-    if float(np.abs(u_api - u_lean).max()) > 1e-9 * scale:
-        raise vc.VisceraError("the lean online step disagrees with ReducedModel.solve_nodal; the timing would "
-                              "measure a different computation")
-    variants = [
-        ("api", "ReducedModel.solve_nodal (+ creep, all nodes)", api),
-        ("all", "online step: solve + creep + all nodes", lean_all),
-        ("surface", "online step: solve + creep + surface nodes", lean_surface),
-        ("solve", f"{rom.n_modes} x {rom.n_modes} solve + creep only", solve_only),
-    ]
-    from viscera.progress import progress as bar
-
+def evaluate(models: Sequence[ModelUnderTest], sets: Sequence[EvalSet], n_nodes: int) -> list[dict[str, Any]]:
+    """Every model on every set: one row per (model, set) with the set summary of
+    :func:`viscera.report.metrics.summarise`, the role of the set for that model, and the cases."""
     rows = []
-    with bar(len(variants), "timing reduced steps", "variant", enabled=progress) as p:
-        for key, what, fn in variants:
-            rows.append({"key": key, "what": what, **time_calls(fn, n_steps)})
-            p.update(1, variant=key)
+    for m in models:
+        for s in sets:
+            per = []
+            for c in s.cases:
+                e = case_errors(m.solve(c.force_vector(n_nodes)), c.u_full, c.patch, c.force)
+                per.append({"case": c.name, "node": c.node, **e})
+            rows.append({"model": m.key, "set": s.key, "role": m.roles.get(s.key, "test"), **summarise(per),
+                         "cases": per})
     return rows
 
 
-def _growth(ratio: NDArray) -> float:
-    return float(ratio[-1] - 1.0)
-
-
-def assess_phenomena(r: dict[str, Any]) -> list[dict[str, Any]]:
-    """For each claim of the paper: the paper's numbers, ours, and whether our run shows it.
-
-    Reads the results document ``r`` (keys ``pod``, ``stiffness``, ``table``, ``creep``,
-    ``half_load``, ``benchmark``); a claim whose inputs are missing is listed with
-    ``shown = None``. Every entry: ``id``, ``claim``, ``paper``, ``ours``, ``shown`` and
-    ``criterion`` (the test applied).
-    """
-    out: list[dict[str, Any]] = []
-
-    def add(pid: str, claim: str, paper: str, ours: str, shown: bool | None, criterion: str) -> None:
-        out.append({"id": pid, "claim": claim, "paper": paper, "ours": ours, "shown": shown, "criterion": criterion})
-
-    # Figure 3's claim is about the paper's own snapshots: the paper-protocol spectrum.
-    lam = [v * _MM**2 for v in r.get("pod", {}).get("eigenvalues_m2", [])]
-    if len(lam) >= 3 and lam[1] > 0 and lam[2] > 0:
-        q1, q2 = lam[0] / lam[1], lam[1] / lam[2]
-        add("eigen_decay", "The Karhunen-Loeve eigenvalues fall off steeply",
-            "8e5, 352, 0.21 (ratios 2.3e3 and 1.7e3)",
-            f"{lam[0]:.3g}, {lam[1]:.3g}, {lam[2]:.3g} mm^2 (ratios {q1:.3g} and {q2:.3g})",
-            bool(q1 >= EIGEN_DECAY_MIN and q2 >= EIGEN_DECAY_MIN),
-            f"lambda_1/lambda_2 and lambda_2/lambda_3 both >= {EIGEN_DECAY_MIN:g}")
-    else:
-        add("eigen_decay", "The Karhunen-Loeve eigenvalues fall off steeply", "8e5, 352, 0.21",
-            "fewer than 3 non-null eigenvalues", None, "needs 3 eigenvalues")
-
-    st = r.get("stiffness", {})
-    for pid, doc, where in (("best_k", st, "paper protocol, chosen on the experiment itself as in the paper"),
-                            ("best_k_design", st.get("design", {}), "design protocol, chosen on held-out cases")):
-        cands = {c["name"]: c for c in doc.get("candidates", [])}
-        if "initial" in cands and doc.get("best") in cands:
-            e0, eb = cands["initial"]["l2_error_pct"], cands[doc["best"]]["l2_error_pct"]
-            add(pid, f"A tangent stiffness from the solution steps beats the initial stiffness ({where})",
-                f"L2 error {PAPER['l2_initial_pct']:g} % (initial K) -> {PAPER['l2_best_pct']:g} % (best K)",
-                f"mean L2 error {e0:.3g} % (initial K) -> {eb:.3g} % (best K: {doc['best']}; "
-                f"{len(cands)} candidates)",
-                bool(doc["best"] != "initial" and eb < e0), "the best candidate is a tangent with a lower mean L2 error")
-
-    rows = {row.get("key"): row for row in r.get("table", [])}
-    if "full" in rows and "p_best" in rows:
-        uf, ub = rows["full"]["loaded_node_mm"], rows["p_best"]["loaded_node_mm"]
-        add("reduced_softer", "Under the constant force the improved reduced model moves more than the full model",
-            f"full {PAPER['full_mm']:g} mm, reduced {PAPER['reduced_mm']:g} mm",
-            f"loaded node: full {uf:.3g} mm, reduced (paper protocol, best K) {ub:.3g} mm", bool(ub > uf),
-            "reduced > full")
-
-    c = r.get("creep", {})
-    inv_g = c.get("inv_g_inf")
-    small = c.get("small_load", {})
-    if small and c.get("linear_ratio_end") is not None:
-        jt, rs = c["linear_ratio_end"], small["ratio"]
-        add("creep_small_load", "For small loads the creep ratio approaches 1/g_inf (linear viscoelasticity)",
-            f"1/g_inf = {inv_g:.3g} (g_inf = 0.3461); creep assumed over after 20 s",
-            f"{small['force_n']:g} N: u(T)/u(0+) = {rs:.3g}; linear theory at T = {c['duration_s']:g} s: {jt:.3g} "
-            f"(-> {inv_g:.3g} as t -> inf)",
-            bool(abs(rs - jt) <= SMALL_LOAD_TOL * jt), f"within {100 * SMALL_LOAD_TOL:g} % of J(T)/J(0)")
-        rl = c.get("ratio_loaded_full")
-        if rl is not None:
-            add("creep_nonlinear", f"At the paper's {c.get('force_n', 1):g} N the nonlinear material creeps less",
-                "PAPER.md caution: about 1.6 on a locked mesh, below 1/g_inf = 2.89",
-                f"{c.get('force_n', 1):g} N: {rl:.3g}; {small['force_n']:g} N: {rs:.3g}", bool(rl < rs),
-                "ratio at the paper's force < ratio at the small force")
-    nodes = c.get("nodes", [])
-    loaded = [n for n in nodes if n.get("label") == "N"]
-    nbrs = [n for n in nodes if n.get("label") != "N"]
-    if loaded and nbrs:
-        gN = loaded[0]["ratio_full"] - 1.0
-        dev = max(abs((n["ratio_full"] - 1.0) - gN) / gN for n in nbrs) if gN > 0 else float("inf")
-        add("neighbours_creep", "The ROI neighbours creep with the loaded node",
-            "Figure 6: N, N1, N2, N3 creep alike",
-            f"creep growth u(T)/u(0+) - 1: N {gN:.3g}, neighbours "
-            + ", ".join(f"{n['label']} {n['ratio_full'] - 1:.3g}" for n in nbrs) + f" (largest deviation {100 * dev:.3g} %)",
-            bool(dev <= NEIGHBOUR_TOL), f"every neighbour's growth within {100 * NEIGHBOUR_TOL:g} % of N's")
-    if loaded and c.get("late_growth_share") is not None:
-        share = c["late_growth_share"]
-        add("creep_over", f"Creep is over by the end of the {c.get('duration_s', 20):g} s hold",
-            "assumed (creep over after 20 s)",
-            f"{100 * share:.3g} % of the creep happens in the last 10 % of the hold",
-            bool(share <= CREEP_OVER_TOL), f"below {100 * CREEP_OVER_TOL:g} %")
-
-    h = r.get("half_load", {})
-    fi, ff = h.get("instant_mm", {}), h.get("final_mm", {})
-    if {"full", "linear", "interpolated"} <= set(fi):
-        # The paper's 5.28 / 2.7 / 2.25 / 2.1 mm are elastic values: compare at t = 0+.
-        full, lin, itp = fi["full"], fi["linear"], fi["interpolated"]
-        add("half_interp", "At half load, interpolating stored load levels beats linear scaling",
-            f"full {PAPER['half_full_mm']:g} mm, interpolated {PAPER['half_interp_mm']:g} mm, "
-            f"linear {PAPER['half_linear_mm']:g} mm",
-            f"at t = 0+: full {full:.3g} mm, interpolated {itp:.3g} mm, linear {lin:.3g} mm",
-            bool(abs(itp - full) < abs(lin - full)), "|interpolated - full| < |linear - full| (elastic, t = 0+)")
-        add("half_linear_over", "Linear scaling over-predicts the half-load displacement (the tissue stiffens)",
-            "2.7 mm > 2.1 mm", f"{lin:.3g} mm vs {full:.3g} mm at t = 0+", bool(lin > full), "linear > full")
-    if {"full", "interpolated"} <= set(ff) and fi.get("full"):
-        rh = ff["full"] / fi["full"]
-        ru = h.get("unit_ratio")
-        if ru:
-            add("creep_scales", "The unit-force creep curve scales the reduced response at other loads",
-                "the method's assumption (online: reduced displacement x stored unit-force creep)",
-                f"creep ratio at {h.get('force_n'):g} N {rh:.3g} vs {ru:.3g} at {h.get('unit_force_n'):g} N; "
-                f"end of hold: full {ff['full']:.3g} mm, interpolated + replay {ff['interpolated']:.3g} mm "
-                f"({h.get('error_vs_full_pct', {}).get('interpolated', float('nan')):.3g} % off)",
-                bool(abs(rh - ru) <= SCALE_TOL * ru), f"ratios within {100 * SCALE_TOL:g} %")
-
-    b = {row.get("key"): row for row in r.get("benchmark", {}).get("rows", [])}
-    if "all" in b and "full" in b:
-        ra, rs_, rf = b["all"]["rate_hz"], b.get("surface", b["all"])["rate_hz"], b["full"]["rate_hz"]
-        add("rate", "The reduced model runs at haptic rates",
-            f"{PAPER['rate_hz']:g} Hz (haptics needs 400-1000 Hz)",
-            f"{ra:.3g} Hz with every node, {rs_:.3g} Hz with the surface only; full model {rf:.3g} Hz "
-            f"(speed-up {ra / rf:.3g}x)", bool(ra >= PAPER["rate_hz"]), f"rate with every node >= {PAPER['rate_hz']:g} Hz")
-    return out
-
-
-# ----------------------------------------------------------------------------------------------
-# JSON
-
-
-def _clean_json(x: Any, path: str, bad: list[str]) -> Any:
-    """Plain JSON types; non-finite floats become ``None`` and their paths are collected."""
-    if isinstance(x, dict):
-        return {str(k): _clean_json(v, f"{path}.{k}", bad) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_clean_json(v, f"{path}[{i}]", bad) for i, v in enumerate(x)]
-    if isinstance(x, np.ndarray):
-        return _clean_json(x.tolist(), path, bad)
-    if isinstance(x, (bool, np.bool_)):
-        return bool(x)
-    if isinstance(x, (int, np.integer)):
-        return int(x)
-    if isinstance(x, (float, np.floating)):
-        v = float(x)
-        if not math.isfinite(v):
-            bad.append(path)
-            return None
-        return v
-    if isinstance(x, Path):
-        return str(x)
-    return x
-
-
-def write_results(path: str | Path, results: dict[str, Any]) -> dict[str, Any]:
-    """Writes the results document as JSON (atomically) and returns the cleaned document: numpy
-    types as plain ones, non-finite numbers as ``null`` with their paths listed under
-    ``non_finite`` (a failed measurement stays visible instead of breaking the file)."""
-    bad: list[str] = []
-    doc = _clean_json(results, "$", bad)
-    doc["non_finite"] = bad
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=1, allow_nan=False), encoding="utf-8")
-    tmp.replace(path)
-    return doc
-
-
-# ----------------------------------------------------------------------------------------------
-# the run
+def _paper_column(model_key: str, set_key: str) -> str | None:
+    """The paper's number beside ours, where the paper has one (its 1 N case)."""
+    if set_key != "paper":
+        return None
+    if model_key == "p_init":
+        return f"L2 {PAPER['l2_initial_pct']:g} %"
+    if model_key == "p_best":
+        return (f"L2 {PAPER['l2_best_pct']:g} %; loaded node {PAPER['reduced_mm']:g} vs {PAPER['full_mm']:g} mm "
+                f"({100 * (PAPER['reduced_mm'] / PAPER['full_mm'] - 1):+.3g} %)")
+    return None
 
 
 @dataclass
@@ -607,37 +377,69 @@ def _tangent(problem, u: NDArray):
     return sps.csc_matrix((a["data"], a["indices"], a["indptr"]), shape=a["shape"])
 
 
-def reproduce(config: ReproduceConfig, out_dir: str | Path, *, problem=None, progress: bool = True) -> dict[str, Any]:
+def _store_case_set(store, indices: Sequence[int], key: str, label: str, where: str) -> EvalSet:
+    """Design cases of the store (the select cases) as an :class:`EvalSet` (their full load)."""
+    cases = []
+    for i in indices:
+        sc = store.case(int(i))
+        lc = sc.case
+        cases.append(EvalCase(f"{key} {i}", int(lc.node), ((int(lc.node), 1.0),), sc.load_factors[-1] * lc.force_n,
+                              np.asarray(sc.displacements[-1], dtype=np.float64).reshape(-1, 3)))
+    return EvalSet(key, label, tuple(cases), where)
+
+
+def _solved_set(solved, key: str, label: str, where: str) -> EvalSet:
+    cases = tuple(EvalCase(f"{key} {c.index}", int(c.node), tuple(c.patch) or ((int(c.node), 1.0),), c.force_n, u)
+                  for c, u in solved)
+    return EvalSet(key, label, cases, where)
+
+
+def _default_mesh_sha256(level: int, given: bool, mesh) -> str | None:
+    """The shipped default liver's hash at ``level``: the run's own mesh when it is the default
+    (built here), else the phantom made afresh (None if it cannot be made)."""
+    from viscera.report.results_json import mesh_sha256
+
+    if not given:
+        return mesh_sha256(mesh.points, mesh.tets)
+    try:
+        from viscera.meshing import liver_phantom
+
+        m = liver_phantom(level)
+        return mesh_sha256(m.points, m.tets)
+    except Exception:  # noqa: BLE001 - a missing generator must not stop the report
+        return None
+
+
+def reproduce(config: ReproduceConfig, out_dir: str | Path, *, problem=None, progress: bool = True,
+              extra_models: Sequence[Callable[[dict[str, Any]], ModelUnderTest]] = ()) -> dict[str, Any]:
     """Runs the paper's experiments and writes the report into ``out_dir`` (see the module
     docstring). Returns the results document as written to ``out_dir/results.json``.
 
-    Two reduced models are built, and both are reported:
-
-    * the **paper protocol** (``liver_paper.vrom``): the snapshots are the solution of the paper's
-      own experiment (1 N at the top node, ``paper_increments`` increments), the stiffness is
-      chosen among the initial matrix and the tangents of those solution steps on the same
-      experiment, as in the paper; it carries the creep table and the load levels of Figures 2, 6, 7;
-    * the **design protocol** (``liver.vrom``, :func:`viscera.rom.build.build_reduced_model`):
-      snapshots of a space-filling design of loads over the whole surface, the stiffness chosen on
-      held-out cases: the model for arbitrary loads, validated on loads it has not seen.
-
     Args:
         config: the settings.
-        out_dir: output directory; ``train.zarr`` in it (snapshots, creep and level runs, the paper
-            case) makes a rerun resume.
-        problem: an ``OrganProblem`` to use instead of the default liver at ``config.level``.
+        out_dir: output directory; ``train.zarr`` in it makes a rerun resume.
+        problem: an ``OrganProblem`` to use instead of the default liver at ``config.level``
+            (the report warns when its mesh is not the shipped default).
         progress: progress bars and phase lines on stderr.
+        extra_models: factories of further models to evaluate and time like the built-in ones;
+            each gets a context dict (``problem``, ``store``, ``top``, ``force``, ``sets``,
+            ``holdout_nodes``, ``out``) and returns a :class:`ModelUnderTest`.
 
     Raises:
         ValueError: a setting out of range (the message names it).
         viscera.rom.store.StoreMismatchError: ``out_dir/train.zarr`` holds other settings.
     """
-    import scipy.linalg as sla
+    import scipy.sparse as sps
+    import scipy.sparse.linalg as spla
 
     from viscera.report import figures as F
     from viscera.report.html import write_html
-    from viscera.rom.build import BuildConfig, build_reduced_model
+    from viscera.report.protocols import check_disjoint, solve_cases, test_cases, test_nodes
+    from viscera.report.results_json import provenance
+    from viscera.report.timing import linear_baselines
+    from viscera.rom.build import DEFAULT_REGION, BuildConfig, build_reduced_model
     from viscera.rom.creep import record_creep
+    from viscera.rom.design import LoadCase, probe_patch, region_nodes
     from viscera.rom.levels import record_levels
     from viscera.rom.pod import method_of_snapshots
     from viscera.rom.problem import OrganProblem
@@ -650,15 +452,19 @@ def reproduce(config: ReproduceConfig, out_dir: str | Path, *, problem=None, pro
     out = Path(out_dir)
     fig_dir = out / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
-    load_before = list(os.getloadavg()) if hasattr(os, "getloadavg") else []
     t_start = time.perf_counter()
     phase = _Phases(progress)
     figures: list[dict[str, Any]] = []
 
-    # -- problem: mesh, supports, the paper's load node ------------------------------------------
+    # -- problem: mesh, supports, the paper's load node, the test nodes ---------------------------
     with phase("problem"):
+        given = problem is not None
         if problem is None:
             problem = OrganProblem.default_liver(cfg.level)
+        prov = provenance(problem.mesh, level=cfg.level,
+                          default_sha256=_default_mesh_sha256(cfg.level, given, problem.mesh))
+        if prov["mesh"]["warning"] and progress:
+            print(f"viscera reproduce: warning: {prov['mesh']['warning']}", file=sys.stderr, flush=True)
         top, direction = _top_load(problem)
         points = problem.mesh.points
         n = problem.mesh.n_nodes
@@ -666,15 +472,19 @@ def reproduce(config: ReproduceConfig, out_dir: str | Path, *, problem=None, pro
         force = cfg.force_n * direction
         f_vec = np.zeros(3 * n)
         f_vec[3 * top: 3 * top + 3] = force
+        patch_nodes, _ = region_nodes(problem, DEFAULT_REGION)
+        tp_nodes, ts_nodes = test_nodes(points, patch_nodes, problem.surface_nodes(), top,
+                                        n_patch=cfg.test_patch_cases, n_surface=cfg.test_surface_cases, seed=cfg.seed)
+        holdout = tuple(int(a) for a in sorted({top, *tp_nodes.tolist(), *ts_nodes.tolist()}))
 
-    # -- design protocol: training, reduction, validation, creep, levels (resumable) -------------
+    # -- design protocol: training, reduction, selection, creep, levels (resumable) ---------------
     with phase("design model (build_reduced_model)") as row:
         bcfg = BuildConfig(level=cfg.level, n_cases=cfg.n_cases, n_increments=cfg.n_increments, n_modes=cfg.n_modes,
                            validation_cases=cfg.validation_cases, magnitude_n=cfg.magnitude_n,
                            creep_nodes=cfg.creep_nodes, creep_duration_s=cfg.creep_duration_s,
                            creep_dt_s=cfg.creep_dt_s, creep_force_n=cfg.force_n, roi_radius_m=cfg.roi_radius_m,
-                           levels_n=tuple(cfg.levels_n), seed=cfg.seed, scheduler=cfg.scheduler,
-                           n_workers=cfg.n_workers)
+                           levels_n=tuple(cfg.levels_n), holdout_nodes=holdout, disjoint_validation=True,
+                           seed=cfg.seed, scheduler=cfg.scheduler, n_workers=cfg.n_workers)
         rom_d, built = build_reduced_model(bcfg, out / "train.zarr", out / "liver.vrom", progress=progress,
                                            problem=problem)
         row["stages_s"] = built["timings_s"]
@@ -684,8 +494,10 @@ def reproduce(config: ReproduceConfig, out_dir: str | Path, *, problem=None, pro
         K0 = store.initial_stiffness()
         k_d_init = reduce(K0, rom_d.basis)
         table_d = {r["name"]: r for r in built["stiffness_table"]}
+        enrich_nodes = (built.get("enrichment") or {}).get("nodes", [])
+        train_nodes = sorted({int(store.case(i).case.node) for i in train_idx})
 
-    # -- the paper's experiment: full elastic solution, paper-protocol basis and stiffness --------
+    # -- the paper's experiment: full elastic solution, paper-protocol basis and stiffness ---------
     with phase("paper protocol model") as row:
         lf, U, row["cached"] = _paper_case(problem, store, top, direction, cfg, progress)
         u_full = U[-1].reshape(n, 3)
@@ -695,8 +507,39 @@ def reproduce(config: ReproduceConfig, out_dir: str | Path, *, problem=None, pro
         cand_p: dict[str, Any] = {"initial": K0}
         for k in range(lf.size):
             cand_p[f"tangent at {lf[k] * cfg.force_n:.3g} N"] = _tangent(problem, U[k])
-        val_p = [(lf[k] * f_vec, U[k]) for k in range(lf.size)]
-        sel_p = select_stiffness(B_p, cand_p, val_p, free)
+        sel_p = select_stiffness(B_p, cand_p, [(lf[k] * f_vec, U[k]) for k in range(lf.size)], free)
+
+    # -- the test sets: full nonlinear solves of loads nothing has seen ------------------------------
+    with phase("test sets") as row:
+        n_groups = len(store.list_groups("reproduce/"))
+        tp = solve_cases(problem, store, "reproduce/test_patch",
+                         test_cases(problem, tp_nodes, magnitude_n=cfg.magnitude_n, seed=cfg.seed + 1),
+                         n_increments=cfg.n_increments, progress=progress)
+        ts = solve_cases(problem, store, "reproduce/test_surface",
+                         test_cases(problem, ts_nodes, magnitude_n=cfg.magnitude_n, seed=cfg.seed + 2),
+                         n_increments=cfg.n_increments, progress=progress) if ts_nodes.size else []
+        probe_case = LoadCase(0, top, tuple(float(v) for v in direction), float(cfg.force_n),  # type: ignore[arg-type]
+                              probe_patch(problem, top, cfg.probe_radius_m))
+        pr = solve_cases(problem, store, "reproduce/probe", [probe_case], n_increments=cfg.paper_increments,
+                         progress=progress)
+        row["cached"] = len(store.list_groups("reproduce/")) == n_groups
+        sets = [EvalSet("paper", f"paper case: {cfg.force_n:g} N at the top node {top}",
+                        (EvalCase("paper", top, ((top, 1.0),), force, u_full),), "top node"),
+                _store_case_set(store, val_idx, "select", "select: the design's held-out cases (K chosen here)",
+                                "patch"),
+                _solved_set(tp, "test_patch", "test, patch: loads at held-out patch nodes", "patch")]
+        if ts:
+            sets.append(_solved_set(ts, "test_surface", "test, rest of the surface: outside the training patch",
+                                    "surface"))
+        sets.append(_solved_set(pr, "probe", f"probe: {cfg.force_n:g} N over a {_MM * cfg.probe_radius_m:g} mm "
+                                             f"patch at the top node", "top node"))
+        probe_nodes = [a for a, _ in probe_case.patch]
+        disjoint = check_disjoint({"train": sorted(set(train_nodes) | {int(a) for a in enrich_nodes}),
+                                   "select": [c.node for c in sets[1].cases],
+                                   "test_patch": tp_nodes.tolist(), "test_surface": ts_nodes.tolist(),
+                                   "paper": [top]})
+        if not disjoint["disjoint"]:
+            raise vc.VisceraError(f"the train / select / test load nodes overlap: {disjoint['overlaps']}")
 
     # -- creep: full viscoelastic runs at the top node (and the design model's nodes), small load ---
     with phase("creep") as row:
@@ -729,22 +572,6 @@ def reproduce(config: ReproduceConfig, out_dir: str | Path, *, problem=None, pro
                         "element": problem.element, "by": "viscera reproduce"})
         rom_p_path = rom_p.save(out / "liver_paper.vrom")
 
-    # -- the paper case: full vs reduced ------------------------------------------------------------
-    with phase("paper case"):
-        def red(B: NDArray, k_r: NDArray) -> NDArray:
-            return (B @ sla.solve(k_r, B.T @ f_vec, assume_a="sym")).reshape(n, 3)
-
-        fields = {"p_init": red(B_p, sel_p.reduced["initial"]), "p_best": red(B_p, sel_p.reduced[sel_p.best]),
-                  "d_init": red(rom_d.basis, k_d_init), "d_best": rom_d.solve(f_vec)}
-        norm_full = float(np.linalg.norm(u_full))
-
-        def errs(u: NDArray) -> dict[str, float]:
-            e = u - u_full
-            return {"rel_l2_pct": 100.0 * float(np.linalg.norm(e)) / norm_full,
-                    "max_nodal_error_mm": _MM * float(np.linalg.norm(e, axis=1).max()),
-                    "max_displacement_mm": _MM * float(np.linalg.norm(u, axis=1).max()),
-                    "loaded_node_mm": _MM * float(np.linalg.norm(u[top]))}
-
     # -- half load: full viscoelastic vs reduced linear / interpolated ------------------------------
     with phase("half load") as row:
         t_half, u_half, _, row["cached"] = _creep_cached(problem, store, f"reproduce/creep_half_{top}", top,
@@ -755,60 +582,124 @@ def reproduce(config: ReproduceConfig, out_dir: str | Path, *, problem=None, pro
                         for t in t_half])
         full_half = np.linalg.norm(u_half, axis=1)
 
-    # -- timing -------------------------------------------------------------------------------------
+    # -- the models under test and their evaluation -------------------------------------------------
+    with phase("evaluation"):
+        def ratio_of(table) -> Callable[[float], float] | None:
+            if table is None:
+                return None
+            return lambda t: float(table.ratio_at(top, t, points))
+
+        paper_train = f"the paper case's {lf.size} increments"
+        roles_p = {"paper": "in-sample"}
+        roles_d = {"select": "select"}
+        design_train = (f"{len(train_idx)} patch cases x {cfg.n_increments} increments + "
+                        f"{len(enrich_nodes)} x 3 linear enrichments")
+        models: list[ModelUnderTest] = []
+        p_names = [("p_best", sel_p.best)] + ([("p_init", "initial")] if sel_p.best != "initial" else [])
+        for key, kname in p_names:
+            what = "selected K" if key == "p_best" else "initial K"
+            models.append(galerkin_model(
+                key, f"paper protocol, {what} ({kname}), {k_p} modes" if key == "p_best" else
+                f"paper protocol, initial K, {k_p} modes", B_p, sel_p.reduced[kname], node=top, force=force,
+                trained_on=paper_train, selected_on=paper_train + " (in-sample)", roles=roles_p, stiffness=kname,
+                creep_ratio=ratio_of(rom_p.creep)))
+        d_names = [("d_best", rom_d.stiffness_name)] + ([("d_init", "initial")] if rom_d.stiffness_name != "initial"
+                                                         else [])
+        for key, kname in d_names:
+            k_r = rom_d.k_r if key == "d_best" else k_d_init
+            models.append(galerkin_model(
+                key, f"design protocol, {'selected' if key == 'd_best' else 'initial'} K ({kname}), "
+                     f"{rom_d.n_modes} modes", rom_d.basis, k_r, node=top, force=force, trained_on=design_train,
+                selected_on=f"select set ({len(val_idx)} cases)", roles=roles_d, stiffness=kname,
+                creep_ratio=ratio_of(rom_d.creep)))
+        # the baseline a user would pick first: linear FEM with the initial stiffness
+        lu = spla.splu(sps.csc_matrix(K0)[free][:, free].tocsc())
+
+        def linear_solve(f: NDArray) -> NDArray:
+            u = np.zeros(3 * n)
+            u[free] = lu.solve(np.asarray(f, dtype=np.float64)[free])
+            return u.reshape(n, 3)
+
+        models.append(ModelUnderTest("linear", "full linear FEM (initial K)", "—", "—", {}, linear_solve,
+                                     stiffness="initial", reduced=False))
+        context = {"problem": problem, "store": store, "top": top, "force": force, "sets": sets,
+                   "holdout_nodes": holdout, "out": out}
+        for make in extra_models:
+            models.append(make(context))
+        evaluation = evaluate(models, sets, n)
+        for e in evaluation:
+            e["paper"] = _paper_column(e["model"], e["set"])
+        paper_rows = {e["model"]: e for e in evaluation if e["set"] == "paper"}
+        full_loaded = paper_rows[models[0].key]["cases"][0]["loaded_full_mm"]
+
+    # -- timing: baselines and every model's online step, in the same run ---------------------------
     with phase("timing"):
         full_times = [full_static_solve(problem, top, force, cfg.paper_increments)[1] for _ in range(cfg.full_repeats)]
-        full_s = float(np.median(full_times))
-        roms = {"p_init": replace(rom_p, k_r=sel_p.reduced["initial"], stiffness_name="initial"), "p_best": rom_p,
-                "d_init": replace(rom_d, k_r=k_d_init, stiffness_name="initial"), "d_best": rom_d}
-        timing = {}
-        for key, m in roms.items():
-            timing[key] = {r["key"]: r for r in reduced_step_timings(m, top, force, n_steps=cfg.timing_steps,
-                                                                     progress=progress and key == "d_best")}
+        bench_rows = [{"key": "full_nonlinear",
+                       "what": f"full nonlinear FEM ({problem.element}, {n} nodes), Newton",
+                       "includes": f"{cfg.paper_increments} load increments, assembly and factorisations; "
+                                   "model build excluded",
+                       "median_s": float(np.median(full_times)), "p10_s": float(np.percentile(full_times, 10)),
+                       "p90_s": float(np.percentile(full_times, 90)), "mean_s": float(np.mean(full_times)),
+                       "rate_hz": 1.0 / float(np.median(full_times)), "n": len(full_times)}]
+        for b in linear_baselines(K0, free, top, force, n_calls=cfg.timing_steps):
+            b.pop("u_m")
+            bench_rows.append(b)
+        for m in models:
+            if m.step is not None:
+                t = time_calls(m.step, cfg.timing_steps)
+                bench_rows.append({"key": f"reduced:{m.key}", "what": m.label, "includes": m.step_includes, **t})
+        rate = {r["key"]: r for r in bench_rows}
+        model_docs = []
+        for m in models:
+            tr = rate.get(f"reduced:{m.key}") or (rate["full_linear"] if m.key == "linear" else None)
+            model_docs.append({"key": m.key, "label": m.label, "trained_on": m.trained_on,
+                               "selected_on": m.selected_on, "stiffness": m.stiffness, "n_modes": m.n_modes,
+                               "reduced": m.reduced, "roles": {s.key: m.roles.get(s.key, "test") for s in sets},
+                               "time_s": tr["median_s"] if tr else None, "rate_hz": tr["rate_hz"] if tr else None,
+                               "time_includes": tr["includes"] if tr else None, **m.info})
+        model_docs.insert(0, {"key": "full", "label": f"full nonlinear FEM ({problem.element}, {n} nodes)",
+                              "trained_on": "—", "selected_on": "—", "stiffness": "Newton", "n_modes": None,
+                              "reduced": False, "roles": {}, "time_s": rate["full_nonlinear"]["median_s"],
+                              "rate_hz": rate["full_nonlinear"]["rate_hz"],
+                              "time_includes": rate["full_nonlinear"]["includes"]})
 
     # -- figures, JSON, HTML --------------------------------------------------------------------------
     with phase("report"):
-        full_top_mm = _MM * float(np.linalg.norm(u_full[top]))
-        labels = {"p_init": ("reduced, paper protocol, initial K", sel_p, "initial", k_p),
-                  "p_best": ("reduced, paper protocol, best K", sel_p, sel_p.best, k_p),
-                  "d_init": ("reduced, design protocol, initial K", None, "initial", rom_d.n_modes),
-                  "d_best": ("reduced, design protocol, best K", None, rom_d.stiffness_name, rom_d.n_modes)}
-        table = [{"key": "full", "model": f"full FEM ({problem.element}, {n} nodes)", "stiffness": "Newton",
-                  "modes": 3 * n, "rel_l2_pct": 0.0, "max_nodal_error_mm": 0.0,
-                  "max_displacement_mm": _MM * float(np.linalg.norm(u_full, axis=1).max()),
-                  "loaded_node_mm": full_top_mm, "time_per_solve_s": full_s, "rate_hz": 1.0 / full_s,
-                  "validation_l2_pct": 0.0}]
-        for key, (label, sel, kname, modes) in labels.items():
-            vrow = (sel.row(kname) if sel is not None else table_d[kname])
-            table.append({"key": key, "model": f"{label} ({modes} modes)", "stiffness": kname, "modes": modes,
-                          **errs(fields[key]), "time_per_solve_s": timing[key]["api"]["median_s"],
-                          "rate_hz": timing[key]["api"]["rate_hz"], "validation_l2_pct": vrow["l2_error_pct"]})
-
-        # creep of N and of spread neighbours; the replay is N's ratio for every node
+        prony = problem.material.prony()
+        terms = prony.terms if prony is not None else []
+        g_inf = float(prony.g_inf) if prony is not None else 1.0
         row_top = int(np.flatnonzero(creep.nodes == top)[0])
         times = creep.times_s
         full_top = np.linalg.norm(creep.displacement_m[row_top], axis=1)
         replay_top = np.array([np.linalg.norm(rom_p.solve_nodal(top, force, t=float(t))[top]) for t in times])
         replay_ratio = replay_top / replay_top[0]
-        ids, nratio = creep.neighbours.get(top, (np.empty(0, np.int64), np.empty((0, times.size))))
+        # neighbours: their displacement curves from the creep run (node first, then the ROI)
+        arrays, _ = store.read_group(f"creep/{top}")
+        ids = np.asarray(arrays["neighbours"], dtype=np.int64)
+        mag = np.linalg.norm(np.asarray(arrays["displacement"]), axis=2)  # (T, 1 + j)
         picks = _spread_neighbours(ids, points, top)
+        u_rep_static = rom_p.solve_nodal(top, force)
         nodes_rows = [{"label": "N", "node": top, "distance_mm": 0.0, "instant_mm": _MM * full_top[0],
                        "final_mm": _MM * full_top[-1], "ratio_full": float(creep.ratio[row_top][-1]),
                        "ratio_reduced": float(replay_ratio[-1]), "final_reduced_mm": _MM * replay_top[-1]}]
+        curves_mm = [F.Curve("N (full)", times, full_top), F.Curve("N (reduced)", times, replay_top, "--")]
         for j, a in enumerate(picks, start=1):
-            k = int(np.flatnonzero(ids == a)[0])
-            nodes_rows.append({"label": f"N{j}", "node": int(a),
-                               "distance_mm": _MM * float(np.linalg.norm(points[a] - points[top])),
-                               "ratio_full": float(nratio[k][-1]), "ratio_reduced": float(replay_ratio[-1])})
-        prony = problem.material.prony()
-        terms = prony.terms if prony is not None else []
-        g_inf = float(prony.g_inf) if prony is not None else 1.0
+            k = 1 + int(np.flatnonzero(ids == a)[0])
+            dist = _MM * float(np.linalg.norm(points[a] - points[top]))
+            red_j = float(np.linalg.norm(u_rep_static[a])) * replay_ratio
+            nodes_rows.append({"label": f"N{j}", "node": int(a), "distance_mm": dist, "instant_mm": _MM * mag[0, k],
+                               "final_mm": _MM * mag[-1, k], "ratio_full": float(mag[-1, k] / mag[0, k]),
+                               "ratio_reduced": float(replay_ratio[-1]), "final_reduced_mm": _MM * red_j[-1]})
+            curves_mm += [F.Curve(f"N{j} (full, {dist:.3g} mm)", times, mag[:, k]),
+                          F.Curve(f"N{j} (reduced)", times, red_j, "--")]
         r_top = creep.ratio[row_top]
         late = times >= 0.9 * times[-1]
         creep_doc = {
             "node": top, "force_n": cfg.force_n, "duration_s": cfg.creep_duration_s, "dt_s": cfg.creep_dt_s,
             "g_inf": g_inf, "inv_g_inf": 1.0 / g_inf,
             "linear_ratio_end": float(linear_creep_ratio(terms, cfg.creep_duration_s)),
+            "remaining_linear": remaining_creep_fraction(terms, cfg.creep_duration_s),
             "ratio_loaded_full": float(r_top[-1]),
             "late_growth_share": float((r_top[-1] - r_top[late][0]) / max(r_top[-1] - 1.0, 1e-300)),
             "recorded_nodes": creep.nodes.tolist(), "roi_radius_mm": _MM * cfg.roi_radius_m,
@@ -822,9 +713,10 @@ def reproduce(config: ReproduceConfig, out_dir: str | Path, *, problem=None, pro
         half_doc = {
             "force_n": cfg.half_force_n, "unit_force_n": cfg.force_n, "levels_n": list(cfg.levels_n),
             "half_is_a_level": bool(np.any(np.isclose(cfg.levels_n, cfg.half_force_n))),
-            "model": "paper protocol, best K, creep replay",
+            "model": "paper protocol, selected K, creep replay",
             "final_mm": half_final,
             "instant_mm": {"full": _MM * full_half[0], "linear": _MM * lin[0], "interpolated": _MM * itp[0]},
+            "unit_instant_full_mm": _MM * full_top[0],
             "unit_final_mm": {"full": _MM * full_top[-1], "reduced": _MM * replay_top[-1]},
             "unit_ratio": float(r_top[-1]),
             "error_vs_full_pct": {k: 100.0 * abs(half_final[k] - half_final["full"]) / half_final["full"]
@@ -832,69 +724,80 @@ def reproduce(config: ReproduceConfig, out_dir: str | Path, *, problem=None, pro
             "curves": {"times_s": t_half, "full_mm": _MM * full_half, "linear_mm": _MM * lin,
                        "interpolated_mm": _MM * itp},
         }
-        bench_rows = [{"key": "full", "what": f"full FEM static solve ({cfg.paper_increments} increments, {n} nodes)",
-                       "median_s": full_s, "p90_s": float(np.percentile(full_times, 90)), "rate_hz": 1.0 / full_s,
-                       "n": len(full_times)}]
-        bench_rows += [{k: r[k] for k in ("key", "what", "median_s", "p90_s", "rate_hz", "n")}
-                       for r in timing["d_best"].values()]
 
         # Figures ---------------------------------------------------------------------------------
         tri = problem.boundary_faces()
         F.creep_curve(fig_dir / "fig2_creep.png", times, full_top, force_n=cfg.force_n, node=top,
-                      reduced_m=replay_top, hold_s=cfg.creep_duration_s, g_inf=g_inf)
+                      reduced_m=replay_top, hold_s=cfg.creep_duration_s, g_inf=g_inf, paper_mm=PAPER["full_mm"])
         figures.append({"id": "fig2", "file": "figures/fig2_creep.png", "title": "Figure 2: creep of the loaded node",
                         "caption": f"{cfg.force_n:g} N step at the top node {top}, held {cfg.creep_duration_s:g} s: the "
                                    f"full viscoelastic model (dt {cfg.creep_dt_s:g} s) and the reduced model (paper "
-                                   f"protocol, best K) with its creep replay. Creep ratio {r_top[-1]:.3g}; linear "
-                                   f"viscoelasticity gives {creep_doc['linear_ratio_end']:.3g} at the end of the hold."})
+                                   f"protocol, selected K) with its creep replay. Creep ratio {r_top[-1]:.3g}; linear "
+                                   f"viscoelasticity gives {creep_doc['linear_ratio_end']:.3g} at the end of the hold, "
+                                   f"with {100 * creep_doc['remaining_linear']:.2g} % of its creep still to come. "
+                                   f"Paper (its Figure 2): 4.5 mm under 1 N on its CT liver (marked)."})
+        n_lin = int((built.get("enrichment") or {}).get("n_snapshots", 0))
+        n_snap_d = int(rom_d.provenance.get("n_snapshots", n_lin))
         F.eigenvalue_spectrum(fig_dir / "fig3_eigenvalues.png",
-                              [("paper protocol (the experiment's increments)", pod_p.eigenvalues, k_p),
-                               ("design protocol (loads over the surface)", np.asarray(built["eigenvalues"]),
-                                rom_d.n_modes)])
-        figures.append({"id": "fig3", "file": "figures/fig3_eigenvalues.png", "title": "Figure 3: eigenvalue spectrum",
-                        "caption": f"Eigenvalues of C = Q^T Q / N: paper protocol from the {lf.size} increments of the "
-                                   f"paper case; design protocol from {len(train_idx)} training cases x "
-                                   f"{cfg.n_increments} increments. Filled markers: the retained modes."})
-        vmax = _MM * max(float(np.linalg.norm(u, axis=1).max()) for u in (u_full, fields["p_init"], fields["p_best"]))
-        F.surface_fields(fig_dir / "fig4_fields_paper_case.png", points, tri,
-                         [F.SurfacePanel("full FEM", u_full), F.SurfacePanel("reduced, initial K", fields["p_init"]),
-                          F.SurfacePanel("reduced, best K", fields["p_best"])],
+                              [("ours, paper protocol (the paper case's increments)", pod_p.eigenvalues, k_p),
+                               ("ours, design protocol (patch cases + linear enrichments)",
+                                np.asarray(built["eigenvalues"]), rom_d.n_modes)],
+                              paper=PAPER["eigenvalues"])
+        figures.append({"id": "fig3", "file": "figures/fig3_eigenvalues.png",
+                        "title": "Figure 3: eigenvalue spectrum, ours beside the paper's",
+                        "caption": f"Eigenvalues of C = Q^T Q / N, each spectrum divided by its largest (the paper "
+                                   f"gives no unit). Paper: 8e5, 352, 0.21. Paper protocol: the {lf.size} increments "
+                                   f"of the paper case. Design protocol: {n_snap_d} snapshots = "
+                                   f"{len(train_idx)} training cases x {cfg.n_increments} nonlinear increments + "
+                                   f"{n_lin} linear enrichments (unit loads at {len(enrich_nodes)} nodes x 3 directions), "
+                                   f"all in the {DEFAULT_REGION['sphere']['radius']:g} mm patch around the top node "
+                                   f"(not over the whole surface). Filled markers: the retained modes."})
+        fields_p = {m.key: m.solve(f_vec) for m in models if m.key in ("p_best", "p_init")}
+        panels4 = [F.SurfacePanel("full FEM", u_full)] + [
+            F.SurfacePanel(next(m.label for m in models if m.key == k).split(",")[1].strip() + " (paper protocol)",
+                           fields_p[k]) for k in ("p_init", "p_best") if k in fields_p]
+        F.surface_fields(fig_dir / "fig4_fields_paper_case.png", points, tri, panels4,
                          title=f"{cfg.force_n:g} N at the top node {top}: paper protocol (deformed, true scale)",
-                         loaded_node=top, force_m=force, vmax_mm=vmax)
+                         loaded_node=top, force_m=force, focus_node=top)
         figures.append({"id": "fig4", "file": "figures/fig4_fields_paper_case.png",
-                        "title": "Figure 4: displacement fields of the paper case",
-                        "caption": f"|u| on the surface, one colour scale. Relative L2 error: initial K "
-                                   f"{table[1]['rel_l2_pct']:.3g} %, best K ({sel_p.best}) {table[2]['rel_l2_pct']:.3g} %."})
-        per_case = table_d[rom_d.stiffness_name]["per_case_pct"]
-        worst = int(np.argmax(per_case))
-        wcase = store.case(val_idx[worst])
-        f_w = wcase.force * wcase.load_factors[-1]
-        u_w = wcase.displacements[-1].reshape(n, 3)
-        u_wr = rom_d.solve(f_w)
-        F.surface_fields(fig_dir / "fig5_fields_validation.png", points, tri,
-                         [F.SurfacePanel("full FEM", u_w), F.SurfacePanel("reduced, best K", u_wr),
-                          F.SurfacePanel("|reduced - full|", u_wr - u_w)],
-                         title=f"held-out case {val_idx[worst]}: design protocol (deformed, true scale)",
-                         loaded_node=wcase.case.node, force_m=f_w.reshape(n, 3)[wcase.case.node])
-        figures.append({"id": "fig5", "file": "figures/fig5_fields_validation.png",
-                        "title": "Figure 5: displacement fields of a held-out case",
-                        "caption": f"The design-protocol model ({rom_d.n_modes} modes, {rom_d.stiffness_name}) on the "
-                                   f"held-out case with its largest error ({per_case[worst]:.3g} % relative L2; "
-                                   f"{wcase.case.magnitude_n:.3g} N at node {wcase.case.node}); right: the error."})
-        curves6 = [F.Curve("N (full)", times, r_top)]
-        for j, a in enumerate(picks, start=1):
-            k = int(np.flatnonzero(ids == a)[0])
-            curves6.append(F.Curve(f"N{j} (full, {nodes_rows[j]['distance_mm']:.3g} mm)", times, nratio[k]))
-        curves6.append(F.Curve("reduced replay (N and neighbours)", times, replay_ratio, "--"))
-        curves6.append(F.Curve(f"N at {cfg.small_force_n:g} N (full)", t_small, r_small, "-."))
-        curves6.append(F.Curve("linear viscoelasticity J(t)/J(0)", times, linear_creep_ratio(terms, times), ":"))
-        F.neighbour_creep(fig_dir / "fig6_neighbours.png", curves6, reference=1.0 / g_inf,
-                          reference_label=f"1/g_inf = {1 / g_inf:.3g}")
+                        "title": "Figure 4: displacement fields of the paper case (in-sample for these models)",
+                        "caption": "|u| on the surface near the load, one colour scale; click to enlarge. Relative L2 "
+                                   "error: " + ", ".join(f"{k}: {paper_rows[k]['l2_pct']:.3g} %" for k in fields_p)
+                                   + f". Paper: {PAPER['l2_initial_pct']:g} % (initial K), {PAPER['l2_best_pct']:g} % "
+                                   "(best K)."})
+        d_row = {(e["model"], e["set"]): e for e in evaluation}[("d_best", "test_patch")]
+        worst = int(np.argmax([c["l2_pct"] for c in d_row["cases"]]))
+        wset = next(s for s in sets if s.key == "test_patch")
+        wc = wset.cases[worst]
+        u_wr = next(m for m in models if m.key == "d_best").solve(wc.force_vector(n))
+        F.surface_fields(fig_dir / "fig5_fields_test.png", points, tri,
+                         [F.SurfacePanel("full FEM", wc.u_full), F.SurfacePanel("reduced, selected K", u_wr),
+                          F.SurfacePanel("error |u_r - u_f|", u_wr - wc.u_full, kind="error")],
+                         title=f"test case at node {wc.node}: design protocol (deformed, true scale)",
+                         loaded_node=wc.node, force_m=wc.force, focus_node=wc.node)
+        figures.append({"id": "fig5", "file": "figures/fig5_fields_test.png",
+                        "title": "Figure 5: displacement and error fields of a test case",
+                        "caption": f"The design-protocol model ({rom_d.n_modes} modes, {rom_d.stiffness_name}) on "
+                                   f"its worst patch test case ({d_row['cases'][worst]['l2_pct']:.3g} % relative L2, "
+                                   f"loaded node {d_row['cases'][worst]['loaded_pct']:+.3g} %, "
+                                   f"{float(np.linalg.norm(wc.force)):.3g} N at node {wc.node}); right: the error "
+                                   "magnitude, on its own colour bar. Click to enlarge."})
+        F.neighbour_creep(fig_dir / "fig6_neighbours.png", curves_mm,
+                          ratio_curves=[F.Curve("N (full)", times, r_top),
+                                        *[F.Curve(f"{nr['label']} (full)", times, mag[:, 1 + int(np.flatnonzero(ids == nr['node'])[0])]
+                                                  / mag[0, 1 + int(np.flatnonzero(ids == nr['node'])[0])])
+                                          for nr in nodes_rows[1:]],
+                                        F.Curve("reduced replay", times, replay_ratio, "--"),
+                                        F.Curve(f"N at {cfg.small_force_n:g} N (full)", t_small, r_small, "-."),
+                                        F.Curve("linear theory J(t)/J(0)", times, linear_creep_ratio(terms, times), ":")],
+                          reference=1.0 / g_inf, reference_label=f"1/g_inf = {1 / g_inf:.3g}")
         figures.append({"id": "fig6", "file": "figures/fig6_neighbours.png",
                         "title": "Figure 6: creep of the loaded node and its neighbours",
-                        "caption": f"Creep ratio u(t)/u(0+) of N = {top} and of neighbours within "
-                                   f"{_MM * cfg.roi_radius_m:g} mm ({ids.size} in the ROI, three at spread distances "
-                                   f"shown) under {cfg.force_n:g} N, and of N under {cfg.small_force_n:g} N."})
+                        "caption": f"Left: |u(t)| of N = {top} and of three neighbours within "
+                                   f"{_MM * cfg.roi_radius_m:g} mm ({ids.size} in the ROI, at spread distances) under "
+                                   f"{cfg.force_n:g} N at N, full model (solid) and reduced model with the creep "
+                                   f"replay (dashed), as the paper's Figure 6. Right: the creep ratios u(t)/u(0+), "
+                                   f"with N under {cfg.small_force_n:g} N and linear theory."})
         F.half_load(fig_dir / "fig7_half_load.png",
                     [F.Curve("full FEM (viscoelastic)", t_half, full_half),
                      F.Curve("reduced, linear scaling", t_half, lin, "--"),
@@ -902,41 +805,64 @@ def reproduce(config: ReproduceConfig, out_dir: str | Path, *, problem=None, pro
                     force_n=cfg.half_force_n, unit_force_n=cfg.force_n,
                     bars={f"full {cfg.force_n:g} N": full_top[0], f"reduced {cfg.force_n:g} N": replay_top[0],
                           f"full {cfg.half_force_n:g} N": full_half[0], "linear": lin[0], "interpolated": itp[0]},
+                    paper_bars={"full 1 N": PAPER["full_mm"] / _MM, "reduced 1 N": PAPER["reduced_mm"] / _MM,
+                                "full 0.5 N": PAPER["half_full_mm"] / _MM, "linear": PAPER["half_linear_mm"] / _MM,
+                                "interpolated": PAPER["half_interp_mm"] / _MM},
                     bars_label="|u| at t = 0+ [mm]")
-        figures.append({"id": "fig7", "file": "figures/fig7_half_load.png", "title": "Figure 7: half load",
+        figures.append({"id": "fig7", "file": "figures/fig7_half_load.png",
+                        "title": "Figure 7: half load, ours beside the paper's",
                         "caption": f"{cfg.half_force_n:g} N at the top node: the full viscoelastic model, and the "
                                    f"reduced model (paper protocol, creep replay) scaled linearly from its "
                                    f"{cfg.force_n:g} N response or interpolated between the load levels "
-                                   f"{', '.join(f'{v:g}' for v in cfg.levels_n)} N."})
+                                   f"{', '.join(f'{v:g}' for v in cfg.levels_n)} N (exact at those by construction; "
+                                   f"{cfg.half_force_n:g} N "
+                                   f"{'is one of them' if half_doc['half_is_a_level'] else 'is not one of them'}). "
+                                   "Right: elastic values at t = 0+, ours (colour) and the paper's (grey)."})
 
         mesh_doc = {"level": cfg.level, "n_nodes": n, "n_tets": problem.mesh.n_tets, "n_dofs": 3 * n,
                     "n_free_dofs": int(free.sum()), "n_fixed": int(problem.fixed.size),
                     "n_surface_nodes": int(problem.surface_nodes().size), "n_surface_triangles": int(tri.shape[0]),
-                    "element": problem.element, "material": problem.material.name, "sha256": problem.mesh.sha256()}
+                    "element": problem.element, "material": problem.material.name,
+                    "sha256": prov["mesh"]["sha256"]}
+        sets_doc = {s.key: {"label": s.label, "where": s.where, "n_cases": len(s.cases),
+                            "load_nodes": [c.node for c in s.cases],
+                            "forces_n": [float(np.linalg.norm(c.force)) for c in s.cases]} for s in sets}
+        sets_doc["train"] = {"label": "train: design cases and linear enrichments", "where": "patch",
+                             "n_cases": len(train_idx), "load_nodes": train_nodes,
+                             "enrichment_nodes": [int(a) for a in enrich_nodes]}
+        sets_doc["probe"]["patch_nodes"] = probe_nodes
         results: dict[str, Any] = {
             "schema": SCHEMA,
-            "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "created": prov["created"],
             "viscera_version": vc.__version__,
+            "provenance": prov,
             "config": cfg.to_dict(),
-            "machine": {"cpus": os.cpu_count(), "load_average": load_before, "python": platform.python_version(),
-                        "platform": platform.platform()},
+            "machine": prov["machine"],
             "mesh": mesh_doc,
             "load": {"node": top, "force_n": cfg.force_n, "direction": direction, "hold_s": cfg.creep_duration_s,
-                     "roi_radius_mm": _MM * cfg.roi_radius_m},
+                     "roi_radius_mm": _MM * cfg.roi_radius_m, "probe_radius_mm": _MM * cfg.probe_radius_m},
+            "sets": sets_doc,
+            "disjointness": disjoint,
+            "models": model_docs,
+            "evaluation": evaluation,
+            "paper_case": {"full_loaded_mm": full_loaded,
+                           "full_max_mm": _MM * float(np.linalg.norm(u_full, axis=1).max()),
+                           "reduced_loaded_mm": {k: e["cases"][0]["loaded_reduced_mm"] for k, e in paper_rows.items()}},
             "pod": {"eigenvalues_m2": pod_p.eigenvalues, "energy": pod_p.energy, "n_snapshots": pod_p.n_snapshots,
-                    "n_modes": k_p, "protocol": "paper",
+                    "n_modes": k_p, "protocol": "paper", "paper_eigenvalues": list(PAPER["eigenvalues"]),
                     "design": {"eigenvalues_m2": built["eigenvalues"], "energy": built["energy"],
                                "n_modes": rom_d.n_modes, "n_train_cases": len(train_idx),
-                               "n_validation_cases": len(val_idx)}},
-            "stiffness": {"best": sel_p.best, "candidates": sel_p.table, "protocol": "paper (in-sample, as the paper)",
+                               "n_nonlinear_snapshots": n_snap_d - n_lin, "n_linear_snapshots": n_lin,
+                               "region": f"{DEFAULT_REGION['sphere']['radius']:g} mm patch around the top node"}},
+            "stiffness": {"best": sel_p.best, "candidates": sel_p.table,
+                          "protocol": "paper: chosen on the paper case's increments (in-sample, as the paper)",
                           "design": {"best": rom_d.stiffness_name, "candidates": built["stiffness_table"],
-                                     "validated_on": "held-out cases"}},
-            "table": table,
+                                     "selected_on": "select set"}},
             "creep": creep_doc,
             "half_load": half_doc,
-            "benchmark": {"rows": bench_rows, "dt_s": 1e-3, "model": "design protocol, best K",
-                          "note": "Median over many steps, force held at the top node, creep ratio evaluated "
-                                  "each step; the full model's time is one nonlinear static solve."},
+            "benchmark": {"rows": bench_rows, "dt_s": 1e-3,
+                          "note": "All rows timed in this run, medians of repeated calls; the force is held at the "
+                                  "top node."},
             "figures": figures,
             "files": {"report": "report.html", "results": "results.json", "reduced_model": "liver.vrom",
                       "paper_model": rom_p_path.name, "store": "train.zarr"},
