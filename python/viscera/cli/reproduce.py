@@ -14,15 +14,19 @@ import sys
 def register(sub: argparse._SubParsersAction) -> None:
     """Adds the `reproduce` subcommand."""
     from viscera.report.reproduce import ReproduceConfig
+    from viscera.report.timing import MEASURED_PHASES_S, expected_wall_s
 
     d = ReproduceConfig()
+    slow = sorted(MEASURED_PHASES_S.items(), key=lambda kv: -kv[1])[:3]
     p = sub.add_parser(
         "reproduce",
         help="run the founding paper's experiments on the liver and write an HTML report",
         description="Training, reduction and validation on the liver phantom, the 1 N creep experiment "
         "(Figures 2, 6), the half-load case (Figure 7), the displacement fields (Figures 4, 5), the stiffness "
         "candidates and the online rate; writes OUT/report.html, OUT/figures/*.png and OUT/results.json. "
-        "The defaults finish in a few minutes on 2 cores; rerun the same command to resume.",
+        f"Expected time with the defaults: about {expected_wall_s() / 60:.0f} min, measured on a shared 2-core "
+        f"machine (longest phases: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in slow) + "); less on an idle "
+        "or larger one. Rerun the same command to resume.",
     )
     p.add_argument("--out", default="results/reproduce", metavar="DIR",
                    help="output directory [path] (default: %(default)s)")
@@ -32,7 +36,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--cases", type=int, default=None, metavar="N",
                    help=f"training load cases of the design protocol [count] (default: {d.n_cases})")
     p.add_argument("--validation-cases", type=int, default=None, metavar="N",
-                   help=f"held-out validation cases [count] (default: {d.validation_cases})")
+                   help=f"select cases: held-out cases the stiffness is chosen on [count] (default: {d.validation_cases})")
+    p.add_argument("--test-cases", type=int, default=None, metavar="N",
+                   help=f"test cases in the training patch, at nodes nothing was trained or chosen on [count] "
+                        f"(default: {d.test_patch_cases})")
+    p.add_argument("--surface-test-cases", type=int, default=None, metavar="N",
+                   help=f"test cases on the surface outside the patch [count] (default: {d.test_surface_cases})")
     p.add_argument("--increments", type=int, default=None, metavar="N",
                    help=f"load increments per training case [count] (default: {d.n_increments})")
     p.add_argument("--modes", type=int, default=None, metavar="N",
@@ -52,8 +61,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=None, metavar="N",
                    help="worker processes of the local cluster [count] (default: all cores)")
     p.add_argument("--quick", action="store_true",
-                   help="a small study on the coarse liver (level -1, 8 + 2 cases, 4 modes, 1 creep node, 10 s of "
-                        "creep): about a minute; options given explicitly still apply")
+                   help="a small study on the coarse liver (level -1, 8 train + 2 select + 2 + 2 test cases, 4 modes, "
+                        "1 creep node, 10 s of creep): a few minutes; options given explicitly still apply")
     p.add_argument("--no-progress", action="store_true", help="do not show progress bars and phase lines")
     p.set_defaults(func=run)
 
@@ -67,6 +76,7 @@ def run(args: argparse.Namespace) -> int:
         raise CliError("--workers sizes the local cluster and cannot be combined with --scheduler",
                        hint="size an existing cluster when starting its workers")
     given = {"level": args.level, "n_cases": args.cases, "validation_cases": args.validation_cases,
+             "test_patch_cases": args.test_cases, "test_surface_cases": args.surface_test_cases,
              "n_increments": args.increments, "n_modes": args.modes, "creep_nodes": args.creep_nodes,
              "creep_duration_s": args.creep_duration, "creep_dt_s": args.creep_dt,
              "timing_steps": args.timing_steps, "scheduler": args.scheduler, "n_workers": args.workers}
@@ -84,13 +94,18 @@ def run(args: argparse.Namespace) -> int:
     except StoreMismatchError as e:
         raise CliError(str(e), hint=f"use another --out, or the settings {args.out}/train.zarr was made with "
                                     f"(`viscera info {args.out}/train.zarr` shows them)") from None
-    table = {r["key"]: r for r in doc["table"]}
-    best = table.get("p_best", {})
     print(f"viscera reproduce: report {args.out}/report.html ({doc['wall_s']:.0f} s; "
-          f"{doc['mesh']['n_nodes']} nodes, element {doc['mesh']['element']})", file=sys.stderr)
-    print(f"  full: {table['full']['loaded_node_mm']:.3g} mm at the loaded node, {table['full']['time_per_solve_s']:.3g} s "
-          f"per solve; reduced (paper protocol, best K): {best.get('rel_l2_pct', float('nan')):.3g} % L2, "
-          f"{best.get('rate_hz', float('nan')):.3g} Hz", file=sys.stderr)
+          f"{doc['mesh']['n_nodes']} nodes, element {doc['mesh']['element']}, mesh sha256 "
+          f"{doc['mesh']['sha256'][:16]}...)", file=sys.stderr)
+    warning = doc.get("provenance", {}).get("mesh", {}).get("warning")
+    if warning:
+        print(f"  warning: {warning}", file=sys.stderr)
+    ev = {(e["model"], e["set"]): e for e in doc["evaluation"]}
+    for m in doc["models"]:
+        t = ev.get((m["key"], "test_patch"))
+        err = (f"; test (patch) L2 {t['l2_pct']:.3g} %, loaded point {t['loaded_pct']:+.3g} %" if t else "")
+        rate = f"{m['rate_hz']:.3g} Hz" if m.get("rate_hz") else "untimed"
+        print(f"  {m['label']}: {rate}{err}", file=sys.stderr)
     for p in doc["phenomena"]:
         verdict = {True: "shown", False: "NOT shown", None: "not assessed"}[p["shown"]]
         print(f"  [{verdict}] {p['claim']}: {p['ours']}", file=sys.stderr)

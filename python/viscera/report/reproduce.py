@@ -520,8 +520,8 @@ def reproduce(config: ReproduceConfig, out_dir: str | Path, *, problem=None, pro
                          n_increments=cfg.n_increments, progress=progress) if ts_nodes.size else []
         probe_case = LoadCase(0, top, tuple(float(v) for v in direction), float(cfg.force_n),  # type: ignore[arg-type]
                               probe_patch(problem, top, cfg.probe_radius_m))
-        pr = solve_cases(problem, store, "reproduce/probe", [probe_case], n_increments=cfg.paper_increments,
-                         progress=progress)
+        pr = (solve_cases(problem, store, "reproduce/probe", [probe_case], n_increments=cfg.paper_increments,
+                          progress=progress) if len(probe_case.patch) > 1 else [])
         row["cached"] = len(store.list_groups("reproduce/")) == n_groups
         sets = [EvalSet("paper", f"paper case: {cfg.force_n:g} N at the top node {top}",
                         (EvalCase("paper", top, ((top, 1.0),), force, u_full),), "top node"),
@@ -531,8 +531,9 @@ def reproduce(config: ReproduceConfig, out_dir: str | Path, *, problem=None, pro
         if ts:
             sets.append(_solved_set(ts, "test_surface", "test, rest of the surface: outside the training patch",
                                     "surface"))
-        sets.append(_solved_set(pr, "probe", f"probe: {cfg.force_n:g} N over a {_MM * cfg.probe_radius_m:g} mm "
-                                             f"patch at the top node", "top node"))
+        if len(probe_case.patch) > 1:  # a one-node probe is the paper case again: no second row for it
+            sets.append(_solved_set(pr, "probe", f"probe: {cfg.force_n:g} N over a {_MM * cfg.probe_radius_m:g} mm "
+                                                 f"patch ({len(probe_case.patch)} nodes) at the top node", "top node"))
         probe_nodes = [a for a, _ in probe_case.patch]
         disjoint = check_disjoint({"train": sorted(set(train_nodes) | {int(a) for a in enrich_nodes}),
                                    "select": [c.node for c in sets[1].cases],
@@ -830,7 +831,11 @@ def reproduce(config: ReproduceConfig, out_dir: str | Path, *, problem=None, pro
         sets_doc["train"] = {"label": "train: design cases and linear enrichments", "where": "patch",
                              "n_cases": len(train_idx), "load_nodes": train_nodes,
                              "enrichment_nodes": [int(a) for a in enrich_nodes]}
-        sets_doc["probe"]["patch_nodes"] = probe_nodes
+        if "probe" in sets_doc:
+            sets_doc["probe"]["patch_nodes"] = probe_nodes
+        else:
+            sets_doc["probe_skipped"] = (f"the {_MM * cfg.probe_radius_m:g} mm probe holds only the top node on this "
+                                         "mesh: it is the paper case")
         results: dict[str, Any] = {
             "schema": SCHEMA,
             "created": prov["created"],

@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 
 import viscera as vc
 
-__all__ = ["time_calls", "reduced_step_timings", "lean_step", "linear_baselines"]
+__all__ = ["time_calls", "reduced_step_timings", "lean_step", "linear_baselines", "MEASURED_PHASES_S", "expected_wall_s"]
 
 
 def time_calls(fn: Callable[[int], Any], n: int, *, warmup: int = 20) -> dict[str, float]:
@@ -184,3 +184,25 @@ def linear_baselines(k0, free: NDArray, node: int, force_n: NDArray, *, n_calls:
          "includes": "u = G f, G = K0^-1 at the node (3n x 3), every node", **time_calls(response, n_calls),
          "u_m": u_lin},
     ]
+
+
+#: Wall time [s] of each phase of the default ``viscera reproduce`` (level 0), measured on the
+#: 2-core development machine while other jobs shared it (the run behind docs/reproduce.md);
+#: ``--help`` and the start of a run quote their sum as the expected time.
+MEASURED_PHASES_S: dict[str, float] = {
+    "problem": 10.0,
+    "design model (build_reduced_model)": 420.0,
+    "paper protocol model": 40.0,
+    "test sets": 80.0,
+    "creep": 120.0,
+    "load levels": 30.0,
+    "half load": 90.0,
+    "evaluation": 10.0,
+    "timing": 40.0,
+    "report": 60.0,
+}
+
+
+def expected_wall_s() -> float:
+    """The expected wall time of the default run [s]: the sum of :data:`MEASURED_PHASES_S`."""
+    return float(sum(MEASURED_PHASES_S.values()))
