@@ -116,14 +116,18 @@ def _section_summary(r: dict[str, Any]) -> str:
 def _section_sets(r: dict[str, Any]) -> str:
     rows = []
     for key, s in r.get("sets", {}).items():
+        if not isinstance(s, dict):
+            continue
         nodes = s.get("load_nodes", [])
         extra = f"; + {len(s['enrichment_nodes'])} enrichment nodes" if s.get("enrichment_nodes") else ""
         rows.append([key, s.get("label"), s.get("where"), s.get("n_cases"),
                      ", ".join(str(a) for a in nodes[:12]) + (" ..." if len(nodes) > 12 else "") + extra])
+    skipped = r.get("sets", {}).get("probe_skipped")
     d = r.get("disjointness", {})
     verdict = ("The load nodes of train (with the enrichment), select, test and the paper case are disjoint."
                if d.get("disjoint") else f"The sets overlap: {d.get('overlaps')}")
     return (_table(["set", "what", "where", "cases", "load nodes"], rows, left=3)
+            + (f"<p class='meta'>No probe set: {_e(skipped)}.</p>" if skipped else "")
             + f"<p class='meta'>{_e(verdict)} Every error below is labelled with its set and with the set's role "
               "for the model: <b>in-sample</b> (the model was trained and chosen on it), <b>select</b> (its "
               "stiffness was chosen on it) or <b>test</b> (nothing was chosen on it).</p>")

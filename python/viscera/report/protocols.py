@@ -6,7 +6,7 @@ In-sample is not validation. ``viscera reproduce`` keeps three disjoint sets of 
   patch) and the linear enrichment nodes;
 * **select**: the cases the stiffness K is chosen on (the design's held-out cases, same patch);
 * **test**: cases no choice has seen, at nodes that carry no training or selection load and no
-  enrichment (:func:`test_nodes`, passed to the build as ``BuildConfig.holdout_nodes``), drawn both
+  enrichment (:func:`choose_test_nodes`, passed to the build as ``BuildConfig.holdout_nodes``), drawn both
   from the training patch (``test_patch``) and from the rest of the free surface
   (``test_surface``: where a patch model is not meant to work, shown so that its domain is
   visible). The paper's own case (1 N at the top node) is held out the same way: for a design model
@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["EvalCase", "EvalSet", "test_nodes", "test_cases", "check_disjoint", "solve_cases", "SET_ROLES"]
+__all__ = ["EvalCase", "EvalSet", "choose_test_nodes", "design_test_cases", "check_disjoint", "solve_cases", "SET_ROLES"]
 
 #: What a set is to a model: the role names used in every label of the report.
 SET_ROLES = ("in-sample", "select", "test")
@@ -96,7 +96,7 @@ def _farthest(points: NDArray, nodes: NDArray, m: int, start: int) -> NDArray[np
     return np.sort(nodes[chosen])
 
 
-def test_nodes(points: NDArray, patch_nodes: NDArray, surface_nodes: NDArray, top: int, *, n_patch: int,
+def choose_test_nodes(points: NDArray, patch_nodes: NDArray, surface_nodes: NDArray, top: int, *, n_patch: int,
                n_surface: int, seed: int = 0) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
     """The test sets' load nodes, chosen before the design so that it can avoid them.
 
@@ -121,7 +121,7 @@ def test_nodes(points: NDArray, patch_nodes: NDArray, surface_nodes: NDArray, to
     return tp, ts
 
 
-def test_cases(problem, nodes: Iterable[int], *, magnitude_n: tuple[float, float], seed: int, first_index: int = 0):
+def design_test_cases(problem, nodes: Iterable[int], *, magnitude_n: tuple[float, float], seed: int, first_index: int = 0):
     """One designed load (``viscera.rom.design.design_cases``: a direction in the 45 degree cone
     about the inward normal, a Sobol-drawn magnitude) at each of ``nodes``."""
     from viscera.rom.design import LoadCase, design_cases

@@ -434,7 +434,7 @@ def reproduce(config: ReproduceConfig, out_dir: str | Path, *, problem=None, pro
 
     from viscera.report import figures as F
     from viscera.report.html import write_html
-    from viscera.report.protocols import check_disjoint, solve_cases, test_cases, test_nodes
+    from viscera.report.protocols import check_disjoint, choose_test_nodes, design_test_cases, solve_cases
     from viscera.report.results_json import provenance
     from viscera.report.timing import linear_baselines
     from viscera.rom.build import DEFAULT_REGION, BuildConfig, build_reduced_model
@@ -473,7 +473,7 @@ def reproduce(config: ReproduceConfig, out_dir: str | Path, *, problem=None, pro
         f_vec = np.zeros(3 * n)
         f_vec[3 * top: 3 * top + 3] = force
         patch_nodes, _ = region_nodes(problem, DEFAULT_REGION)
-        tp_nodes, ts_nodes = test_nodes(points, patch_nodes, problem.surface_nodes(), top,
+        tp_nodes, ts_nodes = choose_test_nodes(points, patch_nodes, problem.surface_nodes(), top,
                                         n_patch=cfg.test_patch_cases, n_surface=cfg.test_surface_cases, seed=cfg.seed)
         holdout = tuple(int(a) for a in sorted({top, *tp_nodes.tolist(), *ts_nodes.tolist()}))
 
@@ -513,10 +513,10 @@ def reproduce(config: ReproduceConfig, out_dir: str | Path, *, problem=None, pro
     with phase("test sets") as row:
         n_groups = len(store.list_groups("reproduce/"))
         tp = solve_cases(problem, store, "reproduce/test_patch",
-                         test_cases(problem, tp_nodes, magnitude_n=cfg.magnitude_n, seed=cfg.seed + 1),
+                         design_test_cases(problem, tp_nodes, magnitude_n=cfg.magnitude_n, seed=cfg.seed + 1),
                          n_increments=cfg.n_increments, progress=progress)
         ts = solve_cases(problem, store, "reproduce/test_surface",
-                         test_cases(problem, ts_nodes, magnitude_n=cfg.magnitude_n, seed=cfg.seed + 2),
+                         design_test_cases(problem, ts_nodes, magnitude_n=cfg.magnitude_n, seed=cfg.seed + 2),
                          n_increments=cfg.n_increments, progress=progress) if ts_nodes.size else []
         probe_case = LoadCase(0, top, tuple(float(v) for v in direction), float(cfg.force_n),  # type: ignore[arg-type]
                               probe_patch(problem, top, cfg.probe_radius_m))
