@@ -497,3 +497,9 @@ def test_reproduce_rerun_resumes_from_the_store(run, coarse_liver):
     cached = {p["name"]: p["cached"] for p in doc["phases"]}
     assert cached["design model (build_reduced_model)"] and cached["paper protocol model"]
     assert cached["creep"] and cached["half load"] and cached["test sets"]
+
+
+def test_design_claim_is_not_shown_when_the_select_set_keeps_the_initial_stiffness():
+    doc = _synthetic_results()
+    doc["stiffness"]["design"] = {"best": "initial", "candidates": [{"name": "initial"}, {"name": "t1"}]}
+    assert _verdicts(doc)["best_k_design"] is False

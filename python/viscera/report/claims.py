@@ -155,7 +155,12 @@ def assess_phenomena(r: dict[str, Any]) -> list[dict[str, Any]]:
     ev = _rows(r)
     d = st.get("design", {})
     tests = [s for s in ("test_patch", "paper") if ("d_init", s) in ev and ("d_best", s) in ev]
-    if d.get("best") and tests:
+    if d.get("best") == "initial":
+        add("best_k_design", "A tangent stiffness beats the initial stiffness on loads no choice has seen",
+            f"{PAPER['l2_initial_pct']:g} % -> {PAPER['l2_best_pct']:g} % (in-sample)",
+            f"the select set chose the initial K over {len(d.get('candidates', [])) - 1} tangents", False,
+            "the selected K is a tangent and beats the initial K on every test set", "select set")
+    elif d.get("best") and tests:
         e0 = [ev[("d_init", s)]["l2_pct"] for s in tests]
         eb = [ev[("d_best", s)]["l2_pct"] for s in tests]
         add("best_k_design", "A tangent stiffness beats the initial stiffness on loads no choice has seen",

@@ -151,7 +151,7 @@ def _section_table(r: dict[str, Any]) -> str:
                      e.get("l2_pct"), e.get("l2_worst_pct"), e.get("loaded_pct"), e.get("max_nodal_mm"),
                      e.get("force_pct"), e.get("paper")])
     head = ["model", "set", "role", "cases", "L2 mean [%]", "L2 worst [%]", "loaded point, worst [%]",
-            "max nodal error [mm]", "probe force error, worst [%]", "paper"]
+            "max nodal error [mm]", "force error at the loaded point, worst [%]", "paper"]
     pc = r.get("paper_case", {})
     note = (f"<p class='meta'>Errors against the full nonlinear model on the same loads (static). Loaded point: "
             f"the displacement along the force at the loaded node (probe: patch-weighted), signed (negative = too "
