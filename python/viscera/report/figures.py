@@ -135,7 +135,7 @@ def creep_curve(path: str | Path, times_s: NDArray, full_m: NDArray, *, force_n:
 
 
 def eigenvalue_spectrum(path: str | Path, spectra: Sequence[tuple[str, NDArray, int]],
-                        paper: Sequence[float] | None = None) -> Path:
+                        paper: Sequence[float] | None = None, max_modes: int = 16) -> Path:
     """Figure 3: Karhunen-Loeve eigenvalues of ``C = Q^T Q / N``, each spectrum divided by its
     largest eigenvalue, on a log scale (the paper gives no unit, so shapes are compared).
 
@@ -144,6 +144,8 @@ def eigenvalue_spectrum(path: str | Path, spectra: Sequence[tuple[str, NDArray, 
             the retained modes are drawn filled, the rest hollow, and the three largest
             eigenvalues of the first set are annotated in mm^2 (the paper quotes those).
         paper: the paper's eigenvalues (8e5, 352, 0.21), drawn beside ours as grey squares.
+        max_modes: only the first ``max_modes`` eigenvalues of each spectrum are drawn (the
+            leading decay is what the paper quotes).
     """
     if not spectra:
         raise ValueError("eigenvalue_spectrum needs at least one spectrum")
@@ -157,7 +159,8 @@ def eigenvalue_spectrum(path: str | Path, spectra: Sequence[tuple[str, NDArray, 
             raise ValueError(f"'{label}': n_modes = {n_modes} must be in [1, {lam.size}] (the number of eigenvalues)")
         lam = np.maximum(lam, np.finfo(float).tiny)  # a log axis cannot show round-off zeros
         raw = lam
-        lam = lam / lam[0]
+        lam = lam[:max_modes] / lam[0]
+        n_modes = min(n_modes, lam.size)
         k = np.arange(1, lam.size + 1)
         colour = f"C{s % 10}"
         ax.semilogy(k, lam, "-", color=colour, alpha=0.6)
@@ -171,7 +174,8 @@ def eigenvalue_spectrum(path: str | Path, spectra: Sequence[tuple[str, NDArray, 
     if paper is not None and len(paper) > 0:
         pv = _finite("paper eigenvalues", np.asarray(paper, dtype=float), 1)
         kp = np.arange(1, pv.size + 1)
-        ax.semilogy(kp, pv / pv[0], "s--", color="0.4", ms=7, label="paper (" + ", ".join(f"{v:.3g}" for v in pv) + ")")
+        ax.semilogy(kp, pv / pv[0], "s--", color="0.4", ms=9, mfc="none", mew=1.5,
+                    label="paper (" + ", ".join(f"{v:.3g}" for v in pv) + ")")
     ax.set_xlabel("mode k")
     ax.set_ylabel(r"$\lambda_k / \lambda_1$")
     ax.set_title("Karhunen-Loeve eigenvalue spectrum")

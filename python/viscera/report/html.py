@@ -155,7 +155,7 @@ def _section_table(r: dict[str, Any]) -> str:
     pc = r.get("paper_case", {})
     note = (f"<p class='meta'>Errors against the full nonlinear model on the same loads (static). Loaded point: "
             f"the displacement along the force at the loaded node (probe: patch-weighted), signed (negative = too "
-            f"stiff). Probe force: the force the model needs to push the loaded point as far as the full model does, "
+            f"stiff). Force error: the force the model needs to push the loaded point as far as the full model does, "
             f"relative to the true force (what a position-controlled haptic device renders). Paper case: the full "
             f"model moves the loaded node {_e(fmt(pc.get('full_loaded_mm')))} mm along the force (paper: "
             f"4.5 mm).</p>")

@@ -752,7 +752,8 @@ def reproduce(config: ReproduceConfig, out_dir: str | Path, *, problem=None, pro
                                    f"{len(train_idx)} training cases x {cfg.n_increments} nonlinear increments + "
                                    f"{n_lin} linear enrichments (unit loads at {len(enrich_nodes)} nodes x 3 directions), "
                                    f"all in the {DEFAULT_REGION['sphere']['radius']:g} mm patch around the top node "
-                                   f"(not over the whole surface). Filled markers: the retained modes."})
+                                   "(not over the whole surface). Filled markers: the retained modes; the first "
+                                   "16 modes are drawn."})
         fields_p = {m.key: m.solve(f_vec) for m in models if m.key in ("p_best", "p_init")}
         panels4 = [F.SurfacePanel("full FEM", u_full)] + [
             F.SurfacePanel(next(m.label for m in models if m.key == k).split(",")[1].strip() + " (paper protocol)",
@@ -783,14 +784,13 @@ def reproduce(config: ReproduceConfig, out_dir: str | Path, *, problem=None, pro
                                    f"loaded node {d_row['cases'][worst]['loaded_pct']:+.3g} %, "
                                    f"{float(np.linalg.norm(wc.force)):.3g} N at node {wc.node}); right: the error "
                                    "magnitude, on its own colour bar. Click to enlarge."})
-        F.neighbour_creep(fig_dir / "fig6_neighbours.png", curves_mm,
-                          ratio_curves=[F.Curve("N (full)", times, r_top),
-                                        *[F.Curve(f"{nr['label']} (full)", times, mag[:, 1 + int(np.flatnonzero(ids == nr['node'])[0])]
-                                                  / mag[0, 1 + int(np.flatnonzero(ids == nr['node'])[0])])
-                                          for nr in nodes_rows[1:]],
-                                        F.Curve("reduced replay", times, replay_ratio, "--"),
-                                        F.Curve(f"N at {cfg.small_force_n:g} N (full)", t_small, r_small, "-."),
-                                        F.Curve("linear theory J(t)/J(0)", times, linear_creep_ratio(terms, times), ":")],
+        cols = {nr["label"]: 1 + int(np.flatnonzero(ids == nr["node"])[0]) for nr in nodes_rows[1:]}
+        ratios6 = [F.Curve("N (full)", times, r_top),
+                   *[F.Curve(f"{lab} (full)", times, mag[:, k] / mag[0, k]) for lab, k in cols.items()],
+                   F.Curve("reduced replay", times, replay_ratio, "--"),
+                   F.Curve(f"N at {cfg.small_force_n:g} N (full)", t_small, r_small, "-."),
+                   F.Curve("linear theory J(t)/J(0)", times, linear_creep_ratio(terms, times), ":")]
+        F.neighbour_creep(fig_dir / "fig6_neighbours.png", curves_mm, ratio_curves=ratios6,
                           reference=1.0 / g_inf, reference_label=f"1/g_inf = {1 / g_inf:.3g}")
         figures.append({"id": "fig6", "file": "figures/fig6_neighbours.png",
                         "title": "Figure 6: creep of the loaded node and its neighbours",
