@@ -499,6 +499,12 @@ def test_reproduce_rerun_resumes_from_the_store(run, coarse_liver):
     assert cached["creep"] and cached["half load"] and cached["test sets"]
 
 
+def test_a_marginal_stiffness_gain_on_the_test_set_is_not_shown():
+    doc = _synthetic_results()
+    doc["evaluation"][0]["l2_pct"], doc["evaluation"][1]["l2_pct"] = 31.1, 30.9  # 0.6 % better: noise, not a gain
+    assert _verdicts(doc)["best_k_design"] is False
+
+
 def test_design_claim_is_not_shown_when_the_select_set_keeps_the_initial_stiffness():
     doc = _synthetic_results()
     doc["stiffness"]["design"] = {"best": "initial", "candidates": [{"name": "initial"}, {"name": "t1"}]}

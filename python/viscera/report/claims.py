@@ -21,7 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 __all__ = ["PAPER", "linear_creep_ratio", "remaining_creep_fraction", "assess_phenomena", "EIGEN_RATIO_DECADES",
-           "SMALL_LOAD_TOL", "NEIGHBOUR_TOL", "SCALE_TOL", "CREEP_REMAINING_TOL"]
+           "BEST_K_MIN_GAIN", "SMALL_LOAD_TOL", "NEIGHBOUR_TOL", "SCALE_TOL", "CREEP_REMAINING_TOL"]
 
 #: The paper's numbers (PAPER.md), shown beside ours.
 PAPER = {
@@ -39,6 +39,8 @@ PAPER = {
 #: eigenvalue decay: each of our ratios lambda_1/lambda_2, lambda_2/lambda_3 within this many decades
 #: of the paper's (8e5/352 = 2.3e3, 352/0.21 = 1.7e3)
 EIGEN_RATIO_DECADES = 1.0
+#: a better stiffness: the L2 error must fall by at least this fraction (the paper: 22 % -> 17 %, 0.23)
+BEST_K_MIN_GAIN = 0.10
 #: small-load creep: the ratio within this relative distance of linear viscoelasticity's J(T)/J(0)
 SMALL_LOAD_TOL = 0.10
 #: neighbours: every neighbour's creep growth rho_j(T) - 1 within this fraction of the loaded node's
@@ -149,7 +151,9 @@ def assess_phenomena(r: dict[str, Any]) -> list[dict[str, Any]]:
         add("best_k", "A tangent stiffness from the solution steps beats the initial stiffness (in-sample, as the paper)",
             f"L2 error {PAPER['l2_initial_pct']:g} % (initial K) -> {PAPER['l2_best_pct']:g} % (best K)",
             f"mean L2 error {e0:.3g} % -> {eb:.3g} % (best: {st['best']}; {len(cands)} candidates)",
-            bool(st["best"] != "initial" and eb < e0), "the best candidate is a tangent with a lower mean L2 error",
+            bool(st["best"] != "initial" and eb <= (1 - BEST_K_MIN_GAIN) * e0),
+            f"the best candidate is a tangent with a mean L2 error at least {100 * BEST_K_MIN_GAIN:g} % below the "
+            "initial K's",
             "in-sample: the paper case's own increments (trained and selected on them)")
 
     ev = _rows(r)
@@ -167,8 +171,9 @@ def assess_phenomena(r: dict[str, Any]) -> list[dict[str, Any]]:
             f"{PAPER['l2_initial_pct']:g} % -> {PAPER['l2_best_pct']:g} % (in-sample)",
             f"selected on the select set: {d['best']}; test L2 " + ", ".join(
                 f"{s}: {a:.3g} % (initial) vs {b:.3g} % (selected)" for s, a, b in zip(tests, e0, eb)),
-            bool(d["best"] != "initial" and all(b < a for a, b in zip(e0, eb))),
-            "the selected K is a tangent and beats the initial K on every test set", "test sets")
+            bool(d["best"] != "initial" and all(b <= (1 - BEST_K_MIN_GAIN) * a for a, b in zip(e0, eb))),
+            f"the selected K is a tangent whose L2 error is at least {100 * BEST_K_MIN_GAIN:g} % below the initial "
+            "K's on every test set", "test sets")
 
     pc = r.get("paper_case", {})
     if pc.get("full_loaded_mm") and pc.get("reduced_loaded_mm", {}).get("p_best") is not None:

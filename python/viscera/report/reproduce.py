@@ -454,6 +454,12 @@ def reproduce(config: ReproduceConfig, out_dir: str | Path, *, problem=None, pro
     fig_dir.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
     phase = _Phases(progress)
+    if progress:
+        from viscera.report.timing import expected_wall_s
+
+        print(f"viscera reproduce: the default settings took {expected_wall_s() / 60:.0f} min on a shared 2-core "
+              "machine (viscera.report.timing.MEASURED_PHASES_S); a rerun resumes from OUT/train.zarr",
+              file=sys.stderr, flush=True)
     figures: list[dict[str, Any]] = []
 
     # -- problem: mesh, supports, the paper's load node, the test nodes ---------------------------

@@ -186,20 +186,21 @@ def linear_baselines(k0, free: NDArray, node: int, force_n: NDArray, *, n_calls:
     ]
 
 
-#: Wall time [s] of each phase of the default ``viscera reproduce`` (level 0), measured on the
-#: 2-core development machine while other jobs shared it (the run behind docs/reproduce.md);
-#: ``--help`` and the start of a run quote their sum as the expected time.
+#: Wall time [s] of each phase of the default ``viscera reproduce`` (level 0), measured on
+#: 2026-12-18 on the 2-core development machine while other jobs shared it (load average 12 at the
+#: start, about 25 during the run): 35 min in all. ``--help`` quotes their sum as the expected time;
+#: an idle machine takes a fraction of it (training dominates and scales with the free cores).
 MEASURED_PHASES_S: dict[str, float] = {
-    "problem": 10.0,
-    "design model (build_reduced_model)": 420.0,
-    "paper protocol model": 40.0,
-    "test sets": 80.0,
-    "creep": 120.0,
-    "load levels": 30.0,
-    "half load": 90.0,
-    "evaluation": 10.0,
-    "timing": 40.0,
-    "report": 60.0,
+    "problem": 35.0,
+    "design model (build_reduced_model)": 1055.0,
+    "paper protocol model": 35.0,
+    "test sets": 391.0,
+    "creep": 299.0,
+    "load levels": 88.0,
+    "half load": 56.0,
+    "evaluation": 21.0,
+    "timing": 132.0,
+    "report": 15.0,
 }
 
 
