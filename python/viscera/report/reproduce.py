@@ -615,8 +615,8 @@ def reproduce(config: ReproduceConfig, out_dir: str | Path, *, problem=None, pro
         for key, kname in d_names:
             k_r = rom_d.k_r if key == "d_best" else k_d_init
             models.append(galerkin_model(
-                key, f"design protocol, {'selected' if key == 'd_best' else 'initial'} K ({kname}), "
-                     f"{rom_d.n_modes} modes", rom_d.basis, k_r, node=top, force=force, trained_on=design_train,
+                key, (f"design protocol, selected K ({kname}), " if key == "d_best" else "design protocol, initial K, ")
+                + f"{rom_d.n_modes} modes", rom_d.basis, k_r, node=top, force=force, trained_on=design_train,
                 selected_on=f"select set ({len(val_idx)} cases)", roles=roles_d, stiffness=kname,
                 creep_ratio=ratio_of(rom_d.creep)))
         # the baseline a user would pick first: linear FEM with the initial stiffness
