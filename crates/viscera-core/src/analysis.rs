@@ -35,10 +35,22 @@ impl Solver {
         n_steps: usize,
         limit: ElasticLimit,
     ) -> Result<Vec<StepInfo>> {
+        self.solve_static_observed(model, state, n_steps, limit, |_, _| true)
+    }
+
+    /// [`Solver::solve_static`] with `observer` called after every converged increment;
+    /// returning false stops there (the state holds the last converged load share), which is how
+    /// the bindings let Ctrl-C interrupt a long static solve between increments.
+    pub fn solve_static_observed<F: FnMut(&State, &StepInfo) -> bool>(
+        &mut self,
+        model: &Model,
+        state: &mut State,
+        n_steps: usize,
+        limit: ElasticLimit,
+        mut observer: F,
+    ) -> Result<Vec<StepInfo>> {
         state.check(model)?;
-        if n_steps == 0 {
-            return Err(Error::Parameter("n_steps must be at least 1".into()));
-        }
+        crate::params::check_load_steps(n_steps, "n_steps")?;
         self.bind(model);
         let t = state.t;
         let nominal = 1.0 / n_steps as f64;
@@ -60,7 +72,11 @@ impl Solver {
                     state.u.copy_from_slice(&u);
                     state.response = Response::Elastic(limit);
                     lambda = target_l;
+                    let go_on = observer(state, &info);
                     infos.push(info);
+                    if !go_on {
+                        break;
+                    }
                     cut = cut.saturating_sub(1);
                     dl = (dl * 2.0).min(nominal);
                 }
@@ -93,6 +109,9 @@ impl Solver {
     ) -> Result<()> {
         state.check(model)?;
         check_time(state.t, t_end, dt)?;
+        if ramp_steps > 0 {
+            crate::params::check_load_steps(ramp_steps, "ramp_steps")?;
+        }
         self.bind(model);
         let mut u = Vec::new();
         if state.t == 0.0
@@ -355,6 +374,16 @@ fn check_time(t0: f64, t_end: f64, dt: f64) -> Result<()> {
     if !(t_end.is_finite() && t_end >= t0) {
         return Err(Error::Parameter(format!(
             "end time {t_end} s must not be before the state's time {t0} s"
+        )));
+    }
+    // Refuse runs that would never end: too many steps, or a dt below the resolution of t.
+    let steps = (t_end - t0) / dt;
+    if steps > crate::params::MAX_TIME_STEPS || (t_end > t0 && t0 + dt == t0) {
+        return Err(Error::Parameter(format!(
+            "dt = {dt:e} s from t = {t0} s to t_end = {t_end} s would take {steps:.3e} steps, more than the \
+             {:e} one call may take: use a larger dt (e.g. (t_end - t) / 1000) or split the run into \
+             several calls",
+            crate::params::MAX_TIME_STEPS
         )));
     }
     Ok(())

@@ -55,7 +55,7 @@ pub use error::{Error, Result};
 pub use interaction::{Interaction, ProbeContact};
 pub use loads::{Dirichlet, Load, TimeFunction};
 pub use model::{Model, ModelBuilder};
-pub use params::{DynamicParams, ElasticLimit, NewtonParams};
+pub use params::{DynamicParams, ElasticLimit, NewtonParams, MAX_LOAD_STEPS, MAX_TIME_STEPS};
 pub use solver::{Solver, StepInfo, Timings};
 pub use state::{Response, State};
 pub use viscous::Prony;

@@ -44,7 +44,18 @@ impl TimeFunction {
         }
     }
 
-    /// Value at time t.
+    /// Value at time t [s], refusing a non-finite t (`Error::Parameter`): the checked entry
+    /// point for users; the solvers call [`TimeFunction::eval`] with times they have validated.
+    pub fn value(&self, t: f64) -> Result<f64> {
+        if !t.is_finite() {
+            return Err(Error::Parameter(format!(
+                "time function evaluated at t = {t} s: the time must be a finite number of seconds"
+            )));
+        }
+        Ok(self.eval(t))
+    }
+
+    /// Value at time t (finite; see [`TimeFunction::value`]).
     pub fn eval(&self, t: f64) -> f64 {
         match self {
             TimeFunction::Constant => 1.0,
@@ -138,7 +149,35 @@ pub enum Load {
     },
 }
 
+/// Refuses a node list that names a node twice: a nodal force listing node 9 twice would
+/// apply its force twice there, which is never what "this force on these nodes" means.
+pub(crate) fn check_distinct_nodes(nodes: &[usize], what: &str) -> Result<()> {
+    let mut sorted = nodes.to_vec();
+    sorted.sort_unstable();
+    if let Some(w) = sorted.windows(2).find(|w| w[0] == w[1]) {
+        return Err(Error::BoundaryCondition(format!(
+            "{what} names node {} more than once; list each node once (to load a node harder, raise the force)",
+            w[0]
+        )));
+    }
+    Ok(())
+}
+
 impl Load {
+    /// Point forces `force` [N] on each of `nodes`, checked: at least one node, each named once,
+    /// finite force (node indices are checked against the mesh when the model is built).
+    pub fn nodal_force(nodes: Vec<usize>, force: [f64; 3], time: TimeFunction) -> Result<Self> {
+        if nodes.is_empty() {
+            return Err(Error::BoundaryCondition("a nodal force needs at least one node".into()));
+        }
+        check_distinct_nodes(&nodes, "the nodal force")?;
+        if force.iter().any(|v| !v.is_finite()) {
+            return Err(Error::BoundaryCondition(format!("non-finite nodal force {force:?} N")));
+        }
+        time.validate()?;
+        Ok(Load::NodalForce { nodes, force, time })
+    }
+
     /// The load's time function.
     pub fn time(&self) -> &TimeFunction {
         match self {

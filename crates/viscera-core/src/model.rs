@@ -128,6 +128,7 @@ impl ModelBuilder {
 
         // Boundary conditions.
         let mut constrained = vec![false; 3 * n];
+        let mut owner: Vec<Option<usize>> = vec![None; 3 * n];
         for (k, bc) in dirichlet.iter().enumerate() {
             bc.time.validate()?;
             if bc.nodes.is_empty() {
@@ -147,9 +148,29 @@ impl ModelBuilder {
             }
             for &a in &bc.nodes {
                 for i in 0..3 {
-                    if bc.dofs[i] {
-                        constrained[3 * a + i] = true;
+                    if !bc.dofs[i] {
+                        continue;
                     }
+                    let d = 3 * a + i;
+                    // Two constraints on one dof must prescribe the same u_i(t); otherwise the last
+                    // would silently win (identical duplicates are harmless and kept).
+                    match owner[d] {
+                        Some(j) if !same_prescription(&dirichlet[j], bc, i) => {
+                            return Err(Error::BoundaryCondition(format!(
+                                "displacement constraints {j} and {k} both prescribe direction {} of node {a} with \
+                                 different values ({} m and {} m, time functions {:?} and {:?}); remove the node from \
+                                 one of them",
+                                ["x", "y", "z"][i],
+                                dirichlet[j].value[i],
+                                bc.value[i],
+                                dirichlet[j].time,
+                                bc.time
+                            )));
+                        }
+                        Some(_) => {}
+                        None => owner[d] = Some(k),
+                    }
+                    constrained[d] = true;
                 }
             }
         }
@@ -246,6 +267,7 @@ impl ModelBuilder {
             let mut f = vec![0.0; 3 * n];
             match load {
                 Load::NodalForce { nodes, force, .. } => {
+                    crate::loads::check_distinct_nodes(nodes, &format!("load {k} (a nodal force)"))?;
                     if force.iter().any(|v| !v.is_finite()) {
                         return Err(Error::BoundaryCondition(format!(
                             "load {k}: non-finite force {force:?}"
@@ -407,7 +429,7 @@ impl Model {
     }
 
     /// Prescribed displacement at time t scaled by `lambda`, written into the constrained dofs
-    /// of `u` (later constraints win where several set the same dof).
+    /// of `u` (`build` guarantees that constraints sharing a dof prescribe the same value).
     pub(crate) fn prescribe(&self, t: f64, lambda: f64, u: &mut [f64]) {
         for bc in &self.dirichlet {
             let s = lambda * bc.time.eval(t);
@@ -420,6 +442,12 @@ impl Model {
             }
         }
     }
+}
+
+/// True when constraints `a` and `b` prescribe the same displacement u_i(t) = value_i f(t) in
+/// direction `i` (same value and time function, or both a zero support).
+fn same_prescription(a: &Dirichlet, b: &Dirichlet, i: usize) -> bool {
+    (a.value[i] == 0.0 && b.value[i] == 0.0) || (a.value[i] == b.value[i] && a.time == b.time)
 }
 
 /// Splits the nodes into `n_parts` contiguous ranges holding about equal numbers of elements

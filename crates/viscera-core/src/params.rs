@@ -3,6 +3,24 @@
 
 use crate::error::{Error, Result};
 
+/// Most time steps one quasi-static or dynamic call may take, (t_end - t) / dt: 10 million.
+/// A step costs at least one factorisation, so more is a mistyped dt (e.g. 1e-300 s) that would
+/// never finish; a longer run is split into several calls (each resumes from the state).
+pub const MAX_TIME_STEPS: f64 = 1e7;
+
+/// Most load increments (`n_steps`, `ramp_steps`) one static solve or ramp may take: 1 million.
+pub const MAX_LOAD_STEPS: usize = 1_000_000;
+
+/// Refuses a load-increment count outside 1..=[`MAX_LOAD_STEPS`], naming the argument.
+pub(crate) fn check_load_steps(n: usize, what: &str) -> Result<()> {
+    if n == 0 || n > MAX_LOAD_STEPS {
+        return Err(Error::Parameter(format!(
+            "{what} = {n} must be between 1 and {MAX_LOAD_STEPS} load increments (10 to 100 are typical)"
+        )));
+    }
+    Ok(())
+}
+
 /// Newton-Raphson settings.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct NewtonParams {

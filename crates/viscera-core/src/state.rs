@@ -82,7 +82,9 @@ impl State {
     pub fn time(&self) -> f64 {
         self.t
     }
-    /// Sets the displacement field (3N) [m]; velocities and viscous history are kept.
+    /// Sets the displacement field (3N) [m]; velocities and viscous history are kept. A field
+    /// with a NaN or infinite entry is refused (`Error::Parameter`), since every later step would
+    /// turn it into NaN results.
     pub fn set_displacement(&mut self, u: &[f64]) -> Result<()> {
         if u.len() != self.u.len() {
             return Err(Error::StateMismatch(format!(
@@ -91,19 +93,32 @@ impl State {
                 self.u.len()
             )));
         }
+        if let Some(d) = u.iter().position(|x| !x.is_finite()) {
+            return Err(Error::Parameter(format!(
+                "displacement of node {} (direction {}) is {}: every displacement must be a finite number of metres",
+                d / 3,
+                ["x", "y", "z"][d % 3],
+                u[d]
+            )));
+        }
         self.u.copy_from_slice(u);
         Ok(())
     }
 }
 
-/// Magic bytes and format version of a saved state.
+/// Magic bytes and format version of a saved state. Version 2 appends an FNV-1a 64 checksum
+/// of everything before it; version 1 had none.
 const MAGIC: &[u8; 8] = b"VSCSTATE";
-const VERSION: u32 = 1;
+const VERSION: u32 = 2;
+/// Header bytes: magic, version, 4 sizes/fingerprint (u64), response tag and limit (u32).
+const HEADER: usize = 52;
+/// Bytes of the trailing checksum.
+const CHECKSUM: usize = 8;
 
 impl State {
     /// Serialises the state (little-endian f64 arrays behind a header that records the sizes
-    /// and a fingerprint of the model), so that a long run can be checkpointed and resumed in
-    /// another process.
+    /// and a fingerprint of the model, followed by an FNV-1a 64 checksum of all preceding bytes),
+    /// so that a long run can be checkpointed and resumed in another process.
     pub fn to_bytes(&self, model: &Model) -> Vec<u8> {
         let mut out = Vec::with_capacity(64 + 8 * (3 * self.u.len() + 9 * (self.s_elastic.len() + self.h.len())));
         out.extend_from_slice(MAGIC);
@@ -136,23 +151,36 @@ impl State {
                 out.extend_from_slice(&x.to_le_bytes());
             }
         }
+        let sum = fnv1a(&out);
+        out.extend_from_slice(&sum.to_le_bytes());
         out
     }
 
     /// Restores a state written by [`State::to_bytes`] for the same model (same mesh, element
-    /// count and Prony terms); anything else is refused with `StateMismatch`.
+    /// count and Prony terms); anything else is refused with `StateMismatch`, as are a wrong
+    /// checksum (a damaged file), an older format and non-finite values.
     pub fn from_bytes(model: &Model, bytes: &[u8]) -> Result<Self> {
         let bad = |why: &str| Error::StateMismatch(format!("cannot read the saved state: {why}"));
-        if bytes.len() < 52 || &bytes[..8] != MAGIC {
-            return Err(bad("not a viscera state file"));
+        if bytes.len() < 12 || &bytes[..8] != MAGIC {
+            return Err(bad("not a viscera state (it does not start with the state header); \
+                 give the bytes of State.to_bytes / a checkpoint written by viscera"));
         }
         let u32_at = |k: usize| u32::from_le_bytes(bytes[k..k + 4].try_into().expect("4 bytes"));
         let u64_at = |k: usize| u64::from_le_bytes(bytes[k..k + 8].try_into().expect("8 bytes"));
-        if u32_at(8) != VERSION {
+        let version = u32_at(8);
+        if version != VERSION {
             return Err(bad(&format!(
-                "format version {} (this build reads {VERSION})",
-                u32_at(8)
+                "format version {version}, this build reads version {VERSION} (states carry a checksum since \
+                 version 2); start the run again with this viscera"
             )));
+        }
+        if bytes.len() < HEADER + CHECKSUM {
+            return Err(bad(&format!("{} bytes: the file is truncated", bytes.len())));
+        }
+        let (body, stored) = bytes.split_at(bytes.len() - CHECKSUM);
+        if fnv1a(body) != u64::from_le_bytes(stored.try_into().expect("8 bytes")) {
+            return Err(bad("the checksum does not match: the file is truncated or damaged; \
+                 resume from an earlier copy or start the run again"));
         }
         let mut state = State::new(model);
         let (nu, ne, nh, fp) = (
@@ -166,7 +194,7 @@ impl State {
                 "the saved state belongs to another model (mesh, elements or Prony terms differ)".into(),
             ));
         }
-        let expected = 52 + 8 * (2 + 3 * nu + 9 * (ne + nh));
+        let expected = HEADER + 8 * (2 + 3 * nu + 9 * (ne + nh)) + CHECKSUM;
         if bytes.len() != expected {
             return Err(bad(&format!(
                 "{} bytes instead of {expected}: the file is truncated or corrupt",
@@ -179,7 +207,7 @@ impl State {
             (1, 1) => Response::Elastic(ElasticLimit::LongTerm),
             _ => return Err(bad("unknown response tag")),
         };
-        let mut vals = bytes[52..]
+        let mut vals = body[HEADER..]
             .chunks_exact(8)
             .map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")));
         let mut next = || vals.next().expect("length checked");
@@ -193,11 +221,43 @@ impl State {
                 *x = next();
             }
         }
-        if !(state.t.is_finite() && state.u.iter().all(|x| x.is_finite())) {
-            return Err(bad("it holds non-finite values"));
+        // A checksum only proves the bytes are what was written: a state edited (or written
+        // after a failure) with NaN would resume into NaN results, so the values are checked too.
+        if !(state.t.is_finite() && state.t >= 0.0) {
+            return Err(bad(&format!(
+                "its time is {} s; a state's time is finite and >= 0",
+                state.t
+            )));
+        }
+        if !(0.0..=1.0).contains(&state.ramp_lambda) {
+            return Err(bad(&format!(
+                "its load-ramp share is {}, outside [0, 1]",
+                state.ramp_lambda
+            )));
+        }
+        let finite = state.u.iter().chain(&state.v).chain(&state.a).all(|x| x.is_finite())
+            && state
+                .s_elastic
+                .iter()
+                .chain(&state.h)
+                .all(|m| m.iter().all(|x| x.is_finite()));
+        if !finite {
+            return Err(bad("it holds non-finite displacements, velocities or stresses; \
+                 resume from an earlier checkpoint or start the run again"));
         }
         Ok(state)
     }
+}
+
+/// FNV-1a 64 hash of `bytes` (the state checksum): cheap, dependency-free, and any single
+/// flipped byte changes it.
+fn fnv1a(bytes: &[u8]) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for &b in bytes {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    h
 }
 
 /// A cheap fingerprint of the model's mesh and viscous layout (FNV-1a over sizes, coordinates

@@ -17,7 +17,8 @@ const KUHN: [[usize; 4]; 6] = [
 impl TetMesh {
     /// A box [0, lx] x [0, ly] x [0, lz] [m] of nx x ny x nz cubes, each split into 6
     /// tetrahedra: (nx+1)(ny+1)(nz+1) nodes, 6 nx ny nz elements. Node (i, j, k) has index
-    /// i + (nx+1) (j + (ny+1) k).
+    /// i + (nx+1) (j + (ny+1) k). Fails with `Error::Mesh` beyond [`super::MAX_TETS`]
+    /// tetrahedra or [`super::MAX_NODES`] nodes.
     pub fn box_grid(n: [usize; 3], l: [f64; 3]) -> Result<Self> {
         if n.contains(&0) || l.iter().any(|&x| !(x > 0.0 && x.is_finite())) {
             return Err(Error::Mesh(format!(
@@ -25,6 +26,13 @@ impl TetMesh {
             )));
         }
         let [nx, ny, nz] = n;
+        // Sizes in checked arithmetic, refused beyond the limits before anything is allocated.
+        let n_nodes = (nx.checked_add(1))
+            .zip(ny.checked_add(1))
+            .zip(nz.checked_add(1))
+            .and_then(|((a, b), c)| a.checked_mul(b)?.checked_mul(c));
+        let n_tets = nx.checked_mul(ny).and_then(|c| c.checked_mul(nz)?.checked_mul(6));
+        super::tet_mesh::check_size(&format!("box_grid with {n:?} cells"), n_nodes, n_tets)?;
         let id = |i: usize, j: usize, k: usize| i + (nx + 1) * (j + (ny + 1) * k);
         let mut points = Vec::with_capacity((nx + 1) * (ny + 1) * (nz + 1));
         for k in 0..=nz {

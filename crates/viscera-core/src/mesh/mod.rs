@@ -3,4 +3,4 @@
 mod generate;
 pub(crate) mod tet_mesh;
 
-pub use tet_mesh::TetMesh;
+pub use tet_mesh::{TetMesh, MAX_COORDINATE, MAX_NODES, MAX_TETS, MIN_EXTENT};

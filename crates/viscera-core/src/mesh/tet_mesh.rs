@@ -5,12 +5,55 @@ use crate::error::{Error, Result};
 /// Largest number of element indices quoted in an error message.
 const MAX_QUOTED: usize = 20;
 
+/// Most tetrahedra a mesh may have. A model needs about 2 kB per tetrahedron (geometry,
+/// sparsity pattern, factorisation), so this limit (50 million) is already ~100 GB: larger
+/// requests are refused before anything is allocated instead of aborting the process.
+pub const MAX_TETS: usize = 50_000_000;
+
+/// Most nodes a mesh may have (a tetrahedral mesh has about 6 tetrahedra per node, so this
+/// matches [`MAX_TETS`]).
+pub const MAX_NODES: usize = MAX_TETS / 4;
+
+/// Largest coordinate magnitude accepted [m]: 1 km. Coordinates are SI metres; an organ is
+/// ~0.1 m across, so anything beyond this is a units mistake (mm or um given as m), and
+/// coordinates beyond ~1e100 m would overflow the volume computation to inf or NaN.
+pub const MAX_COORDINATE: f64 = 1e3;
+
+/// Smallest bounding-box extent accepted [m]: 1 um. Smaller meshes are a units mistake (e.g.
+/// metres scaled twice) and their volumes underflow to 0.
+pub const MIN_EXTENT: f64 = 1e-6;
+
+/// Nodes closer than this fraction of the bounding-box extent count as coincident.
+const COINCIDENT_TOL: f64 = 1e-9;
+
+/// Refuses a mesh of `n_nodes` nodes and `n_tets` tetrahedra beyond [`MAX_NODES`] / [`MAX_TETS`],
+/// naming the request (`what`) and its approximate memory, before anything is allocated.
+pub(crate) fn check_size(what: &str, n_nodes: Option<usize>, n_tets: Option<usize>) -> Result<()> {
+    let describe = |n: Option<usize>| n.map_or_else(|| "more than 2^64".to_owned(), |n| n.to_string());
+    let too_many_tets = n_tets.is_none_or(|n| n > MAX_TETS);
+    let too_many_nodes = n_nodes.is_none_or(|n| n > MAX_NODES);
+    if too_many_tets || too_many_nodes {
+        // ~2 kB per tetrahedron once assembled (see MAX_TETS).
+        let gigabytes = n_tets.map_or(f64::INFINITY, |n| n as f64 * 2048.0 / 1e9);
+        return Err(Error::Mesh(format!(
+            "{what} would have {} nodes and {} tetrahedra (about {gigabytes:.3e} GB once assembled); the limits are \
+             {MAX_NODES} nodes and {MAX_TETS} tetrahedra: use fewer cells or a coarser mesh",
+            describe(n_nodes),
+            describe(n_tets),
+        )));
+    }
+    Ok(())
+}
+
 /// A linear tetrahedral mesh in its reference configuration (coordinates in metres).
 ///
 /// Construction checks everything that would otherwise surface later as a NaN or a panic:
-/// finite coordinates, node indices in range, no repeated node in an element, every node used by
-/// some element, and strictly positive element volumes (node order x0..x3 with
-/// det[x1-x0, x2-x0, x3-x0] > 0). Inverted and degenerate elements are reported with their
+/// at most [`MAX_NODES`] nodes and [`MAX_TETS`] tetrahedra, finite coordinates in a plausible
+/// range for metres (|x| <= [`MAX_COORDINATE`], extent >= [`MIN_EXTENT`]), node indices in
+/// range, no repeated node in an element, every node used by some element, strictly positive
+/// finite element volumes (node order x0..x3 with det[x1-x0, x2-x0, x3-x0] > 0), no two
+/// tetrahedra on the same nodes and no two coincident nodes (a duplicated element or a mesh
+/// listed twice would double the volume). Inverted and degenerate elements are reported with their
 /// indices; nothing is reordered silently.
 #[derive(Debug, Clone)]
 pub struct TetMesh {
@@ -33,6 +76,7 @@ impl TetMesh {
                 tets.len()
             )));
         }
+        check_size("the mesh", Some(points.len()), Some(tets.len()))?;
         if let Some((i, p)) = points
             .iter()
             .enumerate()
@@ -42,6 +86,7 @@ impl TetMesh {
                 "node {i} has a non-finite coordinate {p:?}: fix or remove it before building the model"
             )));
         }
+        let extent = check_scale(&points)?;
         let n = points.len();
         let mut used = vec![false; n];
         for (e, t) in tets.iter().enumerate() {
@@ -73,6 +118,11 @@ impl TetMesh {
         for (e, t) in tets.iter().enumerate() {
             let x = t.map(|a| points[a]);
             let v = signed_volume(&x);
+            if !v.is_finite() {
+                return Err(Error::Mesh(format!(
+                    "tetrahedron {e} has a non-finite volume {v} m^3: the coordinates are out of range for metres"
+                )));
+            }
             let h = longest_edge(&x);
             if v.abs() < degenerate_tol * h * h * h {
                 degenerate.push(e);
@@ -97,6 +147,8 @@ impl TetMesh {
                 hint: "they have negative volume; swap two nodes of each (e.g. the last two) so that det[x1-x0, x2-x0, x3-x0] > 0",
             });
         }
+        check_duplicate_tets(&tets)?;
+        check_coincident_nodes(&points, extent)?;
         Ok(Self { points, tets, volumes })
     }
 
@@ -153,6 +205,92 @@ impl TetMesh {
         faces.sort_unstable();
         faces
     }
+}
+
+/// Checks that the coordinates are plausible SI metres (|x| <= [`MAX_COORDINATE`], extent >=
+/// [`MIN_EXTENT`]) and returns the bounding-box extent (largest side) [m].
+fn check_scale(points: &[[f64; 3]]) -> Result<f64> {
+    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    for p in points {
+        for i in 0..3 {
+            lo[i] = lo[i].min(p[i]);
+            hi[i] = hi[i].max(p[i]);
+        }
+    }
+    let largest = (0..3).map(|i| lo[i].abs().max(hi[i].abs())).fold(0.0, f64::max);
+    let extent = (0..3).map(|i| hi[i] - lo[i]).fold(0.0, f64::max);
+    if largest > MAX_COORDINATE {
+        return Err(Error::Mesh(format!(
+            "a coordinate is {largest:.3e} m from the origin, beyond the {MAX_COORDINATE:e} m accepted: coordinates \
+             are SI metres; if the mesh is in millimetres, multiply the points by 1e-3"
+        )));
+    }
+    if extent < MIN_EXTENT {
+        return Err(Error::Mesh(format!(
+            "the mesh is {extent:.3e} m across, below the {MIN_EXTENT:e} m accepted: coordinates are SI metres; \
+             check the units (e.g. a mesh converted to metres twice)"
+        )));
+    }
+    Ok(extent)
+}
+
+/// Refuses two tetrahedra on the same four nodes (in any order): a duplicated element (or a
+/// mesh listed twice) would silently double its volume, mass and stiffness.
+fn check_duplicate_tets(tets: &[[usize; 4]]) -> Result<()> {
+    let mut seen = std::collections::HashMap::with_capacity(tets.len());
+    let mut duplicates = Vec::new();
+    let mut first_pair = None;
+    for (e, t) in tets.iter().enumerate() {
+        let mut key = *t;
+        key.sort_unstable();
+        if let Some(&first) = seen.get(&key) {
+            first_pair.get_or_insert((first, e));
+            duplicates.push(e);
+        } else {
+            seen.insert(key, e);
+        }
+    }
+    if let Some((first, second)) = first_pair {
+        return Err(Error::Mesh(format!(
+            "{} tetrahedra repeat another one's nodes (first: tetrahedra {first} and {second}, nodes {:?}); a \
+             duplicated element doubles its volume and stiffness: remove the duplicates (was the mesh listed twice?)",
+            duplicates.len(),
+            tets[first]
+        )));
+    }
+    Ok(())
+}
+
+/// Refuses nodes at the same place (within [`COINCIDENT_TOL`] of the extent): a mesh listed
+/// twice with its nodes, or two overlapping copies of a part, would otherwise pass every other
+/// check and double the volume.
+fn check_coincident_nodes(points: &[[f64; 3]], extent: f64) -> Result<()> {
+    let tol = COINCIDENT_TOL * extent;
+    let mut order: Vec<usize> = (0..points.len()).collect();
+    order.sort_unstable_by(|&a, &b| points[a][0].total_cmp(&points[b][0]));
+    let (mut count, mut first_pair) = (0usize, None);
+    for (k, &a) in order.iter().enumerate() {
+        // Sweep the nodes whose x lies within tol of node a's.
+        for &b in order[k + 1..]
+            .iter()
+            .take_while(|&&b| points[b][0] - points[a][0] <= tol)
+        {
+            let d = sub(points[a], points[b]);
+            if dot(d, d) <= tol * tol {
+                count += 1;
+                let pair = (a.min(b), a.max(b));
+                first_pair = Some(first_pair.map_or(pair, |p: (usize, usize)| p.min(pair)));
+            }
+        }
+    }
+    if let Some((a, b)) = first_pair {
+        return Err(Error::Mesh(format!(
+            "{count} pair(s) of nodes coincide (first: nodes {a} and {b} at {:?} m); coincident nodes mean \
+             overlapping or disconnected copies (was the mesh listed twice?): merge them and renumber",
+            points[a]
+        )));
+    }
+    Ok(())
 }
 
 /// Signed volume det[x1-x0, x2-x0, x3-x0] / 6.

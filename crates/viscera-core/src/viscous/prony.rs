@@ -66,9 +66,16 @@ impl Prony {
     pub fn g_inf(&self) -> f64 {
         1.0 - self.terms.iter().map(|t| t.0).sum::<f64>()
     }
-    /// G(t).
-    pub fn relaxation(&self, t: f64) -> f64 {
-        self.g_inf() + self.terms.iter().map(|&(g, tau)| g * (-t / tau).exp()).sum::<f64>()
+    /// G(t) for a time t >= 0 [s] since the load was applied. A negative or non-finite t is
+    /// refused with `Error::Parameter`: G is only defined after the step (the exponentials would
+    /// grow without bound before it).
+    pub fn relaxation(&self, t: f64) -> Result<f64> {
+        if !(t.is_finite() && t >= 0.0) {
+            return Err(Error::Parameter(format!(
+                "relaxation time t = {t} s must be finite and >= 0 (the time since the load was applied)"
+            )));
+        }
+        Ok(self.g_inf() + self.terms.iter().map(|&(g, tau)| g * (-t / tau).exp()).sum::<f64>())
     }
 
     /// Recurrence coefficients (a_k, b_k) for a step dt >= 0 (dt = 0 is an instantaneous step).

@@ -4,6 +4,7 @@
 mod common;
 
 mod analysis;
+mod bad_inputs;
 mod element;
 mod interaction;
 mod locking;

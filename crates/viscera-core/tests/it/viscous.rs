@@ -73,7 +73,7 @@ fn step_stretch_relaxation_follows_the_prony_series_for_any_step_size() {
         assert!((sigma0 / 1589.56 - 1.0).abs() < 1e-3, "sigma(0+) = {sigma0}");
         let mut checked = 0;
         for &(t, s) in history.iter().filter(|(t, _)| *t > 0.0) {
-            let expected = g.relaxation(t);
+            let expected = g.relaxation(t).unwrap();
             let err = (s / sigma0 - expected).abs() / expected;
             assert!(
                 err < 5e-3,
