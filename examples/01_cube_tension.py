@@ -13,7 +13,7 @@ import numpy as np
 
 import viscera as vc
 
-LIVER = np.array([0.8838, 1.7079, 1.4499, 2.6918, 1.7575]) * 1e3  # Pa
+LIVER = np.array(vc.LIVER_COEFFICIENTS_PA)  # C10..C50 [Pa], the founding paper's liver
 
 
 def closed_form(stretch: float) -> float:

@@ -21,6 +21,13 @@ True
 from __future__ import annotations
 
 from viscera._core import (
+    DEFAULT_BULK_PER_SHEAR,
+    LIVER_COEFFICIENTS_PA,
+    LIVER_PRONY_TERMS,
+    MAX_LOAD_STEPS,
+    MAX_NODES,
+    MAX_TETS,
+    MAX_TIME_STEPS,
     Dirichlet,
     Load,
     Material,
@@ -47,6 +54,13 @@ from viscera.exceptions import (
 )
 
 __all__ = [
+    "DEFAULT_BULK_PER_SHEAR",
+    "LIVER_COEFFICIENTS_PA",
+    "LIVER_PRONY_TERMS",
+    "MAX_LOAD_STEPS",
+    "MAX_NODES",
+    "MAX_TETS",
+    "MAX_TIME_STEPS",
     "Dirichlet",
     "Load",
     "Material",

@@ -43,9 +43,29 @@ __all__ = [
     "_selftest_sum",
     "_selftest_roundtrip",
     "_selftest_raise",
+    "LIVER_COEFFICIENTS_PA",
+    "LIVER_PRONY_TERMS",
+    "DEFAULT_BULK_PER_SHEAR",
+    "MAX_TETS",
+    "MAX_NODES",
+    "MAX_TIME_STEPS",
+    "MAX_LOAD_STEPS",
 ]
 
 __version__: str
+#: Human liver C10 .. C50 [Pa] (the founding paper).
+LIVER_COEFFICIENTS_PA: list[float]
+#: Human liver Prony terms (g_k, tau_k [s]).
+LIVER_PRONY_TERMS: list[tuple[float, float]]
+#: Default bulk modulus per initial shear modulus (kappa = 1000 mu).
+DEFAULT_BULK_PER_SHEAR: float
+#: Most tetrahedra / nodes a mesh may have.
+MAX_TETS: int
+MAX_NODES: int
+#: Most time steps one quasi_static / dynamic call may take.
+MAX_TIME_STEPS: float
+#: Most load increments one static solve (n_steps) or ramp (ramp_steps) may take.
+MAX_LOAD_STEPS: int
 
 _Float64Array = npt.NDArray[np.float64]
 _Int64Array = npt.NDArray[np.int64]

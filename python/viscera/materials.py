@@ -10,7 +10,7 @@ A material file is TOML, SI units, with the unit in every key name::
     [hyperelastic]
     law = "reduced_polynomial"          # W = sum_i C_i0 (I1 - 3)^i  (+ volumetric part)
     coefficients_pa = [883.8, 1707.9, 1449.9, 2691.8, 1757.5]
-    # bulk_modulus_pa = 1.7676e6        # optional: default 1000 x the shear modulus 2 C10
+    # bulk_modulus_pa = 1.7676e6        # optional: default DEFAULT_BULK_PER_SHEAR (1000) x mu = 2 C10
     volumetric = "simo_taylor"
 
     [viscoelastic]                      # optional: Fung QLV, G(t) = g_inf + sum_k g_k exp(-t/tau_k)
@@ -40,10 +40,11 @@ import viscera as vc
 FORMAT = "viscera-material"
 VERSION = 1
 
-#: The founding paper's human liver (C10..C50 in Pa; Prony terms g_k, tau_k in s).
-LIVER_COEFFICIENTS_PA = (883.8, 1707.9, 1449.9, 2691.8, 1757.5)
-LIVER_G = (0.5054, 0.1485)
-LIVER_TAU_S = (0.5784, 6.8863)
+#: The founding paper's human liver (C10..C50 in Pa; Prony terms g_k, tau_k in s), read from
+#: the core, which owns them (``viscera.LIVER_COEFFICIENTS_PA``, ``viscera.LIVER_PRONY_TERMS``).
+LIVER_COEFFICIENTS_PA = tuple(vc.LIVER_COEFFICIENTS_PA)
+LIVER_G = tuple(g for g, _ in vc.LIVER_PRONY_TERMS)
+LIVER_TAU_S = tuple(tau for _, tau in vc.LIVER_PRONY_TERMS)
 
 
 class MaterialFileError(vc.MaterialError):

@@ -145,15 +145,35 @@ pub fn vec_to_numpy<'py>(py: Python<'py>, values: Vec<f64>) -> Bound<'py, PyArra
     values.into_pyarray(py)
 }
 
-/// Node indices from Python ints, with an error naming the argument for a negative one.
-pub fn node_indices(values: Vec<i64>, what: &str) -> PyResult<Vec<usize>> {
-    values
-        .into_iter()
-        .map(|v| {
-            usize::try_from(v)
-                .map_err(|_| PyValueError::new_err(format!("{what} must hold non-negative node indices, got {v}")))
-        })
+/// Non-negative indices (or counts) from any iterable of Python ints, with errors naming the
+/// argument: a negative value, one beyond 2^63 (e.g. 2**64, which would otherwise surface as a
+/// bare OverflowError) or a non-integer item.
+pub fn index_list(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<Vec<usize>> {
+    let items = obj.try_iter().map_err(|_| {
+        PyTypeError::new_err(format!(
+            "{what} must be a sequence of non-negative integers (node indices)"
+        ))
+    })?;
+    items
+        .enumerate()
+        .map(|(k, item)| index_value(&item?, &format!("{what}[{k}]")))
         .collect()
+}
+
+/// One non-negative index or count from a Python int, with errors naming the argument.
+pub fn index_value(item: &Bound<'_, PyAny>, what: &str) -> PyResult<usize> {
+    match item.extract::<i64>() {
+        Ok(v) => usize::try_from(v)
+            .map_err(|_| PyValueError::new_err(format!("{what} = {v} must be a non-negative integer"))),
+        Err(e) if e.is_instance_of::<pyo3::exceptions::PyOverflowError>(item.py()) => Err(PyValueError::new_err(
+            format!("{what} = {item} is beyond any valid index or count (at most 2**63 - 1): check the value"),
+        )),
+        Err(_) => Err(PyTypeError::new_err(format!(
+            "{what} must be an integer, got {} ({})",
+            item.repr().map(|r| r.to_string()).unwrap_or_default(),
+            item.get_type().name().map(|n| n.to_string()).unwrap_or_default()
+        ))),
+    }
 }
 
 // ---- N-D readers and index writers (the real-time bindings) ----

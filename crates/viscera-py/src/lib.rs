@@ -83,6 +83,17 @@ fn _selftest_raise(variant: &str) -> PyResult<()> {
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     error::register(m)?;
+    // Constants owned by the core, read by the Python layer (materials, CLI help).
+    m.add(
+        "LIVER_COEFFICIENTS_PA",
+        viscera_core::material::LIVER_COEFFICIENTS.to_vec(),
+    )?;
+    m.add("LIVER_PRONY_TERMS", viscera_core::viscous::LIVER_PRONY.to_vec())?;
+    m.add("DEFAULT_BULK_PER_SHEAR", viscera_core::material::DEFAULT_BULK_PER_SHEAR)?;
+    m.add("MAX_TETS", viscera_core::mesh::MAX_TETS)?;
+    m.add("MAX_NODES", viscera_core::mesh::MAX_NODES)?;
+    m.add("MAX_TIME_STEPS", viscera_core::MAX_TIME_STEPS)?;
+    m.add("MAX_LOAD_STEPS", viscera_core::MAX_LOAD_STEPS)?;
     m.add_class::<mesh::PyMesh>()?;
     m.add_class::<material::PyMaterial>()?;
     m.add_class::<material::PyProny>()?;

@@ -56,9 +56,9 @@ impl PyTimeFunction {
         }
         Self::checked(TimeFunction::Table(times.into_iter().zip(values).collect()))
     }
-    /// Value at time t [s].
-    fn __call__(&self, t: f64) -> f64 {
-        self.inner.eval(t)
+    /// Value at time t [s] (ParameterError for a non-finite t).
+    fn __call__(&self, t: f64) -> PyResult<f64> {
+        self.inner.value(t).map_err(to_pyerr)
     }
     fn __repr__(&self) -> String {
         format!("TimeFunction({:?})", self.inner)
@@ -90,19 +90,14 @@ impl PyLoad {
     /// The same force [N] on each of ``nodes``.
     #[staticmethod]
     #[pyo3(signature = (nodes, force, time=None))]
-    fn nodal_force(nodes: Vec<i64>, force: [f64; 3], time: Option<PyRef<'_, PyTimeFunction>>) -> PyResult<Self> {
-        let nodes = crate::convert::node_indices(nodes, "nodes")?;
-        if nodes.is_empty() {
-            return Err(to_pyerr(viscera_core::Error::BoundaryCondition(
-                "a nodal force needs at least one node".into(),
-            )));
-        }
+    fn nodal_force(
+        nodes: &Bound<'_, PyAny>,
+        force: [f64; 3],
+        time: Option<PyRef<'_, PyTimeFunction>>,
+    ) -> PyResult<Self> {
+        let nodes = crate::convert::index_list(nodes, "nodes")?;
         Ok(Self {
-            inner: Load::NodalForce {
-                nodes,
-                force,
-                time: time_or_default(time),
-            },
+            inner: Load::nodal_force(nodes, force, time_or_default(time)).map_err(to_pyerr)?,
         })
     }
     /// Dead traction [Pa] (per reference area, fixed direction) on boundary triangles (f, 3).
@@ -186,8 +181,13 @@ pub struct PyDirichlet {
 impl PyDirichlet {
     #[new]
     #[pyo3(signature = (nodes, dofs="xyz", value=[0.0, 0.0, 0.0], time=None))]
-    fn new(nodes: Vec<i64>, dofs: &str, value: [f64; 3], time: Option<PyRef<'_, PyTimeFunction>>) -> PyResult<Self> {
-        let nodes = crate::convert::node_indices(nodes, "nodes")?;
+    fn new(
+        nodes: &Bound<'_, PyAny>,
+        dofs: &str,
+        value: [f64; 3],
+        time: Option<PyRef<'_, PyTimeFunction>>,
+    ) -> PyResult<Self> {
+        let nodes = crate::convert::index_list(nodes, "nodes")?;
         let mut mask = [false; 3];
         for ch in dofs.chars() {
             match ch {

@@ -41,18 +41,19 @@ type Evaluated<'py> = (f64, Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>
 #[pymethods]
 impl PyMaterial {
     /// Reduced polynomial W = sum_i C_i0 (Ibar1 - 3)^i + U(J), 1 to 6 coefficients [Pa]
-    /// (one: neo-Hookean; three: Yeoh). ``kappa`` [Pa] defaults to 1000 mu = 2000 C10.
+    /// (one: neo-Hookean; three: Yeoh). ``kappa`` [Pa] defaults to ``DEFAULT_BULK_PER_SHEAR``
+    /// (1000) times mu = 2 C10.
     #[staticmethod]
     #[pyo3(signature = (coefficients, kappa=None, volumetric="simo_taylor"))]
     fn reduced_polynomial(coefficients: Vec<f64>, kappa: Option<f64>, volumetric: &str) -> PyResult<Self> {
         let c10 = coefficients.first().copied().unwrap_or(0.0);
-        let kappa = kappa.unwrap_or(2000.0 * c10);
+        let kappa = kappa.unwrap_or_else(|| viscera_core::material::default_kappa(c10));
         let m = ReducedPolynomial::new(&coefficients, kappa, volumetric_law(volumetric)?).map_err(to_pyerr)?;
         Ok(Self { inner: Arc::new(m) })
     }
 
-    /// Human liver (Nava et al. 2008, the founding paper): C10..C50 = 0.8838, 1.7079, 1.4499,
-    /// 2.6918, 1.7575 kPa, kappa = 1000 mu.
+    /// Human liver (Nava et al. 2008, the founding paper): C10..C50 = ``LIVER_COEFFICIENTS_PA``,
+    /// kappa = ``DEFAULT_BULK_PER_SHEAR`` mu.
     #[staticmethod]
     fn liver() -> Self {
         Self {
@@ -159,7 +160,7 @@ impl PyProny {
             inner: Prony::new(&terms).map_err(to_pyerr)?,
         })
     }
-    /// Human liver: g1 = 0.5054, tau1 = 0.5784 s; g2 = 0.1485, tau2 = 6.8863 s.
+    /// Human liver: the (g_k, tau_k [s]) pairs of ``LIVER_PRONY_TERMS``.
     #[staticmethod]
     fn liver() -> Self {
         Self { inner: Prony::liver() }
@@ -174,9 +175,9 @@ impl PyProny {
     fn g_inf(&self) -> f64 {
         self.inner.g_inf()
     }
-    /// G(t) at time t [s].
-    fn relaxation(&self, t: f64) -> f64 {
-        self.inner.relaxation(t)
+    /// G(t) at time t >= 0 [s] since the load was applied (ParameterError for t < 0 or NaN).
+    fn relaxation(&self, t: f64) -> PyResult<f64> {
+        self.inner.relaxation(t).map_err(to_pyerr)
     }
     fn __repr__(&self) -> String {
         format!("Prony({:?})", self.inner.terms())

@@ -41,12 +41,20 @@ impl PyMesh {
 
     /// A box [0, lx] x [0, ly] x [0, lz] [m] of nx x ny x nz cubes, each split into six
     /// tetrahedra. Node (i, j, k) has index i + (nx+1) (j + (ny+1) k).
+    /// Fails with MeshError beyond ``MAX_TETS`` tetrahedra (checked before allocating).
     #[staticmethod]
-    fn box_grid(cells: [i64; 3], lengths: [f64; 3]) -> PyResult<Self> {
-        let c = convert::node_indices(cells.to_vec(), "cells")?;
-        Ok(Self {
-            inner: TetMesh::box_grid([c[0], c[1], c[2]], lengths).map_err(to_pyerr)?,
-        })
+    fn box_grid(py: Python<'_>, cells: &Bound<'_, PyAny>, lengths: [f64; 3]) -> PyResult<Self> {
+        let c = convert::index_list(cells, "cells")?;
+        let [nx, ny, nz] = c[..] else {
+            return Err(pyo3::exceptions::PyValueError::new_err(format!(
+                "cells must hold 3 counts (nx, ny, nz), got {}",
+                c.len()
+            )));
+        };
+        let inner = py
+            .detach(move || TetMesh::box_grid([nx, ny, nz], lengths))
+            .map_err(to_pyerr)?;
+        Ok(Self { inner })
     }
 
     /// Node coordinates, shape (n, 3) [m] (a copy).

@@ -81,7 +81,7 @@ impl PyModel {
         element: Option<&str>,
         prony: Option<PyRef<'_, PyProny>>,
         density: f64,
-        fixed: Option<Vec<i64>>,
+        fixed: Option<&Bound<'_, PyAny>>,
         dirichlet: Vec<PyRef<'_, PyDirichlet>>,
         loads: Vec<PyRef<'_, PyLoad>>,
     ) -> PyResult<Self> {
@@ -92,8 +92,8 @@ impl PyModel {
         if let Some(p) = prony {
             b = b.viscoelastic(p.inner.clone());
         }
-        if let Some(f) = fixed {
-            b = b.fix(convert::node_indices(f, "fixed")?);
+        if let Some(f) = fixed.filter(|f| !f.is_none()) {
+            b = b.fix(convert::index_list(f, "fixed")?);
         }
         for d in dirichlet {
             b = b.dirichlet(d.inner.clone());

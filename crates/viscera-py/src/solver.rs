@@ -48,7 +48,7 @@ impl PySolver {
         py: Python<'py>,
         model: &PyModel,
         state: &mut PyState,
-        record_nodes: Option<Vec<i64>>,
+        record_nodes: Option<&Bound<'py, PyAny>>,
         record_fields: bool,
         callback: Option<Py<PyAny>>,
         run: impl FnOnce(
@@ -60,7 +60,10 @@ impl PySolver {
             + Send,
     ) -> PyResult<Bound<'py, PyDict>> {
         let n = model.inner.mesh().n_nodes();
-        let nodes = crate::convert::node_indices(record_nodes.unwrap_or_default(), "record_nodes")?;
+        let nodes = match record_nodes {
+            Some(obj) if !obj.is_none() => crate::convert::index_list(obj, "record_nodes")?,
+            _ => Vec::new(),
+        };
         if let Some(&a) = nodes.iter().find(|&&a| a >= n) {
             return Err(PyValueError::new_err(format!(
                 "record_nodes names node {a}, but the mesh has {n} nodes"
@@ -111,25 +114,58 @@ impl PySolver {
             };
             run(solver, &m, st, &mut observer)
         });
-        if let Some(e) = py_err {
-            return Err(e);
+        let error = match (py_err, result) {
+            (Some(e), _) => Some(e),
+            (None, Err(e)) => Some(to_pyerr(e)),
+            (None, Ok(())) => None,
+        };
+        let history = rec.into_dict(py, &nodes, n, record_fields)?;
+        match error {
+            // An interrupted or failed run keeps what it recorded: the state is at the last
+            // converged step and `history` holds every step up to it.
+            Some(e) => {
+                e.value(py).setattr("history", &history)?;
+                Err(e)
+            }
+            None => Ok(history),
         }
-        result.map_err(to_pyerr)?;
-        let k = rec.time.len();
+    }
+}
+
+/// `n_steps` as a count, with errors naming it (-3 or 2**64 are not bare OverflowErrors).
+fn n_steps_arg(obj: &Bound<'_, PyAny>) -> PyResult<usize> {
+    crate::convert::index_value(obj, "n_steps")
+}
+
+/// `ramp_steps` as a count, with errors naming it.
+fn ramp_steps_arg(obj: &Bound<'_, PyAny>) -> PyResult<usize> {
+    crate::convert::index_value(obj, "ramp_steps")
+}
+
+impl Records {
+    /// The recorded steps as the dict `quasi_static` and `dynamic` return.
+    fn into_dict<'py>(
+        self,
+        py: Python<'py>,
+        nodes: &[usize],
+        n: usize,
+        record_fields: bool,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let k = self.time.len();
         let d = PyDict::new(py);
-        d.set_item("time", Array1::from(rec.time).into_pyarray(py))?;
+        d.set_item("time", Array1::from(self.time).into_pyarray(py))?;
         d.set_item(
             "iterations",
-            Array1::from(rec.iterations.iter().map(|&i| i as i64).collect::<Vec<_>>()).into_pyarray(py),
+            Array1::from(self.iterations.iter().map(|&i| i as i64).collect::<Vec<_>>()).into_pyarray(py),
         )?;
         d.set_item(
             "nodes",
             Array1::from(nodes.iter().map(|&a| a as i64).collect::<Vec<_>>()).into_pyarray(py),
         )?;
-        let nd = Array3::from_shape_vec((k, nodes.len(), 3), rec.nodes).expect("recorded sizes");
+        let nd = Array3::from_shape_vec((k, nodes.len(), 3), self.nodes).expect("recorded sizes");
         d.set_item("displacement", nd.into_pyarray(py))?;
         if record_fields {
-            let f = Array3::from_shape_vec((k, n, 3), rec.fields).expect("recorded sizes");
+            let f = Array3::from_shape_vec((k, n, 3), self.fields).expect("recorded sizes");
             d.set_item("fields", f.into_pyarray(py))?;
         }
         Ok(d)
@@ -162,16 +198,18 @@ impl PySolver {
     }
 
     /// Static equilibrium under the loads at the state's time, in ``n_steps`` equal load
-    /// increments (cut back automatically on failure). ``limit`` picks the elastic response of
-    /// a viscoelastic material: "instantaneous" (default) or "long_term" (g_inf-scaled). Returns
-    /// one dict per converged increment with ``iterations`` and ``residuals`` [N].
+    /// increments (cut back automatically on failure; 1 to ``MAX_LOAD_STEPS``). ``limit`` picks
+    /// the elastic response of a viscoelastic material: "instantaneous" (default) or "long_term"
+    /// (g_inf-scaled). Returns one dict per converged increment with ``iterations`` and
+    /// ``residuals`` [N]. Ctrl-C stops between increments (the state keeps the last converged
+    /// load share) and raises KeyboardInterrupt.
     #[pyo3(name = "static", signature = (model, state, n_steps=10, limit="instantaneous"))]
     fn static_solve<'py>(
         &mut self,
         py: Python<'py>,
         model: &PyModel,
         state: &mut PyState,
-        n_steps: usize,
+        #[pyo3(from_py_with = n_steps_arg)] n_steps: usize,
         limit: &str,
     ) -> PyResult<Bound<'py, PyList>> {
         let limit = match limit {
@@ -186,9 +224,24 @@ impl PySolver {
         let m = model.inner.clone();
         let solver = &mut self.inner;
         let st = &mut state.inner;
+        let mut interrupted: Option<PyErr> = None;
         let infos = py
-            .detach(move || solver.solve_static(&m, st, n_steps, limit))
+            .detach(|| {
+                // Between increments: Ctrl-C needs the interpreter for a moment.
+                solver.solve_static_observed(&m, st, n_steps, limit, |_, _| {
+                    Python::attach(|py| match py.check_signals() {
+                        Ok(()) => true,
+                        Err(e) => {
+                            interrupted = Some(e);
+                            false
+                        }
+                    })
+                })
+            })
             .map_err(to_pyerr)?;
+        if let Some(e) = interrupted {
+            return Err(e);
+        }
         let out = PyList::empty(py);
         for info in infos {
             let d = PyDict::new(py);
@@ -205,7 +258,9 @@ impl PySolver {
     /// ``record_nodes`` (and every node if ``record_fields``) after each step. ``callback(t,
     /// iterations)`` is called after each step; returning False stops (the state stays
     /// consistent, so calling again resumes). Ctrl-C stops the same way and raises
-    /// KeyboardInterrupt. Returns a dict: ``time`` (k,), ``iterations`` (k,), ``nodes``,
+    /// KeyboardInterrupt; that exception (and any solver error) carries what was recorded up to
+    /// the last converged step as ``.history``. At most ``MAX_TIME_STEPS`` steps per call
+    /// (ParameterError naming dt and t_end beyond). Returns a dict: ``time`` (k,), ``iterations`` (k,), ``nodes``,
     /// ``displacement`` (k, len(record_nodes), 3) [m], optionally ``fields`` (k, n, 3) [m].
     #[pyo3(signature = (model, state, t_end, dt, *, ramp_steps=4, record_nodes=None, record_fields=false, callback=None))]
     #[allow(clippy::too_many_arguments)]
@@ -216,8 +271,8 @@ impl PySolver {
         state: &mut PyState,
         t_end: f64,
         dt: f64,
-        ramp_steps: usize,
-        record_nodes: Option<Vec<i64>>,
+        #[pyo3(from_py_with = ramp_steps_arg)] ramp_steps: usize,
+        record_nodes: Option<&Bound<'py, PyAny>>,
         record_fields: bool,
         callback: Option<Py<PyAny>>,
     ) -> PyResult<Bound<'py, PyDict>> {
@@ -249,7 +304,7 @@ impl PySolver {
         gamma: f64,
         alpha_mass: f64,
         beta_stiffness: f64,
-        record_nodes: Option<Vec<i64>>,
+        record_nodes: Option<&Bound<'py, PyAny>>,
         record_fields: bool,
         callback: Option<Py<PyAny>>,
     ) -> PyResult<Bound<'py, PyDict>> {

@@ -15,6 +15,8 @@ import sys
 import warnings
 from pathlib import Path
 
+from viscera import DEFAULT_BULK_PER_SHEAR
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Adds the `fit` subcommand."""
@@ -49,7 +51,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--hyperelastic", default=None, metavar="MATERIAL",
                    help="fix C_i0 (Pa) from a preset or material file and fit only the Prony series")
     p.add_argument("--bulk-modulus-pa", type=float, default=None, metavar="KAPPA",
-                   help="bulk modulus written to the material file (Pa; not fitted; default 1000 x 2 C10)")
+                   help="bulk modulus written to the material file (Pa; not fitted; default "
+                   f"{DEFAULT_BULK_PER_SHEAR:g} x the shear modulus 2 C10)")
     p.add_argument("--density-kg-m3", type=float, default=1000.0, metavar="RHO",
                    help="density written to the material file (kg/m^3; default 1000)")
     p.add_argument("--stability-margin", type=float, default=0.5, metavar="FRACTION",

@@ -196,13 +196,13 @@ class FitResult:
         """The fitted material as a :class:`viscera.materials.MaterialSpec` (``fit`` holds the provenance).
 
         ``bulk_modulus_pa`` [Pa] is not fitted (the model is incompressible); ``None`` leaves the
-        engine's default of 1000 mu.
+        engine's default of ``viscera.DEFAULT_BULK_PER_SHEAR`` (1000) x mu.
         """
         if not self.coefficients_pa:
             raise FitError("this fit has no hyperelastic coefficients (normalised relaxation data fit only the Prony series)",
                            hint="fit uniaxial data too, or pass coefficients_pa to fit_prony")
         if bulk_modulus_pa is not None and not (math.isfinite(bulk_modulus_pa) and bulk_modulus_pa > 0):
-            raise FitError(f"bulk modulus {bulk_modulus_pa!r} Pa must be positive", hint="e.g. 1000 x the shear modulus 2 C10")
+            raise FitError(f"bulk modulus {bulk_modulus_pa!r} Pa must be positive", hint=f"e.g. {vc.DEFAULT_BULK_PER_SHEAR:g} x the shear modulus 2 C10")
         from viscera import __version__
 
         provenance: dict[str, Any] = {

@@ -43,6 +43,9 @@ def _read_meshio(path: Path):
 
     if not path.exists():
         raise FileNotFoundError(f"mesh file {str(path)!r} does not exist")
+    fmt = path.suffix.lower() or "(no extension)"
+    if path.is_file() and path.stat().st_size == 0:
+        raise MeshError(f"cannot read {str(path)!r}: the file is empty; re-export the mesh (format {fmt})")
     try:
         with warnings.catch_warnings():
             # meshio's STL reader tests "is it binary?" with a uint32 product that overflows
@@ -50,11 +53,14 @@ def _read_meshio(path: Path):
             warnings.filterwarnings("ignore", message="overflow encountered", category=RuntimeWarning)
             return meshio.read(str(path))
     except meshio.ReadError as e:
-        raise MeshError(f"cannot read {str(path)!r}: {e}; supported are the formats meshio reads (VTU, VTK, "
+        raise MeshError(f"cannot read {str(path)!r} as {fmt}: {e}; supported are the formats meshio reads (VTU, VTK, "
                         "Gmsh .msh, MEDIT .mesh, Abaqus .inp, STL, OBJ, PLY, ...), chosen by the extension") from e
-    except Exception as e:  # noqa: BLE001 - meshio raises many kinds for malformed files
-        raise MeshError(f"cannot read {str(path)!r}: the file is malformed for its extension "
-                        f"({type(e).__name__}: {e}); re-export it") from e
+    # meshio calls sys.exit(1) on some truncated files (e.g. a short binary VTU), which escapes
+    # `except Exception`: a bad file must not end the interpreter.
+    except (Exception, SystemExit) as e:  # noqa: BLE001 - meshio raises many kinds for malformed files
+        detail = f"{type(e).__name__}: {e}" if not isinstance(e, SystemExit) else "the reader gave up"
+        raise MeshError(f"cannot read {str(path)!r}: the file is truncated or malformed for its format {fmt} "
+                        f"({detail}); re-export it, or rename it if the extension does not match its content") from None
 
 
 def _cells(m: Any, kind: str) -> np.ndarray:

@@ -83,5 +83,5 @@ mod volumetric;
 
 pub use mooney_rivlin::MooneyRivlin;
 pub use neo_hookean::CompressibleNeoHookean;
-pub use reduced_polynomial::ReducedPolynomial;
+pub use reduced_polynomial::{default_kappa, ReducedPolynomial, DEFAULT_BULK_PER_SHEAR, LIVER_COEFFICIENTS};
 pub use volumetric::VolumetricLaw;

@@ -29,6 +29,21 @@ pub struct ReducedPolynomial {
     volumetric: VolumetricLaw,
 }
 
+/// Human liver coefficients C10 .. C50 \[Pa\] (Nava et al. 2008; the founding paper). The one
+/// place they are written: the bindings expose them as `viscera.LIVER_COEFFICIENTS_PA`.
+pub const LIVER_COEFFICIENTS: [f64; 5] = [883.8, 1707.9, 1449.9, 2691.8, 1757.5];
+
+/// Default bulk modulus per initial shear modulus, kappa = 1000 mu (Poisson's ratio ~0.4995:
+/// nearly incompressible tissue). The one owner of this default; the bindings and the Python
+/// layer read it (`viscera.DEFAULT_BULK_PER_SHEAR`).
+pub const DEFAULT_BULK_PER_SHEAR: f64 = 1000.0;
+
+/// The default bulk modulus kappa = [`DEFAULT_BULK_PER_SHEAR`] mu = 2000 C10 \[Pa\] of a law whose
+/// first coefficient is `c10` \[Pa\].
+pub fn default_kappa(c10: f64) -> f64 {
+    DEFAULT_BULK_PER_SHEAR * 2.0 * c10
+}
+
 /// Parameter name of coefficient index i (0-based): C10, C20, ...
 fn coefficient_name(i: usize) -> String {
     format!("C{}0", i + 1)
@@ -109,13 +124,13 @@ impl ReducedPolynomial {
     /// These C_i0 are the instantaneous moduli: the paper's Prony series is normalised with
     /// G(0) = 1, so the relaxed law scales them by G(infinity).
     pub fn liver() -> Self {
-        const C: [f64; 5] = [883.8, 1707.9, 1449.9, 2691.8, 1757.5];
+        const C: [f64; 5] = LIVER_COEFFICIENTS;
         let mut c = [0.0; MAX_TERMS];
         c[..C.len()].copy_from_slice(&C);
         ReducedPolynomial {
             c,
             n: C.len(),
-            kappa: 1000.0 * 2.0 * C[0],
+            kappa: default_kappa(C[0]),
             volumetric: VolumetricLaw::default(),
         }
     }

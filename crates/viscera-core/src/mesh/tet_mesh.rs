@@ -34,9 +34,12 @@ pub(crate) fn check_size(what: &str, n_nodes: Option<usize>, n_tets: Option<usiz
     let too_many_nodes = n_nodes.is_none_or(|n| n > MAX_NODES);
     if too_many_tets || too_many_nodes {
         // ~2 kB per tetrahedron once assembled (see MAX_TETS).
-        let gigabytes = n_tets.map_or(f64::INFINITY, |n| n as f64 * 2048.0 / 1e9);
+        let memory = n_tets.map_or_else(
+            || "beyond any memory".to_owned(),
+            |n| format!("about {:.3e} GB once assembled", n as f64 * 2048.0 / 1e9),
+        );
         return Err(Error::Mesh(format!(
-            "{what} would have {} nodes and {} tetrahedra (about {gigabytes:.3e} GB once assembled); the limits are \
+            "{what} would have {} nodes and {} tetrahedra ({memory}); the limits are \
              {MAX_NODES} nodes and {MAX_TETS} tetrahedra: use fewer cells or a coarser mesh",
             describe(n_nodes),
             describe(n_tets),

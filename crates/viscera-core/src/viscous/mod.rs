@@ -3,4 +3,4 @@
 
 mod prony;
 
-pub use prony::Prony;
+pub use prony::{Prony, LIVER_PRONY};

@@ -12,6 +12,10 @@
 
 use crate::error::{Error, Result};
 
+/// The human liver's Prony terms (g_k, tau_k [s]) of the founding paper: the one place they
+/// are written (exposed to Python as `viscera.LIVER_PRONY_TERMS`).
+pub const LIVER_PRONY: [(f64, f64); 2] = [(0.5054, 0.5784), (0.1485, 6.8863)];
+
 /// A Prony series with G(0) = 1.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Prony {
@@ -46,7 +50,7 @@ impl Prony {
     /// Human liver (the founding paper): g1 = 0.5054, tau1 = 0.5784 s; g2 = 0.1485, tau2 = 6.8863 s.
     pub fn liver() -> Self {
         Self {
-            terms: vec![(0.5054, 0.5784), (0.1485, 6.8863)],
+            terms: LIVER_PRONY.to_vec(),
         }
     }
 

@@ -11,7 +11,7 @@ use viscera_core::{
 
 use crate::common::{distorted_box, nodes_at};
 
-const LIVER: [f64; 5] = [883.8, 1707.9, 1449.9, 2691.8, 1757.5];
+const LIVER: [f64; 5] = viscera_core::material::LIVER_COEFFICIENTS;
 
 /// Incompressible uniaxial Cauchy stress of W = sum C_i0 (I1 - 3)^i:
 /// sigma = 2 (l^2 - 1/l) sum_i i C_i0 (I1 - 3)^(i-1), I1 = l^2 + 2/l.

@@ -11,7 +11,7 @@ use viscera_core::material::{
 type M3 = Matrix3<f64>;
 type M6 = Matrix6<f64>;
 
-const LIVER: [f64; 5] = [883.8, 1707.9, 1449.9, 2691.8, 1757.5];
+const LIVER: [f64; 5] = viscera_core::material::LIVER_COEFFICIENTS;
 
 /// Every law under test, each volumetric law at least once, with a label for failure messages.
 fn materials() -> Vec<(String, Box<dyn Hyperelastic>)> {
