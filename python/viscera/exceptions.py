@@ -13,6 +13,8 @@ module re-exports them and documents when each one is raised.
 
 from __future__ import annotations
 
+from typing import Any
+
 from viscera import _core
 
 VisceraError = _core.VisceraError
@@ -114,8 +116,114 @@ nodes that are not zero, negative creep amplitudes or non-positive creep time co
 message names the array and the fix.
 """
 
+# ----------------------------------------------------------------------------------------------
+# Errors of the Python layer (files, stores, fitting, the command line). Each module that raises
+# one imports it from here; the old import paths (e.g. ``viscera.materials.MaterialFileError``)
+# keep working because those modules import the names.
+
+
+class _WithHint:
+    """Mixin: ``hint`` (optional) says what to do next; the CLI prints it under the message."""
+
+    hint: str | None
+
+    def __init__(self, message: str, hint: str | None = None):
+        super().__init__(message)  # type: ignore[call-arg]
+        self.hint = hint
+
+
+class CliError(_WithHint, Exception):
+    """A user-facing error of the command line: ``message`` says what is wrong, ``hint`` how to fix it."""
+
+
+class ExperimentError(_WithHint, VisceraError, ValueError):
+    """An experiment file or its overrides are invalid, a checkpoint is damaged, or an output
+    folder is in the way; the message names the key or file and the fix, ``hint`` (optional)
+    says what to do next."""
+
+
+class MaterialFileError(MaterialError):
+    """A material file is unreadable, of another format or version, or has invalid values."""
+
+
+class MeshCheckError(MeshError):
+    """A mesh failed :func:`viscera.meshing.quality.check_mesh` (also a ``viscera.MeshError`` and a
+    ``ValueError``).
+
+    ``problems`` lists each error found, with its message and repair option; the message lists
+    them all.
+    """
+
+    def __init__(self, problems: list[Any], source: str = "the mesh"):
+        self.problems = list(problems)
+        lines = [f"{source} has {len(self.problems)} problem(s):"]
+        for p in self.problems:
+            fix = f" [repair: {p.repair}]" if p.repair else ""
+            lines.append(f"  - {p.kind} ({p.count}): {p.message}{fix}")
+        super().__init__("\n".join(lines))
+
+
+class ReducedModelMismatchError(VisceraError):
+    """A reduced model was used with a mesh (or problem) other than the one it was built from."""
+
+
+class ReducedModelFileError(VisceraError, ValueError):
+    """A file is not a reduced model, is of an unsupported version, or is damaged."""
+
+
+class StoreError(VisceraError):
+    """A snapshot store is missing, unreadable, of another format, or does not hold what was asked."""
+
+
+class StoreMismatchError(StoreError):
+    """The store was made for another problem or design (mesh, material, boundary conditions,
+    load cases); its message names what differs. Use a new store path for the new problem."""
+
+
+class StoreBusyError(StoreError):
+    """Another training run holds the store's lock."""
+
+
+class FitError(_WithHint, ValueError):
+    """A fit cannot be done or did not succeed; ``hint`` says what to change."""
+
+
+class UnstableFitError(FitError, MaterialError):
+    """The fitted parameters are physically invalid (unstable energy or an invalid Prony series).
+
+    ``reason`` says which condition failed; ``result`` is the rejected fit result (for
+    inspection and plotting, never to be used as a material).
+    """
+
+    def __init__(self, reason: str, hint: str, result: Any = None):
+        super().__init__(f"the fitted material is physically invalid: {reason}", hint)
+        self.reason = reason
+        self.result = result
+
+
+class CreepSolveError(ArithmeticError):
+    """The creep equation P(lambda) = P_target has no positive root: the material is unstable there."""
+
+
+class DataError(_WithHint, ValueError):
+    """Measured data are unusable: the message names the file, row and column; ``hint`` the fix."""
+
+
 __all__ = [
     "BadElementsError",
+    "CliError",
+    "CreepSolveError",
+    "DataError",
+    "ExperimentError",
+    "FitError",
+    "MaterialFileError",
+    "MeshCheckError",
+    "ReducedModelFileError",
+    "ReducedModelMismatchError",
+    "StoreBusyError",
+    "StoreError",
+    "StoreMismatchError",
+    "UnstableFitError",
     "BoundaryConditionError",
     "InvertedError",
     "MaterialError",

@@ -25,17 +25,12 @@ A material file is TOML, SI units, with the unit in every key name::
 
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
-
 import viscera as vc
+from viscera.exceptions import MaterialFileError
 
 FORMAT = "viscera-material"
 VERSION = 1
@@ -45,10 +40,6 @@ VERSION = 1
 LIVER_COEFFICIENTS_PA = tuple(vc.LIVER_COEFFICIENTS_PA)
 LIVER_G = tuple(g for g, _ in vc.LIVER_PRONY_TERMS)
 LIVER_TAU_S = tuple(tau for _, tau in vc.LIVER_PRONY_TERMS)
-
-
-class MaterialFileError(vc.MaterialError):
-    """A material file is unreadable, of another format or version, or has invalid values."""
 
 
 @dataclass(frozen=True)
@@ -140,6 +131,17 @@ def _plain(d: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def _numbers(value: Any, key: str, source: str) -> Any:
+    """``value`` (a number or a list of numbers) as floats, or a MaterialFileError naming ``key``."""
+    def one(v: Any) -> float:
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise MaterialFileError(f"{source}: {key} must be a number in SI units, got {v!r} ({type(v).__name__}); "
+                                    "write it without quotes, e.g. 883.8")
+        return float(v)
+
+    return [one(v) for v in value] if isinstance(value, (list, tuple)) else one(value)
+
+
 def from_dict(d: dict[str, Any], source: str = "<dict>") -> MaterialSpec:
     """A :class:`MaterialSpec` from a parsed material document; checks format and version."""
     if d.get("format") != FORMAT:
@@ -151,8 +153,12 @@ def from_dict(d: dict[str, Any], source: str = "<dict>") -> MaterialSpec:
     if law is None:
         raise MaterialFileError(f"{source}: [hyperelastic] needs a 'law'")
     volumetric = hyper.pop("volumetric", "simo_taylor")
+    for key, value in hyper.items():
+        hyper[key] = _numbers(value, f"[hyperelastic] {key}", source)
     visco = d.get("viscoelastic") or {}
-    g, tau = tuple(visco.get("g", ())), tuple(visco.get("tau_s", ()))
+    g = _numbers(list(visco.get("g", ())), "[viscoelastic] g", source)
+    tau = _numbers(list(visco.get("tau_s", ())), "[viscoelastic] tau_s", source)
+    _numbers(d.get("density_kg_m3", 1000.0), "density_kg_m3", source)
     if len(g) != len(tau):
         raise MaterialFileError(f"{source}: [viscoelastic] has {len(g)} g values but {len(tau)} tau_s values")
     spec = MaterialSpec(
@@ -177,14 +183,10 @@ def from_dict(d: dict[str, Any], source: str = "<dict>") -> MaterialSpec:
 
 def load_material(path: str | Path) -> MaterialSpec:
     """Reads a material file (see the module docstring for its format)."""
+    from viscera.tomlfile import read_toml
+
     path = Path(path)
-    try:
-        d = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise MaterialFileError(f"material file {path} does not exist") from None
-    except tomllib.TOMLDecodeError as e:
-        raise MaterialFileError(f"{path}: not valid TOML ({e})") from None
-    return from_dict(d, str(path))
+    return from_dict(read_toml(path, "material file", MaterialFileError), str(path))
 
 
 PRESETS = ("liver", "liver-elastic")

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+from viscera.exceptions import CliError
 
 #: (subcommand, module) in the order ``viscera --help`` lists them
 COMMANDS: tuple[tuple[str, str], ...] = (
@@ -22,14 +23,6 @@ COMMANDS: tuple[tuple[str, str], ...] = (
     ("demo", "viscera.cli.demo"),
     ("serve", "viscera.cli.serve"),
 )
-
-
-class CliError(Exception):
-    """A user-facing error: ``message`` says what is wrong, ``hint`` how to fix it."""
-
-    def __init__(self, message: str, hint: str | None = None):
-        super().__init__(message)
-        self.hint = hint
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -17,14 +17,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 from typing import Any
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
 
 _KINDS_HINT = ("give a mesh file, a material or experiment .toml, a results folder or summary.json, "
                "a snapshot store folder or a .vrom reduced model")
@@ -72,10 +66,9 @@ def describe(name: str | Path, units: str = "mm") -> str:
     if suffix == ".vrom":
         return _rom("viscera.rom.reduced_model", path, "reduced model")
     if suffix == ".toml":
-        try:
-            doc = tomllib.loads(path.read_text())
-        except tomllib.TOMLDecodeError as e:
-            raise CliError(f"{path}: not valid TOML ({e})") from None
+        from viscera.tomlfile import read_toml
+
+        doc = read_toml(path, "TOML file", CliError)
         if doc.get("format") == "viscera-material":
             from viscera.materials import from_dict
 
@@ -89,9 +82,11 @@ def describe(name: str | Path, units: str = "mm") -> str:
         from viscera.experiments.outputs import HISTORY_FORMAT, SUMMARY_FORMAT
 
         try:
-            doc = json.loads(path.read_text())
-        except json.JSONDecodeError as e:
-            raise CliError(f"{path}: not valid JSON ({e})") from None
+            doc = json.loads(path.read_bytes().decode("utf-8"))
+        except UnicodeDecodeError:
+            raise CliError(f"{path}: not a text file (not UTF-8), so not a viscera JSON file", hint=_KINDS_HINT) from None
+        except (json.JSONDecodeError, RecursionError) as e:
+            raise CliError(f"{path}: not valid JSON ({type(e).__name__}: {e})", hint=_KINDS_HINT) from None
         fmt = doc.get("format") if isinstance(doc, dict) else None
         if fmt == SUMMARY_FORMAT:
             return describe_summary(doc, str(path))
@@ -214,9 +209,10 @@ def describe_results(path: Path) -> str:
         return describe_summary(json.loads((path / "summary.json").read_text()), str(path))
     import numpy as np
 
-    with np.load(path / "checkpoint.npz", allow_pickle=False) as z:
-        meta = json.loads(str(z["meta"]))
-        t = float(z["time"][-1]) if z["time"].size else 0.0
+    from viscera.experiments.run import CHECKPOINT, read_checkpoint
+
+    data, meta = read_checkpoint(path / CHECKPOINT)
+    t = float(data["time"][-1]) if "time" in data and data["time"].size else 0.0
     return (f"results {path}: an unfinished run, checkpoint at step {meta['step']} (t = {t:g} s); "
             f"continue with: viscera simulate {path / 'inputs.toml'} --out {path} --resume")
 

@@ -441,16 +441,17 @@ def _prepare(setup: Setup, out: Path, resume: bool, overwrite: bool, log: Callab
     ck = out / CHECKPOINT
     hist = out_.History(setup.record, setup.roles)
     if resume and ck.exists():
-        with np.load(ck, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
-        meta = json.loads(str(data["meta"]))
+        data, meta = read_checkpoint(ck)
         if meta["digest"] != digest:
             raise ExperimentError(
                 f"{ck} belongs to a different experiment (other mesh, material, load, time step or solver)",
                 hint=f"resume with the same inputs ({out / 'inputs.toml'}) or start again with --overwrite",
             )
         k = int(meta["step"])
-        state = setup.model.state_from_bytes(data["state"].tobytes())
+        try:
+            state = setup.model.state_from_bytes(data["state"].tobytes())
+        except vc.StateMismatchError as e:
+            raise ExperimentError(f"{ck}: {e}", hint=f"start again with --overwrite (or restore an earlier copy of {ck})") from None
         if k > spec.n_steps:
             raise ExperimentError(f"the checkpoint is at t = {state.time:g} s, beyond duration_s = {spec.duration_s:g} s; "
                                   "resume with at least the original duration")
@@ -475,6 +476,40 @@ def _prepare(setup: Setup, out: Path, resume: bool, overwrite: bool, log: Callab
                 f.unlink()
     _write_inputs(setup, out)
     return setup.model.new_state(), hist, -1, [], _Previous(digest)
+
+
+def read_checkpoint(ck: Path) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The arrays and metadata of a checkpoint, or an ExperimentError naming the file and the fix
+    (a truncated file, random bytes, or an archive that is not a viscera checkpoint)."""
+    import zipfile
+
+    fix = f"start again with --overwrite, or restore an earlier copy of {ck}"
+    try:
+        # From bytes: numpy leaves the file open when the archive is damaged.
+        loaded = np.load(io.BytesIO(ck.read_bytes()), allow_pickle=False)
+        if not hasattr(loaded, "files"):
+            raise ValueError("a bare .npy array, not an archive")
+        with loaded as z:
+            data = {k: z[k] for k in z.files}
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as e:
+        # numpy's own messages ("File is not a zip file", "...allow_pickle=False...") say nothing
+        # about checkpoints; name the file and what to do.
+        why = "truncated or damaged" if isinstance(e, (zipfile.BadZipFile, EOFError)) else "not a viscera checkpoint"
+        raise ExperimentError(f"{ck} is {why} ({type(e).__name__})", hint=fix) from None
+    missing = {"state", "meta", "nodes"} - set(data)
+    if missing:
+        raise ExperimentError(f"{ck} is not a viscera checkpoint (missing {sorted(missing)})", hint=fix)
+    try:
+        meta = json.loads(str(data["meta"]))
+        int(meta["step"]), meta["digest"], meta["roles"], meta["frames"]
+    except (ValueError, TypeError, KeyError) as e:
+        raise ExperimentError(f"{ck}: damaged metadata ({type(e).__name__}: {e})", hint=fix) from None
+    # The state bytes are checksummed and checked by the engine; the recorded history is checked
+    # here, so an edited or damaged file never resumes into NaN results.
+    bad = sorted(k for k, v in data.items() if v.dtype.kind == "f" and not np.isfinite(v).all())
+    if bad:
+        raise ExperimentError(f"{ck}: the recorded {', '.join(bad)} hold non-finite values (NaN or inf)", hint=fix)
+    return data, meta
 
 
 def _timings(solver: vc.Solver, previous: _Previous) -> dict[str, float]:

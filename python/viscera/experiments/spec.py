@@ -65,19 +65,10 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-from viscera.exceptions import VisceraError
+from viscera.exceptions import ExperimentError
 
 KINDS = ("creep", "relaxation", "ramp")
 ELEMENTS = ("tet4anp", "tet4")
-
-
-class ExperimentError(VisceraError, ValueError):
-    """An experiment file or its overrides are invalid, or an output folder is in the way; the
-    message names the key and the fix, ``hint`` (optional) says what to do next."""
-
-    def __init__(self, message: str, hint: str | None = None):
-        super().__init__(message)
-        self.hint = hint
 
 
 # ----------------------------------------------------------------------------------------------
@@ -379,18 +370,15 @@ def load_experiment(path_or_name: str | Path) -> ExperimentSpec:
     path = Path(path_or_name)
     if path.is_dir() and (path / "inputs.toml").is_file():
         path = path / "inputs.toml"  # a results folder: rerun its inputs
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
+    from viscera.tomlfile import read_toml
+
+    if not path.exists():
         raise ExperimentError(
             f"experiment file {path} does not exist (built-in experiments: {', '.join(BUILTINS)})"
-        ) from None
-    except IsADirectoryError:
-        raise ExperimentError(f"{path} is a folder without an inputs.toml; give an experiment .toml file") from None
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise ExperimentError(f"{path}: not valid TOML ({e})") from None
+        )
+    if path.is_dir():
+        raise ExperimentError(f"{path} is a folder without an inputs.toml; give an experiment .toml file")
+    doc = read_toml(path, "experiment file", ExperimentError)
     return _parse(doc, str(path), path.resolve().parent)
 
 

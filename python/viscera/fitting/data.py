@@ -26,6 +26,7 @@ from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
+from viscera.exceptions import DataError
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -40,14 +41,6 @@ __all__ = [
 ]
 
 UniaxialLimit = Literal["instantaneous", "long_term"]
-
-
-class DataError(ValueError):
-    """Measured data are unusable: the message names the file, row and column; ``hint`` the fix."""
-
-    def __init__(self, message: str, hint: str | None = None):
-        super().__init__(message)
-        self.hint = hint
 
 
 def _rows(rows: npt.NDArray[np.int64] | None, i: int) -> str:

@@ -48,6 +48,7 @@ from viscera.fitting.homogeneous import (
     uniaxial_nominal_stress,
 )
 from viscera.materials import MaterialSpec
+from viscera.exceptions import FitError, UnstableFitError
 
 FloatArray = npt.NDArray[np.float64]
 Dataset = UniaxialData | RelaxationData | CreepData
@@ -75,27 +76,6 @@ SUBSTEPS = 8
 #: identifiable (Belsley, Kuh & Welsch 1980: condition indices above 30 signal moderate and above
 #: 100 strong collinearity).
 CONDITION_WARNING = 100.0
-
-
-class FitError(ValueError):
-    """A fit cannot be done or did not succeed; ``hint`` says what to change."""
-
-    def __init__(self, message: str, hint: str | None = None):
-        super().__init__(message)
-        self.hint = hint
-
-
-class UnstableFitError(FitError, vc.MaterialError):
-    """The fitted parameters are physically invalid (unstable energy or an invalid Prony series).
-
-    ``reason`` says which condition failed; ``result`` is the rejected :class:`FitResult` (for
-    inspection and plotting, never to be used as a material).
-    """
-
-    def __init__(self, reason: str, hint: str, result: FitResult | None = None):
-        super().__init__(f"the fitted material is physically invalid: {reason}", hint)
-        self.reason = reason
-        self.result = result
 
 
 @dataclass(frozen=True)

@@ -37,6 +37,7 @@ from collections.abc import Sequence
 import numpy as np
 import numpy.typing as npt
 from scipy.signal import lfilter
+from viscera.exceptions import CreepSolveError
 
 FloatArray = npt.NDArray[np.float64]
 ArrayLike = npt.ArrayLike
@@ -54,10 +55,6 @@ __all__ = [
     "qlv_nominal_stress",
     "qlv_creep_stretch",
 ]
-
-
-class CreepSolveError(ArithmeticError):
-    """The creep equation P(lambda) = P_target has no positive root: the material is unstable there."""
 
 
 def _coeffs(coefficients_pa: Sequence[float] | FloatArray) -> FloatArray:

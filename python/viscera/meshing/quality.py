@@ -36,9 +36,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from viscera.exceptions import MeshError
 from viscera.meshing.data import MeshData
 from viscera.units import length_scale
+from viscera.exceptions import MeshCheckError
 
 __all__ = [
     "Problem",
@@ -85,22 +85,6 @@ class Problem:
 
     def __str__(self) -> str:
         return f"{self.severity}: {self.kind} ({self.count}): {self.message}"
-
-
-class MeshCheckError(MeshError):
-    """A mesh failed :func:`check_mesh` (also a ``viscera.MeshError`` and a ``ValueError``).
-
-    ``problems`` lists each error found, with its message and repair option; the message lists
-    them all.
-    """
-
-    def __init__(self, problems: list[Problem], source: str = "the mesh"):
-        self.problems = list(problems)
-        lines = [f"{source} has {len(self.problems)} problem(s):"]
-        for p in self.problems:
-            fix = f" [repair: {p.repair}]" if p.repair else ""
-            lines.append(f"  - {p.kind} ({p.count}): {p.message}{fix}")
-        super().__init__("\n".join(lines))
 
 
 def tet_volumes(points: NDArray[np.float64], tets: NDArray[np.int64]) -> NDArray[np.float64]:

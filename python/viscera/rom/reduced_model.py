@@ -22,6 +22,7 @@ problem is given, that the model belongs to it.
 
 from __future__ import annotations
 
+import io
 import json
 import os
 from dataclasses import dataclass, field
@@ -37,19 +38,12 @@ from viscera.jsonvalue import to_json_value
 from viscera.meshing.data import MeshData
 from viscera.rom.creep import CreepTable
 from viscera.rom.levels import LoadLevels
+from viscera.exceptions import ReducedModelFileError, ReducedModelMismatchError
 
 __all__ = ["FORMAT", "VERSION", "ReducedModel", "ReducedModelMismatchError", "ReducedModelFileError", "describe"]
 
 FORMAT = "viscera-rom"
 VERSION = 1
-
-
-class ReducedModelMismatchError(vc.VisceraError):
-    """A reduced model was used with a mesh (or problem) other than the one it was built from."""
-
-
-class ReducedModelFileError(vc.VisceraError, ValueError):
-    """A file is not a reduced model, is of an unsupported version, or is damaged."""
 
 
 @dataclass(eq=False)
@@ -350,12 +344,21 @@ def _read(path: Path) -> tuple[dict[str, NDArray], dict[str, Any]]:
     import zipfile
 
     try:
-        with np.load(path, allow_pickle=False) as z:
+        # From bytes: numpy leaves the file open when the archive is damaged.
+        loaded = np.load(io.BytesIO(Path(path).read_bytes()), allow_pickle=False)
+        if not hasattr(loaded, "files"):
+            raise ValueError("a bare .npy array, not an archive")
+        with loaded as z:
             arrays = {k: z[k] for k in z.files}
     except FileNotFoundError:
         raise ReducedModelFileError(f"reduced model file {path} does not exist") from None
-    except (zipfile.BadZipFile, ValueError, OSError, EOFError) as e:
-        raise ReducedModelFileError(f"{path} is not a viscera reduced model (.vrom): {e}") from None
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as e:
+        # numpy's messages ("File is not a zip file", "...pickled data... load it unsafely") would
+        # mislead: name the file and what to do instead.
+        why = "truncated or damaged" if isinstance(e, (zipfile.BadZipFile, EOFError)) else "not an .npz archive"
+        raise ReducedModelFileError(f"{path} is not a viscera reduced model (.vrom): the file is {why} "
+                                    f"({type(e).__name__}); rebuild it with `viscera train` or give another "
+                                    "file") from None
     if "meta" not in arrays:
         raise ReducedModelFileError(f"{path} is an .npz archive without reduced-model metadata; not a {FORMAT} file")
     try:
@@ -370,6 +373,10 @@ def _read(path: Path) -> tuple[dict[str, NDArray], dict[str, Any]]:
     missing = {"basis", "k_r", "eigenvalues", "points", "tets", "surface_triangles", "surface_nodes", "fixed"} - set(arrays)
     if missing:
         raise ReducedModelFileError(f"{path}: missing arrays {sorted(missing)}; the file is damaged, rebuild it")
+    bad = sorted(k for k, v in arrays.items() if v.dtype.kind == "f" and not np.isfinite(v).all())
+    if bad:
+        raise ReducedModelFileError(f"{path}: the arrays {', '.join(bad)} hold NaN or infinite values; the file is "
+                                    "damaged: rebuild it with `viscera train`")
     return arrays, meta
 
 

@@ -56,6 +56,7 @@ import viscera as vc
 from viscera.jsonvalue import to_json_value
 from viscera.rom.design import LoadCase
 from viscera.rom.problem import OrganProblem, identity_differences
+from viscera.exceptions import StoreBusyError, StoreError, StoreMismatchError
 
 __all__ = ["SnapshotStore", "CaseData", "StoreError", "StoreMismatchError", "StoreBusyError", "describe",
            "FORMAT", "VERSION", "TANGENTS"]
@@ -66,19 +67,6 @@ VERSION = 1
 TANGENTS = ("final", "none", "all")
 
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
-
-
-class StoreError(vc.VisceraError):
-    """A snapshot store is missing, unreadable, of another format, or does not hold what was asked."""
-
-
-class StoreMismatchError(StoreError):
-    """The store was made for another problem or design (mesh, material, boundary conditions,
-    load cases); its message names what differs. Use a new store path for the new problem."""
-
-
-class StoreBusyError(StoreError):
-    """Another training run holds the store's lock."""
 
 
 @dataclass
