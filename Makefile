@@ -21,7 +21,9 @@ REQ_HASH := $(shell sha256sum $(REQUIREMENTS) | cut -c1-16)
 REQ_STAMP := $(VENV)/.requirements-$(REQ_HASH).stamp
 # Benchmark-only extras (the SfePy peer), installed by `make bench` only; same stamp scheme.
 BENCH_REQUIREMENTS := requirements/bench.txt
-BENCH_HASH := $(shell sha256sum $(BENCH_REQUIREMENTS) | cut -c1-16)
+# Constraints for the isolated build environments of sdists (SfePy needs scikit-build < 1).
+BENCH_BUILD_CONSTRAINTS := requirements/bench-build.txt
+BENCH_HASH := $(shell cat $(BENCH_REQUIREMENTS) $(BENCH_BUILD_CONSTRAINTS) | sha256sum | cut -c1-16)
 BENCH_STAMP := $(VENV)/.bench-requirements-$(BENCH_HASH).stamp
 
 # Same interpreter for maturin and for any cargo build of pyo3, so cargo does not rebuild pyo3
@@ -44,9 +46,10 @@ venv: $(REQ_STAMP)
 
 # A failed install (SfePy builds from source) is not fatal: no stamp is written, so the next
 # `make bench` retries, and the benchmark reports "SfePy: not installed".
-$(BENCH_STAMP): $(BENCH_REQUIREMENTS) $(REQ_STAMP)
+$(BENCH_STAMP): $(BENCH_REQUIREMENTS) $(BENCH_BUILD_CONSTRAINTS) $(REQ_STAMP)
 	rm -f $(VENV)/.bench-requirements-*.stamp
-	if $(PY) -m pip install --quiet -r $(BENCH_REQUIREMENTS); then touch $@; \
+	if PIP_CONSTRAINT=$(abspath $(BENCH_BUILD_CONSTRAINTS)) $(PY) -m pip install --quiet -r $(BENCH_REQUIREMENTS); \
+	then touch $@; \
 	else echo "warning: installing $(BENCH_REQUIREMENTS) failed; benchmarks run without SfePy" >&2; fi
 
 # Always handed to maturin: cargo decides what is stale (a no-op build takes a second or two).

@@ -289,3 +289,32 @@ def test_damaged_reduced_model_files_name_the_file(tmp_path: Path) -> None:
         np.savez(f, meta=np.frombuffer(json.dumps({"format": FORMAT, "version": VERSION}).encode(), np.uint8), **arrays)
     with pytest.raises(ReducedModelFileError, match="k_r hold NaN"):
         _read(nan)
+
+
+def test_a_damaged_store_case_is_detected_reported_and_solved_again(tmp_path: Path) -> None:
+    from test_rom_store import bar_problem
+    from viscera.exceptions import StoreDamagedError
+    from viscera.rom.design import design_cases
+    from viscera.rom.store import SnapshotStore, describe
+    from viscera.rom.train import train
+
+    problem = bar_problem()
+    store = SnapshotStore.create(tmp_path / "s.zarr", problem, design_cases(problem, 3, magnitude_n=(0.01, 0.02), seed=1),
+                                 n_increments=2)
+    assert train(store, scheduler="serial", progress=False).done == 3
+    good = store.case(1).displacements.copy()
+    # Delete the displacement chunk of case 1: Zarr reads the missing chunk back as zeros.
+    chunks = [p for p in (store.path / "cases" / "000001" / "displacements").rglob("*") if p.is_file()
+              and p.name != "zarr.json"]
+    assert chunks
+    for p in chunks:
+        p.unlink()
+    with pytest.raises(StoreDamagedError, match="case 1 .* damaged"):
+        store.case(1)
+    with pytest.raises(StoreDamagedError):
+        store.snapshot_matrix()
+    text = describe(store.path)
+    assert "2 complete" in text and "1 damaged" in text and "damaged case 1" in text
+    summary = train(store, scheduler="serial", progress=False)
+    assert summary.done == 1 and not store.damaged()
+    np.testing.assert_allclose(store.case(1).displacements, good, rtol=1e-9, atol=1e-15)

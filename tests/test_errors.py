@@ -386,7 +386,7 @@ def test_bad_solver_settings(kwargs, message):
 
 def test_bad_analysis_settings(cantilever):
     s, state = vc.Solver(), cantilever.new_state()
-    with pytest.raises(vc.ParameterError, match="n_steps must be at least 1"):
+    with pytest.raises(vc.ParameterError, match="n_steps = 0 must be between 1 and"):
         s.static(cantilever, state, n_steps=0)
     with pytest.raises(ValueError, match="limit must be 'instantaneous' or 'long_term', got \"relaxed\""):
         s.static(cantilever, state, limit="relaxed")

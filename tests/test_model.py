@@ -696,9 +696,18 @@ def test_type_stubs_match_the_extension(name):
 def test_type_stubs_list_every_module_attribute():
     from viscera import _core
 
+    import ast
+    import pathlib
+
     classes, functions = _stub_classes()
+    tree = ast.parse(pathlib.Path(vc.__file__).with_name("_core.pyi").read_text())
+    constants = {n.target.id for n in tree.body if isinstance(n, ast.AnnAssign) and isinstance(n.target, ast.Name)}
     public = set(_core.__all__)
-    stubbed = set(classes) | set(functions) | {"__version__"}
+    stubbed = set(classes) | set(functions) | constants
     assert public - stubbed == set()
+    for name in constants - {"__version__"}:  # the constants owned by the core have the stubbed type
+        assert isinstance(getattr(_core, name), {"int": int, "float": float}.get(
+            ast.unparse(next(n.annotation for n in tree.body if isinstance(n, ast.AnnAssign) and n.target.id == name)),
+            list)), name
     for fn in ("_selftest_sum", "_selftest_roundtrip", "_selftest_raise"):
         _same_params(_stub_params(functions[fn], drop_first=False), _runtime_params(getattr(_core, fn)))

@@ -51,7 +51,22 @@ def test_extension_is_inside_the_package():
 def test_all_is_explicit_and_importable():
     for name in viscera.__all__:
         assert hasattr(viscera, name), name
-    assert set(viscera.exceptions.__all__) == {"VisceraError", *EXCEPTION_NAMES}
+    names = set(viscera.exceptions.__all__)
+    assert names >= {"VisceraError", *EXCEPTION_NAMES}
+    # The Python layer's own exceptions are defined in viscera.exceptions and nowhere else.
+    for name in names - {"VisceraError", *EXCEPTION_NAMES}:
+        cls = getattr(viscera.exceptions, name)
+        assert issubclass(cls, Exception) and cls.__module__ == "viscera.exceptions", name
+
+
+def test_exceptions_are_defined_only_in_viscera_exceptions():
+    import pathlib
+    import re
+
+    root = pathlib.Path(viscera.__file__).parent
+    pattern = re.compile(r"^class \w+\((?:[\w.]*(?:Error|Exception)\b[^)]*)\):", re.M)
+    defined = {str(p.relative_to(root)): pattern.findall(p.read_text()) for p in root.rglob("*.py")}
+    assert {p: c for p, c in defined.items() if c and p != "exceptions.py"} == {}
 
 
 @pytest.mark.parametrize("name", EXCEPTION_NAMES)

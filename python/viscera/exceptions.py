@@ -180,6 +180,11 @@ class StoreMismatchError(StoreError):
     load cases); its message names what differs. Use a new store path for the new problem."""
 
 
+class StoreDamagedError(StoreError):
+    """A complete case of a snapshot store no longer matches the checksums written with it (a
+    deleted or edited chunk); ``viscera train`` solves such cases again."""
+
+
 class StoreBusyError(StoreError):
     """Another training run holds the store's lock."""
 
@@ -221,6 +226,7 @@ __all__ = [
     "ReducedModelFileError",
     "ReducedModelMismatchError",
     "StoreBusyError",
+    "StoreDamagedError",
     "StoreError",
     "StoreMismatchError",
     "UnstableFitError",

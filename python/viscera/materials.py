@@ -31,6 +31,7 @@ from typing import Any
 
 import viscera as vc
 from viscera.exceptions import MaterialFileError
+from viscera.jsonvalue import to_json_value
 
 FORMAT = "viscera-material"
 VERSION = 1
@@ -91,12 +92,12 @@ class MaterialSpec:
             "version": VERSION,
             "name": self.name,
             "density_kg_m3": float(self.density_kg_m3),
-            "hyperelastic": {"law": self.law, "volumetric": self.volumetric, **_plain(self.parameters)},
+            "hyperelastic": {"law": self.law, "volumetric": self.volumetric, **to_json_value(self.parameters, drop_none=True)},
         }
         if self.g:
             d["viscoelastic"] = {"g": [float(x) for x in self.g], "tau_s": [float(x) for x in self.tau_s]}
         if self.fit:
-            d["fit"] = _plain(self.fit)
+            d["fit"] = to_json_value(self.fit, drop_none=True)
         return d
 
     def save(self, path: str | Path) -> Path:
@@ -110,25 +111,6 @@ class MaterialSpec:
         tmp.write_text(tomli_w.dumps(self.to_dict()))
         os.replace(tmp, path)
         return path
-
-
-def _plain(d: dict[str, Any]) -> dict[str, Any]:
-    """Tuples and numpy scalars/arrays as TOML-writable lists and floats; ``None`` dropped."""
-    import numpy as np
-
-    out: dict[str, Any] = {}
-    for k, v in d.items():
-        if v is None:
-            continue
-        if isinstance(v, dict):
-            out[k] = _plain(v)
-        elif isinstance(v, (list, tuple, np.ndarray)):
-            out[k] = np.asarray(v).tolist()
-        elif isinstance(v, np.generic):
-            out[k] = v.item()
-        else:
-            out[k] = v
-    return out
 
 
 def _numbers(value: Any, key: str, source: str) -> Any:

@@ -164,16 +164,13 @@ pub(crate) fn check_distinct_nodes(nodes: &[usize], what: &str) -> Result<()> {
 }
 
 impl Load {
-    /// Point forces `force` [N] on each of `nodes`, checked: at least one node, each named once,
-    /// finite force (node indices are checked against the mesh when the model is built).
+    /// Point forces `force` [N] on each of `nodes`, checked: at least one node, each named once
+    /// (node indices and a finite force are checked when the model is built, which names the load).
     pub fn nodal_force(nodes: Vec<usize>, force: [f64; 3], time: TimeFunction) -> Result<Self> {
         if nodes.is_empty() {
             return Err(Error::BoundaryCondition("a nodal force needs at least one node".into()));
         }
         check_distinct_nodes(&nodes, "the nodal force")?;
-        if force.iter().any(|v| !v.is_finite()) {
-            return Err(Error::BoundaryCondition(format!("non-finite nodal force {force:?} N")));
-        }
         time.validate()?;
         Ok(Load::NodalForce { nodes, force, time })
     }

@@ -28,7 +28,6 @@ Everything inside is SI; the report shows mm, N, s, Hz.
 from __future__ import annotations
 
 import json
-import math
 import os
 import platform
 import sys
@@ -44,6 +43,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 import viscera as vc
+from viscera.jsonvalue import to_json_value
 
 __all__ = [
     "SCHEMA",
@@ -450,35 +450,12 @@ def assess_phenomena(r: dict[str, Any]) -> list[dict[str, Any]]:
 # JSON
 
 
-def _clean_json(x: Any, path: str, bad: list[str]) -> Any:
-    """Plain JSON types; non-finite floats become ``None`` and their paths are collected."""
-    if isinstance(x, dict):
-        return {str(k): _clean_json(v, f"{path}.{k}", bad) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_clean_json(v, f"{path}[{i}]", bad) for i, v in enumerate(x)]
-    if isinstance(x, np.ndarray):
-        return _clean_json(x.tolist(), path, bad)
-    if isinstance(x, (bool, np.bool_)):
-        return bool(x)
-    if isinstance(x, (int, np.integer)):
-        return int(x)
-    if isinstance(x, (float, np.floating)):
-        v = float(x)
-        if not math.isfinite(v):
-            bad.append(path)
-            return None
-        return v
-    if isinstance(x, Path):
-        return str(x)
-    return x
-
-
 def write_results(path: str | Path, results: dict[str, Any]) -> dict[str, Any]:
     """Writes the results document as JSON (atomically) and returns the cleaned document: numpy
     types as plain ones, non-finite numbers as ``null`` with their paths listed under
     ``non_finite`` (a failed measurement stays visible instead of breaking the file)."""
     bad: list[str] = []
-    doc = _clean_json(results, "$", bad)
+    doc = to_json_value(results, non_finite=bad)
     doc["non_finite"] = bad
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

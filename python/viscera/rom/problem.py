@@ -12,7 +12,6 @@ ends fixed in all directions.
 from __future__ import annotations
 
 import hashlib
-import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -21,6 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 import viscera as vc
+from viscera.jsonvalue import to_json_value, to_json_value_or_empty
 from viscera.materials import MaterialSpec
 from viscera.materials import from_dict as material_from_dict
 from viscera.meshing.data import MeshData
@@ -152,7 +152,7 @@ class OrganProblem:
             "mesh": {
                 "points": self.mesh.points.tolist(),
                 "tets": self.mesh.tets.tolist(),
-                "info": _jsonable_or_empty(self.mesh.info),
+                "info": to_json_value_or_empty(self.mesh.info),
             },
             "material": self.material.to_dict(),
             "fixed": self.fixed.tolist(),
@@ -209,15 +209,7 @@ def _material_physics(spec: MaterialSpec) -> dict[str, Any]:
     d = spec.to_dict()
     d.pop("name", None)
     d.pop("fit", None)
-    return json.loads(json.dumps(d))  # plain JSON types, so that comparisons with stored copies hold
-
-
-def _jsonable_or_empty(info: dict[str, Any]) -> dict[str, Any]:
-    """``info`` if it is JSON-serialisable (provenance only), else an empty dict."""
-    try:
-        return json.loads(json.dumps(info))
-    except (TypeError, ValueError):
-        return {}
+    return to_json_value(d)  # plain JSON types, so that comparisons with stored copies hold
 
 
 def identity_differences(stored: dict[str, Any], current: dict[str, Any]) -> list[str]:

@@ -11,7 +11,8 @@ Layout (every node is a Zarr group or array; lengths in m, forces in N, stiffnes
                                  over all 3n dofs (dof 3a + i), supports not applied;
                                  the sparsity pattern of every stored tangent
       cases/<index:06d>/         attrs: status ("writing" | "complete" | "failed"), case,
-                                        reason (failed), stats;
+                                        reason (failed), stats, checksums (sha256 of
+                                        each array's bytes, verified on read);
                                  load_factors (k,), displacements (k, 3n) [m],
                                  tangent_increments (kt,), tangent_data (kt, nnz) [N/m]
       groups/<name>/             other offline products (creep runs, validation solves):
@@ -53,12 +54,13 @@ import scipy.sparse as sps
 from numpy.typing import NDArray
 
 import viscera as vc
-from viscera.jsonvalue import to_json_value
+from viscera.jsonvalue import to_json_value, to_json_value_or_empty
 from viscera.rom.design import LoadCase
 from viscera.rom.problem import OrganProblem, identity_differences
-from viscera.exceptions import StoreBusyError, StoreError, StoreMismatchError
+from viscera.exceptions import StoreBusyError, StoreDamagedError, StoreError, StoreMismatchError
 
-__all__ = ["SnapshotStore", "CaseData", "StoreError", "StoreMismatchError", "StoreBusyError", "describe",
+__all__ = ["SnapshotStore", "CaseData", "StoreError", "StoreMismatchError", "StoreBusyError", "StoreDamagedError",
+           "describe",
            "FORMAT", "VERSION", "TANGENTS"]
 
 FORMAT = "viscera-snapshots"
@@ -324,7 +326,8 @@ class SnapshotStore:
                              for k in incs])
             arrays["tangent_increments"] = np.asarray(incs, dtype=np.int64)
             arrays["tangent_data"] = data
-        attrs = {"index": int(index), "case": case.to_dict(), "stats": to_json_value(dict(stats or {}))}
+        attrs = {"index": int(index), "case": case.to_dict(), "stats": to_json_value(dict(stats or {})),
+                 "checksums": {name: _checksum(a) for name, a in arrays.items()}}
         self._commit(self.path / "cases" / f"{index:06d}", arrays, attrs, "complete", overwrite_complete=False)
 
     def mark_failed(self, index: int, reason: str) -> None:
@@ -334,6 +337,35 @@ class SnapshotStore:
         case = self._case(index)
         self._commit(self.path / "cases" / f"{index:06d}", {}, {"index": int(index), "case": case.to_dict()},
                      "failed", overwrite_complete=False, reason=str(reason))
+
+    def damaged(self) -> dict[int, str]:
+        """{index: what is wrong} of the complete cases whose arrays no longer match the
+        checksums written with them (every array is read). Cases of stores written before
+        checksums existed cannot be checked and count as intact."""
+        import zarr
+
+        out: dict[int, str] = {}
+        for i in self.completed():
+            where = self.path / "cases" / f"{i:06d}"
+            sums = dict((_read_attrs(where) or {}).get("checksums") or {})
+            try:
+                g = zarr.open_group(str(where), mode="r")
+                bad = [name for name, want in sums.items() if name not in g or _checksum(g[name][:]) != want]
+            except (OSError, ValueError, KeyError) as e:
+                bad = [f"unreadable ({type(e).__name__})"]
+            if bad:
+                out[i] = f"{', '.join(bad)} do not match their checksums"
+        return out
+
+    def reset_damaged(self) -> list[int]:
+        """Marks every damaged case (see :meth:`damaged`) as pending again, so that
+        :func:`viscera.rom.train.train` solves it anew; returns their indices."""
+        import zarr
+
+        bad = sorted(self.damaged())
+        for i in bad:
+            zarr.open_group(str(self.path / "cases" / f"{i:06d}"), mode="r+").attrs.update({"status": "damaged"})
+        return bad
 
     def _tangent_values(self, t: Any, index: int) -> NDArray[np.float64]:
         """The nonzero values of a tangent in the store's CSC pattern."""
@@ -410,14 +442,21 @@ class SnapshotStore:
                              "run `viscera train` on this store to compute the pending cases")
         g = zarr.open_group(str(where), mode="r")
         has_t = "tangent_data" in g
+        sums = dict(a.get("checksums") or {})  # type: ignore[union-attr]
+        eager = {name: g[name][:] for name in ("load_factors", "displacements", "tangent_increments") if name in g}
+        bad = [name for name, v in eager.items() if name in sums and _checksum(v) != sums[name]]
+        if bad:
+            raise StoreDamagedError(f"case {index} in {self.path} is damaged: {', '.join(bad)} no longer match "
+                                    "the checksum written with them (a deleted or changed chunk reads back as "
+                                    "zeros); run `viscera train` on this store to solve the case again")
         return CaseData(
             index=int(index),
             case=case,
-            load_factors=g["load_factors"][:],
-            displacements=g["displacements"][:],
+            load_factors=eager["load_factors"],
+            displacements=eager["displacements"],
             force=case.force_vector(self.problem.mesh.n_nodes),
             stats=dict(a.get("stats") or {}),  # type: ignore[union-attr]
-            tangent_increments=g["tangent_increments"][:] if has_t else np.zeros(0, dtype=np.int64),
+            tangent_increments=eager["tangent_increments"] if has_t else np.zeros(0, dtype=np.int64),
             _tangent_data=g["tangent_data"] if has_t else None,
             _pattern=self._pattern,
         )
@@ -580,7 +619,7 @@ def _write_new_store(build: Path, problem: OrganProblem, cases: list[LoadCase], 
         "meta": to_json_value(meta),
     })
     p = root.create_group("problem", attributes={"material": problem.material.to_dict(), "element": problem.element,
-                                                 "mesh_info": _jsonable_or_empty(problem.mesh.info)})
+                                                 "mesh_info": to_json_value_or_empty(problem.mesh.info)})
     for name, a in (("points", problem.mesh.points), ("tets", problem.mesh.tets), ("fixed", problem.fixed)):
         p.create_array(name, data=np.ascontiguousarray(a), chunks=a.shape)
     d = root.create_group("design")
@@ -623,6 +662,16 @@ def _array_shape(array_dir: Path) -> tuple[int, ...]:
     """The shape in a Zarr v3 array's ``zarr.json`` (no data read)."""
     with open(array_dir / "zarr.json", "rb") as f:
         return tuple(int(x) for x in json.load(f)["shape"])
+
+
+def _checksum(a: NDArray) -> str:
+    """sha256 of an array's dtype, shape and bytes (C order), as hex."""
+    import hashlib
+
+    a = np.ascontiguousarray(a)
+    h = hashlib.sha256(f"{a.dtype.str}{a.shape}".encode())
+    h.update(a.tobytes())
+    return h.hexdigest()
 
 
 def _status(group_dir: Path) -> str | None:
@@ -674,13 +723,6 @@ def _remove_dead_builds(path: Path) -> None:
             continue
 
 
-def _jsonable_or_empty(d: dict[str, Any]) -> dict[str, Any]:
-    try:
-        return to_json_value(d)
-    except (TypeError, ValueError):
-        return {}
-
-
 # ----------------------------------------------------------------------------------------------
 # summary for `viscera info`
 
@@ -693,6 +735,8 @@ def describe(path: str | os.PathLike) -> str:
     statuses = store._statuses()
     done = sorted(i for i, s in statuses.items() if s.get("status") == "complete")
     failed = {i: s.get("reason", "") for i, s in sorted(statuses.items()) if s.get("status") == "failed"}
+    damaged = store.damaged()
+    done = [i for i in done if i not in damaged]
     n_snap = sum(_array_shape(store.path / "cases" / f"{i:06d}" / "load_factors")[0] for i in done)
     mags = np.array([c.magnitude_n for c in store.cases])
     lines = [
@@ -705,8 +749,11 @@ def describe(path: str | os.PathLike) -> str:
                                                               if not isinstance(v, (dict, list))),
         f"solve: {store.n_increments} load increments per case (plus cut-backs), tangents: {store.tangents}",
         f"status: {len(done)} complete ({n_snap} snapshots), {len(failed)} failed, "
-        f"{len(store.cases) - len(done) - len(failed)} pending",
+        f"{len(store.cases) - len(done) - len(failed) - len(damaged)} pending"
+        + (f", {len(damaged)} damaged (re-solved by `viscera train`)" if damaged else ""),
     ]
+    for i, reason in list(damaged.items())[:5]:
+        lines.append(f"  damaged case {i}: {reason}")
     for i, reason in list(failed.items())[:5]:
         lines.append(f"  failed case {i}: {reason}")
     if len(failed) > 5:

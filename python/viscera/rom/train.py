@@ -341,6 +341,7 @@ def train(store: SnapshotStore, *, scheduler: str | None = None, n_workers: int 
     t0 = time.monotonic()
     with store.lock():
         store._clean()
+        store.reset_damaged()  # a case that fails its checksums is solved again
         todo = store.pending()
         if retry_failed:
             todo = sorted(set(todo) | set(store.failed()))
