@@ -72,7 +72,7 @@ def test_the_cli_reports_an_unreadable_mesh_as_a_viscera_error(tmp_path: Path, c
     path.write_bytes(b"<?xml version='1.0'?><VTKFile type='UnstructuredGrid'")
     assert main(["mesh", "check", str(path)]) != 0
     err = capsys.readouterr().err
-    assert "cannot read" in err and "organ.vtu" in err
+    assert "cannot read" in err and "organ.vtu" in err and "hint:" in err and "SystemExit" not in err
 
 
 # ----------------------------------------------------------------------------------------------
@@ -318,3 +318,9 @@ def test_a_damaged_store_case_is_detected_reported_and_solved_again(tmp_path: Pa
     summary = train(store, scheduler="serial", progress=False)
     assert summary.done == 1 and not store.damaged()
     np.testing.assert_allclose(store.case(1).displacements, good, rtol=1e-9, atol=1e-15)
+
+
+def test_an_experiment_time_step_that_would_never_finish_is_refused(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["simulate", str(BOX), "--dt", "1e-300", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "dt_s = 1e-300 s" in err and "larger dt_s" in err

@@ -27,9 +27,13 @@ MeshError = _core.MeshError
 MeshError.__doc__ = """The mesh is unusable as given (also a ValueError).
 
 Raised when building a model from nodes and tetrahedra that cannot form a valid mesh: fewer than
-4 nodes or no tetrahedron, a non-finite coordinate, a node index out of range (indices are
-0-based), a tetrahedron repeating a node, or nodes that belong to no tetrahedron. Fix the input
-mesh. (Arrays of the wrong shape or dtype are rejected earlier with a plain ValueError.)
+4 nodes or no tetrahedron, more than ``viscera.MAX_TETS`` tetrahedra or ``viscera.MAX_NODES``
+nodes (checked before allocating, also by ``Mesh.box_grid``), a non-finite coordinate,
+coordinates outside a plausible range for metres (beyond 1 km from the origin or a mesh under
+1 um across: usually millimetres given as metres), a node index out of range (indices are
+0-based), a tetrahedron repeating a node, nodes that belong to no tetrahedron, two tetrahedra on
+the same nodes or two coincident nodes (a duplicated element or a mesh listed twice), or a file
+that cannot be read. Fix the input mesh. (Arrays of the wrong shape or dtype are rejected earlier with a plain ValueError.)
 """
 
 BadElementsError = _core.BadElementsError
@@ -58,15 +62,19 @@ BoundaryConditionError = _core.BoundaryConditionError
 BoundaryConditionError.__doc__ = """A boundary condition or load is inconsistent (also a ValueError).
 
 Raised when a displacement constraint or load refers to nodes or faces that do not exist, has no
-nodes, has a non-finite value, or when a surface load is put on a face that is not on the
-boundary of the mesh.
+nodes, has a non-finite value, when a nodal force names a node twice, when two displacement
+constraints prescribe different values for the same direction of a node, or when a surface load
+is put on a face that is not on the boundary of the mesh.
 """
 
 ParameterError = _core.ParameterError
 ParameterError.__doc__ = """Solver or analysis settings are out of range (also a ValueError).
 
 Raised when, e.g., the number of load steps, the time step, tolerances or iteration limits are
-non-positive or otherwise invalid.
+non-positive or otherwise invalid; when a run would take more than ``viscera.MAX_TIME_STEPS``
+time steps or ``viscera.MAX_LOAD_STEPS`` load increments; when a displacement set on a state is
+not finite; or when a relaxation function or time function is evaluated at a negative or
+non-finite time.
 """
 
 SingularError = _core.SingularError
@@ -103,7 +111,9 @@ StateMismatchError = _core.StateMismatchError
 StateMismatchError.__doc__ = """A state was used with a model it does not belong to.
 
 Raised when a state (displacements, velocities, internal variables) is passed to a solver or
-model other than the one that created it, so its sizes or layout do not match.
+model other than the one that created it, so its sizes or layout do not match, and when saved
+state bytes (``Model.state_from_bytes``) are truncated, fail their checksum, come from an older
+format or hold non-finite values.
 """
 
 ReducedModelError = _core.ReducedModelError

@@ -65,6 +65,7 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
+import viscera as vc
 from viscera.exceptions import ExperimentError
 
 KINDS = ("creep", "relaxation", "ramp")
@@ -504,6 +505,10 @@ def _parse(doc: dict[str, Any], source: str, base_dir: Path) -> ExperimentSpec:
     if dt > duration:
         raise ExperimentError(f"{t.where('dt_s')} = {dt:g} s is longer than duration_s = {duration:g} s; "
                               "use a smaller step")
+    if duration / dt > vc.MAX_TIME_STEPS:
+        raise ExperimentError(f"{t.where('dt_s')} = {dt:g} s over duration_s = {duration:g} s would take "
+                              f"{duration / dt:.3g} steps, more than the {vc.MAX_TIME_STEPS:.0e} a run may take; "
+                              "use a larger dt_s (e.g. 0.25 s for creep)")
     t.done()
 
     mesh = _parse_mesh(_Table(doc, "mesh", source), base_dir)

@@ -59,8 +59,10 @@ def _read_meshio(path: Path):
     # `except Exception`: a bad file must not end the interpreter.
     except (Exception, SystemExit) as e:  # noqa: BLE001 - meshio raises many kinds for malformed files
         detail = f"{type(e).__name__}: {e}" if not isinstance(e, SystemExit) else "the reader gave up"
-        raise MeshError(f"cannot read {str(path)!r}: the file is truncated or malformed for its format {fmt} "
-                        f"({detail}); re-export it, or rename it if the extension does not match its content") from None
+        err = MeshError(f"cannot read {str(path)!r}: the file is truncated or malformed for its format {fmt} "
+                        f"({detail}); re-export it, or rename it if the extension does not match its content")
+        err.hint = "check the file with `viscera mesh check FILE --units mm` after re-exporting it"
+        raise err from None
 
 
 def _cells(m: Any, kind: str) -> np.ndarray:
