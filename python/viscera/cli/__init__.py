@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+
 from viscera.exceptions import CliError
 
 #: (subcommand, module) in the order ``viscera --help`` lists them

@@ -38,6 +38,7 @@ import numpy.typing as npt
 from scipy import optimize, stats
 
 import viscera as vc
+from viscera.exceptions import FitError, UnstableFitError
 from viscera.fitting.data import CreepData, DataError, RelaxationData, UniaxialData
 from viscera.fitting.homogeneous import (
     CreepSolveError,
@@ -48,7 +49,6 @@ from viscera.fitting.homogeneous import (
     uniaxial_nominal_stress,
 )
 from viscera.materials import MaterialSpec
-from viscera.exceptions import FitError, UnstableFitError
 
 FloatArray = npt.NDArray[np.float64]
 Dataset = UniaxialData | RelaxationData | CreepData

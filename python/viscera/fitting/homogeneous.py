@@ -37,6 +37,7 @@ from collections.abc import Sequence
 import numpy as np
 import numpy.typing as npt
 from scipy.signal import lfilter
+
 from viscera.exceptions import CreepSolveError
 
 FloatArray = npt.NDArray[np.float64]

@@ -36,9 +36,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from viscera.exceptions import MeshCheckError
 from viscera.meshing.data import MeshData
 from viscera.units import length_scale
-from viscera.exceptions import MeshCheckError
 
 __all__ = [
     "Problem",

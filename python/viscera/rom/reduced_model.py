@@ -34,11 +34,11 @@ import scipy.linalg as sla
 from numpy.typing import NDArray
 
 import viscera as vc
+from viscera.exceptions import ReducedModelFileError, ReducedModelMismatchError
 from viscera.jsonvalue import to_json_value
 from viscera.meshing.data import MeshData
 from viscera.rom.creep import CreepTable
 from viscera.rom.levels import LoadLevels
-from viscera.exceptions import ReducedModelFileError, ReducedModelMismatchError
 
 __all__ = ["FORMAT", "VERSION", "ReducedModel", "ReducedModelMismatchError", "ReducedModelFileError", "describe"]
 

@@ -54,10 +54,10 @@ import scipy.sparse as sps
 from numpy.typing import NDArray
 
 import viscera as vc
+from viscera.exceptions import StoreBusyError, StoreDamagedError, StoreError, StoreMismatchError
 from viscera.jsonvalue import to_json_value, to_json_value_or_empty
 from viscera.rom.design import LoadCase
 from viscera.rom.problem import OrganProblem, identity_differences
-from viscera.exceptions import StoreBusyError, StoreDamagedError, StoreError, StoreMismatchError
 
 __all__ = ["SnapshotStore", "CaseData", "StoreError", "StoreMismatchError", "StoreBusyError", "StoreDamagedError",
            "describe",
