@@ -324,3 +324,9 @@ def test_an_experiment_time_step_that_would_never_finish_is_refused(capsys: pyte
     assert main(["simulate", str(BOX), "--dt", "1e-300", "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert "dt_s = 1e-300 s" in err and "larger dt_s" in err
+
+
+def test_recording_fields_beyond_memory_is_refused_before_running() -> None:
+    model = _cantilever(vc.Mesh.box_grid([4, 4, 4], [0.02, 0.02, 0.02]))
+    with pytest.raises(vc.ParameterError, match=r"would hold .* GB"):
+        vc.Solver().quasi_static(model, model.new_state(), 1e6, 0.1, record_fields=True)

@@ -31,6 +31,20 @@ pub struct PySolver {
     inner: Solver,
 }
 
+/// Most bytes the records of one `quasi_static` / `dynamic` call may hold (8 GB).
+const MAX_RECORD_BYTES: f64 = 8e9;
+
+/// Expected step count of a run from `t0` to `t_end` with step `dt` plus `extra` ramp steps
+/// (cut-backs add a few more; a non-finite value is left to the core's own checks).
+fn expected_steps(t0: f64, t_end: f64, dt: f64, extra: usize) -> f64 {
+    let steps = ((t_end - t0) / dt).ceil() + extra as f64;
+    if steps.is_finite() {
+        steps.max(0.0)
+    } else {
+        0.0
+    }
+}
+
 /// Per-step records gathered while the GIL is released.
 #[derive(Default)]
 struct Records {
@@ -51,6 +65,7 @@ impl PySolver {
         record_nodes: Option<&Bound<'py, PyAny>>,
         record_fields: bool,
         callback: Option<Py<PyAny>>,
+        expected_steps: f64,
         run: impl FnOnce(
                 &mut Solver,
                 &Model,
@@ -68,6 +83,18 @@ impl PySolver {
             return Err(PyValueError::new_err(format!(
                 "record_nodes names node {a}, but the mesh has {n} nodes"
             )));
+        }
+        // Recorded fields grow with every step: refuse a request that could not fit in memory
+        // before running for hours and then aborting.
+        let bytes =
+            expected_steps * 8.0 * (3.0 * nodes.len() as f64 + if record_fields { 3.0 * n as f64 } else { 0.0 });
+        if bytes > MAX_RECORD_BYTES {
+            return Err(to_pyerr(viscera_core::Error::Parameter(format!(
+                "recording {expected_steps:.3e} steps would hold {:.3e} GB (limit {:.0} GB): record fewer nodes, \
+                 drop record_fields, or run shorter calls (t_end) with a larger dt",
+                bytes / 1e9,
+                MAX_RECORD_BYTES / 1e9
+            ))));
         }
         let m = model.inner.clone();
         let solver = &mut self.inner;
@@ -276,6 +303,7 @@ impl PySolver {
         record_fields: bool,
         callback: Option<Py<PyAny>>,
     ) -> PyResult<Bound<'py, PyDict>> {
+        let steps = expected_steps(state.inner.time(), t_end, dt, ramp_steps);
         self.run_time(
             py,
             model,
@@ -283,6 +311,7 @@ impl PySolver {
             record_nodes,
             record_fields,
             callback,
+            steps,
             move |s, m, st, obs| s.run_quasi_static(m, st, t_end, dt, ramp_steps, obs),
         )
     }
@@ -314,6 +343,7 @@ impl PySolver {
             alpha_mass,
             beta_stiffness,
         };
+        let steps = expected_steps(state.inner.time(), t_end, dt, 0);
         self.run_time(
             py,
             model,
@@ -321,6 +351,7 @@ impl PySolver {
             record_nodes,
             record_fields,
             callback,
+            steps,
             move |s, m, st, obs| s.run_dynamic(m, st, t_end, dt, params, obs),
         )
     }
