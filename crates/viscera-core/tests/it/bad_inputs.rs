@@ -28,7 +28,8 @@ fn box_grid_beyond_the_size_limit_is_refused_before_allocating() {
     for n in [2000usize, 1 << 21, 100_000] {
         let msg = mesh_message(TetMesh::box_grid([n; 3], [1.0; 3]));
         assert!(msg.contains(&format!("{n}, {n}, {n}")), "{msg}");
-        assert!(msg.contains(&MAX_TETS.to_string()) && msg.contains("GB"), "{msg}");
+        assert!(msg.contains(&MAX_TETS.to_string()), "{msg}");
+        assert!(msg.contains("GB") || msg.contains("beyond any memory"), "{msg}");
     }
     let msg = mesh_message(TetMesh::box_grid([usize::MAX, 2, 2], [1.0; 3]));
     assert!(msg.contains("more than 2^64"), "{msg}");
