@@ -13,6 +13,8 @@ module re-exports them and documents when each one is raised.
 
 from __future__ import annotations
 
+from typing import Any
+
 from viscera import _core
 
 VisceraError = _core.VisceraError
@@ -25,9 +27,13 @@ MeshError = _core.MeshError
 MeshError.__doc__ = """The mesh is unusable as given (also a ValueError).
 
 Raised when building a model from nodes and tetrahedra that cannot form a valid mesh: fewer than
-4 nodes or no tetrahedron, a non-finite coordinate, a node index out of range (indices are
-0-based), a tetrahedron repeating a node, or nodes that belong to no tetrahedron. Fix the input
-mesh. (Arrays of the wrong shape or dtype are rejected earlier with a plain ValueError.)
+4 nodes or no tetrahedron, more than ``viscera.MAX_TETS`` tetrahedra or ``viscera.MAX_NODES``
+nodes (checked before allocating, also by ``Mesh.box_grid``), a non-finite coordinate,
+coordinates outside a plausible range for metres (beyond 1 km from the origin or a mesh under
+1 um across: usually millimetres given as metres), a node index out of range (indices are
+0-based), a tetrahedron repeating a node, nodes that belong to no tetrahedron, two tetrahedra on
+the same nodes or two coincident nodes (a duplicated element or a mesh listed twice), or a file
+that cannot be read. Fix the input mesh. (Arrays of the wrong shape or dtype are rejected earlier with a plain ValueError.)
 """
 
 BadElementsError = _core.BadElementsError
@@ -56,15 +62,19 @@ BoundaryConditionError = _core.BoundaryConditionError
 BoundaryConditionError.__doc__ = """A boundary condition or load is inconsistent (also a ValueError).
 
 Raised when a displacement constraint or load refers to nodes or faces that do not exist, has no
-nodes, has a non-finite value, or when a surface load is put on a face that is not on the
-boundary of the mesh.
+nodes, has a non-finite value, when a nodal force names a node twice, when two displacement
+constraints prescribe different values for the same direction of a node, or when a surface load
+is put on a face that is not on the boundary of the mesh.
 """
 
 ParameterError = _core.ParameterError
 ParameterError.__doc__ = """Solver or analysis settings are out of range (also a ValueError).
 
 Raised when, e.g., the number of load steps, the time step, tolerances or iteration limits are
-non-positive or otherwise invalid.
+non-positive or otherwise invalid; when a run would take more than ``viscera.MAX_TIME_STEPS``
+time steps or ``viscera.MAX_LOAD_STEPS`` load increments; when a displacement set on a state is
+not finite; or when a relaxation function or time function is evaluated at a negative or
+non-finite time.
 """
 
 SingularError = _core.SingularError
@@ -101,7 +111,9 @@ StateMismatchError = _core.StateMismatchError
 StateMismatchError.__doc__ = """A state was used with a model it does not belong to.
 
 Raised when a state (displacements, velocities, internal variables) is passed to a solver or
-model other than the one that created it, so its sizes or layout do not match.
+model other than the one that created it, so its sizes or layout do not match, and when saved
+state bytes (``Model.state_from_bytes``) are truncated, fail their checksum, come from an older
+format or hold non-finite values.
 """
 
 ReducedModelError = _core.ReducedModelError
@@ -114,8 +126,120 @@ nodes that are not zero, negative creep amplitudes or non-positive creep time co
 message names the array and the fix.
 """
 
+# ----------------------------------------------------------------------------------------------
+# Errors of the Python layer (files, stores, fitting, the command line). Each module that raises
+# one imports it from here; the old import paths (e.g. ``viscera.materials.MaterialFileError``)
+# keep working because those modules import the names.
+
+
+class _WithHint:
+    """Mixin: ``hint`` (optional) says what to do next; the CLI prints it under the message."""
+
+    hint: str | None
+
+    def __init__(self, message: str, hint: str | None = None):
+        super().__init__(message)  # type: ignore[call-arg]
+        self.hint = hint
+
+
+class CliError(_WithHint, Exception):
+    """A user-facing error of the command line: ``message`` says what is wrong, ``hint`` how to fix it."""
+
+
+class ExperimentError(_WithHint, VisceraError, ValueError):
+    """An experiment file or its overrides are invalid, a checkpoint is damaged, or an output
+    folder is in the way; the message names the key or file and the fix, ``hint`` (optional)
+    says what to do next."""
+
+
+class MaterialFileError(MaterialError):
+    """A material file is unreadable, of another format or version, or has invalid values."""
+
+
+class MeshCheckError(MeshError):
+    """A mesh failed :func:`viscera.meshing.quality.check_mesh` (also a ``viscera.MeshError`` and a
+    ``ValueError``).
+
+    ``problems`` lists each error found, with its message and repair option; the message lists
+    them all.
+    """
+
+    def __init__(self, problems: list[Any], source: str = "the mesh"):
+        self.problems = list(problems)
+        lines = [f"{source} has {len(self.problems)} problem(s):"]
+        for p in self.problems:
+            fix = f" [repair: {p.repair}]" if p.repair else ""
+            lines.append(f"  - {p.kind} ({p.count}): {p.message}{fix}")
+        super().__init__("\n".join(lines))
+
+
+class ReducedModelMismatchError(VisceraError):
+    """A reduced model was used with a mesh (or problem) other than the one it was built from."""
+
+
+class ReducedModelFileError(VisceraError, ValueError):
+    """A file is not a reduced model, is of an unsupported version, or is damaged."""
+
+
+class StoreError(VisceraError):
+    """A snapshot store is missing, unreadable, of another format, or does not hold what was asked."""
+
+
+class StoreMismatchError(StoreError):
+    """The store was made for another problem or design (mesh, material, boundary conditions,
+    load cases); its message names what differs. Use a new store path for the new problem."""
+
+
+class StoreDamagedError(StoreError):
+    """A complete case of a snapshot store no longer matches the checksums written with it (a
+    deleted or edited chunk); ``viscera train`` solves such cases again."""
+
+
+class StoreBusyError(StoreError):
+    """Another training run holds the store's lock."""
+
+
+class FitError(_WithHint, ValueError):
+    """A fit cannot be done or did not succeed; ``hint`` says what to change."""
+
+
+class UnstableFitError(FitError, MaterialError):
+    """The fitted parameters are physically invalid (unstable energy or an invalid Prony series).
+
+    ``reason`` says which condition failed; ``result`` is the rejected fit result (for
+    inspection and plotting, never to be used as a material).
+    """
+
+    def __init__(self, reason: str, hint: str, result: Any = None):
+        super().__init__(f"the fitted material is physically invalid: {reason}", hint)
+        self.reason = reason
+        self.result = result
+
+
+class CreepSolveError(ArithmeticError):
+    """The creep equation P(lambda) = P_target has no positive root: the material is unstable there."""
+
+
+class DataError(_WithHint, ValueError):
+    """Measured data are unusable: the message names the file, row and column; ``hint`` the fix."""
+
+
 __all__ = [
     "BadElementsError",
+    "CliError",
+    "CreepSolveError",
+    "DataError",
+    "ExperimentError",
+    "FitError",
+    "MaterialFileError",
+    "MeshCheckError",
+    "ReducedModelFileError",
+    "ReducedModelMismatchError",
+    "StoreBusyError",
+    "StoreDamagedError",
+    "StoreError",
+    "StoreMismatchError",
+    "UnstableFitError",
     "BoundaryConditionError",
     "InvertedError",
     "MaterialError",

@@ -10,7 +10,7 @@ A material file is TOML, SI units, with the unit in every key name::
     [hyperelastic]
     law = "reduced_polynomial"          # W = sum_i C_i0 (I1 - 3)^i  (+ volumetric part)
     coefficients_pa = [883.8, 1707.9, 1449.9, 2691.8, 1757.5]
-    # bulk_modulus_pa = 1.7676e6        # optional: default 1000 x the shear modulus 2 C10
+    # bulk_modulus_pa = 1.7676e6        # optional: default DEFAULT_BULK_PER_SHEAR (1000) x mu = 2 C10
     volumetric = "simo_taylor"
 
     [viscoelastic]                      # optional: Fung QLV, G(t) = g_inf + sum_k g_k exp(-t/tau_k)
@@ -25,29 +25,22 @@ A material file is TOML, SI units, with the unit in every key name::
 
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
-
 import viscera as vc
+from viscera.exceptions import MaterialFileError
+from viscera.jsonvalue import to_json_value
 
 FORMAT = "viscera-material"
 VERSION = 1
 
-#: The founding paper's human liver (C10..C50 in Pa; Prony terms g_k, tau_k in s).
-LIVER_COEFFICIENTS_PA = (883.8, 1707.9, 1449.9, 2691.8, 1757.5)
-LIVER_G = (0.5054, 0.1485)
-LIVER_TAU_S = (0.5784, 6.8863)
-
-
-class MaterialFileError(vc.MaterialError):
-    """A material file is unreadable, of another format or version, or has invalid values."""
+#: The founding paper's human liver (C10..C50 in Pa; Prony terms g_k, tau_k in s), read from
+#: the core, which owns them (``viscera.LIVER_COEFFICIENTS_PA``, ``viscera.LIVER_PRONY_TERMS``).
+LIVER_COEFFICIENTS_PA = tuple(vc.LIVER_COEFFICIENTS_PA)
+LIVER_G = tuple(g for g, _ in vc.LIVER_PRONY_TERMS)
+LIVER_TAU_S = tuple(tau for _, tau in vc.LIVER_PRONY_TERMS)
 
 
 @dataclass(frozen=True)
@@ -99,12 +92,12 @@ class MaterialSpec:
             "version": VERSION,
             "name": self.name,
             "density_kg_m3": float(self.density_kg_m3),
-            "hyperelastic": {"law": self.law, "volumetric": self.volumetric, **_plain(self.parameters)},
+            "hyperelastic": {"law": self.law, "volumetric": self.volumetric, **to_json_value(self.parameters, drop_none=True)},
         }
         if self.g:
             d["viscoelastic"] = {"g": [float(x) for x in self.g], "tau_s": [float(x) for x in self.tau_s]}
         if self.fit:
-            d["fit"] = _plain(self.fit)
+            d["fit"] = to_json_value(self.fit, drop_none=True)
         return d
 
     def save(self, path: str | Path) -> Path:
@@ -120,23 +113,15 @@ class MaterialSpec:
         return path
 
 
-def _plain(d: dict[str, Any]) -> dict[str, Any]:
-    """Tuples and numpy scalars/arrays as TOML-writable lists and floats; ``None`` dropped."""
-    import numpy as np
+def _numbers(value: Any, key: str, source: str) -> Any:
+    """``value`` (a number or a list of numbers) as floats, or a MaterialFileError naming ``key``."""
+    def one(v: Any) -> float:
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise MaterialFileError(f"{source}: {key} must be a number in SI units, got {v!r} ({type(v).__name__}); "
+                                    "write it without quotes, e.g. 883.8")
+        return float(v)
 
-    out: dict[str, Any] = {}
-    for k, v in d.items():
-        if v is None:
-            continue
-        if isinstance(v, dict):
-            out[k] = _plain(v)
-        elif isinstance(v, (list, tuple, np.ndarray)):
-            out[k] = np.asarray(v).tolist()
-        elif isinstance(v, np.generic):
-            out[k] = v.item()
-        else:
-            out[k] = v
-    return out
+    return [one(v) for v in value] if isinstance(value, (list, tuple)) else one(value)
 
 
 def from_dict(d: dict[str, Any], source: str = "<dict>") -> MaterialSpec:
@@ -150,8 +135,12 @@ def from_dict(d: dict[str, Any], source: str = "<dict>") -> MaterialSpec:
     if law is None:
         raise MaterialFileError(f"{source}: [hyperelastic] needs a 'law'")
     volumetric = hyper.pop("volumetric", "simo_taylor")
+    for key, value in hyper.items():
+        hyper[key] = _numbers(value, f"[hyperelastic] {key}", source)
     visco = d.get("viscoelastic") or {}
-    g, tau = tuple(visco.get("g", ())), tuple(visco.get("tau_s", ()))
+    g = _numbers(list(visco.get("g", ())), "[viscoelastic] g", source)
+    tau = _numbers(list(visco.get("tau_s", ())), "[viscoelastic] tau_s", source)
+    _numbers(d.get("density_kg_m3", 1000.0), "density_kg_m3", source)
     if len(g) != len(tau):
         raise MaterialFileError(f"{source}: [viscoelastic] has {len(g)} g values but {len(tau)} tau_s values")
     spec = MaterialSpec(
@@ -176,14 +165,10 @@ def from_dict(d: dict[str, Any], source: str = "<dict>") -> MaterialSpec:
 
 def load_material(path: str | Path) -> MaterialSpec:
     """Reads a material file (see the module docstring for its format)."""
+    from viscera.tomlfile import read_toml
+
     path = Path(path)
-    try:
-        d = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise MaterialFileError(f"material file {path} does not exist") from None
-    except tomllib.TOMLDecodeError as e:
-        raise MaterialFileError(f"{path}: not valid TOML ({e})") from None
-    return from_dict(d, str(path))
+    return from_dict(read_toml(path, "material file", MaterialFileError), str(path))
 
 
 PRESETS = ("liver", "liver-elastic")

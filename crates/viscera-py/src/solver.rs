@@ -31,6 +31,20 @@ pub struct PySolver {
     inner: Solver,
 }
 
+/// Most bytes the records of one `quasi_static` / `dynamic` call may hold (8 GB).
+const MAX_RECORD_BYTES: f64 = 8e9;
+
+/// Expected step count of a run from `t0` to `t_end` with step `dt` plus `extra` ramp steps
+/// (cut-backs add a few more; a non-finite value is left to the core's own checks).
+fn expected_steps(t0: f64, t_end: f64, dt: f64, extra: usize) -> f64 {
+    let steps = ((t_end - t0) / dt).ceil() + extra as f64;
+    if steps.is_finite() {
+        steps.max(0.0)
+    } else {
+        0.0
+    }
+}
+
 /// Per-step records gathered while the GIL is released.
 #[derive(Default)]
 struct Records {
@@ -48,9 +62,10 @@ impl PySolver {
         py: Python<'py>,
         model: &PyModel,
         state: &mut PyState,
-        record_nodes: Option<Vec<i64>>,
+        record_nodes: Option<&Bound<'py, PyAny>>,
         record_fields: bool,
         callback: Option<Py<PyAny>>,
+        expected_steps: f64,
         run: impl FnOnce(
                 &mut Solver,
                 &Model,
@@ -60,11 +75,26 @@ impl PySolver {
             + Send,
     ) -> PyResult<Bound<'py, PyDict>> {
         let n = model.inner.mesh().n_nodes();
-        let nodes = crate::convert::node_indices(record_nodes.unwrap_or_default(), "record_nodes")?;
+        let nodes = match record_nodes {
+            Some(obj) if !obj.is_none() => crate::convert::index_list(obj, "record_nodes")?,
+            _ => Vec::new(),
+        };
         if let Some(&a) = nodes.iter().find(|&&a| a >= n) {
             return Err(PyValueError::new_err(format!(
                 "record_nodes names node {a}, but the mesh has {n} nodes"
             )));
+        }
+        // Recorded fields grow with every step: refuse a request that could not fit in memory
+        // before running for hours and then aborting.
+        let bytes =
+            expected_steps * 8.0 * (3.0 * nodes.len() as f64 + if record_fields { 3.0 * n as f64 } else { 0.0 });
+        if bytes > MAX_RECORD_BYTES {
+            return Err(to_pyerr(viscera_core::Error::Parameter(format!(
+                "recording {expected_steps:.3e} steps would hold {:.3e} GB (limit {:.0} GB): record fewer nodes, \
+                 drop record_fields, or run shorter calls (t_end) with a larger dt",
+                bytes / 1e9,
+                MAX_RECORD_BYTES / 1e9
+            ))));
         }
         let m = model.inner.clone();
         let solver = &mut self.inner;
@@ -111,25 +141,58 @@ impl PySolver {
             };
             run(solver, &m, st, &mut observer)
         });
-        if let Some(e) = py_err {
-            return Err(e);
+        let error = match (py_err, result) {
+            (Some(e), _) => Some(e),
+            (None, Err(e)) => Some(to_pyerr(e)),
+            (None, Ok(())) => None,
+        };
+        let history = rec.into_dict(py, &nodes, n, record_fields)?;
+        match error {
+            // An interrupted or failed run keeps what it recorded: the state is at the last
+            // converged step and `history` holds every step up to it.
+            Some(e) => {
+                e.value(py).setattr("history", &history)?;
+                Err(e)
+            }
+            None => Ok(history),
         }
-        result.map_err(to_pyerr)?;
-        let k = rec.time.len();
+    }
+}
+
+/// `n_steps` as a count, with errors naming it (-3 or 2**64 are not bare OverflowErrors).
+fn n_steps_arg(obj: &Bound<'_, PyAny>) -> PyResult<usize> {
+    crate::convert::index_value(obj, "n_steps")
+}
+
+/// `ramp_steps` as a count, with errors naming it.
+fn ramp_steps_arg(obj: &Bound<'_, PyAny>) -> PyResult<usize> {
+    crate::convert::index_value(obj, "ramp_steps")
+}
+
+impl Records {
+    /// The recorded steps as the dict `quasi_static` and `dynamic` return.
+    fn into_dict<'py>(
+        self,
+        py: Python<'py>,
+        nodes: &[usize],
+        n: usize,
+        record_fields: bool,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let k = self.time.len();
         let d = PyDict::new(py);
-        d.set_item("time", Array1::from(rec.time).into_pyarray(py))?;
+        d.set_item("time", Array1::from(self.time).into_pyarray(py))?;
         d.set_item(
             "iterations",
-            Array1::from(rec.iterations.iter().map(|&i| i as i64).collect::<Vec<_>>()).into_pyarray(py),
+            Array1::from(self.iterations.iter().map(|&i| i as i64).collect::<Vec<_>>()).into_pyarray(py),
         )?;
         d.set_item(
             "nodes",
             Array1::from(nodes.iter().map(|&a| a as i64).collect::<Vec<_>>()).into_pyarray(py),
         )?;
-        let nd = Array3::from_shape_vec((k, nodes.len(), 3), rec.nodes).expect("recorded sizes");
+        let nd = Array3::from_shape_vec((k, nodes.len(), 3), self.nodes).expect("recorded sizes");
         d.set_item("displacement", nd.into_pyarray(py))?;
         if record_fields {
-            let f = Array3::from_shape_vec((k, n, 3), rec.fields).expect("recorded sizes");
+            let f = Array3::from_shape_vec((k, n, 3), self.fields).expect("recorded sizes");
             d.set_item("fields", f.into_pyarray(py))?;
         }
         Ok(d)
@@ -162,19 +225,20 @@ impl PySolver {
     }
 
     /// Static equilibrium under the loads at the state's time, in ``n_steps`` equal load
-    /// increments (cut back automatically on failure). ``limit`` picks the elastic response of
-    /// a viscoelastic material: "instantaneous" (default) or "long_term" (g_inf-scaled). The
-    /// state then holds the matching viscoelastic history, so ``quasi_static`` continues from it:
-    /// after "instantaneous" the material creeps as after a step load, after "long_term" it is
-    /// fully relaxed (docs/theory.md). Returns one dict per converged increment with
-    /// ``iterations`` and ``residuals`` [N].
+    /// increments (cut back automatically on failure; 1 to ``MAX_LOAD_STEPS``). ``limit`` picks
+    /// the elastic response of a viscoelastic material: "instantaneous" (default) or "long_term"
+    /// (g_inf-scaled). The state then holds the matching viscoelastic history, so
+    /// ``quasi_static`` continues from it: after "instantaneous" the material creeps as after a
+    /// step load, after "long_term" it is fully relaxed (docs/theory.md). Returns one dict per
+    /// converged increment with ``iterations`` and ``residuals`` [N]. Ctrl-C stops between
+    /// increments (the state keeps the last converged load share) and raises KeyboardInterrupt.
     #[pyo3(name = "static", signature = (model, state, n_steps=10, limit="instantaneous"))]
     fn static_solve<'py>(
         &mut self,
         py: Python<'py>,
         model: &PyModel,
         state: &mut PyState,
-        n_steps: usize,
+        #[pyo3(from_py_with = n_steps_arg)] n_steps: usize,
         limit: &str,
     ) -> PyResult<Bound<'py, PyList>> {
         let limit = match limit {
@@ -189,9 +253,24 @@ impl PySolver {
         let m = model.inner.clone();
         let solver = &mut self.inner;
         let st = &mut state.inner;
+        let mut interrupted: Option<PyErr> = None;
         let infos = py
-            .detach(move || solver.solve_static(&m, st, n_steps, limit))
+            .detach(|| {
+                // Between increments: Ctrl-C needs the interpreter for a moment.
+                solver.solve_static_observed(&m, st, n_steps, limit, |_, _| {
+                    Python::attach(|py| match py.check_signals() {
+                        Ok(()) => true,
+                        Err(e) => {
+                            interrupted = Some(e);
+                            false
+                        }
+                    })
+                })
+            })
             .map_err(to_pyerr)?;
+        if let Some(e) = interrupted {
+            return Err(e);
+        }
         let out = PyList::empty(py);
         for info in infos {
             let d = PyDict::new(py);
@@ -209,7 +288,9 @@ impl PySolver {
     /// increment and at every t0 + k dt (cut-back sub-steps are not recorded). ``callback(t,
     /// iterations)`` is called after each step; returning False stops (the state stays
     /// consistent, so calling again resumes). Ctrl-C stops the same way and raises
-    /// KeyboardInterrupt. Returns a dict: ``time`` (k,), ``iterations`` (k,), ``nodes``,
+    /// KeyboardInterrupt; that exception (and any solver error) carries what was recorded up to
+    /// the last converged step as ``.history``. At most ``MAX_TIME_STEPS`` steps per call
+    /// (ParameterError naming dt and t_end beyond). Returns a dict: ``time`` (k,), ``iterations`` (k,), ``nodes``,
     /// ``displacement`` (k, len(record_nodes), 3) [m], optionally ``fields`` (k, n, 3) [m].
     #[pyo3(signature = (model, state, t_end, dt, *, ramp_steps=4, record_nodes=None, record_fields=false, callback=None))]
     #[allow(clippy::too_many_arguments)]
@@ -220,11 +301,12 @@ impl PySolver {
         state: &mut PyState,
         t_end: f64,
         dt: f64,
-        ramp_steps: usize,
-        record_nodes: Option<Vec<i64>>,
+        #[pyo3(from_py_with = ramp_steps_arg)] ramp_steps: usize,
+        record_nodes: Option<&Bound<'py, PyAny>>,
         record_fields: bool,
         callback: Option<Py<PyAny>>,
     ) -> PyResult<Bound<'py, PyDict>> {
+        let steps = expected_steps(state.inner.time(), t_end, dt, ramp_steps);
         self.run_time(
             py,
             model,
@@ -232,6 +314,7 @@ impl PySolver {
             record_nodes,
             record_fields,
             callback,
+            steps,
             move |s, m, st, obs| s.run_quasi_static(m, st, t_end, dt, ramp_steps, obs),
         )
     }
@@ -253,7 +336,7 @@ impl PySolver {
         gamma: f64,
         alpha_mass: f64,
         beta_stiffness: f64,
-        record_nodes: Option<Vec<i64>>,
+        record_nodes: Option<&Bound<'py, PyAny>>,
         record_fields: bool,
         callback: Option<Py<PyAny>>,
     ) -> PyResult<Bound<'py, PyDict>> {
@@ -263,6 +346,7 @@ impl PySolver {
             alpha_mass,
             beta_stiffness,
         };
+        let steps = expected_steps(state.inner.time(), t_end, dt, 0);
         self.run_time(
             py,
             model,
@@ -270,6 +354,7 @@ impl PySolver {
             record_nodes,
             record_fields,
             callback,
+            steps,
             move |s, m, st, obs| s.run_dynamic(m, st, t_end, dt, params, obs),
         )
     }

@@ -11,6 +11,8 @@ import argparse
 import importlib
 import sys
 
+from viscera.exceptions import CliError
+
 #: (subcommand, module) in the order ``viscera --help`` lists them
 COMMANDS: tuple[tuple[str, str], ...] = (
     ("mesh", "viscera.cli.mesh"),
@@ -22,14 +24,6 @@ COMMANDS: tuple[tuple[str, str], ...] = (
     ("demo", "viscera.cli.demo"),
     ("serve", "viscera.cli.serve"),
 )
-
-
-class CliError(Exception):
-    """A user-facing error: ``message`` says what is wrong, ``hint`` how to fix it."""
-
-    def __init__(self, message: str, hint: str | None = None):
-        super().__init__(message)
-        self.hint = hint
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -65,19 +65,11 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-from viscera.exceptions import VisceraError
+import viscera as vc
+from viscera.exceptions import ExperimentError
 
 KINDS = ("creep", "relaxation", "ramp")
 ELEMENTS = ("tet4anp", "tet4")
-
-
-class ExperimentError(VisceraError, ValueError):
-    """An experiment file or its overrides are invalid, or an output folder is in the way; the
-    message names the key and the fix, ``hint`` (optional) says what to do next."""
-
-    def __init__(self, message: str, hint: str | None = None):
-        super().__init__(message)
-        self.hint = hint
 
 
 # ----------------------------------------------------------------------------------------------
@@ -379,18 +371,15 @@ def load_experiment(path_or_name: str | Path) -> ExperimentSpec:
     path = Path(path_or_name)
     if path.is_dir() and (path / "inputs.toml").is_file():
         path = path / "inputs.toml"  # a results folder: rerun its inputs
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
+    from viscera.tomlfile import read_toml
+
+    if not path.exists():
         raise ExperimentError(
             f"experiment file {path} does not exist (built-in experiments: {', '.join(BUILTINS)})"
-        ) from None
-    except IsADirectoryError:
-        raise ExperimentError(f"{path} is a folder without an inputs.toml; give an experiment .toml file") from None
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise ExperimentError(f"{path}: not valid TOML ({e})") from None
+        )
+    if path.is_dir():
+        raise ExperimentError(f"{path} is a folder without an inputs.toml; give an experiment .toml file")
+    doc = read_toml(path, "experiment file", ExperimentError)
     return _parse(doc, str(path), path.resolve().parent)
 
 
@@ -516,6 +505,10 @@ def _parse(doc: dict[str, Any], source: str, base_dir: Path) -> ExperimentSpec:
     if dt > duration:
         raise ExperimentError(f"{t.where('dt_s')} = {dt:g} s is longer than duration_s = {duration:g} s; "
                               "use a smaller step")
+    if duration / dt > vc.MAX_TIME_STEPS:
+        raise ExperimentError(f"{t.where('dt_s')} = {dt:g} s over duration_s = {duration:g} s would take "
+                              f"{duration / dt:.3g} steps, more than the {vc.MAX_TIME_STEPS:.0e} a run may take; "
+                              "use a larger dt_s (e.g. 0.25 s for creep)")
     t.done()
 
     mesh = _parse_mesh(_Table(doc, "mesh", source), base_dir)

@@ -38,6 +38,7 @@ import numpy.typing as npt
 from scipy import optimize, stats
 
 import viscera as vc
+from viscera.exceptions import FitError, UnstableFitError
 from viscera.fitting.data import CreepData, DataError, RelaxationData, UniaxialData
 from viscera.fitting.homogeneous import (
     CreepSolveError,
@@ -75,27 +76,6 @@ SUBSTEPS = 8
 #: identifiable (Belsley, Kuh & Welsch 1980: condition indices above 30 signal moderate and above
 #: 100 strong collinearity).
 CONDITION_WARNING = 100.0
-
-
-class FitError(ValueError):
-    """A fit cannot be done or did not succeed; ``hint`` says what to change."""
-
-    def __init__(self, message: str, hint: str | None = None):
-        super().__init__(message)
-        self.hint = hint
-
-
-class UnstableFitError(FitError, vc.MaterialError):
-    """The fitted parameters are physically invalid (unstable energy or an invalid Prony series).
-
-    ``reason`` says which condition failed; ``result`` is the rejected :class:`FitResult` (for
-    inspection and plotting, never to be used as a material).
-    """
-
-    def __init__(self, reason: str, hint: str, result: FitResult | None = None):
-        super().__init__(f"the fitted material is physically invalid: {reason}", hint)
-        self.reason = reason
-        self.result = result
 
 
 @dataclass(frozen=True)
@@ -196,13 +176,13 @@ class FitResult:
         """The fitted material as a :class:`viscera.materials.MaterialSpec` (``fit`` holds the provenance).
 
         ``bulk_modulus_pa`` [Pa] is not fitted (the model is incompressible); ``None`` leaves the
-        engine's default of 1000 mu.
+        engine's default of ``viscera.DEFAULT_BULK_PER_SHEAR`` (1000) x mu.
         """
         if not self.coefficients_pa:
             raise FitError("this fit has no hyperelastic coefficients (normalised relaxation data fit only the Prony series)",
                            hint="fit uniaxial data too, or pass coefficients_pa to fit_prony")
         if bulk_modulus_pa is not None and not (math.isfinite(bulk_modulus_pa) and bulk_modulus_pa > 0):
-            raise FitError(f"bulk modulus {bulk_modulus_pa!r} Pa must be positive", hint="e.g. 1000 x the shear modulus 2 C10")
+            raise FitError(f"bulk modulus {bulk_modulus_pa!r} Pa must be positive", hint=f"e.g. {vc.DEFAULT_BULK_PER_SHEAR:g} x the shear modulus 2 C10")
         from viscera import __version__
 
         provenance: dict[str, Any] = {

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import os
 import platform
 import subprocess
@@ -24,6 +23,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from viscera.jsonvalue import to_json_value
 
 __all__ = ["SCHEMA", "write_results", "mesh_sha256", "git_commit", "provenance"]
 
@@ -87,28 +88,12 @@ def provenance(mesh, *, level: int, default_sha256: str | None) -> dict[str, Any
     }
 
 
-def _clean_json(x: Any, path: str, bad: list[str]) -> Any:
-    """Plain JSON types; non-finite floats become ``None`` and their paths are collected."""
-    if isinstance(x, dict):
-        return {str(k): _clean_json(v, f"{path}.{k}", bad) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_clean_json(v, f"{path}[{i}]", bad) for i, v in enumerate(x)]
-    if isinstance(x, np.ndarray):
-        return _clean_json(x.tolist(), path, bad)
-    if isinstance(x, (float, np.floating)) and not math.isfinite(float(x)):
-        bad.append(path)
-        return None
-    from viscera.jsonvalue import to_json_value
-
-    return to_json_value(x)
-
-
 def write_results(path: str | Path, results: dict[str, Any]) -> dict[str, Any]:
     """Writes the results document as JSON (atomically) and returns the cleaned document: numpy
     types as plain ones, non-finite numbers as ``null`` with their paths listed under
     ``non_finite`` (a failed measurement stays visible instead of breaking the file)."""
     bad: list[str] = []
-    doc = _clean_json(results, "$", bad)
+    doc = to_json_value(results, non_finite=bad)
     doc["non_finite"] = bad
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -12,6 +12,10 @@
 
 use crate::error::{Error, Result};
 
+/// The human liver's Prony terms (g_k, tau_k [s]) of the founding paper: the one place they
+/// are written (exposed to Python as `viscera.LIVER_PRONY_TERMS`).
+pub const LIVER_PRONY: [(f64, f64); 2] = [(0.5054, 0.5784), (0.1485, 6.8863)];
+
 /// A Prony series with G(0) = 1.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Prony {
@@ -46,7 +50,7 @@ impl Prony {
     /// Human liver (the founding paper): g1 = 0.5054, tau1 = 0.5784 s; g2 = 0.1485, tau2 = 6.8863 s.
     pub fn liver() -> Self {
         Self {
-            terms: vec![(0.5054, 0.5784), (0.1485, 6.8863)],
+            terms: LIVER_PRONY.to_vec(),
         }
     }
 
@@ -66,9 +70,16 @@ impl Prony {
     pub fn g_inf(&self) -> f64 {
         1.0 - self.terms.iter().map(|t| t.0).sum::<f64>()
     }
-    /// G(t).
-    pub fn relaxation(&self, t: f64) -> f64 {
-        self.g_inf() + self.terms.iter().map(|&(g, tau)| g * (-t / tau).exp()).sum::<f64>()
+    /// G(t) for a time t >= 0 [s] since the load was applied. A negative or non-finite t is
+    /// refused with `Error::Parameter`: G is only defined after the step (the exponentials would
+    /// grow without bound before it).
+    pub fn relaxation(&self, t: f64) -> Result<f64> {
+        if !(t.is_finite() && t >= 0.0) {
+            return Err(Error::Parameter(format!(
+                "relaxation time t = {t} s must be finite and >= 0 (the time since the load was applied)"
+            )));
+        }
+        Ok(self.g_inf() + self.terms.iter().map(|&(g, tau)| g * (-t / tau).exp()).sum::<f64>())
     }
 
     /// Recurrence coefficients (a_k, b_k) for a step dt >= 0 (dt = 0 is an instantaneous step).
