@@ -50,6 +50,7 @@ mod state;
 pub mod viscous;
 
 pub use analysis::{Assembled, Fields, SparseMatrix};
+pub use assembly::global::AssemblyWorkspace;
 pub use element::ElementKind;
 pub use error::{Error, Result};
 pub use interaction::{Interaction, ProbeContact};

@@ -7,7 +7,7 @@
 
 use rayon::prelude::*;
 
-use crate::element::tet4::{Mat12, Vec12};
+use crate::element::tet4::{element_matrix_of, ElementMatrix, Mat12, SpatialResponse, Vec12};
 use crate::element::volume::{volume_and_gradient, volume_hessian};
 use crate::element::ElementKind;
 use crate::error::{Error, Result};
@@ -73,11 +73,10 @@ pub(crate) fn positions(model: &Model, u: &[f64], e: usize) -> [[f64; 3]; 4] {
     t.map(|a| [p[a][0] + u[3 * a], p[a][1] + u[3 * a + 1], p[a][2] + u[3 * a + 2]])
 }
 
-/// What one element contributes.
+/// What one element contributes (its tangent goes to a caller's [`ElementMatrix`]).
 struct ElementOut {
     energy: f64,
-    fe: Vec12,
-    ke: Option<Mat12>,
+    fe: [f64; 12],
     /// Elastic element-part stress S_e.
     stress: Mat3,
     pressure: f64,
@@ -91,22 +90,34 @@ fn error_element(e: &Error) -> usize {
     }
 }
 
-/// Energy, force and (when `tangent`) tangent of element `e`.
-#[inline]
+/// Energy, force and (when `k` is given) tangent blocks of element `e`: the spatial-form kernel
+/// for laws in I1 and I3 (`Hyperelastic::energy_i1_i3`), the Voigt-form kernel otherwise.
+#[inline(always)]
 fn element(
     model: &Model,
     u: &[f64],
     e: usize,
     visc: Option<Visc<'_>>,
     nodal_ref: Option<&[VolumetricResponse]>,
-    tangent: bool,
+    k: Option<&mut ElementMatrix>,
     time: f64,
 ) -> Result<ElementOut> {
-    let material = model.material.as_ref();
     let x = positions(model, u, e);
     let geo = &model.geometry[e];
     let f = geo.deformation_gradient(&x);
-    let j = f.determinant();
+    // Cofactor matrix cof = dJ/dF = J F^-T.
+    let cof = Mat3::new(
+        f[(1, 1)] * f[(2, 2)] - f[(1, 2)] * f[(2, 1)],
+        f[(1, 2)] * f[(2, 0)] - f[(1, 0)] * f[(2, 2)],
+        f[(1, 0)] * f[(2, 1)] - f[(1, 1)] * f[(2, 0)],
+        f[(0, 2)] * f[(2, 1)] - f[(0, 1)] * f[(2, 2)],
+        f[(0, 0)] * f[(2, 2)] - f[(0, 2)] * f[(2, 0)],
+        f[(0, 1)] * f[(2, 0)] - f[(0, 0)] * f[(2, 1)],
+        f[(0, 1)] * f[(1, 2)] - f[(0, 2)] * f[(1, 1)],
+        f[(0, 2)] * f[(1, 0)] - f[(0, 0)] * f[(1, 2)],
+        f[(0, 0)] * f[(1, 1)] - f[(0, 1)] * f[(1, 0)],
+    );
+    let j = f[(0, 0)] * cof[(0, 0)] + f[(0, 1)] * cof[(0, 1)] + f[(0, 2)] * cof[(0, 2)];
     if !(j > 0.0) || !j.is_finite() {
         return Err(Error::Inverted {
             element: e,
@@ -114,6 +125,76 @@ fn element(
             time,
         });
     }
+    let material = model.material.as_ref();
+    let i3 = j * j;
+    let Some(psi) = material.energy_i1_i3(f.norm_squared(), i3) else {
+        return element_voigt(model, e, &x, &f, j, visc, nodal_ref, k);
+    };
+    let [p1, p3] = psi.first;
+    let [[p11, p13], [_, p33]] = psi.second;
+    // C^-1 = F^-1 F^-T = cof^T cof / J^2; the elastic element-part stress S_e = 2 dPsi/dC.
+    let c_inv = cof.tr_mul(&cof) / i3;
+    let stress = Mat3::from_diagonal_element(2.0 * p1) + c_inv * (2.0 * p3 * i3);
+    let (gamma, s_hist) = match visc {
+        Some(v) => (v.gamma, Some(&v.s_hist[e])),
+        None => (1.0, None),
+    };
+    let mut w = gamma * psi.value;
+    if let Some(sh) = s_hist {
+        // Step potential gamma W_e + S_hist : E (see `element_voigt`).
+        let green = (f.tr_mul(&f) - Mat3::identity()) * 0.5;
+        w += sh.component_mul(&green).sum();
+    }
+    // Kirchhoff pressure p = J U'(J) and q = J^2 U''(J) of the element's own volumetric energy
+    // (T4); for T4ANP the element carries only p_e dv_e/dx and p_e d^2v_e/dx^2 with the patch
+    // average p_e, i.e. p = J p_e and q = 0 (the nodal energy and its U'' part are stage 3).
+    let (pressure, p, q) = match model.element {
+        ElementKind::Tet4 => {
+            let vol = material.volumetric(j);
+            w += vol.energy;
+            (vol.first, j * vol.first, i3 * vol.second)
+        }
+        ElementKind::Tet4Anp => {
+            let nr = nodal_ref.expect("nodal data for T4ANP");
+            let t = model.mesh.tets()[e];
+            let pe = t.iter().map(|&a| nr[a].first).sum::<f64>() / 4.0;
+            (pe, j * pe, 0.0)
+        }
+    };
+    let resp = SpatialResponse {
+        psi1: gamma * p1,
+        tau: 2.0 * gamma * p3 * i3 + p,
+        c_uu: 4.0 * gamma * p11,
+        c_uw: 4.0 * gamma * p13 * i3,
+        c_ww: 4.0 * gamma * (p33 * i3 + p3) * i3 + p + q,
+    };
+    let mut fe = [0.0; 12];
+    geo.spatial_force_and_tangent(&f, &cof, j, &resp, s_hist, &mut fe, k);
+    Ok(ElementOut {
+        energy: geo.vol0 * w,
+        fe,
+        stress,
+        pressure,
+        jacobian: j,
+    })
+}
+
+/// The Voigt-form element kernel: any law through `Hyperelastic::element_part`
+/// (S_e, D_e as 3 x 3 and 6 x 6 matrices) and `Tet4Geometry::force_and_tangent`.
+#[allow(clippy::too_many_arguments)]
+fn element_voigt(
+    model: &Model,
+    e: usize,
+    x: &[[f64; 3]; 4],
+    f: &Mat3,
+    j: f64,
+    visc: Option<Visc<'_>>,
+    nodal_ref: Option<&[VolumetricResponse]>,
+    k: Option<&mut ElementMatrix>,
+) -> Result<ElementOut> {
+    let material = model.material.as_ref();
+    let geo = &model.geometry[e];
+    let tangent = k.is_some();
     let c = f.transpose() * f;
     let resp = material.element_part(&c);
     // With QLV the element part acts through the step potential
@@ -144,12 +225,12 @@ fn element(
             pressure = t.iter().map(|&a| nr[a].first).sum::<f64>() / 4.0;
             // Volumetric energy is nodal (added below); here only the element-local
             // part of its derivatives: p_e dv_e/dx and p_e d^2 v_e/dx^2.
-            let (_, g) = volume_and_gradient(&x);
-            let h = tangent.then(|| volume_hessian(&x) * pressure);
+            let (_, g) = volume_and_gradient(x);
+            let h = tangent.then(|| volume_hessian(x) * pressure);
             extra = Some((pressure, g * pressure, h));
         }
     }
-    let (mut fe, ke) = geo.force_and_tangent(&f, &s, tangent.then_some(&d));
+    let (mut fe, ke) = geo.force_and_tangent(f, &s, tangent.then_some(&d));
     let mut ke = ke;
     if let Some((_, fv, hv)) = extra {
         fe += fv;
@@ -157,10 +238,14 @@ fn element(
             *k += h;
         }
     }
+    if let (Some(out), Some(km)) = (k, ke.as_ref()) {
+        *out = element_matrix_of(km);
+    }
+    let mut fa = [0.0; 12];
+    fa.copy_from_slice(fe.as_slice());
     Ok(ElementOut {
         energy: w,
-        fe,
-        ke,
+        fe: fa,
         stress: resp.stress,
         pressure,
         jacobian: j,
@@ -182,12 +267,44 @@ struct PartContext<'a> {
     w: Shared,
 }
 
-/// The element pass of one part (see `evaluate`).
+/// The element pass of one part (see `evaluate`), compiled for AVX2 when the CPU has it (the
+/// element kernels are written as 4-wide loops over the column node). Results are identical on
+/// both paths: no fused multiply-adds, no reassociation.
 fn assemble_part(model: &Model, cx: &PartContext<'_>, part: usize, elems: &[usize]) -> Option<Error> {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU supports AVX2 (checked just above).
+        return unsafe { assemble_part_avx2(model, cx, part, elems) };
+    }
+    assemble_part_body(model, cx, part, elems)
+}
+
+/// [`assemble_part_body`] compiled with AVX2.
+///
+/// # Safety
+/// Only call on a CPU with AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn assemble_part_avx2(model: &Model, cx: &PartContext<'_>, part: usize, elems: &[usize]) -> Option<Error> {
+    assemble_part_body(model, cx, part, elems)
+}
+
+#[inline(always)]
+fn assemble_part_body(model: &Model, cx: &PartContext<'_>, part: usize, elems: &[usize]) -> Option<Error> {
     let (lo, hi) = (model.part_nodes[part], model.part_nodes[part + 1]);
     let owned = |a: usize| a >= lo && a < hi;
+    let ptr = &model.pattern.ptr;
+    let mut km: ElementMatrix = [[[[0.0; 4]; 3]; 3]; 4];
     for &e in elems {
-        let el = match element(model, cx.u, e, cx.visc, cx.nodal, cx.tangent, cx.time) {
+        let el = match element(
+            model,
+            cx.u,
+            e,
+            cx.visc,
+            cx.nodal,
+            cx.tangent.then_some(&mut km),
+            cx.time,
+        ) {
             Ok(el) => el,
             Err(err) => return Some(err),
         };
@@ -203,23 +320,23 @@ fn assemble_part(model: &Model, cx: &PartContext<'_>, part: usize, elems: &[usiz
                     }
                 }
             }
-            if let Some(k) = el.ke {
+            if cx.tangent {
                 let base = &model.elem_base[e];
-                let ks = k.as_slice(); // column-major 12 x 12
                 for cn in 0..4 {
                     if !owned(t[cn]) {
                         continue;
                     }
                     // Column dof 3 t[cn] + jj of the global matrix holds the rows of
                     // node t[r] as three consecutive entries from base + 3 jj deg.
-                    let stride = 3 * model.pattern.deg(t[cn]);
-                    for jj in 0..3 {
-                        let src = &ks[12 * (3 * cn + jj)..12 * (3 * cn + jj) + 12];
-                        for r in 0..4 {
-                            let col = base[4 * r + cn] + jj * stride;
-                            cx.k.add(col, src[3 * r]);
-                            cx.k.add(col + 1, src[3 * r + 1]);
-                            cx.k.add(col + 2, src[3 * r + 2]);
+                    let stride = 3 * (ptr[t[cn] + 1] - ptr[t[cn]]);
+                    for r in 0..4 {
+                        let kr = &km[r];
+                        let b0 = base[4 * r + cn];
+                        for jj in 0..3 {
+                            let col = b0 + jj * stride;
+                            cx.k.add(col, kr[0][jj][cn]);
+                            cx.k.add(col + 1, kr[1][jj][cn]);
+                            cx.k.add(col + 2, kr[2][jj][cn]);
                         }
                     }
                 }
@@ -374,4 +491,126 @@ pub(crate) fn evaluate(
     }
     out.energy = energy;
     Ok(())
+}
+
+/// Reusable buffers for [`Model::assemble_into`]: repeated evaluations allocate nothing.
+#[derive(Debug, Clone, Default)]
+pub struct AssemblyWorkspace {
+    eval: Evaluation,
+}
+
+impl AssemblyWorkspace {
+    /// Energy of the last evaluation [J].
+    pub fn energy(&self) -> f64 {
+        self.eval.energy
+    }
+    /// Internal force of the last evaluation (3N) [N].
+    pub fn internal_force(&self) -> &[f64] {
+        &self.eval.f_int
+    }
+    /// Tangent values of the last evaluation on the model's pattern (the order of
+    /// [`crate::Assembled::stiffness`]), empty when the tangent was not requested [N/m].
+    pub fn stiffness_values(&self) -> &[f64] {
+        &self.eval.k
+    }
+}
+
+impl Model {
+    /// As [`Model::assemble`] (instantaneous elastic law, all dofs), but into reusable buffers:
+    /// the form to time assembly or to call it in a loop.
+    ///
+    /// # Errors
+    ///
+    /// [`Error::StateMismatch`] when `u` does not have 3N entries, [`Error::Inverted`] on an
+    /// element with J <= 0.
+    pub fn assemble_into(&self, u: &[f64], tangent: bool, ws: &mut AssemblyWorkspace) -> Result<()> {
+        if u.len() != self.n_dofs() {
+            return Err(Error::StateMismatch(format!(
+                "u has length {}, the model has {} dofs",
+                u.len(),
+                self.n_dofs()
+            )));
+        }
+        evaluate(self, u, None, tangent, 0.0, &mut ws.eval)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::Arc;
+
+    use super::*;
+    use crate::material::{CompressibleNeoHookean, Hyperelastic, ReducedPolynomial};
+    use crate::mesh::TetMesh;
+
+    /// A distorted 2 x 2 x 2 box (48 tets) under a large smooth displacement, and a history stress
+    /// per element.
+    fn setup(material: Arc<dyn Hyperelastic>, kind: ElementKind) -> (Model, Vec<f64>, Vec<Mat3>) {
+        let mesh = TetMesh::box_grid([2, 2, 2], [0.02, 0.015, 0.01]).unwrap();
+        let model = Model::builder(mesh, material)
+            .element(kind)
+            .fix(vec![0, 1, 2])
+            .build()
+            .unwrap();
+        let u: Vec<f64> = (0..model.n_dofs())
+            .map(|d| 1e-3 * ((d as f64 * 0.7).sin() + 0.5 * (d as f64 * 1.3).cos()))
+            .collect();
+        let s_hist = (0..model.mesh.n_tets())
+            .map(|e| {
+                let a = Mat3::from_fn(|i, j| 100.0 * ((e + 3 * i + 5 * j) as f64).sin());
+                a + a.transpose()
+            })
+            .collect();
+        (model, u, s_hist)
+    }
+
+    /// The spatial-form kernel (laws in I1, I3) and the Voigt-form kernel give the same energy,
+    /// force, tangent, stress and pressure, elastic and with a QLV history, for T4 and T4ANP.
+    #[test]
+    fn spatial_kernel_matches_voigt_kernel() {
+        let laws: [Arc<dyn Hyperelastic>; 2] = [
+            Arc::new(ReducedPolynomial::liver()),
+            Arc::new(CompressibleNeoHookean::new(1923.0, 2885.0).unwrap()),
+        ];
+        for law in laws {
+            for kind in [ElementKind::Tet4, ElementKind::Tet4Anp] {
+                let (model, u, s_hist) = setup(law.clone(), kind);
+                let nodal: Vec<VolumetricResponse> = (0..model.mesh.n_nodes())
+                    .map(|a| law.volumetric(1.0 + 0.01 * (a as f64).sin()))
+                    .collect();
+                for visc in [
+                    None,
+                    Some(Visc {
+                        gamma: 0.7,
+                        s_hist: &s_hist,
+                    }),
+                ] {
+                    for e in 0..model.mesh.n_tets() {
+                        let x = positions(&model, &u, e);
+                        let f = model.geometry[e].deformation_gradient(&x);
+                        let (mut k1, mut k2) = ([[[[0.0; 4]; 3]; 3]; 4], [[[[0.0; 4]; 3]; 3]; 4]);
+                        let a = element(&model, &u, e, visc, Some(&nodal), Some(&mut k1), 0.0).unwrap();
+                        let b = element_voigt(&model, e, &x, &f, f.determinant(), visc, Some(&nodal), Some(&mut k2))
+                            .unwrap();
+                        let close = |p: f64, q: f64, scale: f64| (p - q).abs() <= 1e-11 * scale;
+                        assert!(close(a.energy, b.energy, b.energy.abs().max(1e-12)));
+                        let fs = b.fe.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+                        assert!(
+                            a.fe.iter().zip(&b.fe).all(|(p, q)| close(*p, *q, fs)),
+                            "force, element {e}"
+                        );
+                        let k1f = k1.as_flattened().as_flattened().as_flattened();
+                        let k2f = k2.as_flattened().as_flattened().as_flattened();
+                        let ks = k2f.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+                        assert!(
+                            k1f.iter().zip(k2f).all(|(p, q)| close(*p, *q, ks)),
+                            "tangent, element {e}"
+                        );
+                        assert!((a.stress - b.stress).norm() <= 1e-11 * b.stress.norm());
+                        assert!(close(a.pressure, b.pressure, b.pressure.abs().max(1.0)));
+                    }
+                }
+            }
+        }
+    }
 }

@@ -43,7 +43,7 @@ impl Tet4Geometry {
     }
 
     /// F = sum_a x_a ⊗ dN_a/dX for current nodal positions x.
-    #[inline]
+    #[inline(always)]
     pub fn deformation_gradient(&self, x: &[[f64; 3]; 4]) -> Mat3 {
         let mut f = Mat3::zeros();
         for a in 0..4 {
@@ -139,5 +139,140 @@ impl Tet4Geometry {
             }
         }
         (force, Some(k))
+    }
+}
+
+/// A 12 x 12 element matrix laid out for 4-wide SIMD: `k[a][i][j][b]` = K(3a + i, 3b + j), the
+/// column node b innermost (the kernel computes all four column nodes of one entry at once).
+pub(crate) type ElementMatrix = [[[[f64; 4]; 3]; 3]; 4];
+
+/// A node-major 12 x 12 matrix in the [`ElementMatrix`] layout.
+pub(crate) fn element_matrix_of(k: &Mat12) -> ElementMatrix {
+    let mut out = [[[[0.0; 4]; 3]; 3]; 4];
+    for a in 0..4 {
+        for i in 0..3 {
+            for j in 0..3 {
+                for b in 0..4 {
+                    out[a][i][j][b] = k[(3 * a + i, 3 * b + j)];
+                }
+            }
+        }
+    }
+    out
+}
+
+/// Stress and tangent of a law written in I1 and I3 (plus a volumetric part and a history
+/// stress), in the scalars of the spatial form (per unit reference volume):
+///
+/// S = 2 psi1 I + tau C^-1 + S_h,
+/// D = c_uu I ⊗ I + c_uw (I ⊗ C^-1 + C^-1 ⊗ I) + c_ww C^-1 ⊗ C^-1 - 2 tau C^-1 ⊙ C^-1.
+///
+/// For Psi(I1, I3) scaled by gamma and a Kirchhoff pressure p = J U'(J) with q = J^2 U''(J):
+/// psi1 = gamma Psi_1, tau = 2 gamma Psi_3 I3 + p, c_uu = 4 gamma Psi_11, c_uw = 4 gamma Psi_13 I3,
+/// c_ww = 4 gamma (Psi_33 I3^2 + Psi_3 I3) + p + q (Holzapfel 2000, ch. 6, with
+/// d^2 I3 / dC^2 = I3 (C^-1 ⊗ C^-1 - C^-1 ⊙ C^-1) and the volumetric tangent of
+/// `material::invariants::volumetric_stress_tangent`).
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct SpatialResponse {
+    pub psi1: f64,
+    pub tau: f64,
+    pub c_uu: f64,
+    pub c_uw: f64,
+    pub c_ww: f64,
+}
+
+impl Tet4Geometry {
+    /// Internal force and (when `k` is given) the upper tangent blocks of a [`SpatialResponse`]
+    /// at deformation `f` with cofactor matrix `cof` (= J F^-T) and J = det F.
+    ///
+    /// With u_a = F dN_a and w_a = F^-T dN_a (so that B_a^T S_voigt(I) = u_a and
+    /// B_a^T S_voigt(C^-1) = w_a), the Voigt products B_a^T D B_b + (dN_a . S dN_b) I collapse to
+    ///
+    /// f_a = V0 (2 psi1 u_a + tau w_a + F S_h dN_a),
+    /// K_ab = V0 [u_a (c_uu u_b + c_uw w_b)^T + w_a (c_uw u_b + c_ww w_b)^T - tau w_b w_a^T
+    ///        + (2 psi1 dN_a . dN_b + dN_a . S_h dN_b) I],
+    ///
+    /// where the C^-1 ⊙ C^-1 part, 1/2 (w_b w_a^T + (w_a . w_b) I), cancels the C^-1 part of the
+    /// geometric term (the spatial form of Bonet & Wood 2008, ch. 9). No allocation.
+    #[inline(always)]
+    pub fn spatial_force_and_tangent(
+        &self,
+        f: &Mat3,
+        cof: &Mat3,
+        j: f64,
+        r: &SpatialResponse,
+        s_hist: Option<&Mat3>,
+        fe: &mut [f64; 12],
+        k: Option<&mut ElementMatrix>,
+    ) {
+        let v0 = self.vol0;
+        let g = &self.grad;
+        let inv_j = 1.0 / j;
+        let mut uu = [[0.0f64; 3]; 4];
+        let mut ww = [[0.0f64; 3]; 4];
+        for a in 0..4 {
+            for i in 0..3 {
+                uu[a][i] = f[(i, 0)] * g[a][0] + f[(i, 1)] * g[a][1] + f[(i, 2)] * g[a][2];
+                ww[a][i] = (cof[(i, 0)] * g[a][0] + cof[(i, 1)] * g[a][1] + cof[(i, 2)] * g[a][2]) * inv_j;
+            }
+        }
+        let two_psi1 = 2.0 * r.psi1;
+        // S_h dN_a (for the geometric term) and F S_h dN_a (for the force).
+        let mut sg = [[0.0f64; 3]; 4];
+        if let Some(sh) = s_hist {
+            let fsh = f * sh;
+            for a in 0..4 {
+                for i in 0..3 {
+                    sg[a][i] = sh[(i, 0)] * g[a][0] + sh[(i, 1)] * g[a][1] + sh[(i, 2)] * g[a][2];
+                    fe[3 * a + i] = v0
+                        * (two_psi1 * uu[a][i]
+                            + r.tau * ww[a][i]
+                            + fsh[(i, 0)] * g[a][0]
+                            + fsh[(i, 1)] * g[a][1]
+                            + fsh[(i, 2)] * g[a][2]);
+                }
+            }
+        } else {
+            for a in 0..4 {
+                for i in 0..3 {
+                    fe[3 * a + i] = v0 * (two_psi1 * uu[a][i] + r.tau * ww[a][i]);
+                }
+            }
+        }
+        let Some(k) = k else { return };
+        // Node vectors transposed (component-major, node innermost) so that the loops over the
+        // column node b below are 4-wide: ut[i][b] = u_b,i, pt[j][b] = V0 (c_uu u_b + c_uw w_b)_j,
+        // qt[j][b] = V0 (c_uw u_b + c_ww w_b)_j, tt[i][b] = V0 tau w_b,i,
+        // ht[m][b] = V0 (2 psi1 dN_b + S_h dN_b)_m.
+        let mut pt = [[0.0f64; 4]; 3];
+        let mut qt = [[0.0f64; 4]; 3];
+        let mut tt = [[0.0f64; 4]; 3];
+        let mut ht = [[0.0f64; 4]; 3];
+        for i in 0..3 {
+            for b in 0..4 {
+                pt[i][b] = v0 * (r.c_uu * uu[b][i] + r.c_uw * ww[b][i]);
+                qt[i][b] = v0 * (r.c_uw * uu[b][i] + r.c_ww * ww[b][i]);
+                tt[i][b] = v0 * r.tau * ww[b][i];
+                ht[i][b] = v0 * (two_psi1 * g[b][i] + sg[b][i]);
+            }
+        }
+        for a in 0..4 {
+            let mut diag = [0.0f64; 4];
+            for b in 0..4 {
+                diag[b] = g[a][0] * ht[0][b] + g[a][1] * ht[1][b] + g[a][2] * ht[2][b];
+            }
+            let ka = &mut k[a];
+            for i in 0..3 {
+                for jj in 0..3 {
+                    let row = &mut ka[i][jj];
+                    for b in 0..4 {
+                        row[b] = uu[a][i] * pt[jj][b] + ww[a][i] * qt[jj][b] - ww[a][jj] * tt[i][b];
+                    }
+                }
+                for b in 0..4 {
+                    ka[i][i][b] += diag[b];
+                }
+            }
+        }
     }
 }

@@ -61,6 +61,15 @@ pub trait Hyperelastic: Send + Sync + std::fmt::Debug {
     fn nearly_incompressible(&self) -> bool {
         self.bulk_modulus() > 50.0 * self.shear_modulus()
     }
+    /// For laws whose element part depends on C only through I1 = tr C and I3 = det C:
+    /// W_e = Psi(I1, I3) with its derivatives (`first` = [Psi_1, Psi_3], `second` the 2 x 2
+    /// Hessian in the same order). The element kernel then evaluates the tangent in its spatial
+    /// form, a few 3-vectors per node instead of 6 x 6 Voigt products (see `element::tet4`).
+    /// Must agree with [`Hyperelastic::element_part`]; `None` (the default) sends the law
+    /// through `element_part`.
+    fn energy_i1_i3(&self, _i1: f64, _i3: f64) -> Option<invariants::EnergyDerivatives<2>> {
+        None
+    }
     /// Full response W_e + U(J) at C (used by homogeneous tests and single-element evaluation).
     fn total(&self, c: &Mat3) -> ElasticResponse {
         let e = self.element_part(c);

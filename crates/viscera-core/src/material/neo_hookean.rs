@@ -1,6 +1,6 @@
 //! Compressible neo-Hookean law W = mu/2 (I1 - 3) - mu ln J + lambda/2 (ln J)^2.
 
-use super::invariants::{invariant_response, InvariantDerivatives};
+use super::invariants::{invariant_response, EnergyDerivatives, InvariantDerivatives};
 use super::{ElasticResponse, Hyperelastic, Mat3, VolumetricLaw, VolumetricResponse};
 use crate::error::{Error, Result};
 
@@ -99,6 +99,18 @@ impl Hyperelastic for CompressibleNeoHookean {
                 first: [half_mu, 0.0, -half_mu * r3],
                 second: [[0.0; 3], [0.0; 3], [0.0, 0.0, half_mu * r3 * r3]],
             }
+        })
+    }
+
+    /// Psi(I1, I3) as in `element_part`.
+    #[inline]
+    fn energy_i1_i3(&self, i1: f64, i3: f64) -> Option<EnergyDerivatives<2>> {
+        let half_mu = 0.5 * self.mu;
+        let r3 = i3.recip();
+        Some(EnergyDerivatives {
+            value: half_mu * (i1 - 3.0 - i3.ln()),
+            first: [half_mu, -half_mu * r3],
+            second: [[0.0, 0.0], [0.0, half_mu * r3 * r3]],
         })
     }
 

@@ -1,6 +1,6 @@
 //! Reduced polynomial (generalised Yeoh) law: Wbar = sum_{i=1..N} C_i0 (Ibar1 - 3)^i.
 
-use super::invariants::{isochoric_response, IsochoricDerivatives};
+use super::invariants::{isochoric_response, EnergyDerivatives, IsochoricDerivatives};
 use super::volumetric::check_kappa;
 use super::{ElasticResponse, Hyperelastic, Mat3, VolumetricLaw, VolumetricResponse};
 use crate::error::{Error, Result};
@@ -167,6 +167,25 @@ impl Hyperelastic for ReducedPolynomial {
                 first: [d1, 0.0],
                 second: [[d2, 0.0], [0.0, 0.0]],
             }
+        })
+    }
+
+    /// Psi(I1, I3) = Wbar(I3^-1/3 I1): the chain rule of [`super::invariants::isochoric_to_invariant`]
+    /// with no Ibar2 terms.
+    #[inline]
+    fn energy_i1_i3(&self, i1: f64, i3: f64) -> Option<EnergyDerivatives<2>> {
+        let s1 = i3.cbrt().recip(); // I3^-1/3
+        let ib1 = s1 * i1;
+        let r3 = i3.recip();
+        let (w, d1, d2) = self.wbar(ib1 - 3.0);
+        // dIbar1/dI1, dIbar1/dI3 and the second derivatives d^2Ibar1/dI1 dI3, d^2Ibar1/dI3^2.
+        let (a1, a3) = (s1, -ib1 * r3 / 3.0);
+        let (b13, b33) = (-s1 * r3 / 3.0, 4.0 * ib1 * r3 * r3 / 9.0);
+        let p13 = d2 * a1 * a3 + d1 * b13;
+        Some(EnergyDerivatives {
+            value: w,
+            first: [d1 * a1, d1 * a3],
+            second: [[d2 * a1 * a1, p13], [p13, d2 * a3 * a3 + d1 * b33]],
         })
     }
 

@@ -1,0 +1,120 @@
+"""Assembly rate: energy + internal force + tangent per second, per core, tet4 and T4ANP.
+
+Problem
+-------
+The liver-shaped mesh of :mod:`liver_mesh` (``liver_like_mesh()``: 4385 nodes, 21049 linear
+tetrahedra; ``--mesh phantom`` uses the default liver phantom, level 0, instead) with the liver
+law of the founding paper (reduced polynomial Yeoh-5, Nava et al. 2008, kappa = 1000 mu,
+Simo-Taylor volumetric energy), at a smooth displacement field of a few percent strain.
+
+Method
+------
+The Rust example ``crates/viscera-core/examples/assembly_rate.rs`` (built here with
+``cargo build --release``) builds the model on a rayon pool of 1 and of 2 threads and repeats the
+full evaluation (energy, internal force, tangent values on the model's sparsity pattern, the
+matrix zeroed each time) for ``--seconds`` of wall time each; it reports the median time per
+evaluation. Rates are tets per second; "per core" divides by the thread count; the parallel
+efficiency is rate(2 threads) / (2 rate(1 thread)). The machine's load average is recorded: on a
+shared machine the wall-clock numbers are indicative only (instruction counts under
+``valgrind --tool=callgrind`` of the same example are repeatable).
+
+Usage: ``python benchmarks/assembly_rate.py [--seconds 2] [--threads 1,2] [--mesh liver_like|phantom]
+[--out benchmarks/results/assembly_rate.json]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parent
+sys.path.insert(0, str(HERE))
+
+#: the example binary cargo builds
+EXAMPLE = REPO / "target" / "release" / "examples" / "assembly_rate"
+
+
+def write_mesh(path: Path, points: np.ndarray, tets: np.ndarray, fixed: np.ndarray) -> None:
+    """Writes the text mesh format of the Rust examples (counts, points [m], tets, fixed nodes)."""
+    with path.open("w") as f:
+        f.write(f"{len(points)} {len(tets)}\n")
+        np.savetxt(f, points, fmt="%.17g")
+        np.savetxt(f, tets, fmt="%d")
+        f.write(f"{len(fixed)}\n")
+        np.savetxt(f, np.asarray(fixed)[None, :], fmt="%d")
+
+
+def load_mesh(which: str) -> tuple[str, np.ndarray, np.ndarray, np.ndarray]:
+    """Name, points [m], tets and fixed nodes of the benchmark mesh."""
+    if which == "phantom":
+        from viscera.rom.problem import OrganProblem
+
+        p = OrganProblem.default_liver(0)
+        return "liver phantom level 0", np.asarray(p.mesh.points), np.asarray(p.mesh.tets), np.asarray(p.fixed)
+    from liver_mesh import fixed_region, liver_like_mesh
+
+    pts, tets = liver_like_mesh()
+    return "liver_like_mesh()", pts, tets, np.flatnonzero(fixed_region(pts))
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Builds and runs the example, prints the table and writes the JSON."""
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--seconds", type=float, default=2.0, help="wall time per configuration [s]")
+    ap.add_argument("--threads", default="1,2", help="thread counts [count, comma-separated]")
+    ap.add_argument("--mesh", choices=("liver_like", "phantom"), default="liver_like", help="benchmark mesh")
+    ap.add_argument("--out", type=Path, default=HERE / "results" / "assembly_rate.json", help="JSON output file")
+    args = ap.parse_args(argv)
+
+    subprocess.run(["cargo", "build", "--release", "-p", "viscera-core", "--example", "assembly_rate"],
+                   cwd=REPO, check=True)
+    name, pts, tets, fixed = load_mesh(args.mesh)
+    load_before = os.getloadavg()
+    with tempfile.TemporaryDirectory(prefix="viscera-assembly-rate-") as tmp:
+        mesh_file = Path(tmp) / "mesh.txt"
+        write_mesh(mesh_file, pts, tets, fixed)
+        out = subprocess.run([str(EXAMPLE), str(mesh_file), "--threads", args.threads,
+                              "--seconds", str(args.seconds)], capture_output=True, text=True, check=True)
+    load_after = os.getloadavg()
+    rows = [json.loads(line) for line in out.stdout.splitlines() if line.startswith("{")]
+    for r in rows:
+        one = next(x for x in rows if x["element"] == r["element"] and x["threads"] == 1)
+        r["parallel_efficiency"] = r["tets_per_s"] / (r["threads"] * one["tets_per_s"])
+        r.pop("seconds_per_evaluation", None)
+    tet4_1 = next(r for r in rows if r["element"] == "tet4" and r["threads"] == 1)
+    for r in rows:
+        r["time_vs_tet4_same_threads"] = r["median_s"] / next(
+            x["median_s"] for x in rows if x["element"] == "tet4" and x["threads"] == r["threads"])
+
+    print(f"assembly (energy + force + tangent), Yeoh-5 liver law, {name}: {len(pts)} nodes, "
+          f"{len(tets)} tets; load average {load_before[0]:.1f} before, {load_after[0]:.1f} after "
+          f"({os.cpu_count()} CPUs)")
+    print(f"{'element':<8} {'threads':>7} {'median ms':>10} {'M tets/s':>9} {'M tets/s/core':>14} "
+          f"{'par. eff.':>9} {'nnz':>9} {'vs tet4':>8}")
+    for r in rows:
+        print(f"{r['element']:<8} {r['threads']:>7} {1e3 * r['median_s']:>10.2f} {r['tets_per_s'] / 1e6:>9.2f} "
+              f"{r['tets_per_s_per_thread'] / 1e6:>14.2f} {r['parallel_efficiency']:>9.2f} {r['nnz']:>9} "
+              f"{r['time_vs_tet4_same_threads']:>7.2f}x")
+    print(f"tet4, 1 thread: {tet4_1['tets_per_s_per_thread'] / 1e6:.2f} M tets/s per core")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps({
+        "benchmark": "assembly_rate", "mesh": name, "n_nodes": len(pts), "n_tets": len(tets),
+        "material": "reduced polynomial Yeoh-5 (liver), Simo-Taylor U(J)", "seconds_per_configuration": args.seconds,
+        "loadavg_before": load_before, "loadavg_after": load_after, "nproc": os.cpu_count(),
+        "note": "wall-clock medians on a possibly shared machine; re-run on an idle one for the record",
+        "rows": rows,
+    }, indent=1) + "\n")
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
