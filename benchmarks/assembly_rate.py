@@ -13,7 +13,8 @@ The Rust example ``crates/viscera-core/examples/assembly_rate.rs`` (built here w
 ``cargo build --release``) builds the model on a rayon pool of 1 and of 2 threads and repeats the
 full evaluation (energy, internal force, tangent values on the model's sparsity pattern, the
 matrix zeroed each time) for ``--seconds`` of wall time each; it reports the median time per
-evaluation. Rates are tets per second; "per core" divides by the thread count; the parallel
+evaluation (the threads forced on with ``VISCERA_ASSEMBLY_PARALLEL=always``, so the 2-thread row
+measures the parallel pass even where the solver's tuner would pick one thread). Rates are tets per second; "per core" divides by the thread count; the parallel
 efficiency is rate(2 threads) / (2 rate(1 thread)). The machine's load average is recorded: on a
 shared machine the wall-clock numbers are indicative only (instruction counts under
 ``valgrind --tool=callgrind`` of the same example are repeatable).
@@ -74,6 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=HERE / "results" / "assembly_rate.json", help="JSON output file")
     args = ap.parse_args(argv)
 
+    env = dict(os.environ, VISCERA_ASSEMBLY_PARALLEL="always")
     subprocess.run(["cargo", "build", "--release", "-p", "viscera-core", "--example", "assembly_rate"],
                    cwd=REPO, check=True)
     name, pts, tets, fixed = load_mesh(args.mesh)
@@ -82,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
         mesh_file = Path(tmp) / "mesh.txt"
         write_mesh(mesh_file, pts, tets, fixed)
         out = subprocess.run([str(EXAMPLE), str(mesh_file), "--threads", args.threads,
-                              "--seconds", str(args.seconds)], capture_output=True, text=True, check=True)
+                              "--seconds", str(args.seconds)], capture_output=True, text=True, check=True, env=env)
     load_after = os.getloadavg()
     rows = [json.loads(line) for line in out.stdout.splitlines() if line.startswith("{")]
     for r in rows:

@@ -105,7 +105,8 @@ LAM = YOUNG * POISSON / ((1.0 + POISSON) * (1.0 - 2.0 * POISSON))
 REL_L2_LIMIT = 1e-6
 
 PEERS = ("skfem", "sfepy")
-PEER_LABEL = {"viscera": "viscera", "skfem": "scikit-fem", "sfepy": "SfePy"}
+PEER_LABEL = {"viscera": "viscera", "viscera_factor_each": "viscera, factor/it",
+              "skfem": "scikit-fem", "sfepy": "SfePy"}
 
 
 # --------------------------------------------------------------------------------------------
@@ -274,8 +275,10 @@ def viscera_solver_kwargs(args: argparse.Namespace, pb: Problem) -> dict[str, An
             "max_iterations": args.max_iter}
 
 
-def run_viscera(pb: Problem, args: argparse.Namespace) -> tuple[list[dict], np.ndarray]:
-    kw = viscera_solver_kwargs(args, pb)
+def run_viscera(pb: Problem, args: argparse.Namespace, reuse_factor: bool = True) -> tuple[list[dict], np.ndarray]:
+    """``--repeats`` solves from scratch; ``reuse_factor=False`` is the like-for-like mode (an f64
+    Cholesky factorisation of every tangent, as the peers' direct solves)."""
+    kw = dict(viscera_solver_kwargs(args, pb), reuse_factor=reuse_factor)
     runs: list[dict[str, Any]] = []
     u_first = u = None
     for i in range(args.repeats):
@@ -295,6 +298,8 @@ def run_viscera(pb: Problem, args: argparse.Namespace) -> tuple[list[dict], np.n
             "assembly": tim["assembly"], "factorisation": tim["factorisation"],
             "linear_solve": tim["solve"], "factor_solve": tim["factorisation"] + tim["solve"],
             "factorisations": tim["factorisations"], "lu_fallbacks": tim["lu_fallbacks"],
+            "assembly_passes": tim["assembly_passes"],
+            "assembly_parallel_passes": tim["assembly_parallel_passes"],
             "iterations": iters,
             "residuals": [[float(r) / pb.f_ref for r in s["residuals"]] for s in steps],
             "max_u_mm": 1e3 * float(np.linalg.norm(u, axis=1).max()),
@@ -304,10 +309,11 @@ def run_viscera(pb: Problem, args: argparse.Namespace) -> tuple[list[dict], np.n
             u_first = u.copy()
         rec["max_diff_to_run0_mm"] = 1e3 * float(np.linalg.norm(u - u_first, axis=1).max())
         runs.append(rec)
-        log(f"  viscera run {i + 1}/{args.repeats}: build {rec['build']:.3f} s, "
+        log(f"  viscera{'' if reuse_factor else ' (factor per iteration)'} run {i + 1}/{args.repeats}: build {rec['build']:.3f} s, "
             f"solve {rec['solve']:.3f} s (assembly {rec['assembly']:.2f}, factorisation "
             f"{rec['factorisation']:.2f}, solve {rec['linear_solve']:.2f}; "
-            f"{tim['factorisations']} factorisations), its/step {_its(iters)}, "
+            f"{tim['factorisations']} factorisations; element passes on several threads: "
+            f"{tim['assembly_parallel_passes']}/{tim['assembly_passes']}), its/step {_its(iters)}, "
             f"max |u| {rec['max_u_mm']:.3f} mm")
     assert u is not None
     return runs, u
@@ -541,10 +547,24 @@ def main(argv: list[str] | None = None) -> int:
         "median": summarise(v_runs, ["build", "solve", "total", "assembly", "factorisation",
                                      "linear_solve", "factor_solve"]),
         "solver_kwargs": kw, "element": "tet4",
-        "linear_solver": "faer sparse Cholesky (symbolic factorisation reused)",
+        "linear_solver": "faer sparse Cholesky (symbolic analysis reused); an earlier f32 factor reused as "
+                         "preconditioner of CG while that converges fast, else a new f32 factor refined by CG",
         "formulation": "total Lagrangian",
     }
     status["viscera"] = "ok"
+
+    log(f"viscera, like-for-like (a double-precision factorisation per Newton iteration, no factor "
+        f"reuse): {args.repeats} runs")
+    l_runs, fields["viscera_factor_each"] = run_viscera(pb, args, reuse_factor=False)
+    results["viscera_factor_each"] = {
+        "runs": l_runs,
+        "median": summarise(l_runs, ["build", "solve", "total", "assembly", "factorisation",
+                                     "linear_solve", "factor_solve"]),
+        "solver_kwargs": dict(kw, reuse_factor=False), "element": "tet4",
+        "linear_solver": "faer sparse Cholesky in f64, factorised at every Newton iteration",
+        "formulation": "total Lagrangian",
+    }
+    status["viscera_factor_each"] = "ok"
 
     exit_code = 0
     for name in peers:
@@ -590,7 +610,7 @@ def main(argv: list[str] | None = None) -> int:
     header = ["solver", "runs", "total s", "build/setup s", "assembly s", "factor+solve s",
               "Newton its/step", "max |u| mm", "peer/viscera"]
     rows = []
-    for name in ["viscera", *peers]:
+    for name in ["viscera", "viscera_factor_each", *peers]:
         label = PEER_LABEL[name]
         if status.get(name) != "ok":
             rows.append([f"{label}: {status.get(name, 'not run')}"] + [""] * (len(header) - 1))
@@ -599,13 +619,15 @@ def main(argv: list[str] | None = None) -> int:
         last = r["runs"][-1]
         rows.append([
             label, str(len(r["runs"])), f"{m['total']:.3f}",
-            f"{m['build' if name == 'viscera' else 'setup']:.3f}",
+            f"{m['build' if name.startswith('viscera') else 'setup']:.3f}",
             f"{m['assembly']:.3f}",
             f"{m['factor_solve']:.3f}",
             _its(last["iterations"]),
             f"{last['max_u_mm']:.3f}",
             "1" if name == "viscera" else f"{m['total'] / t_v:.1f}x",
         ])
+        if name == "viscera_factor_each":
+            rows[-1][-1] = f"{m['total'] / t_v:.2f}x"
     table = fmt_table(rows, header)
     log("")
     log(f"Liver sag under gravity: {prob['n_nodes']} nodes, {prob['n_tets']} tets, tet4, "
@@ -616,6 +638,18 @@ def main(argv: list[str] | None = None) -> int:
     log(f"viscera split (median): factorisation {m['factorisation']:.3f} s, linear solve "
         f"{m['linear_solve']:.3f} s, model build {m['build']:.3f} s; run-to-run max |du| "
         f"{max(r['max_diff_to_run0_mm'] for r in v_runs):.2e} mm")
+    m2 = results["viscera_factor_each"]["median"]
+    log("Linear algebra differs: the peers factorise (SuperLU) at every Newton iteration; viscera reuses "
+        "an earlier single-precision Cholesky factor as the preconditioner of conjugate gradients while "
+        "that converges fast (each solve still to |r| <= 1e-10 |b|).")
+    like = ", ".join(f"{PEER_LABEL[n]} {results[n]['median']['total'] / m2['total']:.1f}x"
+                     for n in peers if status.get(n) == "ok")
+    log(f"Like-for-like (viscera factorising in f64 at every iteration): {m2['total']:.3f} s"
+        + (f"; peers/that: {like}" if like else ""))
+    par = [(r["assembly_parallel_passes"], r["assembly_passes"]) for r in v_runs]
+    log(f"threads: rayon {os.environ.get('RAYON_NUM_THREADS', 'default')} of {os.cpu_count()} CPUs; element "
+        f"passes run on several threads (chosen by measurement, the rest on one): "
+        + ", ".join(f"{a}/{b}" for a, b in par))
     log(f"load average before {tuple(machine['loadavg_before'])}, after "
         f"{tuple(machine['loadavg_after'])}; {machine['nproc']} CPUs")
     log("")

@@ -18,8 +18,11 @@ the cluster's address; the time is the wall time of ``train``. Reported: the med
 (engine threads: rayon's default, all cores) is given for reference. The machine's load average is
 recorded: other jobs on a shared machine lower the speed-up.
 
-Usage: ``python benchmarks/train_scaling.py [--level -1] [--cases 8] [--repeats 3]``; prints a table and
-writes ``benchmarks/results/train_scaling.json``.
+Reported per row: the median wall time, full nonlinear solves per minute (a case is one complete solve
+of the organ over its load increments) and, for the Dask rows, the efficiency speed-up / workers.
+
+Usage: ``python benchmarks/train_scaling.py [--level 0] [--cases 8] [--repeats 3] [--out FILE]``; prints a
+table and writes ``benchmarks/results/train_scaling.json`` (or ``--out``).
 """
 
 from __future__ import annotations
@@ -78,11 +81,12 @@ def main() -> None:
     from distributed import Client, LocalCluster
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--level", type=int, default=-1, help="phantom level [dimensionless] (default -1)")
+    ap.add_argument("--level", type=int, default=0, help="phantom level [dimensionless] (default 0, the default liver)")
     ap.add_argument("--cases", type=int, default=8, help="load cases per run [count] (default 8)")
     ap.add_argument("--increments", type=int, default=3, help="load increments per case [count] (default 3)")
     ap.add_argument("--repeats", type=int, default=3, help="timed repeats per worker count [count] (default 3)")
     ap.add_argument("--workers", default="1,2", help="worker counts to compare [count, comma-separated] (default 1,2)")
+    ap.add_argument("--out", type=Path, default=RESULTS, help=f"JSON output file (default {RESULTS})")
     args = ap.parse_args()
 
     problem, name, magnitude = build_problem(args.level)
@@ -107,17 +111,22 @@ def main() -> None:
     base = next(r["median_s"] for r in rows if r["run"].startswith("dask") and r["workers"] == counts[0])
     for r in rows:
         r["speedup_vs_1_worker"] = base / r["median_s"]
+        # A case is one full nonlinear solve of the organ (all its load increments).
+        r["solves_per_minute"] = 60.0 * args.cases / r["median_s"]
+        r["dask_efficiency"] = r["speedup_vs_1_worker"] / r["workers"]
 
     print(f"training {args.cases} cases x {args.increments} increments, {name} "
           f"({problem.mesh.n_nodes} nodes, {problem.mesh.n_tets} tets); {os.cpu_count()} cores; "
           f"load average {load_before[0]:.1f} before, {load_after[0]:.1f} after")
-    print(f"{'run':<22} {'median [s]':>11} {'per case [s]':>13} {'speed-up':>9}   repeats [s]")
+    print(f"{'run':<22} {'median [s]':>11} {'per case [s]':>13} {'solves/min':>11} {'speed-up':>9} "
+          f"{'efficiency':>10}   repeats [s]")
     for r in rows:
         print(f"{r['run']:<22} {r['median_s']:>11.2f} {r['median_s'] / args.cases:>13.3f} "
-              f"{r['speedup_vs_1_worker']:>9.2f}   " + ", ".join(f"{s:.2f}" for s in r["seconds"]))
+              f"{r['solves_per_minute']:>11.1f} {r['speedup_vs_1_worker']:>9.2f} {r['dask_efficiency']:>10.2f}   "
+              + ", ".join(f"{s:.2f}" for s in r["seconds"]))
 
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps({
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps({
         "benchmark": "train_scaling",
         "problem": name, "n_nodes": problem.mesh.n_nodes, "n_tets": problem.mesh.n_tets,
         "element": problem.element, "cases": args.cases, "increments": args.increments,
@@ -127,7 +136,7 @@ def main() -> None:
         "viscera_version": vc.__version__,
         "rows": rows,
     }, indent=2) + "\n")
-    print(f"wrote {RESULTS}")
+    print(f"wrote {args.out}")
 
 
 if __name__ == "__main__":

@@ -289,6 +289,7 @@ class Solver:
         max_iterations: int = 25,
         line_search: bool = True,
         max_cutbacks: int = 10,
+        reuse_factor: bool = True,
     ) -> Solver: ...
     def static(self, model: Model, state: State, n_steps: int = 10, limit: _Limit = "instantaneous") -> list[_StaticStep]: ...
     def quasi_static(

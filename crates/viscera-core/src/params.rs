@@ -18,6 +18,11 @@ pub struct NewtonParams {
     pub line_search: bool,
     /// How many times a failing step is halved before giving up. Default 10, range >= 0.
     pub max_cutbacks: usize,
+    /// Reuse a Cholesky factor of an earlier tangent as the preconditioner of conjugate gradients
+    /// while that converges fast, and factorise in single precision with refinement (see
+    /// `solver::linear`). False: a double-precision factorisation of every tangent, as a plain
+    /// direct solver does (the same answers; for like-for-like timings). Default true.
+    pub reuse_factor: bool,
 }
 
 impl Default for NewtonParams {
@@ -28,6 +33,7 @@ impl Default for NewtonParams {
             atol: 0.0,
             line_search: true,
             max_cutbacks: 10,
+            reuse_factor: true,
         }
     }
 }

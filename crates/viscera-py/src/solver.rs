@@ -26,6 +26,10 @@ use crate::model::{PyModel, PyState};
 ///     Projection line search (default True).
 /// max_cutbacks : int
 ///     Consecutive halvings of a failing step before giving up (default 10).
+/// reuse_factor : bool
+///     Solve with a Cholesky factor of an earlier tangent as conjugate-gradient preconditioner
+///     when it converges fast (default True); False factorises every tangent in double
+///     precision, as a plain direct solver does (same answers, for like-for-like timings).
 #[pyclass(module = "viscera._core", name = "Solver")]
 pub struct PySolver {
     inner: Solver,
@@ -139,8 +143,15 @@ impl PySolver {
 #[pymethods]
 impl PySolver {
     #[new]
-    #[pyo3(signature = (*, rtol=1e-9, atol=0.0, max_iterations=25, line_search=true, max_cutbacks=10))]
-    fn new(rtol: f64, atol: f64, max_iterations: i64, line_search: bool, max_cutbacks: i64) -> PyResult<Self> {
+    #[pyo3(signature = (*, rtol=1e-9, atol=0.0, max_iterations=25, line_search=true, max_cutbacks=10, reuse_factor=true))]
+    fn new(
+        rtol: f64,
+        atol: f64,
+        max_iterations: i64,
+        line_search: bool,
+        max_cutbacks: i64,
+        reuse_factor: bool,
+    ) -> PyResult<Self> {
         let count = |v: i64, what: &str| {
             usize::try_from(v).map_err(|_| PyValueError::new_err(format!("{what} = {v} must be a non-negative count")))
         };
@@ -154,6 +165,7 @@ impl PySolver {
             atol,
             line_search,
             max_cutbacks,
+            reuse_factor,
         };
         params.validate().map_err(to_pyerr)?;
         Ok(Self {
@@ -283,6 +295,8 @@ impl PySolver {
         d.set_item("factorisations", t.factorisations)?;
         d.set_item("lblt_fallbacks", t.lblt_fallbacks)?;
         d.set_item("lu_fallbacks", t.lu_fallbacks)?;
+        d.set_item("assembly_passes", t.assembly_passes)?;
+        d.set_item("assembly_parallel_passes", t.assembly_parallel_passes)?;
         Ok(d)
     }
 

@@ -5,6 +5,9 @@
 //! 2. element pass     u, history => element energy, force, 12 x 12 tangent, scattered by node part
 //! 3. node-patch pass  J_a => U''(J_a)/V_a g_a g_a^T on each node patch         (T4ANP only)
 
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::time::Instant;
+
 use rayon::prelude::*;
 
 use crate::element::tet4::{element_matrix_of, ElementMatrix, Mat12, SpatialResponse, Vec12};
@@ -42,6 +45,82 @@ pub(crate) struct Evaluation {
     /// Energy of each element (summed in element order, so the total does not depend on the
     /// number of threads).
     pub elem_energy: Vec<f64>,
+    /// Whether the element pass ran on several threads (see `PassTuner`).
+    pub parallel: bool,
+}
+
+/// Chooses, by measurement, whether the element pass runs its parts on rayon's threads or one
+/// after another on the calling thread. On a machine whose cores are busy with other work a
+/// static split over threads waits for the slowest (descheduled) thread and idle rayon workers
+/// spin against the caller's sequential factorisation, so two threads can be slower than one.
+/// The tuner keeps a moving average of the time per element of each mode, uses the faster, and
+/// re-measures the other every [`PassTuner::PROBE_EVERY`] passes, so it follows the load.
+/// Results do not depend on the choice (each matrix entry and force row is written by one part,
+/// in element order, whichever thread runs it). `RAYON_NUM_THREADS=1` means sequential;
+/// `VISCERA_ASSEMBLY_PARALLEL=always` or `never` overrides the measurement (for benchmarks).
+pub(crate) struct PassTuner {
+    /// Moving averages [s per element] as f64 bits, parallel then sequential; 0: not measured.
+    cost: [AtomicU64; 2],
+    passes: AtomicUsize,
+}
+
+/// The process-wide tuner (the load it measures is the machine's).
+pub(crate) static TUNER: PassTuner = PassTuner {
+    cost: [AtomicU64::new(0), AtomicU64::new(0)],
+    passes: AtomicUsize::new(0),
+};
+
+impl PassTuner {
+    /// Every this many passes the slower mode is measured again.
+    const PROBE_EVERY: usize = 16;
+    /// Weight of the newest measurement in the moving average.
+    const WEIGHT: f64 = 0.3;
+
+    /// Whether the next pass over `n_parts` parts should run in parallel.
+    pub(crate) fn parallel(&self, n_parts: usize) -> bool {
+        if n_parts < 2 || rayon::current_num_threads() < 2 {
+            return false;
+        }
+        static FORCED: std::sync::OnceLock<Option<bool>> = std::sync::OnceLock::new();
+        let forced = FORCED.get_or_init(|| match std::env::var("VISCERA_ASSEMBLY_PARALLEL").as_deref() {
+            Ok("always") => Some(true),
+            Ok("never") => Some(false),
+            _ => None,
+        });
+        if let Some(f) = forced {
+            return *f;
+        }
+        let k = self.passes.fetch_add(1, Ordering::Relaxed);
+        let par = f64::from_bits(self.cost[0].load(Ordering::Relaxed));
+        let seq = f64::from_bits(self.cost[1].load(Ordering::Relaxed));
+        if par == 0.0 {
+            return true;
+        }
+        if seq == 0.0 {
+            return false;
+        }
+        let faster_par = par <= seq;
+        if k % Self::PROBE_EVERY == Self::PROBE_EVERY - 1 {
+            !faster_par
+        } else {
+            faster_par
+        }
+    }
+
+    /// Records the measured time per element of a pass.
+    pub(crate) fn record(&self, parallel: bool, n_parts: usize, seconds_per_element: f64) {
+        if n_parts < 2 || !(seconds_per_element > 0.0) {
+            return;
+        }
+        let slot = &self.cost[usize::from(!parallel)];
+        let old = f64::from_bits(slot.load(Ordering::Relaxed));
+        let new = if old == 0.0 {
+            seconds_per_element
+        } else {
+            old + Self::WEIGHT * (seconds_per_element - old)
+        };
+        slot.store(new.to_bits(), Ordering::Relaxed);
+    }
 }
 
 /// Raw pointer that may cross threads: the node-range partition (or, for the T4ANP patch pass,
@@ -431,18 +510,30 @@ pub(crate) fn evaluate(
         j: j_ptr,
         w: w_ptr,
     };
-    let first_error: Option<Error> = parts
-        .par_iter()
-        .enumerate()
-        .map(|(part, elems)| -> Option<Error> { assemble_part(model, &cx, part, elems) })
-        .reduce(
-            || None,
-            |a, b| match (a, b) {
-                // Report the lowest-numbered failing element, as a sequential loop would.
-                (Some(x), Some(y)) => Some(if error_element(&x) <= error_element(&y) { x } else { y }),
-                (x, y) => x.or(y),
-            },
-        );
+    // Run the parts on rayon's threads or one after another here, whichever measured faster
+    // (see `PassTuner`); both give identical results, since each entry is written by one part.
+    let parallel = TUNER.parallel(parts.len());
+    let t_pass = Instant::now();
+    let reduce_err = |a: Option<Error>, b: Option<Error>| match (a, b) {
+        // Report the lowest-numbered failing element, as a sequential loop would.
+        (Some(x), Some(y)) => Some(if error_element(&x) <= error_element(&y) { x } else { y }),
+        (x, y) => x.or(y),
+    };
+    let first_error: Option<Error> = if parallel {
+        parts
+            .par_iter()
+            .enumerate()
+            .map(|(part, elems)| -> Option<Error> { assemble_part(model, &cx, part, elems) })
+            .reduce(|| None, reduce_err)
+    } else {
+        parts
+            .iter()
+            .enumerate()
+            .map(|(part, elems)| assemble_part(model, &cx, part, elems))
+            .fold(None, reduce_err)
+    };
+    TUNER.record(parallel, parts.len(), t_pass.elapsed().as_secs_f64() / ne.max(1) as f64);
+    out.parallel = parallel;
     if let Some(err) = first_error {
         return Err(err);
     }

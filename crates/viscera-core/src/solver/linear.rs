@@ -54,6 +54,11 @@ pub struct Timings {
     pub lblt_fallbacks: usize,
     /// How many solves fell back to LU (indefinite tangent that LBL^T could not solve).
     pub lu_fallbacks: usize,
+    /// Element passes (assemblies) run.
+    pub assembly_passes: usize,
+    /// How many of them ran on several threads (the rest ran on the calling thread, which
+    /// measured faster at the time: see the assembly's thread tuner).
+    pub assembly_parallel_passes: usize,
 }
 
 /// Relative residual |b - K x| / |b| every solve reaches. Far below what Newton needs (its
@@ -123,6 +128,8 @@ pub(crate) struct LinearSolver {
     /// Smallest drift at which reusing a factor failed; from half of it on, refactorise straight
     /// away (saves the CG iterations of a doomed attempt). Zero: not known yet.
     fail_drift: f64,
+    /// False: factorise every matrix in f64 and never reuse a factor (`NewtonParams::reuse_factor`).
+    pub(crate) factor_every_solve: bool,
     pub timings: Timings,
 }
 
@@ -336,7 +343,7 @@ impl LinearSolver {
         let tol = (REL_TOL * b_norm).max(abs_tol.min(SINGULAR_TOL * b_norm));
 
         // 1. A factor of an earlier matrix as preconditioner, unless it is known to be too stale.
-        let hopeless = self.fail_drift > 0.0 && self.drift >= 0.5 * self.fail_drift;
+        let hopeless = self.factor_every_solve || (self.fail_drift > 0.0 && self.drift >= 0.5 * self.fail_drift);
         let debug = std::env::var_os("VISCERA_DEBUG").is_some();
         if self.factor.is_some() && !hopeless {
             let t = Instant::now();
@@ -366,7 +373,11 @@ impl LinearSolver {
         }
 
         // 2. Factorise K (f32, else f64) and refine.
-        let mut precision = if self.f64_only { Precision::F64 } else { Precision::F32 };
+        let mut precision = if self.f64_only || self.factor_every_solve {
+            Precision::F64
+        } else {
+            Precision::F32
+        };
         loop {
             let t = Instant::now();
             let ok = self.factorise(precision, sym);

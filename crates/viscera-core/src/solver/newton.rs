@@ -177,6 +177,8 @@ impl Solver {
             let t_asm = Instant::now();
             evaluate(model, u, visc, true, target.t, &mut self.eval)?;
             self.lin.timings.assembly += t_asm.elapsed().as_secs_f64();
+            self.lin.timings.assembly_passes += 1;
+            self.lin.timings.assembly_parallel_passes += usize::from(self.eval.parallel);
             if cacheable {
                 self.eval_u = Some(u.clone());
             }
@@ -277,6 +279,7 @@ impl Solver {
                 }
             }
             // Linear residuals below 1% of Newton's tolerance leave its convergence unchanged.
+            self.lin.factor_every_solve = !self.params.reuse_factor;
             self.lin.solve_to(fp, k_ref, &mut rhs, 1e-2 * tol)?;
             info.iterations += 1;
             let r0_dot: f64 = fp.free.iter().zip(&rhs).map(|(&d, x)| r[d] * x).sum();
@@ -301,6 +304,8 @@ impl Solver {
                 let t_asm = Instant::now();
                 let ok = evaluate(model, &trial_u, visc, true, target.t, &mut self.trial);
                 self.lin.timings.assembly += t_asm.elapsed().as_secs_f64();
+                self.lin.timings.assembly_passes += 1;
+                self.lin.timings.assembly_parallel_passes += usize::from(self.trial.parallel);
                 match ok {
                     Err(Error::Inverted { .. }) if halvings < 8 && !(first && has_du_c) => {
                         s *= 0.5;
