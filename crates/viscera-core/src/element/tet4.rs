@@ -195,6 +195,7 @@ impl Tet4Geometry {
     /// where the C^-1 ⊙ C^-1 part, 1/2 (w_b w_a^T + (w_a . w_b) I), cancels the C^-1 part of the
     /// geometric term (the spatial form of Bonet & Wood 2008, ch. 9). No allocation.
     #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
     pub fn spatial_force_and_tangent(
         &self,
         f: &Mat3,
