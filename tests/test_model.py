@@ -372,14 +372,30 @@ def test_long_term_strain_energy_is_half_the_external_work(uniaxial):
 
 def test_solver_timings_accumulate_and_reset(viscous_bar):
     s = vc.Solver()
-    assert s.timings == {"assembly": 0.0, "factorisation": 0.0, "solve": 0.0, "factorisations": 0, "lblt_fallbacks": 0, "lu_fallbacks": 0}
+    assert s.timings == {"assembly": 0.0, "factorisation": 0.0, "solve": 0.0, "factorisations": 0, "lblt_fallbacks": 0,
+                         "lu_fallbacks": 0, "assembly_passes": 0, "assembly_parallel_passes": 0}
     steps = s.static(viscous_bar, viscous_bar.new_state(), n_steps=2)
     t = s.timings
     assert 1 <= t["factorisations"] <= sum(step["iterations"] for step in steps)
+    # One element pass per Newton iteration (line search may add some), some on several threads or none.
+    assert t["assembly_passes"] >= sum(step["iterations"] for step in steps)
+    assert 0 <= t["assembly_parallel_passes"] <= t["assembly_passes"]
     assert t["assembly"] > 0 and t["factorisation"] > 0 and t["solve"] > 0
     assert 0 <= t["lu_fallbacks"] + t["lblt_fallbacks"] <= t["factorisations"]
     s.reset_timings()
     assert s.timings["factorisations"] == 0 and s.timings["assembly"] == 0.0
+
+
+def test_factor_per_iteration_gives_the_same_answer(viscous_bar):
+    """reuse_factor=False factorises every tangent; the Newton iterates are those of the default."""
+    a, b = vc.Solver(), vc.Solver(reuse_factor=False)
+    sa, sb = viscous_bar.new_state(), viscous_bar.new_state()
+    steps_a = a.static(viscous_bar, sa, n_steps=2)
+    steps_b = b.static(viscous_bar, sb, n_steps=2)
+    assert [s["iterations"] for s in steps_a] == [s["iterations"] for s in steps_b]
+    assert b.timings["factorisations"] == sum(s["iterations"] for s in steps_b)
+    ua, ub = np.asarray(sa.displacement), np.asarray(sb.displacement)
+    assert np.abs(ua - ub).max() <= 1e-9 * np.abs(ua).max()
 
 
 def test_solver_reused_on_a_model_with_other_supports(bar):
