@@ -310,6 +310,15 @@ def _train_task(item: tuple[str, str, int]) -> dict[str, Any] | Failure:
     """Dask task: solve case ``item[2]`` of the store at ``item[0]`` and write it there."""
     path, store_uuid, index = item
     store = _worker_store(path, store_uuid)
+    if store.meta.get("design_kind") == "probe":  # a whole-surface probe design (viscera.rom.probe_design)
+        from viscera.rom.probe_design import write_probe_case
+
+        try:
+            return write_probe_case(store, index)
+        except CASE_FAILURES as e:
+            reason = _reason(e)
+            store.mark_failed(index, reason)
+            return Failure(reason)
     try:
         out = solve_case(store.problem, store.cases[index], n_increments=store.n_increments, tangents=store.tangents)
     except CASE_FAILURES as e:
