@@ -31,8 +31,22 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="[fraction of length] share of the organ's length fixed at each end of its long axis "
                         "(default: %(default)s)")
     g = p.add_argument_group("design")
-    g.add_argument("--cases", type=int, default=64, metavar="N",
-                   help="[count] number of load cases; a power of two balances the Sobol design best "
+    g.add_argument("--design", choices=("loads", "probe"), default="loads",
+                   help="[-] 'loads': nodal forces in a cone about the inward normal (the paper's design); 'probe': "
+                        "a 6 mm sphere pushed normal to the surface, depth- or force-controlled and sometimes held, "
+                        "at farthest-point positions over the whole free surface away from the fixed ends, solved "
+                        "with the full viscoelastic model (default: %(default)s)")
+    g.add_argument("--cases", type=int, default=None, metavar="N",
+                   help="[count] number of load cases (loads: default 64, a power of two balances the Sobol design "
+                        "best; probe: training positions, default 96)")
+    g.add_argument("--select-cases", type=int, default=8, metavar="N",
+                   help="[count] probe design only: selection positions after the training ones (default: %(default)s)")
+    g.add_argument("--max-depth", type=float, default=12.0, metavar="MM",
+                   help="[mm] probe design only: deepest push (depth targets in [max/2, max]) (default: %(default)s)")
+    g.add_argument("--max-force", type=float, default=1.2, metavar="N",
+                   help="[N] probe design only: largest push force (targets in [max/2, max]) (default: %(default)s)")
+    g.add_argument("--hold", type=float, default=20.0, metavar="S",
+                   help="[s] probe design only: hold duration of the held cases (a quarter of them) "
                         "(default: %(default)s)")
     g.add_argument("--increments", type=int, default=5, metavar="N",
                    help="[count] equal load increments per case; cut-backs may add more (default: %(default)s)")
@@ -66,6 +80,10 @@ def run(args: argparse.Namespace) -> int:
     """Runs `viscera train`; returns 0 when every case is complete or recorded as failed."""
     from viscera.cli import CliError
 
+    if args.design == "probe":
+        return _run_probe(args)
+    if args.cases is None:
+        args.cases = 64
     if args.cases < 1:
         raise CliError(f"--cases {args.cases}: need at least one case")
     if args.increments < 1:
@@ -109,6 +127,55 @@ def run(args: argparse.Namespace) -> int:
     print(f"viscera train: {summary.done} cases solved, {len(summary.failed)} failed in {summary.seconds:.1f} s "
           f"({summary.scheduler}, {summary.n_workers} workers); store: {n_done}/{len(cases)} complete, "
           f"{len(recorded)} failed (excluded from the snapshots)", file=sys.stderr)
+    if crashed:
+        raise CliError(f"{len(crashed)} cases stopped with an error (not a solver failure), e.g. case "
+                       f"{next(iter(crashed))}: {next(iter(crashed.values()))}",
+                       hint="rerun the same command to retry them; --debug shows tracebacks")
+    return 0
+
+
+def _run_probe(args: argparse.Namespace) -> int:
+    """`viscera train --design probe`: the whole-surface probe design (viscera.rom.probe_design)."""
+    import viscera as vc
+    from viscera.cli import CliError
+    from viscera.rom import probe_design as pd
+    from viscera.rom.problem import OrganProblem
+    from viscera.rom.store import StoreMismatchError
+    from viscera.rom.train import train
+
+    n_train = 96 if args.cases is None else args.cases
+    if args.workers is not None and args.scheduler is not None:
+        raise CliError("--workers sizes the local cluster and cannot be combined with --scheduler",
+                       hint="size an existing cluster when starting its workers")
+    try:
+        design = pd.ProbeDesign(n_train=n_train, n_select=args.select_cases, max_depth_m=args.max_depth * 1e-3,
+                                max_force_n=args.max_force, hold_s=args.hold, seed=args.seed)
+    except vc.ParameterError as e:
+        raise CliError(str(e), hint="--cases >= 1, --select-cases >= 0, --max-depth (mm) and --max-force (N) "
+                                    "positive, --hold (s) >= 0") from None
+    print(f"viscera train: liver phantom level {args.level} ...", file=sys.stderr, flush=True)
+    problem = OrganProblem.default_liver(args.level, args.end_fraction, args.material)
+    meta = {"level": args.level, "end_fraction": args.end_fraction, "material": args.material}
+    try:
+        store = pd.probe_store(args.store, problem, design, meta=meta)
+    except StoreMismatchError as e:
+        raise CliError(str(e), hint=f"pass a new --store path, or the options the store {args.store} was made with "
+                                    f"(`viscera info {args.store}` shows them)") from None
+    cases = pd.store_cases(store)
+    n_done, n_failed = len(store.completed()), len(store.failed())
+    held = sum(c.hold_s > 0 for c in cases)
+    print(f"viscera train: {problem!r}; probe design: {n_train} training + {args.select_cases} selection positions "
+          f"({sum(c.control == 'depth' for c in cases)} depth-, {sum(c.control == 'force' for c in cases)} "
+          f"force-controlled, {held} held {args.hold:g} s) -> {store.path} ({n_done} complete, {n_failed} failed, "
+          f"{len(cases) - n_done - n_failed} to do)", file=sys.stderr)
+    summary = train(store, scheduler=args.scheduler, n_workers=args.workers, progress=not args.no_progress,
+                    retry_failed=args.retry_failed)
+    n_done = len(store.completed())
+    rate = 60.0 * summary.done / summary.seconds if summary.done else 0.0
+    print(f"viscera train: {summary.done} probe cases solved ({rate:.1f} per minute), {len(summary.failed)} failed "
+          f"in {summary.seconds:.1f} s ({summary.scheduler}, {summary.n_workers} workers); store: "
+          f"{n_done}/{len(cases)} complete, {len(store.failed())} failed", file=sys.stderr)
+    crashed = {i: r for i, r in summary.failed.items() if i not in store.failed()}
     if crashed:
         raise CliError(f"{len(crashed)} cases stopped with an error (not a solver failure), e.g. case "
                        f"{next(iter(crashed))}: {next(iter(crashed.values()))}",

@@ -70,6 +70,9 @@ class ProbeProtocol:
             the last 1).
         stiffness_n_m: penalty stiffness of the probe contact [N/m]; ``None`` for the full model's
             default (``FullRuntime.default_contact_stiffness``), which every model then shares.
+        max_depth_step_m: the full model's depth-controlled steps advance the probe by at most this
+            much [m] (unrecorded substeps within a record; default 0.002: Newton with the penalty
+            contact fails on larger jumps).
     """
 
     radius_m: float = PROBE_RADIUS_M
@@ -77,6 +80,7 @@ class ProbeProtocol:
     n_ramp: int = 5
     hold_fractions: tuple[float, ...] = (0.025, 0.05, 0.1, 0.25, 0.5, 1.0)
     stiffness_n_m: float | None = None
+    max_depth_step_m: float = 0.002
 
     def __post_init__(self) -> None:
         if not (self.radius_m > 0 and self.ramp_s > 0 and math.isfinite(self.radius_m + self.ramp_s)):
@@ -86,6 +90,8 @@ class ProbeProtocol:
         h = np.asarray(self.hold_fractions, dtype=np.float64)
         if h.size == 0 or np.any(np.diff(h) <= 0) or h[0] <= 0 or abs(h[-1] - 1.0) > 1e-12:
             raise vc.ParameterError(f"hold_fractions {self.hold_fractions} must increase from > 0 to 1")
+        if not self.max_depth_step_m > 0:
+            raise vc.ParameterError(f"max_depth_step_m = {self.max_depth_step_m} must be a positive length [m]")
         if self.stiffness_n_m is not None and not self.stiffness_n_m > 0:
             raise vc.ParameterError(f"stiffness_n_m = {self.stiffness_n_m} must be a positive stiffness [N/m] or None")
 
@@ -110,7 +116,8 @@ class ProbeProtocol:
         """Inverse of :meth:`to_dict`."""
         return cls(float(d["radius_m"]), float(d["ramp_s"]), int(d["n_ramp"]),
                    tuple(float(x) for x in d["hold_fractions"]),
-                   None if d.get("stiffness_n_m") is None else float(d["stiffness_n_m"]))
+                   None if d.get("stiffness_n_m") is None else float(d["stiffness_n_m"]),
+                   float(d.get("max_depth_step_m", 0.002)))
 
 
 @dataclass(frozen=True)
@@ -415,17 +422,19 @@ def solve_probe_case(problem: OrganProblem, case: ProbeCase, protocol: ProbeProt
         rt = FullRuntime(model, rows)
         k = rt.default_contact_stiffness if stiffness is None else stiffness
         state = rt.new_state()
-        t_prev = 0.0
+        t_prev, d_prev = 0.0, 0.0
         for j, (t, d) in enumerate(zip(times, values)):
-            out = rt.step(state, case.probe_centre(float(d), protocol.radius_m).tolist(), float(t - t_prev),
-                          radius=protocol.radius_m, stiffness=k)
-            if not out["converged"]:
-                raise vc.NotConvergedError(f"probe case {case.index} ({case.label()}): the full model did not "
-                                           f"converge at t = {t:.4g} s")
-            iterations += int(out["iterations"])
+            m = max(1, math.ceil(abs(float(d) - d_prev) / protocol.max_depth_step_m - 1e-9))
+            for s in range(1, m + 1):  # substeps: the probe and the time advance linearly
+                out = rt.step(state, case.probe_centre(d_prev + (float(d) - d_prev) * s / m, protocol.radius_m).tolist(),
+                              float(t - t_prev) / m, radius=protocol.radius_m, stiffness=k)
+                if not out["converged"]:
+                    raise vc.NotConvergedError(f"probe case {case.index} ({case.label()}): the full model did not "
+                                               f"converge at t = {t:.4g} s")
+                iterations += int(out["iterations"])
             U[j] = np.asarray(rt.displacement(state)).ravel()
             F[j] = out["probe_force"]
-            t_prev = float(t)
+            t_prev, d_prev = float(t), float(d)
     else:
         tt = np.r_[0.0, times, times[-1] + 1.0]
         vv = np.r_[0.0, values, values[-1]] / case.target

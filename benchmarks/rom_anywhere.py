@@ -1,0 +1,372 @@
+"""Held-out accuracy and speed of the real-time liver wherever the probe touches it.
+
+    python benchmarks/rom_anywhere.py [--level 0] [--n-positions 40] [--out benchmarks/results/rom_anywhere.json]
+
+Test set: ``--n-positions`` random points on the free surface away from the fixed ends (seed
+``--seed``, independent of the training design's seed, each point at least 1 mm from every training
+and selection position of the default probe design), each pushed by a 6 mm sphere along the inward
+normal to 2, 5 and 10 mm (depth control) and with 0.1, 0.5 and 1 N (force control, the force spread
+over the sphere's footprint); at 4 positions the 5 mm and 0.5 N pushes are held 20 s (relaxation at
+a held depth, creep under a held force), 8 held cases in all. Protocol: a 0.1 s ramp in 5 records,
+then holds recorded at 0.5, 1, 2, 5, 10 and 20 s (``viscera.rom.probe_design.ProbeProtocol``).
+
+Reference: the full nonlinear viscoelastic model (same mesh, material, element, supports and
+penalty contact; ``probe_design.solve_probe_case``), solved on Dask and cached on disk under
+``--cache`` keyed by the problem's identity, the case and the protocol, so a rerun is cheap.
+
+Models, each stepped through the same records and timed in the same run (medians of one call):
+
+* ``paper-linear``: today's default reduced liver (``rom.build.default_reduced_liver``: linear
+  Karhunen-Loeve basis, the paper's way) in its native runtime; time = one ``ReducedRuntime.step``
+  (reduced solve, contact, force, creep update) with the probe or the patch force;
+* ``precomputed-linear``: the initial-tangent linear FE response to a unit patch force at the case's
+  position, ``G = K_0^{-1} e`` (precomputed offline, not timed), scaled online by the force; for
+  depth control the force is ``d / (c + 1/k)`` (``c`` the probe-point compliance, ``k`` the penalty
+  stiffness); viscoelasticity by the scalar QLV recurrence of the material's Prony series; time =
+  the online scalar update and probe-point evaluation (not the full field);
+* ``hyper``: the hyper-reduced nonlinear viscoelastic model, when this tree has it
+  (``viscera.rom.reductor``); skipped with a note otherwise.
+
+Metrics (``viscera.rom.probe_metrics``) per case, summarised as median / worst per region
+(top, bottom, side, near-end) and per load; targets: field L2 <= 2 % median and 5 % worst, probe
+force or probe-point displacement <= 3 % / 8 %, creep and relaxation <= 3 % at every recorded time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from viscera.rom import probe_design as pd
+from viscera.rom import probe_metrics as pm
+from viscera.rom.problem import OrganProblem
+
+DEPTHS_M = (0.002, 0.005, 0.010)
+FORCES_N = (0.1, 0.5, 1.0)
+HELD_DEPTH_M, HELD_FORCE_N, HELD_POSITIONS, HOLD_S = 0.005, 0.5, 4, 20.0
+TARGETS = {"field_l2": (0.02, 0.05), "probe": (0.03, 0.08), "curve_max": (0.03, 0.03)}
+
+
+# ----------------------------------------------------------------------------------------------
+# cases and reference
+
+
+def test_cases(problem: OrganProblem, n_positions: int, seed: int, exclude: np.ndarray) -> list[pd.ProbeCase]:
+    """The held-out cases (module docstring)."""
+    P, N, nearest = pd.test_positions(problem, n_positions, seed, exclude=exclude)
+    held = set(np.random.default_rng(seed + 1).choice(n_positions, size=min(HELD_POSITIONS, n_positions),
+                                                      replace=False).tolist())
+    cases = []
+    for i in range(n_positions):
+        for control, targets, held_target in (("depth", DEPTHS_M, HELD_DEPTH_M), ("force", FORCES_N, HELD_FORCE_N)):
+            for t in targets:
+                hold = HOLD_S if (i in held and t == held_target) else 0.0
+                cases.append(pd.ProbeCase(len(cases), int(nearest[i]), tuple(P[i]), tuple(N[i]), control, t, hold,
+                                          "test"))
+    return cases
+
+
+def case_key(problem: OrganProblem, case: pd.ProbeCase, protocol: pd.ProbeProtocol) -> str:
+    """Cache key of a reference solution: problem identity + case (without index and role) + protocol."""
+    fp = problem.fingerprint()
+    ident = {k: fp[k] for k in ("mesh_sha256", "material", "fixed_sha256", "element")}
+    c = case.to_dict()
+    for k in ("index", "role"):
+        c.pop(k)
+    text = json.dumps({"problem": ident, "case": c, "protocol": protocol.to_dict()}, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:24]
+
+
+def _reference_task(item: tuple) -> dict[str, Any]:
+    """Dask task: the full-model solution of one case, written to the cache as .npz (atomically)."""
+    problem, case, protocol, path = item
+    out = pd.solve_probe_case(problem, case, protocol)
+    tmp = f"{path}.{os.getpid()}.partial.npz"
+    np.savez(tmp, times=out["times"], displacements=out["displacements"], probe_force=out["probe_force"],
+             probe_displacement=out["probe_displacement"], seconds=out["stats"]["seconds"])
+    os.replace(tmp, path)
+    return out["stats"]
+
+
+def references(problem, cases, protocol, cache: Path, scheduler, n_workers) -> dict[int, dict[str, np.ndarray]]:
+    """Reference solutions of ``cases``: from the cache, the missing ones solved on Dask."""
+    from viscera.rom.train import map_tasks
+
+    cache.mkdir(parents=True, exist_ok=True)
+    paths = {c.index: cache / f"{case_key(problem, c, protocol)}.npz" for c in cases}
+    todo = [(problem, c, protocol, str(paths[c.index])) for c in cases if not paths[c.index].exists()]
+    print(f"reference: {len(cases) - len(todo)} of {len(cases)} cases cached in {cache}, {len(todo)} to solve",
+          file=sys.stderr, flush=True)
+    if todo:
+        if scheduler is None:
+            from dask.system import CPU_COUNT
+
+            n_workers = min(int(n_workers or CPU_COUNT), len(todo))
+        _, failures = map_tasks(_reference_task, todo, scheduler=scheduler, n_workers=n_workers,
+                                desc="reference (full model)", unit="case")
+        for i, reason in failures.items():
+            print(f"reference: case {todo[i][1].index} ({todo[i][1].label()}) failed: {reason}", file=sys.stderr)
+    out = {}
+    for i, p in paths.items():
+        if p.exists():
+            with np.load(p) as z:
+                out[i] = {k: z[k] for k in z.files}
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# models
+
+
+class PaperLinear:
+    """Today's default reduced liver in its native runtime (module docstring)."""
+
+    name = "paper-linear"
+    timing = "one ReducedRuntime.step (reduced solve, contact, probe force, creep update)"
+
+    def __init__(self, problem: OrganProblem, level: int, cache_dir: str) -> None:
+        from viscera.rom.build import default_reduced_liver
+        from viscera.rom.reduced_model import ReducedModel
+
+        t = time.perf_counter()
+        self.model = ReducedModel.load(default_reduced_liver(cache_dir, level), problem.mesh)
+        self.build_s = time.perf_counter() - t
+        self.rt = self.model.runtime()
+        self.rows = self.model.runtime_nodes()
+        self.problem = problem
+
+    def run(self, case: pd.ProbeCase, protocol: pd.ProbeProtocol, k: float) -> tuple[dict[str, np.ndarray], list[float]]:
+        times, values = protocol.schedule(case)
+        nodes, w = pd.patch_weights(self.problem, np.asarray(case.point), protocol.radius_m)
+        pos = {int(a): i for i, a in enumerate(self.rows)}
+        state = self.rt.new_state()
+        U, F, W, dts = [], [], [], []
+        t_prev = 0.0
+        for t, v in zip(times, values):
+            if case.control == "depth":
+                c = time.perf_counter()
+                out = self.rt.step(state, case.probe_centre(float(v), protocol.radius_m).tolist(), float(t - t_prev),
+                                   radius=protocol.radius_m, stiffness=k)
+                dts.append(time.perf_counter() - c)
+                F.append(out["probe_force"])
+            else:
+                sf = np.zeros((self.rows.size, 3))
+                for a, wa in zip(nodes, w):
+                    sf[pos[int(a)]] = -wa * v * np.asarray(case.normal)
+                c = time.perf_counter()
+                self.rt.step(state, None, float(t - t_prev), surface_force=sf)
+                dts.append(time.perf_counter() - c)
+                F.append(v * np.asarray(case.normal))
+            u = np.asarray(self.rt.displacement(state)).reshape(-1, 3)
+            U.append(u.ravel())
+            W.append(w @ u[nodes])
+            t_prev = float(t)
+        return {"displacements": np.array(U), "probe_force": np.array(F), "probe_displacement": np.array(W)}, dts
+
+
+class PrecomputedLinear:
+    """The initial-tangent linear FE response, precomputed per position (module docstring)."""
+
+    name = "precomputed-linear"
+    timing = "online scalar QLV update and probe-point evaluation (the field G F is not formed)"
+
+    def __init__(self, problem: OrganProblem) -> None:
+        import scipy.sparse as sps
+        import scipy.sparse.linalg as spla
+
+        self.problem = problem
+        model = problem.model()
+        a0 = model.assemble(np.zeros((problem.mesh.n_nodes, 3)), tangent=True)
+        k0 = sps.csc_matrix((a0["data"], a0["indices"], a0["indptr"]), shape=a0["shape"])
+        self.free = ~model.constrained.ravel()
+        self.lu = spla.splu(k0[self.free][:, self.free].tocsc())
+        terms = problem.material.prony().terms
+        self.g = np.array([g for g, _ in terms])
+        self.tau = np.array([tau for _, tau in terms])
+        self.g_inf = 1.0 - self.g.sum()
+        self._green: dict[tuple, tuple] = {}
+
+    def _response(self, case: pd.ProbeCase, radius: float):
+        key = case.point
+        if key not in self._green:
+            nodes, w = pd.patch_weights(self.problem, np.asarray(case.point), radius)
+            f = np.zeros(3 * self.problem.mesh.n_nodes)
+            for a, wa in zip(nodes, w):
+                f[3 * a: 3 * a + 3] = -wa * np.asarray(case.normal)
+            G = np.zeros_like(f)
+            G[self.free] = self.lu.solve(f[self.free])
+            g_probe = w @ G.reshape(-1, 3)[nodes]
+            self._green[key] = (G, g_probe, float(-np.asarray(case.normal) @ g_probe))
+        return self._green[key]
+
+    def run(self, case: pd.ProbeCase, protocol: pd.ProbeProtocol, k: float) -> tuple[dict[str, np.ndarray], list[float]]:
+        times, values = protocol.schedule(case)
+        G, g_probe, compliance = self._response(case, protocol.radius_m)
+        h = np.zeros_like(self.g)
+        s_prev, t_prev = 0.0, 0.0
+        U, F, W, dts = [], [], [], []
+        for t, v in zip(times, values):
+            c = time.perf_counter()
+            dt = float(t - t_prev)
+            e = np.exp(-dt / self.tau)
+            beta = self.tau / dt * (1.0 - e)  # exact for an elastic force linear over the step
+            hist = e * h - self.g * beta * s_prev
+            if case.control == "depth":
+                s = float(v) / (compliance + 1.0 / k)  # elastic force of the held depth
+                f = self.g_inf * s + float(np.sum(hist + self.g * beta * s))
+            else:
+                f = float(v)
+                s = (f - float(np.sum(hist))) / (self.g_inf + float(np.sum(self.g * beta)))
+            h = hist + self.g * beta * s
+            w_probe = s * g_probe
+            dts.append(time.perf_counter() - c)
+            U.append(s * G)
+            F.append(f * np.asarray(case.normal))  # reaction on the probe, outward (as the full model)
+            W.append(w_probe)
+            s_prev, t_prev = s, float(t)
+        return {"displacements": np.array(U), "probe_force": np.array(F), "probe_displacement": np.array(W)}, dts
+
+
+def hyper_model(problem: OrganProblem, level: int, cache_dir: str):
+    """The hyper-reduced model's adapter, or ``(None, reason)`` if this tree has none."""
+    try:
+        from viscera.rom import reductor  # noqa: F401
+    except ImportError as e:
+        return None, f"not in this tree ({e})"
+    return None, "viscera.rom.reductor present but no benchmark adapter yet"
+
+
+# ----------------------------------------------------------------------------------------------
+# run
+
+
+def evaluate(model, cases, refs, protocol, k) -> tuple[list[dict[str, Any]], list[float]]:
+    rows, steps = [], []
+    for c in cases:
+        if c.index not in refs:
+            continue
+        out, dts = model.run(c, protocol, k)
+        steps += dts
+        err = pm.case_errors(c.control, protocol.n_ramp, out, refs[c.index])
+        rows.append({"case": c.index, **err})
+    return rows, steps
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--level", type=int, default=0, help="[integer] liver phantom level (-1 for a quick run)")
+    ap.add_argument("--n-positions", type=int, default=40, help="[count] held-out probe positions (default 40)")
+    ap.add_argument("--seed", type=int, default=20260, help="[integer] seed of the test positions (default 20260)")
+    ap.add_argument("--out", default="benchmarks/results/rom_anywhere.json", help="[file] JSON results")
+    ap.add_argument("--cache", default="benchmarks/results/cache/rom_anywhere",
+                    help="[folder] cache of the reference solutions")
+    ap.add_argument("--model-cache", default="results/cache", help="[folder] cache of the reduced models")
+    ap.add_argument("--scheduler", default=None, help="[URL] running Dask scheduler; default a local cluster")
+    ap.add_argument("--workers", type=int, default=None, help="[count] local cluster size (default: all cores)")
+    args = ap.parse_args()
+    t_start = time.perf_counter()
+    load0 = os.getloadavg()
+
+    problem = OrganProblem.default_liver(args.level)
+    protocol = pd.ProbeProtocol()
+    design = pd.ProbeDesign()
+    train_cases = pd.design_probe_cases(problem, design)
+    exclude = np.array([c.point for c in train_cases])
+    cases = test_cases(problem, args.n_positions, args.seed, exclude)
+    from viscera.realtime import FullRuntime
+
+    k = FullRuntime(problem.model(viscoelastic=True), np.unique(problem.boundary_faces())).default_contact_stiffness
+    protocol = pd.ProbeProtocol(stiffness_n_m=k)
+    refs = references(problem, cases, protocol, Path(args.cache), args.scheduler, args.workers)
+    full_step = [float(refs[c.index]["seconds"]) / protocol.schedule(c)[0].size for c in cases if c.index in refs]
+
+    fixed_pts = problem.mesh.points[problem.fixed]
+    region = {c.index: pm.region_of(c.point, c.normal, fixed_pts) for c in cases}
+    load_label = {c.index: c.label().replace(f" held {HOLD_S:.3g} s", "") for c in cases}
+
+    models, notes = [], {}
+    print("models: precomputed-linear ...", file=sys.stderr, flush=True)
+    models.append(PrecomputedLinear(problem))
+    print("models: paper-linear (default reduced liver; built once, then cached) ...", file=sys.stderr, flush=True)
+    models.append(PaperLinear(problem, args.level, args.model_cache))
+    hyper, why = hyper_model(problem, args.level, args.model_cache)
+    if hyper is None:
+        notes["hyper"] = why
+    else:
+        models.append(hyper)
+
+    results: dict[str, Any] = {}
+    for m in models:
+        rows, steps = evaluate(m, cases, refs, protocol, k)
+        summ = {}
+        for metric in ("field_l2", "probe", "max_nodal_m", "curve_max"):
+            vals = [r.get(metric, np.nan) for r in rows]
+            summ[metric] = {"by_region": pm.summarise(vals, [region[r["case"]] for r in rows]),
+                            "by_load": pm.summarise(vals, [load_label[r["case"]] for r in rows])}
+        med = float(np.median(steps)) if steps else float("nan")
+        results[m.name] = {"rows": rows, "summary": summ, "step_median_s": med, "rate_hz": 1.0 / med,
+                           "timing_includes": m.timing}
+
+    _print_table(results, notes, full_step)
+    doc = {
+        "benchmark": "rom_anywhere", "level": args.level, "n_nodes": problem.mesh.n_nodes,
+        "n_positions": args.n_positions, "seed": args.seed,
+        "sets": {"train": {"seed": design.seed, "n": design.n_train, "what": "default ProbeDesign, role train"},
+                 "select": {"seed": design.seed, "n": design.n_select, "what": "default ProbeDesign, role select"},
+                 "test": {"seed": args.seed, "n": args.n_positions,
+                          "what": "random surface points >= 1 mm from every train/select position"}},
+        "protocol": protocol.to_dict(), "targets": TARGETS,
+        "cases": [{**c.to_dict(), "region": region[c.index]} for c in cases],
+        "n_reference": len(refs), "full_model_step_median_s": float(np.median(full_step)) if full_step else None,
+        "models": results, "notes": notes, "seconds": time.perf_counter() - t_start,
+        "load_average_start": load0, "load_average_end": os.getloadavg(), "cpu_count": os.cpu_count(),
+    }
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(vc_json(doc), indent=1))
+    print(f"wrote {args.out}", file=sys.stderr)
+    return 0
+
+
+def vc_json(doc: Any) -> Any:
+    """NaN -> None for strict JSON."""
+    if isinstance(doc, dict):
+        return {k: vc_json(v) for k, v in doc.items()}
+    if isinstance(doc, (list, tuple)):
+        return [vc_json(v) for v in doc]
+    if isinstance(doc, float) and not np.isfinite(doc):
+        return None
+    return doc
+
+
+def _print_table(results: dict[str, Any], notes: dict[str, str], full_step: list[float]) -> None:
+    def pct(x: float) -> str:
+        return "    -" if not np.isfinite(x) else f"{100 * x:5.1f}"
+
+    print(f"{'model':20s} {'group':22s} {'n':>3s}  field L2 % med/worst  probe % med/worst  curve % med/worst  "
+          f"max nodal mm med/worst")
+    for name, r in results.items():
+        s = r["summary"]
+        groups = list(s["field_l2"]["by_region"]) + [g for g in s["field_l2"]["by_load"] if g != "all"]
+        for g in groups:
+            src = "by_region" if g in s["field_l2"]["by_region"] else "by_load"
+            f, p, c, mx = (s[m][src][g] for m in ("field_l2", "probe", "curve_max", "max_nodal_m"))
+            print(f"{name:20s} {g:22s} {f['n']:3d}  {pct(f['median'])} / {pct(f['worst'])}      "
+                  f"{pct(p['median'])} / {pct(p['worst'])}    {pct(c['median'])} / {pct(c['worst'])}    "
+                  f"{1e3 * mx['median']:6.2f} / {1e3 * mx['worst']:6.2f}")
+        print(f"{name:20s} step median {1e6 * r['step_median_s']:.1f} us ({r['rate_hz']:.0f} Hz): {r['timing_includes']}")
+    if full_step:
+        print(f"{'full (reference)':20s} step median {1e3 * np.median(full_step):.0f} ms per record (Newton with contact)")
+    for k, v in notes.items():
+        print(f"{k}: {v}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
