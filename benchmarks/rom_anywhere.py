@@ -126,29 +126,21 @@ def references(problem, cases, protocol, cache: Path, scheduler, n_workers) -> d
 # models
 
 
-class PaperLinear:
-    """Today's default reduced liver in its native runtime (module docstring)."""
+class RuntimeModel:
+    """A native online model with the ``ReducedRuntime`` step API (probe or surface force, ``dt``;
+    ``displacement(state)``), stepped through a case's records. Steps that report
+    ``error_estimate`` / ``error_flag`` have them recorded at every record."""
 
-    name = "paper-linear"
-    timing = "one ReducedRuntime.step (reduced solve, contact, probe force, creep update)"
-
-    def __init__(self, problem: OrganProblem, level: int, cache_dir: str) -> None:
-        from viscera.rom.build import default_reduced_liver
-        from viscera.rom.reduced_model import ReducedModel
-
-        t = time.perf_counter()
-        self.model = ReducedModel.load(default_reduced_liver(cache_dir, level), problem.mesh)
-        self.build_s = time.perf_counter() - t
-        self.rt = self.model.runtime()
-        self.rows = self.model.runtime_nodes()
-        self.problem = problem
+    def __init__(self, name: str, runtime: Any, problem: OrganProblem, timing: str) -> None:
+        self.name, self.rt, self.problem, self.timing = name, runtime, problem, timing
+        self.rows = np.asarray(runtime.surface_nodes, dtype=np.int64)
+        self.pos = {int(a): i for i, a in enumerate(self.rows)}
 
     def run(self, case: pd.ProbeCase, protocol: pd.ProbeProtocol, k: float) -> tuple[dict[str, np.ndarray], list[float]]:
         times, values = protocol.schedule(case)
         nodes, w = pd.patch_weights(self.problem, np.asarray(case.point), protocol.radius_m)
-        pos = {int(a): i for i, a in enumerate(self.rows)}
         state = self.rt.new_state()
-        U, F, W, dts = [], [], [], []
+        U, F, W, E, dts = [], [], [], [], []
         t_prev = 0.0
         for t, v in zip(times, values):
             if case.control == "depth":
@@ -160,16 +152,30 @@ class PaperLinear:
             else:
                 sf = np.zeros((self.rows.size, 3))
                 for a, wa in zip(nodes, w):
-                    sf[pos[int(a)]] = -wa * v * np.asarray(case.normal)
+                    sf[self.pos[int(a)]] = -wa * v * np.asarray(case.normal)
                 c = time.perf_counter()
-                self.rt.step(state, None, float(t - t_prev), surface_force=sf)
+                out = self.rt.step(state, None, float(t - t_prev), surface_force=sf)
                 dts.append(time.perf_counter() - c)
                 F.append(v * np.asarray(case.normal))
+            E.append(float(out.get("error_estimate", np.nan)))
             u = np.asarray(self.rt.displacement(state)).reshape(-1, 3)
             U.append(u.ravel())
             W.append(w @ u[nodes])
             t_prev = float(t)
-        return {"displacements": np.array(U), "probe_force": np.array(F), "probe_displacement": np.array(W)}, dts
+        res = {"displacements": np.array(U), "probe_force": np.array(F), "probe_displacement": np.array(W)}
+        if np.isfinite(E).any():
+            res["error_estimate"] = np.array(E)
+        return res, dts
+
+
+def paper_linear(problem: OrganProblem, level: int, cache_dir: str) -> RuntimeModel:
+    """Today's default reduced liver (the paper's linear Karhunen-Loeve model) in its native runtime."""
+    from viscera.rom.build import default_reduced_liver
+    from viscera.rom.reduced_model import ReducedModel
+
+    model = ReducedModel.load(default_reduced_liver(cache_dir, level), problem.mesh)
+    return RuntimeModel("paper-linear", model.runtime(), problem,
+                        "one ReducedRuntime.step (reduced solve, contact, probe force, creep update)")
 
 
 class PrecomputedLinear:
@@ -249,14 +255,20 @@ def hyper_model(problem: OrganProblem, level: int, cache_dir: str):
 
 
 def evaluate(model, cases, refs, protocol, k) -> tuple[list[dict[str, Any]], list[float]]:
+    """Error rows of ``model`` on the cases with a reference, and the wall time of every step [s]."""
+    from viscera.progress import progress
+
     rows, steps = [], []
-    for c in cases:
-        if c.index not in refs:
-            continue
-        out, dts = model.run(c, protocol, k)
-        steps += dts
-        err = pm.case_errors(c.control, protocol.n_ramp, out, refs[c.index])
-        rows.append({"case": c.index, **err})
+    todo = [c for c in cases if c.index in refs]
+    with progress(len(todo), f"evaluate {model.name}", "case") as bar:
+        for c in todo:
+            out, dts = model.run(c, protocol, k)
+            steps += dts
+            err = pm.case_errors(c.control, protocol.n_ramp, out, refs[c.index])
+            if "error_estimate" in out:
+                err["error_estimate"] = float(out["error_estimate"][protocol.n_ramp - 1])
+            rows.append({"case": c.index, **err})
+            bar.update(1)
     return rows, steps
 
 
@@ -275,9 +287,10 @@ def main() -> int:
     t_start = time.perf_counter()
     load0 = os.getloadavg()
 
+    print(f"liver phantom level {args.level} (meshing, about a minute at level 0) ...", file=sys.stderr, flush=True)
     problem = OrganProblem.default_liver(args.level)
     protocol = pd.ProbeProtocol()
-    design = pd.ProbeDesign()
+    design = pd.default_probe_design(args.level)
     train_cases = pd.design_probe_cases(problem, design)
     exclude = np.array([c.point for c in train_cases])
     cases = test_cases(problem, args.n_positions, args.seed, exclude)
@@ -287,6 +300,11 @@ def main() -> int:
     protocol = pd.ProbeProtocol(stiffness_n_m=k)
     refs = references(problem, cases, protocol, Path(args.cache), args.scheduler, args.workers)
     full_step = [float(refs[c.index]["seconds"]) / protocol.schedule(c)[0].size for c in cases if c.index in refs]
+    missing = [c.index for c in cases if c.index not in refs]
+    # depth-controlled cases whose reference probe touches no node (a shallow push between the nodes
+    # of a coarse mesh): their relative errors are undefined (NaN) and left out of the medians
+    no_contact = [c.index for c in cases if c.index in refs and c.control == "depth"
+                  and not np.linalg.norm(refs[c.index]["probe_force"][protocol.n_ramp - 1]) > 0]
 
     fixed_pts = problem.mesh.points[problem.fixed]
     region = {c.index: pm.region_of(c.point, c.normal, fixed_pts) for c in cases}
@@ -296,7 +314,7 @@ def main() -> int:
     print("models: precomputed-linear ...", file=sys.stderr, flush=True)
     models.append(PrecomputedLinear(problem))
     print("models: paper-linear (default reduced liver; built once, then cached) ...", file=sys.stderr, flush=True)
-    models.append(PaperLinear(problem, args.level, args.model_cache))
+    models.append(paper_linear(problem, args.level, args.model_cache))
     hyper, why = hyper_model(problem, args.level, args.model_cache)
     if hyper is None:
         notes["hyper"] = why
@@ -311,11 +329,21 @@ def main() -> int:
             vals = [r.get(metric, np.nan) for r in rows]
             summ[metric] = {"by_region": pm.summarise(vals, [region[r["case"]] for r in rows]),
                             "by_load": pm.summarise(vals, [load_label[r["case"]] for r in rows])}
+        est = [(r["error_estimate"], r["field_l2"]) for r in rows if "error_estimate" in r and np.isfinite(r["field_l2"])]
+        if len(est) >= 3:  # the online error indicator against the true field error
+            from scipy.stats import spearmanr
+
+            e, t = np.array(est).T
+            summ["error_indicator"] = {"spearman": float(spearmanr(e, t).statistic),
+                                       "cases_above_5pct": int((t > 0.05).sum()), "n": len(est)}
         med = float(np.median(steps)) if steps else float("nan")
         results[m.name] = {"rows": rows, "summary": summ, "step_median_s": med, "rate_hz": 1.0 / med,
                            "timing_includes": m.timing}
 
     _print_table(results, notes, full_step)
+    print(f"cases: {len(cases)}; reference failed (not converged) {len(missing)}; depth pushes touching no node "
+          f"in the reference {len(no_contact)} (left out); load average {os.getloadavg()[0]:.1f} on "
+          f"{os.cpu_count()} cores")
     doc = {
         "benchmark": "rom_anywhere", "level": args.level, "n_nodes": problem.mesh.n_nodes,
         "n_positions": args.n_positions, "seed": args.seed,
@@ -325,7 +353,7 @@ def main() -> int:
                           "what": "random surface points >= 1 mm from every train/select position"}},
         "protocol": protocol.to_dict(), "targets": TARGETS,
         "cases": [{**c.to_dict(), "region": region[c.index]} for c in cases],
-        "n_reference": len(refs), "full_model_step_median_s": float(np.median(full_step)) if full_step else None,
+        "n_reference": len(refs), "reference_failed": missing, "reference_no_contact": no_contact, "full_model_step_median_s": float(np.median(full_step)) if full_step else None,
         "models": results, "notes": notes, "seconds": time.perf_counter() - t_start,
         "load_average_start": load0, "load_average_end": os.getloadavg(), "cpu_count": os.cpu_count(),
     }

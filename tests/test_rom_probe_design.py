@@ -189,3 +189,20 @@ def test_summaries_give_median_and_worst_per_group_and_drop_nans():
     assert pm.region_of([0, 0, 0], [0, 0, -1], [[1.0, 0, 0]]) == "bottom"
     assert pm.region_of([0, 0, 0], [1, 0, 0], [[1.0, 0, 0]]) == "side"
     assert pm.region_of([0, 0, 0], [0, 0, 1], [[0.01, 0, 0]]) == "near-end"
+
+
+def test_cli_trains_the_probe_design_and_resumes(monkeypatch, liver, tmp_path, capsys):
+    from viscera.cli import main
+
+    monkeypatch.setattr(OrganProblem, "default_liver", classmethod(lambda cls, level, end_fraction, material: liver))
+    argv = ["train", "--design", "probe", "--level", "-1", "--cases", "2", "--select-cases", "0", "--max-depth", "4",
+            "--max-force", "0.4", "--hold", "0", "--store", str(tmp_path / "p.zarr"), "--scheduler", "serial",
+            "--no-progress"]
+    assert main(argv) == 0
+    assert "2 probe cases solved" in capsys.readouterr().err
+    store = SnapshotStore.open(tmp_path / "p.zarr", liver)
+    assert store.completed() == [0, 1] and store.meta["design_kind"] == "probe"
+    assert main(argv) == 0  # rerun: nothing left to do
+    assert "0 probe cases solved" in capsys.readouterr().err
+    assert main([*argv, "--seed", "1"]) == 2  # another design: refused with the fix
+    assert "another" in capsys.readouterr().err
