@@ -325,7 +325,7 @@ def main() -> int:
     for m in models:
         rows, steps = evaluate(m, cases, refs, protocol, k)
         summ = {}
-        for metric in ("field_l2", "probe", "max_nodal_m", "curve_max"):
+        for metric in ("field_l2", "probe", "max_nodal_m", "curve_max", "ratio_max"):
             vals = [r.get(metric, np.nan) for r in rows]
             summ[metric] = {"by_region": pm.summarise(vals, [region[r["case"]] for r in rows]),
                             "by_load": pm.summarise(vals, [load_label[r["case"]] for r in rows])}

@@ -174,6 +174,8 @@ def test_metrics_return_the_errors_put_into_synthetic_data():
     assert e["max_nodal_m"] == pytest.approx(np.linalg.norm(du.reshape(-1, 3), axis=1).max(), rel=1e-12)
     np.testing.assert_allclose(e["curve"], [0.02, 0.02, 0.10, 0.01, 0.0], atol=1e-12)
     assert e["curve_max"] == pytest.approx(0.10)
+    # the ratio to the end of the ramp, whose force is 5 % high: (1.02 / 1.05) - 1 etc.
+    assert e["ratio_max"] == pytest.approx(max(abs(f / 1.05 - 1) for f in (1.02, 1.10, 0.99, 1.0)), rel=1e-6)
     # force control compares the probe-point displacement instead
     model["probe_displacement"][n_ramp - 1] *= 0.96
     assert pm.case_errors("force", n_ramp, model, ref)["probe"] == pytest.approx(0.04)

@@ -12,8 +12,9 @@ probe-point displacement ``w_k`` ``(3,)`` [m]; a hat marks the reference, the fu
 
 taken at the end of the ramp (the full depth or force), and for a held case the curve error at
 every hold record, ``e_c(t) = |q(t) - \\hat q(t)| / |\\hat q(t)|`` with ``q = ||F||`` (relaxation at a
-held depth) or ``q = ||w||`` (creep under a held force). A reference of zero norm makes the
-relative error undefined: NaN, never a silent 0.
+held depth) or ``q = ||w||`` (creep under a held force), and the same error of the ratio
+``q(t) / q(t_0)`` to the end of the ramp ``t_0`` (the creep or relaxation shape alone). A reference
+of zero norm makes the relative error undefined: NaN, never a silent 0.
 """
 
 from __future__ import annotations
@@ -68,7 +69,7 @@ def case_errors(control: str, n_ramp: int, model: Mapping[str, NDArray], referen
     ``probe_displacement (k, 3)`` [m] at the same ``k`` records, of which the first ``n_ramp`` are the
     ramp. Returns ``field_l2``, ``probe`` (force error for depth control, probe-point displacement
     error for force control), ``max_nodal_m`` and, for a held case, ``curve`` (list over the hold
-    records) and ``curve_max``.
+    records), ``curve_max`` and ``ratio_max`` (the largest error of the creep or relaxation ratio).
     """
     j = n_ramp - 1
     u, ur = np.asarray(model["displacements"]), np.asarray(reference["displacements"])
@@ -84,6 +85,15 @@ def case_errors(control: str, n_ramp: int, model: Mapping[str, NDArray], referen
         c = curve_error(q, qr)
         out["curve"] = c.tolist()
         out["curve_max"] = float(np.nanmax(c)) if np.isfinite(c).any() else float("nan")
+        # the shape alone: each curve over its own value at the end of the ramp (creep or
+        # relaxation ratio), so an error of the instantaneous response does not count twice
+        q0 = float(np.linalg.norm(np.asarray(model[key])[j]))
+        qr0 = float(np.linalg.norm(np.asarray(reference[key])[j]))
+        if q0 > 0 and qr0 > 0:
+            cs = curve_error(q / q0, qr / qr0)
+            out["ratio_max"] = float(np.nanmax(cs)) if np.isfinite(cs).any() else float("nan")
+        else:
+            out["ratio_max"] = float("nan")
     return out
 
 
