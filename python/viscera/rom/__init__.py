@@ -12,7 +12,10 @@ package imports nothing, so that ``import viscera.rom`` stays cheap):
   snapshots, tangents and other offline products;
 * :mod:`viscera.rom.train`: :func:`train`, the cases as Dask tasks (``viscera train``), and
   :func:`map_tasks`, the generic resumable parallel map;
-* :mod:`viscera.rom.pod` and :mod:`viscera.rom.stiffness`: the basis and the reduced solve.
+* :mod:`viscera.rom.pod` and :mod:`viscera.rom.stiffness`: the basis and the reduced solve;
+* :mod:`viscera.rom.probe_design`: the whole-surface probe design (depth- and force-controlled
+  sphere pushes and holds, full viscoelastic solves) and :mod:`viscera.rom.probe_metrics`, the
+  error measures of benchmarks/rom_anywhere.py.
 
 See docs/training.md.
 """

@@ -281,7 +281,7 @@ def coverage_radius(points: NDArray[np.float64], nodes: NDArray[np.int64], posit
     return float(d.max())
 
 
-def _clearance(problem: OrganProblem, design_clearance: float | None, radius_m: float) -> float:
+def _clearance(design_clearance: float | None, radius_m: float) -> float:
     return float(radius_m if design_clearance is None else design_clearance)
 
 
@@ -292,7 +292,7 @@ def design_probe_cases(problem: OrganProblem, design: ProbeDesign) -> list[Probe
 
     x = problem.mesh.points
     radius = design.protocol.radius_m
-    nodes = eligible_nodes(problem, _clearance(problem, design.end_clearance_m, radius))
+    nodes = eligible_nodes(problem, _clearance(design.end_clearance_m, radius))
     n = design.n_train + design.n_select
     if n > nodes.size:
         raise vc.ParameterError(f"{n} design positions asked for but only {nodes.size} eligible surface nodes; "
@@ -324,7 +324,7 @@ def test_positions(problem: OrganProblem, n: int, seed: int, *, exclude: NDArray
     """
     x = problem.mesh.points
     ok = np.zeros(problem.mesh.n_nodes, dtype=bool)
-    ok[eligible_nodes(problem, _clearance(problem, end_clearance_m, radius_m))] = True
+    ok[eligible_nodes(problem, _clearance(end_clearance_m, radius_m))] = True
     faces = problem.boundary_faces()
     faces = faces[ok[faces].all(axis=1)]
     if faces.shape[0] == 0:
@@ -409,7 +409,6 @@ def solve_probe_case(problem: OrganProblem, case: ProbeCase, protocol: ProbeProt
     t0, c0 = _time.perf_counter(), _time.process_time()
     times, values = protocol.schedule(case)
     n = problem.mesh.n_nodes
-    model = problem.model(viscoelastic=True)
     stiffness = protocol.stiffness_n_m
     nodes, w = patch_weights(problem, np.asarray(case.point), protocol.radius_m)
     inward = -np.asarray(case.normal)
@@ -420,7 +419,7 @@ def solve_probe_case(problem: OrganProblem, case: ProbeCase, protocol: ProbeProt
         from viscera.realtime import FullRuntime
 
         rows = np.unique(problem.boundary_faces())
-        rt = FullRuntime(model, rows)
+        rt = FullRuntime(problem.model(viscoelastic=True), rows)
         k = rt.default_contact_stiffness if stiffness is None else stiffness
         state = rt.new_state()
         t_prev, d_prev = 0.0, 0.0
