@@ -8,7 +8,8 @@ and selection position of the default probe design), each pushed by a 6 mm spher
 normal to 2, 5 and 10 mm (depth control) and with 0.1, 0.5 and 1 N (force control, the force spread
 over the sphere's footprint); at 4 positions the 5 mm and 0.5 N pushes are held 20 s (relaxation at
 a held depth, creep under a held force), 8 held cases in all. Protocol: a 0.1 s ramp in 5 records,
-then holds recorded at 0.5, 1, 2, 5, 10 and 20 s (``viscera.rom.probe_design.ProbeProtocol``).
+then holds recorded at 0.5, 1, 2, 5, 10 and 20 s, stepped in substeps of at most 0.5 s
+(``viscera.rom.probe_design.ProbeProtocol``; every model steps the same times).
 
 Reference: the full nonlinear viscoelastic model (same mesh, material, element, supports and
 penalty contact; ``probe_design.solve_probe_case``), solved on Dask and cached on disk under
@@ -52,6 +53,8 @@ from viscera.rom.problem import OrganProblem
 DEPTHS_M = (0.002, 0.005, 0.010)
 FORCES_N = (0.1, 0.5, 1.0)
 HELD_DEPTH_M, HELD_FORCE_N, HELD_POSITIONS, HOLD_S = 0.005, 0.5, 4, 20.0
+#: substeps of the holds [s] (ProbeProtocol.max_hold_step_s: the creep ratio to about 0.3 %)
+HOLD_STEP_S = 0.5
 TARGETS = {"field_l2": (0.02, 0.05), "probe": (0.03, 0.08), "curve_max": (0.03, 0.03)}
 
 
@@ -81,7 +84,10 @@ def case_key(problem: OrganProblem, case: pd.ProbeCase, protocol: pd.ProbeProtoc
     c = case.to_dict()
     for k in ("index", "role"):
         c.pop(k)
-    text = json.dumps({"problem": ident, "case": c, "protocol": protocol.to_dict()}, sort_keys=True)
+    prot = protocol.to_dict()
+    if case.hold_s == 0 or prot["max_hold_step_s"] is None:
+        prot.pop("max_hold_step_s")  # no effect on a case without a hold
+    text = json.dumps({"problem": ident, "case": c, "protocol": prot}, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:24]
 
 
@@ -137,18 +143,17 @@ class RuntimeModel:
         self.pos = {int(a): i for i, a in enumerate(self.rows)}
 
     def run(self, case: pd.ProbeCase, protocol: pd.ProbeProtocol, k: float) -> tuple[dict[str, np.ndarray], list[float]]:
-        times, values = protocol.schedule(case)
         nodes, w = pd.patch_weights(self.problem, np.asarray(case.point), protocol.radius_m)
         state = self.rt.new_state()
         U, F, W, E, dts = [], [], [], [], []
         t_prev = 0.0
-        for t, v in zip(times, values):
+        for t, v, recorded in zip(*protocol.steps(case)):
             if case.control == "depth":
                 c = time.perf_counter()
                 out = self.rt.step(state, case.probe_centre(float(v), protocol.radius_m).tolist(), float(t - t_prev),
                                    radius=protocol.radius_m, stiffness=k)
                 dts.append(time.perf_counter() - c)
-                F.append(out["probe_force"])
+                force = np.asarray(out["probe_force"])
             else:
                 sf = np.zeros((self.rows.size, 3))
                 for a, wa in zip(nodes, w):
@@ -156,12 +161,14 @@ class RuntimeModel:
                 c = time.perf_counter()
                 out = self.rt.step(state, None, float(t - t_prev), surface_force=sf)
                 dts.append(time.perf_counter() - c)
-                F.append(v * np.asarray(case.normal))
-            E.append(float(out.get("error_estimate", np.nan)))
-            u = np.asarray(self.rt.displacement(state)).reshape(-1, 3)
-            U.append(u.ravel())
-            W.append(w @ u[nodes])
+                force = v * np.asarray(case.normal)
             t_prev = float(t)
+            if recorded:
+                u = np.asarray(self.rt.displacement(state)).reshape(-1, 3)
+                U.append(u.ravel())
+                F.append(force)
+                W.append(w @ u[nodes])
+                E.append(float(out.get("error_estimate", np.nan)))
         res = {"displacements": np.array(U), "probe_force": np.array(F), "probe_displacement": np.array(W)}
         if np.isfinite(E).any():
             res["error_estimate"] = np.array(E)
@@ -214,12 +221,11 @@ class PrecomputedLinear:
         return self._green[key]
 
     def run(self, case: pd.ProbeCase, protocol: pd.ProbeProtocol, k: float) -> tuple[dict[str, np.ndarray], list[float]]:
-        times, values = protocol.schedule(case)
         G, g_probe, compliance = self._response(case, protocol.radius_m)
         h = np.zeros_like(self.g)
         s_prev, t_prev = 0.0, 0.0
         U, F, W, dts = [], [], [], []
-        for t, v in zip(times, values):
+        for t, v, recorded in zip(*protocol.steps(case)):
             c = time.perf_counter()
             dt = float(t - t_prev)
             e = np.exp(-dt / self.tau)
@@ -234,10 +240,11 @@ class PrecomputedLinear:
             h = hist + self.g * beta * s
             w_probe = s * g_probe
             dts.append(time.perf_counter() - c)
-            U.append(s * G)
-            F.append(f * np.asarray(case.normal))  # reaction on the probe, outward (as the full model)
-            W.append(w_probe)
             s_prev, t_prev = s, float(t)
+            if recorded:
+                U.append(s * G)
+                F.append(f * np.asarray(case.normal))  # reaction on the probe, outward (as the full model)
+                W.append(w_probe)
         return {"displacements": np.array(U), "probe_force": np.array(F), "probe_displacement": np.array(W)}, dts
 
 
@@ -297,9 +304,9 @@ def main() -> int:
     from viscera.realtime import FullRuntime
 
     k = FullRuntime(problem.model(viscoelastic=True), np.unique(problem.boundary_faces())).default_contact_stiffness
-    protocol = pd.ProbeProtocol(stiffness_n_m=k)
+    protocol = pd.ProbeProtocol(stiffness_n_m=k, max_hold_step_s=HOLD_STEP_S)
     refs = references(problem, cases, protocol, Path(args.cache), args.scheduler, args.workers)
-    full_step = [float(refs[c.index]["seconds"]) / protocol.schedule(c)[0].size for c in cases if c.index in refs]
+    full_step = [float(refs[c.index]["seconds"]) / protocol.steps(c)[0].size for c in cases if c.index in refs]
     missing = [c.index for c in cases if c.index not in refs]
     # depth-controlled cases whose reference probe touches no node (a shallow push between the nodes
     # of a coarse mesh): their relative errors are undefined (NaN) and left out of the medians
@@ -379,16 +386,20 @@ def _print_table(results: dict[str, Any], notes: dict[str, str], full_step: list
         return "    -" if not np.isfinite(x) else f"{100 * x:5.1f}"
 
     print(f"{'model':20s} {'group':22s} {'n':>3s}  field L2 % med/worst  probe % med/worst  curve % med/worst  "
-          f"max nodal mm med/worst")
+          f"ratio % med/worst  max nodal mm med/worst")
     for name, r in results.items():
         s = r["summary"]
         groups = list(s["field_l2"]["by_region"]) + [g for g in s["field_l2"]["by_load"] if g != "all"]
         for g in groups:
             src = "by_region" if g in s["field_l2"]["by_region"] else "by_load"
-            f, p, c, mx = (s[m][src][g] for m in ("field_l2", "probe", "curve_max", "max_nodal_m"))
+            f, p, c, q, mx = (s[m][src][g] for m in ("field_l2", "probe", "curve_max", "ratio_max", "max_nodal_m"))
             print(f"{name:20s} {g:22s} {f['n']:3d}  {pct(f['median'])} / {pct(f['worst'])}      "
                   f"{pct(p['median'])} / {pct(p['worst'])}    {pct(c['median'])} / {pct(c['worst'])}    "
-                  f"{1e3 * mx['median']:6.2f} / {1e3 * mx['worst']:6.2f}")
+                  f"{pct(q['median'])} / {pct(q['worst'])}    {1e3 * mx['median']:6.2f} / {1e3 * mx['worst']:6.2f}")
+        if "error_indicator" in s:
+            ind = s["error_indicator"]
+            print(f"{name:20s} error indicator: Spearman {ind['spearman']:.2f} against the field error over {ind['n']} "
+                  f"cases ({ind['cases_above_5pct']} above 5 %)")
         print(f"{name:20s} step median {1e6 * r['step_median_s']:.1f} us ({r['rate_hz']:.0f} Hz): {r['timing_includes']}")
     if full_step:
         print(f"{'full (reference)':20s} step median {1e3 * np.median(full_step):.0f} ms per record (Newton with contact)")

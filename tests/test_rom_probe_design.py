@@ -208,3 +208,17 @@ def test_cli_trains_the_probe_design_and_resumes(monkeypatch, liver, tmp_path, c
     assert "0 probe cases solved" in capsys.readouterr().err
     assert main([*argv, "--seed", "1"]) == 2  # another design: refused with the fix
     assert "another" in capsys.readouterr().err
+
+
+def test_hold_substeps_fill_the_record_intervals_and_keep_the_records():
+    case = pd.ProbeCase(0, 1, (0, 0, 0), (0, 0, 1), "force", 0.5, hold_s=20.0)
+    plain = pd.ProbeProtocol()
+    t, v, rec = plain.steps(case)
+    assert rec.all() and np.array_equal(t, plain.schedule(case)[0])
+    fine = pd.ProbeProtocol(max_hold_step_s=0.5)
+    t, v, rec = fine.steps(case)
+    np.testing.assert_allclose(t[rec], plain.schedule(case)[0])  # the same records
+    np.testing.assert_allclose(v[rec], plain.schedule(case)[1])
+    assert np.diff(t[fine.n_ramp - 1:]).max() <= 0.5 + 1e-12 and np.all(np.diff(t) > 0)
+    assert np.all(v[fine.n_ramp:] == 0.5)  # held at the target between records
+    assert pd.ProbeProtocol.from_dict(fine.to_dict()) == fine

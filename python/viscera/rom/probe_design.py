@@ -74,6 +74,11 @@ class ProbeProtocol:
         max_depth_step_m: the full model's depth-controlled steps advance the probe by at most this
             much [m] (unrecorded substeps within a record; default 0.002: Newton with the penalty
             contact fails on larger jumps).
+        max_hold_step_s: unrecorded substeps of at most this long [s] between the hold records;
+            ``None`` (default) for one step per record interval. The QLV recurrence is exact for an
+            elastic stress linear over a step, which a creeping or relaxing hold is not: one step
+            per record (intervals up to 10 s) is off by up to about 1 % in the creep ratio of the
+            liver's Prony series, 0.5 s substeps by 0.3 % (the benchmark's reference uses 0.5 s).
     """
 
     radius_m: float = PROBE_RADIUS_M
@@ -82,6 +87,7 @@ class ProbeProtocol:
     hold_fractions: tuple[float, ...] = (0.025, 0.05, 0.1, 0.25, 0.5, 1.0)
     stiffness_n_m: float | None = None
     max_depth_step_m: float = 0.002
+    max_hold_step_s: float | None = None
 
     def __post_init__(self) -> None:
         if not (self.radius_m > 0 and self.ramp_s > 0 and math.isfinite(self.radius_m + self.ramp_s)):
@@ -91,6 +97,8 @@ class ProbeProtocol:
         h = np.asarray(self.hold_fractions, dtype=np.float64)
         if h.size == 0 or np.any(np.diff(h) <= 0) or h[0] <= 0 or abs(h[-1] - 1.0) > 1e-12:
             raise vc.ParameterError(f"hold_fractions {self.hold_fractions} must increase from > 0 to 1")
+        if self.max_hold_step_s is not None and not self.max_hold_step_s > 0:
+            raise vc.ParameterError(f"max_hold_step_s = {self.max_hold_step_s} must be a positive duration [s] or None")
         if not self.max_depth_step_m > 0:
             raise vc.ParameterError(f"max_depth_step_m = {self.max_depth_step_m} must be a positive length [m]")
         if self.stiffness_n_m is not None and not self.stiffness_n_m > 0:
@@ -106,6 +114,24 @@ class ProbeProtocol:
             v += [case.target] * len(self.hold_fractions)
         return np.asarray(t), np.asarray(v)
 
+    def steps(self, case: ProbeCase) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]:
+        """``(times [s], values, recorded)`` of every step of ``case``: the records of
+        :meth:`schedule` with the hold's substeps (``max_hold_step_s``) between them; ``recorded``
+        marks the records."""
+        times, values = self.schedule(case)
+        if self.max_hold_step_s is None:
+            return times, values, np.ones(times.size, dtype=bool)
+        t_out, v_out, rec = [], [], []
+        t_prev = 0.0
+        for j, (t, v) in enumerate(zip(times, values)):
+            m = 1 if j < self.n_ramp else max(1, math.ceil((t - t_prev) / self.max_hold_step_s - 1e-9))
+            for s in range(1, m + 1):
+                t_out.append(t_prev + (t - t_prev) * s / m)
+                v_out.append(v)
+                rec.append(s == m)
+            t_prev = float(t)
+        return np.asarray(t_out), np.asarray(v_out), np.asarray(rec)
+
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON types."""
         d = asdict(self)
@@ -118,7 +144,8 @@ class ProbeProtocol:
         return cls(float(d["radius_m"]), float(d["ramp_s"]), int(d["n_ramp"]),
                    tuple(float(x) for x in d["hold_fractions"]),
                    None if d.get("stiffness_n_m") is None else float(d["stiffness_n_m"]),
-                   float(d.get("max_depth_step_m", 0.002)))
+                   float(d.get("max_depth_step_m", 0.002)),
+                   None if d.get("max_hold_step_s") is None else float(d["max_hold_step_s"]))
 
 
 @dataclass(frozen=True)
@@ -422,8 +449,8 @@ def solve_probe_case(problem: OrganProblem, case: ProbeCase, protocol: ProbeProt
         rt = FullRuntime(problem.model(viscoelastic=True), rows)
         k = rt.default_contact_stiffness if stiffness is None else stiffness
         state = rt.new_state()
-        t_prev, d_prev = 0.0, 0.0
-        for j, (t, d) in enumerate(zip(times, values)):
+        t_prev, d_prev, j = 0.0, 0.0, 0
+        for t, d, recorded in zip(*protocol.steps(case)):
             m = max(1, math.ceil(abs(float(d) - d_prev) / protocol.max_depth_step_m - 1e-9))
             for s in range(1, m + 1):  # substeps: the probe and the time advance linearly
                 out = rt.step(state, case.probe_centre(d_prev + (float(d) - d_prev) * s / m, protocol.radius_m).tolist(),
@@ -432,8 +459,10 @@ def solve_probe_case(problem: OrganProblem, case: ProbeCase, protocol: ProbeProt
                     raise vc.NotConvergedError(f"probe case {case.index} ({case.label()}): the full model did not "
                                                f"converge at t = {t:.4g} s")
                 iterations += int(out["iterations"])
-            U[j] = np.asarray(rt.displacement(state)).ravel()
-            F[j] = out["probe_force"]
+            if recorded:
+                U[j] = np.asarray(rt.displacement(state)).ravel()
+                F[j] = out["probe_force"]
+                j += 1
             t_prev, d_prev = float(t), float(d)
     else:
         tt = np.r_[0.0, times, times[-1] + 1.0]
@@ -443,14 +472,16 @@ def solve_probe_case(problem: OrganProblem, case: ProbeCase, protocol: ProbeProt
         model = problem.model(loads, viscoelastic=True)
         state = model.new_state()
         solver = vc.Solver()
-        t_prev = 0.0
-        for j, t in enumerate(times):
+        t_prev, j = 0.0, 0
+        for t, _, recorded in zip(*protocol.steps(case)):
             rec = solver.quasi_static(model, state, float(t), float(t - t_prev), ramp_steps=1, record_nodes=[0])
             iterations += int(np.asarray(rec["iterations"]).sum())
             if abs(state.time - t) > 1e-9 * max(1.0, t):
                 raise vc.NotConvergedError(f"probe case {case.index} ({case.label()}): stopped at t = {state.time:.4g} s")
-            U[j] = np.asarray(state.displacement).ravel()
-            F[j] = -values[j] * inward
+            if recorded:
+                U[j] = np.asarray(state.displacement).ravel()
+                F[j] = -values[j] * inward
+                j += 1
             t_prev = float(t)
         k = stiffness
     Un = U.reshape(times.size, n, 3)
