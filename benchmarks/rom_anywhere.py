@@ -402,7 +402,7 @@ def _print_table(results: dict[str, Any], notes: dict[str, str], full_step: list
                   f"cases ({ind['cases_above_5pct']} above 5 %)")
         print(f"{name:20s} step median {1e6 * r['step_median_s']:.1f} us ({r['rate_hz']:.0f} Hz): {r['timing_includes']}")
     if full_step:
-        print(f"{'full (reference)':20s} step median {1e3 * np.median(full_step):.0f} ms per record (Newton with contact)")
+        print(f"{'full (reference)':20s} step median {1e3 * np.median(full_step):.0f} ms per step (Newton with contact; wall time on this machine)")
     for k, v in notes.items():
         print(f"{k}: {v}")
 
