@@ -360,7 +360,8 @@ def main() -> int:
                           "what": "random surface points >= 1 mm from every train/select position"}},
         "protocol": protocol.to_dict(), "targets": TARGETS,
         "cases": [{**c.to_dict(), "region": region[c.index]} for c in cases],
-        "n_reference": len(refs), "reference_failed": missing, "reference_no_contact": no_contact, "full_model_step_median_s": float(np.median(full_step)) if full_step else None,
+        "n_reference": len(refs), "reference_failed": missing, "reference_no_contact": no_contact,
+        "full_model_step_median_s": float(np.median(full_step)) if full_step else None,
         "models": results, "notes": notes, "seconds": time.perf_counter() - t_start,
         "load_average_start": load0, "load_average_end": os.getloadavg(), "cpu_count": os.cpu_count(),
     }
@@ -402,7 +403,8 @@ def _print_table(results: dict[str, Any], notes: dict[str, str], full_step: list
                   f"cases ({ind['cases_above_5pct']} above 5 %)")
         print(f"{name:20s} step median {1e6 * r['step_median_s']:.1f} us ({r['rate_hz']:.0f} Hz): {r['timing_includes']}")
     if full_step:
-        print(f"{'full (reference)':20s} step median {1e3 * np.median(full_step):.0f} ms per step (Newton with contact; wall time on this machine)")
+        print(f"{'full (reference)':20s} step median {1e3 * np.median(full_step):.0f} ms per step "
+              "(Newton with contact; wall time on this machine)")
     for k, v in notes.items():
         print(f"{k}: {v}")
 

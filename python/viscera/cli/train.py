@@ -38,7 +38,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "with the full viscoelastic model (default: %(default)s)")
     g.add_argument("--cases", type=int, default=None, metavar="N",
                    help="[count] number of load cases (loads: default 64, a power of two balances the Sobol design "
-                        "best; probe: training positions, default 96 at level 0 and 48 at level -1, sized for the 15 min build)")
+                        "best; probe: training positions, default 96 at level 0 and 48 at level -1, sized for "
+                        "the 15 min build)")
     g.add_argument("--select-cases", type=int, default=8, metavar="N",
                    help="[count] probe design only: selection positions after the training ones (default: %(default)s)")
     g.add_argument("--max-depth", type=float, default=12.0, metavar="MM",

@@ -341,7 +341,8 @@ def design_probe_cases(problem: OrganProblem, design: ProbeDesign) -> list[Probe
 
 def test_positions(problem: OrganProblem, n: int, seed: int, *, exclude: NDArray[np.float64] | None = None,
                    min_distance_m: float = 1e-3, radius_m: float = PROBE_RADIUS_M,
-                   end_clearance_m: float | None = None) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int64]]:
+                   end_clearance_m: float | None = None
+                   ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int64]]:
     """``n`` held-out probe positions: area-weighted random points on the triangles whose three
     nodes are eligible, drawn with ``seed``, each at least ``min_distance_m`` [m] from every row of
     ``exclude`` ``(k, 3)`` (the training and selection positions) and from each other.
@@ -385,7 +386,8 @@ def test_positions(problem: OrganProblem, n: int, seed: int, *, exclude: NDArray
     return P, np.vstack(nrm), nearest.astype(np.int64)
 
 
-def patch_weights(problem: OrganProblem, point: NDArray[np.float64], radius_m: float) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+def patch_weights(problem: OrganProblem, point: NDArray[np.float64],
+                  radius_m: float) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
     """How a force-controlled push at ``point`` spreads its force (module docstring): ``(nodes,
     weights)`` over free surface nodes, weights summing to 1."""
     x = problem.mesh.points
@@ -488,7 +490,8 @@ def solve_probe_case(problem: OrganProblem, case: ProbeCase, protocol: ProbeProt
     probe_u = np.einsum("a,kai->ki", w, Un[:, nodes, :])
     # cpu_seconds: this process's CPU time, what the case costs an idle core (the wall time depends
     # on the machine's load)
-    stats = {"seconds": _time.perf_counter() - t0, "cpu_seconds": _time.process_time() - c0, "iterations": iterations, "records": int(times.size),
+    stats = {"seconds": _time.perf_counter() - t0, "cpu_seconds": _time.process_time() - c0,
+             "iterations": iterations, "records": int(times.size),
              "contact_stiffness_n_m": None if k is None else float(k),
              "max_displacement_m": float(np.linalg.norm(Un[-1], axis=1).max())}
     return {"times": times, "values": values, "displacements": U, "probe_force": F, "probe_displacement": probe_u,

@@ -62,7 +62,8 @@ def curve_error(q: ArrayLike, q_ref: ArrayLike) -> NDArray[np.float64]:
         return np.where(b != 0, np.abs(a - b) / np.abs(b), np.nan)
 
 
-def case_errors(control: str, n_ramp: int, model: Mapping[str, NDArray], reference: Mapping[str, NDArray]) -> dict[str, Any]:
+def case_errors(control: str, n_ramp: int, model: Mapping[str, NDArray],
+                reference: Mapping[str, NDArray]) -> dict[str, Any]:
     """All error measures of one case (module docstring).
 
     ``model`` and ``reference`` hold ``displacements (k, 3n)`` [m], ``probe_force (k, 3)`` [N] and
