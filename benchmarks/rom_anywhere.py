@@ -248,13 +248,38 @@ class PrecomputedLinear:
         return {"displacements": np.array(U), "probe_force": np.array(F), "probe_displacement": np.array(W)}, dts
 
 
-def hyper_model(problem: OrganProblem, level: int, cache_dir: str):
-    """The hyper-reduced model's adapter, or ``(None, reason)`` if this tree has none."""
+def hyper_model(problem: OrganProblem, level: int, cache_dir: str, n_modes: int, scheduler, n_workers):
+    """The hyper-reduced model trained on the default whole-surface probe design
+    (``probe_design.default_probe_design``: its training cases only, solved once into a snapshot
+    store under ``cache_dir``) by ``viscera.rom.reductor.reduce`` (POD + ECSW), in its native
+    runtime; ``(None, reason)`` if this tree has no reductor."""
     try:
-        from viscera.rom import reductor  # noqa: F401
+        from viscera.rom.reductor import reduce
     except ImportError as e:
         return None, f"not in this tree ({e})"
-    return None, "viscera.rom.reductor present but no benchmark adapter yet"
+    design = pd.default_probe_design(level)
+    fp = problem.fingerprint()
+    key = hashlib.sha256(json.dumps({"problem": {k: fp[k] for k in ("mesh_sha256", "material", "fixed_sha256", "element")},
+                                     "design": design.to_dict()}, sort_keys=True).encode()).hexdigest()[:16]
+    print(f"models: hyper (probe design {design.n_train} + {design.n_select} cases, then POD + ECSW) ...",
+          file=sys.stderr, flush=True)
+    t0 = time.perf_counter()
+    store, summary = pd.train_probe_design(problem, Path(cache_dir) / f"probe-l{level}-{key}.zarr", design,
+                                           scheduler=scheduler, n_workers=n_workers)
+    t1 = time.perf_counter()
+    done = set(store.completed())
+    train = [c.index for c in pd.store_cases(store) if c.role == "train" and c.index in done]
+    Q = np.vstack([store.case(i).displacements for i in train])
+    model = problem.model(viscoelastic=True)
+    red = reduce(model, Q, n_modes=n_modes, hyper="ecsw")
+    faces = problem.boundary_faces()
+    rt = red.runtime(model, np.unique(faces), faces, problem.fixed)
+    info = {"train_cases": len(train), "failed_cases": len(store.failed()), "snapshots": int(Q.shape[0]),
+            "train_s": t1 - t0, "reduce_s": time.perf_counter() - t1,
+            "diagnostics": {k: v for k, v in red.diagnostics.items() if isinstance(v, (int, float, str, dict))}}
+    m = RuntimeModel("hyper", rt, problem, "one hyper-reduced ReducedRuntime.step (reduced Newton on the ECSW "
+                     "elements, contact, probe force, QLV update)")
+    return m, info
 
 
 # ----------------------------------------------------------------------------------------------
@@ -289,6 +314,7 @@ def main() -> int:
                     help="[folder] cache of the reference solutions")
     ap.add_argument("--model-cache", default="results/cache", help="[folder] cache of the reduced models")
     ap.add_argument("--scheduler", default=None, help="[URL] running Dask scheduler; default a local cluster")
+    ap.add_argument("--hyper-modes", type=int, default=24, help="[count] modes of the hyper-reduced model (default 24)")
     ap.add_argument("--workers", type=int, default=None, help="[count] local cluster size (default: all cores)")
     args = ap.parse_args()
     t_start = time.perf_counter()
@@ -322,11 +348,12 @@ def main() -> int:
     models.append(PrecomputedLinear(problem))
     print("models: paper-linear (default reduced liver; built once, then cached) ...", file=sys.stderr, flush=True)
     models.append(paper_linear(problem, args.level, args.model_cache))
-    hyper, why = hyper_model(problem, args.level, args.model_cache)
+    hyper, why = hyper_model(problem, args.level, args.model_cache, args.hyper_modes, args.scheduler, args.workers)
     if hyper is None:
         notes["hyper"] = why
     else:
         models.append(hyper)
+        notes["hyper"] = json.dumps(vc_json(why))
 
     results: dict[str, Any] = {}
     for m in models:
