@@ -1,15 +1,29 @@
 //! Models evaluated online: the reduced model and, for side-by-side comparison, the full one.
 //!
-//! The offline stage (snapshots, POD, projection, creep fitting) runs in Python and hands plain
+//! The offline stage (snapshots, POD, projection or ECSW sampling) runs in Python and hands plain
 //! arrays to [`ReducedRuntime`], the immutable online model; [`RomState`] is its mutable state,
 //! stepped by [`ReducedRuntime::step`] with a spherical [`Probe`] in contact with the surface.
+//! The runtime's Newton calls a [`ReducedOperator`]: the paper-way [`LinearOperator`] or the
+//! hyper-reduced nonlinear viscoelastic [`HyperOperator`] (trained by [`ecsw_contributions`]).
 //! [`FullRuntime`] steps the full nonlinear viscoelastic [`Model`](crate::Model) with the same
 //! probe, the same [`StepOutput`] and the same surface rows ([`FullState`] is its state).
 
+mod coverage;
+mod dense;
+mod ecsw;
 mod full_runtime;
+mod hyper;
+mod kernel;
+mod linear;
+mod operator;
 mod runtime;
 
+pub use coverage::{Coverage, DEFAULT_ERROR_THRESHOLD};
+pub use ecsw::{ecsw_contributions, EcswContributions};
 pub use full_runtime::{FullRuntime, FullRuntimeParams, FullState};
+pub use hyper::{HyperOperator, HyperReduction, HyperState};
+pub use linear::{LinearOperator, LinearState};
+pub use operator::{Operator, OperatorState, ReducedOperator, SurfaceLoads};
 
 pub use runtime::{
     Probe, ReducedModelData, ReducedRuntime, RomState, StepOutput, CONTACT_MARGIN, DEFAULT_STIFFNESS_FACTOR,

@@ -46,6 +46,13 @@
 use std::sync::atomic::{AtomicU64, Ordering};
 
 use crate::error::{Error, Result};
+use crate::model::Model;
+
+use super::coverage::Coverage;
+use super::dense::{cholesky, cholesky_solve, dot, norm};
+use super::hyper::{HyperOperator, HyperReduction};
+use super::linear::LinearOperator;
+use super::operator::{Operator, OperatorState, ReducedOperator, SurfaceLoads};
 
 /// Default contact stiffness as a multiple of the surface point stiffness (see
 /// [`ReducedRuntime::default_contact_stiffness`]): 50, so that the penetration is about 2% of the
@@ -110,6 +117,14 @@ pub struct StepOutput {
     /// False if Newton stopped at its iteration limit before reaching the tolerance (the state is
     /// still advanced with the last iterate, which is finite).
     pub converged: bool,
+    /// Norm of the reduced residual |R(xi)| at the last Newton evaluation [N] (0 for models that
+    /// do not report it).
+    pub residual: f64,
+    /// Online error indicator: estimated relative error of the step's field (>= 0; 0 when the
+    /// model carries no indicator). See [`crate::rom::Coverage`].
+    pub error_estimate: f64,
+    /// True when `error_estimate` exceeds the model's threshold: the answer should not be trusted.
+    pub error_flag: bool,
 }
 
 /// The reduced model's arrays, as produced offline (row-major, SI units). Input of
@@ -148,8 +163,12 @@ pub struct ReducedRuntime {
     basis: Vec<f64>,
     /// Surface rows B_s (3s x r).
     basis_s: Vec<f64>,
-    /// K_r (r x r).
+    /// K_r (r x r): the linear model's stiffness, or the hyper-reduced tangent at rest.
     k_r: Vec<f64>,
+    /// The reduced internal force the Newton stage calls.
+    operator: Operator,
+    /// Online error indicator (coverage of the training design), if the model carries one.
+    coverage: Option<Coverage>,
     surface_nodes: Vec<usize>,
     /// Triangles in surface-local indices (0..s).
     triangles: Vec<[usize; 3]>,
@@ -158,8 +177,6 @@ pub struct ReducedRuntime {
     /// Area-weighted outward vertex normals of the reference surface (3s), used when a node sits
     /// exactly at the probe centre and the contact direction is undefined.
     normals: Vec<f64>,
-    /// (a_k, th_k) per surface node (s x K x 2).
-    creep: Vec<f64>,
     default_stiffness: f64,
     max_iterations: usize,
     rtol: f64,
@@ -181,32 +198,26 @@ struct Workspace {
     jac: Vec<f64>,
     /// Residual, then Newton update (r).
     res: Vec<f64>,
-    /// h = sum_k e_k q_k^n (r).
-    h: Vec<f64>,
     /// B_s^T f_ext (r).
     g: Vec<f64>,
     /// B_i^T n (r).
     bn: Vec<f64>,
-    /// e_k (K).
-    decay: Vec<f64>,
+    /// xi at the start of the step (r), restored if an iterate inverts an element.
+    xi_start: Vec<f64>,
+    /// Loaded surface nodes with their load magnitudes, for the operator's `begin_step` (<= 2s).
+    loads: Vec<(usize, f64)>,
 }
 
 /// The mutable state of a [`ReducedRuntime`]. Sizes: r modes, K creep terms, s surface nodes.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RomState {
-    /// Elastic reduced coordinates xi_e (r); written by the commit stage.
-    xi_e: Vec<f64>,
-    /// Creep internal variables q_k (K x r, term-major); written by the commit stage.
-    q: Vec<f64>,
-    /// Total reduced coordinates xi = xi_e + sum_k q_k (r); written by the Newton stage.
+    /// Total reduced coordinates xi (r); written by the Newton stage.
     xi: Vec<f64>,
     /// Time t [s]; advanced by the commit stage.
     t: f64,
-    /// Creep amplitudes a_k in use (K): set by the creep stage whenever the surface is loaded,
-    /// kept while it is not (so an unloaded organ recovers with the constants it crept with).
-    creep_a: Vec<f64>,
-    /// Creep time constants th_k in use (K) [s]; as `creep_a`.
-    creep_theta: Vec<f64>,
+    /// The operator's internal variables (creep variables of the linear model, QLV history of the
+    /// hyper-reduced one); written by the begin-step and commit stages.
+    op: OperatorState,
     /// Scratch (and the cached surface positions).
     work: Workspace,
     runtime_id: u64,
@@ -221,67 +232,31 @@ impl RomState {
     pub fn xi(&self) -> &[f64] {
         &self.xi
     }
-    /// Elastic reduced coordinates xi_e (r).
+    /// Elastic reduced coordinates xi_e (r) of the linear model; for the hyper-reduced model,
+    /// whose viscous history lives in the sampled elements, xi itself.
     pub fn xi_elastic(&self) -> &[f64] {
-        &self.xi_e
+        match &self.op {
+            OperatorState::Linear(s) => &s.xi_e,
+            OperatorState::Hyper(_) => &self.xi,
+        }
     }
-    /// Creep internal variables q_k (K x r, term-major).
+    /// Creep internal variables q_k (K x r, term-major) of the linear model (empty otherwise).
     pub fn creep_variables(&self) -> &[f64] {
-        &self.q
+        match &self.op {
+            OperatorState::Linear(s) => &s.q,
+            OperatorState::Hyper(_) => &[],
+        }
     }
-    /// Creep terms (a_k, th_k [s]) the last loaded step used.
+    /// Creep terms (a_k, th_k [s]) the last loaded step of the linear model used (empty otherwise).
     pub fn creep_coefficients(&self) -> (&[f64], &[f64]) {
-        (&self.creep_a, &self.creep_theta)
-    }
-}
-
-fn dot(a: &[f64], b: &[f64]) -> f64 {
-    a.iter().zip(b).map(|(x, y)| x * y).sum()
-}
-
-fn norm(a: &[f64]) -> f64 {
-    dot(a, a).sqrt()
-}
-
-/// In-place Cholesky factorisation of an r x r row-major SPD matrix (lower triangle L, L L^T = A).
-/// Returns false if a pivot is not positive (the matrix is not positive definite).
-fn cholesky(a: &mut [f64], r: usize) -> bool {
-    for j in 0..r {
-        let mut d = a[j * r + j];
-        for k in 0..j {
-            d -= a[j * r + k] * a[j * r + k];
-        }
-        if !(d > 0.0 && d.is_finite()) {
-            return false;
-        }
-        let d = d.sqrt();
-        a[j * r + j] = d;
-        for i in j + 1..r {
-            let mut s = a[i * r + j];
-            for k in 0..j {
-                s -= a[i * r + k] * a[j * r + k];
-            }
-            a[i * r + j] = s / d;
+        match &self.op {
+            OperatorState::Linear(s) => (&s.creep_a, &s.creep_theta),
+            OperatorState::Hyper(_) => (&[], &[]),
         }
     }
-    true
-}
-
-/// Solves L L^T x = b in place with the factor from [`cholesky`].
-fn cholesky_solve(l: &[f64], r: usize, b: &mut [f64]) {
-    for i in 0..r {
-        let mut s = b[i];
-        for k in 0..i {
-            s -= l[i * r + k] * b[k];
-        }
-        b[i] = s / l[i * r + i];
-    }
-    for i in (0..r).rev() {
-        let mut s = b[i];
-        for k in i + 1..r {
-            s -= l[k * r + i] * b[k];
-        }
-        b[i] = s / l[i * r + i];
+    /// The operator's state.
+    pub fn operator_state(&self) -> &OperatorState {
+        &self.op
     }
 }
 
@@ -298,6 +273,23 @@ impl ReducedRuntime {
     /// rows at fixed dofs that are not zero, negative creep amplitudes or non-positive time
     /// constants, or a surface that cannot move at all.
     pub fn new(data: ReducedModelData) -> Result<Self> {
+        Self::build(data, None)
+    }
+
+    /// The hyper-reduced nonlinear viscoelastic runtime ([`HyperOperator`]): the internal force of
+    /// `model` (material, Prony series, element; the mesh the basis lives on) projected on
+    /// `data.basis` and integrated over the sampled entities of `hyper`. `data.stiffness` is
+    /// ignored (pass it empty: the runtime uses the operator's tangent at rest for the default
+    /// contact stiffness) and `data.creep_terms` must be empty (creep comes from the Prony series).
+    ///
+    /// Errors ([`Error::ReducedModel`]): as [`Self::new`], points that are not the model's nodes,
+    /// creep terms given, an invalid hyper-reduction ([`HyperOperator::new`]), or a tangent at rest
+    /// that is not positive definite (too few sampled entities to hold the basis).
+    pub fn hyper(model: &Model, data: ReducedModelData, hyper: &HyperReduction) -> Result<Self> {
+        Self::build(data, Some((model, hyper)))
+    }
+
+    fn build(data: ReducedModelData, hyper: Option<(&Model, &HyperReduction)>) -> Result<Self> {
         let ReducedModelData {
             basis,
             n_modes: r,
@@ -333,6 +325,38 @@ impl ReducedRuntime {
         if let Some(i) = basis.iter().position(|v| !v.is_finite()) {
             return Err(invalid(format!("basis entry ({}, {}) is not finite", i / r, i % r)));
         }
+        let hyper_operator = match hyper {
+            Some((model, h)) => {
+                if model.mesh.n_nodes() != n || model.mesh.points().iter().zip(&points).any(|(a, b)| a != b) {
+                    return Err(invalid(format!(
+                        "points ({n} nodes) are not the reference nodes of the model ({} nodes): build the \
+                         hyper-reduced runtime with the model the basis was computed on",
+                        model.mesh.n_nodes()
+                    )));
+                }
+                if n_creep != 0 || !creep_terms.is_empty() {
+                    return Err(invalid(
+                        "creep terms were given to a hyper-reduced runtime, whose creep comes from the model's \
+                         Prony series: pass no creep terms"
+                            .into(),
+                    ));
+                }
+                Some(HyperOperator::new(model, &basis, r, h)?)
+            }
+            None => None,
+        };
+        // The hyper-reduced operator's tangent at rest stands for K_r (default contact stiffness,
+        // and its positive definiteness is the check that the sampling holds the basis).
+        let k_r = match &hyper_operator {
+            Some(op) => {
+                let mut st = op.new_state();
+                let mut f = vec![0.0; r];
+                let mut k = vec![0.0; r * r];
+                op.force_and_tangent(&mut st, &vec![0.0; r], &mut f, Some(&mut k))?;
+                k
+            }
+            None => k_r,
+        };
         if k_r.len() != r * r {
             return Err(invalid(format!(
                 "reduced stiffness has {} entries, expected r x r = {r} x {r} to match the basis",
@@ -358,7 +382,9 @@ impl ReducedRuntime {
         if !cholesky(&mut chol, r) {
             return Err(invalid(
                 "reduced stiffness is not positive definite: check that the basis columns are linearly \
-                 independent and that the full stiffness has the boundary conditions applied"
+                 independent and that the full stiffness has the boundary conditions applied (for a \
+                 hyper-reduced model: that the sampled elements hold every mode, i.e. lower the ECSW \
+                 tolerance)"
                     .into(),
             ));
         }
@@ -458,6 +484,10 @@ impl ReducedRuntime {
                     .into(),
             )
         })? * DEFAULT_STIFFNESS_FACTOR;
+        let operator = match hyper_operator {
+            Some(op) => Operator::Hyper(op),
+            None => Operator::Linear(LinearOperator::new(r, k_r.clone(), creep_terms, n_creep, s)),
+        };
         Ok(Self {
             id: NEXT_ID.fetch_add(1, Ordering::Relaxed),
             n_nodes: n,
@@ -466,11 +496,12 @@ impl ReducedRuntime {
             basis,
             basis_s,
             k_r,
+            operator,
+            coverage: None,
             surface_nodes,
             triangles,
             reference,
             normals,
-            creep: creep_terms,
             default_stiffness,
             max_iterations: 12,
             rtol: 1e-10,
@@ -489,6 +520,41 @@ impl ReducedRuntime {
         self.max_iterations = max_iterations;
         self.rtol = rtol;
         Ok(self)
+    }
+
+    /// Attaches the training design for the online error indicator (see [`Coverage`]): each step
+    /// with a contact then reports `error_estimate` and `error_flag`.
+    pub fn with_coverage(mut self, coverage: Coverage) -> Self {
+        self.coverage = Some(coverage);
+        self
+    }
+
+    /// The training design, if attached.
+    pub fn coverage(&self) -> Option<&Coverage> {
+        self.coverage.as_ref()
+    }
+
+    /// The reduced operator the Newton stage calls.
+    pub fn operator(&self) -> &Operator {
+        &self.operator
+    }
+
+    /// Reduced internal force f_r(xi) (r) [N] and tangent K_r(xi) (r x r row-major) [N/m] of the
+    /// operator at `xi` for the instantaneous elastic response at rest (no history; the linear
+    /// model's K_r xi): for checks and offline comparisons, not the loop (it allocates).
+    pub fn reduced_force(&self, xi: &[f64], force: &mut [f64], tangent: &mut [f64]) -> Result<()> {
+        if xi.len() != self.r || force.len() != self.r || tangent.len() != self.r * self.r {
+            return Err(Error::Parameter(format!(
+                "reduced_force needs xi and force of length r = {} and a tangent of r x r = {}; got {}, {}, {}",
+                self.r,
+                self.r * self.r,
+                xi.len(),
+                force.len(),
+                tangent.len()
+            )));
+        }
+        let mut st = self.operator.new_state();
+        self.operator.force_and_tangent(&mut st, xi, force, tangent)
     }
 
     /// Number of nodes n.
@@ -534,24 +600,13 @@ impl ReducedRuntime {
         self.default_stiffness
     }
 
-    /// A new state at rest at t = 0; its creep terms start as the surface average.
+    /// A new state at rest at t = 0 (the linear model's creep terms start as the surface average).
     pub fn new_state(&self) -> RomState {
-        let (s, r, kk) = (self.n_surface(), self.r, self.n_creep);
-        let mut creep_a = vec![0.0; kk];
-        let mut creep_theta = vec![0.0; kk];
-        for i in 0..s {
-            for k in 0..kk {
-                creep_a[k] += self.creep[2 * (i * kk + k)] / s as f64;
-                creep_theta[k] += self.creep[2 * (i * kk + k) + 1] / s as f64;
-            }
-        }
+        let (s, r) = (self.n_surface(), self.r);
         RomState {
-            xi_e: vec![0.0; r],
-            q: vec![0.0; kk * r],
             xi: vec![0.0; r],
             t: 0.0,
-            creep_a,
-            creep_theta,
+            op: self.operator.new_state(),
             work: Workspace {
                 x: self.reference.clone(),
                 candidates: Vec::with_capacity(s),
@@ -559,10 +614,10 @@ impl ReducedRuntime {
                 cand_normals: Vec::with_capacity(3 * s),
                 jac: vec![0.0; r * r],
                 res: vec![0.0; r],
-                h: vec![0.0; r],
                 g: vec![0.0; r],
                 bn: vec![0.0; r],
-                decay: vec![0.0; kk],
+                xi_start: vec![0.0; r],
+                loads: Vec::with_capacity(2 * s),
             },
             runtime_id: self.id,
         }
@@ -654,33 +709,68 @@ impl ReducedRuntime {
         self.reconstruct(&state.xi, &mut state.work.x);
         // x_s, probe => candidate nodes
         let nearest = self.select_candidates(&mut state.work, probe);
-        // probe, loads => creep terms in use, e_k, c, h
-        self.update_creep_terms(state, probe, nearest, surface_force);
-        let c = self.creep_factor(state, dt);
+        // predictor contact forces, loads => operator step constants (creep terms / QLV history)
+        self.surface_loads(&mut state.work, probe, surface_force);
+        let loads = SurfaceLoads {
+            loaded: &state.work.loads,
+            nearest,
+        };
+        self.operator.begin_step(&mut state.op, dt, &loads);
         // f_ext => g = B_s^T f_ext
         self.external_force(&mut state.work.g, surface_force);
-        // xi^n, h, c, g, probe => xi^{n+1}
+        // xi^n, step constants, g, probe => xi^{n+1}
         let mut out = StepOutput {
             converged: true,
             ..Default::default()
         };
+        state.work.xi_start.copy_from_slice(&state.xi);
         for _round in 0..3 {
-            let (iterations, converged) = self.newton(state, probe, c);
+            let (iterations, converged, residual) = self.newton(state, probe);
             out.iterations += iterations;
             out.converged &= converged;
+            out.residual = residual;
             self.reconstruct(&state.xi, &mut state.work.x);
             // Nodes that entered the sphere without having been candidates: iterate again with them.
             if !self.add_missed_contacts(&mut state.work, probe) {
                 break;
             }
         }
-        // xi^{n+1}, h, c => xi_e, q_k, t
-        self.commit(state, c, dt);
+        // xi^{n+1} => internal variables, t
+        self.operator.commit(&mut state.op, &state.xi, dt);
+        state.t += dt;
         // x_s, probe => probe force, contacts
+        let mut depth = 0.0;
         if let Some(p) = probe {
             let (force, contacts) = self.probe_reaction(&state.work, p);
             out.probe_force = force;
             out.contacts = contacts;
+            // Indentation of the reference surface: R minus the height of the centre above the
+            // tangent plane of the nearest node (reference vertex normal).
+            depth = nearest.map_or(0.0, |i| {
+                let n = &self.normals[3 * i..3 * i + 3];
+                p.radius
+                    - (0..3)
+                        .map(|k| n[k] * (p.position[k] - self.reference[3 * i + k]))
+                        .sum::<f64>()
+            });
+        }
+        // probe, depth, force => error indicator
+        if let (Some(cov), Some(p)) = (&self.coverage, probe) {
+            if out.contacts > 0 {
+                let f = norm(&out.probe_force);
+                let contact = nearest.map_or(p.position, |i| {
+                    [
+                        self.reference[3 * i],
+                        self.reference[3 * i + 1],
+                        self.reference[3 * i + 2],
+                    ]
+                });
+                out.error_estimate = cov.estimate(&contact, depth, f);
+                out.error_flag = !out.converged || out.error_estimate > cov.threshold();
+            }
+        }
+        if !out.converged {
+            out.error_flag = true;
         }
         Ok(out)
     }
@@ -754,38 +844,16 @@ impl ReducedRuntime {
         p.radius - gap
     }
 
-    /// Predictor contact forces and external loads => (a_k, th_k) in use: the force-weighted blend
-    /// over the loaded nodes; the nearest candidate's if the probe is close but not yet pressing;
-    /// unchanged if nothing loads the surface.
-    fn update_creep_terms(
-        &self,
-        state: &mut RomState,
-        probe: Option<&Probe>,
-        nearest: Option<usize>,
-        surface_force: Option<&[f64]>,
-    ) {
-        let kk = self.n_creep;
-        if kk == 0 {
-            return;
-        }
-        let mut total = 0.0;
-        let mut blend = |state: &mut RomState, i: usize, weight: f64| {
-            if total == 0.0 {
-                state.creep_a.fill(0.0);
-                state.creep_theta.fill(0.0);
-            }
-            total += weight;
-            for k in 0..kk {
-                state.creep_a[k] += weight * self.creep[2 * (i * kk + k)];
-                state.creep_theta[k] += weight * self.creep[2 * (i * kk + k) + 1];
-            }
-        };
+    /// Predictor contact forces and external loads => the loaded surface nodes with their load
+    /// magnitudes (probe candidates inside the sphere first, then external nodal forces).
+    fn surface_loads(&self, w: &mut Workspace, probe: Option<&Probe>, surface_force: Option<&[f64]>) {
+        w.loads.clear();
         if let Some(p) = probe {
-            for j in 0..state.work.candidates.len() {
-                let i = state.work.candidates[j];
-                let pen = self.penetration(&state.work.x, &state.work, j, p);
+            for j in 0..w.candidates.len() {
+                let pen = self.penetration(&w.x, w, j, p);
                 if pen > 0.0 {
-                    blend(state, i, p.stiffness * pen);
+                    let i = w.candidates[j];
+                    w.loads.push((i, p.stiffness * pen));
                 }
             }
         }
@@ -793,38 +861,10 @@ impl ReducedRuntime {
             for i in 0..self.n_surface() {
                 let m = norm(&f[3 * i..3 * i + 3]);
                 if m > 0.0 {
-                    blend(state, i, m);
+                    w.loads.push((i, m));
                 }
             }
         }
-        if total > 0.0 {
-            for k in 0..kk {
-                state.creep_a[k] /= total;
-                state.creep_theta[k] /= total;
-            }
-        } else if let Some(i) = nearest {
-            for k in 0..kk {
-                state.creep_a[k] = self.creep[2 * (i * kk + k)];
-                state.creep_theta[k] = self.creep[2 * (i * kk + k) + 1];
-            }
-        }
-    }
-
-    /// dt, (a_k, th_k), q^n => e_k, h = sum_k e_k q_k^n; returns c = 1 + sum_k (1 - e_k) a_k.
-    fn creep_factor(&self, state: &mut RomState, dt: f64) -> f64 {
-        let r = self.r;
-        let w = &mut state.work;
-        w.h.fill(0.0);
-        let mut c = 1.0;
-        for k in 0..self.n_creep {
-            let e = (-dt / state.creep_theta[k]).exp();
-            w.decay[k] = e;
-            c += (1.0 - e) * state.creep_a[k];
-            for (h, q) in w.h.iter_mut().zip(&state.q[k * r..(k + 1) * r]) {
-                *h += e * q;
-            }
-        }
-        c
     }
 
     /// f_ext => g = B_s^T f_ext (r).
@@ -841,49 +881,31 @@ impl ReducedRuntime {
         }
     }
 
-    /// Newton on R(xi) = K_r (xi - h)/c - g - sum_i B_i^T f_i(xi) over the candidates, from the
-    /// current xi. Returns (iterations, converged).
-    fn newton(&self, state: &mut RomState, probe: Option<&Probe>, c: f64) -> (usize, bool) {
+    /// Newton on R(xi) = f_r(xi) - g - sum_i B_i^T f_i(xi) over the contact candidates, from the
+    /// current xi, with Jacobian K_r(xi) + sum_i B_i^T K_i B_i. Returns (iterations, converged,
+    /// |R| at the last evaluation). If an iterate inverts an element of the operator, xi goes back to
+    /// the start of the step and the step reports not converged.
+    fn newton(&self, state: &mut RomState, probe: Option<&Probe>) -> (usize, bool, f64) {
         let r = self.r;
-        let RomState { xi, work: w, .. } = state;
+        let RomState { xi, work: w, op, .. } = state;
+        let mut residual = 0.0;
         for it in 1..=self.max_iterations {
-            // R = K_r (xi - h)/c - g, J = K_r / c
-            for a in 0..r {
-                let mut s = 0.0;
-                for b in 0..r {
-                    s += self.k_r[a * r + b] * (xi[b] - w.h[b]);
-                    w.jac[a * r + b] = self.k_r[a * r + b] / c;
-                }
-                w.res[a] = s / c - w.g[a];
+            // R = f_r(xi) - g, J = K_r(xi)
+            if self.operator.force_and_tangent(op, xi, &mut w.res, &mut w.jac).is_err() {
+                xi.copy_from_slice(&w.xi_start);
+                return (it, false, f64::INFINITY);
             }
-            // active contacts: R -= B_i^T f_i, J += k B_i^T n n^T B_i
+            for (res, g) in w.res.iter_mut().zip(&w.g) {
+                *res -= g;
+            }
+            // contact: R -= B_i^T f_i, J += B_i^T K_i B_i
             if let Some(p) = probe {
-                for j in 0..w.candidates.len() {
-                    let i = w.candidates[j];
-                    let rows = &self.basis_s[3 * i * r..3 * (i + 1) * r];
-                    let n = &w.cand_normals[3 * j..3 * j + 3];
-                    let mut gap = 0.0;
-                    for k in 0..3 {
-                        gap += n[k] * (self.reference[3 * i + k] + dot(&rows[k * r..(k + 1) * r], xi) - p.position[k]);
-                    }
-                    let pen = p.radius - gap;
-                    if pen <= 0.0 {
-                        continue;
-                    }
-                    for a in 0..r {
-                        w.bn[a] = rows[a] * n[0] + rows[r + a] * n[1] + rows[2 * r + a] * n[2];
-                    }
-                    for a in 0..r {
-                        w.res[a] -= p.stiffness * pen * w.bn[a];
-                        for b in 0..r {
-                            w.jac[a * r + b] += p.stiffness * w.bn[a] * w.bn[b];
-                        }
-                    }
-                }
+                self.add_contact(w, xi, p);
             }
-            // J dxi = -R (J is SPD: K_r/c plus positive semi-definite contact terms)
+            residual = norm(&w.res);
+            // J dxi = -R (J is SPD: K_r plus positive semi-definite contact terms)
             if !cholesky(&mut w.jac, r) {
-                return (it, false);
+                return (it, false, residual);
             }
             for v in w.res.iter_mut() {
                 *v = -*v;
@@ -894,26 +916,42 @@ impl ReducedRuntime {
             }
             let step = norm(&w.res);
             if step == 0.0 || step <= self.rtol * norm(xi) {
-                return (it, true);
+                return (it, true, residual);
             }
         }
-        (self.max_iterations, false)
+        (self.max_iterations, false, residual)
     }
 
-    /// xi^{n+1}, h, c => xi_e^{n+1} = (xi - h)/c, q_k^{n+1} = e_k q_k^n + (1 - e_k) a_k xi_e, t += dt.
-    fn commit(&self, state: &mut RomState, c: f64, dt: f64) {
+    /// The contact adapter: surface positions at xi => per candidate node i its contact force f_i
+    /// (3) [N] and symmetric stiffness K_i = -df_i/dx_i (3 x 3) [N/m], projected with the basis rows
+    /// B_i: res -= B_i^T f_i, jac += B_i^T K_i B_i. Here the penalty of the frozen-normal sphere
+    /// (f_i = k max(0, g_i) n_i, K_i = k n_i n_i^T, see the module documentation); a contact model
+    /// that gives (f_i, K_i) on surface nodes plugs in here.
+    fn add_contact(&self, w: &mut Workspace, xi: &[f64], p: &Probe) {
         let r = self.r;
-        for a in 0..r {
-            state.xi_e[a] = (state.xi[a] - state.work.h[a]) / c;
-        }
-        for k in 0..self.n_creep {
-            let e = state.work.decay[k];
-            let gain = (1.0 - e) * state.creep_a[k];
+        for j in 0..w.candidates.len() {
+            let i = w.candidates[j];
+            let rows = &self.basis_s[3 * i * r..3 * (i + 1) * r];
+            let n = &w.cand_normals[3 * j..3 * j + 3];
+            let mut gap = 0.0;
+            for k in 0..3 {
+                gap += n[k] * (self.reference[3 * i + k] + dot(&rows[k * r..(k + 1) * r], xi) - p.position[k]);
+            }
+            let pen = p.radius - gap;
+            if pen <= 0.0 {
+                continue;
+            }
+            // K_i = k n n^T is rank one: B_i^T K_i B_i = k (B_i^T n)(B_i^T n)^T.
             for a in 0..r {
-                state.q[k * r + a] = e * state.q[k * r + a] + gain * state.xi_e[a];
+                w.bn[a] = rows[a] * n[0] + rows[r + a] * n[1] + rows[2 * r + a] * n[2];
+            }
+            for a in 0..r {
+                w.res[a] -= p.stiffness * pen * w.bn[a];
+                for b in 0..r {
+                    w.jac[a * r + b] += p.stiffness * w.bn[a] * w.bn[b];
+                }
             }
         }
-        state.t += dt;
     }
 
     /// x_s, probe, frozen normals => (reaction on the probe -sum f_i [N], nodes in contact).

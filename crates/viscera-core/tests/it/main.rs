@@ -10,4 +10,5 @@ mod locking;
 mod material;
 mod mesh;
 mod realtime;
+mod rom_hyper;
 mod viscous;

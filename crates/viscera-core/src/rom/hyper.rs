@@ -1,0 +1,493 @@
+//! The hyper-reduced nonlinear viscoelastic operator: Galerkin projection of the full model's
+//! internal force and tangent onto a basis V (3n x r), integrated by energy-conserving sampling and
+//! weighting (ECSW; Farhat, Avery, Chapman, Cortial 2014, IJNME 102) over a few elements and, for
+//! the average-nodal-pressure tetrahedron, a few nodes.
+//!
+//! | symbol    | size      | meaning                                                          |
+//! |-----------|-----------|------------------------------------------------------------------|
+//! | V         | 3n x r    | basis (rows of the nodes the sampled entities touch are kept)    |
+//! | V_e       | 12 x r    | rows of V of element e's four nodes                              |
+//! | E, w_e    | m         | sampled elements and their ECSW weights (w_e > 0)                |
+//! | A, w_a    | p         | sampled nodes (T4ANP volumetric part) and their weights          |
+//! | h_k,e     | m x K     | QLV internal variables at the sampled elements [Pa]             |
+//! | S_e^n     | m         | elastic element-part stress at the last commit [Pa]              |
+//!
+//! With u = V xi and the element / node terms of [`super::kernel`]:
+//!
+//! ```text
+//! f_r(xi) = sum_{e in E} w_e V_e^T f_e(V xi) + sum_{a in A} w_a U'(J_a) V^T g_a
+//! K_r(xi) = sum_{e in E} w_e V_e^T K_e V_e
+//!         + sum_{a in A} w_a [ U''(J_a)/V_a (V^T g_a)(V^T g_a)^T + U'(J_a) sum_{e in P(a)} (1/4) V_e^T H_e V_e ]
+//! ```
+//!
+//! (H_e = d^2 v_e / dx^2.) Both sums are exact derivatives of the weighted energy
+//! sum_E w_e Pi_e + sum_A w_a V_a U(J_a), so K_r is symmetric and the reduced dynamics conserve
+//! energy (the point of ECSW); with every entity sampled at weight 1, f_r = V^T f_int exactly.
+//! A sampled node needs the current volumes of its patch elements only (not their stresses).
+//!
+//! Viscoelasticity (Fung's QLV, [`crate::viscous::prony`]) acts on the element part: each sampled
+//! element carries its own h_k and S_e^n, advanced at every commit by the same exact exponential
+//! recurrence as the full model,
+//!
+//! ```text
+//! S = gamma S_e(C) + S_hist,   S_hist = sum_k (a_k h_k^n - b_k S_e^n),   gamma = g_inf + sum_k b_k
+//! h_k^{n+1} = a_k h_k^n + b_k (S_e^{n+1} - S_e^n)
+//! ```
+//!
+//! so creep under a held force and relaxation at a held depth come out of the reduced equations.
+
+use std::sync::Arc;
+
+use crate::element::tet4::{Mat12, Tet4Geometry};
+use crate::element::volume::{volume_and_gradient, volume_hessian};
+use crate::element::ElementKind;
+use crate::error::{Error, Result};
+use crate::material::{Hyperelastic, Mat3};
+use crate::model::Model;
+use crate::viscous::Prony;
+
+use super::kernel::{element_stress, element_terms};
+
+/// The hyper-reduction chosen offline: sampled entities and their weights (input of
+/// [`HyperOperator::new`]).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct HyperReduction {
+    /// Sampled element indices (distinct, < number of elements).
+    pub elements: Vec<usize>,
+    /// Their ECSW weights (> 0, finite), one per element.
+    pub element_weights: Vec<f64>,
+    /// Sampled node indices for the nodal volumetric part of T4ANP (distinct); must be empty for
+    /// T4, whose volumetric part is in the element terms.
+    pub nodes: Vec<usize>,
+    /// Their ECSW weights (> 0, finite), one per node.
+    pub node_weights: Vec<f64>,
+}
+
+/// The hyper-reduced operator (immutable). Memory O((m + p) r): only the basis rows of the nodes
+/// the sampled entities touch are kept.
+#[derive(Debug, Clone)]
+pub struct HyperOperator {
+    r: usize,
+    material: Arc<dyn Hyperelastic>,
+    prony: Option<Prony>,
+    kind: ElementKind,
+    /// Reference positions of the local nodes (3 per node) [m].
+    x_ref: Vec<f64>,
+    /// Basis rows of the local nodes (3 x r per node, row-major).
+    rows: Vec<f64>,
+    /// Sampled elements: local node ids, reference geometry, weight, global index.
+    elem_nodes: Vec<[usize; 4]>,
+    elem_geo: Vec<Tet4Geometry>,
+    elem_w: Vec<f64>,
+    elem_global: Vec<usize>,
+    /// Elements whose volumes the sampled nodes need (T4ANP): local node ids.
+    vol_nodes: Vec<[usize; 4]>,
+    vol_global: Vec<usize>,
+    /// Sampled nodes: weight, reference nodal volume V_a, patch (CSR into `vol_nodes`).
+    node_w: Vec<f64>,
+    node_vol0: Vec<f64>,
+    node_ptr: Vec<usize>,
+    node_patch: Vec<usize>,
+    node_global: Vec<usize>,
+}
+
+/// The mutable part of the hyper-reduced operator: QLV variables at the sampled elements, the
+/// viscous step data, and scratch (sized once; evaluating allocates nothing).
+#[derive(Debug, Clone, PartialEq)]
+pub struct HyperState {
+    /// S_e^n per sampled element (m) [Pa]; written by the commit.
+    s_elastic: Vec<Mat3>,
+    /// h_k per sampled element (m x K, element-major) [Pa]; written by the commit.
+    h: Vec<Mat3>,
+    /// S_hist per sampled element (m) [Pa]; written by `begin_step` (zero: elastic response).
+    s_hist: Vec<Mat3>,
+    /// gamma of the step (1 for the instantaneous elastic response before any step).
+    gamma: f64,
+    /// (a_k, b_k) of the step (K).
+    coeffs: Vec<(f64, f64)>,
+    /// Scratch: local node positions (3 per node).
+    x: Vec<f64>,
+    /// Scratch: V_e (12 x r) and K_e V_e (12 x r).
+    ve: Vec<f64>,
+    kv: Vec<f64>,
+    /// Scratch (T4ANP): volumes v_e, projected gradients V_e^T dv_e/dx (r each), coefficients.
+    vol: Vec<f64>,
+    grad_r: Vec<f64>,
+    coef: Vec<f64>,
+    /// Scratch: V^T g_a (r).
+    ga: Vec<f64>,
+}
+
+fn invalid(msg: String) -> Error {
+    Error::ReducedModel(msg)
+}
+
+impl HyperOperator {
+    /// Keeps from `model` the material, Prony series, element kind and the reference geometry of
+    /// the sampled entities, and from `basis` (3n x r row-major) the rows of their nodes.
+    ///
+    /// Errors ([`Error::ReducedModel`]): wrong basis length, an entity index out of range or
+    /// repeated, weights that are not positive and finite or of the wrong count, sampled nodes for
+    /// a T4 model, or nothing sampled at all.
+    pub fn new(model: &Model, basis: &[f64], r: usize, hyper: &HyperReduction) -> Result<Self> {
+        let n = model.mesh.n_nodes();
+        let ne = model.mesh.n_tets();
+        if r == 0 || basis.len() != 3 * n * r {
+            return Err(invalid(format!(
+                "basis has {} entries, expected 3n x r = {} x {r} (r >= 1) for the model's {n} nodes",
+                basis.len(),
+                3 * n
+            )));
+        }
+        if let Some(i) = basis.iter().position(|v| !v.is_finite()) {
+            return Err(invalid(format!("basis entry ({}, {}) is not finite", i / r, i % r)));
+        }
+        check_entities("element", &hyper.elements, &hyper.element_weights, ne)?;
+        check_entities("node", &hyper.nodes, &hyper.node_weights, n)?;
+        if model.element == ElementKind::Tet4 && !hyper.nodes.is_empty() {
+            return Err(invalid(
+                "sampled nodes were given for a T4 model, whose volumetric energy is per element: pass no \
+                 nodes (or build the model with the T4ANP element)"
+                    .into(),
+            ));
+        }
+        if hyper.elements.is_empty() && hyper.nodes.is_empty() {
+            return Err(invalid(
+                "the hyper-reduction samples no element and no node: run the ECSW selection first".into(),
+            ));
+        }
+        let mut local = vec![usize::MAX; n];
+        let mut x_ref = Vec::new();
+        let mut rows = Vec::new();
+        let mut map = |a: usize, x_ref: &mut Vec<f64>, rows: &mut Vec<f64>| -> usize {
+            if local[a] == usize::MAX {
+                local[a] = x_ref.len() / 3;
+                x_ref.extend_from_slice(&model.mesh.points()[a]);
+                rows.extend_from_slice(&basis[3 * a * r..3 * (a + 1) * r]);
+            }
+            local[a]
+        };
+        let tets = model.mesh.tets();
+        let elem_nodes: Vec<[usize; 4]> = hyper
+            .elements
+            .iter()
+            .map(|&e| tets[e].map(|a| map(a, &mut x_ref, &mut rows)))
+            .collect();
+        let elem_geo = hyper.elements.iter().map(|&e| model.geometry[e]).collect();
+        let mut vol_nodes = Vec::new();
+        let mut vol_global = Vec::new();
+        let mut node_vol0 = Vec::new();
+        let mut node_ptr = vec![0usize];
+        let mut node_patch = Vec::new();
+        if let Some(anp) = &model.anp {
+            let mut vol_local = std::collections::HashMap::new();
+            for &a in &hyper.nodes {
+                for &e in &anp.elems[anp.elem_ptr[a]..anp.elem_ptr[a + 1]] {
+                    let j = *vol_local.entry(e).or_insert_with(|| {
+                        vol_nodes.push(tets[e].map(|b| map(b, &mut x_ref, &mut rows)));
+                        vol_global.push(e);
+                        vol_nodes.len() - 1
+                    });
+                    node_patch.push(j);
+                }
+                node_ptr.push(node_patch.len());
+                node_vol0.push(anp.vol0[a]);
+            }
+        }
+        Ok(Self {
+            r,
+            material: model.material.clone(),
+            prony: model.prony.clone(),
+            kind: model.element,
+            x_ref,
+            rows,
+            elem_nodes,
+            elem_geo,
+            elem_w: hyper.element_weights.clone(),
+            elem_global: hyper.elements.clone(),
+            vol_nodes,
+            vol_global,
+            node_w: hyper.node_weights.clone(),
+            node_vol0,
+            node_ptr,
+            node_patch,
+            node_global: hyper.nodes.clone(),
+        })
+    }
+
+    /// Number of modes r.
+    pub fn n_modes(&self) -> usize {
+        self.r
+    }
+    /// Sampled element indices (m).
+    pub fn elements(&self) -> &[usize] {
+        &self.elem_global
+    }
+    /// Sampled node indices (p; T4ANP only).
+    pub fn nodes(&self) -> &[usize] {
+        &self.node_global
+    }
+    /// Number of nodes whose basis rows are kept (those the sampled entities touch).
+    pub fn n_local_nodes(&self) -> usize {
+        self.x_ref.len() / 3
+    }
+    /// Number of Prony terms K (0 if elastic).
+    pub fn n_prony_terms(&self) -> usize {
+        self.prony.as_ref().map_or(0, |p| p.len())
+    }
+
+    /// A state at rest at t = 0 (no history; until [`Self::begin_step`] the response is the
+    /// instantaneous elastic one).
+    pub fn new_state(&self) -> HyperState {
+        let m = self.elem_nodes.len();
+        let kk = self.n_prony_terms();
+        let r = self.r;
+        HyperState {
+            s_elastic: vec![Mat3::zeros(); m],
+            h: vec![Mat3::zeros(); m * kk],
+            s_hist: vec![Mat3::zeros(); m],
+            gamma: 1.0,
+            coeffs: vec![(1.0, 0.0); kk],
+            x: self.x_ref.clone(),
+            ve: vec![0.0; 12 * r],
+            kv: vec![0.0; 12 * r],
+            vol: vec![0.0; self.vol_nodes.len()],
+            grad_r: vec![0.0; self.vol_nodes.len() * r],
+            coef: vec![0.0; self.vol_nodes.len()],
+            ga: vec![0.0; r],
+        }
+    }
+
+    /// dt, h^n, S_e^n => gamma, (a_k, b_k), S_hist of the step (nothing without a Prony series).
+    pub fn begin_step(&self, st: &mut HyperState, dt: f64) {
+        let Some(p) = self.prony.as_ref() else { return };
+        let kk = p.len();
+        for (c, ab) in st.coeffs.iter_mut().zip(p.coefficients(dt)) {
+            *c = ab;
+        }
+        st.gamma = p.gamma(dt);
+        for i in 0..self.elem_nodes.len() {
+            let mut s = Mat3::zeros();
+            for (k, (a, b)) in st.coeffs.iter().enumerate() {
+                s += st.h[i * kk + k] * *a - st.s_elastic[i] * *b;
+            }
+            st.s_hist[i] = s;
+        }
+    }
+
+    /// xi => local node positions x = X + V xi.
+    fn positions(&self, st: &mut HyperState, xi: &[f64]) {
+        let r = self.r;
+        for ((x, x0), row) in st.x.iter_mut().zip(&self.x_ref).zip(self.rows.chunks_exact(r)) {
+            let mut s = *x0;
+            for (b, z) in row.iter().zip(xi) {
+                s += b * z;
+            }
+            *x = s;
+        }
+    }
+
+    fn element_positions(x: &[f64], nodes: &[usize; 4]) -> [[f64; 3]; 4] {
+        nodes.map(|a| [x[3 * a], x[3 * a + 1], x[3 * a + 2]])
+    }
+
+    /// V_e (12 x r row-major) of local nodes `nodes` into `ve`.
+    fn gather_rows(&self, nodes: &[usize; 4], ve: &mut [f64]) {
+        let r3 = 3 * self.r;
+        for (ln, &a) in nodes.iter().enumerate() {
+            ve[ln * r3..(ln + 1) * r3].copy_from_slice(&self.rows[a * r3..(a + 1) * r3]);
+        }
+    }
+
+    /// xi, step data => f_r (r) and, when `k` is given, K_r (r x r row-major), overwritten.
+    /// Errors: [`Error::Inverted`] naming the first sampled element (or node patch) with J <= 0.
+    pub fn force_and_tangent(
+        &self,
+        st: &mut HyperState,
+        xi: &[f64],
+        f: &mut [f64],
+        mut k: Option<&mut [f64]>,
+    ) -> Result<()> {
+        let r = self.r;
+        f.fill(0.0);
+        if let Some(k) = k.as_deref_mut() {
+            k.fill(0.0);
+        }
+        self.positions(st, xi);
+        let material = self.material.as_ref();
+        let visc = self.prony.is_some();
+        // Element entities: f_r += w V_e^T f_e, K_r += w V_e^T K_e V_e.
+        for i in 0..self.elem_nodes.len() {
+            let x = Self::element_positions(&st.x, &self.elem_nodes[i]);
+            let v = visc.then(|| (st.gamma, &st.s_hist[i]));
+            let terms = element_terms(
+                material,
+                self.kind,
+                &self.elem_geo[i],
+                &x,
+                v,
+                k.is_some(),
+                self.elem_global[i],
+            )?;
+            let w = self.elem_w[i];
+            let HyperState { ve, kv, .. } = st;
+            self.gather_rows(&self.elem_nodes[i], ve);
+            for d in 0..12 {
+                let fd = w * terms.force[d];
+                for (fa, b) in f.iter_mut().zip(&ve[d * r..(d + 1) * r]) {
+                    *fa += fd * b;
+                }
+            }
+            if let (Some(k), Some(ke)) = (k.as_deref_mut(), terms.tangent.as_ref()) {
+                project_add(ke, ve, kv, r, w, k);
+            }
+        }
+        if self.node_w.is_empty() {
+            return Ok(());
+        }
+        // Volume elements of the sampled nodes' patches: v_e and V_e^T dv_e/dx.
+        for j in 0..self.vol_nodes.len() {
+            let x = Self::element_positions(&st.x, &self.vol_nodes[j]);
+            let (v, g) = volume_and_gradient(&x);
+            st.vol[j] = v;
+            st.coef[j] = 0.0;
+            let HyperState { ve, grad_r, .. } = st;
+            self.gather_rows(&self.vol_nodes[j], ve);
+            let gr = &mut grad_r[j * r..(j + 1) * r];
+            gr.fill(0.0);
+            for d in 0..12 {
+                for (ga, b) in gr.iter_mut().zip(&ve[d * r..(d + 1) * r]) {
+                    *ga += g[d] * b;
+                }
+            }
+        }
+        // Node entities: J_a from the patch volumes; f_r += w U' V^T g_a, K_r += w U''/V_a (V^T g_a)(..)^T.
+        for a in 0..self.node_w.len() {
+            let patch = &self.node_patch[self.node_ptr[a]..self.node_ptr[a + 1]];
+            let v_a: f64 = patch.iter().map(|&j| st.vol[j]).sum::<f64>() / 4.0;
+            let jac = v_a / self.node_vol0[a];
+            if !(jac > 0.0) || !jac.is_finite() {
+                return Err(Error::Inverted {
+                    element: patch.first().map_or(usize::MAX, |&j| self.vol_global[j]),
+                    jacobian: jac,
+                    time: 0.0,
+                });
+            }
+            let resp = material.volumetric(jac);
+            let w = self.node_w[a];
+            st.ga.fill(0.0);
+            for &j in patch {
+                for (g, gr) in st.ga.iter_mut().zip(&st.grad_r[j * r..(j + 1) * r]) {
+                    *g += 0.25 * gr;
+                }
+                st.coef[j] += 0.25 * w * resp.first;
+            }
+            for (fa, g) in f.iter_mut().zip(&st.ga) {
+                *fa += w * resp.first * g;
+            }
+            if let Some(k) = k.as_deref_mut() {
+                let c = w * resp.second / self.node_vol0[a];
+                for p in 0..r {
+                    let cp = c * st.ga[p];
+                    for q in 0..r {
+                        k[p * r + q] += cp * st.ga[q];
+                    }
+                }
+            }
+        }
+        // The pressure part of the tangent: sum_e c_e V_e^T H_e V_e, c_e = sum_{a in A, e in P(a)} w_a U'_a / 4.
+        if let Some(k) = k.as_deref_mut() {
+            for j in 0..self.vol_nodes.len() {
+                if st.coef[j] == 0.0 {
+                    continue;
+                }
+                let x = Self::element_positions(&st.x, &self.vol_nodes[j]);
+                let h = volume_hessian(&x);
+                let HyperState { ve, kv, coef, .. } = st;
+                self.gather_rows(&self.vol_nodes[j], ve);
+                project_add(&h, ve, kv, r, coef[j], k);
+            }
+        }
+        Ok(())
+    }
+
+    /// xi^{n+1} => S_e^{n+1} at the sampled elements; h_k^{n+1} = a_k h_k^n + b_k (S_e^{n+1} - S_e^n).
+    pub fn commit(&self, st: &mut HyperState, xi: &[f64]) {
+        let Some(p) = self.prony.as_ref() else { return };
+        let kk = p.len();
+        self.positions(st, xi);
+        for i in 0..self.elem_nodes.len() {
+            let x = Self::element_positions(&st.x, &self.elem_nodes[i]);
+            let s_new = element_stress(self.material.as_ref(), &self.elem_geo[i], &x);
+            let ds = s_new - st.s_elastic[i];
+            for (k, (a, b)) in st.coeffs.iter().enumerate() {
+                let h = &mut st.h[i * kk + k];
+                *h = *h * *a + ds * *b;
+            }
+            st.s_elastic[i] = s_new;
+        }
+    }
+}
+
+/// k += w V_e^T M V_e for a symmetric 12 x 12 M (kv: 12 x r scratch).
+#[inline]
+fn project_add(m: &Mat12, ve: &[f64], kv: &mut [f64], r: usize, w: f64, k: &mut [f64]) {
+    // kv = M V_e
+    kv.fill(0.0);
+    for c in 0..12 {
+        let row = &ve[c * r..(c + 1) * r];
+        for d in 0..12 {
+            let mdc = m[(d, c)];
+            if mdc == 0.0 {
+                continue;
+            }
+            let out = &mut kv[d * r..(d + 1) * r];
+            for (o, b) in out.iter_mut().zip(row) {
+                *o += mdc * b;
+            }
+        }
+    }
+    // k += w V_e^T kv (upper triangle, mirrored: the result is symmetric)
+    for p in 0..r {
+        for q in p..r {
+            let mut s = 0.0;
+            for d in 0..12 {
+                s += ve[d * r + p] * kv[d * r + q];
+            }
+            let s = w * s;
+            k[p * r + q] += s;
+            if q != p {
+                k[q * r + p] += s;
+            }
+        }
+    }
+}
+
+fn check_entities(what: &str, idx: &[usize], w: &[f64], bound: usize) -> Result<()> {
+    if idx.len() != w.len() {
+        return Err(invalid(format!(
+            "{} sampled {what}s but {} {what} weights: give one weight per sampled {what}",
+            idx.len(),
+            w.len()
+        )));
+    }
+    let mut seen = vec![false; bound];
+    for (i, (&e, &we)) in idx.iter().zip(w).enumerate() {
+        if e >= bound {
+            return Err(invalid(format!(
+                "sampled {what} {e} (entry {i}) is out of range (the model has {bound} {what}s)"
+            )));
+        }
+        if seen[e] {
+            return Err(invalid(format!("sampled {what} {e} is listed twice")));
+        }
+        seen[e] = true;
+        if !(we.is_finite() && we > 0.0) {
+            return Err(invalid(format!(
+                "weight {we} of sampled {what} {e} must be positive and finite (ECSW weights are non-negative; \
+                 drop the entities whose weight is zero)"
+            )));
+        }
+    }
+    Ok(())
+}
