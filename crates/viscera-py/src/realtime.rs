@@ -67,6 +67,9 @@ fn step_dict<'py>(py: Python<'py>, out: &StepOutput) -> PyResult<Bound<'py, PyDi
     d.set_item("contacts", out.contacts)?;
     d.set_item("iterations", out.iterations)?;
     d.set_item("converged", out.converged)?;
+    d.set_item("residual", out.residual)?;
+    d.set_item("error_estimate", out.error_estimate)?;
+    d.set_item("error_flag", out.error_flag)?;
     Ok(d)
 }
 
@@ -135,6 +138,139 @@ impl PyReducedRuntime {
         Ok(Self { inner: Arc::new(inner) })
     }
 
+    /// The hyper-reduced nonlinear viscoelastic runtime: the internal force of ``model`` projected
+    /// on ``basis`` and integrated (ECSW) over the sampled ``elements`` and, for T4ANP, ``nodes``
+    /// with their weights; QLV history at the sampled elements. See
+    /// crates/viscera-core/src/rom/hyper.rs and docs/reduction.md.
+    ///
+    /// Parameters
+    /// ----------
+    /// model : Model
+    ///     The full model the basis lives on (material, Prony series, element, supports).
+    /// basis : ndarray, shape (3n, r), float64
+    ///     Displacement modes; zero rows at fixed dofs.
+    /// surface_nodes, surface_triangles, fixed : as for ``ReducedRuntime(...)``.
+    /// elements, element_weights : ndarray (m,) int, (m,) float64
+    ///     Sampled elements and their ECSW weights (> 0).
+    /// nodes, node_weights : ndarray (p,) int, (p,) float64
+    ///     Sampled nodes (T4ANP volumetric part) and weights; empty for T4.
+    ///
+    /// Raises
+    /// ------
+    /// ReducedModelError
+    ///     Inconsistent sizes, invalid samples, a tangent at rest that is not positive definite.
+    #[staticmethod]
+    #[pyo3(signature = (model, basis, surface_nodes, surface_triangles, fixed, elements, element_weights, nodes, node_weights))]
+    #[allow(clippy::too_many_arguments)]
+    fn hyper(
+        py: Python<'_>,
+        model: &Bound<'_, PyModel>,
+        basis: &Bound<'_, PyAny>,
+        surface_nodes: &Bound<'_, PyAny>,
+        surface_triangles: &Bound<'_, PyAny>,
+        fixed: &Bound<'_, PyAny>,
+        elements: &Bound<'_, PyAny>,
+        element_weights: &Bound<'_, PyAny>,
+        nodes: &Bound<'_, PyAny>,
+        node_weights: &Bound<'_, PyAny>,
+    ) -> PyResult<Self> {
+        let m = model.get().inner.clone();
+        let (bshape, basis) = read_f64(basis, "basis", 2)?;
+        let (_, surface_nodes) = read_index(surface_nodes, "surface_nodes", 1)?;
+        let (tshape, tris) = read_index(surface_triangles, "surface_triangles", 2)?;
+        let (_, fixed) = read_index(fixed, "fixed", 1)?;
+        if bshape[0] != m.n_dofs() {
+            return Err(PyValueError::new_err(format!(
+                "basis must have shape (3n, r) = ({}, r) for the model's {} nodes, got {}",
+                m.n_dofs(),
+                m.mesh().n_nodes(),
+                shape_str(&bshape)
+            )));
+        }
+        if tshape[1] != 3 {
+            return Err(PyValueError::new_err(format!(
+                "surface_triangles must have shape (k, 3), got {}",
+                shape_str(&tshape)
+            )));
+        }
+        let hyper = crate::hyper::read_hyper(elements, element_weights, nodes, node_weights)?;
+        let data = ReducedModelData {
+            basis,
+            n_modes: bshape[1],
+            points: m.mesh().points().to_vec(),
+            surface_nodes,
+            surface_triangles: tris.chunks_exact(3).map(|t| [t[0], t[1], t[2]]).collect(),
+            fixed,
+            ..Default::default()
+        };
+        let inner = py
+            .detach(move || ReducedRuntime::hyper(&m, data, &hyper))
+            .map_err(to_pyerr)?;
+        Ok(Self { inner: Arc::new(inner) })
+    }
+
+    /// A copy of this runtime with the training design attached for the online error indicator:
+    /// each step with a contact then reports ``error_estimate`` = e_0 (1 + (d/h)^2) +
+    /// max(0, depth/max_depth - 1) + max(0, force/max_force - 1) and ``error_flag`` (estimate >
+    /// ``threshold``), d the distance of the contact point to the nearest of ``points`` (p, 3)
+    /// [m], h = ``radius`` [m], depths [m], forces [N]. See crates/viscera-core/src/rom/coverage.rs.
+    #[pyo3(signature = (points, radius, max_depth, max_force, base_error=0.01, threshold=0.05))]
+    #[allow(clippy::too_many_arguments)]
+    fn with_coverage(
+        &self,
+        points: &Bound<'_, PyAny>,
+        radius: f64,
+        max_depth: f64,
+        max_force: f64,
+        base_error: f64,
+        threshold: f64,
+    ) -> PyResult<Self> {
+        let cov = crate::hyper::read_coverage(points, radius, max_depth, max_force, base_error, threshold)?;
+        Ok(Self {
+            inner: Arc::new((*self.inner).clone().with_coverage(cov)),
+        })
+    }
+
+    /// Which reduced operator the runtime holds: "linear" (the paper's K_r with creep terms) or
+    /// "hyper" (the hyper-reduced nonlinear viscoelastic model).
+    #[getter]
+    fn operator(&self) -> &'static str {
+        self.inner.operator().kind()
+    }
+
+    /// Sampled elements (m,) of the hyper-reduced operator (empty for the linear one).
+    #[getter]
+    fn sampled_elements<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<i64>> {
+        match self.inner.operator() {
+            viscera_core::rom::Operator::Hyper(h) => indices_to_numpy(py, h.elements()),
+            viscera_core::rom::Operator::Linear(_) => indices_to_numpy(py, &[]),
+        }
+    }
+
+    /// Sampled nodes (p,) of the hyper-reduced operator (empty for the linear one and for T4).
+    #[getter]
+    fn sampled_nodes<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<i64>> {
+        match self.inner.operator() {
+            viscera_core::rom::Operator::Hyper(h) => indices_to_numpy(py, h.nodes()),
+            viscera_core::rom::Operator::Linear(_) => indices_to_numpy(py, &[]),
+        }
+    }
+
+    /// Reduced internal force f_r(xi) (r,) [N] and tangent K_r(xi) (r, r) [N/m] at ``xi`` for the
+    /// instantaneous elastic response at rest (for checks; the linear model gives K_r xi, K_r).
+    fn reduced_force<'py>(
+        &self,
+        py: Python<'py>,
+        xi: Vec<f64>,
+    ) -> PyResult<(Bound<'py, PyArray1<f64>>, Bound<'py, PyArray2<f64>>)> {
+        let r = self.inner.n_modes();
+        let mut f = vec![0.0; r];
+        let mut k = vec![0.0; r * r];
+        self.inner.reduced_force(&xi, &mut f, &mut k).map_err(to_pyerr)?;
+        let k = Array2::from_shape_vec((r, r), k).map_err(|e| PyValueError::new_err(e.to_string()))?;
+        Ok((PyArray1::from_vec(py, f), k.into_pyarray(py)))
+    }
+
     /// Number of nodes n.
     #[getter]
     fn n_nodes(&self) -> usize {
@@ -186,7 +322,9 @@ impl PyReducedRuntime {
 
     /// One step of length ``dt`` [s] with the probe centre at ``probe`` (3,) [m] (None: no probe)
     /// and optional external ``surface_force`` (s, 3) [N]. Returns a dict: ``probe_force`` (3,)
-    /// [N] (reaction on the probe), ``contacts``, ``iterations``, ``converged``.
+    /// [N] (reaction on the probe), ``contacts``, ``iterations``, ``converged``, ``residual`` [N]
+    /// (reduced residual norm at the last Newton evaluation), ``error_estimate`` (estimated
+    /// relative error, 0 without a training design attached) and ``error_flag``.
     #[pyo3(signature = (state, probe=None, dt=1e-3, *, radius=0.006, stiffness=None, surface_force=None))]
     #[allow(clippy::too_many_arguments)]
     fn step<'py>(
@@ -242,7 +380,8 @@ impl PyReducedRuntime {
 
     fn __repr__(&self) -> String {
         format!(
-            "ReducedRuntime(n_nodes={}, n_modes={}, n_surface={}, n_creep_terms={})",
+            "ReducedRuntime(operator={:?}, n_nodes={}, n_modes={}, n_surface={}, n_creep_terms={})",
+            self.inner.operator().kind(),
             self.inner.n_nodes(),
             self.inner.n_modes(),
             self.inner.n_surface(),

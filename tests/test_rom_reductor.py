@@ -1,0 +1,90 @@
+"""The reductor (viscera.rom.reductor) and the hyper-reduced runtime on a small liver box."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import viscera as vc
+from viscera.rom.reductor import reduce, sparse_nnls
+
+L = 0.03
+
+
+def _box(loads=()):
+    mesh = vc.Mesh.box_grid([4, 4, 4], [L, L, L])
+    fixed = np.flatnonzero(np.abs(mesh.points[:, 2]) < 1e-12)
+    model = vc.Model(mesh, vc.Material.liver(), prony=vc.Prony.liver(), fixed=fixed.tolist(), loads=list(loads))
+    return mesh, fixed, model
+
+
+def _snapshots():
+    mesh, fixed, _ = _box()
+    x = mesh.points
+    top = np.flatnonzero(np.abs(x[:, 2] - L) < 1e-12)
+    snaps = []
+    for node in top[::3]:
+        for f in (-0.02, -0.06):
+            _, _, m = _box([vc.Load.nodal_force([int(node)], [0.0, 0.3 * f, f])])
+            st = m.new_state()
+            vc.Solver().static(m, st, n_steps=2)
+            snaps.append(np.asarray(st.displacement).ravel())
+    return np.array(snaps)
+
+
+@pytest.fixture(scope="module")
+def trained():
+    mesh, fixed, model = _box()
+    Q = _snapshots()
+    red = reduce(model, Q, n_modes=6, hyper="ecsw", tau=1e-3)
+    return mesh, fixed, model, Q, red
+
+
+def test_sparse_nnls_meets_its_tolerance_with_few_columns():
+    rng = np.random.default_rng(0)
+    G = np.abs(rng.standard_normal((60, 400)))
+    w_true = np.zeros(400)
+    w_true[rng.choice(400, 12, replace=False)] = rng.uniform(0.5, 2.0, 12)
+    b = G @ w_true
+    idx, w, info = sparse_nnls(G, b, tau=1e-6)
+    assert info["converged"] and np.linalg.norm(G[:, idx] @ w - b) <= 1e-6 * np.linalg.norm(b)
+    assert (w > 0).all() and idx.size <= 60
+
+
+def test_hyper_force_equals_the_full_projected_force_on_the_training_snapshots(trained):
+    mesh, fixed, model, Q, red = trained
+    d = red.diagnostics
+    assert d["ecsw_elements"]["converged"] and d["ecsw_nodes"]["converged"]
+    n_sampled = red.elements.size + red.nodes.size
+    assert 0 < red.elements.size < mesh.n_tets and n_sampled < mesh.n_tets + mesh.n_nodes
+    faces = mesh.boundary_faces()
+    rt = red.runtime(model, np.unique(faces), faces, fixed)
+    assert rt.operator == "hyper"
+    V = red.basis
+    num = den = 0.0
+    for u in Q:
+        xi = V.T @ u
+        f_h, _ = rt.reduced_force(xi)
+        f_full = V.T @ np.asarray(model.assemble((V @ xi).reshape(-1, 3), tangent=False)["internal_force"]).ravel()
+        num += np.sum((f_h - f_full) ** 2) / np.sum(f_full**2)
+        den += 1.0
+    # ECSW's criterion on the snapshot-scaled residual (both parts to tau; their sum to 2 tau at most).
+    assert np.sqrt(num / den) <= 2e-3
+
+
+def test_hyper_runtime_steps_like_the_linear_one_and_reports_its_error(trained):
+    mesh, fixed, model, Q, red = trained
+    faces = mesh.boundary_faces()
+    surface = np.unique(faces)
+    rt = red.runtime(model, surface, faces, fixed)
+    x = mesh.points
+    top = np.flatnonzero(np.abs(x[:, 2] - L) < 1e-12)
+    rt = rt.with_coverage(x[top[::3]], radius=0.008, max_depth=4e-3, max_force=5.0)
+    st = rt.new_state()
+    probe = [x[top[0], 0], x[top[0], 1], L + 0.006 - 1e-3]
+    out = rt.step(st, probe, 1e-3)
+    assert out["converged"] and out["contacts"] > 0 and out["probe_force"][2] > 0
+    assert set(out) >= {"residual", "error_estimate", "error_flag"}
+    assert out["error_estimate"] >= 0.0
+    deep = rt.step(rt.new_state(), [probe[0], probe[1], L + 0.006 - 9e-3], 1e-3)
+    assert deep["error_flag"], deep
