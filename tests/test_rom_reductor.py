@@ -88,3 +88,38 @@ def test_hyper_runtime_steps_like_the_linear_one_and_reports_its_error(trained):
     assert out["error_estimate"] >= 0.0
     deep = rt.step(rt.new_state(), [probe[0], probe[1], L + 0.006 - 9e-3], 1e-3)
     assert deep["error_flag"], deep
+
+
+def test_vrom_says_which_operator_it_holds_and_refuses_unknown_versions(trained, tmp_path):
+    import json
+
+    from viscera.materials import preset
+    from viscera.rom.reduced_model import ReducedModel, ReducedModelFileError
+
+    mesh, fixed, model, Q, red = trained
+    spec = preset("liver")
+    faces = mesh.boundary_faces()
+    rm = ReducedModel(basis=red.basis, k_r=red.k_r, stiffness_name="hyper tangent at rest", eigenvalues=red.eigenvalues,
+                      points=mesh.points, tets=mesh.tets, surface_triangles=faces, surface_nodes=np.unique(faces),
+                      fixed=fixed, material=spec.to_dict(), operator="hyper",
+                      hyper={"elements": red.elements, "element_weights": red.element_weights, "nodes": red.nodes,
+                             "node_weights": red.node_weights, "element": "tet4anp"})
+    rm.provenance["mesh_sha256"] = rm.mesh().sha256()
+    path = rm.save(tmp_path / "box.vrom")
+    back = ReducedModel.load(path)
+    assert back.operator == "hyper" and np.array_equal(back.hyper["elements"], red.elements)
+    rt = back.runtime()
+    assert rt.operator == "hyper" and rt.n_modes == red.n_modes
+    f0, _ = rt.reduced_force(red.basis.T @ Q[0])
+    f1, _ = red.runtime(model, np.unique(faces), faces, fixed).reduced_force(red.basis.T @ Q[0])
+    assert np.allclose(f0, f1, rtol=1e-12, atol=0.0)
+    # A future version is refused with a clear message.
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    meta = json.loads(arrays["meta"].tobytes().decode())
+    meta["version"] = 99
+    arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+    with open(tmp_path / "future.vrom", "wb") as fh:
+        np.savez(fh, **arrays)
+    with pytest.raises(ReducedModelFileError, match="version 99"):
+        ReducedModel.load(tmp_path / "future.vrom")

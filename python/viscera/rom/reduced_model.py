@@ -41,7 +41,14 @@ from viscera.rom.levels import LoadLevels
 __all__ = ["FORMAT", "VERSION", "ReducedModel", "ReducedModelMismatchError", "ReducedModelFileError", "describe"]
 
 FORMAT = "viscera-rom"
-VERSION = 1
+#: Version written. 2 adds ``meta["operator"]``: ``"linear"`` (the paper way, ``K_r`` and the creep
+#: table) or ``"hyper"`` (the ECSW hyper-reduced nonlinear viscoelastic operator, arrays
+#: ``hyper/elements``, ``hyper/element_weights``, ``hyper/nodes``, ``hyper/node_weights``).
+VERSION = 2
+#: Versions read: version 1 files are paper-way (linear) models.
+READABLE_VERSIONS = (1, 2)
+#: The reduced operators a file may hold.
+OPERATORS = ("linear", "hyper")
 
 
 class ReducedModelMismatchError(vc.VisceraError):
@@ -69,6 +76,10 @@ class ReducedModel:
         levels: load-level table, or ``None``.
         material: the material document (``MaterialSpec.to_dict()``).
         provenance: mesh sha256, problem fingerprint, store, cases, errors table, versions.
+        operator: ``"linear"`` (paper way) or ``"hyper"`` (ECSW nonlinear; ``k_r`` is then its
+            tangent at rest).
+        hyper: for ``"hyper"``: ``elements``, ``element_weights``, ``nodes``, ``node_weights``
+            arrays and the ``element`` name (``"tet4"``/``"tet4anp"``).
     """
 
     basis: NDArray[np.float64]
@@ -84,6 +95,8 @@ class ReducedModel:
     levels: LoadLevels | None = None
     material: dict[str, Any] = field(default_factory=dict)
     provenance: dict[str, Any] = field(default_factory=dict)
+    operator: str = "linear"
+    hyper: dict[str, Any] | None = None
     _cho: Any = field(default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -92,6 +105,10 @@ class ReducedModel:
         self.points = np.ascontiguousarray(self.points, dtype=np.float64)
         for name in ("tets", "surface_triangles", "surface_nodes", "fixed"):
             setattr(self, name, np.ascontiguousarray(getattr(self, name), dtype=np.int64))
+        if self.operator not in OPERATORS:
+            raise ValueError(f"operator {self.operator!r} is not one of {OPERATORS}")
+        if self.operator == "hyper" and not self.hyper:
+            raise ValueError("a hyper-reduced model needs its sampled entities (hyper=...)")
         n, r = self.points.shape[0], self.basis.shape[1]
         if self.basis.shape[0] != 3 * n:
             raise ValueError(f"the basis has {self.basis.shape[0]} rows but the mesh has {n} nodes ({3 * n} dofs)")
@@ -223,6 +240,8 @@ class ReducedModel:
                                "rebuild the extension from a source tree that has it, or use "
                                "ReducedModel.solve from Python") from None
         nodes = self.runtime_nodes()
+        if self.operator == "hyper":
+            return self._hyper_runtime(nodes)
         if self.creep is not None:
             terms = self.creep.terms_for(nodes, self.points)
         else:
@@ -230,6 +249,25 @@ class ReducedModel:
             terms[:, :, 1] = 1.0  # a = 0: no creep; theta only has to be positive
         return ReducedRuntime(self.basis, self.k_r, self.points, nodes, self.surface_triangles,
                               np.ascontiguousarray(terms, dtype=np.float64), self.fixed)
+
+    def full_model(self) -> vc.Model:
+        """The full model this reduced model was built from (mesh, material, supports, element),
+        rebuilt from the file: the hyper-reduced operator evaluates its element kernels."""
+        from viscera.materials import from_dict
+
+        spec = from_dict(self.material, source="reduced model")
+        element = (self.hyper or {}).get("element")
+        return vc.Model(self.mesh().to_core(),
+                        spec.material(), element=element, prony=spec.prony(), density=spec.density_kg_m3,
+                        fixed=self.fixed.tolist())
+
+    def _hyper_runtime(self, nodes: NDArray[np.int64]):
+        from viscera._core import ReducedRuntime
+
+        h = self.hyper or {}
+        return ReducedRuntime.hyper(self.full_model(), self.basis, nodes, self.surface_triangles, self.fixed,
+                                    np.asarray(h["elements"], np.int64), np.asarray(h["element_weights"], np.float64),
+                                    np.asarray(h["nodes"], np.int64), np.asarray(h["node_weights"], np.float64))
 
     # -- file -----------------------------------------------------------------------------------
 
@@ -243,8 +281,13 @@ class ReducedModel:
         }
         meta: dict[str, Any] = {
             "format": FORMAT, "version": VERSION, "stiffness_name": self.stiffness_name,
-            "material": self.material, "provenance": self.provenance,
+            "material": self.material, "provenance": self.provenance, "operator": self.operator,
         }
+        if self.operator == "hyper":
+            h = self.hyper or {}
+            for k in ("elements", "element_weights", "nodes", "node_weights"):
+                arrays[f"hyper/{k}"] = np.asarray(h[k])
+            meta["hyper"] = {"element": h.get("element")}
         if self.creep is not None:
             c = self.creep
             ids = [np.asarray(c.neighbours.get(int(a), (np.empty(0, np.int64),))[0], dtype=np.int64) for a in c.nodes]
@@ -311,7 +354,9 @@ class ReducedModel:
                     eigenvalues=arrays["eigenvalues"], points=arrays["points"], tets=arrays["tets"],
                     surface_triangles=arrays["surface_triangles"], surface_nodes=arrays["surface_nodes"],
                     fixed=arrays["fixed"], creep=c, levels=lv, material=meta.get("material", {}),
-                    provenance=meta.get("provenance", {}))
+                    provenance=meta.get("provenance", {}), operator=meta.get("operator", "linear"),
+                    hyper=({k: arrays[f"hyper/{k}"] for k in ("elements", "element_weights", "nodes", "node_weights")}
+                           | dict(meta.get("hyper") or {})) if meta.get("operator") == "hyper" else None)
         stored = model.provenance.get("mesh_sha256")
         own = model.mesh().sha256()
         if stored != own:
@@ -364,9 +409,19 @@ def _read(path: Path) -> tuple[dict[str, NDArray], dict[str, Any]]:
         raise ReducedModelFileError(f"{path}: damaged metadata ({e}); rebuild the reduced model") from None
     if meta.get("format") != FORMAT:
         raise ReducedModelFileError(f"{path}: format {meta.get('format')!r}, expected {FORMAT!r}")
-    if meta.get("version") != VERSION:
+    if meta.get("version") not in READABLE_VERSIONS:
         raise ReducedModelFileError(f"{path}: reduced-model file version {meta.get('version')!r}; this viscera "
-                                    f"reads version {VERSION}. Rebuild the model with this viscera.")
+                                    f"reads versions {', '.join(map(str, READABLE_VERSIONS))}. Rebuild the model "
+                                    "with this viscera (or open it with the viscera that wrote it).")
+    operator = meta.setdefault("operator", "linear")
+    if operator not in OPERATORS:
+        raise ReducedModelFileError(f"{path}: unknown reduced operator {operator!r} (this viscera knows "
+                                    f"{', '.join(OPERATORS)}); rebuild the model with this viscera")
+    if operator == "hyper":
+        lacking = {f"hyper/{k}" for k in ("elements", "element_weights", "nodes", "node_weights")} - set(arrays)
+        if lacking:
+            raise ReducedModelFileError(f"{path}: hyper-reduced model without {sorted(lacking)}; the file is damaged, "
+                                        "rebuild it")
     missing = {"basis", "k_r", "eigenvalues", "points", "tets", "surface_triangles", "surface_nodes", "fixed"} - set(arrays)
     if missing:
         raise ReducedModelFileError(f"{path}: missing arrays {sorted(missing)}; the file is damaged, rebuild it")
@@ -380,7 +435,9 @@ def describe(path: str | Path) -> str:
     p = m.provenance
     lam = m.eigenvalues
     lines = [
-        f"{path}: {FORMAT} version {VERSION}",
+        f"{path}: {FORMAT} version {VERSION}, operator {m.operator}"
+        + (f" ({m.hyper['elements'].size} sampled elements, {m.hyper['nodes'].size} sampled nodes)"
+           if m.hyper else ""),
         f"  mesh: {m.n_nodes} nodes, {m.tets.shape[0]} tetrahedra, {m.surface_triangles.shape[0]} surface "
         f"triangles, {m.fixed.size} fixed nodes (sha256 {str(p.get('mesh_sha256'))[:12]}...)",
         f"  element: {p.get('fingerprint', {}).get('element', '?')}; material: {m.material.get('name', '?')}",
