@@ -123,3 +123,20 @@ def test_vrom_says_which_operator_it_holds_and_refuses_unknown_versions(trained,
         np.savez(fh, **arrays)
     with pytest.raises(ReducedModelFileError, match="version 99"):
         ReducedModel.load(tmp_path / "future.vrom")
+
+
+def test_hyper_runtime_runs_in_the_realtime_loop(trained):
+    import time
+
+    from viscera.realtime import RealtimeLoop
+
+    mesh, fixed, model, Q, red = trained
+    faces = mesh.boundary_faces()
+    rt = red.runtime(model, np.unique(faces), faces, fixed)
+    x = mesh.points
+    top = np.flatnonzero(np.abs(x[:, 2] - L) < 1e-12)
+    with RealtimeLoop(rt, rate_hz=200.0, log_overruns=False) as loop:
+        loop.set_probe([x[top[0], 0], x[top[0], 1], L + 0.006 - 1e-3])
+        time.sleep(0.3)
+        snap = loop.snapshot()
+    assert snap["probe_force"][2] > 0.0 and snap["time"] > 0.0

@@ -330,6 +330,9 @@ class _RomStep(TypedDict):
     contacts: int
     iterations: int
     converged: bool
+    residual: float
+    error_estimate: float
+    error_flag: bool
 
 class _Snapshot(TypedDict):
     time: float
@@ -393,6 +396,34 @@ class ReducedRuntime:
         creep_terms: _Float64Array,
         fixed: _IndexArray,
     ) -> ReducedRuntime: ...
+    @staticmethod
+    def hyper(
+        model: Model,
+        basis: _Float64Array,
+        surface_nodes: _IndexArray,
+        surface_triangles: _IndexArray,
+        fixed: _IndexArray,
+        elements: _IndexArray,
+        element_weights: _Float64Array,
+        nodes: _IndexArray,
+        node_weights: _Float64Array,
+    ) -> ReducedRuntime: ...
+    def with_coverage(
+        self,
+        points: _Float64Array,
+        radius: float,
+        max_depth: float,
+        max_force: float,
+        base_error: float = 0.01,
+        threshold: float = 0.05,
+    ) -> ReducedRuntime: ...
+    @property
+    def operator(self) -> Literal["linear", "hyper"]: ...
+    @property
+    def sampled_elements(self) -> _Int64Array: ...
+    @property
+    def sampled_nodes(self) -> _Int64Array: ...
+    def reduced_force(self, xi: Sequence[float]) -> tuple[_Float64Array, _Float64Array]: ...
     @property
     def n_nodes(self) -> int: ...
     @property
@@ -509,6 +540,12 @@ class RealtimeLoop:
 # ----------------------------------------------------------------------------------------------
 # Internal: used by tests/test_packaging.py only.
 
+def ecsw_contributions(
+    model: Model,
+    basis: _Float64Array,
+    snapshots: _Float64Array,
+    times: _Float64Array | None = None,
+) -> tuple[_Float64Array, _Float64Array]: ...
 def _selftest_sum(points: _Float64Array) -> float: ...
 def _selftest_roundtrip(nodes: _Float64Array, tets: _IndexArray) -> tuple[_Float64Array, _Float64Array]: ...
 def _selftest_raise(

@@ -1,0 +1,89 @@
+"""Online step rate of the hyper-reduced nonlinear viscoelastic model (ECSW), one core.
+
+A 6 x 6 x 3 cm block of liver tissue (the paper's reduced polynomial and Prony series, T4ANP, fixed
+at its base) is trained on static point pushes over its top face; the reductor
+(:mod:`viscera.rom.reductor`) builds r POD modes and an ECSW sampling at tau = 1e-3. The table gives,
+per r: sampled elements and nodes, ECSW residual, and the median wall time of one runtime step
+(reduced Newton with QLV history at the sampled elements + probe contact + force) with a probe held
+3 mm deep, from Python (the call overhead of the binding, about 1-2 us, is included).
+
+Run: ``.venv/bin/python benchmarks/rom_hyper_rate.py [--json benchmarks/results/rom_hyper_rate.json]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+import viscera as vc
+from viscera.rom.reductor import reduce
+
+LX, LZ = 0.06, 0.03
+
+
+def _model(loads=()):
+    mesh = vc.Mesh.box_grid([8, 8, 4], [LX, LX, LZ])
+    fixed = np.flatnonzero(np.abs(mesh.points[:, 2]) < 1e-12)
+    return mesh, fixed, vc.Model(mesh, vc.Material.liver(), prony=vc.Prony.liver(), fixed=fixed.tolist(),
+                                 loads=list(loads))
+
+
+def main() -> None:
+    """Trains, reduces for several r, times the step, prints the table and writes the JSON."""
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--json", type=Path, default=None, help="write the results here (JSON)")
+    ap.add_argument("--steps", type=int, default=2000, help="timed steps per model (count)")
+    args = ap.parse_args()
+    mesh, fixed, model = _model()
+    x = mesh.points
+    top = np.flatnonzero((np.abs(x[:, 2] - LZ) < 1e-12) & (x[:, 0] > 0.005) & (x[:, 0] < LX - 0.005)
+                         & (x[:, 1] > 0.005) & (x[:, 1] < LX - 0.005))
+    snaps = []
+    t0 = time.perf_counter()
+    for k, node in enumerate(top[::2]):
+        for f in (-0.1, -0.5):
+            _, _, m = _model([vc.Load.nodal_force([int(node)], [0.0, 0.0, f])])
+            st = m.new_state()
+            vc.Solver().static(m, st, n_steps=4)
+            snaps.append(np.asarray(st.displacement).ravel())
+        print(f"\rtraining solves {2 * (k + 1)}/{2 * len(top[::2])}", end="", flush=True)
+    print(f"  ({time.perf_counter() - t0:.1f} s)")
+    Q = np.array(snaps)
+    faces = mesh.boundary_faces()
+    surface = np.unique(faces)
+    rows = []
+    centre = [LX / 2, LX / 2, LZ + 0.006 - 3e-3]
+    for r in (4, 8, 12, 16):
+        red = reduce(model, Q, n_modes=r, tau=1e-3)
+        rt = red.runtime(model, surface, faces, fixed)
+        st = rt.new_state()
+        for _ in range(50):
+            rt.step(st, centre, 1e-3)
+        times = np.empty(args.steps)
+        its = np.empty(args.steps)
+        for i in range(args.steps):
+            t = time.perf_counter()
+            out = rt.step(st, centre, 1e-3)
+            times[i] = time.perf_counter() - t
+            its[i] = out["iterations"]
+        d = red.diagnostics
+        row = {"modes": r, "elements": int(red.elements.size), "nodes": int(red.nodes.size),
+               "ecsw_residual_elements": d["ecsw_elements"]["residual"], "ecsw_residual_nodes": d["ecsw_nodes"]["residual"],
+               "step_median_us": 1e6 * float(np.median(times)), "step_p99_us": 1e6 * float(np.quantile(times, 0.99)),
+               "rate_hz": 1.0 / float(np.median(times)), "iterations_median": float(np.median(its)),
+               "probe_force_n": float(out["probe_force"][2])}
+        rows.append(row)
+        print(f"r={r:2d}  elements {row['elements']:4d}/{mesh.n_tets}  nodes {row['nodes']:4d}/{mesh.n_nodes}  "
+              f"step {row['step_median_us']:7.1f} us (p99 {row['step_p99_us']:7.1f})  {row['rate_hz']:8.0f} Hz  "
+              f"{row['iterations_median']:.0f} it  F {row['probe_force_n']:.3f} N")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({"mesh": {"nodes": mesh.n_nodes, "tets": mesh.n_tets}, "rows": rows}, indent=2))
+
+
+if __name__ == "__main__":
+    main()
