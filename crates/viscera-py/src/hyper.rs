@@ -12,6 +12,9 @@ use crate::convert::{read_f64, read_index, read_points, shape_str};
 use crate::error::to_pyerr;
 use crate::model::PyModel;
 
+/// Two float64 matrices handed back to Python.
+pub(crate) type Matrices<'py> = (Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>);
+
 /// Per-entity projected internal-force contributions on training snapshots (the ECSW matrix).
 ///
 /// Parameters
@@ -41,7 +44,7 @@ pub fn ecsw_contributions<'py>(
     basis: &Bound<'py, PyAny>,
     snapshots: &Bound<'py, PyAny>,
     times: Option<&Bound<'py, PyAny>>,
-) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>)> {
+) -> PyResult<Matrices<'py>> {
     let m = model.get().inner.clone();
     let (bshape, basis) = read_f64(basis, "basis", 2)?;
     let (sshape, snaps) = read_f64(snapshots, "snapshots", 2)?;

@@ -21,6 +21,9 @@ use crate::convert::{indices_to_numpy, read_f64, read_index, shape_str, triangle
 use crate::error::to_pyerr;
 use crate::model::PyModel;
 
+/// A reduced force (r,) and tangent (r, r) handed back to Python.
+type ForceAndTangent<'py> = (Bound<'py, PyArray1<f64>>, Bound<'py, PyArray2<f64>>);
+
 fn rows3(v: &[f64]) -> Array2<f64> {
     Array2::from_shape_fn((v.len() / 3, 3), |(a, i)| v[3 * a + i])
 }
@@ -258,11 +261,7 @@ impl PyReducedRuntime {
 
     /// Reduced internal force f_r(xi) (r,) [N] and tangent K_r(xi) (r, r) [N/m] at ``xi`` for the
     /// instantaneous elastic response at rest (for checks; the linear model gives K_r xi, K_r).
-    fn reduced_force<'py>(
-        &self,
-        py: Python<'py>,
-        xi: Vec<f64>,
-    ) -> PyResult<(Bound<'py, PyArray1<f64>>, Bound<'py, PyArray2<f64>>)> {
+    fn reduced_force<'py>(&self, py: Python<'py>, xi: Vec<f64>) -> PyResult<ForceAndTangent<'py>> {
         let r = self.inner.n_modes();
         let mut f = vec![0.0; r];
         let mut k = vec![0.0; r * r];

@@ -396,7 +396,7 @@ impl HyperOperator {
             }
         }
         // The pressure part of the tangent: sum_e c_e V_e^T H_e V_e, c_e = sum_{a in A, e in P(a)} w_a U'_a / 4.
-        if let Some(k) = k.as_deref_mut() {
+        if let Some(k) = k {
             for j in 0..self.vol_nodes.len() {
                 if st.coef[j] == 0.0 {
                     continue;

@@ -47,8 +47,10 @@ pub trait ReducedOperator {
     fn commit(&self, state: &mut Self::State, xi: &[f64], dt: f64);
 }
 
-/// Either reduced operator.
+/// Either reduced operator (held once per runtime, so the size difference of the variants does
+/// not matter).
 #[derive(Debug, Clone)]
+#[allow(clippy::large_enum_variant)]
 pub enum Operator {
     /// The paper-way linear model.
     Linear(LinearOperator),
