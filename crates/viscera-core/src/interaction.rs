@@ -9,211 +9,151 @@
 //! | p      | 3       | [`Probe::position`]: sphere centre [m]                              |
 //! | R      | 1       | [`Probe::radius`] [m]                                               |
 //! | k      | 1       | [`Probe::stiffness`]: penalty stiffness [N/m]                       |
-//! | a      | c       | [`ProbeContact::nodes`]: candidate nodes                            |
-//! | n_a    | c x 3   | [`ProbeContact::normals`]: contact normals frozen for the step      |
+//! | T      | c       | [`ProbeContact::elements`]: surface triangles in contact, frozen    |
 //! | f_x    | 3N      | [`Interaction::force`]: extra external nodal force [N]              |
 //!
-//! With x_a = X_a + u_a, the penalty force on candidate a is (as in the reduced runtime,
-//! [`crate::rom`])
+//! The contact is the triangle penalty law of [`crate::contact`] (the same as the reduced
+//! runtime's), frozen at the positions the step starts from, with x_i = X_i + u_i:
 //!
 //! ```text
-//! g_a(u) = R - n_a . (x_a - p)           penetration along the frozen normal
-//! f_a(u) = k max(0, g_a) n_a              contact force on node a
-//! R(u)   = f_int(u) - f_ext - f_x - sum_a f_a(u)            residual of the step
-//! dR/du  = K_t(u) + sum_{a: g_a > 0} k n_a n_a^T            (on the 3 x 3 block of node a)
+//! g_T(u) = offset_T + n_T . sum_i b_{T,i} x_i               gap, affine in u
+//! f_i(u) = -k sum_T w_T b_{T,i} max(0, g_T) n_T             contact force on node i
+//! R(u)   = f_int(u) - f_ext - f_x - sum_i f_i(u)            residual of the step
+//! dR/du  = K_t(u) + k sum_{T: g_T > 0} w_T b_{T,i} b_{T,j} n_T n_T^T   (block i, j)
 //! ```
 //!
-//! The normal n_a = (x_a - p)/|x_a - p| is taken at the start of the step, so the contact term is
-//! piecewise linear in u with a symmetric positive semi-definite tangent (the geometric term of a
-//! radial normal would make a node under a stiff probe laterally unstable; across steps n_a
-//! follows the node and a held probe converges to the radial penalty solution). The reaction on
-//! the probe is -sum_a f_a.
+//! a symmetric positive semi-definite contact tangent, exact for the frozen law. The reaction on
+//! the probe is F = -sum_i f_i.
 
+use crate::contact::{ContactElement, ContactGeometry, Probe, SurfaceContact, SurfaceTopology};
 use crate::error::{Error, Result};
 use crate::model::Model;
-use crate::rom::{Probe, CONTACT_MARGIN};
 use crate::state::State;
 
-/// Penalty contact of a spherical probe with a set of nodes, normals frozen at the step start.
+/// Penalty contact of a probe with surface triangles, frozen for a step (elements carry mesh
+/// node indices).
 #[derive(Debug, Clone, PartialEq)]
 pub struct ProbeContact {
     probe: Probe,
-    nodes: Vec<usize>,
-    normals: Vec<[f64; 3]>,
+    contact: SurfaceContact,
 }
 
 impl ProbeContact {
-    /// A contact with explicit candidate `nodes` and their unit contact `normals` (one each).
-    ///
-    /// Errors ([`Error::Parameter`]): an invalid probe, lengths that differ, a repeated node, or a
-    /// normal that is not a finite unit vector. Node indices are checked against the model when
-    /// the step runs.
-    pub fn new(probe: Probe, nodes: Vec<usize>, normals: Vec<[f64; 3]>) -> Result<Self> {
+    /// A contact with nothing in it (a probe touching nothing).
+    pub fn empty(probe: Probe) -> Result<Self> {
         probe.validate()?;
-        if nodes.len() != normals.len() {
-            return Err(Error::Parameter(format!(
-                "probe contact has {} nodes but {} normals; give one unit normal per node",
-                nodes.len(),
-                normals.len()
-            )));
-        }
-        let mut sorted = nodes.clone();
-        sorted.sort_unstable();
-        if let Some(w) = sorted.windows(2).find(|w| w[0] == w[1]) {
-            return Err(Error::Parameter(format!("probe contact lists node {} twice", w[0])));
-        }
-        for (a, n) in nodes.iter().zip(&normals) {
-            let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
-            if !(len.is_finite() && (len - 1.0).abs() < 1e-9) {
-                return Err(Error::Parameter(format!(
-                    "contact normal {n:?} of node {a} must be a finite unit vector (length {len})"
-                )));
-            }
-        }
-        Ok(Self { probe, nodes, normals })
+        Ok(Self {
+            probe,
+            contact: SurfaceContact::default(),
+        })
     }
 
-    /// The contact at the positions of `state`: the nodes of `nodes` within
-    /// (1 + [`CONTACT_MARGIN`]) R of the probe centre become candidates, each with the normal
-    /// (x_a - p)/|x_a - p| (or `fallback[i]` for `nodes[i]`, +z without one, if it sits at the
-    /// centre).
+    /// The contact at the positions of `state` with the boundary triangles of the mesh whose
+    /// three nodes are all in `nodes` (the touchable surface).
     ///
-    /// Errors: an invalid probe, a state of another model, a node out of range, or `fallback` of
-    /// the wrong length.
-    pub fn frozen(
-        model: &Model,
-        state: &State,
-        probe: Probe,
-        nodes: &[usize],
-        fallback: Option<&[[f64; 3]]>,
-    ) -> Result<Self> {
+    /// Errors: an invalid probe, a state of another model, a node out of range, or no boundary
+    /// triangle within `nodes`.
+    pub fn frozen(model: &Model, state: &State, probe: Probe, nodes: &[usize]) -> Result<Self> {
         probe.validate()?;
         state.check(model)?;
-        if let Some(f) = fallback {
-            if f.len() != nodes.len() {
-                return Err(Error::Parameter(format!(
-                    "fallback normals have length {}, expected one per node ({})",
-                    f.len(),
-                    nodes.len()
-                )));
-            }
-        }
         let n = model.mesh.n_nodes();
-        let mut c = Self {
-            probe,
-            nodes: Vec::new(),
-            normals: Vec::new(),
-        };
-        let reach = (1.0 + CONTACT_MARGIN) * probe.radius;
+        let mut local = vec![usize::MAX; n];
         for (i, &a) in nodes.iter().enumerate() {
             if a >= n {
                 return Err(Error::Parameter(format!(
                     "contact node {a} is out of range (the model has {n} nodes)"
                 )));
             }
-            let d = c.offset(model, &state.u, a);
-            let dist = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-            if dist < reach {
-                let fb = fallback.map_or([0.0, 0.0, 1.0], |f| f[i]);
-                c.push(a, d, dist, fb);
-            }
+            local[a] = i;
         }
+        let triangles: Vec<[usize; 3]> = model
+            .mesh
+            .boundary_faces()
+            .into_iter()
+            .filter(|f| f.iter().all(|&a| local[a] != usize::MAX))
+            .map(|f| [local[f[0]], local[f[1]], local[f[2]]])
+            .collect();
+        if triangles.is_empty() {
+            return Err(Error::Parameter(
+                "no boundary triangle has all its nodes in the contact nodes: list the surface nodes".into(),
+            ));
+        }
+        let topo = SurfaceTopology::new(nodes.len(), &triangles);
+        let x: Vec<f64> = nodes
+            .iter()
+            .flat_map(|&a| {
+                let p = model.mesh.points()[a];
+                [p[0] + state.u[3 * a], p[1] + state.u[3 * a + 1], p[2] + state.u[3 * a + 2]]
+            })
+            .collect();
+        let mut c = Self::empty(probe)?;
+        c.freeze(&x, &topo, nodes);
         Ok(c)
     }
 
-    /// Empties the candidate list (keeping its memory) for a new step with `probe`.
-    pub(crate) fn clear(&mut self, probe: Probe) {
-        self.probe = probe;
-        self.nodes.clear();
-        self.normals.clear();
+    /// Freezes the contact of the probe at surface positions `x` (3s) of surface `topo`, whose
+    /// local node i is mesh node `nodes[i]`.
+    pub(crate) fn freeze(&mut self, x: &[f64], topo: &SurfaceTopology, nodes: &[usize]) -> ContactGeometry {
+        self.contact
+            .freeze(&self.probe.tool(), self.probe.stiffness, x, topo, Some(nodes))
     }
 
-    /// Adds node `a` with the normal of offset `d` (length `dist`), or `fallback` at the centre.
-    pub(crate) fn push(&mut self, a: usize, d: [f64; 3], dist: f64, fallback: [f64; 3]) {
-        let n = if dist > 1e-12 * self.probe.radius {
-            [d[0] / dist, d[1] / dist, d[2] / dist]
-        } else {
-            fallback
-        };
-        self.nodes.push(a);
-        self.normals.push(n);
+    /// Replaces the probe (the contact must be frozen again).
+    pub(crate) fn set_probe(&mut self, probe: Probe) {
+        self.probe = probe;
+        self.contact.clear();
     }
 
     /// The probe.
     pub fn probe(&self) -> &Probe {
         &self.probe
     }
-    /// Candidate nodes.
-    pub fn nodes(&self) -> &[usize] {
-        &self.nodes
+    /// The frozen contact elements (triangles in contact, mesh node indices).
+    pub fn elements(&self) -> &[ContactElement] {
+        self.contact.elements()
     }
-    /// Their frozen contact normals (unit).
-    pub fn normals(&self) -> &[[f64; 3]] {
-        &self.normals
+    /// What the freeze found (signed distance of the centre, penetration).
+    pub fn geometry(&self) -> ContactGeometry {
+        self.contact.geometry()
     }
 
-    /// x_a - p at displacements `u`.
-    pub(crate) fn offset(&self, model: &Model, u: &[f64], a: usize) -> [f64; 3] {
+    fn position(model: &Model, u: &[f64], a: usize) -> [f64; 3] {
         let x0 = model.mesh.points()[a];
-        let p = self.probe.position;
-        [
-            x0[0] + u[3 * a] - p[0],
-            x0[1] + u[3 * a + 1] - p[1],
-            x0[2] + u[3 * a + 2] - p[2],
-        ]
+        [x0[0] + u[3 * a], x0[1] + u[3 * a + 1], x0[2] + u[3 * a + 2]]
     }
 
-    /// Penetration g_j = R - n_j . (x_a - p) of candidate j at `u`.
-    fn penetration(&self, model: &Model, u: &[f64], j: usize) -> f64 {
-        let d = self.offset(model, u, self.nodes[j]);
-        let n = self.normals[j];
-        self.probe.radius - (n[0] * d[0] + n[1] * d[1] + n[2] * d[2])
-    }
-
-    /// (reaction on the probe -sum_a f_a [N], number of nodes with g_a > 0) at displacements `u`.
+    /// (Reaction on the probe F = -sum_i f_i [N], triangles with g > 0) at displacements `u`.
     pub fn reaction(&self, model: &Model, u: &[f64]) -> ([f64; 3], usize) {
-        let mut force = [0.0; 3];
-        let mut contacts = 0;
-        for j in 0..self.nodes.len() {
-            let g = self.penetration(model, u, j);
-            if g > 0.0 {
-                contacts += 1;
-                for k in 0..3 {
-                    force[k] -= self.probe.stiffness * g * self.normals[j][k];
-                }
-            }
-        }
-        (force, contacts)
+        self.contact.reaction(|a| Self::position(model, u, a))
     }
 
     /// out += scale * f_c(u) (3N).
     pub(crate) fn add_force(&self, model: &Model, u: &[f64], scale: f64, out: &mut [f64]) {
-        for j in 0..self.nodes.len() {
-            let g = self.penetration(model, u, j);
-            if g > 0.0 {
-                let a = self.nodes[j];
+        self.contact.for_each_nodal_force(
+            |a| Self::position(model, u, a),
+            |a, f| {
                 for k in 0..3 {
-                    out[3 * a + k] += scale * self.probe.stiffness * g * self.normals[j][k];
+                    out[3 * a + k] += scale * f[k];
                 }
-            }
-        }
+            },
+        );
     }
 
-    /// K += sum over active candidates of k n n^T on the node's diagonal block (pattern values).
+    /// K += the contact tangent k w b_i b_j n n^T on the blocks of the active triangles.
     pub(crate) fn add_tangent(&self, model: &Model, u: &[f64], k: &mut [f64]) {
         let pat = &model.pattern;
-        for j in 0..self.nodes.len() {
-            if self.penetration(model, u, j) > 0.0 {
-                let a = self.nodes[j];
-                let base = pat.block_base(a, a);
-                let n = self.normals[j];
-                for c in 0..3 {
-                    for r in 0..3 {
-                        k[pat.entry(base, a, r, c)] += self.probe.stiffness * n[r] * n[c];
+        self.contact.for_each_tangent_block(
+            |a| Self::position(model, u, a),
+            |a, b, c, n| {
+                // Block (row node a, column node b): two nodes of one boundary face share a tet.
+                let base = pat.block_base(a, b);
+                for col in 0..3 {
+                    for row in 0..3 {
+                        k[pat.entry(base, b, row, col)] += c * n[row] * n[col];
                     }
                 }
-            }
-        }
+            },
+        );
     }
 }
 
@@ -245,7 +185,7 @@ impl Interaction {
         }
         if let Some(c) = &self.contact {
             let n = model.mesh.n_nodes();
-            if let Some(&a) = c.nodes.iter().find(|&&a| a >= n) {
+            if let Some(&a) = c.elements().iter().flat_map(|e| e.nodes.iter()).find(|&&a| a >= n) {
                 return Err(Error::Parameter(format!(
                     "contact node {a} is out of range (the model has {n} nodes)"
                 )));
@@ -298,15 +238,15 @@ mod tests {
         let top: Vec<usize> = (0..model.mesh.n_nodes())
             .filter(|&a| (model.mesh.points()[a][2] - 0.02).abs() < 1e-12)
             .collect();
-        // A probe 1.5 mm into the top centre, slightly off axis so the normals differ per node.
+        // A probe 1.5 mm into the top, off the nodes so the patch spans several triangles.
         let probe = Probe {
-            position: [0.0101, 0.0098, 0.02 + 0.012 - 1.5e-3],
+            position: [0.0071, 0.0118, 0.02 + 0.012 - 1.5e-3],
             radius: 0.012,
             stiffness: 800.0,
         };
-        let c = ProbeContact::frozen(&model, &state, probe, &top, None).unwrap();
-        assert!(c.nodes().len() >= 5, "{:?}", c.nodes());
-        // A smooth displacement that keeps every candidate strictly inside or outside (no kink).
+        let c = ProbeContact::frozen(&model, &state, probe, &top).unwrap();
+        assert!(c.elements().len() >= 3, "{:?}", c.elements());
+        // A smooth displacement that keeps every element strictly inside or outside (no kink).
         let mut u = vec![0.0; nd];
         for a in 0..model.mesh.n_nodes() {
             let x = model.mesh.points()[a];
@@ -318,7 +258,10 @@ mod tests {
         let pat = &model.pattern;
         let mut worst: f64 = 0.0;
         let kmax = k.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-        for &a in c.nodes() {
+        let mut nodes: Vec<usize> = c.elements().iter().flat_map(|e| e.nodes).collect();
+        nodes.sort_unstable();
+        nodes.dedup();
+        for &a in &nodes {
             for i in 0..3 {
                 let col = 3 * a + i;
                 let mut up = u.clone();
@@ -338,19 +281,21 @@ mod tests {
             worst < 1e-5 * kmax,
             "tangent vs finite differences: {worst:e} (|K| max {kmax:e})"
         );
-        // The contact part alone is the penalty spring: removing it changes exactly the active blocks.
+        // The nodal contact forces sum to minus the reaction on the probe.
         let (with, _) = residual(&model, &c, &u, false);
         let mut ev = Evaluation::default();
         evaluate(&model, &u, None, false, 0.0, &mut ev).unwrap();
         let (reaction, contacts) = c.reaction(&model, &u);
         assert!(contacts > 0 && reaction[2] > 0.0, "{reaction:?}");
-        let sum_z: f64 = (0..model.mesh.n_nodes())
-            .map(|a| ev.f_int[3 * a + 2] - with[3 * a + 2])
-            .sum();
-        assert!(
-            (sum_z + reaction[2]).abs() < 1e-12 * reaction[2].abs().max(1.0),
-            "{sum_z} vs {reaction:?}"
-        );
+        for k in 0..3 {
+            let sum: f64 = (0..model.mesh.n_nodes())
+                .map(|a| ev.f_int[3 * a + k] - with[3 * a + k])
+                .sum();
+            assert!(
+                (sum + reaction[k]).abs() < 1e-12 * reaction[2].abs().max(1.0),
+                "axis {k}: {sum} vs {reaction:?}"
+            );
+        }
     }
 
     #[test]
@@ -361,20 +306,15 @@ mod tests {
             radius: 0.01,
             stiffness: 1.0,
         };
-        assert!(ProbeContact::new(p, vec![0, 1], vec![[0.0, 0.0, 1.0]]).is_err());
-        assert!(ProbeContact::new(p, vec![0, 0], vec![[0.0, 0.0, 1.0]; 2]).is_err());
-        assert!(ProbeContact::new(p, vec![0], vec![[0.0, 0.0, 2.0]]).is_err());
-        let far = Interaction {
-            contact: Some(ProbeContact::new(p, vec![10_000], vec![[0.0, 0.0, 1.0]]).unwrap()),
-            force: vec![],
-        };
-        assert!(far.validate(&model).unwrap_err().to_string().contains("out of range"));
+        let state = State::new(&model);
+        assert!(ProbeContact::frozen(&model, &state, p, &[10_000]).is_err());
+        assert!(ProbeContact::frozen(&model, &state, p, &[0]).unwrap_err().to_string().contains("triangle"));
+        let big = Probe { radius: 1.0, ..p };
+        assert!(ProbeContact::empty(big).unwrap_err().to_string().contains("radius"));
         let short = Interaction {
             contact: None,
             force: vec![0.0; 5],
         };
         assert!(short.validate(&model).unwrap_err().to_string().contains("3N"));
-        let state = State::new(&model);
-        assert!(ProbeContact::frozen(&model, &state, p, &[0], Some(&[])).is_err());
     }
 }

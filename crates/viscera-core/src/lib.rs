@@ -35,6 +35,7 @@
 
 mod analysis;
 mod assembly;
+pub mod contact;
 pub mod element;
 pub mod error;
 pub mod interaction;

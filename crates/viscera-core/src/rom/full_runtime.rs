@@ -13,19 +13,26 @@
 //! A step of length dt (stages in [`FullRuntime::step`]):
 //!
 //! ```text
-//! candidates  = { a in s : |x_a - p| < (1 + CONTACT_MARGIN) R },  n_a = (x_a - p)/|x_a - p|
-//! R(u) = f_int(u; QLV history, dt) - f_ext(t + dt) - sum_a k max(0, R - n_a.(x_a - p)) n_a = 0
+//! contact     = the triangle penalty law of crate::contact, frozen at x_s of the step start
+//! R(u) = f_int(u; QLV history, dt) - f_ext(t + dt) - f_contact(u) = 0
 //! ```
 //!
 //! solved by Newton with line search and cut-back ([`Solver::step_quasi_static`], contact term as
-//! in [`crate::interaction`]); surface nodes that end inside the sphere without having been
-//! candidates are added and the step is redone (at most twice). The reaction on the probe is
-//! -sum_a f_a, the same definition as the reduced runtime's.
+//! in [`crate::interaction`]); if a triangle touches the probe at the end that the frozen contact
+//! did not hold, the contact is frozen there and the step redone (once, and only within
+//! [`FullRuntimeParams::time_budget_s`]). The reaction on the probe is F = -sum_i f_i, the same
+//! definition as the reduced runtime's, bounded by [`crate::contact::MAX_FORCE`].
+//!
+//! A step whose Newton iteration fails (after its cut-backs) keeps the last converged substep and
+//! reports `fallback`: its force is the frozen contact's reaction at that converged state (the
+//! force of the new probe position against the last surface the model reached: continuous in
+//! the probe position, bounded), never the unconverged iterate's.
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 
-use super::runtime::{vertex_normals, Probe, StepOutput, CONTACT_MARGIN, DEFAULT_STIFFNESS_FACTOR};
+use super::runtime::{StepOutput, DEFAULT_STIFFNESS_FACTOR};
+use crate::contact::{self, bounding_box, check_position, Probe, SurfaceTopology};
 use crate::assembly::global::{evaluate, Evaluation};
 use crate::error::{Error, Result};
 use crate::interaction::{Interaction, ProbeContact};
@@ -48,10 +55,14 @@ pub struct FullRuntimeParams {
     /// capped to it (so a stall does not produce one huge creep step). Default 0.05, range
     /// (0, 10]. Direct calls of [`FullRuntime::step`] use their `dt` as given.
     pub max_dt: f64,
-    /// Newton settings of each step. Default: 15 iterations, rtol 1e-6, line search, at most 3
-    /// cut-backs (a step that still fails keeps its last converged substep and reports
-    /// `converged = false`).
+    /// Newton settings of each step. Default: 12 iterations, rtol 1e-6, line search, at most 1
+    /// cut-back (a step that still fails keeps its last converged substep and reports
+    /// `converged = false`, `fallback = true`): a failing step costs at most about 3 x 12
+    /// iterations instead of seconds.
     pub newton: NewtonParams,
+    /// Wall-time budget of one step [s]: no contact round starts after it is spent (the step
+    /// then ends with the contact it has). Default 0.2, range (0, 60].
+    pub time_budget_s: f64,
 }
 
 impl Default for FullRuntimeParams {
@@ -59,11 +70,12 @@ impl Default for FullRuntimeParams {
         Self {
             max_dt: 0.05,
             newton: NewtonParams {
-                max_iterations: 15,
+                max_iterations: 12,
                 rtol: 1e-6,
-                max_cutbacks: 3,
+                max_cutbacks: 1,
                 ..NewtonParams::default()
             },
+            time_budget_s: 0.2,
         }
     }
 }
@@ -75,6 +87,12 @@ impl FullRuntimeParams {
             return Err(Error::Parameter(format!(
                 "max_dt = {} must lie in (0, 10] seconds (e.g. 0.05)",
                 self.max_dt
+            )));
+        }
+        if !(self.time_budget_s.is_finite() && self.time_budget_s > 0.0 && self.time_budget_s <= 60.0) {
+            return Err(Error::Parameter(format!(
+                "time_budget_s = {} must lie in (0, 60] seconds (e.g. 0.2)",
+                self.time_budget_s
             )));
         }
         self.newton.validate()
@@ -90,8 +108,10 @@ pub struct FullRuntime {
     surface_nodes: Vec<usize>,
     triangles: Vec<[usize; 3]>,
     reference: Vec<f64>,
-    /// Outward vertex normals of the reference surface (used when a node sits at the centre).
-    normals: Vec<[f64; 3]>,
+    /// Adjacency of the surface triangles (contact pseudo-normals).
+    topology: SurfaceTopology,
+    /// Bounding box of the mesh [m] (probe positions must lie near it).
+    bbox: ([f64; 3], [f64; 3]),
     params: FullRuntimeParams,
     default_stiffness: f64,
 }
@@ -167,10 +187,15 @@ impl FullRuntime {
             .map(|f| [local[f[0]], local[f[1]], local[f[2]]])
             .collect();
         let reference: Vec<f64> = surface_nodes.iter().flat_map(|&a| model.mesh.points()[a]).collect();
-        let normals: Vec<[f64; 3]> = vertex_normals(&reference, &triangles)
-            .chunks_exact(3)
-            .map(|c| [c[0], c[1], c[2]])
-            .collect();
+        if triangles.is_empty() {
+            return Err(Error::Parameter(
+                "no boundary triangle has all three nodes in surface_nodes: the probe touches surface \
+                 triangles, so list the boundary nodes"
+                    .into(),
+            ));
+        }
+        let topology = SurfaceTopology::new(surface_nodes.len(), &triangles);
+        let bbox = bounding_box(&model.mesh.points().iter().flatten().copied().collect::<Vec<f64>>());
         let default_stiffness = point_stiffness_median(&model, &surface_nodes)?.ok_or_else(|| {
             Error::Parameter("no surface node can move (all are fixed): the probe could never deform the model".into())
         })? * DEFAULT_STIFFNESS_FACTOR;
@@ -180,7 +205,8 @@ impl FullRuntime {
             surface_nodes,
             triangles,
             reference,
-            normals,
+            topology,
+            bbox,
             params,
             default_stiffness,
         })
@@ -290,21 +316,31 @@ impl FullRuntime {
         }
         if let Some(p) = probe {
             p.validate()?;
+            check_position(p.position, self.bbox.0, self.bbox.1)?;
         }
-        // x_s, probe => candidates and their frozen normals
+        let started = std::time::Instant::now();
+        // x_s, probe => contact frozen at the step start
         st.x_start.copy_from_slice(&st.x);
-        st.interaction.contact = match probe {
-            Some(p) => Some(self.select_candidates(st, p)?),
-            None => None,
-        };
-        if probe.is_some() {
-            st.backup.clone_from(&st.state);
+        match probe {
+            Some(p) => {
+                let c = match st.interaction.contact.take() {
+                    Some(mut c) => {
+                        c.set_probe(*p);
+                        c
+                    }
+                    None => ProbeContact::empty(*p)?,
+                };
+                st.interaction.contact = Some(c);
+                self.freeze(st, false);
+                st.backup.clone_from(&st.state);
+            }
+            None => st.interaction.contact = None,
         }
         let mut out = StepOutput {
             converged: true,
             ..Default::default()
         };
-        for round in 0..3 {
+        for round in 0..2 {
             if round > 0 {
                 st.state.clone_from(&st.backup);
             }
@@ -325,16 +361,25 @@ impl FullRuntime {
             }
             // u => x_s
             self.gather_surface(st);
-            // x_s, probe => missed contacts (redo the step with them)
-            if !(round < 2 && probe.is_some_and(|p| self.add_missed(st, p))) {
+            // x_s, probe => contact set changed (redo the step with the contact frozen there)
+            let in_budget = started.elapsed().as_secs_f64() < self.params.time_budget_s;
+            if !(round == 0 && out.converged && in_budget && probe.is_some_and(|p| self.missed(st, p))) {
                 break;
             }
+            self.freeze(st, true);
         }
-        // u, contact => probe reaction, contacts
-        if let Some(c) = &st.interaction.contact {
+        // u, contact => probe reaction (bounded), contacts, penetration
+        if let (Some(c), Some(p)) = (&st.interaction.contact, probe) {
             let (force, contacts) = c.reaction(&self.model, &st.state.u);
+            let (force, limited) = contact::bound_force(force, contact::MAX_FORCE);
+            let mut end = contact::SurfaceContact::default();
+            let geometry = end.freeze(&p.tool(), p.stiffness, &st.x, &self.topology, None);
             out.probe_force = force;
             out.contacts = contacts;
+            out.force_limited = limited;
+            out.penetration = geometry.penetration;
+            out.tool_inside = geometry.signed_distance < 0.0;
+            out.fallback = out.tool_inside || !out.converged;
         }
         Ok(out)
     }
@@ -348,51 +393,33 @@ impl FullRuntime {
         }
     }
 
-    /// Surface nodes within (1 + margin) R of the centre at the step start, with their normals.
-    fn select_candidates(&self, st: &mut FullState, p: &Probe) -> Result<ProbeContact> {
-        let mut c = st.interaction.contact.take().map_or_else(
-            || ProbeContact::new(*p, Vec::new(), Vec::new()),
-            |mut c| {
-                c.clear(*p);
-                Ok(c)
-            },
-        )?;
-        let reach = (1.0 + CONTACT_MARGIN) * p.radius;
-        for (i, &a) in self.surface_nodes.iter().enumerate() {
-            let d = offset(&st.x_start[3 * i..3 * i + 3], &p.position);
-            let dist = norm3(d);
-            if dist < reach {
-                c.push(a, d, dist, self.normals[i]);
-            }
+    /// Freezes the step's contact at the step-start (`at_end` false) or current surface positions.
+    fn freeze(&self, st: &mut FullState, at_end: bool) {
+        let FullState {
+            interaction, x, x_start, ..
+        } = st;
+        if let Some(c) = interaction.contact.as_mut() {
+            c.freeze(if at_end { x } else { x_start }, &self.topology, &self.surface_nodes);
         }
-        Ok(c)
     }
 
-    /// Adds surface nodes inside the sphere that were not candidates (normals from the step
-    /// start); true if any.
-    fn add_missed(&self, st: &mut FullState, p: &Probe) -> bool {
-        let Some(c) = st.interaction.contact.as_mut() else {
+    /// True if a surface triangle touches the probe at the current positions that the frozen
+    /// contact does not hold.
+    fn missed(&self, st: &FullState, p: &Probe) -> bool {
+        let Some(c) = st.interaction.contact.as_ref() else {
             return false;
         };
-        let mut added = false;
-        for i in 0..self.surface_nodes.len() {
-            let a = self.surface_nodes[i];
-            if norm3(offset(&st.x[3 * i..3 * i + 3], &p.position)) < p.radius && !c.nodes().contains(&a) {
-                let d = offset(&st.x_start[3 * i..3 * i + 3], &p.position);
-                c.push(a, d, norm3(d), self.normals[i]);
-                added = true;
+        let tool = p.tool();
+        self.topology.triangles().iter().enumerate().any(|(k, t)| {
+            let v = self.topology.vertices(&st.x, k);
+            if !tool.may_reach(&v, p.radius) {
+                return false;
             }
-        }
-        added
+            let (s, tp) = tool.closest(&v);
+            let mesh = [self.surface_nodes[t[0]], self.surface_nodes[t[1]], self.surface_nodes[t[2]]];
+            contact::distance(s, tp.at(&v)) < p.radius && !c.elements().iter().any(|e| e.nodes == mesh)
+        })
     }
-}
-
-fn offset(x: &[f64], p: &[f64; 3]) -> [f64; 3] {
-    [x[0] - p[0], x[1] - p[1], x[2] - p[2]]
-}
-
-fn norm3(d: [f64; 3]) -> f64 {
-    (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt()
 }
 
 /// Median over up to [`STIFFNESS_SAMPLES`] movable nodes of 1 / max_d C_a,dd (initial tangent).

@@ -12,5 +12,5 @@ mod runtime;
 pub use full_runtime::{FullRuntime, FullRuntimeParams, FullState};
 
 pub use runtime::{
-    Probe, ReducedModelData, ReducedRuntime, RomState, StepOutput, CONTACT_MARGIN, DEFAULT_STIFFNESS_FACTOR,
+    Probe, ReducedModelData, ReducedRuntime, RomState, StepOutput, DEFAULT_STIFFNESS_FACTOR,
 };

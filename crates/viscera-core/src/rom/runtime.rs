@@ -30,21 +30,19 @@
 //! R(xi) = K_r (xi - h) / c - B_s^T f(xi) = 0
 //! ```
 //!
-//! solved by Newton's method. The contact force on a surface node at x = X + B_i xi within the
-//! probe sphere (centre p, radius R) is the penalty force f_i = k_pen (R - |x - p|) n,
-//! n = (x - p)/|x - p|. Within a step, n of each node is frozen at its value at the start of the
-//! step (the node's last position against the current probe position), so that the penetration is
-//! measured along n: f_i = k_pen max(0, R - n . (x - p)) n, the contact of the sphere's tangent
-//! plane at that node. The system is then piecewise linear in xi, with Jacobian
-//! K_r / c + sum_active B_i^T k_pen n n^T B_i, and Newton converges once the active set settles
-//! (typically 1-3 iterations). Across steps n follows the node, so a held probe converges to the
-//! radial penalty solution above. (With the radial n inside the iteration, the geometric term
-//! -k_pen (R - d)/d (I - n n^T) makes a single node under a stiff probe laterally unstable and
-//! Newton stagnates; the frozen normal lets that sliding happen over steps instead, smoothly.)
-//! The reaction on the probe, the haptic force, is -sum_i f_i.
+//! solved by Newton's method. The contact force f(xi) is the penalty contact of the probe with
+//! the surface triangles of [`crate::contact`], frozen at the start of the step (at x = X_s +
+//! B_s xi^n), so that it is piecewise linear in xi with the Jacobian
+//! K_r / c + sum_T k w_T (B_T^T n_T)(B_T^T n_T)^T, B_T = sum_i b_{T,i} B_i (SPD), and Newton
+//! converges once the active set settles (1-3 iterations). If the contact set at the end differs
+//! from the frozen one, the contact is frozen again there and the step iterated again (at most
+//! three rounds). The reaction on the probe, the haptic force, is F = k sum_T w_T g_T n_T,
+//! bounded by [`crate::contact::MAX_FORCE`].
 
 use std::sync::atomic::{AtomicU64, Ordering};
 
+pub use crate::contact::Probe;
+use crate::contact::{self, bounding_box, check_position, SurfaceContact, SurfaceTopology};
 use crate::error::{Error, Result};
 
 /// Default contact stiffness as a multiple of the surface point stiffness (see
@@ -52,50 +50,9 @@ use crate::error::{Error, Result};
 /// indentation at a typical surface node.
 pub const DEFAULT_STIFFNESS_FACTOR: f64 = 50.0;
 
-/// Surface nodes farther than `(1 + CONTACT_MARGIN) R` from the probe centre at the start of a
-/// step are left out of the Newton iteration (they are checked again at its end).
-pub const CONTACT_MARGIN: f64 = 1.0;
-
 /// Source of unique runtime identities, so a state is never stepped by a runtime it was not made
 /// for.
 static NEXT_ID: AtomicU64 = AtomicU64::new(1);
-
-/// A spherical probe (tool tip).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Probe {
-    /// Centre of the sphere in the reference frame of the mesh [m].
-    pub position: [f64; 3],
-    /// Sphere radius [m], > 0.
-    pub radius: f64,
-    /// Penalty stiffness k_pen [N/m], > 0 (see [`ReducedRuntime::default_contact_stiffness`]).
-    pub stiffness: f64,
-}
-
-impl Probe {
-    /// Checks that every field is finite and that radius and stiffness are positive.
-    pub fn validate(&self) -> Result<()> {
-        if self.position.iter().any(|v| !v.is_finite()) {
-            return Err(Error::Parameter(format!(
-                "probe position {:?} must be finite (metres)",
-                self.position
-            )));
-        }
-        if !(self.radius.is_finite() && self.radius > 0.0) {
-            return Err(Error::Parameter(format!(
-                "probe radius {} must be a positive finite length in metres (e.g. 0.006)",
-                self.radius
-            )));
-        }
-        if !(self.stiffness.is_finite() && self.stiffness > 0.0) {
-            return Err(Error::Parameter(format!(
-                "contact stiffness {} must be a positive finite value in N/m; use the runtime's \
-                 default_contact_stiffness() if unsure",
-                self.stiffness
-            )));
-        }
-        Ok(())
-    }
-}
 
 /// What one step reports.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -110,6 +67,19 @@ pub struct StepOutput {
     /// False if Newton stopped at its iteration limit before reaching the tolerance (the state is
     /// still advanced with the last iterate, which is finite).
     pub converged: bool,
+    /// Largest penetration of the tool into the deformed surface at the end of the step, R - phi
+    /// [m] (negative: apart; 0 without a probe).
+    pub penetration: f64,
+    /// True if the tool axis ended inside the deformed surface: the model could not follow the
+    /// tool (beyond its valid depth); the force is then the mirrored-tool contact force of
+    /// [`crate::contact`], bounded and continuous, and the loop flags it.
+    pub tool_inside: bool,
+    /// True if the force reached [`crate::contact::MAX_FORCE`] (or the loop's lower bound) and was
+    /// scaled down to it, direction kept.
+    pub force_limited: bool,
+    /// True if `probe_force` is not the converged reaction of this step but the bounded fallback
+    /// (the contact force at the last converged state: Newton failed, or the tool is inside).
+    pub fallback: bool,
 }
 
 /// The reduced model's arrays, as produced offline (row-major, SI units). Input of
@@ -155,9 +125,10 @@ pub struct ReducedRuntime {
     triangles: Vec<[usize; 3]>,
     /// Reference surface positions X_s (3s) [m].
     reference: Vec<f64>,
-    /// Area-weighted outward vertex normals of the reference surface (3s), used when a node sits
-    /// exactly at the probe centre and the contact direction is undefined.
-    normals: Vec<f64>,
+    /// Adjacency of the surface triangles (pseudo-normals of the contact).
+    topology: SurfaceTopology,
+    /// Bounding box of the reference nodes [m] (probe positions must lie near it).
+    bbox: ([f64; 3], [f64; 3]),
     /// (a_k, th_k) per surface node (s x K x 2).
     creep: Vec<f64>,
     default_stiffness: f64,
@@ -171,12 +142,12 @@ pub struct ReducedRuntime {
 struct Workspace {
     /// Surface positions (3s) [m]: after a step, those of the committed state.
     x: Vec<f64>,
-    /// Surface-local indices of the nodes in the Newton iteration.
-    candidates: Vec<usize>,
-    /// Flags of `candidates` (s).
-    is_candidate: Vec<bool>,
-    /// Contact normal of each candidate, frozen for the step (3 per candidate).
-    cand_normals: Vec<f64>,
+    /// The contact frozen for the step (surface-local node indices).
+    contact: SurfaceContact,
+    /// B_T^T n_T of each contact element (elements x r).
+    elem_bn: Vec<f64>,
+    /// Gap of each element at xi = 0, offset + n . sum_i b_i X_i [m].
+    elem_gap0: Vec<f64>,
     /// Jacobian and its Cholesky factor (r x r).
     jac: Vec<f64>,
     /// Residual, then Newton update (r).
@@ -450,7 +421,15 @@ impl ReducedRuntime {
             basis_s.extend_from_slice(&basis[3 * a * r..3 * (a + 1) * r]);
             reference.extend_from_slice(&points[a]);
         }
-        let normals = vertex_normals(&reference, &triangles);
+        if triangles.is_empty() {
+            return Err(invalid(
+                "surface_triangles is empty: the probe touches the surface triangles; pass the (k, 3) outward \
+                 boundary triangles of the mesh"
+                    .into(),
+            ));
+        }
+        let topology = SurfaceTopology::new(s, &triangles);
+        let bbox = bounding_box(&points.iter().flatten().copied().collect::<Vec<f64>>());
         let default_stiffness = point_stiffness_median(&basis_s, &chol, r, s).ok_or_else(|| {
             invalid(
                 "no surface node moves in any mode (all surface rows of the basis are zero): the probe \
@@ -469,7 +448,8 @@ impl ReducedRuntime {
             surface_nodes,
             triangles,
             reference,
-            normals,
+            topology,
+            bbox,
             creep: creep_terms,
             default_stiffness,
             max_iterations: 12,
@@ -554,9 +534,9 @@ impl ReducedRuntime {
             creep_theta,
             work: Workspace {
                 x: self.reference.clone(),
-                candidates: Vec::with_capacity(s),
-                is_candidate: vec![false; s],
-                cand_normals: Vec::with_capacity(3 * s),
+                contact: SurfaceContact::with_capacity(self.triangles.len()),
+                elem_bn: Vec::with_capacity(self.triangles.len() * r),
+                elem_gap0: Vec::with_capacity(self.triangles.len()),
                 jac: vec![0.0; r * r],
                 res: vec![0.0; r],
                 h: vec![0.0; r],
@@ -637,6 +617,7 @@ impl ReducedRuntime {
         }
         if let Some(p) = probe {
             p.validate()?;
+            check_position(p.position, self.bbox.0, self.bbox.1)?;
         }
         if let Some(f) = surface_force {
             if f.len() != 3 * self.n_surface() {
@@ -652,35 +633,43 @@ impl ReducedRuntime {
         }
         // xi^n => x_s (predictor positions)
         self.reconstruct(&state.xi, &mut state.work.x);
-        // x_s, probe => candidate nodes
-        let nearest = self.select_candidates(&mut state.work, probe);
-        // probe, loads => creep terms in use, e_k, c, h
-        self.update_creep_terms(state, probe, nearest, surface_force);
+        // x_s, probe => contact elements frozen at the step start
+        self.freeze_contact(&mut state.work, probe);
+        // contact, loads => creep terms in use, e_k, c, h
+        self.update_creep_terms(state, probe, surface_force);
         let c = self.creep_factor(state, dt);
         // f_ext => g = B_s^T f_ext
         self.external_force(&mut state.work.g, surface_force);
-        // xi^n, h, c, g, probe => xi^{n+1}
+        // xi^n, h, c, g, contact => xi^{n+1}
         let mut out = StepOutput {
             converged: true,
             ..Default::default()
         };
-        for _round in 0..3 {
+        for round in 0..3 {
             let (iterations, converged) = self.newton(state, probe, c);
             out.iterations += iterations;
             out.converged &= converged;
             self.reconstruct(&state.xi, &mut state.work.x);
-            // Nodes that entered the sphere without having been candidates: iterate again with them.
-            if !self.add_missed_contacts(&mut state.work, probe) {
+            // Contact set changed at the end positions: freeze there and iterate again.
+            if round == 2 || !self.contact_set_changed(&mut state.work, probe) {
                 break;
             }
         }
         // xi^{n+1}, h, c => xi_e, q_k, t
         self.commit(state, c, dt);
-        // x_s, probe => probe force, contacts
+        // x_s, contact => probe force (bounded), contacts, penetration
         if let Some(p) = probe {
-            let (force, contacts) = self.probe_reaction(&state.work, p);
+            let w = &state.work;
+            let (force, contacts) = w.contact.reaction(|i| [w.x[3 * i], w.x[3 * i + 1], w.x[3 * i + 2]]);
+            let (force, limited) = contact::bound_force(force, contact::MAX_FORCE);
+            let mut end = SurfaceContact::default();
+            let geometry = end.freeze(&p.tool(), p.stiffness, &w.x, &self.topology, None);
             out.probe_force = force;
             out.contacts = contacts;
+            out.force_limited = limited;
+            out.penetration = geometry.penetration;
+            out.tool_inside = geometry.signed_distance < 0.0;
+            out.fallback = out.tool_inside || !out.converged;
         }
         Ok(out)
     }
@@ -692,100 +681,97 @@ impl ReducedRuntime {
         }
     }
 
-    /// x_s, probe => candidates (nodes within (1 + margin) R of the centre) and their contact
-    /// normals; returns the nearest candidate.
-    fn select_candidates(&self, w: &mut Workspace, probe: Option<&Probe>) -> Option<usize> {
-        for &i in &w.candidates {
-            w.is_candidate[i] = false;
-        }
-        w.candidates.clear();
-        w.cand_normals.clear();
-        let p = probe?;
-        let reach = (1.0 + CONTACT_MARGIN) * p.radius;
-        let mut nearest = None;
-        let mut best = f64::INFINITY;
-        for i in 0..self.n_surface() {
-            let d = distance(&w.x[3 * i..3 * i + 3], &p.position);
-            if d < reach {
-                self.add_candidate(w, i, p);
-                if d < best {
-                    best = d;
-                    nearest = Some(i);
+    /// x_s, probe => the contact frozen at x_s and its per-element B_T^T n and reference gap.
+    fn freeze_contact(&self, w: &mut Workspace, probe: Option<&Probe>) {
+        let r = self.r;
+        w.elem_bn.clear();
+        w.elem_gap0.clear();
+        let Some(p) = probe else {
+            w.contact.clear();
+            return;
+        };
+        w.contact.freeze(&p.tool(), p.stiffness, &w.x, &self.topology, None);
+        for e in w.contact.elements() {
+            let mut gap0 = e.offset;
+            for (&i, &b) in e.nodes.iter().zip(&e.bary) {
+                for k in 0..3 {
+                    gap0 += e.normal[k] * b * self.reference[3 * i + k];
+                }
+            }
+            w.elem_gap0.push(gap0);
+            let at = w.elem_bn.len();
+            w.elem_bn.resize(at + r, 0.0);
+            for (&i, &b) in e.nodes.iter().zip(&e.bary) {
+                let rows = &self.basis_s[3 * i * r..3 * (i + 1) * r];
+                for a in 0..r {
+                    w.elem_bn[at + a] +=
+                        b * (rows[a] * e.normal[0] + rows[r + a] * e.normal[1] + rows[2 * r + a] * e.normal[2]);
                 }
             }
         }
-        nearest
     }
 
-    /// Adds node i to the candidates with its contact normal at its current position, (x - p)/|x - p|
-    /// (the reference vertex normal if it sits at the centre).
-    fn add_candidate(&self, w: &mut Workspace, i: usize, p: &Probe) {
-        let x = &w.x[3 * i..3 * i + 3];
-        let d = [x[0] - p.position[0], x[1] - p.position[1], x[2] - p.position[2]];
-        let dist = norm(&d);
-        if dist > 1e-12 * p.radius {
-            w.cand_normals
-                .extend_from_slice(&[d[0] / dist, d[1] / dist, d[2] / dist]);
-        } else {
-            w.cand_normals.extend_from_slice(&self.normals[3 * i..3 * i + 3]);
-        }
-        w.candidates.push(i);
-        w.is_candidate[i] = true;
-    }
-
-    /// After a Newton round: adds nodes inside the sphere that were not candidates; true if any.
-    fn add_missed_contacts(&self, w: &mut Workspace, probe: Option<&Probe>) -> bool {
+    /// After a Newton round: true (and the contact frozen again at the end positions) if a
+    /// triangle touches the tool there that the frozen contact did not hold.
+    fn contact_set_changed(&self, w: &mut Workspace, probe: Option<&Probe>) -> bool {
         let Some(p) = probe else { return false };
-        let mut added = false;
-        for i in 0..self.n_surface() {
-            if !w.is_candidate[i] && distance(&w.x[3 * i..3 * i + 3], &p.position) < p.radius {
-                self.add_candidate(w, i, p);
-                added = true;
+        let tool = p.tool();
+        let missed = self.topology.triangles().iter().enumerate().any(|(k, t)| {
+            let v = self.topology.vertices(&w.x, k);
+            if !tool.may_reach(&v, p.radius) {
+                return false;
             }
+            let (s, tp) = tool.closest(&v);
+            let d = contact::distance(s, tp.at(&v));
+            d < p.radius && !w.contact.elements().iter().any(|e| e.nodes == *t)
+        });
+        if missed {
+            self.freeze_contact(w, probe);
         }
-        added
-    }
-
-    /// Penetration R - n . (x - p) of candidate j (node i) along its frozen normal, at positions x.
-    fn penetration(&self, x: &[f64], w: &Workspace, j: usize, p: &Probe) -> f64 {
-        let i = w.candidates[j];
-        let n = &w.cand_normals[3 * j..3 * j + 3];
-        let gap: f64 = (0..3).map(|k| n[k] * (x[3 * i + k] - p.position[k])).sum();
-        p.radius - gap
+        missed
     }
 
     /// Predictor contact forces and external loads => (a_k, th_k) in use: the force-weighted blend
-    /// over the loaded nodes; the nearest candidate's if the probe is close but not yet pressing;
-    /// unchanged if nothing loads the surface.
+    /// over the loaded nodes (contact forces shared out with the barycentric weights); unchanged if
+    /// nothing loads the surface.
     fn update_creep_terms(
         &self,
         state: &mut RomState,
         probe: Option<&Probe>,
-        nearest: Option<usize>,
         surface_force: Option<&[f64]>,
     ) {
         let kk = self.n_creep;
         if kk == 0 {
             return;
         }
+        let RomState {
+            creep_a,
+            creep_theta,
+            work,
+            ..
+        } = state;
         let mut total = 0.0;
-        let mut blend = |state: &mut RomState, i: usize, weight: f64| {
+        let mut blend = |i: usize, weight: f64| {
             if total == 0.0 {
-                state.creep_a.fill(0.0);
-                state.creep_theta.fill(0.0);
+                creep_a.fill(0.0);
+                creep_theta.fill(0.0);
             }
             total += weight;
             for k in 0..kk {
-                state.creep_a[k] += weight * self.creep[2 * (i * kk + k)];
-                state.creep_theta[k] += weight * self.creep[2 * (i * kk + k) + 1];
+                creep_a[k] += weight * self.creep[2 * (i * kk + k)];
+                creep_theta[k] += weight * self.creep[2 * (i * kk + k) + 1];
             }
         };
         if let Some(p) = probe {
-            for j in 0..state.work.candidates.len() {
-                let i = state.work.candidates[j];
-                let pen = self.penetration(&state.work.x, &state.work, j, p);
-                if pen > 0.0 {
-                    blend(state, i, p.stiffness * pen);
+            let x = &work.x;
+            for e in work.contact.elements() {
+                let g = e.gap(|i| [x[3 * i], x[3 * i + 1], x[3 * i + 2]]);
+                if g > 0.0 {
+                    for (&i, &b) in e.nodes.iter().zip(&e.bary) {
+                        if b > 0.0 {
+                            blend(i, p.stiffness * e.weight * b * g);
+                        }
+                    }
                 }
             }
         }
@@ -793,19 +779,14 @@ impl ReducedRuntime {
             for i in 0..self.n_surface() {
                 let m = norm(&f[3 * i..3 * i + 3]);
                 if m > 0.0 {
-                    blend(state, i, m);
+                    blend(i, m);
                 }
             }
         }
         if total > 0.0 {
             for k in 0..kk {
-                state.creep_a[k] /= total;
-                state.creep_theta[k] /= total;
-            }
-        } else if let Some(i) = nearest {
-            for k in 0..kk {
-                state.creep_a[k] = self.creep[2 * (i * kk + k)];
-                state.creep_theta[k] = self.creep[2 * (i * kk + k) + 1];
+                creep_a[k] /= total;
+                creep_theta[k] /= total;
             }
         }
     }
@@ -856,27 +837,20 @@ impl ReducedRuntime {
                 }
                 w.res[a] = s / c - w.g[a];
             }
-            // active contacts: R -= B_i^T f_i, J += k B_i^T n n^T B_i
+            // active contact elements: R -= k w g B_T^T n, J += k w (B_T^T n)(B_T^T n)^T
             if let Some(p) = probe {
-                for j in 0..w.candidates.len() {
-                    let i = w.candidates[j];
-                    let rows = &self.basis_s[3 * i * r..3 * (i + 1) * r];
-                    let n = &w.cand_normals[3 * j..3 * j + 3];
-                    let mut gap = 0.0;
-                    for k in 0..3 {
-                        gap += n[k] * (self.reference[3 * i + k] + dot(&rows[k * r..(k + 1) * r], xi) - p.position[k]);
-                    }
-                    let pen = p.radius - gap;
+                for (j, e) in w.contact.elements().iter().enumerate() {
+                    let bn = &w.elem_bn[j * r..(j + 1) * r];
+                    let pen = w.elem_gap0[j] + dot(bn, xi);
                     if pen <= 0.0 {
                         continue;
                     }
+                    let kw = p.stiffness * e.weight;
                     for a in 0..r {
-                        w.bn[a] = rows[a] * n[0] + rows[r + a] * n[1] + rows[2 * r + a] * n[2];
-                    }
-                    for a in 0..r {
-                        w.res[a] -= p.stiffness * pen * w.bn[a];
+                        // f_i = -k w g b_i n on the organ: B^T f = -k w g B_T^T n
+                        w.res[a] += kw * pen * bn[a];
                         for b in 0..r {
-                            w.jac[a * r + b] += p.stiffness * w.bn[a] * w.bn[b];
+                            w.jac[a * r + b] += kw * bn[a] * bn[b];
                         }
                     }
                 }
@@ -916,58 +890,6 @@ impl ReducedRuntime {
         state.t += dt;
     }
 
-    /// x_s, probe, frozen normals => (reaction on the probe -sum f_i [N], nodes in contact).
-    fn probe_reaction(&self, w: &Workspace, p: &Probe) -> ([f64; 3], usize) {
-        let mut force = [0.0; 3];
-        let mut contacts = 0;
-        for j in 0..w.candidates.len() {
-            let pen = self.penetration(&w.x, w, j, p);
-            if pen <= 0.0 {
-                continue;
-            }
-            contacts += 1;
-            for k in 0..3 {
-                force[k] -= p.stiffness * pen * w.cand_normals[3 * j + k];
-            }
-        }
-        (force, contacts)
-    }
-}
-
-fn distance(x: &[f64], p: &[f64; 3]) -> f64 {
-    ((x[0] - p[0]).powi(2) + (x[1] - p[1]).powi(2) + (x[2] - p[2]).powi(2)).sqrt()
-}
-
-/// Area-weighted vertex normals of the triangles (3s); nodes in no triangle get +z (any unit vector
-/// serves: it is only used when a node sits exactly at the probe centre).
-pub(crate) fn vertex_normals(x: &[f64], triangles: &[[usize; 3]]) -> Vec<f64> {
-    let s = x.len() / 3;
-    let mut nrm = vec![0.0; 3 * s];
-    for t in triangles {
-        let p = |a: usize| [x[3 * a], x[3 * a + 1], x[3 * a + 2]];
-        let (a, b, c) = (p(t[0]), p(t[1]), p(t[2]));
-        let e1 = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
-        let e2 = [c[0] - a[0], c[1] - a[1], c[2] - a[2]];
-        let cr = [
-            e1[1] * e2[2] - e1[2] * e2[1],
-            e1[2] * e2[0] - e1[0] * e2[2],
-            e1[0] * e2[1] - e1[1] * e2[0],
-        ];
-        for &v in t {
-            for k in 0..3 {
-                nrm[3 * v + k] += cr[k];
-            }
-        }
-    }
-    for v in nrm.chunks_exact_mut(3) {
-        let l = norm(v);
-        if l > 0.0 {
-            v.iter_mut().for_each(|c| *c /= l);
-        } else {
-            v.copy_from_slice(&[0.0, 0.0, 1.0]);
-        }
-    }
-    nrm
 }
 
 /// Median over surface nodes that move of k_i = 1 / max_d (B_i K_r^{-1} B_i^T)_dd; None if no
@@ -998,16 +920,17 @@ fn point_stiffness_median(basis_s: &[f64], chol: &[f64], r: usize, s: usize) -> 
 mod tests {
     use super::*;
 
-    /// One node at the origin moving along z (one mode, K_r = [k]), no creep unless given.
+    /// A wide triangle around the origin (z = 0, outward +z) moving rigidly along z (one mode,
+    /// K_r = [k]), no creep unless given: a probe above the origin touches its interior.
     fn one_node(k: f64, creep: &[(f64, f64)]) -> ReducedRuntime {
         ReducedRuntime::new(ReducedModelData {
-            basis: vec![0.0, 0.0, 1.0],
+            basis: vec![0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0],
             n_modes: 1,
             stiffness: vec![k],
-            points: vec![[0.0; 3]],
-            surface_nodes: vec![0],
-            surface_triangles: vec![],
-            creep_terms: creep.iter().flat_map(|&(a, t)| [a, t]).collect(),
+            points: vec![[-0.05, -0.05, 0.0], [0.05, -0.05, 0.0], [0.0, 0.05, 0.0]],
+            surface_nodes: vec![0, 1, 2],
+            surface_triangles: vec![[0, 1, 2]],
+            creep_terms: (0..3).flat_map(|_| creep.iter().flat_map(|&(a, t)| [a, t])).collect(),
             n_creep_terms: creep.len(),
             fixed: vec![],
         })
@@ -1074,7 +997,7 @@ mod tests {
         let terms = [(0.6, 0.4), (0.3, 5.0)];
         let rt = one_node(50.0, &terms);
         let mut st = rt.new_state();
-        let force = [0.0, 0.0, -0.5];
+        let force = [0.0, 0.0, -0.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
         let elastic = -0.5 / 50.0;
         let dt = 0.01;
         for n in 1..=800 {
@@ -1124,11 +1047,12 @@ mod tests {
     #[test]
     fn bad_inputs_are_errors_not_panics() {
         let base = ReducedModelData {
-            basis: vec![0.0, 0.0, 1.0],
+            basis: vec![0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0],
             n_modes: 1,
             stiffness: vec![1.0],
-            points: vec![[0.0; 3]],
-            surface_nodes: vec![0],
+            points: vec![[0.0; 3], [0.01, 0.0, 0.0], [0.0, 0.01, 0.0]],
+            surface_nodes: vec![0, 1, 2],
+            surface_triangles: vec![[0, 1, 2]],
             creep_terms: vec![],
             ..Default::default()
         };
@@ -1163,7 +1087,7 @@ mod tests {
             ),
             (
                 ReducedModelData {
-                    surface_nodes: vec![0, 0],
+                    surface_nodes: vec![0, 0, 1],
                     ..base.clone()
                 },
                 "listed twice",
@@ -1177,7 +1101,7 @@ mod tests {
             ),
             (
                 ReducedModelData {
-                    creep_terms: vec![-0.1, 1.0],
+                    creep_terms: vec![-0.1, 1.0, 0.1, 1.0, 0.1, 1.0],
                     n_creep_terms: 1,
                     ..base.clone()
                 },
@@ -1185,7 +1109,7 @@ mod tests {
             ),
             (
                 ReducedModelData {
-                    creep_terms: vec![0.1, 0.0],
+                    creep_terms: vec![0.1, 0.0, 0.1, 1.0, 0.1, 1.0],
                     n_creep_terms: 1,
                     ..base.clone()
                 },
@@ -1208,7 +1132,14 @@ mod tests {
             ),
             (
                 ReducedModelData {
-                    points: vec![[f64::INFINITY, 0.0, 0.0]],
+                    surface_triangles: vec![],
+                    ..base.clone()
+                },
+                "surface_triangles is empty",
+            ),
+            (
+                ReducedModelData {
+                    points: vec![[f64::INFINITY, 0.0, 0.0], [0.01, 0.0, 0.0], [0.0, 0.01, 0.0]],
                     ..base.clone()
                 },
                 "not finite",
@@ -1227,6 +1158,13 @@ mod tests {
             stiffness: 1.0,
         };
         assert!(rt.step(&mut st, Some(&bad), 1e-3).is_err());
+        // The issue's fuzz cases: a 1 m or 1e9 m radius, a probe kilometres away.
+        for radius in [1.0, 1e9] {
+            let e = rt.step(&mut st, Some(&Probe { radius, ..probe_above(1e-3, 1.0) }), 1e-3).unwrap_err();
+            assert!(e.to_string().contains("radius"), "{e}");
+        }
+        let far = Probe { position: [0.0, 0.0, 1e3], ..probe_above(1e-3, 1.0) };
+        assert!(rt.step(&mut st, Some(&far), 1e-3).unwrap_err().to_string().contains("outside"));
         let other = one_node(1.0, &[]);
         assert!(matches!(other.step(&mut st, None, 1e-3), Err(Error::StateMismatch(_))));
     }

@@ -53,7 +53,7 @@ fn static_probe_push_is_balanced_by_the_support_reactions() {
     // A few steps: the frozen normals follow the nodes, as in the loop.
     let mut reaction = [0.0; 3];
     for _ in 0..3 {
-        let contact = ProbeContact::frozen(&model, &state, p, &top, None).unwrap();
+        let contact = ProbeContact::frozen(&model, &state, p, &top).unwrap();
         let step = Interaction {
             contact: Some(contact),
             force: Vec::new(),

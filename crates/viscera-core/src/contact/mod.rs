@@ -1,0 +1,226 @@
+//! Contact of a rigid tool (a sphere, or a capsule: a segment swept by a sphere) with the
+//! surface triangles of an organ, by penalty, shared by the reduced runtime
+//! ([`crate::rom::ReducedRuntime`]) and the full model ([`crate::interaction`]); and the limits
+//! every probe and force obeys.
+//!
+//! | symbol | size  | meaning                                                                |
+//! |--------|-------|------------------------------------------------------------------------|
+//! | s(t)   | 3     | tool axis: the centre p (sphere) or the segment tip + t (tail - tip)    |
+//! | R      | 1     | tool radius [m], in (0, [`MAX_PROBE_RADIUS`]]                          |
+//! | k      | 1     | penalty stiffness [N/m]                                                |
+//! | x_i    | 3     | surface node positions (deformed) [m]                                  |
+//! | T      |       | a surface triangle (x_1, x_2, x_3), wound outward                      |
+//! | c_T    | 3     | point of T closest to the axis, c_T = sum_i b_i x_i, b its barycentrics |
+//! | s_T    | 3     | the axis point closest to T                                            |
+//! | phi    | 1     | signed distance of the axis from the surface (< 0 inside)              |
+//!
+//! **Signed distance.** With (s*, c*) the closest pair of axis and surface over all triangles
+//! and psi the angle-weighted pseudo-normal of the feature (face, edge or vertex) holding c*,
+//!
+//! ```text
+//! phi = sign((s* - c*) . psi) |s* - c*|        (Baerentzen & Aanaes 2005: exact on a closed surface)
+//! ```
+//!
+//! **Mirrored tool.** If the axis is inside (phi < 0; the tool jumped in, or the model could not
+//! follow it) the contact is computed for the axis mirrored through its closest surface point,
+//! with a radius grown by twice the depth:
+//!
+//! ```text
+//! q = s + 2 (c* - s*),  R' = R - 2 phi          (phi >= 0: q = s, R' = R)
+//! ```
+//!
+//! so the largest gap R' - |q - c*| = R - phi is the same formula on both sides of the surface
+//! (continuous in depth through phi = 0), the contact normals below point from the surface to
+//! q, out of the organ, and the force grows with depth however deep the tool is. (Where the
+//! closest point c* itself jumps, on the medial axis of the organ, half its thickness deep,
+//! the direction turns over; the loop flags such states, see [`MAX_PROBE_RADIUS`] and the
+//! runtimes' `tool_inside`.)
+//!
+//! **Penalty law.** Every triangle T with the gap g_T = R' - |s_T - c_T| > 0 is a contact
+//! element, with n_T = (s_T - c_T)/|s_T - c_T| (the pseudo-normal if the distance vanishes) and
+//! the weight w_T = g_T^2 / sum_T' g_T'^2. The weights are a partition of unity over the
+//! touching triangles that is continuous when the contact set changes (a triangle enters and
+//! leaves with g = 0) and counts once an edge or vertex shared by several triangles (each of
+//! them has the same closest point and gap there), so the force neither jumps between triangles
+//! nor depends on how many share the closest feature. The reaction on the tool and the nodal
+//! forces on the organ (the patch, distributed with the barycentric weights) are
+//!
+//! ```text
+//! F   =  k sum_T w_T max(0, g_T) n_T
+//! f_i = -k sum_{T ∋ i} w_T b_{T,i} max(0, g_T) n_T        (sum_i f_i = -F)
+//! ```
+//!
+//! **Linearisation.** Within a step, n_T, b_T, s_T (hence g_T's offset) and w_T are frozen at
+//! the positions the step starts from (and re-frozen at its end if the contact set changed, as
+//! the runtimes do), so g_T(x) = R' - n_T . s_T + n_T . sum_i b_{T,i} x_i is affine in the
+//! node positions and the law is piecewise linear with the exact (consistent) tangent
+//!
+//! ```text
+//! d(-f_i)/dx_j = k sum_{T ∋ i, j; g_T > 0} w_T b_{T,i} b_{T,j} n_T n_T^T
+//! ```
+//!
+//! a sum of rank-one positive semi-definite terms: Newton converges once the active set settles.
+//! (A geometric term from turning normals would make a node under a stiff tool laterally
+//! unstable; frozen per step, the normals follow the surface over steps instead.) Because each
+//! triangle's exact closest point is used, the tool cannot slip between nodes: it touches every
+//! triangle it overlaps.
+//!
+//! **Limits.** [`MAX_PROBE_RADIUS`], [`MAX_FORCE`], [`MAX_PROBE_SPEED`] and
+//! [`POSITION_MARGIN`] are the ranges the protocol documents (docs/haptics-protocol.md):
+//! [`Probe::validate`] rejects radii outside (0, [`MAX_PROBE_RADIUS`]]; the runtimes reject
+//! positions outside the model's box grown by [`POSITION_MARGIN`] and bound the reported force
+//! by [`MAX_FORCE`] ([`bound_force`], direction kept, so the bound is continuous).
+
+mod geometry;
+mod penalty;
+
+pub use geometry::{
+    closest_on_segment, closest_point_on_triangle, closest_segment_segment, closest_segment_triangle, Feature,
+    SurfaceTopology, TrianglePoint, Vec3,
+};
+pub use penalty::{ContactElement, ContactGeometry, SurfaceContact};
+
+use crate::error::{Error, Result};
+
+/// Largest probe (tool) radius [m]: 25 mm, above any surgical instrument tip or fingertip.
+pub const MAX_PROBE_RADIUS: f64 = 0.025;
+/// Largest force magnitude any runtime reports and the haptic server sends [N]; a loop can be
+/// configured lower (`LoopParams::max_force`), never higher. 20 N is above the peak force of
+/// desktop haptic devices (3-10 N), so clamping to it never hides a force a device could render.
+pub const MAX_FORCE: f64 = 20.0;
+/// Default largest probe speed the loop follows [m/s]: a commanded pose farther than
+/// speed x dt from the applied one is approached at that speed (counted, flagged).
+pub const MAX_PROBE_SPEED: f64 = 1.0;
+/// Probe positions must lie within the model's bounding box grown by this much [m].
+pub const POSITION_MARGIN: f64 = 0.5;
+
+/// A spherical probe (tool tip).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Probe {
+    /// Centre of the sphere in the reference frame of the mesh [m].
+    pub position: [f64; 3],
+    /// Sphere radius [m], in (0, [`MAX_PROBE_RADIUS`]].
+    pub radius: f64,
+    /// Penalty stiffness k_pen [N/m], > 0 (see the runtimes' `default_contact_stiffness`).
+    pub stiffness: f64,
+}
+
+impl Probe {
+    /// Checks that every field is finite, the radius in (0, [`MAX_PROBE_RADIUS`]] and the
+    /// stiffness positive.
+    pub fn validate(&self) -> Result<()> {
+        if self.position.iter().any(|v| !v.is_finite()) {
+            return Err(Error::Parameter(format!(
+                "probe position {:?} must be finite (metres)",
+                self.position
+            )));
+        }
+        check_radius(self.radius)?;
+        if !(self.stiffness.is_finite() && self.stiffness > 0.0) {
+            return Err(Error::Parameter(format!(
+                "contact stiffness {} must be a positive finite value in N/m; use the runtime's \
+                 default_contact_stiffness() if unsure",
+                self.stiffness
+            )));
+        }
+        Ok(())
+    }
+
+    /// The probe as a (sphere) tool.
+    pub fn tool(&self) -> Tool {
+        Tool::sphere(self.position, self.radius)
+    }
+}
+
+/// Checks a probe radius against (0, [`MAX_PROBE_RADIUS`]].
+pub fn check_radius(r: f64) -> Result<()> {
+    if !(r.is_finite() && r > 0.0 && r <= MAX_PROBE_RADIUS) {
+        return Err(Error::Parameter(format!(
+            "probe radius {r} must lie in (0, {MAX_PROBE_RADIUS}] metres (e.g. 0.006)"
+        )));
+    }
+    Ok(())
+}
+
+/// A tool: the points within `radius` of the segment tip-tail (a sphere if tip == tail).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Tool {
+    /// Tip of the axis [m] (the sphere centre).
+    pub tip: Vec3,
+    /// Other end of the axis [m] (equal to `tip` for a sphere).
+    pub tail: Vec3,
+    /// Radius [m].
+    pub radius: f64,
+}
+
+impl Tool {
+    /// A sphere of centre `centre` and radius `radius` [m].
+    pub fn sphere(centre: Vec3, radius: f64) -> Self {
+        Self {
+            tip: centre,
+            tail: centre,
+            radius,
+        }
+    }
+    /// A capsule: the segment tip-tail swept by a sphere of radius `radius` [m].
+    pub fn capsule(tip: Vec3, tail: Vec3, radius: f64) -> Result<Self> {
+        check_radius(radius)?;
+        if tip.iter().chain(&tail).any(|v| !v.is_finite()) {
+            return Err(Error::Parameter(format!(
+                "capsule ends {tip:?}, {tail:?} must be finite (metres)"
+            )));
+        }
+        Ok(Self { tip, tail, radius })
+    }
+}
+
+/// f scaled to magnitude at most `max` [N] (direction kept: continuous in f); true if it was.
+pub fn bound_force(f: Vec3, max: f64) -> (Vec3, bool) {
+    let m = geometry::norm(f);
+    if m > max {
+        (geometry::scale(f, max / m), true)
+    } else {
+        (f, false)
+    }
+}
+
+/// Checks that `p` lies within the box `lo`..`hi` grown by [`POSITION_MARGIN`].
+pub fn check_position(p: Vec3, lo: Vec3, hi: Vec3) -> Result<()> {
+    if p.iter().any(|v| !v.is_finite()) {
+        return Err(Error::Parameter(format!("probe position {p:?} must be finite (metres)")));
+    }
+    if (0..3).any(|k| p[k] < lo[k] - POSITION_MARGIN || p[k] > hi[k] + POSITION_MARGIN) {
+        return Err(Error::Parameter(format!(
+            "probe position {p:?} m is more than {POSITION_MARGIN} m outside the model's box {lo:?}..{hi:?}; \
+             move it closer (or remove the probe)"
+        )));
+    }
+    Ok(())
+}
+
+/// `p` clamped into the box `lo`..`hi` grown by [`POSITION_MARGIN`]; true if it moved.
+pub fn clamp_position(p: Vec3, lo: Vec3, hi: Vec3) -> (Vec3, bool) {
+    let mut q = p;
+    for k in 0..3 {
+        q[k] = p[k].clamp(lo[k] - POSITION_MARGIN, hi[k] + POSITION_MARGIN);
+    }
+    (q, q != p)
+}
+
+/// |a - b| [m].
+pub fn distance(a: Vec3, b: Vec3) -> f64 {
+    geometry::norm(geometry::sub(a, b))
+}
+
+/// Bounding box (lo, hi) of positions x (3n) [m].
+pub fn bounding_box(x: &[f64]) -> (Vec3, Vec3) {
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for p in x.chunks_exact(3) {
+        for k in 0..3 {
+            lo[k] = lo[k].min(p[k]);
+            hi[k] = hi[k].max(p[k]);
+        }
+    }
+    (lo, hi)
+}
