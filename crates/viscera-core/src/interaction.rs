@@ -83,7 +83,11 @@ impl ProbeContact {
             .iter()
             .flat_map(|&a| {
                 let p = model.mesh.points()[a];
-                [p[0] + state.u[3 * a], p[1] + state.u[3 * a + 1], p[2] + state.u[3 * a + 2]]
+                [
+                    p[0] + state.u[3 * a],
+                    p[1] + state.u[3 * a + 1],
+                    p[2] + state.u[3 * a + 2],
+                ]
             })
             .collect();
         let mut c = Self::empty(probe)?;
@@ -308,7 +312,10 @@ mod tests {
         };
         let state = State::new(&model);
         assert!(ProbeContact::frozen(&model, &state, p, &[10_000]).is_err());
-        assert!(ProbeContact::frozen(&model, &state, p, &[0]).unwrap_err().to_string().contains("triangle"));
+        assert!(ProbeContact::frozen(&model, &state, p, &[0])
+            .unwrap_err()
+            .to_string()
+            .contains("triangle"));
         let big = Probe { radius: 1.0, ..p };
         assert!(ProbeContact::empty(big).unwrap_err().to_string().contains("radius"));
         let short = Interaction {

@@ -328,6 +328,7 @@ impl PyFullRuntime {
                 max_iterations,
                 ..defaults.newton
             },
+            ..defaults
         };
         let m = model.get().inner.clone();
         let inner = py

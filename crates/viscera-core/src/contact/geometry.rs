@@ -23,7 +23,11 @@ pub(crate) fn dot(a: Vec3, b: Vec3) -> f64 {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 }
 pub(crate) fn cross(a: Vec3, b: Vec3) -> Vec3 {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
 }
 pub(crate) fn norm(a: Vec3) -> f64 {
     dot(a, a).sqrt()
@@ -145,7 +149,11 @@ pub fn closest_point_on_triangle(p: Vec3, v: &[Vec3; 3]) -> TrianglePoint {
 pub fn closest_on_segment(p: Vec3, a: Vec3, b: Vec3) -> (f64, Vec3) {
     let ab = sub(b, a);
     let l2 = dot(ab, ab);
-    let t = if l2 > 0.0 { (dot(sub(p, a), ab) / l2).clamp(0.0, 1.0) } else { 0.0 };
+    let t = if l2 > 0.0 {
+        (dot(sub(p, a), ab) / l2).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
     (t, add(a, scale(ab, t)))
 }
 
@@ -170,7 +178,11 @@ pub fn closest_segment_segment(p1: Vec3, q1: Vec3, p2: Vec3, q2: Vec3) -> (f64, 
     }
     let b = dot(d1, d2);
     let denom = a * e - b * b;
-    let mut s = if denom > 1e-14 * a * e { ((b * f - c * e) / denom).clamp(0.0, 1.0) } else { 0.0 };
+    let mut s = if denom > 1e-14 * a * e {
+        ((b * f - c * e) / denom).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
     let mut t = (b * s + f) / e;
     if t < 0.0 {
         t = 0.0;
@@ -339,7 +351,10 @@ mod tests {
     struct Lcg(u64);
     impl Lcg {
         fn next(&mut self) -> f64 {
-            self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            self.0 = self
+                .0
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             ((self.0 >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
         }
         fn vec(&mut self) -> Vec3 {
@@ -446,7 +461,12 @@ mod tests {
             let n = topo.pseudo_normal(&x, arg.0, arg.1.feature);
             let inside = p.iter().map(|v| v.abs()).sum::<f64>() < 1.0;
             if best > 1e-9 {
-                assert_eq!(dot(sub(p, c), n) < 0.0, inside, "p = {p:?}, feature {:?}", arg.1.feature);
+                assert_eq!(
+                    dot(sub(p, c), n) < 0.0,
+                    inside,
+                    "p = {p:?}, feature {:?}",
+                    arg.1.feature
+                );
             }
         }
     }

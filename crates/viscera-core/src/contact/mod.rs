@@ -187,7 +187,9 @@ pub fn bound_force(f: Vec3, max: f64) -> (Vec3, bool) {
 /// Checks that `p` lies within the box `lo`..`hi` grown by [`POSITION_MARGIN`].
 pub fn check_position(p: Vec3, lo: Vec3, hi: Vec3) -> Result<()> {
     if p.iter().any(|v| !v.is_finite()) {
-        return Err(Error::Parameter(format!("probe position {p:?} must be finite (metres)")));
+        return Err(Error::Parameter(format!(
+            "probe position {p:?} must be finite (metres)"
+        )));
     }
     if (0..3).any(|k| p[k] < lo[k] - POSITION_MARGIN || p[k] > hi[k] + POSITION_MARGIN) {
         return Err(Error::Parameter(format!(

@@ -208,7 +208,11 @@ impl SurfaceContact {
     /// Calls `emit(node_i, node_j, c)` for every node pair of every active element, with the
     /// tangent block d(-f_i)/dx_j = c n n^T, c = k w_e b_i b_j (and `emit_normal` gives n): the
     /// exact derivative of the frozen law, symmetric positive semi-definite.
-    pub fn for_each_tangent_block(&self, position: impl Fn(usize) -> Vec3, mut emit: impl FnMut(usize, usize, f64, Vec3)) {
+    pub fn for_each_tangent_block(
+        &self,
+        position: impl Fn(usize) -> Vec3,
+        mut emit: impl FnMut(usize, usize, f64, Vec3),
+    ) {
         for e in &self.elements {
             if e.gap(&position) > 0.0 {
                 for i in 0..3 {

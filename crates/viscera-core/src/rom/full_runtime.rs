@@ -32,8 +32,8 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 
 use super::runtime::{StepOutput, DEFAULT_STIFFNESS_FACTOR};
-use crate::contact::{self, bounding_box, check_position, Probe, SurfaceTopology};
 use crate::assembly::global::{evaluate, Evaluation};
+use crate::contact::{self, bounding_box, check_position, Probe, SurfaceTopology};
 use crate::error::{Error, Result};
 use crate::interaction::{Interaction, ProbeContact};
 use crate::model::Model;
@@ -396,7 +396,10 @@ impl FullRuntime {
     /// Freezes the step's contact at the step-start (`at_end` false) or current surface positions.
     fn freeze(&self, st: &mut FullState, at_end: bool) {
         let FullState {
-            interaction, x, x_start, ..
+            interaction,
+            x,
+            x_start,
+            ..
         } = st;
         if let Some(c) = interaction.contact.as_mut() {
             c.freeze(if at_end { x } else { x_start }, &self.topology, &self.surface_nodes);
@@ -416,7 +419,11 @@ impl FullRuntime {
                 return false;
             }
             let (s, tp) = tool.closest(&v);
-            let mesh = [self.surface_nodes[t[0]], self.surface_nodes[t[1]], self.surface_nodes[t[2]]];
+            let mesh = [
+                self.surface_nodes[t[0]],
+                self.surface_nodes[t[1]],
+                self.surface_nodes[t[2]],
+            ];
             contact::distance(s, tp.at(&v)) < p.radius && !c.elements().iter().any(|e| e.nodes == mesh)
         })
     }

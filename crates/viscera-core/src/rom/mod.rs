@@ -11,6 +11,4 @@ mod runtime;
 
 pub use full_runtime::{FullRuntime, FullRuntimeParams, FullState};
 
-pub use runtime::{
-    Probe, ReducedModelData, ReducedRuntime, RomState, StepOutput, DEFAULT_STIFFNESS_FACTOR,
-};
+pub use runtime::{Probe, ReducedModelData, ReducedRuntime, RomState, StepOutput, DEFAULT_STIFFNESS_FACTOR};

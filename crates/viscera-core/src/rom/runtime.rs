@@ -734,12 +734,7 @@ impl ReducedRuntime {
     /// Predictor contact forces and external loads => (a_k, th_k) in use: the force-weighted blend
     /// over the loaded nodes (contact forces shared out with the barycentric weights); unchanged if
     /// nothing loads the surface.
-    fn update_creep_terms(
-        &self,
-        state: &mut RomState,
-        probe: Option<&Probe>,
-        surface_force: Option<&[f64]>,
-    ) {
+    fn update_creep_terms(&self, state: &mut RomState, probe: Option<&Probe>, surface_force: Option<&[f64]>) {
         let kk = self.n_creep;
         if kk == 0 {
             return;
@@ -889,7 +884,6 @@ impl ReducedRuntime {
         }
         state.t += dt;
     }
-
 }
 
 /// Median over surface nodes that move of k_i = 1 / max_d (B_i K_r^{-1} B_i^T)_dd; None if no
@@ -1160,11 +1154,27 @@ mod tests {
         assert!(rt.step(&mut st, Some(&bad), 1e-3).is_err());
         // The fuzz cases: a 1 m or 1e9 m radius, a probe kilometres away.
         for radius in [1.0, 1e9] {
-            let e = rt.step(&mut st, Some(&Probe { radius, ..probe_above(1e-3, 1.0) }), 1e-3).unwrap_err();
+            let e = rt
+                .step(
+                    &mut st,
+                    Some(&Probe {
+                        radius,
+                        ..probe_above(1e-3, 1.0)
+                    }),
+                    1e-3,
+                )
+                .unwrap_err();
             assert!(e.to_string().contains("radius"), "{e}");
         }
-        let far = Probe { position: [0.0, 0.0, 1e3], ..probe_above(1e-3, 1.0) };
-        assert!(rt.step(&mut st, Some(&far), 1e-3).unwrap_err().to_string().contains("outside"));
+        let far = Probe {
+            position: [0.0, 0.0, 1e3],
+            ..probe_above(1e-3, 1.0)
+        };
+        assert!(rt
+            .step(&mut st, Some(&far), 1e-3)
+            .unwrap_err()
+            .to_string()
+            .contains("outside"));
         let other = one_node(1.0, &[]);
         assert!(matches!(other.step(&mut st, None, 1e-3), Err(Error::StateMismatch(_))));
     }

@@ -4,6 +4,7 @@
 mod common;
 
 mod analysis;
+mod contact;
 mod element;
 mod interaction;
 mod locking;

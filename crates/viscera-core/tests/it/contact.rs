@@ -1,0 +1,244 @@
+//! Surface contact of the probe in both online models: depth sweeps to 50 mm (or through the
+//! organ's thickness), slides across triangle edges and vertices, and probes set deep at once.
+//! The force must be continuous, oppose the penetration and never vanish inside the organ.
+
+use std::sync::Arc;
+
+use viscera_core::material::CompressibleNeoHookean;
+use viscera_core::mesh::TetMesh;
+use viscera_core::rom::{FullRuntime, FullRuntimeParams, Probe, ReducedModelData, ReducedRuntime, StepOutput};
+use viscera_core::Model;
+
+const W: f64 = 0.08;
+const H: f64 = 0.06;
+const R: f64 = 0.006;
+
+/// An 8 x 8 x 6 cm box (cells of 1 cm, Kuhn tetrahedra) of soft tissue fixed at its base.
+fn box_model(cells: [usize; 3], size: [f64; 3]) -> Model {
+    let mesh = TetMesh::box_grid(cells, size).unwrap();
+    let fixed: Vec<usize> = (0..mesh.n_nodes())
+        .filter(|&a| mesh.points()[a][2].abs() < 1e-12)
+        .collect();
+    let material = Arc::new(CompressibleNeoHookean::from_young_poisson(5000.0, 0.4).unwrap());
+    Model::builder(mesh, material).fix(fixed).build().unwrap()
+}
+
+/// Free boundary nodes and the boundary triangles over them (mesh indices).
+fn surface(model: &Model) -> (Vec<usize>, Vec<[usize; 3]>) {
+    let fixed: Vec<bool> = (0..model.mesh().n_nodes())
+        .map(|a| model.mesh().points()[a][2].abs() < 1e-12)
+        .collect();
+    let tris: Vec<[usize; 3]> = model
+        .mesh()
+        .boundary_faces()
+        .into_iter()
+        .filter(|f| f.iter().all(|&a| !fixed[a]))
+        .collect();
+    let mut nodes: Vec<usize> = tris.iter().flatten().copied().collect();
+    nodes.sort_unstable();
+    nodes.dedup();
+    (nodes, tris)
+}
+
+/// A Rayleigh-Ritz reduced model: modes z^p x^i y^j e_d (p = 1, 2; i + j <= 2; d = x, y, z), which
+/// vanish on the fixed base, with K_r = B^T K B of the linear stiffness at rest.
+fn reduced(model: &Model, size: [f64; 3]) -> ReducedRuntime {
+    let pts = model.mesh().points();
+    let n = pts.len();
+    let mut cols: Vec<Vec<f64>> = Vec::new();
+    for p in 1..=2 {
+        for i in 0..=2 {
+            for j in 0..=(2 - i) {
+                for d in 0..3 {
+                    let mut c = vec![0.0; 3 * n];
+                    for (a, x) in pts.iter().enumerate() {
+                        let (u, v, w) = (x[0] / size[0] - 0.5, x[1] / size[1] - 0.5, x[2] / size[2]);
+                        c[3 * a + d] = w.powi(p) * u.powi(i as i32) * v.powi(j as i32) * 0.01;
+                    }
+                    cols.push(c);
+                }
+            }
+        }
+    }
+    let r = cols.len();
+    let k = model.assemble(&vec![0.0; 3 * n], true).unwrap().stiffness;
+    let kb: Vec<Vec<f64>> = cols.iter().map(|c| k.matvec(c)).collect();
+    let mut k_r = vec![0.0; r * r];
+    for a in 0..r {
+        for b in 0..r {
+            k_r[a * r + b] = cols[a].iter().zip(&kb[b]).map(|(x, y)| x * y).sum();
+        }
+    }
+    for a in 0..r {
+        for b in 0..a {
+            let m = 0.5 * (k_r[a * r + b] + k_r[b * r + a]);
+            k_r[a * r + b] = m;
+            k_r[b * r + a] = m;
+        }
+    }
+    let mut basis = vec![0.0; 3 * n * r];
+    for (j, c) in cols.iter().enumerate() {
+        for (row, v) in c.iter().enumerate() {
+            basis[row * r + j] = *v;
+        }
+    }
+    let (nodes, tris) = surface(model);
+    let fixed: Vec<usize> = (0..n).filter(|&a| pts[a][2].abs() < 1e-12).collect();
+    ReducedRuntime::new(ReducedModelData {
+        basis,
+        n_modes: r,
+        stiffness: k_r,
+        points: pts.to_vec(),
+        surface_nodes: nodes,
+        surface_triangles: tris,
+        creep_terms: vec![],
+        n_creep_terms: 0,
+        fixed,
+    })
+    .unwrap()
+}
+
+fn norm(f: [f64; 3]) -> f64 {
+    (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt()
+}
+
+/// Checks a sampled force history: every sample opposes the push (mostly +z, the top's
+/// outward normal), is non-zero, and neighbours differ by at most `jump` of the larger force
+/// plus the mean increment of a force growing steadily to the history's largest (5 x max / n):
+/// a pop-through (the force dropping to 0) or a spike fails.
+fn check_history(what: &str, forces: &[(f64, StepOutput)], jump: f64) {
+    let fmax = forces.iter().map(|(_, o)| norm(o.probe_force)).fold(0.0, f64::max);
+    let ramp = 5.0 * fmax / forces.len() as f64;
+    for (i, (x, o)) in forces.iter().enumerate() {
+        let f = o.probe_force;
+        assert!(f.iter().all(|v| v.is_finite()), "{what} at {x}: {o:?}");
+        assert!(
+            f[2] > 0.0 && f[2] > 0.7 * norm(f),
+            "{what} at {x}: force {f:?} does not oppose the push ({o:?})"
+        );
+        assert!(
+            norm(f) <= viscera_core::contact::MAX_FORCE * (1.0 + 1e-12),
+            "{what} at {x}: {f:?}"
+        );
+        if i > 0 {
+            let (xp, p) = &forces[i - 1];
+            let d = norm([
+                f[0] - p.probe_force[0],
+                f[1] - p.probe_force[1],
+                f[2] - p.probe_force[2],
+            ]);
+            let scale = norm(f).max(norm(p.probe_force));
+            assert!(
+                d <= jump * scale + ramp,
+                "{what}: jump {d:.3e} N from {xp} to {x} ({:?} -> {:?})",
+                p.probe_force,
+                f
+            );
+        }
+    }
+}
+
+/// A probe centred at (x, y) whose lowest point is `depth` below the top face (z = top).
+fn probe_at(x: f64, y: f64, top: f64, depth: f64, k: f64) -> Probe {
+    Probe {
+        position: [x, y, top + R - depth],
+        radius: R,
+        stiffness: k,
+    }
+}
+
+#[test]
+fn reduced_force_is_continuous_outward_and_nonzero_from_0_to_50_mm_deep() {
+    let model = box_model([8, 8, 6], [W, W, H]);
+    let rt = reduced(&model, [W, W, H]);
+    let k = rt.default_contact_stiffness();
+    let mut st = rt.new_state();
+    // 0.05 m/s in 0.25 mm steps (the push), off-centre so the sphere meets edges.
+    let (x0, y0) = (0.5 * W + 0.0013, 0.5 * W - 0.0021);
+    let mut history = Vec::new();
+    for i in 1..=200 {
+        let depth = 0.25e-3 * i as f64;
+        let out = rt.step(&mut st, Some(&probe_at(x0, y0, H, depth, k)), 5e-3).unwrap();
+        history.push((depth, out));
+    }
+    // The polynomial basis cannot form a local dent: past ~20 mm the tool is inside the deformed
+    // surface (flagged) and the lateral part of the mirrored-tool force wanders (measured worst
+    // jump 23% of |F| at 24 mm); the force stays outward, non-zero and bounded.
+    check_history("reduced depth sweep", &history, 0.3);
+    let last = history.last().unwrap().1;
+    assert!(
+        norm(last.probe_force) > 2.0 * norm(history[40].1.probe_force),
+        "{last:?}"
+    );
+    // A slide across the top at 3 mm over cell edges, diagonals and vertices (0.2 mm steps).
+    let mut st = rt.new_state();
+    let mut slide = Vec::new();
+    for i in 0..=150 {
+        let x = 0.5 * W - 0.015 + 0.2e-3 * i as f64;
+        let out = rt.step(&mut st, Some(&probe_at(x, y0, H, 3e-3, k)), 5e-3).unwrap();
+        if i >= 10 {
+            slide.push((x, out));
+        }
+    }
+    check_history("reduced slide", &slide, 0.05);
+}
+
+#[test]
+fn reduced_probe_set_deep_at_once_is_pushed_out_and_flagged_inside() {
+    let model = box_model([8, 8, 6], [W, W, H]);
+    let rt = reduced(&model, [W, W, H]);
+    let k = rt.default_contact_stiffness();
+    let mut last = 0.0;
+    for depth in [0.01, 0.02, 0.03] {
+        let mut st = rt.new_state();
+        let out = rt
+            .step(&mut st, Some(&probe_at(0.5 * W + 0.002, 0.5 * W, H, depth, k)), 1e-3)
+            .unwrap();
+        let f = out.probe_force;
+        assert!(f[2] > 0.7 * norm(f) && norm(f) > last, "depth {depth}: {out:?}");
+        last = norm(f);
+    }
+    // 5 cm at once: the centre is nearer the sides than the top (past the medial axis of this
+    // box), so the direction is the sides'; the force is still non-zero, bounded and flagged.
+    let mut st = rt.new_state();
+    let out = rt
+        .step(&mut st, Some(&probe_at(0.5 * W + 0.002, 0.5 * W, H, 0.05, k)), 1e-3)
+        .unwrap();
+    assert!(out.tool_inside && out.fallback, "{out:?}");
+    assert!(
+        norm(out.probe_force) > 0.0 && norm(out.probe_force) <= viscera_core::contact::MAX_FORCE,
+        "{out:?}"
+    );
+}
+
+#[test]
+fn full_force_is_continuous_outward_and_nonzero_through_the_push_and_slide() {
+    let size = [0.04, 0.04, 0.03];
+    let model = Arc::new(box_model([4, 4, 3], size));
+    let (nodes, _) = surface(&model);
+    let rt = FullRuntime::new(model, nodes, FullRuntimeParams::default()).unwrap();
+    let k = rt.default_contact_stiffness();
+    let mut st = rt.new_state();
+    let (x0, y0) = (0.5 * size[0] + 0.0011, 0.5 * size[1] - 0.0017);
+    let mut history = Vec::new();
+    for i in 1..=40 {
+        let depth = 0.5e-3 * i as f64;
+        let out = rt
+            .step(&mut st, Some(&probe_at(x0, y0, size[2], depth, k)), 0.01)
+            .unwrap();
+        history.push((depth, out));
+    }
+    check_history("full depth sweep", &history, 0.25);
+    let mut slide = Vec::new();
+    let mut st = rt.new_state();
+    for i in 0..=40 {
+        let x = 0.5 * size[0] - 0.008 + 0.4e-3 * i as f64;
+        let out = rt
+            .step(&mut st, Some(&probe_at(x, y0, size[2], 2e-3, k)), 0.01)
+            .unwrap();
+        if i >= 5 {
+            slide.push((x, out));
+        }
+    }
+    check_history("full slide", &slide, 0.08);
+}
