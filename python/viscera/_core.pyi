@@ -330,6 +330,10 @@ class _RomStep(TypedDict):
     contacts: int
     iterations: int
     converged: bool
+    penetration: float
+    tool_inside: bool
+    force_limited: bool
+    fallback: bool
 
 class _Snapshot(TypedDict):
     time: float
@@ -356,6 +360,10 @@ class _UdpCounters(TypedDict):
     out_of_order: int
     send_errors: int
     recv_errors: int
+    radius_clamped: int
+    position_clamped: int
+    force_clamped: int
+    speed_limited: int
 
 class _LoopStats(TypedDict):
     rate_hz: float
@@ -482,6 +490,8 @@ class RealtimeLoop:
         spin_s: float = 200e-6,
         realtime_priority: bool = True,
         log_overruns: bool = True,
+        max_force: float = 20.0,
+        max_speed: float = 1.0,
     ) -> RealtimeLoop: ...
     def start(self) -> None: ...
     def stop(self) -> None: ...

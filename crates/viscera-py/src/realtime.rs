@@ -67,6 +67,10 @@ fn step_dict<'py>(py: Python<'py>, out: &StepOutput) -> PyResult<Bound<'py, PyDi
     d.set_item("contacts", out.contacts)?;
     d.set_item("iterations", out.iterations)?;
     d.set_item("converged", out.converged)?;
+    d.set_item("penetration", out.penetration)?;
+    d.set_item("tool_inside", out.tool_inside)?;
+    d.set_item("force_limited", out.force_limited)?;
+    d.set_item("fallback", out.fallback)?;
     Ok(d)
 }
 
@@ -509,6 +513,10 @@ fn stats_dict<'py>(py: Python<'py>, s: &LoopStats, udp: Option<HapticCounters>) 
         ("out_of_order", c.out_of_order),
         ("send_errors", c.send_errors),
         ("recv_errors", c.recv_errors),
+        ("radius_clamped", c.radius_clamped),
+        ("position_clamped", c.position_clamped),
+        ("force_clamped", c.force_clamped),
+        ("speed_limited", c.speed_limited),
     ] {
         u.set_item(k, v)?;
     }
@@ -542,7 +550,7 @@ fn snapshot_dict<'py>(py: Python<'py>, s: &Snapshot, reference: &[f64]) -> PyRes
 #[pymethods]
 impl PyRealtimeLoop {
     #[new]
-    #[pyo3(signature = (runtime, rate_hz=None, probe_radius=0.006, contact_stiffness=None, udp_bind=None, *, force_scale=1.0, spin_s=200e-6, realtime_priority=true, log_overruns=true))]
+    #[pyo3(signature = (runtime, rate_hz=None, probe_radius=0.006, contact_stiffness=None, udp_bind=None, *, force_scale=1.0, spin_s=200e-6, realtime_priority=true, log_overruns=true, max_force=20.0, max_speed=1.0))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         runtime: &Bound<'_, PyAny>,
@@ -554,6 +562,8 @@ impl PyRealtimeLoop {
         spin_s: f64,
         realtime_priority: bool,
         log_overruns: bool,
+        max_force: f64,
+        max_speed: f64,
     ) -> PyResult<Self> {
         let model: LoopModel = if let Ok(r) = runtime.cast::<PyReducedRuntime>() {
             r.get().inner.clone().into()
@@ -577,6 +587,8 @@ impl PyRealtimeLoop {
             spin_s,
             log_overruns,
             realtime_priority,
+            max_force,
+            max_speed,
         };
         let inner = RealtimeLoop::new(model, params).map_err(to_pyerr)?;
         if let Some(bind) = udp_bind {

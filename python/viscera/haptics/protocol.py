@@ -57,6 +57,24 @@ FORCE_OVERRUN = 1 << 2
 FORCE_PROBE_ACTIVE = 1 << 3
 #: Force flag: that step's Newton iteration stopped at its limit.
 FORCE_NOT_CONVERGED = 1 << 4
+#: Force flag: the force reached the loop's maximum force and was scaled down to it.
+FORCE_LIMITED = 1 << 5
+#: Force flag: the model could not follow the tool (tool centre inside the deformed surface, or
+#: Newton failed): the force is the bounded, continuous fallback.
+FORCE_FALLBACK = 1 << 6
+#: Force flag: the applied pose differs from the one sent (radius/position clamped, speed limited).
+FORCE_POSE_LIMITED = 1 << 7
+#: Force flag: the last valid force, held (no step finished within the last 2 ms).
+FORCE_HELD = 1 << 8
+
+#: Largest probe radius the loop applies [m]; a larger pose radius is clamped (counted).
+MAX_PROBE_RADIUS = 0.025
+#: Largest force magnitude the server ever sends [N]; a loop may be configured lower.
+MAX_FORCE = 20.0
+#: Default largest probe speed the loop follows [m/s].
+MAX_PROBE_SPEED = 1.0
+#: Probe positions are clamped into the model's box grown by this margin [m].
+POSITION_MARGIN = 0.5
 
 
 @dataclass(frozen=True)

@@ -109,6 +109,10 @@ def __getattr__(name: str) -> Any:
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
+#: Environment variable that turns the local cluster's dashboard on at the "host:port" it names.
+DASHBOARD_ENV = "VISCERA_DASK_DASHBOARD"
+
+
 @contextlib.contextmanager
 def _client(scheduler: str | None, n_workers: int | None) -> Iterator[tuple[Any, str, int]]:
     """(client, label, number of workers): a new local cluster, or a connection to ``scheduler``.
@@ -122,10 +126,13 @@ def _client(scheduler: str | None, n_workers: int | None) -> Iterator[tuple[Any,
         if n < 1:
             raise vc.ParameterError(f"n_workers = {n_workers} must be at least 1")
         # One single-threaded process per worker: a process per worker keeps rayon, BLAS and the
-        # allocator of each case apart. The scheduler always serves HTTP; ":0" takes a free port
-        # rather than warning when another cluster has the default 8787.
+        # allocator of each case apart. Everything listens on loopback only; the dashboard is off
+        # unless VISCERA_DASK_DASHBOARD gives its "host:port" (e.g. "127.0.0.1:8787"), an explicit
+        # choice to serve it (on another interface only if the user names one).
+        dashboard = os.environ.get(DASHBOARD_ENV) or None
         with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, env=dict(WORKER_ENV),
-                          dashboard_address=":0", silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
+                          host="127.0.0.1", dashboard_address=dashboard, silence_logs=logging.ERROR) as cluster, \
+                Client(cluster) as client:
             yield client, "local", n
         return
     try:

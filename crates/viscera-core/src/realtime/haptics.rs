@@ -51,6 +51,22 @@ pub const FORCE_OVERRUN: u16 = 1 << 2;
 pub const FORCE_PROBE_ACTIVE: u16 = 1 << 3;
 /// Force flag: that step's Newton iteration stopped at its limit.
 pub const FORCE_NOT_CONVERGED: u16 = 1 << 4;
+/// Force flag: the force reached the loop's maximum force and was scaled down to it (direction
+/// kept): |force| <= max_force always holds.
+pub const FORCE_LIMITED: u16 = 1 << 5;
+/// Force flag: the model could not follow the tool (the tool centre is inside the deformed
+/// surface, or Newton failed): the force is the bounded, continuous fallback, not the converged
+/// reaction.
+pub const FORCE_FALLBACK: u16 = 1 << 6;
+/// Force flag: the applied pose differs from the one sent (radius or position clamped into the
+/// documented ranges, or the probe speed limited).
+pub const FORCE_POSE_LIMITED: u16 = 1 << 7;
+/// Force flag: the force is the last valid one, held: no step has finished for
+/// [`HELD_AFTER`] (the model is busy, e.g. the full model in the loop).
+pub const FORCE_HELD: u16 = 1 << 8;
+
+/// A force older than this is flagged [`FORCE_HELD`].
+pub const HELD_AFTER: Duration = Duration::from_millis(2);
 
 /// A peer silent for this long is forgotten, so a restarted client may begin a new sequence.
 pub const PEER_TIMEOUT: Duration = Duration::from_secs(1);
@@ -115,7 +131,7 @@ pub enum DropReason {
     BadVersion,
     /// Not a pose.
     BadType,
-    /// A non-finite number, a radius outside (0, 1] m, or a zero quaternion.
+    /// A non-finite number, a radius <= 0, or a zero quaternion.
     InvalidValue,
     /// Sequence number not newer than the last one from the same peer.
     OutOfOrder,
@@ -188,7 +204,7 @@ pub fn decode_pose(b: &[u8]) -> std::result::Result<PoseMessage, DropReason> {
             return Err(DropReason::InvalidValue);
         }
     }
-    if m.flags & POSE_RADIUS != 0 && !(m.radius.is_finite() && m.radius > 0.0 && m.radius <= 1.0) {
+    if m.flags & POSE_RADIUS != 0 && !(m.radius.is_finite() && m.radius > 0.0) {
         return Err(DropReason::InvalidValue);
     }
     Ok(m)
@@ -280,6 +296,15 @@ pub struct HapticCounters {
     pub send_errors: u64,
     /// Receive errors other than timeouts.
     pub recv_errors: u64,
+    /// Poses whose radius was above `contact::MAX_PROBE_RADIUS` and clamped to it.
+    pub radius_clamped: u64,
+    /// Poses whose position was outside the model's box grown by `contact::POSITION_MARGIN`
+    /// and clamped into it.
+    pub position_clamped: u64,
+    /// Force replies scaled down to the loop's maximum force.
+    pub force_clamped: u64,
+    /// Loop steps whose probe was speed limited (from the loop, since it was made).
+    pub speed_limited: u64,
 }
 
 impl HapticCounters {
@@ -297,7 +322,7 @@ impl HapticCounters {
 
 /// Atomic twin of [`HapticCounters`], in field order.
 #[derive(Default)]
-struct CounterCell([AtomicU64; 12]);
+struct CounterCell([AtomicU64; 15]);
 
 impl CounterCell {
     fn bump(&self, i: usize) {
@@ -318,6 +343,10 @@ impl CounterCell {
             out_of_order: v[9],
             send_errors: v[10],
             recv_errors: v[11],
+            radius_clamped: v[12],
+            position_clamped: v[13],
+            force_clamped: v[14],
+            speed_limited: 0,
         }
     }
 }
@@ -327,6 +356,9 @@ const ACCEPTED: usize = 1;
 const REPLIED: usize = 2;
 const SEND_ERRORS: usize = 10;
 const RECV_ERRORS: usize = 11;
+const RADIUS_CLAMPED: usize = 12;
+const POSITION_CLAMPED: usize = 13;
+const FORCE_CLAMPED: usize = 14;
 
 fn reason_index(r: DropReason) -> usize {
     match r {
@@ -396,8 +428,11 @@ impl HapticServer {
         self.address
     }
 
-    pub(crate) fn counters(&self) -> HapticCounters {
-        self.counters.read()
+    pub(crate) fn counters(&self, shared: &Shared) -> HapticCounters {
+        HapticCounters {
+            speed_limited: shared.speed_limited.load(Ordering::Relaxed),
+            ..self.counters.read()
+        }
     }
 
     /// Stops the thread (within one poll interval) and waits for it.
@@ -486,11 +521,21 @@ fn serve(
             continue;
         }
         counters.bump(ACCEPTED);
+        // Documented ranges: clamp (counted, flagged in the reply) rather than drop, so the
+        // device keeps getting forces.
+        let (position, moved) = crate::contact::clamp_position(pose.position, shared.bbox.0, shared.bbox.1);
+        if moved {
+            counters.bump(POSITION_CLAMPED);
+        }
+        let big = pose.flags & POSE_RADIUS != 0 && pose.radius > crate::contact::MAX_PROBE_RADIUS;
+        if big {
+            counters.bump(RADIUS_CLAMPED);
+        }
         input.lock().unwrap_or_else(PoisonError::into_inner).update(|inp| {
             inp.active = pose.flags & POSE_ACTIVE != 0;
-            inp.position = pose.position;
+            inp.position = position;
             if pose.flags & POSE_RADIUS != 0 {
-                inp.radius = pose.radius;
+                inp.radius = pose.radius.min(crate::contact::MAX_PROBE_RADIUS);
             }
             inp.pose_seq = pose.seq;
         });
@@ -514,13 +559,29 @@ fn serve(
         if !f.converged && f.seq > 0 {
             flags |= FORCE_NOT_CONVERGED;
         }
+        if f.fallback {
+            flags |= FORCE_FALLBACK;
+        }
+        if moved || big || f.pose_limited {
+            flags |= FORCE_POSE_LIMITED;
+        }
+        if f.seq > 0 && now_ns.saturating_sub(f.published_ns) > HELD_AFTER.as_nanos() as u64 {
+            flags |= FORCE_HELD;
+        }
+        let (force, clamped) = crate::contact::bound_force(f.force.map(|v| v * scale), shared.max_force);
+        if clamped {
+            counters.bump(FORCE_CLAMPED);
+        }
+        if clamped || f.limited {
+            flags |= FORCE_LIMITED;
+        }
         let reply = ForceMessage {
             flags,
             seq: pose.seq,
             applied_seq: f.pose_seq,
             client_time_ns: pose.client_time_ns,
             server_time_ns: now_ns,
-            force: f.force.map(|v| v * scale),
+            force,
             contacts: f.contacts.min(u32::MAX as usize) as u32,
             deadline_misses: stats.misses().min(u32::MAX as u64) as u32,
             sim_time: f.time,
@@ -591,6 +652,10 @@ mod tests {
         let mut b = good;
         b[80..88].copy_from_slice(&(-1.0f64).to_le_bytes());
         assert_eq!(decode_pose(&b), Err(DropReason::InvalidValue));
+        // A radius that is too large is not dropped: the server clamps it (and counts it).
+        let mut b = good;
+        b[80..88].copy_from_slice(&1e9f64.to_le_bytes());
+        assert!(decode_pose(&b).is_ok());
         // A bad radius is fine when the radius flag is clear.
         let mut p = pose();
         p.flags = POSE_ACTIVE;

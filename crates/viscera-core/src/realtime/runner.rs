@@ -25,8 +25,8 @@ use super::buffer::{triple_buffer, Reader, Writer};
 use super::haptics::{bind_socket, HapticCounters, HapticServer};
 use super::online::{LoopModel, LoopState};
 use super::stats::{LoopStats, StatsCell};
+use crate::contact::{self, Probe, MAX_FORCE, MAX_PROBE_SPEED};
 use crate::error::{Error, Result};
-use crate::rom::Probe;
 
 /// Highest rate the loop accepts [Hz] (a 10 us period; above this the clock itself dominates).
 pub const MAX_RATE_HZ: f64 = 100_000.0;
@@ -37,8 +37,16 @@ pub struct LoopParams {
     /// Step rate [Hz]. Default 1000, range (0, 100000], or 0 for free-running (as fast as the
     /// model goes, see the module documentation; never with real-time priority).
     pub rate_hz: f64,
-    /// Probe sphere radius [m]. Default 0.006, range (0, 1].
+    /// Probe sphere radius [m]. Default 0.006, range (0, [`MAX_PROBE_RADIUS`](contact::MAX_PROBE_RADIUS)] = (0, 0.025].
     pub probe_radius: f64,
+    /// Largest force magnitude sent to haptic devices [N] (after `force_scale`; larger forces
+    /// are scaled down to it, direction kept, and flagged). Default and upper bound
+    /// [`MAX_FORCE`] (20 N); range (0, 20].
+    pub max_force: f64,
+    /// Largest probe speed the loop follows [m/s]: a commanded position farther than
+    /// max_speed x dt from the applied one is approached at that speed (counted, flagged), so
+    /// a jump of the device never jumps the force. Default [`MAX_PROBE_SPEED`] (1), range (0, 10].
+    pub max_speed: f64,
     /// Penalty stiffness [N/m]; None uses the runtime's `default_contact_stiffness()`. Default None.
     pub contact_stiffness: Option<f64>,
     /// Factor applied to the probe force sent to haptic devices (not to the physics). Default 1,
@@ -61,6 +69,8 @@ impl Default for LoopParams {
         Self {
             rate_hz: 1000.0,
             probe_radius: 0.006,
+            max_force: MAX_FORCE,
+            max_speed: MAX_PROBE_SPEED,
             contact_stiffness: None,
             force_scale: 1.0,
             spin_s: 200e-6,
@@ -80,6 +90,18 @@ impl LoopParams {
             )));
         }
         check_radius(self.probe_radius)?;
+        if !(self.max_force.is_finite() && self.max_force > 0.0 && self.max_force <= MAX_FORCE) {
+            return Err(Error::Parameter(format!(
+                "max_force = {} must lie in (0, {MAX_FORCE}] N (the protocol's bound; lower it for a weaker device)",
+                self.max_force
+            )));
+        }
+        if !(self.max_speed.is_finite() && self.max_speed > 0.0 && self.max_speed <= 10.0) {
+            return Err(Error::Parameter(format!(
+                "max_speed = {} must lie in (0, 10] m/s (e.g. 1)",
+                self.max_speed
+            )));
+        }
         if let Some(k) = self.contact_stiffness {
             if !(k.is_finite() && k > 0.0) {
                 return Err(Error::Parameter(format!(
@@ -104,12 +126,7 @@ impl LoopParams {
 }
 
 fn check_radius(r: f64) -> Result<()> {
-    if !(r.is_finite() && r > 0.0 && r <= 1.0) {
-        return Err(Error::Parameter(format!(
-            "probe radius {r} must lie in (0, 1] metres (e.g. 0.006)"
-        )));
-    }
-    Ok(())
+    contact::check_radius(r)
 }
 
 fn check_scale(x: f64) -> Result<()> {
@@ -162,6 +179,15 @@ pub(crate) struct ForceSample {
     pub(crate) pose_seq: u32,
     pub(crate) probe_active: bool,
     pub(crate) converged: bool,
+    /// The step's force is the bounded fallback (tool inside the deformed surface, or Newton
+    /// failed): see [`crate::rom::StepOutput::fallback`].
+    pub(crate) fallback: bool,
+    /// The physical force reached the runtime's bound.
+    pub(crate) limited: bool,
+    /// The applied probe position lagged the commanded one (speed limit).
+    pub(crate) pose_limited: bool,
+    /// When the sample was published, on the loop's clock [ns].
+    pub(crate) published_ns: u64,
 }
 
 /// The writing side of the probe input, shared by the API and the haptic server (both outside
@@ -191,6 +217,13 @@ pub(crate) struct Shared {
     stop: AtomicBool,
     reset: AtomicBool,
     pub(crate) force_scale_bits: AtomicU64,
+    /// Largest force sent to devices [N] (`LoopParams::max_force`).
+    pub(crate) max_force: f64,
+    /// Steps whose probe position was speed limited (since the loop was made).
+    pub(crate) speed_limited: AtomicU64,
+    /// Bounding box of the model's reference surface [m] (the server clamps positions into it,
+    /// grown by `contact::POSITION_MARGIN`).
+    pub(crate) bbox: ([f64; 3], [f64; 3]),
     /// Origin of all loop and server timestamps.
     pub(crate) epoch: Instant,
 }
@@ -213,6 +246,9 @@ struct Core {
     forces: Writer<ForceSample>,
     stiffness: f64,
     seq: u64,
+    /// Largest probe speed [m/s] and the probe centre applied last (None: no probe).
+    max_speed: f64,
+    applied: Option<[f64; 3]>,
 }
 
 enum Worker {
@@ -275,6 +311,9 @@ impl RealtimeLoop {
             stop: AtomicBool::new(false),
             reset: AtomicBool::new(false),
             force_scale_bits: AtomicU64::new(params.force_scale.to_bits()),
+            max_force: params.max_force,
+            speed_limited: AtomicU64::new(0),
+            bbox: contact::bounding_box(runtime.reference_surface()),
             epoch: Instant::now(),
         });
         let core = Core {
@@ -285,6 +324,8 @@ impl RealtimeLoop {
             forces: fw,
             stiffness,
             seq: 0,
+            max_speed: params.max_speed,
+            applied: None,
         };
         Ok(Self {
             runtime,
@@ -378,14 +419,11 @@ impl RealtimeLoop {
         }
     }
 
-    /// Moves the probe to `position` [m], or removes it (None).
+    /// Moves the probe to `position` [m], or removes it (None). Errors: a position that is not
+    /// finite or lies more than `contact::POSITION_MARGIN` outside the model's box.
     pub fn set_probe(&self, position: Option<[f64; 3]>) -> Result<()> {
         if let Some(p) = position {
-            if p.iter().any(|v| !v.is_finite()) {
-                return Err(Error::Parameter(format!(
-                    "probe position {p:?} must be finite (metres)"
-                )));
-            }
+            contact::check_position(p, self.shared.bbox.0, self.shared.bbox.1)?;
         }
         lock(&self.input).update(|inp| {
             inp.active = position.is_some();
@@ -397,7 +435,7 @@ impl RealtimeLoop {
         Ok(())
     }
 
-    /// Changes the probe radius [m], in (0, 1].
+    /// Changes the probe radius [m], in (0, 0.025].
     pub fn set_probe_radius(&self, radius: f64) -> Result<()> {
         check_radius(radius)?;
         lock(&self.input).update(|inp| inp.radius = radius);
@@ -466,7 +504,10 @@ impl RealtimeLoop {
 
     /// The haptic server's counters (zero if it was never started).
     pub fn udp_counters(&self) -> HapticCounters {
-        lock(&self.udp).as_ref().map(HapticServer::counters).unwrap_or_default()
+        lock(&self.udp)
+            .as_ref()
+            .map(|s| s.counters(&self.shared))
+            .unwrap_or_default()
     }
 }
 
@@ -483,6 +524,7 @@ impl Core {
     fn reset(&mut self) {
         self.runtime.reset(&mut self.state);
         self.seq = 0;
+        self.applied = None;
         let snap = self.output.back_mut();
         snap.surface_positions.copy_from_slice(self.runtime.reference_surface());
         snap.time = 0.0;
@@ -496,12 +538,36 @@ impl Core {
     /// input, state => state, snapshot, force sample; `dt` covers the slots since the last step.
     fn step(&mut self, shared: &Shared, dt: f64) {
         let input = *self.input.read();
-        let probe = input.active.then_some(Probe {
-            position: input.position,
+        let dt = self.runtime.max_dt().map_or(dt, |m| dt.min(m));
+        // commanded position, speed limit => applied position (a device jump becomes a ramp)
+        let mut pose_limited = false;
+        let position = match (input.active, self.applied) {
+            (false, _) => None,
+            (true, None) => Some(input.position),
+            (true, Some(last)) => {
+                let d = [
+                    input.position[0] - last[0],
+                    input.position[1] - last[1],
+                    input.position[2] - last[2],
+                ];
+                let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+                let reach = self.max_speed * dt;
+                if len > reach {
+                    pose_limited = true;
+                    shared.speed_limited.fetch_add(1, Ordering::Relaxed);
+                    let s = reach / len;
+                    Some([last[0] + s * d[0], last[1] + s * d[1], last[2] + s * d[2]])
+                } else {
+                    Some(input.position)
+                }
+            }
+        };
+        self.applied = position;
+        let probe = position.map(|position| Probe {
+            position,
             radius: input.radius,
             stiffness: self.stiffness,
         });
-        let dt = self.runtime.max_dt().map_or(dt, |m| dt.min(m));
         // Inputs are validated where they are written, so a failing step means a broken state.
         let out = self.runtime.step(&mut self.state, probe.as_ref(), dt).ok();
         let finite = out
@@ -536,6 +602,10 @@ impl Core {
             pose_seq: input.pose_seq,
             probe_active: input.active,
             converged: out.converged,
+            fallback: out.fallback,
+            limited: out.force_limited,
+            pose_limited,
+            published_ns: shared.now_ns(),
         };
         self.forces.publish();
     }
