@@ -56,15 +56,35 @@ def test_pushed_probe_gives_an_opposing_force_growing_with_depth(full):
     assert away["contacts"] == 0 and np.all(away["probe_force"] == 0)
 
 
+def indentation_modulus_ratio(t: np.ndarray) -> np.ndarray:
+    """M(t) / M(0) of the block: the indentation modulus M = E / (1 - nu^2) = 4 G (3 K + G) / (3 K + 4 G)
+    that sets the force of any axisymmetric indenter on a linear half-space at a held depth (Sneddon 1965),
+    with the shear modulus relaxing as G(t) = G_0 (g_inf + sum_k g_k exp(-t / tau_k)) and the bulk modulus
+    K elastic (the QLV of the compressible neo-Hookean acts on its shear part, docs/theory.md)."""
+    e, nu = 5000.0, 0.3
+    g0, k = e / (2 * (1 + nu)), e / (3 * (1 - 2 * nu))
+    g_inf = 1 - sum(g for g, _ in PRONY)
+
+    def m(t):
+        g = g0 * (g_inf + sum(gk * np.exp(-t / tau) for gk, tau in PRONY))
+        return 4 * g * (3 * k + g) / (3 * k + 4 * g)
+
+    return m(np.asarray(t)) / m(0.0)
+
+
 def test_held_probe_force_relaxes(full):
     state = full.new_state()
     p = probe_above_centre(2e-3, radius=0.012)
     first = full.step(state, p, 1e-3, radius=0.012)["probe_force"][2]
-    forces = [full.step(state, p, 0.5, radius=0.012)["probe_force"][2] for _ in range(12)]
+    forces = np.array([full.step(state, p, 0.5, radius=0.012)["probe_force"][2] for _ in range(12)])
     assert state.time == pytest.approx(6.001)
     assert np.all(np.diff(forces) <= 1e-9 * first), forces
-    # g_inf = 0.5 halves the organ's stiffness in the long run: the force drops clearly.
-    assert 0 < forces[-1] < 0.8 * first, (first, forces[-1])
+    # At a held small depth the force follows the indentation modulus of the relaxing material:
+    # M(6 s) / M(0) = 0.633 here (g_inf = 0.5 on the shear modulus only). The penalty (about 20 x
+    # the patch's stiffness) and the finite block move it by about 2%.
+    t = 1e-3 + 0.5 * np.arange(1, 13)
+    ratio = forces / first / (indentation_modulus_ratio(t) / indentation_modulus_ratio(1e-3))
+    assert np.all(np.abs(ratio - 1) < 0.04), (first, forces, ratio)
 
 
 def test_reduced_and_full_agree_on_direction_and_magnitude_order(reduced, full):

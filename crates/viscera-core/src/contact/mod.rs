@@ -60,6 +60,16 @@
 //! ```
 //!
 //! a sum of rank-one positive semi-definite terms: Newton converges once the active set settles.
+//!
+//! **Consistency over a step.** Frozen at the start of a step, the elements describe the surface
+//! before it deformed: pressed from rest, the tool touches one node of the flat surface and the
+//! step's force is that node's, while the dimple it makes spreads the contact over the
+//! neighbouring triangles (on a 1 cm mesh under a 12 mm sphere 2 mm deep the consistent force is
+//! 1.46 x the first freeze's). So after each Newton round the runtimes freeze the contact again at
+//! the end positions and compare the two reactions there, F_step(x) and F_end(x); if
+//! |F_end - F_step| > [`CONTACT_RTOL`] max(|F_end|, |F_step|) the step is redone with the contact
+//! frozen at its end, at most [`MAX_CONTACT_ROUNDS`] rounds ([`reaction_consistent`]). The step's
+//! force is then the contact's at the positions the organ reached under it, within 1%.
 //! (A geometric term from turning normals would make a node under a stiff tool laterally
 //! unstable; frozen per step, the normals follow the surface over steps instead.) Because each
 //! triangle's exact closest point is used, the tool cannot slip between nodes: it touches every
@@ -79,6 +89,29 @@ pub use geometry::{
     SurfaceTopology, TrianglePoint, Vec3,
 };
 pub use penalty::{ContactElement, ContactGeometry, SurfaceContact};
+
+/// Relative difference of the step's reaction and the reaction of the contact frozen at the
+/// step's end above which the step is redone with the latter (see the module documentation).
+pub const CONTACT_RTOL: f64 = 0.01;
+/// Most Newton rounds of one step, each with the contact frozen at the previous round's end.
+pub const MAX_CONTACT_ROUNDS: usize = 5;
+
+/// True if `f_step` [N], the reaction of a step's frozen contact at the surface positions `x`
+/// (3s, surface-local) the step ended at, agrees within [`CONTACT_RTOL`] with the reaction of the
+/// contact of `tool` frozen at `x` itself (so the step need not be redone). `scratch` is reused.
+pub fn reaction_consistent(
+    f_step: Vec3,
+    tool: &Tool,
+    stiffness: f64,
+    x: &[f64],
+    topology: &SurfaceTopology,
+    scratch: &mut SurfaceContact,
+) -> bool {
+    scratch.freeze(tool, stiffness, x, topology, None);
+    let (f_end, _) = scratch.reaction(|i| [x[3 * i], x[3 * i + 1], x[3 * i + 2]]);
+    let scale = geometry::norm(f_end).max(geometry::norm(f_step));
+    geometry::norm(geometry::sub(f_end, f_step)) <= CONTACT_RTOL * scale
+}
 
 use crate::error::{Error, Result};
 

@@ -18,9 +18,10 @@
 //! ```
 //!
 //! solved by Newton with line search and cut-back ([`Solver::step_quasi_static`], contact term as
-//! in [`crate::interaction`]); if a triangle touches the probe at the end that the frozen contact
-//! did not hold, the contact is frozen there and the step redone (once, and only within
-//! [`FullRuntimeParams::time_budget_s`]). The reaction on the probe is F = -sum_i f_i, the same
+//! in [`crate::interaction`]); if the contact frozen at the end positions gives a reaction there
+//! that differs from the step's by more than [`crate::contact::CONTACT_RTOL`], the contact is
+//! frozen there and the step redone (at most [`crate::contact::MAX_CONTACT_ROUNDS`] rounds, and
+//! only within [`FullRuntimeParams::time_budget_s`]). The reaction on the probe is F = -sum_i f_i, the same
 //! definition as the reduced runtime's, bounded by [`crate::contact::MAX_FORCE`].
 //!
 //! A step whose Newton iteration fails (after its cut-backs) keeps the last converged substep and
@@ -340,7 +341,8 @@ impl FullRuntime {
             converged: true,
             ..Default::default()
         };
-        for round in 0..2 {
+        let mut scratch = contact::SurfaceContact::default();
+        for round in 0..contact::MAX_CONTACT_ROUNDS {
             if round > 0 {
                 st.state.clone_from(&st.backup);
             }
@@ -361,9 +363,10 @@ impl FullRuntime {
             }
             // u => x_s
             self.gather_surface(st);
-            // x_s, probe => contact set changed (redo the step with the contact frozen there)
+            // x_s, probe => contact inconsistent at the end (redo the step with it frozen there)
             let in_budget = started.elapsed().as_secs_f64() < self.params.time_budget_s;
-            if !(round == 0 && out.converged && in_budget && probe.is_some_and(|p| self.missed(st, p))) {
+            let last = round + 1 == contact::MAX_CONTACT_ROUNDS;
+            if last || !out.converged || !in_budget || probe.is_none_or(|p| self.consistent(st, p, &mut scratch)) {
                 break;
             }
             self.freeze(st, true);
@@ -406,26 +409,14 @@ impl FullRuntime {
         }
     }
 
-    /// True if a surface triangle touches the probe at the current positions that the frozen
-    /// contact does not hold.
-    fn missed(&self, st: &FullState, p: &Probe) -> bool {
+    /// True if the frozen contact's reaction at the current surface positions agrees with the
+    /// reaction of the contact frozen there ([`contact::reaction_consistent`]).
+    fn consistent(&self, st: &FullState, p: &Probe, scratch: &mut contact::SurfaceContact) -> bool {
         let Some(c) = st.interaction.contact.as_ref() else {
-            return false;
+            return true;
         };
-        let tool = p.tool();
-        self.topology.triangles().iter().enumerate().any(|(k, t)| {
-            let v = self.topology.vertices(&st.x, k);
-            if !tool.may_reach(&v, p.radius) {
-                return false;
-            }
-            let (s, tp) = tool.closest(&v);
-            let mesh = [
-                self.surface_nodes[t[0]],
-                self.surface_nodes[t[1]],
-                self.surface_nodes[t[2]],
-            ];
-            contact::distance(s, tp.at(&v)) < p.radius && !c.elements().iter().any(|e| e.nodes == mesh)
-        })
+        let (f_step, _) = c.reaction(&self.model, &st.state.u);
+        contact::reaction_consistent(f_step, &p.tool(), p.stiffness, &st.x, &self.topology, scratch)
     }
 }
 

@@ -34,9 +34,10 @@
 //! the surface triangles of [`crate::contact`], frozen at the start of the step (at x = X_s +
 //! B_s xi^n), so that it is piecewise linear in xi with the Jacobian
 //! K_r / c + sum_T k w_T (B_T^T n_T)(B_T^T n_T)^T, B_T = sum_i b_{T,i} B_i (SPD), and Newton
-//! converges once the active set settles (1-3 iterations). If the contact set at the end differs
-//! from the frozen one, the contact is frozen again there and the step iterated again (at most
-//! three rounds). The reaction on the probe, the haptic force, is F = k sum_T w_T g_T n_T,
+//! converges once the active set settles (1-3 iterations). If the reaction of the contact frozen
+//! at the end positions differs from the step's by more than [`crate::contact::CONTACT_RTOL`], the
+//! contact is frozen again there and the step iterated again (at most
+//! [`crate::contact::MAX_CONTACT_ROUNDS`] rounds). The reaction on the probe, the haptic force, is F = k sum_T w_T g_T n_T,
 //! bounded by [`crate::contact::MAX_FORCE`].
 
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -144,6 +145,8 @@ struct Workspace {
     x: Vec<f64>,
     /// The contact frozen for the step (surface-local node indices).
     contact: SurfaceContact,
+    /// The contact frozen at a round's end positions (consistency check, scratch).
+    end: SurfaceContact,
     /// B_T^T n_T of each contact element (elements x r).
     elem_bn: Vec<f64>,
     /// Gap of each element at xi = 0, offset + n . sum_i b_i X_i [m].
@@ -535,6 +538,7 @@ impl ReducedRuntime {
             work: Workspace {
                 x: self.reference.clone(),
                 contact: SurfaceContact::with_capacity(self.triangles.len()),
+                end: SurfaceContact::with_capacity(self.triangles.len()),
                 elem_bn: Vec::with_capacity(self.triangles.len() * r),
                 elem_gap0: Vec::with_capacity(self.triangles.len()),
                 jac: vec![0.0; r * r],
@@ -645,13 +649,13 @@ impl ReducedRuntime {
             converged: true,
             ..Default::default()
         };
-        for round in 0..3 {
+        for round in 0..contact::MAX_CONTACT_ROUNDS {
             let (iterations, converged) = self.newton(state, probe, c);
             out.iterations += iterations;
             out.converged &= converged;
             self.reconstruct(&state.xi, &mut state.work.x);
-            // Contact set changed at the end positions: freeze there and iterate again.
-            if round == 2 || !self.contact_set_changed(&mut state.work, probe) {
+            // Contact inconsistent at the end positions: freeze there and iterate again.
+            if round + 1 == contact::MAX_CONTACT_ROUNDS || !self.contact_inconsistent(&mut state.work, probe) {
                 break;
             }
         }
@@ -711,24 +715,18 @@ impl ReducedRuntime {
         }
     }
 
-    /// After a Newton round: true (and the contact frozen again at the end positions) if a
-    /// triangle touches the tool there that the frozen contact did not hold.
-    fn contact_set_changed(&self, w: &mut Workspace, probe: Option<&Probe>) -> bool {
+    /// After a Newton round: true (and the contact frozen again at the end positions) if the
+    /// frozen contact's reaction there differs from the reaction of the contact frozen there
+    /// ([`contact::reaction_consistent`]).
+    fn contact_inconsistent(&self, w: &mut Workspace, probe: Option<&Probe>) -> bool {
         let Some(p) = probe else { return false };
-        let tool = p.tool();
-        let missed = self.topology.triangles().iter().enumerate().any(|(k, t)| {
-            let v = self.topology.vertices(&w.x, k);
-            if !tool.may_reach(&v, p.radius) {
-                return false;
-            }
-            let (s, tp) = tool.closest(&v);
-            let d = contact::distance(s, tp.at(&v));
-            d < p.radius && !w.contact.elements().iter().any(|e| e.nodes == *t)
-        });
-        if missed {
+        let (f_step, _) = w.contact.reaction(|i| [w.x[3 * i], w.x[3 * i + 1], w.x[3 * i + 2]]);
+        let inconsistent =
+            !contact::reaction_consistent(f_step, &p.tool(), p.stiffness, &w.x, &self.topology, &mut w.end);
+        if inconsistent {
             self.freeze_contact(w, probe);
         }
-        missed
+        inconsistent
     }
 
     /// Predictor contact forces and external loads => (a_k, th_k) in use: the force-weighted blend

@@ -119,7 +119,10 @@ fn probe_force_on_the_box_opposes_the_push_and_grows_with_depth() {
         assert!(out.contacts >= 1);
         let f = out.probe_force;
         assert!(f[2] > last, "depth {depth}: upward force {} after {last}", f[2]);
-        assert!(f[0].abs() < 1e-6 * f[2] && f[1].abs() < 0.05 * f[2], "{f:?}");
+        // The grid's triangles split each square along one diagonal, so the dimple (and the
+        // contact consistent with it) is symmetric about that diagonal only: f_x = f_y, small.
+        assert!((f[0] - f[1]).abs() < 1e-6 * f[2], "{f:?}");
+        assert!(f[0].abs() < 0.02 * f[2] && f[1].abs() < 0.02 * f[2], "{f:?}");
         last = f[2];
     }
 }
