@@ -130,3 +130,69 @@ def test_garbage_and_out_of_order_datagrams_are_counted_and_ignored(loop):
     assert delta["received"] == 13 and delta["dropped"] == 11
     with pytest.raises(ValueError):
         unpack_force(b"short")
+
+
+def test_limits_are_enforced_counted_and_flagged_in_the_datagram():
+    """A pose radius above MAX_PROBE_RADIUS is clamped (counted, POSE_LIMITED), a position far
+    outside the model's box is clamped into it (counted, POSE_LIMITED), and a force above the
+    loop's configured max_force is scaled to it, direction kept (counted, LIMITED)."""
+    rt = build_runtime()
+    max_force = 0.05  # [N], below the ~0.3 N a 6 mm probe 4 mm deep gives on the block
+    lp = RealtimeLoop(rt, rate_hz=1000.0, udp_bind="127.0.0.1:0", log_overruns=False, max_force=max_force)
+    lp.start()
+    try:
+        with HapticClient(lp.udp_address) as client:
+            seq = 1
+            for _ in range(300):  # press in over 0.3 s (within max_speed), then read
+                client.send_raw(pack_pose(seq, probe_above_centre(min(seq / 100.0, 1.0) * 4e-3)))
+                reply = client.recv_force(timeout=1.0)
+                seq += 1
+                time.sleep(0.001)
+            assert reply is not None and reply.contacts > 0, reply
+            f = np.asarray(reply.force)
+            assert np.linalg.norm(f) == pytest.approx(max_force, rel=1e-5), f
+            assert f[2] > 0.99 * max_force  # bounded along the force's own (upward) direction
+            assert reply.flags & protocol.FORCE_LIMITED and not reply.flags & protocol.FORCE_POSE_LIMITED
+            counters = lp.stats()["udp"]
+            assert counters["force_clamped"] > 0 and counters["radius_clamped"] == 0, counters
+
+            # A 1 m radius (the protocol's field admits it) is applied as MAX_PROBE_RADIUS.
+            before = lp.stats()["udp"]["radius_clamped"]
+            for _ in range(20):
+                client.send_raw(pack_pose(seq, probe_above_centre(4e-3), radius=1.0))
+                reply = client.recv_force(timeout=1.0)
+                seq += 1
+                time.sleep(0.001)
+            assert reply is not None and reply.flags & protocol.FORCE_POSE_LIMITED, reply
+            assert np.linalg.norm(reply.force) <= max_force * (1 + 1e-9)
+            assert lp.stats()["udp"]["radius_clamped"] - before >= 20
+
+            # A position 10 m away is clamped into the box grown by POSITION_MARGIN.
+            before = lp.stats()["udp"]["position_clamped"]
+            client.send_raw(pack_pose(seq, [10.0, 0.0, 0.0]))
+            reply = client.recv_force(timeout=1.0)
+            assert reply is not None and reply.flags & protocol.FORCE_POSE_LIMITED, reply
+            assert lp.stats()["udp"]["position_clamped"] - before == 1
+    finally:
+        lp.stop()
+
+
+def test_runtime_rejects_out_of_range_poses_and_flags_what_it_cannot_follow():
+    """The API rejects what the protocol clamps: a radius above MAX_PROBE_RADIUS (or a position far
+    outside the model) is a ParameterError naming the range; a step Newton cannot finish is flagged."""
+    import viscera as vc
+
+    rt = build_runtime()
+    with pytest.raises(vc.ParameterError, match=r"radius .* must lie in \(0, 0.025\]"):
+        rt.step(rt.new_state(), probe_above_centre(2e-3), 1e-3, radius=protocol.MAX_PROBE_RADIUS * 1.01)
+    with pytest.raises(vc.ParameterError, match="outside the model's box"):
+        rt.step(rt.new_state(), [10.0, 0.0, 0.0], 1e-3)
+    ok = rt.step(rt.new_state(), probe_above_centre(2e-3), 1e-3)
+    assert not ok["force_limited"] and 0 < np.linalg.norm(ok["probe_force"]) < protocol.MAX_FORCE
+    # Pressed 2 cm into the 3 cm block at once with a 1000 x stiffer penalty: whatever Newton
+    # manages, the force is finite, bounded, upward, and flagged as a fallback if not converged.
+    deep = rt.step(rt.new_state(), probe_above_centre(2e-2, radius=0.02), 1e-3, radius=0.02,
+                   stiffness=1e3 * rt.default_contact_stiffness)
+    f = deep["probe_force"]
+    assert np.all(np.isfinite(f)) and 0 < np.linalg.norm(f) <= protocol.MAX_FORCE and f[2] > 0.9 * np.linalg.norm(f)
+    assert deep["converged"] or deep["fallback"], deep
