@@ -333,6 +333,10 @@ class _RomStep(TypedDict):
     residual: float
     error_estimate: float
     error_flag: bool
+    penetration: float
+    tool_inside: bool
+    force_limited: bool
+    fallback: bool
 
 class _Snapshot(TypedDict):
     time: float
@@ -342,6 +346,8 @@ class _Snapshot(TypedDict):
     probe_force: _Float64Array
     contacts: int
     iterations: int
+    error_estimate: float
+    error_flag: bool
     probe: _Float64Array | None
     probe_radius: float
 
@@ -359,6 +365,10 @@ class _UdpCounters(TypedDict):
     out_of_order: int
     send_errors: int
     recv_errors: int
+    radius_clamped: int
+    position_clamped: int
+    force_clamped: int
+    speed_limited: int
 
 class _LoopStats(TypedDict):
     rate_hz: float
@@ -513,6 +523,8 @@ class RealtimeLoop:
         spin_s: float = 200e-6,
         realtime_priority: bool = True,
         log_overruns: bool = True,
+        max_force: float = 20.0,
+        max_speed: float = 1.0,
     ) -> RealtimeLoop: ...
     def start(self) -> None: ...
     def stop(self) -> None: ...

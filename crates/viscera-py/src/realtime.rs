@@ -43,7 +43,7 @@ fn rows3(v: &[f64]) -> Array2<f64> {
 /// surface_nodes : ndarray, shape (s,), int
 ///     Surface node indices (distinct).
 /// surface_triangles : ndarray, shape (k, 3), int
-///     Surface triangles as node indices (all surface nodes); may have k = 0.
+///     Surface triangles as node indices (all surface nodes), k >= 1: the probe touches them.
 /// creep_terms : ndarray, shape (s, K, 2), float64
 ///     Per surface node, K pairs (a_k, theta_k [s]): creep ratio 1 + sum a_k (1 - exp(-t/theta_k)).
 /// fixed : ndarray, shape (f,), int
@@ -73,6 +73,10 @@ fn step_dict<'py>(py: Python<'py>, out: &StepOutput) -> PyResult<Bound<'py, PyDi
     d.set_item("residual", out.residual)?;
     d.set_item("error_estimate", out.error_estimate)?;
     d.set_item("error_flag", out.error_flag)?;
+    d.set_item("penetration", out.penetration)?;
+    d.set_item("tool_inside", out.tool_inside)?;
+    d.set_item("force_limited", out.force_limited)?;
+    d.set_item("fallback", out.fallback)?;
     Ok(d)
 }
 
@@ -323,7 +327,10 @@ impl PyReducedRuntime {
     /// and optional external ``surface_force`` (s, 3) [N]. Returns a dict: ``probe_force`` (3,)
     /// [N] (reaction on the probe), ``contacts``, ``iterations``, ``converged``, ``residual`` [N]
     /// (reduced residual norm at the last Newton evaluation), ``error_estimate`` (estimated
-    /// relative error, 0 without a training design attached) and ``error_flag``.
+    /// relative error, 0 without a training design attached), ``error_flag`` (estimate above the
+    /// design's threshold, or the step not converged or a fallback), ``penetration`` [m] (largest
+    /// penetration of the tool into the deformed surface), ``tool_inside``, ``force_limited`` and
+    /// ``fallback``.
     #[pyo3(signature = (state, probe=None, dt=1e-3, *, radius=0.006, stiffness=None, surface_force=None))]
     #[allow(clippy::too_many_arguments)]
     fn step<'py>(
@@ -466,6 +473,7 @@ impl PyFullRuntime {
                 max_iterations,
                 ..defaults.newton
             },
+            ..defaults
         };
         let m = model.get().inner.clone();
         let inner = py
@@ -646,6 +654,10 @@ fn stats_dict<'py>(py: Python<'py>, s: &LoopStats, udp: Option<HapticCounters>) 
         ("out_of_order", c.out_of_order),
         ("send_errors", c.send_errors),
         ("recv_errors", c.recv_errors),
+        ("radius_clamped", c.radius_clamped),
+        ("position_clamped", c.position_clamped),
+        ("force_clamped", c.force_clamped),
+        ("speed_limited", c.speed_limited),
     ] {
         u.set_item(k, v)?;
     }
@@ -668,6 +680,8 @@ fn snapshot_dict<'py>(py: Python<'py>, s: &Snapshot, reference: &[f64]) -> PyRes
     d.set_item("probe_force", PyArray1::from_slice(py, &s.probe_force))?;
     d.set_item("contacts", s.contacts)?;
     d.set_item("iterations", s.iterations)?;
+    d.set_item("error_estimate", s.error_estimate)?;
+    d.set_item("error_flag", s.error_flag)?;
     d.set_item(
         "probe",
         s.probe.active.then(|| PyArray1::from_slice(py, &s.probe.position)),
@@ -679,7 +693,7 @@ fn snapshot_dict<'py>(py: Python<'py>, s: &Snapshot, reference: &[f64]) -> PyRes
 #[pymethods]
 impl PyRealtimeLoop {
     #[new]
-    #[pyo3(signature = (runtime, rate_hz=None, probe_radius=0.006, contact_stiffness=None, udp_bind=None, *, force_scale=1.0, spin_s=200e-6, realtime_priority=true, log_overruns=true))]
+    #[pyo3(signature = (runtime, rate_hz=None, probe_radius=0.006, contact_stiffness=None, udp_bind=None, *, force_scale=1.0, spin_s=200e-6, realtime_priority=true, log_overruns=true, max_force=20.0, max_speed=1.0))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         runtime: &Bound<'_, PyAny>,
@@ -691,6 +705,8 @@ impl PyRealtimeLoop {
         spin_s: f64,
         realtime_priority: bool,
         log_overruns: bool,
+        max_force: f64,
+        max_speed: f64,
     ) -> PyResult<Self> {
         let model: LoopModel = if let Ok(r) = runtime.cast::<PyReducedRuntime>() {
             r.get().inner.clone().into()
@@ -714,6 +730,8 @@ impl PyRealtimeLoop {
             spin_s,
             log_overruns,
             realtime_priority,
+            max_force,
+            max_speed,
         };
         let inner = RealtimeLoop::new(model, params).map_err(to_pyerr)?;
         if let Some(bind) = udp_bind {

@@ -93,9 +93,8 @@ impl LinearOperator {
         }
     }
 
-    /// Loads => (a_k, th_k) in use: the load-weighted blend over the loaded nodes; the nearest
-    /// candidate's if the probe is close but not yet pressing; unchanged if nothing loads the
-    /// surface.
+    /// Loads => (a_k, th_k) in use: the load-weighted blend over the loaded nodes; the `nearest`
+    /// node's if the loads carry no weight; unchanged if nothing loads the surface.
     pub(crate) fn update_creep_terms(&self, state: &mut LinearState, loads: &SurfaceLoads<'_>) {
         let kk = self.n_creep;
         if kk == 0 {

@@ -25,6 +25,4 @@ pub use hyper::{HyperOperator, HyperReduction, HyperState};
 pub use linear::{LinearOperator, LinearState};
 pub use operator::{Operator, OperatorState, ReducedOperator, SurfaceLoads};
 
-pub use runtime::{
-    Probe, ReducedModelData, ReducedRuntime, RomState, StepOutput, CONTACT_MARGIN, DEFAULT_STIFFNESS_FACTOR,
-};
+pub use runtime::{Probe, ReducedModelData, ReducedRuntime, RomState, StepOutput, DEFAULT_STIFFNESS_FACTOR};

@@ -19,14 +19,14 @@ use super::hyper::{HyperOperator, HyperState};
 use super::linear::{LinearOperator, LinearState};
 
 /// Where the surface is loaded at the start of a step: (surface-local node, weight [N]) pairs (the
-/// predictor contact forces, then the external nodal force magnitudes) and the surface node
-/// nearest to the probe. Operators whose response depends on where the load acts (the fitted
+/// frozen contact elements' forces shared out with their barycentric weights, then the external
+/// nodal force magnitudes) and the most loaded node. Operators whose response depends on where the load acts (the fitted
 /// creep terms of [`LinearOperator`]) read it; the others ignore it.
 #[derive(Debug, Clone, Copy)]
 pub struct SurfaceLoads<'a> {
     /// Loaded surface nodes with their load magnitudes.
     pub loaded: &'a [(usize, f64)],
-    /// The candidate surface node nearest to the probe centre, if a probe is near.
+    /// The loaded surface node with the largest load (None if nothing loads the surface).
     pub nearest: Option<usize>,
 }
 
