@@ -351,14 +351,41 @@ def test_force_opposes_the_push_and_grows_with_depth(app):
     assert f5[2] > 0.5 * np.linalg.norm(f5)
 
 
-def test_position_hold_relaxes_the_force_and_force_hold_lets_the_tissue_creep(app):
+def held_force_reference(model_file, centre, radius: float, duration: float) -> np.ndarray:
+    """|F|(t) of the same reduced model with the probe set at ``centre`` from rest and held, stepped
+    at 1 ms like the loop, at t = 1, 2, ... ms up to ``duration`` [s]."""
+    from viscera.rom.reduced_model import ReducedModel
+    from viscera.viewer.sources import reduced_runtime
+
+    rt = reduced_runtime(ReducedModel.load(model_file))
+    state = rt.new_state()
+    return np.array([np.linalg.norm(rt.step(state, centre, 1e-3, radius=radius)["probe_force"])
+                     for _ in range(int(round(duration / 1e-3)))])
+
+
+def test_position_hold_relaxes_the_force_and_force_hold_lets_the_tissue_creep(app, model_file):
     assert wait_for(lambda: app.readout() is not None)
     app._gui["hold"].value = "position"
+    app.reset()  # from rest: an earlier test may have left the organ pushed and creeping
+    assert wait_for(lambda: app.readout().depth is None and app.readout().force == 0.0)
     click_top(app, 4.0)
-    f0 = float(np.linalg.norm(settled_push(app, 0.004)[0]))
-    # the liver's Prony series (g1 = 0.51, tau1 = 0.58 s): the force at a fixed depth falls
-    assert wait_for(lambda: app.readout().force < 0.9 * f0), "the force did not relax at a fixed depth"
+    settled_push(app, 0.004)
+    loop = app._scenario.loop
+    first = loop.snapshot()
+    t1, f1 = float(first["time"]), float(np.linalg.norm(first["probe_force"]))
+    assert wait_for(lambda: loop.snapshot()["time"] > t1 + 1.5), "the loop's time did not advance"
+    later = loop.snapshot()
+    t2, f2 = float(later["time"]), float(np.linalg.norm(later["probe_force"]))
     assert app.readout().depth == pytest.approx(0.004) and app.readout().hold_force is None
+    # The force at a fixed depth follows the model's relaxation (the liver's Prony series, g1 = 0.51
+    # at tau1 = 0.58 s): the held press of the same model stepped offline, its time origin matched
+    # to the first reading (the slew to 4 mm takes about 40 ms of loop time), predicts the second.
+    ref = held_force_reference(model_file, app._placement.center, app._probe_radius, t2 - t1 + 1.0)
+    t_ref = 1e-3 * np.arange(1, ref.size + 1)
+    after = int(np.argmax(ref <= f1)) if np.any(ref <= f1) else 0
+    predicted = float(np.interp(t_ref[after] + (t2 - t1), t_ref, ref))
+    assert f2 < 0.9 * f1, (f1, f2)
+    assert f2 == pytest.approx(predicted, rel=0.02), (t1, f1, t2, f2, predicted, ref[[0, after, -1]])
     app.reset()
     assert wait_for(lambda: app.readout().depth is None and app.readout().force == 0.0)
     app._gui["hold"].value = "force"
