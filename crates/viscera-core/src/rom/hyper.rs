@@ -89,6 +89,11 @@ pub struct HyperOperator {
     node_ptr: Vec<usize>,
     node_patch: Vec<usize>,
     node_global: Vec<usize>,
+    /// Sampled nodes' projected patch volume Hessians, precomputed: H_e is linear in x = X + V xi,
+    /// so M_a(xi) = sum_{e in P(a)} V_e^T H_e V_e = M_a,0 + sum_q xi_q M_a,q+1 with
+    /// M_a,0 = sum V_e^T H_e(X) V_e and M_a,q+1 = sum V_e^T H_e(V_:q) V_e. Per node r + 1 symmetric
+    /// r x r matrices, packed upper triangles (r (r + 1) / 2 each, node-major).
+    node_hess: Vec<f64>,
 }
 
 /// The mutable part of the hyper-reduced operator: QLV variables at the sampled elements, the
@@ -110,10 +115,12 @@ pub struct HyperState {
     /// Scratch: V_e (12 x r) and K_e V_e (12 x r).
     ve: Vec<f64>,
     kv: Vec<f64>,
-    /// Scratch (T4ANP): volumes v_e, projected gradients V_e^T dv_e/dx (r each), coefficients.
+    /// Scratch (T4ANP): volumes v_e, projected gradients V_e^T dv_e/dx (r each), per sampled node
+    /// the pressure coefficient w_a U'(J_a) / 4, and the packed pressure tangent (r (r + 1) / 2).
     vol: Vec<f64>,
     grad_r: Vec<f64>,
     coef: Vec<f64>,
+    kp: Vec<f64>,
     /// Scratch: V^T g_a (r).
     ga: Vec<f64>,
 }
@@ -194,6 +201,7 @@ impl HyperOperator {
                 node_vol0.push(anp.vol0[a]);
             }
         }
+        let node_hess = node_hessians(&x_ref, &rows, r, &vol_nodes, &node_ptr, &node_patch);
         Ok(Self {
             r,
             material: model.material.clone(),
@@ -212,6 +220,7 @@ impl HyperOperator {
             node_ptr,
             node_patch,
             node_global: hyper.nodes.clone(),
+            node_hess,
         })
     }
 
@@ -253,7 +262,8 @@ impl HyperOperator {
             kv: vec![0.0; 12 * r],
             vol: vec![0.0; self.vol_nodes.len()],
             grad_r: vec![0.0; self.vol_nodes.len() * r],
-            coef: vec![0.0; self.vol_nodes.len()],
+            coef: vec![0.0; self.node_w.len()],
+            kp: vec![0.0; r * (r + 1) / 2],
             ga: vec![0.0; r],
         }
     }
@@ -350,7 +360,6 @@ impl HyperOperator {
             let x = Self::element_positions(&st.x, &self.vol_nodes[j]);
             let (v, g) = volume_and_gradient(&x);
             st.vol[j] = v;
-            st.coef[j] = 0.0;
             let HyperState { ve, grad_r, .. } = st;
             self.gather_rows(&self.vol_nodes[j], ve);
             let gr = &mut grad_r[j * r..(j + 1) * r];
@@ -380,8 +389,8 @@ impl HyperOperator {
                 for (g, gr) in st.ga.iter_mut().zip(&st.grad_r[j * r..(j + 1) * r]) {
                     *g += 0.25 * gr;
                 }
-                st.coef[j] += 0.25 * w * resp.first;
             }
+            st.coef[a] = 0.25 * w * resp.first;
             for (fa, g) in f.iter_mut().zip(&st.ga) {
                 *fa += w * resp.first * g;
             }
@@ -395,17 +404,33 @@ impl HyperOperator {
                 }
             }
         }
-        // The pressure part of the tangent: sum_e c_e V_e^T H_e V_e, c_e = sum_{a in A, e in P(a)} w_a U'_a / 4.
+        // The pressure part of the tangent: sum_a (w_a U'_a / 4) M_a(xi), M_a(xi) = M_a,0 + sum_q xi_q M_a,q+1
+        // (precomputed, see `node_hess`): O(p r^3) instead of projecting every patch element's H_e.
         if let Some(k) = k {
-            for j in 0..self.vol_nodes.len() {
-                if st.coef[j] == 0.0 {
+            let np = r * (r + 1) / 2;
+            let HyperState { kp, coef, .. } = st;
+            kp.fill(0.0);
+            for (a, &c) in coef.iter().enumerate() {
+                if c == 0.0 {
                     continue;
                 }
-                let x = Self::element_positions(&st.x, &self.vol_nodes[j]);
-                let h = volume_hessian(&x);
-                let HyperState { ve, kv, coef, .. } = st;
-                self.gather_rows(&self.vol_nodes[j], ve);
-                project_add(&h, ve, kv, r, coef[j], k);
+                let blocks = &self.node_hess[a * (r + 1) * np..(a + 1) * (r + 1) * np];
+                for (j, m) in blocks.chunks_exact(np).enumerate() {
+                    let cj = if j == 0 { c } else { c * xi[j - 1] };
+                    for (o, v) in kp.iter_mut().zip(m) {
+                        *o += cj * v;
+                    }
+                }
+            }
+            let mut idx = 0;
+            for p in 0..r {
+                for q in p..r {
+                    k[p * r + q] += kp[idx];
+                    if q != p {
+                        k[q * r + p] += kp[idx];
+                    }
+                    idx += 1;
+                }
             }
         }
         Ok(())
@@ -427,6 +452,61 @@ impl HyperOperator {
             st.s_elastic[i] = s_new;
         }
     }
+}
+
+/// The sampled nodes' projected patch volume Hessians (see `HyperOperator::node_hess`): per node a,
+/// M_a,0 = sum_{e in P(a)} V_e^T H_e(X) V_e and M_a,q+1 = sum_{e in P(a)} V_e^T H_e(V_:q) V_e (H_e is
+/// linear and homogeneous in the nodal positions), packed upper triangles.
+fn node_hessians(
+    x_ref: &[f64],
+    rows: &[f64],
+    r: usize,
+    vol_nodes: &[[usize; 4]],
+    node_ptr: &[usize],
+    node_patch: &[usize],
+) -> Vec<f64> {
+    let np = r * (r + 1) / 2;
+    let p = node_ptr.len().saturating_sub(1);
+    let mut out = vec![0.0; p * (r + 1) * np];
+    let mut ve = vec![0.0; 12 * r];
+    let mut kv = vec![0.0; 12 * r];
+    let mut full = vec![0.0; r * r];
+    // Per patch element: its r + 1 projected Hessians (computed once, shared by the nodes of its patch).
+    let elem_hess: Vec<Vec<f64>> = vol_nodes
+        .iter()
+        .map(|nodes| {
+            for (ln, &a) in nodes.iter().enumerate() {
+                ve[3 * ln * r..3 * (ln + 1) * r].copy_from_slice(&rows[3 * a * r..3 * (a + 1) * r]);
+            }
+            let mut blocks = Vec::with_capacity((r + 1) * np);
+            for j in 0..=r {
+                let x: [[f64; 3]; 4] = nodes.map(|a| {
+                    std::array::from_fn(|k| {
+                        if j == 0 {
+                            x_ref[3 * a + k]
+                        } else {
+                            rows[(3 * a + k) * r + j - 1]
+                        }
+                    })
+                });
+                full.fill(0.0);
+                project_add(&volume_hessian(&x), &ve, &mut kv, r, 1.0, &mut full);
+                for p in 0..r {
+                    blocks.extend_from_slice(&full[p * r + p..(p + 1) * r]);
+                }
+            }
+            blocks
+        })
+        .collect();
+    for a in 0..p {
+        let o = &mut out[a * (r + 1) * np..(a + 1) * (r + 1) * np];
+        for &j in &node_patch[node_ptr[a]..node_ptr[a + 1]] {
+            for (v, h) in o.iter_mut().zip(&elem_hess[j]) {
+                *v += h;
+            }
+        }
+    }
+    out
 }
 
 /// k += w V_e^T M V_e for a symmetric 12 x 12 M (kv: 12 x r scratch).
