@@ -316,8 +316,34 @@ impl HyperOperator {
         st: &mut HyperState,
         xi: &[f64],
         f: &mut [f64],
-        mut k: Option<&mut [f64]>,
+        k: Option<&mut [f64]>,
     ) -> Result<()> {
+        // The loops are row updates over the r modes: with AVX2 (checked at run time, cached by
+        // std) they run 4 wide instead of SSE2's 2. Same operations in the same order either way.
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2 (checked just above).
+            return unsafe { self.evaluate_avx2(st, xi, f, k) };
+        }
+        self.evaluate(st, xi, f, k)
+    }
+
+    /// [`Self::evaluate`] compiled for AVX2.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn evaluate_avx2(
+        &self,
+        st: &mut HyperState,
+        xi: &[f64],
+        f: &mut [f64],
+        k: Option<&mut [f64]>,
+    ) -> Result<()> {
+        self.evaluate(st, xi, f, k)
+    }
+
+    /// The body of [`Self::force_and_tangent`].
+    #[inline(always)]
+    fn evaluate(&self, st: &mut HyperState, xi: &[f64], f: &mut [f64], mut k: Option<&mut [f64]>) -> Result<()> {
         let r = self.r;
         f.fill(0.0);
         if let Some(k) = k.as_deref_mut() {
@@ -353,6 +379,9 @@ impl HyperOperator {
             }
         }
         if self.node_w.is_empty() {
+            if let Some(k) = k {
+                mirror_upper(k, r);
+            }
             return Ok(());
         }
         // Volume elements of the sampled nodes' patches: v_e and V_e^T dv_e/dx.
@@ -398,8 +427,8 @@ impl HyperOperator {
                 let c = w * resp.second / self.node_vol0[a];
                 for p in 0..r {
                     let cp = c * st.ga[p];
-                    for q in 0..r {
-                        k[p * r + q] += cp * st.ga[q];
+                    for (o, g) in k[p * r + p..(p + 1) * r].iter_mut().zip(&st.ga[p..]) {
+                        *o += cp * g;
                     }
                 }
             }
@@ -424,14 +453,12 @@ impl HyperOperator {
             }
             let mut idx = 0;
             for p in 0..r {
-                for q in p..r {
-                    k[p * r + q] += kp[idx];
-                    if q != p {
-                        k[q * r + p] += kp[idx];
-                    }
-                    idx += 1;
+                for (o, v) in k[p * r + p..(p + 1) * r].iter_mut().zip(&kp[idx..idx + r - p]) {
+                    *o += v;
                 }
+                idx += r - p;
             }
+            mirror_upper(k, r);
         }
         Ok(())
     }
@@ -509,36 +536,40 @@ fn node_hessians(
     out
 }
 
-/// k += w V_e^T M V_e for a symmetric 12 x 12 M (kv: 12 x r scratch).
-#[inline]
+/// Upper triangle (q >= p) of k += w V_e^T M V_e for a symmetric 12 x 12 M (kv: 12 x r scratch);
+/// the caller mirrors it ([`mirror_upper`]). Both stages are row updates (axpy) so they vectorise.
+#[inline(always)]
 fn project_add(m: &Mat12, ve: &[f64], kv: &mut [f64], r: usize, w: f64, k: &mut [f64]) {
-    // kv = M V_e
+    // kv = w M V_e
     kv.fill(0.0);
     for c in 0..12 {
         let row = &ve[c * r..(c + 1) * r];
         for d in 0..12 {
-            let mdc = m[(d, c)];
-            if mdc == 0.0 {
-                continue;
-            }
+            let mdc = w * m[(d, c)];
             let out = &mut kv[d * r..(d + 1) * r];
             for (o, b) in out.iter_mut().zip(row) {
                 *o += mdc * b;
             }
         }
     }
-    // k += w V_e^T kv (upper triangle, mirrored: the result is symmetric)
+    // k += V_e^T kv (upper triangle)
+    for d in 0..12 {
+        let vrow = &ve[d * r..(d + 1) * r];
+        let krow = &kv[d * r..(d + 1) * r];
+        for p in 0..r {
+            let a = vrow[p];
+            for (o, b) in k[p * r + p..(p + 1) * r].iter_mut().zip(&krow[p..]) {
+                *o += a * b;
+            }
+        }
+    }
+}
+
+/// k (r x r row-major) := its upper triangle mirrored to the lower one.
+fn mirror_upper(k: &mut [f64], r: usize) {
     for p in 0..r {
-        for q in p..r {
-            let mut s = 0.0;
-            for d in 0..12 {
-                s += ve[d * r + p] * kv[d * r + q];
-            }
-            let s = w * s;
-            k[p * r + q] += s;
-            if q != p {
-                k[q * r + p] += s;
-            }
+        for q in p + 1..r {
+            k[q * r + p] = k[p * r + q];
         }
     }
 }
