@@ -351,6 +351,13 @@ class _RomStep(TypedDict):
     contacts: int
     iterations: int
     converged: bool
+    residual: float
+    error_estimate: float
+    error_flag: bool
+    penetration: float
+    tool_inside: bool
+    force_limited: bool
+    fallback: bool
 
 class _Snapshot(TypedDict):
     time: float
@@ -360,6 +367,8 @@ class _Snapshot(TypedDict):
     probe_force: _Float64Array
     contacts: int
     iterations: int
+    error_estimate: float
+    error_flag: bool
     probe: _Float64Array | None
     probe_radius: float
 
@@ -377,6 +386,10 @@ class _UdpCounters(TypedDict):
     out_of_order: int
     send_errors: int
     recv_errors: int
+    radius_clamped: int
+    position_clamped: int
+    force_clamped: int
+    speed_limited: int
 
 class _LoopStats(TypedDict):
     rate_hz: float
@@ -414,6 +427,34 @@ class ReducedRuntime:
         creep_terms: _Float64Array,
         fixed: _IndexArray,
     ) -> ReducedRuntime: ...
+    @staticmethod
+    def hyper(
+        model: Model,
+        basis: _Float64Array,
+        surface_nodes: _IndexArray,
+        surface_triangles: _IndexArray,
+        fixed: _IndexArray,
+        elements: _IndexArray,
+        element_weights: _Float64Array,
+        nodes: _IndexArray,
+        node_weights: _Float64Array,
+    ) -> ReducedRuntime: ...
+    def with_coverage(
+        self,
+        points: _Float64Array,
+        radius: float,
+        max_depth: float,
+        max_force: float,
+        base_error: float = 0.01,
+        threshold: float = 0.05,
+    ) -> ReducedRuntime: ...
+    @property
+    def operator(self) -> Literal["linear", "hyper"]: ...
+    @property
+    def sampled_elements(self) -> _Int64Array: ...
+    @property
+    def sampled_nodes(self) -> _Int64Array: ...
+    def reduced_force(self, xi: Sequence[float]) -> tuple[_Float64Array, _Float64Array]: ...
     @property
     def n_nodes(self) -> int: ...
     @property
@@ -503,6 +544,8 @@ class RealtimeLoop:
         spin_s: float = 200e-6,
         realtime_priority: bool = True,
         log_overruns: bool = True,
+        max_force: float = 20.0,
+        max_speed: float = 1.0,
     ) -> RealtimeLoop: ...
     def start(self) -> None: ...
     def stop(self) -> None: ...
@@ -530,6 +573,12 @@ class RealtimeLoop:
 # ----------------------------------------------------------------------------------------------
 # Internal: used by tests/test_packaging.py only.
 
+def ecsw_contributions(
+    model: Model,
+    basis: _Float64Array,
+    snapshots: _Float64Array,
+    times: _Float64Array | None = None,
+) -> tuple[_Float64Array, _Float64Array]: ...
 def _selftest_sum(points: _Float64Array) -> float: ...
 def _selftest_roundtrip(nodes: _Float64Array, tets: _IndexArray) -> tuple[_Float64Array, _Float64Array]: ...
 def _selftest_raise(

@@ -89,6 +89,11 @@ pub struct HyperOperator {
     node_ptr: Vec<usize>,
     node_patch: Vec<usize>,
     node_global: Vec<usize>,
+    /// Sampled nodes' projected patch volume Hessians, precomputed: H_e is linear in x = X + V xi,
+    /// so M_a(xi) = sum_{e in P(a)} V_e^T H_e V_e = M_a,0 + sum_q xi_q M_a,q+1 with
+    /// M_a,0 = sum V_e^T H_e(X) V_e and M_a,q+1 = sum V_e^T H_e(V_:q) V_e. Per node r + 1 symmetric
+    /// r x r matrices, packed upper triangles (r (r + 1) / 2 each, node-major).
+    node_hess: Vec<f64>,
 }
 
 /// The mutable part of the hyper-reduced operator: QLV variables at the sampled elements, the
@@ -110,10 +115,12 @@ pub struct HyperState {
     /// Scratch: V_e (12 x r) and K_e V_e (12 x r).
     ve: Vec<f64>,
     kv: Vec<f64>,
-    /// Scratch (T4ANP): volumes v_e, projected gradients V_e^T dv_e/dx (r each), coefficients.
+    /// Scratch (T4ANP): volumes v_e, projected gradients V_e^T dv_e/dx (r each), per sampled node
+    /// the pressure coefficient w_a U'(J_a) / 4, and the packed pressure tangent (r (r + 1) / 2).
     vol: Vec<f64>,
     grad_r: Vec<f64>,
     coef: Vec<f64>,
+    kp: Vec<f64>,
     /// Scratch: V^T g_a (r).
     ga: Vec<f64>,
 }
@@ -194,6 +201,7 @@ impl HyperOperator {
                 node_vol0.push(anp.vol0[a]);
             }
         }
+        let node_hess = node_hessians(&x_ref, &rows, r, &vol_nodes, &node_ptr, &node_patch);
         Ok(Self {
             r,
             material: model.material.clone(),
@@ -212,6 +220,7 @@ impl HyperOperator {
             node_ptr,
             node_patch,
             node_global: hyper.nodes.clone(),
+            node_hess,
         })
     }
 
@@ -253,7 +262,8 @@ impl HyperOperator {
             kv: vec![0.0; 12 * r],
             vol: vec![0.0; self.vol_nodes.len()],
             grad_r: vec![0.0; self.vol_nodes.len() * r],
-            coef: vec![0.0; self.vol_nodes.len()],
+            coef: vec![0.0; self.node_w.len()],
+            kp: vec![0.0; r * (r + 1) / 2],
             ga: vec![0.0; r],
         }
     }
@@ -306,8 +316,34 @@ impl HyperOperator {
         st: &mut HyperState,
         xi: &[f64],
         f: &mut [f64],
-        mut k: Option<&mut [f64]>,
+        k: Option<&mut [f64]>,
     ) -> Result<()> {
+        // The loops are row updates over the r modes: with AVX2 (checked at run time, cached by
+        // std) they run 4 wide instead of SSE2's 2. Same operations in the same order either way.
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2 (checked just above).
+            return unsafe { self.evaluate_avx2(st, xi, f, k) };
+        }
+        self.evaluate(st, xi, f, k)
+    }
+
+    /// [`Self::evaluate`] compiled for AVX2.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn evaluate_avx2(
+        &self,
+        st: &mut HyperState,
+        xi: &[f64],
+        f: &mut [f64],
+        k: Option<&mut [f64]>,
+    ) -> Result<()> {
+        self.evaluate(st, xi, f, k)
+    }
+
+    /// The body of [`Self::force_and_tangent`].
+    #[inline(always)]
+    fn evaluate(&self, st: &mut HyperState, xi: &[f64], f: &mut [f64], mut k: Option<&mut [f64]>) -> Result<()> {
         let r = self.r;
         f.fill(0.0);
         if let Some(k) = k.as_deref_mut() {
@@ -343,6 +379,9 @@ impl HyperOperator {
             }
         }
         if self.node_w.is_empty() {
+            if let Some(k) = k {
+                mirror_upper(k, r);
+            }
             return Ok(());
         }
         // Volume elements of the sampled nodes' patches: v_e and V_e^T dv_e/dx.
@@ -350,7 +389,6 @@ impl HyperOperator {
             let x = Self::element_positions(&st.x, &self.vol_nodes[j]);
             let (v, g) = volume_and_gradient(&x);
             st.vol[j] = v;
-            st.coef[j] = 0.0;
             let HyperState { ve, grad_r, .. } = st;
             self.gather_rows(&self.vol_nodes[j], ve);
             let gr = &mut grad_r[j * r..(j + 1) * r];
@@ -380,8 +418,8 @@ impl HyperOperator {
                 for (g, gr) in st.ga.iter_mut().zip(&st.grad_r[j * r..(j + 1) * r]) {
                     *g += 0.25 * gr;
                 }
-                st.coef[j] += 0.25 * w * resp.first;
             }
+            st.coef[a] = 0.25 * w * resp.first;
             for (fa, g) in f.iter_mut().zip(&st.ga) {
                 *fa += w * resp.first * g;
             }
@@ -389,24 +427,38 @@ impl HyperOperator {
                 let c = w * resp.second / self.node_vol0[a];
                 for p in 0..r {
                     let cp = c * st.ga[p];
-                    for q in 0..r {
-                        k[p * r + q] += cp * st.ga[q];
+                    for (o, g) in k[p * r + p..(p + 1) * r].iter_mut().zip(&st.ga[p..]) {
+                        *o += cp * g;
                     }
                 }
             }
         }
-        // The pressure part of the tangent: sum_e c_e V_e^T H_e V_e, c_e = sum_{a in A, e in P(a)} w_a U'_a / 4.
-        if let Some(k) = k.as_deref_mut() {
-            for j in 0..self.vol_nodes.len() {
-                if st.coef[j] == 0.0 {
+        // The pressure part of the tangent: sum_a (w_a U'_a / 4) M_a(xi), M_a(xi) = M_a,0 + sum_q xi_q M_a,q+1
+        // (precomputed, see `node_hess`): O(p r^3) instead of projecting every patch element's H_e.
+        if let Some(k) = k {
+            let np = r * (r + 1) / 2;
+            let HyperState { kp, coef, .. } = st;
+            kp.fill(0.0);
+            for (a, &c) in coef.iter().enumerate() {
+                if c == 0.0 {
                     continue;
                 }
-                let x = Self::element_positions(&st.x, &self.vol_nodes[j]);
-                let h = volume_hessian(&x);
-                let HyperState { ve, kv, coef, .. } = st;
-                self.gather_rows(&self.vol_nodes[j], ve);
-                project_add(&h, ve, kv, r, coef[j], k);
+                let blocks = &self.node_hess[a * (r + 1) * np..(a + 1) * (r + 1) * np];
+                for (j, m) in blocks.chunks_exact(np).enumerate() {
+                    let cj = if j == 0 { c } else { c * xi[j - 1] };
+                    for (o, v) in kp.iter_mut().zip(m) {
+                        *o += cj * v;
+                    }
+                }
             }
+            let mut idx = 0;
+            for p in 0..r {
+                for (o, v) in k[p * r + p..(p + 1) * r].iter_mut().zip(&kp[idx..idx + r - p]) {
+                    *o += v;
+                }
+                idx += r - p;
+            }
+            mirror_upper(k, r);
         }
         Ok(())
     }
@@ -429,36 +481,95 @@ impl HyperOperator {
     }
 }
 
-/// k += w V_e^T M V_e for a symmetric 12 x 12 M (kv: 12 x r scratch).
-#[inline]
+/// The sampled nodes' projected patch volume Hessians (see `HyperOperator::node_hess`): per node a,
+/// M_a,0 = sum_{e in P(a)} V_e^T H_e(X) V_e and M_a,q+1 = sum_{e in P(a)} V_e^T H_e(V_:q) V_e (H_e is
+/// linear and homogeneous in the nodal positions), packed upper triangles.
+fn node_hessians(
+    x_ref: &[f64],
+    rows: &[f64],
+    r: usize,
+    vol_nodes: &[[usize; 4]],
+    node_ptr: &[usize],
+    node_patch: &[usize],
+) -> Vec<f64> {
+    let np = r * (r + 1) / 2;
+    let p = node_ptr.len().saturating_sub(1);
+    let mut out = vec![0.0; p * (r + 1) * np];
+    let mut ve = vec![0.0; 12 * r];
+    let mut kv = vec![0.0; 12 * r];
+    let mut full = vec![0.0; r * r];
+    // Per patch element: its r + 1 projected Hessians (computed once, shared by the nodes of its patch).
+    let elem_hess: Vec<Vec<f64>> = vol_nodes
+        .iter()
+        .map(|nodes| {
+            for (ln, &a) in nodes.iter().enumerate() {
+                ve[3 * ln * r..3 * (ln + 1) * r].copy_from_slice(&rows[3 * a * r..3 * (a + 1) * r]);
+            }
+            let mut blocks = Vec::with_capacity((r + 1) * np);
+            for j in 0..=r {
+                let x: [[f64; 3]; 4] = nodes.map(|a| {
+                    std::array::from_fn(|k| {
+                        if j == 0 {
+                            x_ref[3 * a + k]
+                        } else {
+                            rows[(3 * a + k) * r + j - 1]
+                        }
+                    })
+                });
+                full.fill(0.0);
+                project_add(&volume_hessian(&x), &ve, &mut kv, r, 1.0, &mut full);
+                for p in 0..r {
+                    blocks.extend_from_slice(&full[p * r + p..(p + 1) * r]);
+                }
+            }
+            blocks
+        })
+        .collect();
+    for a in 0..p {
+        let o = &mut out[a * (r + 1) * np..(a + 1) * (r + 1) * np];
+        for &j in &node_patch[node_ptr[a]..node_ptr[a + 1]] {
+            for (v, h) in o.iter_mut().zip(&elem_hess[j]) {
+                *v += h;
+            }
+        }
+    }
+    out
+}
+
+/// Upper triangle (q >= p) of k += w V_e^T M V_e for a symmetric 12 x 12 M (kv: 12 x r scratch);
+/// the caller mirrors it ([`mirror_upper`]). Both stages are row updates (axpy) so they vectorise.
+#[inline(always)]
 fn project_add(m: &Mat12, ve: &[f64], kv: &mut [f64], r: usize, w: f64, k: &mut [f64]) {
-    // kv = M V_e
+    // kv = w M V_e
     kv.fill(0.0);
     for c in 0..12 {
         let row = &ve[c * r..(c + 1) * r];
         for d in 0..12 {
-            let mdc = m[(d, c)];
-            if mdc == 0.0 {
-                continue;
-            }
+            let mdc = w * m[(d, c)];
             let out = &mut kv[d * r..(d + 1) * r];
             for (o, b) in out.iter_mut().zip(row) {
                 *o += mdc * b;
             }
         }
     }
-    // k += w V_e^T kv (upper triangle, mirrored: the result is symmetric)
+    // k += V_e^T kv (upper triangle)
+    for d in 0..12 {
+        let vrow = &ve[d * r..(d + 1) * r];
+        let krow = &kv[d * r..(d + 1) * r];
+        for p in 0..r {
+            let a = vrow[p];
+            for (o, b) in k[p * r + p..(p + 1) * r].iter_mut().zip(&krow[p..]) {
+                *o += a * b;
+            }
+        }
+    }
+}
+
+/// k (r x r row-major) := its upper triangle mirrored to the lower one.
+fn mirror_upper(k: &mut [f64], r: usize) {
     for p in 0..r {
-        for q in p..r {
-            let mut s = 0.0;
-            for d in 0..12 {
-                s += ve[d * r + p] * kv[d * r + q];
-            }
-            let s = w * s;
-            k[p * r + q] += s;
-            if q != p {
-                k[q * r + p] += s;
-            }
+        for q in p + 1..r {
+            k[q * r + p] = k[p * r + q];
         }
     }
 }

@@ -420,8 +420,10 @@ fn error_indicator_flags_a_probe_outside_the_training_design() {
         far.error_estimate
     );
     let deep = press(0.01, 0.01, 6e-3);
+    // Twice the trained indentation (of the reference surface): the depth term alone is
+    // 6 mm / 3 mm - 1 = 1.
     assert!(
-        deep.error_flag,
+        deep.error_flag && deep.error_estimate > 0.99,
         "twice the trained depth: estimate {}",
         deep.error_estimate
     );
