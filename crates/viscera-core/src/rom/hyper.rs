@@ -63,8 +63,8 @@ pub struct HyperReduction {
     pub node_weights: Vec<f64>,
 }
 
-/// The hyper-reduced operator (immutable). Memory O((m + p) r): only the basis rows of the nodes
-/// the sampled entities touch are kept.
+/// The hyper-reduced operator (immutable). Memory O((m + p) r + p r^3): only the basis rows of the
+/// nodes the sampled entities touch are kept, and the sampled nodes' precomputed patch Hessians.
 #[derive(Debug, Clone)]
 pub struct HyperOperator {
     r: usize,
