@@ -461,7 +461,7 @@ def test_position_hold_relaxes_the_force_and_force_hold_lets_the_tissue_creep(ap
     # The force at a fixed depth follows the model's relaxation (the liver's Prony series, g1 = 0.51
     # at tau1 = 0.58 s): the held press of the same model stepped offline, its time origin matched
     # to the first reading (the slew to 4 mm takes about 40 ms of loop time), predicts the second.
-    ref = held_force_reference(model_file, app._placement.center, app._probe_radius, t2 - t1 + 1.0)
+    ref = held_force_reference(model_file, app.probe.placement.center, app.probe.radius, t2 - t1 + 1.0)
     t_ref = 1e-3 * np.arange(1, ref.size + 1)
     after = int(np.argmax(ref <= f1)) if np.any(ref <= f1) else 0
     predicted = float(np.interp(t_ref[after] + (t2 - t1), t_ref, ref))

@@ -352,8 +352,8 @@ class _RomStep(TypedDict):
     iterations: int
     converged: bool
     residual: float
-    error_estimate: float
-    error_flag: bool
+    error_estimate: float | None  # None without a training design (no indicator)
+    error_flag: bool | None
     penetration: float
     tool_inside: bool
     force_limited: bool
@@ -367,8 +367,8 @@ class _Snapshot(TypedDict):
     probe_force: _Float64Array
     contacts: int
     iterations: int
-    error_estimate: float
-    error_flag: bool
+    error_estimate: float | None
+    error_flag: bool | None
     probe: _Float64Array | None
     probe_radius: float
 

@@ -71,8 +71,9 @@ fn step_dict<'py>(py: Python<'py>, out: &StepOutput) -> PyResult<Bound<'py, PyDi
     d.set_item("iterations", out.iterations)?;
     d.set_item("converged", out.converged)?;
     d.set_item("residual", out.residual)?;
-    d.set_item("error_estimate", out.error_estimate)?;
-    d.set_item("error_flag", out.error_flag)?;
+    // None (not 0) when the model carries no indicator, so that readers say "not available".
+    d.set_item("error_estimate", out.error_available.then_some(out.error_estimate))?;
+    d.set_item("error_flag", out.error_available.then_some(out.error_flag))?;
     d.set_item("penetration", out.penetration)?;
     d.set_item("tool_inside", out.tool_inside)?;
     d.set_item("force_limited", out.force_limited)?;
@@ -680,8 +681,8 @@ fn snapshot_dict<'py>(py: Python<'py>, s: &Snapshot, reference: &[f64]) -> PyRes
     d.set_item("probe_force", PyArray1::from_slice(py, &s.probe_force))?;
     d.set_item("contacts", s.contacts)?;
     d.set_item("iterations", s.iterations)?;
-    d.set_item("error_estimate", s.error_estimate)?;
-    d.set_item("error_flag", s.error_flag)?;
+    d.set_item("error_estimate", s.error_available.then_some(s.error_estimate))?;
+    d.set_item("error_flag", s.error_available.then_some(s.error_flag))?;
     d.set_item(
         "probe",
         s.probe.active.then(|| PyArray1::from_slice(py, &s.probe.position)),

@@ -169,6 +169,8 @@ pub struct Snapshot {
     pub error_estimate: f64,
     /// The step's answer should not be trusted (see [`crate::rom::StepOutput::error_flag`]).
     pub error_flag: bool,
+    /// The model carries an error indicator (see [`crate::rom::StepOutput::error_available`]).
+    pub error_available: bool,
     /// The probe input the step used.
     pub probe: ProbeInput,
 }
@@ -310,6 +312,7 @@ impl RealtimeLoop {
             iterations: 0,
             error_estimate: 0.0,
             error_flag: false,
+            error_available: false,
             probe: idle,
         });
         let (fw, fr) = triple_buffer(ForceSample::default());
@@ -603,6 +606,7 @@ impl Core {
         snap.iterations = out.iterations;
         snap.error_estimate = out.error_estimate;
         snap.error_flag = out.error_flag;
+        snap.error_available = out.error_available;
         snap.probe = input;
         self.output.publish();
         *self.forces.back_mut() = ForceSample {

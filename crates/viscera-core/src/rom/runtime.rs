@@ -78,6 +78,9 @@ pub struct StepOutput {
     /// Norm of the reduced residual |R(xi)| at the last Newton evaluation [N] (0 for models that
     /// do not report it).
     pub residual: f64,
+    /// True if the model carries an online error indicator (a training design): only then do
+    /// `error_estimate` and `error_flag` estimate anything (readers show "not available" otherwise).
+    pub error_available: bool,
     /// Online error indicator: estimated relative error of the step's field (>= 0; 0 when the
     /// model carries no indicator). See [`crate::rom::Coverage`].
     pub error_estimate: f64,
@@ -738,6 +741,7 @@ impl ReducedRuntime {
         // contact point, depth, force => error indicator. The depth is the design's geometric
         // indentation: the tool's penetration into the reference surface (the contact geometry at
         // X_s), not the small penalty penetration into the deformed one.
+        out.error_available = self.coverage.is_some();
         if let (Some(cov), Some(p)) = (&self.coverage, probe) {
             if out.contacts > 0 {
                 let f = norm(&out.probe_force);
