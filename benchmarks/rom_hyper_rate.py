@@ -35,7 +35,9 @@ def _model(loads=()):
 def main() -> None:
     """Trains, reduces for several r, times the step, prints the table and writes the JSON."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--json", type=Path, default=None, help="write the results here (JSON)")
+    ap.add_argument("--out", "--json", dest="out", type=Path, metavar="PATH",
+                    default=Path(__file__).resolve().parent / "results" / "rom_hyper_rate.json",
+                    help="results JSON [path] (default: benchmarks/results/rom_hyper_rate.json)")
     ap.add_argument("--steps", type=int, default=2000, help="timed steps per model (count)")
     args = ap.parse_args()
     mesh, fixed, model = _model()
@@ -80,9 +82,9 @@ def main() -> None:
         print(f"r={r:2d}  elements {row['elements']:4d}/{mesh.n_tets}  nodes {row['nodes']:4d}/{mesh.n_nodes}  "
               f"step {row['step_median_us']:7.1f} us (p99 {row['step_p99_us']:7.1f})  {row['rate_hz']:8.0f} Hz  "
               f"{row['iterations_median']:.0f} it  F {row['probe_force_n']:.3f} N")
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"mesh": {"nodes": mesh.n_nodes, "tets": mesh.n_tets}, "rows": rows}, indent=2))
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps({"mesh": {"nodes": mesh.n_nodes, "tets": mesh.n_tets}, "rows": rows}, indent=2))
 
 
 if __name__ == "__main__":
