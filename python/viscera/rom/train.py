@@ -126,10 +126,11 @@ def _client(scheduler: str | None, n_workers: int | None) -> Iterator[tuple[Any,
         if n < 1:
             raise vc.ParameterError(f"n_workers = {n_workers} must be at least 1")
         # One single-threaded process per worker: a process per worker keeps rayon, BLAS and the
-        # allocator of each case apart. Everything listens on loopback only; the dashboard is off
-        # unless VISCERA_DASK_DASHBOARD gives its "host:port" (e.g. "127.0.0.1:8787"), an explicit
-        # choice to serve it (on another interface only if the user names one).
-        dashboard = os.environ.get(DASHBOARD_ENV) or None
+        # allocator of each case apart. Everything listens on loopback only. The scheduler's HTTP
+        # server (health and metrics, and the dashboard where bokeh is installed) goes on a free
+        # loopback port, so two trainings never clash on 8787; VISCERA_DASK_DASHBOARD gives its
+        # "host:port" instead (on another interface only if the user names one).
+        dashboard = os.environ.get(DASHBOARD_ENV) or "127.0.0.1:0"
         with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, env=dict(WORKER_ENV),
                           host="127.0.0.1", dashboard_address=dashboard, silence_logs=logging.ERROR) as cluster, \
                 Client(cluster) as client:
