@@ -38,6 +38,45 @@ pub struct ProbeContact {
     contact: SurfaceContact,
 }
 
+/// The boundary triangles of the mesh whose three nodes are all in `nodes`, in local indices
+/// (local node i is mesh node `nodes[i]`): the touchable surface of a probe, for both the full
+/// model's interaction and its real-time runtime.
+///
+/// Errors ([`Error::Parameter`]): a node out of range or listed twice, or no such triangle.
+pub(crate) fn local_boundary_triangles(model: &Model, nodes: &[usize]) -> Result<Vec<[usize; 3]>> {
+    let n = model.mesh.n_nodes();
+    let mut local = vec![usize::MAX; n];
+    for (i, &a) in nodes.iter().enumerate() {
+        if a >= n {
+            return Err(Error::Parameter(format!(
+                "surface node {a} (entry {i}) is out of range (the model has {n} nodes)"
+            )));
+        }
+        if local[a] != usize::MAX {
+            return Err(Error::Parameter(format!(
+                "surface node {a} is listed twice (entries {} and {i})",
+                local[a]
+            )));
+        }
+        local[a] = i;
+    }
+    let triangles: Vec<[usize; 3]> = model
+        .mesh
+        .boundary_faces()
+        .into_iter()
+        .filter(|f| f.iter().all(|&a| local[a] != usize::MAX))
+        .map(|f| [local[f[0]], local[f[1]], local[f[2]]])
+        .collect();
+    if triangles.is_empty() {
+        return Err(Error::Parameter(
+            "no boundary triangle has all three nodes in the surface nodes: the probe touches surface \
+             triangles, so list the boundary nodes"
+                .into(),
+        ));
+    }
+    Ok(triangles)
+}
+
 impl ProbeContact {
     /// A contact with nothing in it (a probe touching nothing).
     pub fn empty(probe: Probe) -> Result<Self> {
@@ -51,33 +90,12 @@ impl ProbeContact {
     /// The contact at the positions of `state` with the boundary triangles of the mesh whose
     /// three nodes are all in `nodes` (the touchable surface).
     ///
-    /// Errors: an invalid probe, a state of another model, a node out of range, or no boundary
-    /// triangle within `nodes`.
+    /// Errors: an invalid probe, a state of another model, a node out of range or listed twice, or
+    /// no boundary triangle within `nodes`.
     pub fn frozen(model: &Model, state: &State, probe: Probe, nodes: &[usize]) -> Result<Self> {
         probe.validate()?;
         state.check(model)?;
-        let n = model.mesh.n_nodes();
-        let mut local = vec![usize::MAX; n];
-        for (i, &a) in nodes.iter().enumerate() {
-            if a >= n {
-                return Err(Error::Parameter(format!(
-                    "contact node {a} is out of range (the model has {n} nodes)"
-                )));
-            }
-            local[a] = i;
-        }
-        let triangles: Vec<[usize; 3]> = model
-            .mesh
-            .boundary_faces()
-            .into_iter()
-            .filter(|f| f.iter().all(|&a| local[a] != usize::MAX))
-            .map(|f| [local[f[0]], local[f[1]], local[f[2]]])
-            .collect();
-        if triangles.is_empty() {
-            return Err(Error::Parameter(
-                "no boundary triangle has all its nodes in the contact nodes: list the surface nodes".into(),
-            ));
-        }
+        let triangles = local_boundary_triangles(model, nodes)?;
         let topo = SurfaceTopology::new(nodes.len(), &triangles);
         let x: Vec<f64> = nodes
             .iter()

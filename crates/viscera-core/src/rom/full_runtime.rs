@@ -36,7 +36,7 @@ use super::runtime::{StepOutput, DEFAULT_STIFFNESS_FACTOR};
 use crate::assembly::global::{evaluate, Evaluation};
 use crate::contact::{self, bounding_box, check_position, Probe, SurfaceTopology};
 use crate::error::{Error, Result};
-use crate::interaction::{Interaction, ProbeContact};
+use crate::interaction::{local_boundary_triangles, Interaction, ProbeContact};
 use crate::model::Model;
 use crate::params::NewtonParams;
 use crate::solver::linear::LinearSolver;
@@ -159,42 +159,13 @@ impl FullRuntime {
     /// parameters, or a model whose initial tangent cannot be factorised.
     pub fn new(model: Arc<Model>, surface_nodes: Vec<usize>, params: FullRuntimeParams) -> Result<Self> {
         params.validate()?;
-        let n = model.mesh.n_nodes();
         if surface_nodes.is_empty() {
             return Err(Error::Parameter(
                 "surface_nodes is empty: the probe needs surface nodes to touch".into(),
             ));
         }
-        let mut local = vec![usize::MAX; n];
-        for (i, &a) in surface_nodes.iter().enumerate() {
-            if a >= n {
-                return Err(Error::Parameter(format!(
-                    "surface node {a} (entry {i}) is out of range (the model has {n} nodes)"
-                )));
-            }
-            if local[a] != usize::MAX {
-                return Err(Error::Parameter(format!(
-                    "surface node {a} is listed twice (entries {} and {i})",
-                    local[a]
-                )));
-            }
-            local[a] = i;
-        }
-        let triangles: Vec<[usize; 3]> = model
-            .mesh
-            .boundary_faces()
-            .into_iter()
-            .filter(|f| f.iter().all(|&a| local[a] != usize::MAX))
-            .map(|f| [local[f[0]], local[f[1]], local[f[2]]])
-            .collect();
+        let triangles = local_boundary_triangles(&model, &surface_nodes)?;
         let reference: Vec<f64> = surface_nodes.iter().flat_map(|&a| model.mesh.points()[a]).collect();
-        if triangles.is_empty() {
-            return Err(Error::Parameter(
-                "no boundary triangle has all three nodes in surface_nodes: the probe touches surface \
-                 triangles, so list the boundary nodes"
-                    .into(),
-            ));
-        }
         let topology = SurfaceTopology::new(surface_nodes.len(), &triangles);
         let bbox = bounding_box(&model.mesh.points().iter().flatten().copied().collect::<Vec<f64>>());
         let default_stiffness = point_stiffness_median(&model, &surface_nodes)?.ok_or_else(|| {
