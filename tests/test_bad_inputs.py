@@ -236,6 +236,12 @@ def test_counts_and_indices_out_of_range_name_the_argument() -> None:
         vc.Load.nodal_force([2**64], [0.0, 0.0, 1.0])
     with pytest.raises(ValueError, match="ramp_steps"):
         vc.Solver().quasi_static(model, model.new_state(), 1.0, 0.1, ramp_steps=2**70)
+    with pytest.raises(ValueError, match="max_iterations = 18446744073709551616"):
+        vc.Solver(max_iterations=2**64)
+    with pytest.raises(ValueError, match="max_cutbacks = -1"):
+        vc.Solver(max_cutbacks=-1)
+    with pytest.raises(TypeError, match="max_iterations must be an integer"):
+        vc.Solver(max_iterations=2.5)
 
 
 def _run_box(tmp_path: Path) -> Path:

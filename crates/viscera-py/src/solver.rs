@@ -168,6 +168,16 @@ fn n_steps_arg(obj: &Bound<'_, PyAny>) -> PyResult<usize> {
     crate::convert::index_value(obj, "n_steps")
 }
 
+/// `max_iterations` as a count, with errors naming it (2**64 is not a bare OverflowError).
+fn max_iterations_arg(obj: &Bound<'_, PyAny>) -> PyResult<usize> {
+    crate::convert::index_value(obj, "max_iterations")
+}
+
+/// `max_cutbacks` as a count, with errors naming it.
+fn max_cutbacks_arg(obj: &Bound<'_, PyAny>) -> PyResult<usize> {
+    crate::convert::index_value(obj, "max_cutbacks")
+}
+
 /// `ramp_steps` as a count, with errors naming it.
 fn ramp_steps_arg(obj: &Bound<'_, PyAny>) -> PyResult<usize> {
     crate::convert::index_value(obj, "ramp_steps")
@@ -210,18 +220,11 @@ impl PySolver {
     fn new(
         rtol: f64,
         atol: f64,
-        max_iterations: i64,
+        #[pyo3(from_py_with = max_iterations_arg)] max_iterations: usize,
         line_search: bool,
-        max_cutbacks: i64,
+        #[pyo3(from_py_with = max_cutbacks_arg)] max_cutbacks: usize,
         reuse_factor: bool,
     ) -> PyResult<Self> {
-        let count = |v: i64, what: &str| {
-            usize::try_from(v).map_err(|_| PyValueError::new_err(format!("{what} = {v} must be a non-negative count")))
-        };
-        let (max_iterations, max_cutbacks) = (
-            count(max_iterations, "max_iterations")?,
-            count(max_cutbacks, "max_cutbacks")?,
-        );
         let params = NewtonParams {
             max_iterations,
             rtol,
