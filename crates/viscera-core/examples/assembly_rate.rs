@@ -23,38 +23,9 @@ use viscera_core::material::ReducedPolynomial;
 use viscera_core::mesh::TetMesh;
 use viscera_core::{AssemblyWorkspace, ElementKind, Model};
 
-type AnyResult<T> = std::result::Result<T, Box<dyn std::error::Error + Send + Sync>>;
-
-/// Points and tets of the mesh file (the fixed nodes are read and ignored: assembly covers all dofs).
-fn read_mesh(path: &str) -> AnyResult<(Vec<[f64; 3]>, Vec<[usize; 4]>, Vec<usize>)> {
-    let text = std::fs::read_to_string(path).map_err(|e| format!("cannot read {path}: {e}"))?;
-    let mut tok = text.split_ascii_whitespace();
-    let mut next = |what: &str| tok.next().ok_or_else(|| format!("{path}: file ends before {what}"));
-    let n_nodes: usize = next("n_nodes")?.parse()?;
-    let n_tets: usize = next("n_tets")?.parse()?;
-    let mut points = Vec::with_capacity(n_nodes);
-    for _ in 0..n_nodes {
-        points.push([
-            next("a node")?.parse()?,
-            next("a node")?.parse()?,
-            next("a node")?.parse()?,
-        ]);
-    }
-    let mut tets = Vec::with_capacity(n_tets);
-    for _ in 0..n_tets {
-        let mut t = [0usize; 4];
-        for v in &mut t {
-            *v = next("a tetrahedron")?.parse()?;
-        }
-        tets.push(t);
-    }
-    let n_fixed: usize = next("n_fixed")?.parse()?;
-    let mut fixed = Vec::with_capacity(n_fixed);
-    for _ in 0..n_fixed {
-        fixed.push(next("a fixed node id")?.parse()?);
-    }
-    Ok((points, tets, fixed))
-}
+#[path = "support/mesh_file.rs"]
+mod mesh_file;
+use mesh_file::{read_mesh, AnyResult};
 
 /// A smooth large-ish displacement (a few percent strain, no inversion): a linear map plus a
 /// sine perturbation over the mesh's extent.
@@ -102,7 +73,7 @@ fn main() -> AnyResult<()> {
             _ => return Err(format!("unknown option {a}").into()),
         }
     }
-    let (points, tets, fixed) = read_mesh(&path)?;
+    let mesh_file::MeshFile { points, tets, fixed } = read_mesh(&path)?;
     let u = displacement(&points);
     for &kind in &elements {
         for &nt in &threads {

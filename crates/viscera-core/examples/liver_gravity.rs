@@ -32,44 +32,9 @@ use viscera_core::material::CompressibleNeoHookean;
 use viscera_core::mesh::TetMesh;
 use viscera_core::{ElasticLimit, Load, Model, Solver, State, TimeFunction};
 
-type AnyResult<T> = std::result::Result<T, Box<dyn std::error::Error>>;
-
-/// Mesh and fixed nodes read from the text format described in the module documentation.
-struct MeshFile {
-    points: Vec<[f64; 3]>,
-    tets: Vec<[usize; 4]>,
-    fixed: Vec<usize>,
-}
-
-fn read_mesh(path: &str) -> AnyResult<MeshFile> {
-    let text = std::fs::read_to_string(path).map_err(|e| format!("cannot read {path}: {e}"))?;
-    let mut tok = text.split_ascii_whitespace();
-    let mut next = |what: &str| tok.next().ok_or_else(|| format!("{path}: file ends before {what}"));
-    let n_nodes: usize = next("n_nodes")?.parse()?;
-    let n_tets: usize = next("n_tets")?.parse()?;
-    let mut points = Vec::with_capacity(n_nodes);
-    for _ in 0..n_nodes {
-        points.push([
-            next("a node")?.parse()?,
-            next("a node")?.parse()?,
-            next("a node")?.parse()?,
-        ]);
-    }
-    let mut tets = Vec::with_capacity(n_tets);
-    for _ in 0..n_tets {
-        let mut t = [0usize; 4];
-        for v in &mut t {
-            *v = next("a tetrahedron")?.parse()?;
-        }
-        tets.push(t);
-    }
-    let n_fixed: usize = next("n_fixed")?.parse()?;
-    let mut fixed = Vec::with_capacity(n_fixed);
-    for _ in 0..n_fixed {
-        fixed.push(next("a fixed node id")?.parse()?);
-    }
-    Ok(MeshFile { points, tets, fixed })
-}
+#[path = "support/mesh_file.rs"]
+mod mesh_file;
+use mesh_file::{read_mesh, AnyResult, MeshFile};
 
 /// One complete solve from scratch; returns the wall time [s].
 fn run(mesh: &MeshFile, verbose: bool) -> AnyResult<f64> {
