@@ -53,7 +53,7 @@ fn reduced(model: &Model, size: [f64; 3]) -> ReducedRuntime {
                     let mut c = vec![0.0; 3 * n];
                     for (a, x) in pts.iter().enumerate() {
                         let (u, v, w) = (x[0] / size[0] - 0.5, x[1] / size[1] - 0.5, x[2] / size[2]);
-                        c[3 * a + d] = w.powi(p) * u.powi(i as i32) * v.powi(j as i32) * 0.01;
+                        c[3 * a + d] = w.powi(p) * u.powi(i) * v.powi(j) * 0.01;
                     }
                     cols.push(c);
                 }

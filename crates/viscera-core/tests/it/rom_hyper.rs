@@ -203,9 +203,12 @@ fn hyper_tangent_is_the_derivative_of_the_hyper_force() {
     }
 }
 
+/// What [`creep_problem`] returns.
+type CreepProblem = (Model, Vec<Vec<f64>>, Vec<f64>, Vec<f64>, Vec<(f64, Vec<f64>)>);
+
 /// Full static solutions (instantaneous and long-term) and creep snapshots under a small held
 /// downward force on the top face, and the model.
-fn creep_problem() -> (Model, Vec<Vec<f64>>, Vec<f64>, Vec<f64>, Vec<(f64, Vec<f64>)>) {
+fn creep_problem() -> CreepProblem {
     let base = liver_box(ElementKind::Tet4Anp, true);
     let top = nodes_at(base.mesh(), 2, L);
     let f_node = [0.0, 0.0, -2e-4];
