@@ -375,6 +375,70 @@ unsafe fn assemble_part_avx2(model: &Model, cx: &PartContext<'_>, part: usize, e
     assemble_part_body(model, cx, part, elems)
 }
 
+/// The per-element results besides force and tangent, stored in the element slots.
+struct ElementOutputs {
+    stress: Mat3,
+    pressure: f64,
+    jacobian: f64,
+    energy: f64,
+}
+
+/// Adds element `e`'s force `fe(a, i)` (dof i of local node a) and, if the tangent is wanted, its
+/// matrix `k(r, i, jj, cn)` = K(3r + i, 3cn + jj) into the part's owned rows and columns of the
+/// global CSR values, and stores its per-element outputs: the one scatter of both the per-element
+/// and the batched kernels.
+///
+/// # Safety
+/// `owned` must be the node range of this part; node ranges of the parts are disjoint, so the
+/// force rows, matrix columns (those of the owned column node) and per-element slots (owner of
+/// the first node) written here are written by this part only.
+#[inline(always)]
+unsafe fn scatter_element(
+    model: &Model,
+    cx: &PartContext<'_>,
+    e: usize,
+    owned: impl Fn(usize) -> bool,
+    fe: impl Fn(usize, usize) -> f64,
+    k: impl Fn(usize, usize, usize, usize) -> f64,
+    outputs: &ElementOutputs,
+) {
+    let t = model.mesh.tets()[e];
+    let ptr = &model.pattern.ptr;
+    for a in 0..4 {
+        if owned(t[a]) {
+            for i in 0..3 {
+                cx.f.add(3 * t[a] + i, fe(a, i));
+            }
+        }
+    }
+    if cx.tangent {
+        let base = &model.elem_base[e];
+        for cn in 0..4 {
+            if !owned(t[cn]) {
+                continue;
+            }
+            // Column dof 3 t[cn] + jj of the global matrix holds the rows of node t[r] as three
+            // consecutive entries from base + 3 jj deg.
+            let stride = 3 * (ptr[t[cn] + 1] - ptr[t[cn]]);
+            for r in 0..4 {
+                let b0 = base[4 * r + cn];
+                for jj in 0..3 {
+                    let col = b0 + jj * stride;
+                    cx.k.add(col, k(r, 0, jj, cn));
+                    cx.k.add(col + 1, k(r, 1, jj, cn));
+                    cx.k.add(col + 2, k(r, 2, jj, cn));
+                }
+            }
+        }
+    }
+    if owned(t[0]) {
+        *((cx.se as *mut Mat3).add(e)) = outputs.stress;
+        cx.p.set(e, outputs.pressure);
+        cx.j.set(e, outputs.jacobian);
+        cx.w.set(e, outputs.energy);
+    }
+}
+
 #[inline(always)]
 fn assemble_part_body(model: &Model, cx: &PartContext<'_>, part: usize, elems: &[usize]) -> Option<Error> {
     if cx.batched {
@@ -382,7 +446,6 @@ fn assemble_part_body(model: &Model, cx: &PartContext<'_>, part: usize, elems: &
     }
     let (lo, hi) = (model.part_nodes[part], model.part_nodes[part + 1]);
     let owned = |a: usize| a >= lo && a < hi;
-    let ptr = &model.pattern.ptr;
     let mut km: ElementMatrix = [[[[0.0; 4]; 3]; 3]; 4];
     for &e in elems {
         let el = match element(
@@ -397,45 +460,23 @@ fn assemble_part_body(model: &Model, cx: &PartContext<'_>, part: usize, elems: &
             Ok(el) => el,
             Err(err) => return Some(err),
         };
-        let t = model.mesh.tets()[e];
-        // SAFETY: node ranges of the parts are disjoint, so these force rows, matrix
-        // columns (those of the owned column node) and per-element slots (owner of the
-        // first node) are written by this part only.
+        let outputs = ElementOutputs {
+            stress: el.stress,
+            pressure: el.pressure,
+            jacobian: el.jacobian,
+            energy: el.energy,
+        };
+        // SAFETY: node ranges of the parts are disjoint (see `scatter_element`).
         unsafe {
-            for a in 0..4 {
-                if owned(t[a]) {
-                    for i in 0..3 {
-                        cx.f.add(3 * t[a] + i, el.fe[3 * a + i]);
-                    }
-                }
-            }
-            if cx.tangent {
-                let base = &model.elem_base[e];
-                for cn in 0..4 {
-                    if !owned(t[cn]) {
-                        continue;
-                    }
-                    // Column dof 3 t[cn] + jj of the global matrix holds the rows of
-                    // node t[r] as three consecutive entries from base + 3 jj deg.
-                    let stride = 3 * (ptr[t[cn] + 1] - ptr[t[cn]]);
-                    for r in 0..4 {
-                        let kr = &km[r];
-                        let b0 = base[4 * r + cn];
-                        for jj in 0..3 {
-                            let col = b0 + jj * stride;
-                            cx.k.add(col, kr[0][jj][cn]);
-                            cx.k.add(col + 1, kr[1][jj][cn]);
-                            cx.k.add(col + 2, kr[2][jj][cn]);
-                        }
-                    }
-                }
-            }
-            if owned(t[0]) {
-                *((cx.se as *mut Mat3).add(e)) = el.stress;
-                cx.p.set(e, el.pressure);
-                cx.j.set(e, el.jacobian);
-                cx.w.set(e, el.energy);
-            }
+            scatter_element(
+                model,
+                cx,
+                e,
+                owned,
+                |a, i| el.fe[3 * a + i],
+                |r, i, jj, cn| km[r][i][jj][cn],
+                &outputs,
+            );
         }
     }
     None
@@ -666,8 +707,6 @@ fn element_batch(model: &Model, cx: &PartContext<'_>, b: &ElementBatch, out: &mu
 fn assemble_part_batched(model: &Model, cx: &PartContext<'_>, part: usize) -> Option<Error> {
     let (lo, hi) = (model.part_nodes[part], model.part_nodes[part + 1]);
     let owned = |a: usize| a >= lo && a < hi;
-    let ptr = &model.pattern.ptr;
-    let tets = model.mesh.tets();
     let mut out = BatchOut {
         fe: [[[0.0; LANES]; 3]; 4],
         k: [[[[[0.0; LANES]; 4]; 3]; 3]; 4],
@@ -681,42 +720,23 @@ fn assemble_part_batched(model: &Model, cx: &PartContext<'_>, part: usize) -> Op
             return Some(err);
         }
         for l in 0..b.len {
-            let e = b.elems[l];
-            let t = tets[e];
+            let outputs = ElementOutputs {
+                stress: out.stress[l],
+                pressure: out.pressure[l],
+                jacobian: out.jacobian[l],
+                energy: out.energy[l],
+            };
             // SAFETY: as in `assemble_part_body` (disjoint node ranges of the parts).
             unsafe {
-                for a in 0..4 {
-                    if owned(t[a]) {
-                        for i in 0..3 {
-                            cx.f.add(3 * t[a] + i, out.fe[a][i][l]);
-                        }
-                    }
-                }
-                if cx.tangent {
-                    let base = &model.elem_base[e];
-                    for cn in 0..4 {
-                        if !owned(t[cn]) {
-                            continue;
-                        }
-                        let stride = 3 * (ptr[t[cn] + 1] - ptr[t[cn]]);
-                        for r in 0..4 {
-                            let kr = &out.k[r];
-                            let b0 = base[4 * r + cn];
-                            for jj in 0..3 {
-                                let col = b0 + jj * stride;
-                                cx.k.add(col, kr[0][jj][cn][l]);
-                                cx.k.add(col + 1, kr[1][jj][cn][l]);
-                                cx.k.add(col + 2, kr[2][jj][cn][l]);
-                            }
-                        }
-                    }
-                }
-                if owned(t[0]) {
-                    *((cx.se as *mut Mat3).add(e)) = out.stress[l];
-                    cx.p.set(e, out.pressure[l]);
-                    cx.j.set(e, out.jacobian[l]);
-                    cx.w.set(e, out.energy[l]);
-                }
+                scatter_element(
+                    model,
+                    cx,
+                    b.elems[l],
+                    owned,
+                    |a, i| out.fe[a][i][l],
+                    |r, i, jj, cn| out.k[r][i][jj][cn][l],
+                    &outputs,
+                );
             }
         }
     }
