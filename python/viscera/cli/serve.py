@@ -2,8 +2,9 @@
 
 Loads the reduced model (.vrom; without MODEL_FILE the default real-time liver, as `viscera demo`
 picks it: the shipped hyper-reduced whole-surface model, or --paper-model for the paper way's),
-starts the real-time loop on it at --rate-hz and serves the viewer at http://HOST:PORT (127.0.0.1 unless --host says otherwise). --udp HOST:PORT also serves
-the loop to a haptic device over UDP and prints the address it listens on. Host names that
+starts the real-time loop on it at --rate-hz and serves the viewer at http://HOST:PORT (127.0.0.1
+unless --host says otherwise). --udp HOST:PORT also serves the loop to a haptic device over UDP
+and prints the address it listens on. Host names that
 resolve are accepted (e.g. localhost); an address other than loopback must be asked for
 explicitly and is reported as reachable from the network (there is no authentication).
 Ctrl-C stops cleanly.
