@@ -371,6 +371,22 @@ class _Snapshot(TypedDict):
     error_flag: bool | None
     probe: _Float64Array | None
     probe_radius: float
+    error_indicator: Literal["newton_check", "coverage", "none"]
+    error_check: _ErrorCheckStatus | None
+    force_source: Literal["model", "reduced", "held"]
+    haptic_force: _Float64Array
+    xi: _Float64Array
+
+class _ErrorCheckStatus(TypedDict):
+    pending: bool
+    estimate: float | None
+    threshold: float | None
+    over: bool | None
+    failed: bool | None
+    contact: bool | None
+    state_seq: int | None
+    state_time: float | None
+    age_s: float | None
 
 class _UdpCounters(TypedDict):
     received: int
@@ -404,6 +420,8 @@ class _LoopStats(TypedDict):
     recoveries: int
     running: bool
     realtime_priority: bool
+    error_checks: int
+    error_check_failures: int
     udp: _UdpCounters
 
 @final
@@ -546,6 +564,11 @@ class RealtimeLoop:
         log_overruns: bool = True,
         max_force: float = 20.0,
         max_speed: float = 1.0,
+        error_check: ErrorCheck | None = None,
+        error_threshold: float | None = None,
+        error_check_rate_hz: float = 10.0,
+        fallback: ReducedRuntime | None = None,
+        fallback_rate_hz: float = 1000.0,
     ) -> RealtimeLoop: ...
     def start(self) -> None: ...
     def stop(self) -> None: ...
@@ -569,6 +592,10 @@ class RealtimeLoop:
     def force_scale(self) -> float: ...
     @property
     def runtime(self) -> ReducedRuntime | FullRuntime: ...
+    @property
+    def error_indicator(self) -> Literal["newton_check", "coverage", "none"]: ...
+    @property
+    def has_fallback(self) -> bool: ...
 
 class ErrorEstimateDict(TypedDict):
     relative: float

@@ -31,7 +31,7 @@ use crate::model::PyModel;
 ///     Mesh nodes the probe can touch (the boundary triangles with all three nodes listed).
 #[pyclass(module = "viscera._core", name = "ErrorCheck", frozen)]
 pub struct PyErrorCheck {
-    inner: Arc<ErrorCheck>,
+    pub(crate) inner: Arc<ErrorCheck>,
 }
 
 fn estimate_dict<'py>(py: Python<'py>, e: &ErrorEstimate) -> PyResult<Bound<'py, PyDict>> {

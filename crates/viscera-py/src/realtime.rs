@@ -11,7 +11,9 @@ use numpy::{PyArray1, PyArray2};
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
-use viscera_core::realtime::{HapticCounters, LoopModel, LoopParams, LoopStats, RealtimeLoop, Snapshot};
+use viscera_core::realtime::{
+    ErrorIndicator, HapticCounters, LoopModel, LoopParams, LoopStats, RealtimeLoop, Snapshot,
+};
 use viscera_core::rom::{
     FullRuntime, FullRuntimeParams, FullState, Probe, ReducedModelData, ReducedRuntime, RomState, StepOutput,
 };
@@ -619,13 +621,32 @@ impl PyFullState {
 ///     Ask for SCHED_FIFO scheduling of the loop thread (default True; ignored if not permitted).
 /// log_overruns : bool
 ///     Print deadline misses to stderr at most once per second (default True).
+/// error_check : ErrorCheck, optional
+///     Run this Newton-step error estimate (built from the reduced model's full model) on the
+///     latest state in a companion thread beside the loop (reduced runtimes only); snapshots and
+///     haptic replies then carry its reading (``error_indicator`` "newton_check"). Default None:
+///     the runtime's own coverage indicator, if it carries one.
+/// error_threshold : float, optional
+///     Threshold on the check's relative error estimate (default 0.05): MODEL_UNCERTAIN while
+///     the latest reading is over it.
+/// error_check_rate_hz : float
+///     Most checks per second (default 10, range (0, 1000]).
+/// fallback : ReducedRuntime, optional
+///     For a FullRuntime loop: a reduced model of the same surface stepped beside it at
+///     ``fallback_rate_hz`` [Hz] (default 1000), whose force the haptic server sends while a
+///     full step is busy (flags FALLBACK | FROM_REDUCED; snapshot ``force_source`` "reduced").
 #[pyclass(module = "viscera._core", name = "RealtimeLoop", frozen)]
 pub struct PyRealtimeLoop {
     inner: RealtimeLoop,
     runtime: Py<PyAny>,
 }
 
-fn stats_dict<'py>(py: Python<'py>, s: &LoopStats, udp: Option<HapticCounters>) -> PyResult<Bound<'py, PyDict>> {
+fn stats_dict<'py>(
+    py: Python<'py>,
+    s: &LoopStats,
+    udp: Option<HapticCounters>,
+    checks: (u64, u64),
+) -> PyResult<Bound<'py, PyDict>> {
     let d = PyDict::new(py);
     d.set_item("rate_hz", s.rate_hz)?;
     d.set_item("target_hz", s.target_hz)?;
@@ -639,6 +660,9 @@ fn stats_dict<'py>(py: Python<'py>, s: &LoopStats, udp: Option<HapticCounters>) 
     d.set_item("recoveries", s.recoveries)?;
     d.set_item("running", s.running)?;
     d.set_item("realtime_priority", s.realtime_priority)?;
+    let (checks, failures) = checks;
+    d.set_item("error_checks", checks)?;
+    d.set_item("error_check_failures", failures)?;
     let u = PyDict::new(py);
     let c = udp.unwrap_or_default();
     for (k, v) in [
@@ -681,8 +705,15 @@ fn snapshot_dict<'py>(py: Python<'py>, s: &Snapshot, reference: &[f64]) -> PyRes
     d.set_item("probe_force", PyArray1::from_slice(py, &s.probe_force))?;
     d.set_item("contacts", s.contacts)?;
     d.set_item("iterations", s.iterations)?;
-    d.set_item("error_estimate", s.error_available.then_some(s.error_estimate))?;
+    // None (not 0, not inf) when there is no finite estimate, so that readers say so.
+    let finite = s.error_available && s.error_estimate.is_finite();
+    d.set_item("error_estimate", finite.then_some(s.error_estimate))?;
     d.set_item("error_flag", s.error_available.then_some(s.error_flag))?;
+    d.set_item("error_indicator", s.indicator.name())?;
+    d.set_item("error_check", check_dict(py, s)?)?;
+    d.set_item("force_source", s.force_source.name())?;
+    d.set_item("haptic_force", PyArray1::from_slice(py, &s.haptic_force))?;
+    d.set_item("xi", PyArray1::from_slice(py, &s.xi))?;
     d.set_item(
         "probe",
         s.probe.active.then(|| PyArray1::from_slice(py, &s.probe.position)),
@@ -691,10 +722,29 @@ fn snapshot_dict<'py>(py: Python<'py>, s: &Snapshot, reference: &[f64]) -> PyRes
     Ok(d)
 }
 
+/// The asynchronous error check's part of a snapshot: None without a check attached.
+fn check_dict<'py>(py: Python<'py>, s: &Snapshot) -> PyResult<Option<Bound<'py, PyDict>>> {
+    if s.indicator != ErrorIndicator::NewtonCheck {
+        return Ok(None);
+    }
+    let d = PyDict::new(py);
+    let r = s.check.reading;
+    d.set_item("pending", s.check.pending)?;
+    d.set_item("estimate", r.filter(|c| c.relative.is_finite()).map(|c| c.relative))?;
+    d.set_item("threshold", r.map(|c| c.threshold))?;
+    d.set_item("over", r.map(|c| c.over))?;
+    d.set_item("failed", r.map(|c| c.failed))?;
+    d.set_item("contact", r.map(|c| c.contact))?;
+    d.set_item("state_seq", r.map(|c| c.state_seq))?;
+    d.set_item("state_time", r.map(|c| c.state_time))?;
+    d.set_item("age_s", r.map(|_| s.check.age_s))?;
+    Ok(Some(d))
+}
+
 #[pymethods]
 impl PyRealtimeLoop {
     #[new]
-    #[pyo3(signature = (runtime, rate_hz=None, probe_radius=0.006, contact_stiffness=None, udp_bind=None, *, force_scale=1.0, spin_s=200e-6, realtime_priority=true, log_overruns=true, max_force=20.0, max_speed=1.0))]
+    #[pyo3(signature = (runtime, rate_hz=None, probe_radius=0.006, contact_stiffness=None, udp_bind=None, *, force_scale=1.0, spin_s=200e-6, realtime_priority=true, log_overruns=true, max_force=20.0, max_speed=1.0, error_check=None, error_threshold=None, error_check_rate_hz=10.0, fallback=None, fallback_rate_hz=1000.0))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         runtime: &Bound<'_, PyAny>,
@@ -708,6 +758,11 @@ impl PyRealtimeLoop {
         log_overruns: bool,
         max_force: f64,
         max_speed: f64,
+        error_check: Option<PyRef<'_, crate::error_check::PyErrorCheck>>,
+        error_threshold: Option<f64>,
+        error_check_rate_hz: f64,
+        fallback: Option<PyRef<'_, PyReducedRuntime>>,
+        fallback_rate_hz: f64,
     ) -> PyResult<Self> {
         let model: LoopModel = if let Ok(r) = runtime.cast::<PyReducedRuntime>() {
             r.get().inner.clone().into()
@@ -733,8 +788,20 @@ impl PyRealtimeLoop {
             realtime_priority,
             max_force,
             max_speed,
+            error_threshold: error_threshold.unwrap_or(viscera_core::rom::DEFAULT_ERROR_THRESHOLD),
+            error_check_rate_hz,
         };
         let inner = RealtimeLoop::new(model, params).map_err(to_pyerr)?;
+        if let Some(check) = error_check {
+            inner
+                .attach_error_check(check.inner.clone(), error_threshold)
+                .map_err(to_pyerr)?;
+        }
+        if let Some(reduced) = fallback {
+            inner
+                .attach_fallback(reduced.inner.clone(), fallback_rate_hz)
+                .map_err(to_pyerr)?;
+        }
         if let Some(bind) = udp_bind {
             inner.start_udp(bind).map_err(to_pyerr)?;
         }
@@ -771,17 +838,28 @@ impl PyRealtimeLoop {
     }
     /// The latest published step: dict with ``time`` [s], ``seq``, ``surface_positions`` (s, 3)
     /// [m], ``displacement`` (s, 3) [m], ``probe_force`` (3,) [N], ``contacts``, ``iterations``,
-    /// ``probe`` ((3,) or None) and ``probe_radius`` [m]. Arrays are fresh copies.
+    /// ``probe`` ((3,) or None), ``probe_radius`` [m], ``error_estimate`` (relative, None if
+    /// none), ``error_flag``, ``error_indicator`` ("newton_check", "coverage" or "none"),
+    /// ``error_check`` (None without a check, else ``pending``, ``estimate``, ``threshold``,
+    /// ``over``, ``failed``, ``contact``, ``state_seq``, ``state_time`` [s], ``age_s`` [s]),
+    /// ``force_source`` ("model", "reduced" or "held"), ``haptic_force`` (3,) [N] and ``xi`` (r,).
+    /// Arrays are fresh copies.
     fn snapshot<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let s = self.inner.snapshot();
         snapshot_dict(py, &s, self.inner.runtime().reference_surface())
     }
     /// Loop statistics: ``rate_hz`` (last full second), ``target_hz``, ``step_median_s``,
     /// ``step_p999_s``, ``step_max_s``, ``deadline_misses``, ``skipped_slots``, ``steps``,
-    /// ``newton_limit_hits``, ``recoveries``, ``running``, ``realtime_priority`` and ``udp``
+    /// ``newton_limit_hits``, ``recoveries``, ``running``, ``realtime_priority``,
+    /// ``error_checks``, ``error_check_failures`` and ``udp``
     /// (a dict of the haptic server's counters, zeros without a server).
     fn stats<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        stats_dict(py, &self.inner.stats(), Some(self.inner.udp_counters()))
+        stats_dict(
+            py,
+            &self.inner.stats(),
+            Some(self.inner.udp_counters()),
+            self.inner.error_check_counts(),
+        )
     }
     /// The haptic server's "host:port", or None without a server.
     #[getter]
@@ -802,6 +880,17 @@ impl PyRealtimeLoop {
     #[getter]
     fn kind(&self) -> &'static str {
         self.inner.runtime().kind()
+    }
+    /// Which error indicator the snapshots report: "newton_check" (the asynchronous error check),
+    /// "coverage" (the runtime's distance to its training design) or "none".
+    #[getter]
+    fn error_indicator(&self) -> &'static str {
+        self.inner.error_indicator().name()
+    }
+    /// True if a reduced model steps beside this loop's full model (``fallback=``).
+    #[getter]
+    fn has_fallback(&self) -> bool {
+        self.inner.has_fallback()
     }
     /// The step rate asked for [Hz] (0: free-running).
     #[getter]

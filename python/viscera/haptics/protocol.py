@@ -69,6 +69,12 @@ FORCE_HELD = 1 << 8
 #: Force flag: the model's online error indicator flagged the step (estimated error above the
 #: model's threshold, e.g. a contact outside the trained region, or the step failed).
 FORCE_MODEL_UNCERTAIN = 1 << 9
+#: Force flag: the probe is in contact and the loop's asynchronous error check has not yet
+#: finished a check of this contact (MODEL_UNCERTAIN cannot be trusted to be clear yet).
+FORCE_UNCHECKED = 1 << 10
+#: Force flag (with FORCE_FALLBACK): the reduced model's force, stepped beside the full model
+#: while the full model's step is busy.
+FORCE_FROM_REDUCED = 1 << 11
 
 #: Largest probe radius the loop applies [m]; a larger pose radius is clamped (counted).
 MAX_PROBE_RADIUS = 0.025
@@ -150,8 +156,8 @@ def unpack_pose(data: bytes) -> dict:
 
 
 __all__ = [
-    "FORCE_CONTACT", "FORCE_FALLBACK", "FORCE_FORMAT", "FORCE_HELD", "FORCE_LIMITED", "FORCE_MODEL_UNCERTAIN",
-    "FORCE_NOT_CONVERGED", "FORCE_OVERRUN", "FORCE_POSE_LIMITED", "FORCE_PROBE_ACTIVE", "FORCE_RUNNING", "FORCE_SIZE", "ForceMessage", "MAGIC", "POSE_ACTIVE", "POSE_FORMAT",
+    "FORCE_CONTACT", "FORCE_FALLBACK", "FORCE_FORMAT", "FORCE_FROM_REDUCED", "FORCE_HELD", "FORCE_LIMITED", "FORCE_MODEL_UNCERTAIN",
+    "FORCE_NOT_CONVERGED", "FORCE_OVERRUN", "FORCE_POSE_LIMITED", "FORCE_PROBE_ACTIVE", "FORCE_RUNNING", "FORCE_SIZE", "FORCE_UNCHECKED", "ForceMessage", "MAGIC", "POSE_ACTIVE", "POSE_FORMAT",
     "POSE_ORIENTATION", "POSE_RADIUS", "POSE_SIZE", "TYPE_FORCE", "TYPE_POSE", "VERSION",
     "pack_pose", "unpack_force", "unpack_pose",
 ]

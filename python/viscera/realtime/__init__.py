@@ -66,7 +66,11 @@ class RealtimeLoop:
         trusted network: the protocol has no authentication.
     **options
         ``force_scale`` (1.0), ``spin_s`` (200e-6), ``realtime_priority`` (True),
-        ``log_overruns`` (True): see :class:`viscera._core.RealtimeLoop`.
+        ``log_overruns`` (True), ``max_force`` [N], ``max_speed`` [m/s], ``error_check`` (a
+        :class:`viscera._core.ErrorCheck` run beside the loop), ``error_threshold``,
+        ``error_check_rate_hz`` [Hz], ``fallback`` (a :class:`ReducedRuntime` stepped beside a
+        full model, whose force is sent while a full step is busy), ``fallback_rate_hz`` [Hz]: see
+        :class:`viscera._core.RealtimeLoop`.
     """
 
     def __init__(
@@ -118,7 +122,10 @@ class RealtimeLoop:
     def snapshot(self) -> dict:
         """The latest step: ``time``, ``seq``, ``surface_positions`` (s, 3), ``displacement``
         (s, 3), ``probe_force`` (3,) [N], ``contacts``, ``iterations``, ``probe``,
-        ``probe_radius``. Rows follow ``runtime.surface_nodes``; arrays are copies."""
+        ``probe_radius``, the error indicator (``error_estimate``, ``error_flag``,
+        ``error_indicator``, ``error_check``), ``force_source``, ``haptic_force`` and ``xi``
+        (see :class:`viscera._core.RealtimeLoop`). Rows follow ``runtime.surface_nodes``; arrays
+        are copies."""
         return self._loop.snapshot()
 
     def stats(self) -> dict:
@@ -151,6 +158,13 @@ class RealtimeLoop:
     def kind(self) -> str:
         """``"reduced"`` or ``"full"``."""
         return self._loop.kind
+
+    @property
+    def error_indicator(self) -> str:
+        """Which error indicator the snapshots report: ``"newton_check"`` (the asynchronous
+        Newton-step check on the full model), ``"coverage"`` (the runtime's distance to its
+        training design) or ``"none"``."""
+        return self._loop.error_indicator
 
     def __repr__(self) -> str:
         return repr(self._loop)

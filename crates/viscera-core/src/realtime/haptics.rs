@@ -69,6 +69,15 @@ pub const FORCE_HELD: u16 = 1 << 8;
 /// may be inaccurate. See [`crate::rom::StepOutput::error_flag`].
 pub const FORCE_MODEL_UNCERTAIN: u16 = 1 << 9;
 
+/// Force flag: the probe is in contact and the asynchronous error check has not yet finished a
+/// check of a state of this contact (MODEL_UNCERTAIN cannot be trusted to be clear yet). Only
+/// with an error check attached to the loop.
+pub const FORCE_UNCHECKED: u16 = 1 << 10;
+/// Force flag (with [`FORCE_FALLBACK`]): the force is the reduced model's, stepped beside the
+/// full model while the full model's step is busy (the full model's last force is older than
+/// [`HELD_AFTER`]).
+pub const FORCE_FROM_REDUCED: u16 = 1 << 11;
+
 /// A force older than this is flagged [`FORCE_HELD`].
 pub const HELD_AFTER: Duration = Duration::from_millis(2);
 
@@ -412,13 +421,14 @@ impl HapticServer {
         shared: Arc<Shared>,
         input: Arc<Mutex<InputSide>>,
         forces: Reader<ForceSample>,
+        fallback: Option<Reader<ForceSample>>,
     ) -> Result<Self> {
         let stop = Arc::new(AtomicBool::new(false));
         let counters = Arc::new(CounterCell::default());
         let (st, ct) = (stop.clone(), counters.clone());
         let thread = std::thread::Builder::new()
             .name("viscera-haptics".into())
-            .spawn(move || serve(socket, &st, &ct, &shared, &input, forces))
+            .spawn(move || serve(socket, &st, &ct, &shared, &input, forces, fallback))
             .map_err(|e| Error::Io(format!("cannot start the haptic server thread: {e}")))?;
         Ok(Self {
             address,
@@ -486,6 +496,7 @@ fn serve(
     shared: &Shared,
     input: &Mutex<InputSide>,
     mut forces: Reader<ForceSample>,
+    mut fallback: Option<Reader<ForceSample>>,
 ) {
     // Larger than any valid datagram, so oversized ones are seen as such (the OS truncates
     // anything beyond the buffer, which is still longer than a pose).
@@ -543,11 +554,30 @@ fn serve(
             }
             inp.pose_seq = pose.seq;
         });
-        let f = *forces.read();
+        let model = *forces.read();
         let scale = shared.force_scale();
         let now_ns = shared.now_ns();
+        let held_ns = HELD_AFTER.as_nanos() as u64;
+        // The loop's force, or (full model busy) the reduced model's beside it, or held.
+        let busy = now_ns.saturating_sub(model.published_ns) > held_ns && (model.seq > 0 || fallback.is_some());
+        let reduced = match (&mut fallback, busy) {
+            (Some(r), true) => {
+                let g = *r.read();
+                (g.seq > 0 && now_ns.saturating_sub(g.published_ns) <= held_ns).then_some(g)
+            }
+            _ => None,
+        };
+        let f = reduced.unwrap_or(model);
         let stats = &shared.stats;
         let mut flags = 0;
+        if reduced.is_some() {
+            flags |= FORCE_FALLBACK | FORCE_FROM_REDUCED;
+        } else if busy && model.seq > 0 {
+            flags |= FORCE_HELD;
+        }
+        if f.unchecked {
+            flags |= FORCE_UNCHECKED;
+        }
         if f.contacts > 0 {
             flags |= FORCE_CONTACT;
         }
@@ -571,9 +601,6 @@ fn serve(
         }
         if moved || big || f.pose_limited {
             flags |= FORCE_POSE_LIMITED;
-        }
-        if f.seq > 0 && now_ns.saturating_sub(f.published_ns) > HELD_AFTER.as_nanos() as u64 {
-            flags |= FORCE_HELD;
         }
         let (force, clamped) = crate::contact::bound_force(f.force.map(|v| v * scale), shared.max_force);
         if clamped {

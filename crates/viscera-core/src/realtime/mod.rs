@@ -17,13 +17,16 @@
 //! ```
 
 mod buffer;
+mod checker;
+mod fallback;
 pub mod haptics;
 mod online;
 mod runner;
 mod stats;
 
 pub use buffer::{triple_buffer, Reader, Writer};
+pub use checker::{CheckReading, CheckStatus, ErrorIndicator, MAX_CHECK_RATE_HZ};
 pub use haptics::{ForceMessage, HapticCounters, PoseMessage};
 pub use online::LoopModel;
-pub use runner::{LoopParams, ProbeInput, RealtimeLoop, Snapshot, MAX_RATE_HZ};
+pub use runner::{ForceSource, LoopParams, ProbeInput, RealtimeLoop, Snapshot, MAX_RATE_HZ};
 pub use stats::LoopStats;

@@ -81,6 +81,31 @@ impl LoopModel {
         }
     }
 
+    /// Number of reduced coordinates r of the reduced model (None for the full model).
+    pub fn xi_len(&self) -> Option<usize> {
+        match self {
+            Self::Reduced(r) => Some(r.n_modes()),
+            Self::Full(_) => None,
+        }
+    }
+
+    /// The indicator the model computes in its own steps: the coverage of its training design
+    /// when it carries one, else none.
+    pub fn coverage_indicator(&self) -> super::ErrorIndicator {
+        match self {
+            Self::Reduced(r) if r.coverage().is_some() => super::ErrorIndicator::Coverage,
+            _ => super::ErrorIndicator::None,
+        }
+    }
+
+    /// The reduced coordinates xi of a reduced state (None for the full model).
+    pub(crate) fn xi(st: &LoopState) -> Option<&[f64]> {
+        match st {
+            LoopState::Reduced(s) => Some(s.xi()),
+            LoopState::Full(_) => None,
+        }
+    }
+
     pub(crate) fn new_state(&self) -> LoopState {
         match self {
             Self::Reduced(r) => LoopState::Reduced(Box::new(r.new_state())),

@@ -22,11 +22,14 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use super::buffer::{triple_buffer, Reader, Writer};
-use super::haptics::{bind_socket, HapticCounters, HapticServer};
+use super::checker::{self, CheckCounters, CheckReading, CheckStatus, Checker, CheckerSetup, ErrorIndicator};
+use super::haptics::{bind_socket, HapticCounters, HapticServer, HELD_AFTER};
 use super::online::{LoopModel, LoopState};
 use super::stats::{LoopStats, StatsCell};
 use crate::contact::{self, Probe, MAX_FORCE, MAX_PROBE_SPEED};
 use crate::error::{Error, Result};
+use crate::rom::StepOutput;
+use crate::rom::{ErrorCheck, ReducedRuntime, DEFAULT_ERROR_THRESHOLD};
 
 /// Highest rate the loop accepts [Hz] (a 10 us period; above this the clock itself dominates).
 pub const MAX_RATE_HZ: f64 = 100_000.0;
@@ -62,6 +65,13 @@ pub struct LoopParams {
     /// permitted (see `LoopStats::realtime_priority`). The thread sleeps between steps, so it
     /// takes only its step time plus `spin_s` of each period from its core. Default true.
     pub realtime_priority: bool,
+    /// Threshold on the asynchronous error check's relative field error estimate, used when
+    /// [`RealtimeLoop::attach_error_check`] is given none (the model's own calibrated threshold
+    /// takes precedence). Default [`DEFAULT_ERROR_THRESHOLD`] (0.05), range (0, inf).
+    pub error_threshold: f64,
+    /// Most error checks per second the companion thread runs [Hz] (fewer if a check takes
+    /// longer than 1 / rate). Default 10, range (0, 1000].
+    pub error_check_rate_hz: f64,
 }
 
 impl Default for LoopParams {
@@ -76,6 +86,8 @@ impl Default for LoopParams {
             spin_s: 200e-6,
             log_overruns: true,
             realtime_priority: true,
+            error_threshold: DEFAULT_ERROR_THRESHOLD,
+            error_check_rate_hz: 10.0,
         }
     }
 }
@@ -110,6 +122,22 @@ impl LoopParams {
             }
         }
         check_scale(self.force_scale)?;
+        if !(self.error_threshold.is_finite() && self.error_threshold > 0.0) {
+            return Err(Error::Parameter(format!(
+                "error_threshold = {} must be a positive finite relative error (e.g. 0.05)",
+                self.error_threshold
+            )));
+        }
+        if !(self.error_check_rate_hz.is_finite()
+            && self.error_check_rate_hz > 0.0
+            && self.error_check_rate_hz <= checker::MAX_CHECK_RATE_HZ)
+        {
+            return Err(Error::Parameter(format!(
+                "error_check_rate_hz = {} must lie in (0, {}] checks per second (e.g. 10)",
+                self.error_check_rate_hz,
+                checker::MAX_CHECK_RATE_HZ
+            )));
+        }
         let period = if self.rate_hz > 0.0 {
             1.0 / self.rate_hz
         } else {
@@ -173,6 +201,53 @@ pub struct Snapshot {
     pub error_available: bool,
     /// The probe input the step used.
     pub probe: ProbeInput,
+    /// The probe the step applied (the commanded position after the speed limit, the radius and
+    /// the penalty stiffness), None without a probe.
+    pub applied_probe: Option<Probe>,
+    /// Reduced coordinates xi of the state (r; empty for the full model).
+    pub xi: Vec<f64>,
+    /// Which error indicator `error_estimate` and `error_flag` come from.
+    pub indicator: ErrorIndicator,
+    /// The asynchronous error check's status (default when no check is attached).
+    pub check: CheckStatus,
+    /// Where the force a haptic device gets now comes from (see [`ForceSource`]); set when the
+    /// snapshot is read.
+    pub force_source: ForceSource,
+    /// The force a haptic device gets now (physical, unscaled) [N]: `probe_force`, or the
+    /// reduced model's while the full step is busy (see [`ForceSource`]).
+    pub haptic_force: [f64; 3],
+    /// Contact episode: incremented each time a probe contact begins.
+    pub contact_episode: u64,
+    /// Reset generation: incremented by each reset.
+    pub generation: u64,
+    /// When the step was published, on the loop's clock [ns].
+    pub published_ns: u64,
+}
+
+/// Where the force sent to a haptic device comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ForceSource {
+    /// The loop's own model, its latest step (fresh: finished within
+    /// [`HELD_AFTER`](super::haptics::HELD_AFTER)).
+    #[default]
+    Model,
+    /// The reduced model stepped beside the full model, while the full step is busy (datagram
+    /// flags FALLBACK | FROM_REDUCED).
+    Reduced,
+    /// The last valid force of the loop's model, held: no step finished lately and no fresh
+    /// reduced force beside it (datagram flag HELD).
+    Held,
+}
+
+impl ForceSource {
+    /// "model", "reduced" or "held".
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::Model => "model",
+            Self::Reduced => "reduced",
+            Self::Held => "held",
+        }
+    }
 }
 
 /// The latest force, for the haptic server (a separate triple buffer, so the server and the API
@@ -195,6 +270,8 @@ pub(crate) struct ForceSample {
     pub(crate) error_flag: bool,
     /// The applied probe position lagged the commanded one (speed limit).
     pub(crate) pose_limited: bool,
+    /// The probe is in contact and no asynchronous error check of this contact has finished yet.
+    pub(crate) unchecked: bool,
     /// When the sample was published, on the loop's clock [ns].
     pub(crate) published_ns: u64,
 }
@@ -203,6 +280,8 @@ pub(crate) struct ForceSample {
 /// the real-time thread; the loop itself only holds the reader).
 pub(crate) struct InputSide {
     writer: Writer<ProbeInput>,
+    /// The reduced model stepped beside the full one reads the same commands.
+    fallback: Option<Writer<ProbeInput>>,
     current: ProbeInput,
 }
 
@@ -211,6 +290,10 @@ impl InputSide {
         f(&mut self.current);
         *self.writer.back_mut() = self.current;
         self.writer.publish();
+        if let Some(w) = &mut self.fallback {
+            *w.back_mut() = self.current;
+            w.publish();
+        }
     }
     pub(crate) fn current(&self) -> ProbeInput {
         self.current
@@ -235,6 +318,11 @@ pub(crate) struct Shared {
     pub(crate) bbox: ([f64; 3], [f64; 3]),
     /// Origin of all loop and server timestamps.
     pub(crate) epoch: Instant,
+    /// The companion error check's counters.
+    pub(crate) checks: Arc<CheckCounters>,
+    /// Test hook: while set, the loop thread waits before each step (a model step that takes
+    /// as long as the test wants).
+    paused: AtomicBool,
 }
 
 impl Shared {
@@ -258,6 +346,13 @@ struct Core {
     /// Largest probe speed [m/s] and the probe centre applied last (None: no probe).
     max_speed: f64,
     applied: Option<[f64; 3]>,
+    /// The companion error check's readings (None: no check attached).
+    checks: Option<Reader<CheckReading>>,
+    last_check: Option<CheckReading>,
+    /// Contact episode and whether the last step had a contact.
+    episode: u64,
+    in_contact: bool,
+    generation: u64,
 }
 
 enum Worker {
@@ -279,10 +374,12 @@ pub struct RealtimeLoop {
     params: LoopParams,
     shared: Arc<Shared>,
     input: Arc<Mutex<InputSide>>,
-    output: Mutex<Reader<Snapshot>>,
+    output: Arc<Mutex<Reader<Snapshot>>>,
     forces: Mutex<Option<Reader<ForceSample>>>,
     worker: Mutex<Worker>,
     udp: Mutex<Option<HapticServer>>,
+    checker: Mutex<Option<Checker>>,
+    fallback: Mutex<Option<super::fallback::Fallback>>,
 }
 
 impl RealtimeLoop {
@@ -314,6 +411,15 @@ impl RealtimeLoop {
             error_flag: false,
             error_available: false,
             probe: idle,
+            applied_probe: None,
+            xi: runtime.xi_len().map_or_else(Vec::new, |r| vec![0.0; r]),
+            indicator: runtime.coverage_indicator(),
+            check: CheckStatus::default(),
+            force_source: ForceSource::Model,
+            haptic_force: [0.0; 3],
+            contact_episode: 0,
+            generation: 0,
+            published_ns: 0,
         });
         let (fw, fr) = triple_buffer(ForceSample::default());
         let shared = Arc::new(Shared {
@@ -327,6 +433,8 @@ impl RealtimeLoop {
             speed_limited: AtomicU64::new(0),
             bbox: contact::bounding_box(runtime.reference_surface()),
             epoch: Instant::now(),
+            checks: Arc::new(CheckCounters::default()),
+            paused: AtomicBool::new(false),
         });
         let core = Core {
             runtime: runtime.clone(),
@@ -338,6 +446,11 @@ impl RealtimeLoop {
             seq: 0,
             max_speed: params.max_speed,
             applied: None,
+            checks: None,
+            last_check: None,
+            episode: 0,
+            in_contact: false,
+            generation: 0,
         };
         Ok(Self {
             runtime,
@@ -345,13 +458,146 @@ impl RealtimeLoop {
             shared,
             input: Arc::new(Mutex::new(InputSide {
                 writer: iw,
+                fallback: None,
                 current: idle,
             })),
-            output: Mutex::new(or),
+            output: Arc::new(Mutex::new(or)),
             forces: Mutex::new(Some(fr)),
             worker: Mutex::new(Worker::Idle(Box::new(core))),
             udp: Mutex::new(None),
+            checker: Mutex::new(None),
+            fallback: Mutex::new(None),
         })
+    }
+
+    /// Attaches the asynchronous error check: while the loop runs, a companion thread takes the
+    /// latest published state (its reduced coordinates and applied probe), runs `check` on it at
+    /// most `LoopParams::error_check_rate_hz` times per second, and publishes the reading, which
+    /// the loop copies into its snapshots and haptic replies (flag MODEL_UNCERTAIN while the
+    /// latest reading is over `threshold`, default `LoopParams::error_threshold`). The loop and
+    /// the haptic server never wait for it. Call before `start`.
+    ///
+    /// Errors ([`Error::Parameter`]): the loop steps the full model (nothing to check), the
+    /// loop is running, a check is already attached, the check's model is not the runtime's
+    /// (node count), or the threshold is not positive and finite.
+    pub fn attach_error_check(&self, check: Arc<ErrorCheck>, threshold: Option<f64>) -> Result<()> {
+        let LoopModel::Reduced(runtime) = &self.runtime else {
+            return Err(Error::Parameter(
+                "the error check judges a reduced model: this loop steps the full model".into(),
+            ));
+        };
+        let threshold = threshold.unwrap_or(self.params.error_threshold);
+        checker::validate(&check, runtime, threshold, self.params.error_check_rate_hz)?;
+        let mut slot = lock(&self.checker);
+        if slot.is_some() {
+            return Err(Error::Parameter(
+                "an error check is already attached to this loop".into(),
+            ));
+        }
+        let mut worker = lock(&self.worker);
+        let Worker::Idle(core) = &mut *worker else {
+            return Err(Error::Parameter(
+                "attach the error check before starting the loop (stop it first)".into(),
+            ));
+        };
+        let (w, r) = triple_buffer(CheckReading::default());
+        core.checks = Some(r);
+        core.last_check = None;
+        let setup = CheckerSetup {
+            check,
+            runtime: runtime.clone(),
+            threshold,
+            max_rate_hz: self.params.error_check_rate_hz,
+        };
+        *slot = Some(Checker::Ready(Box::new(setup), w));
+        Ok(())
+    }
+
+    /// True if an asynchronous error check is attached.
+    pub fn has_error_check(&self) -> bool {
+        lock(&self.checker).is_some()
+    }
+
+    /// Error checks finished and failed since the loop was made.
+    pub fn error_check_counts(&self) -> (u64, u64) {
+        (
+            self.shared.checks.checks.load(Ordering::Relaxed),
+            self.shared.checks.failures.load(Ordering::Relaxed),
+        )
+    }
+
+    /// Which error indicator the snapshots report.
+    pub fn error_indicator(&self) -> ErrorIndicator {
+        if self.has_error_check() {
+            ErrorIndicator::NewtonCheck
+        } else {
+            self.runtime.coverage_indicator()
+        }
+    }
+
+    /// Steps the reduced model `reduced` beside the full model of this loop, on its own thread
+    /// at `rate_hz` [Hz] (e.g. 1000) from the same probe commands, so that while a full step is
+    /// busy the haptic server sends the reduced model's force (flags FALLBACK | FROM_REDUCED)
+    /// instead of holding the last full one (HELD), and snapshots say so (`force_source`). Call
+    /// before `start` and before `start_udp`.
+    ///
+    /// Errors ([`Error::Parameter`]): the loop steps a reduced model, the loop or the haptic
+    /// server is running, a fallback is already attached, the reduced model's surface rows
+    /// differ from the full model's, or the rate is out of (0, 100000].
+    pub fn attach_fallback(&self, reduced: Arc<ReducedRuntime>, rate_hz: f64) -> Result<()> {
+        if !matches!(self.runtime, LoopModel::Full(_)) {
+            return Err(Error::Parameter(
+                "a reduced fallback is for a loop that steps the full model; this one steps a reduced model".into(),
+            ));
+        }
+        if reduced.surface_nodes() != self.runtime.surface_nodes() {
+            return Err(Error::Parameter(
+                "the reduced fallback must have the full model's surface rows (the same surface_nodes)".into(),
+            ));
+        }
+        if !(rate_hz.is_finite() && rate_hz > 0.0 && rate_hz <= MAX_RATE_HZ) {
+            return Err(Error::Parameter(format!(
+                "fallback rate_hz = {rate_hz} must lie in (0, {MAX_RATE_HZ}] steps per second (e.g. 1000)"
+            )));
+        }
+        let mut slot = lock(&self.fallback);
+        if slot.is_some() {
+            return Err(Error::Parameter(
+                "a reduced fallback is already attached to this loop".into(),
+            ));
+        }
+        if lock(&self.udp).is_some() {
+            return Err(Error::Parameter("attach the reduced fallback before start_udp".into()));
+        }
+        if !matches!(*lock(&self.worker), Worker::Idle(_)) {
+            return Err(Error::Parameter(
+                "attach the reduced fallback before starting the loop (stop it first)".into(),
+            ));
+        }
+        let mut input = lock(&self.input);
+        let (iw, ir) = triple_buffer(input.current());
+        let stiffness = reduced.default_contact_stiffness();
+        *slot = Some(super::fallback::Fallback::new(
+            reduced,
+            ir,
+            stiffness,
+            self.params.max_speed,
+            rate_hz,
+        ));
+        input.fallback = Some(iw);
+        Ok(())
+    }
+
+    /// True if a reduced fallback steps beside the full model.
+    pub fn has_fallback(&self) -> bool {
+        lock(&self.fallback).is_some()
+    }
+
+    /// Test hook: while `paused`, the loop thread waits before each step, as if the model's
+    /// step took that long (the fallback and the haptic server keep running).
+    #[doc(hidden)]
+    pub fn pause_steps_for_test(&self, paused: bool) {
+        self.shared.paused.store(paused, Ordering::Relaxed);
     }
 
     /// The model being stepped.
@@ -389,6 +635,13 @@ impl RealtimeLoop {
         match handle {
             Ok(handle) => {
                 *worker = Worker::Running(handle);
+                drop(worker);
+                if let Some(c) = lock(&self.checker).as_mut() {
+                    c.start(self.output.clone(), self.shared.checks.clone())?;
+                }
+                if let Some(f) = lock(&self.fallback).as_mut() {
+                    f.start(&self.shared)?;
+                }
                 Ok(())
             }
             Err(e) => {
@@ -401,6 +654,12 @@ impl RealtimeLoop {
 
     /// Stops the loop thread and waits for it (at most one step); no-op if stopped.
     pub fn stop(&self) {
+        if let Some(c) = lock(&self.checker).as_mut() {
+            c.stop();
+        }
+        if let Some(f) = lock(&self.fallback).as_mut() {
+            f.stop();
+        }
         let mut worker = lock(&self.worker);
         if let Worker::Running(handle) = std::mem::replace(&mut *worker, Worker::Gone) {
             self.shared.stop.store(true, Ordering::Relaxed);
@@ -428,6 +687,9 @@ impl RealtimeLoop {
             }
             Worker::Running(_) => self.shared.reset.store(true, Ordering::Relaxed),
             Worker::Gone => {}
+        }
+        if let Some(f) = lock(&self.fallback).as_ref() {
+            f.request_reset();
         }
     }
 
@@ -476,9 +738,23 @@ impl RealtimeLoop {
         f(lock(&self.output).read())
     }
 
-    /// A copy of the latest snapshot.
+    /// A copy of the latest snapshot, with `force_source` and `haptic_force` saying what a
+    /// haptic device gets now.
     pub fn snapshot(&self) -> Snapshot {
-        self.with_snapshot(Snapshot::clone)
+        let mut s = self.with_snapshot(Snapshot::clone);
+        let now = self.shared.now_ns();
+        let stale = self.is_running() && now.saturating_sub(s.published_ns) > HELD_AFTER.as_nanos() as u64;
+        let reduced = if stale {
+            lock(&self.fallback).as_mut().and_then(|f| f.fresh_force(now))
+        } else {
+            None
+        };
+        (s.force_source, s.haptic_force) = match (stale, reduced) {
+            (false, _) => (ForceSource::Model, s.probe_force),
+            (true, Some(f)) => (ForceSource::Reduced, f.force),
+            (true, None) => (ForceSource::Held, s.probe_force),
+        };
+        s
     }
 
     /// The loop's statistics.
@@ -503,8 +779,16 @@ impl RealtimeLoop {
                 "the haptic server cannot be restarted for this loop".into(),
             ));
         };
+        let fallback = lock(&self.fallback).as_mut().and_then(|f| f.take_server_reader());
         // On a thread-spawn failure the force reader is lost with the closure: no second try.
-        let server = HapticServer::start(socket, address, self.shared.clone(), self.input.clone(), forces)?;
+        let server = HapticServer::start(
+            socket,
+            address,
+            self.shared.clone(),
+            self.input.clone(),
+            forces,
+            fallback,
+        )?;
         *udp = Some(server);
         Ok(address)
     }
@@ -537,6 +821,9 @@ impl Core {
         self.runtime.reset(&mut self.state);
         self.seq = 0;
         self.applied = None;
+        self.generation += 1;
+        self.last_check = None;
+        self.in_contact = false;
         let snap = self.output.back_mut();
         snap.surface_positions.copy_from_slice(self.runtime.reference_surface());
         snap.time = 0.0;
@@ -544,6 +831,11 @@ impl Core {
         snap.probe_force = [0.0; 3];
         snap.contacts = 0;
         snap.iterations = 0;
+        snap.applied_probe = None;
+        snap.xi.iter_mut().for_each(|v| *v = 0.0);
+        snap.check = CheckStatus::default();
+        snap.generation = self.generation;
+        snap.contact_episode = self.episode;
         self.output.publish();
     }
 
@@ -552,28 +844,10 @@ impl Core {
         let input = *self.input.read();
         let dt = self.runtime.max_dt().map_or(dt, |m| dt.min(m));
         // commanded position, speed limit => applied position (a device jump becomes a ramp)
-        let mut pose_limited = false;
-        let position = match (input.active, self.applied) {
-            (false, _) => None,
-            (true, None) => Some(input.position),
-            (true, Some(last)) => {
-                let d = [
-                    input.position[0] - last[0],
-                    input.position[1] - last[1],
-                    input.position[2] - last[2],
-                ];
-                let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-                let reach = self.max_speed * dt;
-                if len > reach {
-                    pose_limited = true;
-                    shared.speed_limited.fetch_add(1, Ordering::Relaxed);
-                    let s = reach / len;
-                    Some([last[0] + s * d[0], last[1] + s * d[1], last[2] + s * d[2]])
-                } else {
-                    Some(input.position)
-                }
-            }
-        };
+        let (position, pose_limited) = limit_speed(&input, self.applied, self.max_speed, dt);
+        if pose_limited {
+            shared.speed_limited.fetch_add(1, Ordering::Relaxed);
+        }
         self.applied = position;
         let probe = position.map(|position| Probe {
             position,
@@ -596,18 +870,34 @@ impl Core {
             shared.stats.record_newton_limit();
         }
         self.seq += 1;
+        let time = LoopModel::time(&self.state);
+        let indicator = self.error_reading(&out, time);
+        let published_ns = shared.now_ns();
         let snap = self.output.back_mut();
         // Same runtime, right length: cannot fail.
         let _ = self.runtime.surface_positions(&self.state, &mut snap.surface_positions);
-        snap.time = LoopModel::time(&self.state);
+        snap.time = time;
         snap.seq = self.seq;
         snap.probe_force = out.probe_force;
         snap.contacts = out.contacts;
         snap.iterations = out.iterations;
-        snap.error_estimate = out.error_estimate;
-        snap.error_flag = out.error_flag;
-        snap.error_available = out.error_available;
+        snap.error_estimate = indicator.estimate;
+        snap.error_flag = indicator.flag;
+        snap.error_available = indicator.available;
+        snap.indicator = indicator.kind;
+        snap.check = indicator.status;
         snap.probe = input;
+        snap.applied_probe = probe;
+        if let Some(xi) = LoopModel::xi(&self.state) {
+            if snap.xi.len() == xi.len() {
+                snap.xi.copy_from_slice(xi);
+            }
+        }
+        snap.contact_episode = self.episode;
+        snap.generation = self.generation;
+        snap.published_ns = published_ns;
+        snap.force_source = ForceSource::Model;
+        snap.haptic_force = out.probe_force;
         self.output.publish();
         *self.forces.back_mut() = ForceSample {
             seq: self.seq,
@@ -619,16 +909,105 @@ impl Core {
             converged: out.converged,
             fallback: out.fallback,
             limited: out.force_limited,
-            error_flag: out.error_flag,
+            error_flag: indicator.flag,
             pose_limited,
-            published_ns: shared.now_ns(),
+            unchecked: indicator.status.pending,
+            published_ns,
         };
         self.forces.publish();
+    }
+
+    /// The step's error indicator: the latest asynchronous check if one is attached (the
+    /// reading copied wait-free from the companion's buffer), else the model's own.
+    fn error_reading(&mut self, out: &StepOutput, time: f64) -> IndicatorReading {
+        let touching = out.contacts > 0;
+        if touching && !self.in_contact {
+            self.episode += 1;
+        }
+        self.in_contact = touching;
+        let Some(reader) = &mut self.checks else {
+            return IndicatorReading {
+                kind: self.runtime.coverage_indicator(),
+                estimate: out.error_estimate,
+                flag: out.error_flag,
+                available: out.error_available,
+                status: CheckStatus::default(),
+            };
+        };
+        if reader.has_fresh() {
+            let c = *reader.read();
+            if c.generation == self.generation {
+                self.last_check = Some(c);
+            }
+        }
+        let last = self.last_check;
+        let checked = last.is_some_and(|c| c.contact && c.episode == self.episode);
+        let over = last.is_some_and(|c| c.over);
+        IndicatorReading {
+            kind: ErrorIndicator::NewtonCheck,
+            estimate: last.map_or(0.0, |c| c.relative),
+            // the step's own failures (Newton at its limit, fallback force) are flagged too
+            flag: over || (out.error_flag && (!out.converged || out.fallback)),
+            available: last.is_some(),
+            status: CheckStatus {
+                reading: last,
+                pending: touching && !checked,
+                age_s: last.map_or(0.0, |c| (time - c.state_time).max(0.0)),
+            },
+        }
+    }
+}
+
+/// The error indicator of one step, as the snapshot and the force sample carry it.
+struct IndicatorReading {
+    kind: ErrorIndicator,
+    estimate: f64,
+    flag: bool,
+    available: bool,
+    status: CheckStatus,
+}
+
+impl Core {
+    /// Waits while the test hook pauses the loop (returns at once otherwise).
+    fn wait_while_paused(shared: &Shared) {
+        while shared.paused.load(Ordering::Relaxed) && !shared.stop.load(Ordering::Relaxed) {
+            std::thread::sleep(Duration::from_micros(500));
+        }
+    }
+}
+
+/// The applied probe centre of a step of length `dt` [s]: the commanded one, or the point
+/// `max_speed` x dt from the last applied one towards it (true: speed limited); None without a
+/// probe.
+pub(crate) fn limit_speed(
+    input: &ProbeInput,
+    applied: Option<[f64; 3]>,
+    max_speed: f64,
+    dt: f64,
+) -> (Option<[f64; 3]>, bool) {
+    match (input.active, applied) {
+        (false, _) => (None, false),
+        (true, None) => (Some(input.position), false),
+        (true, Some(last)) => {
+            let d = [
+                input.position[0] - last[0],
+                input.position[1] - last[1],
+                input.position[2] - last[2],
+            ];
+            let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+            let reach = max_speed * dt;
+            if len > reach {
+                let s = reach / len;
+                (Some([last[0] + s * d[0], last[1] + s * d[1], last[2] + s * d[2]]), true)
+            } else {
+                (Some(input.position), false)
+            }
+        }
     }
 }
 
 /// Sleeps until `target - spin`, then spins until `target`.
-fn wait_until(target: Instant, spin: Duration) {
+pub(crate) fn wait_until(target: Instant, spin: Duration) {
     let now = Instant::now();
     if target > now + spin {
         std::thread::sleep(target - now - spin);
@@ -699,6 +1078,7 @@ fn run_free(mut core: Box<Core>, shared: &Shared) -> Box<Core> {
             last = Instant::now();
             meter = RateMeter::new(last);
         }
+        Core::wait_while_paused(shared);
         let begin = Instant::now();
         // At least 1 us: the very first step follows the start almost at once.
         let dt = (begin - last).as_secs_f64().max(1e-6);
@@ -741,6 +1121,7 @@ fn run_fixed(mut core: Box<Core>, shared: &Shared, params: &LoopParams) -> Box<C
         }
         let slot_start = t0 + period.mul_f64(slot as f64);
         wait_until(slot_start, spin);
+        Core::wait_while_paused(shared);
         let begin = Instant::now();
         let slots = last_slot.map_or(1, |l| slot - l);
         core.step(shared, slots as f64 * period_s);

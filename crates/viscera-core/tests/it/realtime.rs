@@ -8,7 +8,7 @@ use nalgebra::{DMatrix, DVector};
 use viscera_core::material::CompressibleNeoHookean;
 use viscera_core::mesh::TetMesh;
 use viscera_core::realtime::haptics::{self, PoseMessage, POSE_ACTIVE};
-use viscera_core::realtime::{LoopParams, RealtimeLoop};
+use viscera_core::realtime::{ForceSource, LoopParams, RealtimeLoop};
 use viscera_core::rom::{Probe, ReducedModelData, ReducedRuntime};
 use viscera_core::Model;
 
@@ -20,6 +20,12 @@ const L: f64 = 0.04;
 /// its linear static responses to unit forces at nine top nodes around the centre (three directions each), with
 /// creep terms (0.5, 0.5 s), (0.2, 5 s) on every surface node.
 fn box_runtime() -> ReducedRuntime {
+    box_model_and_runtime(true).1
+}
+
+/// The box's full model and its reduced runtime (creep terms on every surface node if `creep`,
+/// else a purely elastic reduced model).
+fn box_model_and_runtime(creep: bool) -> (Arc<Model>, ReducedRuntime) {
     let mesh = TetMesh::box_grid([4, 4, 4], [L, L, L]).unwrap();
     let fixed = nodes_at(&mesh, 2, 0.0);
     let top = nodes_at(&mesh, 2, L);
@@ -84,18 +90,20 @@ fn box_runtime() -> ReducedRuntime {
         }
     }
     let s = surface.len();
-    ReducedRuntime::new(ReducedModelData {
+    let a = if creep { [0.5, 0.2] } else { [0.0, 0.0] };
+    let runtime = ReducedRuntime::new(ReducedModelData {
         basis,
         n_modes: r,
         stiffness: (0..r * r).map(|i| kr[(i / r, i % r)]).collect(),
         points,
         surface_nodes: surface,
         surface_triangles: faces,
-        creep_terms: (0..s).flat_map(|_| [0.5, 0.5, 0.2, 5.0]).collect(),
+        creep_terms: (0..s).flat_map(|_| [a[0], 0.5, a[1], 5.0]).collect(),
         n_creep_terms: 2,
         fixed,
     })
-    .unwrap()
+    .unwrap();
+    (Arc::new(model), runtime)
 }
 
 /// A 6 mm probe above the centre of the top face, its lowest point `depth` below the surface.
@@ -258,4 +266,251 @@ fn haptic_server_answers_every_pose_and_counts_garbage() {
         "{c:?}"
     );
     assert_eq!(c.received, 204);
+}
+
+/// Sends one active (or lifted) pose and returns the decoded force reply.
+fn exchange(
+    client: &UdpSocket,
+    addr: std::net::SocketAddr,
+    seq: u32,
+    position: [f64; 3],
+    active: bool,
+) -> haptics::ForceMessage {
+    let pose = PoseMessage {
+        flags: if active { POSE_ACTIVE } else { 0 },
+        seq,
+        client_time_ns: 0,
+        position,
+        orientation: [1.0, 0.0, 0.0, 0.0],
+        radius: 0.0,
+    };
+    client.send_to(&haptics::encode_pose(&pose), addr).unwrap();
+    let mut buf = [0u8; 256];
+    let (len, _) = client.recv_from(&mut buf).expect("a force for every pose");
+    haptics::decode_force(&buf[..len]).unwrap()
+}
+
+/// Sends poses every 2 ms until `done` holds for a reply (a hang guard of 120 s, not a speed
+/// requirement) and returns that reply.
+fn until(
+    client: &UdpSocket,
+    addr: std::net::SocketAddr,
+    seq: &mut u32,
+    position: [f64; 3],
+    active: bool,
+    done: impl Fn(&haptics::ForceMessage) -> bool,
+) -> haptics::ForceMessage {
+    let t0 = Instant::now();
+    loop {
+        *seq += 1;
+        let f = exchange(client, addr, *seq, position, active);
+        if done(&f) {
+            return f;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(120),
+            "condition never met; last reply {f:?}"
+        );
+        std::thread::sleep(Duration::from_millis(2));
+    }
+}
+
+/// The error check beside the loop, end to end over UDP: a deep press near the box's edge (far
+/// outside the training forces) sets MODEL_UNCERTAIN once the companion has checked it, with the
+/// estimate an offline check of the same state gives; lifting the probe clears it; the
+/// companion never makes the loop miss a slot.
+#[test]
+fn error_check_beside_the_loop_flags_a_deep_press_and_clears_on_lift() {
+    use viscera_core::rom::{CheckLoads, ErrorCheck};
+    let (model, rt) = box_model_and_runtime(false);
+    let rt = Arc::new(rt);
+    let check = Arc::new(ErrorCheck::new(model.clone(), rt.surface_nodes().to_vec()).unwrap());
+    let mut deep = probe_at(&rt, 10e-3);
+    deep.position[0] = L / 8.0;
+    // Offline: the check of the reduced model's equilibrium under the press, ramped from touching
+    // as the loop's speed limit does, then held (elastic model: the hold changes nothing).
+    let mut st = rt.new_state();
+    for i in 1..=200 {
+        let mut q = deep;
+        q.position[2] += 0.02 * (1.0 - (i.min(100) as f64) / 100.0);
+        rt.step(&mut st, Some(&q), 1e-3).unwrap();
+    }
+    let mut u = vec![0.0; model.n_dofs()];
+    rt.displacement(&st, &mut u).unwrap();
+    let loads = CheckLoads {
+        probe: Some(deep),
+        ..Default::default()
+    };
+    let offline = check.estimate(&u, &loads).unwrap().relative;
+    assert!(
+        offline > 0.05,
+        "the untrained press is judged inaccurate offline: {offline}"
+    );
+    let threshold = 0.5 * offline;
+    let lp = RealtimeLoop::new(
+        rt.clone(),
+        LoopParams {
+            rate_hz: 100.0,
+            log_overruns: false,
+            error_check_rate_hz: 50.0,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    lp.attach_error_check(check.clone(), Some(threshold)).unwrap();
+    assert!(
+        lp.attach_error_check(check.clone(), None).is_err(),
+        "one check per loop"
+    );
+    let addr = lp.start_udp("127.0.0.1:0").unwrap();
+    lp.start().unwrap();
+    let client = UdpSocket::bind("127.0.0.1:0").unwrap();
+    client.set_read_timeout(Some(Duration::from_millis(2000))).unwrap();
+    let mut seq = 0;
+    // At rest: checked states without contact, nothing flagged.
+    let f = until(&client, addr, &mut seq, [L / 2.0, L / 2.0, 2.0 * L], false, |_| {
+        lp.error_check_counts().0 > 0
+    });
+    assert_eq!(
+        f.flags & (haptics::FORCE_MODEL_UNCERTAIN | haptics::FORCE_UNCHECKED),
+        0,
+        "{f:?}"
+    );
+    let skipped0 = lp.stats().skipped_slots;
+    // Deep press from just above the surface (the speed limit ramps it): uncertain once a state
+    // of this contact is checked.
+    let mut above = deep.position;
+    above[2] = L + deep.radius + 1e-3;
+    until(&client, addr, &mut seq, above, true, |f| {
+        f.flags & haptics::FORCE_PROBE_ACTIVE != 0
+    });
+    until(&client, addr, &mut seq, deep.position, true, |f| {
+        f.flags & haptics::FORCE_CONTACT != 0
+            && f.flags & haptics::FORCE_MODEL_UNCERTAIN != 0
+            && f.flags & haptics::FORCE_UNCHECKED == 0
+    });
+    // Held: the reading of the settled state is the offline estimate of the same equilibrium.
+    let (checks0, _) = lp.error_check_counts();
+    until(&client, addr, &mut seq, deep.position, true, |_| {
+        lp.error_check_counts().0 >= checks0 + 5
+    });
+    let s = lp.snapshot();
+    let reading = s.check.reading.unwrap();
+    assert!(s.error_flag && reading.contact && !s.check.pending, "{:?}", s.check);
+    // the companion's estimate is the offline check of the (settled, elastic) state it refers to
+    rt.displacement_of(&s.xi, &mut u).unwrap();
+    let loads = CheckLoads {
+        probe: s.applied_probe,
+        ..Default::default()
+    };
+    let same = check.estimate(&u, &loads).unwrap().relative;
+    assert!(
+        reading.relative > threshold && (reading.relative - same).abs() < 0.05 * same,
+        "loop reading {} against the offline check of the snapshot's state {same}",
+        reading.relative
+    );
+    assert!(s.check.age_s >= 0.0 && reading.state_seq <= s.seq && reading.threshold == threshold);
+    assert_eq!(s.indicator, viscera_core::realtime::ErrorIndicator::NewtonCheck);
+    assert!(s.xi.iter().any(|&v| v != 0.0) && s.applied_probe.is_some());
+    // Lift: cleared by a reading of a state without contact.
+    let f = until(&client, addr, &mut seq, deep.position, false, |f| {
+        f.flags & haptics::FORCE_MODEL_UNCERTAIN == 0
+    });
+    assert_eq!(f.flags & haptics::FORCE_CONTACT, 0, "{f:?}");
+    assert!(!lp.snapshot().check.reading.unwrap().contact);
+    let stats = lp.stats();
+    let (checks, failures) = lp.error_check_counts();
+    lp.stop();
+    eprintln!("offline {offline}; {stats:?}; {checks} checks, {failures} failed");
+    // The loop never waited for the check: no slot was missed while the checks ran (a 10 ms
+    // period against reduced steps of tens of microseconds), and it stepped several times per check.
+    assert_eq!(stats.skipped_slots, skipped0, "{stats:?}");
+    assert!(stats.steps > checks, "{stats:?}: {checks} checks");
+}
+
+/// The full model in the loop with the reduced model beside it: while a full step is busy (the
+/// test hook pauses the full loop) every reply carries the reduced model's force, flagged
+/// FALLBACK | FROM_REDUCED; without the reduced model the last full force is HELD. Counts only.
+#[test]
+fn full_model_busy_sends_the_reduced_force_or_holds() {
+    use viscera_core::rom::{FullRuntime, FullRuntimeParams};
+    let (model, rt) = box_model_and_runtime(true);
+    let rt = Arc::new(rt);
+    let full = Arc::new(FullRuntime::new(model, rt.surface_nodes().to_vec(), FullRuntimeParams::default()).unwrap());
+    let position = probe_at(&rt, 2e-3).position;
+    for with_reduced in [true, false] {
+        let lp = RealtimeLoop::new(
+            full.clone(),
+            LoopParams {
+                rate_hz: 0.0,
+                log_overruns: false,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        if with_reduced {
+            lp.attach_fallback(rt.clone(), 1000.0).unwrap();
+        }
+        let addr = lp.start_udp("127.0.0.1:0").unwrap();
+        assert!(lp.attach_fallback(rt.clone(), 1000.0).is_err(), "after start_udp");
+        lp.start().unwrap();
+        let client = UdpSocket::bind("127.0.0.1:0").unwrap();
+        client.set_read_timeout(Some(Duration::from_millis(5000))).unwrap();
+        let mut seq = 0;
+        // pressed, a full step finished with the contact
+        until(&client, addr, &mut seq, position, true, |_| lp.snapshot().contacts > 0);
+        lp.pause_steps_for_test(true);
+        // the step under way finishes; then the full force ages beyond HELD_AFTER
+        loop {
+            let before = lp.snapshot().seq;
+            std::thread::sleep(Duration::from_millis(20));
+            if lp.snapshot().seq == before {
+                break;
+            }
+        }
+        let (mut reduced, mut held, mut other) = (0, 0, 0);
+        let mut forces = Vec::new();
+        for _ in 0..50 {
+            seq += 1;
+            let f = exchange(&client, addr, seq, position, true);
+            let from_reduced = f.flags & haptics::FORCE_FROM_REDUCED != 0;
+            if from_reduced && f.flags & haptics::FORCE_FALLBACK != 0 {
+                reduced += 1;
+                forces.push(f.force);
+            } else if f.flags & haptics::FORCE_HELD != 0 && !from_reduced {
+                held += 1;
+            } else {
+                other += 1;
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        let snap = lp.snapshot();
+        lp.pause_steps_for_test(false);
+        // resumed: a fresh full force again
+        until(&client, addr, &mut seq, position, true, |f| {
+            f.flags & (haptics::FORCE_HELD | haptics::FORCE_FROM_REDUCED) == 0
+        });
+        lp.stop();
+        eprintln!("with_reduced {with_reduced}: reduced {reduced}, held {held}, other {other}");
+        assert_eq!(
+            other, 0,
+            "a busy full step is either covered by the reduced force or held"
+        );
+        if with_reduced {
+            // the reduced thread may itself be late on a loaded machine: then the force is held
+            assert!(reduced > 0, "reduced {reduced}, held {held}");
+            assert!(
+                forces.iter().all(|f| f[2] > 0.0),
+                "the reduced force pushes the probe out: {forces:?}"
+            );
+            assert!(
+                matches!(snap.force_source, ForceSource::Reduced | ForceSource::Held),
+                "{:?}",
+                snap.force_source
+            );
+        } else {
+            assert_eq!((reduced, held), (0, 50));
+            assert_eq!(snap.force_source, ForceSource::Held);
+        }
+    }
 }

@@ -393,6 +393,19 @@ impl ReducedRuntime {
     /// Displacements of all nodes u = B xi (3n) [m] (an O(n r) reconstruction, not for the loop).
     pub fn displacement(&self, state: &RomState, out: &mut [f64]) -> Result<()> {
         self.check_state(state)?;
+        self.displacement_of(&state.xi, out)
+    }
+
+    /// Displacements u = B xi (3n) [m] of reduced coordinates `xi` (r), e.g. from a loop
+    /// snapshot (the error check off the loop thread reconstructs its field this way).
+    pub fn displacement_of(&self, xi: &[f64], out: &mut [f64]) -> Result<()> {
+        if xi.len() != self.r {
+            return Err(Error::Parameter(format!(
+                "xi has length {}, expected r = {} reduced coordinates",
+                xi.len(),
+                self.r
+            )));
+        }
         if out.len() != 3 * self.n_nodes {
             return Err(Error::Parameter(format!(
                 "output buffer has length {}, expected 3n = {}",
@@ -401,7 +414,7 @@ impl ReducedRuntime {
             )));
         }
         for (o, row) in out.iter_mut().zip(self.basis.chunks_exact(self.r)) {
-            *o = dot(row, &state.xi);
+            *o = dot(row, xi);
         }
         Ok(())
     }
