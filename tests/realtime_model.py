@@ -20,6 +20,13 @@ LX, LZ = 0.06, 0.03
 
 
 def build_runtime(r: int = 8) -> ReducedRuntime:
+    """The reduced block with creep (see the module docstring)."""
+    return build_model_and_runtime(r)[1]
+
+
+def build_model_and_runtime(r: int = 8, creep: bool = True) -> tuple[vc.Model, ReducedRuntime]:
+    """The block's full model and its reduced runtime; ``creep=False`` gives every surface node
+    zero creep amplitudes (a purely elastic reduced model, as the error check's elastic law)."""
     mesh = vc.Mesh.box_grid([6, 6, 3], [LX, LX, LZ])
     x = mesh.points
     n = len(x)
@@ -43,8 +50,9 @@ def build_runtime(r: int = 8) -> ReducedRuntime:
     basis, k_r = red.basis, red.k_r
     faces = mesh.boundary_faces()
     surface = np.unique(faces)
-    creep = np.tile(np.array([[0.6, 0.6], [0.4, 7.0]]), (len(surface), 1, 1))
-    return ReducedRuntime(basis, k_r, x, surface, faces, creep, fixed)
+    terms = [[0.6, 0.6], [0.4, 7.0]] if creep else [[0.0, 0.6], [0.0, 7.0]]
+    creep_terms = np.tile(np.array(terms), (len(surface), 1, 1))
+    return model, ReducedRuntime(basis, k_r, x, surface, faces, creep_terms, fixed)
 
 
 def probe_above_centre(depth: float, radius: float = 0.006) -> list[float]:
