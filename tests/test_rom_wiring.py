@@ -165,6 +165,28 @@ def test_viewer_shows_no_trained_region_for_the_whole_surface_model(built):
         catalog.close()
 
 
+def test_viewer_runs_the_error_check_beside_the_hyper_model(built):
+    """The hyper-reduced file holds its full model, so the viewer's reduced loop runs the
+    Newton-step error check beside it (and says so); without it the coverage indicator."""
+    from viscera.viewer import reduced_model_catalog
+
+    d, _, _, _ = built
+    catalog = reduced_model_catalog({"liver": d / "m.vrom"})
+    try:
+        scenario = catalog.open("reduced", "liver")
+        assert scenario.loop.error_indicator == "newton_check" and "Newton step" in scenario.label
+        assert scenario.loop.snapshot()["error_check"]["pending"] is False
+    finally:
+        catalog.close()
+    catalog = reduced_model_catalog({"liver": d / "m.vrom"}, error_check=False)
+    try:
+        scenario = catalog.open("reduced", "liver")
+        assert scenario.loop.error_indicator == "coverage" and "coverage" in scenario.label
+        assert scenario.loop.snapshot()["error_check"] is None
+    finally:
+        catalog.close()
+
+
 def test_a_version_2_hyper_file_without_coverage_still_loads(built, tmp_path):
     d, _, _, _ = built
     model = ReducedModel.load(d / "m.vrom")

@@ -624,6 +624,36 @@ def test_error_indicator_is_read_from_the_step_output_and_never_invented():
             read_error({"error_estimate": bad}, 4)
 
 
+def test_the_error_check_reading_is_shown_with_its_threshold_age_and_indicator():
+    from viscera.viewer.indicator import badge_html, read_error
+
+    check = {"pending": False, "estimate": 0.12, "threshold": 0.05, "over": True, "failed": False,
+             "contact": True, "state_seq": 10, "state_time": 0.01, "age_s": 0.25}
+    r = read_error({"error_estimate": 0.12, "error_flag": True, "error_check": check,
+                    "error_indicator": "newton_check"}, 4)
+    assert r.indicator == "newton_check" and r.threshold == 0.05 and r.age_s == 0.25 and r.flag
+    html = badge_html(r)
+    assert "12.0 %" in html and "threshold 5.0 %" in html and "0.25 s old" in html and "flagged" in html
+    assert "Newton check" in html
+    pending = read_error({"error_flag": False, "error_check": {**check, "estimate": None, "pending": True}}, 4)
+    assert pending.estimate is None and "checking this contact" in badge_html(pending)
+    failed = read_error({"error_flag": True, "error_check": {**check, "estimate": None, "failed": True}}, 4)
+    assert "failed" in badge_html(failed) and "flagged" in badge_html(failed)
+    coverage = read_error({"error_estimate": 0.02, "error_flag": False, "error_indicator": "coverage"}, 4)
+    assert "coverage of the training design" in badge_html(coverage)
+    with pytest.raises(ValueError, match="error_check"):
+        read_error({"error_check": {**check, "estimate": float("nan")}}, 4)
+
+
+def test_flagged_faces_are_the_contact_region_or_the_whole_organ():
+    from viscera.viewer.app import flagged_faces
+
+    x = np.array([[0.0, 0, 0], [0.01, 0, 0], [0, 0.01, 0], [0.1, 0, 0], [0.11, 0, 0], [0.1, 0.01, 0]])
+    tri = np.array([[0, 1, 2], [3, 4, 5]])
+    assert flagged_faces(x, tri, None, 0.006).tolist() == [True, True]
+    assert flagged_faces(x, tri, [0.0, 0.0, 0.006], 0.006).tolist() == [True, False]
+
+
 class ErrorReportingLoop:
     """A real loop whose snapshots also carry an error estimate, as a runtime with an error
     indicator reports it (``error_estimate``, ``error_flag``)."""
@@ -662,6 +692,8 @@ def test_app_shows_the_error_badge_and_colours_by_the_error_when_the_model_repor
         assert wait_for(lambda: a.readout() is not None and a.readout().error_estimate is not None)
         assert a.readout().error_estimate == pytest.approx(0.12) and a.readout().error_flag is True
         assert "12.0 %" in a._gui["badge"].content and "flagged" in a._gui["badge"].content
+        # flagged without a probe: the whole organ in the flag colour
+        assert wait_for(lambda: a.scene._bands[-1].visible and not any(h.visible for h in a.scene._bands[:-1]))
         a._gui["colour_by"].value = "error estimate"
         assert wait_for(lambda: "estimated relative error" in a._gui["colorbar"].content)
         a._gui["colour_by"].value = "|u|"

@@ -7,7 +7,10 @@ with progress and time left in every phase; --scheduler uses a running Dask clus
 (trained in a patch around the top of the liver, built likewise). Then the real-time loop runs at
 --rate-hz and the viewer is served at http://HOST:PORT (127.0.0.1 unless --host says otherwise).
 Press on the organ and drag to push it; the loop's achieved rate is printed every few seconds and
-shown in the viewer. Ctrl-C stops.
+shown in the viewer. Beside the hyper-reduced model's loop a Newton-step error check of the
+current state runs a few times per second on its own thread (--no-error-check: the model's
+coverage indicator instead); the page shows its estimate, threshold and age, and colours the
+contact region when it is over the threshold. Ctrl-C stops.
 """
 
 from __future__ import annotations
@@ -102,7 +105,8 @@ def run(args: argparse.Namespace) -> int:
         models = {"liver": path}
         missing = {name: "the real-time model is trained for the liver preset (--paper-model offers cached others)"
                    for name in PRESETS if name != "liver"}
-    catalog = reduced_model_catalog(models, rate_hz=args.rate_hz, missing=missing)
+    catalog = reduced_model_catalog(models, rate_hz=args.rate_hz, missing=missing,
+                                    error_check=not args.no_error_check)
     app = ViewerApp(catalog, host=args.host, port=args.port, preset=next(iter(models)))
     return run_viewer(app, open_browser=not args.no_browser, report_every_s=args.report_every_s)
 

@@ -27,6 +27,10 @@ def add_server_options(p: argparse.ArgumentParser) -> None:
                    "one is used if it is taken)")
     p.add_argument("--rate-hz", type=float, default=1000.0, help="physics loop rate [Hz] (default 1000)")
     p.add_argument("--no-browser", action="store_true", help="do not open a browser, only print the URL")
+    p.add_argument("--no-error-check", action="store_true",
+                   help="[flag] show the model's coverage indicator instead of running the Newton-step error check "
+                        "beside the loop of a hyper-reduced model (default: the check runs at most 10 times per "
+                        "second [Hz] on a thread of its own)")
     p.add_argument("--report-every-s", type=float, default=5.0,
                    help="print the loop's achieved rate every this many seconds [s] (default 5)")
 
@@ -138,6 +142,7 @@ def run(args: argparse.Namespace) -> int:
     model = ReducedModel.load(path)
     preset = material_name(model.material, fallback=path.stem)
     catalog = reduced_model_catalog({preset: path}, rate_hz=args.rate_hz, udp_bind=udp,
+                                    error_check=not args.no_error_check,
                                     missing=_other_presets(preset))
     app = ViewerApp(catalog, host=args.host, port=args.port)
     return run_viewer(app, open_browser=not args.no_browser, report_every_s=args.report_every_s)

@@ -356,7 +356,7 @@ class ViewerApp:
             dt = min(now - self._last_frame, 0.1) if self._last_frame else 1.0 / self.gui_hz
             self._last_frame = now
             p.frame(force, dt)
-            self._colour(x, u_mm, error, dt)
+            self._colour(x, u_mm, error, dt, snap)
             placement = p.placement
             self.scene.show_probe(p.commanded if placement is not None else None,
                                   None if placement is None else placement.normal, p.radius)
@@ -379,11 +379,14 @@ class ViewerApp:
             self.frames += 1
 
     def _colour(self, x: NDArray[np.float64], u_mm: NDArray[np.float64], error: ErrorReading | None,
-                dt: float) -> None:
-        """Colours the surface by |u| (range following the field) or by the error estimate."""
+                dt: float, snap: dict[str, Any] | None = None) -> None:
+        """Colours the surface by |u| (range following the field) or by the error estimate; when
+        the step is flagged, the contact region (faces within 2.5 probe radii of the probe
+        centre) or, without a probe, the whole organ is drawn in the flag colour."""
         assert self._scenario is not None and self.scene is not None
         tri = self._scenario.geometry.triangles
-        by_error = self._gui["colour_by"].value != COLOUR_BY[0] and error is not None
+        by_error = (self._gui["colour_by"].value != COLOUR_BY[0] and error is not None
+                    and error.estimate is not None)
         if by_error:
             assert error is not None
             scale = self.error_colors
@@ -398,7 +401,22 @@ class ViewerApp:
         if key != self._colorbar_key:
             self._gui["colorbar"].content = scale.colorbar_html()
             self._colorbar_key = key
-        self.scene.draw(x, tri, scale.bands(face_values), scale.band_colors)
+        bands = np.asarray(scale.bands(face_values), dtype=np.int64)
+        if error is not None and error.flag:
+            bands = bands.copy()
+            bands[flagged_faces(x, tri, (snap or {}).get("probe"), float((snap or {}).get("probe_radius") or 0.0))] \
+                = self.scene.n_bands
+        self.scene.draw(x, tri, bands, scale.band_colors)
+
+
+def flagged_faces(x: NDArray[np.float64], triangles: NDArray[np.int64], probe: Any, radius: float
+                  ) -> NDArray[np.bool_]:
+    """The faces drawn as flagged: those whose centroid lies within 2.5 ``radius`` [m] of the
+    ``probe`` centre (the contact region), or every face without a probe."""
+    if probe is None or radius <= 0.0:
+        return np.ones(len(triangles), dtype=bool)
+    centroids = x[triangles].mean(axis=1)
+    return np.linalg.norm(centroids - np.asarray(probe, dtype=np.float64), axis=1) <= 2.5 * radius
 
 
 def run_viewer(app: ViewerApp, *, open_browser: bool = True, report_every_s: float = 5.0,

@@ -70,8 +70,14 @@ def view_from(geometry: SurfaceGeometry, target: NDArray[np.float64]) -> NDArray
     return target + d * VIEW_DISTANCE * geometry.size
 
 
+#: colour of the faces the error indicator flags (the contact region, or the organ)
+FLAG_RGB = (230, 30, 140)
+
+
 class OrganScene:
-    """The scene objects of one scenario, drawn on ``server``'s scene."""
+    """The scene objects of one scenario, drawn on ``server``'s scene: one mesh per colour band,
+    and after them one more, band ``n_bands``, for the faces the error indicator flags (drawn in
+    :data:`FLAG_RGB`)."""
 
     def __init__(self, server: viser.ViserServer, n_bands: int):
         self.server = server
@@ -92,11 +98,13 @@ class OrganScene:
             h.remove()
         self._bands = []
         x_mm = geometry.reference * MM
-        for b in range(self.n_bands):
+        for b in range(self.n_bands + 1):
+            name, rgb = ((f"/organ/band_{b:02d}", scale.band_colors[b]) if b < self.n_bands
+                         else ("/organ/flagged", FLAG_RGB))
             h = scene.add_mesh_simple(
-                f"/organ/band_{b:02d}", vertices=x_mm[:3], faces=np.array([[0, 1, 2]]),
+                name, vertices=x_mm[:3], faces=np.array([[0, 1, 2]]),
                 # flat: each band is its own mesh, so smooth normals would break at band edges
-                color=tuple(int(c) for c in scale.band_colors[b]), side="double", visible=False,
+                color=tuple(int(c) for c in rgb), side="double", visible=False,
                 flat_shading=True, cast_shadow=False, receive_shadow=False,
             )
             h.on_drag("left")(on_drag)
@@ -136,7 +144,8 @@ class OrganScene:
     def draw(self, x: NDArray[np.float64], triangles: NDArray[np.int64], face_bands: NDArray[np.int64],
              colors: NDArray[np.uint8]) -> None:
         """Sends the surface at positions ``x`` [m], triangle ``t`` in band ``face_bands[t]`` of
-        the colours ``colors``: one mesh per band, each with only the vertices its triangles use."""
+        the colours ``colors`` (band ``n_bands``: flagged, in :data:`FLAG_RGB`): one mesh per
+        band, each with only the vertices its triangles use."""
         moved = self._last_drawn is None or float(np.max(np.abs(x - self._last_drawn))) > 1e-7
         recoloured = self._last_colors is None or not np.array_equal(colors, self._last_colors)
         if (not moved and not recoloured and self._last_bands is not None
@@ -145,7 +154,7 @@ class OrganScene:
         x_mm = (x * MM).astype(np.float32)
         with self.server.atomic():
             for b, h in enumerate(self._bands):
-                if recoloured:
+                if recoloured and b < len(colors):
                     h.color = tuple(int(c) for c in colors[b])
                 faces = triangles[face_bands == b]
                 if len(faces) == 0:

@@ -195,6 +195,31 @@ def full_runtime(model: Any, surface_nodes: NDArray[np.int64]) -> Any:
     return core.FullRuntime(full_problem(model).model(viscoelastic=True), surface_nodes)
 
 
+def error_check_for(model: Any, runtime: Any) -> tuple[Any, float | None, str]:
+    """The asynchronous error check for a reduced model's loop: ``(check, threshold, why)``.
+
+    A hyper-reduced model's file holds its full model (mesh, material, element, supports), so
+    ``viscera._core.ErrorCheck`` is built from it on the runtime's surface (one factorisation of
+    the initial tangent, about one full solve); ``threshold`` is the calibrated one the file
+    records (``hyper["error_check"]["threshold"]``) or ``None`` (the loop's default, 0.05).
+    Otherwise ``check`` is ``None`` and ``why`` says why (the viewer falls back to the runtime's
+    coverage indicator, or to none)."""
+    import viscera._core as core
+
+    if getattr(model, "operator", None) != "hyper":
+        return None, None, "the paper-way linear model carries no error check"
+    if not hasattr(core, "ErrorCheck"):
+        return None, None, "this build of viscera._core has no ErrorCheck"
+    from viscera.exceptions import VisceraError
+
+    try:
+        check = core.ErrorCheck(model.full_model(), runtime.surface_nodes)
+    except (VisceraError, ValueError) as e:  # e.g. supports that leave a rigid motion (singular K_0)
+        return None, None, f"no error check can be built for this model ({e})"
+    recorded = ((model.hyper or {}).get("error_check") or {}).get("threshold")
+    return check, None if recorded is None else float(recorded), ""
+
+
 def make_loop(runtime: Any, **options: Any) -> PhysicsLoop:
     """``viscera.realtime.RealtimeLoop`` over either runtime (``ReducedRuntime`` at a fixed rate,
     ``FullRuntime`` free-running unless ``rate_hz`` is given); ``rate_hz=None`` takes the loop's
@@ -214,6 +239,7 @@ def reduced_model_catalog(
     probe_radius: float = 0.006,
     udp_bind: str | None = None,
     missing: Mapping[str, str] | None = None,
+    error_check: bool = True,
 ) -> Catalog:
     """A :class:`Catalog` of saved reduced models: ``models`` maps a material preset's name to its
     reduced-model file; ``missing`` maps presets without a model to the reason (shown as a hint).
@@ -223,7 +249,13 @@ def reduced_model_catalog(
     UDP. The "full" kind, offered when ``viscera._core.FullRuntime`` exists, runs a second loop at
     ``full_rate_hz`` (default: the loop's own, free-running for a full model) on the full
     viscoelastic model rebuilt from the same file
-    (no UDP: a port serves one loop, and the haptic device stays on the reduced one).
+    (no UDP: a port serves one loop, and the haptic device stays on the reduced one), with the
+    reduced model stepped beside it so that a device would get its force while a full step is
+    busy (snapshot ``force_source``).
+
+    With ``error_check`` (default) a hyper-reduced model's loop runs the Newton-step error check
+    beside it (:func:`error_check_for`); otherwise, or where none can be built, the runtime's
+    coverage indicator is shown, and the scenario's label says which.
 
     Each (kind, preset) is loaded once and its loop kept: switching back and forth swaps which
     loop the viewer drives (the viewer stops the other one). Call ``catalog.close()`` at the end
@@ -261,10 +293,15 @@ def reduced_model_catalog(
         if region:  # the training region recorded by the build (viscera.rom.build, BuildConfig.region)
             geometry = replace(geometry, trained=model.points[np.asarray(region, dtype=np.int64)])
         if kind == "reduced":
-            loop = make_loop(runtime, rate_hz=rate_hz, probe_radius=probe_radius, udp_bind=udp_bind)
-            label = f"reduced model {path.name} ({model.n_modes} modes)"
+            check, threshold, why = error_check_for(model, runtime) if error_check else (None, None, "off")
+            extra = {} if check is None else {"error_check": check, "error_threshold": threshold}
+            loop = make_loop(runtime, rate_hz=rate_hz, probe_radius=probe_radius, udp_bind=udp_bind, **extra)
+            indicator = ("error check: Newton step on the full model" if check is not None
+                         else f"error indicator: {getattr(loop, 'error_indicator', 'none')} ({why})")
+            label = f"reduced model {path.name} ({model.n_modes} modes; {indicator})"
         else:
-            loop = make_loop(full_runtime(model, nodes), rate_hz=full_rate_hz, probe_radius=probe_radius)
+            loop = make_loop(full_runtime(model, nodes), rate_hz=full_rate_hz, probe_radius=probe_radius,
+                             fallback=runtime)
             label = f"full model of {path.name} ({model.n_nodes} nodes)"
         scenario = Scenario(label=label, geometry=geometry, loop=loop, material=preset_name)
         opened[(kind, preset_name)] = scenario

@@ -742,6 +742,10 @@ impl RealtimeLoop {
     /// haptic device gets now.
     pub fn snapshot(&self) -> Snapshot {
         let mut s = self.with_snapshot(Snapshot::clone);
+        if s.seq == 0 {
+            // before the first step: the indicator attached since the loop was made
+            s.indicator = self.error_indicator();
+        }
         let now = self.shared.now_ns();
         let stale = self.is_running() && now.saturating_sub(s.published_ns) > HELD_AFTER.as_nanos() as u64;
         let reduced = if stale {
