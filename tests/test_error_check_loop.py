@@ -115,3 +115,27 @@ def test_a_check_of_another_model_is_refused(block):
     wrong = ErrorCheck(other, np.unique(mesh.boundary_faces()))
     with pytest.raises(ValueError, match="nodes"):
         RealtimeLoop(runtime, error_check=wrong)
+
+
+def test_the_full_model_loop_takes_the_reduced_model_beside_it(block):
+    """``fallback=``: a reduced runtime of the same surface beside a full model's loop; the
+    snapshot says where a device's force comes from. (The Rust test
+    realtime::full_model_busy_sends_the_reduced_force_or_holds counts the datagrams.)"""
+    from viscera.realtime import FullRuntime
+
+    model, runtime, _ = block
+    full = FullRuntime(model, runtime.surface_nodes)
+    loop = RealtimeLoop(full, fallback=runtime, log_overruns=False)
+    assert loop._loop.has_fallback and loop.kind == "full"
+    with loop:
+        loop.set_probe([LX / 2, LX / 2, LZ + RADIUS - 0.002])
+        t0 = time.monotonic()
+        while loop.snapshot()["contacts"] == 0:
+            assert time.monotonic() - t0 < 120.0
+            time.sleep(0.01)
+        snap = loop.snapshot()
+        assert snap["force_source"] in ("model", "reduced", "held") and snap["haptic_force"].shape == (3,)
+    with pytest.raises(ValueError, match="full model"):
+        RealtimeLoop(runtime, fallback=runtime)
+    with pytest.raises(ValueError, match="rate_hz"):
+        RealtimeLoop(full, fallback=runtime, fallback_rate_hz=0.0)
