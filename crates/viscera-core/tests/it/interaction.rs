@@ -152,8 +152,9 @@ fn free_running_loop_steps_the_full_model_without_counting_misses() {
     let lp = RealtimeLoop::new(rt.clone(), params).unwrap();
     assert_eq!(lp.runtime().kind(), "full");
     let t0 = std::time::Instant::now();
-    lp.start().unwrap();
+    // The probe before the start: steps at rest are fast enough that three could pass before it.
     lp.set_probe(Some(probe(2e-3, 1.0).position)).unwrap();
+    lp.start().unwrap();
     // Wait for three steps however slow the machine is (the deadline only guards against a hang).
     let deadline = std::time::Instant::now() + Duration::from_secs(120);
     while lp.stats().steps < 3 && std::time::Instant::now() < deadline {
