@@ -7,6 +7,8 @@
 //! hyper-reduced nonlinear viscoelastic [`HyperOperator`] (trained by [`ecsw_contributions`]).
 //! [`FullRuntime`] steps the full nonlinear viscoelastic [`Model`](crate::Model) with the same
 //! probe, the same [`StepOutput`] and the same surface rows ([`FullState`] is its state).
+//! [`PatchedRuntime`] steps node-patch local bases, one [`ReducedRuntime`] per patch, chosen by
+//! where the organ is loaded (docs/local-bases.md).
 
 mod coverage;
 mod dense;
@@ -27,4 +29,7 @@ pub use hyper::{HyperOperator, HyperReduction, HyperState};
 pub use linear::{LinearOperator, LinearState};
 pub use operator::{Operator, OperatorState, ReducedOperator, SurfaceLoads, TangentCache};
 
-pub use runtime::{Probe, ReducedModelData, ReducedRuntime, RomState, StepOutput, DEFAULT_STIFFNESS_FACTOR};
+pub use runtime::{
+    PatchedRuntime, PatchedState, PatchedStepOutput, Probe, ReducedModelData, ReducedRuntime, RomState, StepOutput,
+    DEFAULT_HYSTERESIS, DEFAULT_STIFFNESS_FACTOR,
+};

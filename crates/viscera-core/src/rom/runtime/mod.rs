@@ -50,6 +50,7 @@ pub use crate::contact::Probe;
 use crate::contact::{self, bounding_box, check_position, SurfaceContact, SurfaceTopology};
 use crate::error::{Error, Result};
 use crate::model::Model;
+pub use patched::{PatchedRuntime, PatchedState, PatchedStepOutput, DEFAULT_HYSTERESIS};
 
 use super::coverage::Coverage;
 use super::dense::{cholesky, cholesky_solve, dot, norm};
@@ -60,6 +61,7 @@ use super::operator::{Operator, OperatorState, ReducedOperator, SurfaceLoads};
 mod build;
 mod contact_coupling;
 mod newton;
+mod patched;
 #[cfg(test)]
 mod tests;
 
