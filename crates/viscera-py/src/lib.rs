@@ -16,6 +16,7 @@ mod loads;
 mod material;
 mod mesh;
 mod model;
+mod patched;
 mod realtime;
 mod solver;
 
@@ -110,6 +111,8 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<realtime::PyFullRuntime>()?;
     m.add_class::<realtime::PyFullState>()?;
     m.add_class::<realtime::PyRealtimeLoop>()?;
+    m.add_class::<patched::PyPatchedRuntime>()?;
+    m.add_class::<patched::PyPatchedState>()?;
     m.add_class::<error_check::PyErrorCheck>()?;
     m.add_function(wrap_pyfunction!(hyper::ecsw_contributions, m)?)?;
     m.add_function(wrap_pyfunction!(_selftest_sum, m)?)?;

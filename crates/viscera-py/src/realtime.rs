@@ -24,7 +24,7 @@ use crate::model::PyModel;
 /// A reduced force (r,) and tangent (r, r) handed back to Python.
 type ForceAndTangent<'py> = (Bound<'py, PyArray1<f64>>, Bound<'py, PyArray2<f64>>);
 
-fn rows3(v: &[f64]) -> Array2<f64> {
+pub(crate) fn rows3(v: &[f64]) -> Array2<f64> {
     Array2::from_shape_fn((v.len() / 3, 3), |(a, i)| v[3 * a + i])
 }
 
@@ -64,7 +64,20 @@ pub struct PyRomState {
     inner: RomState,
 }
 
-fn step_dict<'py>(py: Python<'py>, out: &StepOutput) -> PyResult<Bound<'py, PyDict>> {
+/// Reads an optional (s, 3) surface force [N] into 3s values.
+pub(crate) fn read_surface_force(f: Option<&Bound<'_, PyAny>>, s: usize) -> PyResult<Option<Vec<f64>>> {
+    let Some(f) = f else { return Ok(None) };
+    let rows = crate::convert::read_points(f, "surface_force")?;
+    if rows.len() != s {
+        return Err(PyValueError::new_err(format!(
+            "surface_force must have shape (s, 3) = ({s}, 3), got ({}, 3)",
+            rows.len()
+        )));
+    }
+    Ok(Some(rows.into_flattened()))
+}
+
+pub(crate) fn step_dict<'py>(py: Python<'py>, out: &StepOutput) -> PyResult<Bound<'py, PyDict>> {
     let d = PyDict::new(py);
     d.set_item("probe_force", PyArray1::from_slice(py, &out.probe_force))?;
     d.set_item("contacts", out.contacts)?;
@@ -344,20 +357,7 @@ impl PyReducedRuntime {
         stiffness: Option<f64>,
         surface_force: Option<&Bound<'py, PyAny>>,
     ) -> PyResult<Bound<'py, PyDict>> {
-        let force = match surface_force {
-            Some(f) => {
-                let rows = crate::convert::read_points(f, "surface_force")?;
-                if rows.len() != self.inner.n_surface() {
-                    return Err(PyValueError::new_err(format!(
-                        "surface_force must have shape (s, 3) = ({}, 3), got ({}, 3)",
-                        self.inner.n_surface(),
-                        rows.len()
-                    )));
-                }
-                Some(rows.into_flattened())
-            }
-            None => None,
-        };
+        let force = read_surface_force(surface_force, self.inner.n_surface())?;
         let probe = probe.map(|position| Probe {
             position,
             radius,
