@@ -36,6 +36,7 @@ force or probe-point displacement <= 3 % / 8 %, creep and relaxation <= 3 % at e
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import json
 import os
@@ -290,6 +291,59 @@ class PrecomputedLinear:
         return {"displacements": np.array(U), "probe_force": np.array(F), "probe_displacement": np.array(W)}, dts
 
 
+def design_store_path(problem: OrganProblem, design: pd.ProbeDesign, level: int, cache_dir: str) -> Path:
+    """Where the default probe design's snapshot store of ``problem`` is cached (keyed by the
+    problem's identity and the design)."""
+    fp = problem.fingerprint()
+    key = hashlib.sha256(json.dumps({"problem": {k: fp[k] for k in ("mesh_sha256", "material", "fixed_sha256", "element")},
+                                     "design": design.to_dict()}, sort_keys=True).encode()).hexdigest()[:16]
+    return Path(cache_dir) / f"probe-l{level}-{key}.zarr"
+
+
+def patched_model(problem: OrganProblem, level: int, cache_dir: str, spacing_m: float, m_nodes: int, tau: float,
+                  scheduler=None, n_workers=None):
+    """The patched model (``viscera.rom.patched.build_patched``: node-patch bases at farthest-point
+    centres ``spacing_m`` apart, m nearest nodes with static derivatives, one ECSW reduction per
+    patch trained on the default probe design's training pushes near it plus pseudo-states),
+    built once into ``cache_dir`` (per-patch parts: resumable) and loaded from its ``.vrom``."""
+    from viscera.rom.patched import PatchParameters, build_patched
+    from viscera.rom.reduced_model import ReducedModel
+
+    design = pd.default_probe_design(level)
+    path = design_store_path(problem, design, level, cache_dir)
+    store = (pd.probe_store(path, problem, design) if path.exists() else
+             pd.train_probe_design(problem, path, design, scheduler=scheduler, n_workers=n_workers)[0])
+    params = PatchParameters(spacing_m=spacing_m, m_nodes=m_nodes, tau=tau, radius_m=design.protocol.radius_m,
+                             pseudo_time_s=design.protocol.ramp_s)
+    vrom = path.with_name(f"{path.stem.replace('probe-', 'patched-')}-{params.key()}.vrom")
+    print(f"models: patched ({json.dumps(dataclasses.asdict(params))}) ...", file=sys.stderr, flush=True)
+    if not vrom.exists():
+        done = set(store.completed())
+        train = [c for c in pd.store_cases(store) if c.role == "train" and c.index in done]
+        Q = np.vstack([store.case(c.index).displacements for c in train])
+        T = np.concatenate([np.asarray(store.case(c.index).stats["times_s"], dtype=np.float64) for c in train])
+        QP = np.vstack([np.repeat(np.asarray(c.point)[None], store.case(c.index).displacements.shape[0], axis=0)
+                        for c in train])
+        m = build_patched(problem, Q, T, QP, params, parts_dir=vrom.with_suffix(".parts"),
+                          provenance={"store": str(path), "n_train_cases": len(train)})
+        m.save(vrom)
+    m = ReducedModel.load(vrom, problem)
+    pt = m.patched or {}
+    info = {"parameters": dataclasses.asdict(params), "n_patches": m.n_patches,
+            "modes": [int(v) for v in np.diff(pt["mode_offsets"])],
+            "elements_median": float(np.median(np.diff(pt["element_offsets"]))),
+            "nodes_median": float(np.median(np.diff(pt["node_offsets"]))),
+            "neighbours_mean": float(np.mean(np.diff(pt["neighbour_offsets"]))),
+            "offline_s": float(pt.get("build_s", float("nan"))),
+            "static_responses_s": float(pt.get("static_responses_s", float("nan"))),
+            "reduce_s_total": float(sum(p["reduce_s"] for p in pt.get("patches", []))),
+            "vrom_mb": vrom.stat().st_size / 1e6, "vrom": str(vrom),
+            "offline_note": "offline_s is the last build call's wall time (a resumed build counts only its remaining "
+                            "patches); reduce_s_total sums every patch's ECSW reduction"}
+    return RuntimeModel("patched", m.runtime(), problem, "one PatchedRuntime.step (patch selection, the patch's "
+                        "hyper-reduced step, the neighbours' QLV histories; a transfer at a switch)"), info
+
+
 def hyper_model(problem: OrganProblem, level: int, cache_dir: str, n_modes: int, scheduler, n_workers,
                 tau: float = 1e-3):
     """The hyper-reduced model trained on the default whole-surface probe design
@@ -304,13 +358,10 @@ def hyper_model(problem: OrganProblem, level: int, cache_dir: str, n_modes: int,
     except ImportError as e:
         return None, f"not in this tree ({e})"
     design = pd.default_probe_design(level)
-    fp = problem.fingerprint()
-    key = hashlib.sha256(json.dumps({"problem": {k: fp[k] for k in ("mesh_sha256", "material", "fixed_sha256", "element")},
-                                     "design": design.to_dict()}, sort_keys=True).encode()).hexdigest()[:16]
     print(f"models: hyper (probe design {design.n_train} + {design.n_select} cases, then POD + ECSW) ...",
           file=sys.stderr, flush=True)
     t0 = time.perf_counter()
-    store, summary = pd.train_probe_design(problem, Path(cache_dir) / f"probe-l{level}-{key}.zarr", design,
+    store, summary = pd.train_probe_design(problem, design_store_path(problem, design, level, cache_dir), design,
                                            scheduler=scheduler, n_workers=n_workers)
     t1 = time.perf_counter()
     done = set(store.completed())
@@ -455,7 +506,20 @@ def main() -> int:
                          "model's state at every record, against the true field error")
     ap.add_argument("--newton-tangents", default="initial",
                     help="[list] tangents of the Newton check, comma-separated: initial (K_0), state (K(u))")
+    ap.add_argument("--models", default=",".join(MODELS),
+                    help=f"[list] rows to run, comma-separated, of {', '.join(MODELS)} (default all); with a subset, "
+                         "the rows are merged into an existing --out JSON of the same cases")
+    ap.add_argument("--patch-spacing-mm", type=float, default=25.0,
+                    help="[mm] patched model: spacing of the patch centres (default 25 mm)")
+    ap.add_argument("--patch-nodes", type=int, default=6,
+                    help="[count] patched model: nearest surface nodes per patch basis (r = 4 x this; default 6)")
+    ap.add_argument("--patch-tau", type=float, default=1e-2,
+                    help="[relative] patched model: ECSW tolerance of each patch (default 1e-2, the basis study's)")
     args = ap.parse_args()
+    wanted = [m.strip() for m in args.models.split(",") if m.strip()]
+    unknown = sorted(set(wanted) - set(MODELS))
+    if unknown:
+        ap.error(f"unknown --models {', '.join(unknown)}; choose from {', '.join(MODELS)}")
     t_start = time.perf_counter()
     load0 = os.getloadavg()
 
@@ -483,14 +547,22 @@ def main() -> int:
     load_label = {c.index: c.label().replace(f" held {HOLD_S:.3g} s", "") for c in cases}
 
     models, notes = [], {}
-    print("models: precomputed-linear ...", file=sys.stderr, flush=True)
-    models.append(PrecomputedLinear(problem))
-    print("models: paper-linear (default reduced liver; built once, then cached) ...", file=sys.stderr, flush=True)
-    models.append(paper_linear(problem, args.level, args.model_cache))
-    hyper, why = hyper_model(problem, args.level, args.model_cache, args.hyper_modes, args.scheduler, args.workers,
-                             args.hyper_tau)
+    if "precomputed-linear" in wanted:
+        print("models: precomputed-linear ...", file=sys.stderr, flush=True)
+        models.append(PrecomputedLinear(problem))
+    if "paper-linear" in wanted:
+        print("models: paper-linear (default reduced liver; built once, then cached) ...", file=sys.stderr, flush=True)
+        models.append(paper_linear(problem, args.level, args.model_cache))
+    if "patched" in wanted:
+        patched, info = patched_model(problem, args.level, args.model_cache, 1e-3 * args.patch_spacing_mm,
+                                      args.patch_nodes, args.patch_tau, args.scheduler, args.workers)
+        models.append(patched)
+        notes["patched"] = json.dumps(vc_json(info))
+    hyper, why = (hyper_model(problem, args.level, args.model_cache, args.hyper_modes, args.scheduler, args.workers,
+                              args.hyper_tau) if "hyper" in wanted else (None, None))
     if hyper is None:
-        notes["hyper"] = why
+        if why is not None:
+            notes["hyper"] = why
     else:
         models.append(hyper)
         notes["hyper"] = json.dumps(vc_json(why))
@@ -552,10 +624,24 @@ def main() -> int:
         "models": results, "notes": notes, "seconds": time.perf_counter() - t_start,
         "load_average_start": load0, "load_average_end": os.getloadavg(), "cpu_count": os.cpu_count(),
     }
+    if set(wanted) != set(MODELS) and Path(args.out).exists():
+        # a subset of the rows: merged into the earlier run of the same cases (its other rows kept)
+        old = json.loads(Path(args.out).read_text())
+        same = [c["index"] for c in old.get("cases", [])] == [c.index for c in cases] and old.get("seed") == args.seed
+        if not same:
+            raise SystemExit(f"{args.out} holds other cases than this run: run all --models or give another --out")
+        doc["models"] = {**old.get("models", {}), **results}
+        doc["notes"] = {**old.get("notes", {}), **notes}
+        doc["runs"] = old.get("runs", []) + [{"models": wanted, "seconds": doc["seconds"], "load_average_start": load0,
+                                              "load_average_end": os.getloadavg()}]
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(vc_json(doc), indent=1))
     print(f"wrote {args.out}", file=sys.stderr)
     return 0
+
+
+#: The rows of the table (``--models``).
+MODELS = ("precomputed-linear", "paper-linear", "hyper", "patched")
 
 
 def vc_json(doc: Any) -> Any:

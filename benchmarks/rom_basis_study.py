@@ -38,7 +38,6 @@ stays fixed during a case), errors by ``probe_metrics.case_errors``.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import os
 import sys
@@ -55,6 +54,7 @@ import rom_anywhere as ra  # noqa: E402  (the test cases, reference cache and mo
 from viscera.rom import local_bases as lb  # noqa: E402
 from viscera.rom import probe_design as pd  # noqa: E402
 from viscera.rom import probe_metrics as pm  # noqa: E402
+from viscera.rom.patched import DERIVATIVE_AMPLITUDE_M, admissible, pseudo_snapshots  # noqa: E402
 from viscera.rom.problem import OrganProblem  # noqa: E402
 
 GLOBAL_R = (12, 16, 24, 32, 48)
@@ -64,8 +64,6 @@ LOCAL_REGIONS = (4, 8, 16, 32)
 MARGINS_M = (0.0, 0.015)
 #: what the local bases hold beside the training snapshots (None: snapshots only)
 LOCAL_SOURCES = (None, "green", "green+t", "green+d")
-#: largest nodal displacement [m] of the static derivatives' central difference (a mid probe depth)
-DERIVATIVE_AMPLITUDE_M = 0.005
 #: node-patch bases (candidate d): nearest surface nodes and leading global POD modes
 PATCH_NODES = (3, 4, 6, 8)
 PATCH_POD = (0, 8)
@@ -75,11 +73,7 @@ def open_store(problem: OrganProblem, level: int, cache_dir: str):
     """The default probe design's solved store (the key of ``rom_anywhere.hyper_model``), opened
     without solving anything."""
     design = pd.default_probe_design(level)
-    fp = problem.fingerprint()
-    key = hashlib.sha256(json.dumps({"problem": {k: fp[k] for k in ("mesh_sha256", "material", "fixed_sha256",
-                                                                        "element")},
-                                     "design": design.to_dict()}, sort_keys=True).encode()).hexdigest()[:16]
-    path = Path(cache_dir) / f"probe-l{level}-{key}.zarr"
+    path = ra.design_store_path(problem, design, level, cache_dir)
     if not path.exists():
         raise SystemExit(f"no probe-design store at {path}: run benchmarks/rom_anywhere.py --level {level} first "
                          "(it solves and caches it)")
@@ -301,40 +295,6 @@ def _pod(Q: np.ndarray):
     from viscera.rom.pod import method_of_snapshots
 
     return method_of_snapshots(Q.T)
-
-
-def pseudo_snapshots(G: np.ndarray, D: np.ndarray | None, peaks_m=(0.002, 0.006, 0.010)) -> np.ndarray:
-    """Second-order static states ``s g + s^2 d / 2`` of the static responses ``G`` (columns) and
-    their derivatives ``D`` (None: first order), ``s`` scaling each response to the largest nodal
-    displacements ``peaks_m`` [m]: ECSW training states for positions no training push reached,
-    ``(len(peaks) * k, 3n)``."""
-    out = []
-    for j in range(G.shape[1]):
-        g = G[:, j]
-        for peak in peaks_m:
-            s_ = peak / np.abs(g).max()
-            out.append(s_ * g + (0.5 * s_**2 * D[:, j] if D is not None else 0.0))
-    return np.array(out)
-
-
-def admissible(model, V: np.ndarray, Q: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The ECSW training snapshots whose projection ``V V^T u`` (where ECSW evaluates the force)
-    inverts no element, dropping a whole time series (a push) when one of its records does (its QLV
-    history would be broken otherwise); a second-order pseudo-state far beyond its expansion can
-    invert the coarse mesh."""
-    import viscera as vc
-
-    starts = [0] + [i for i in range(1, T.size) if not T[i] > T[i - 1]] + [T.size]
-    keep = np.zeros(T.size, dtype=bool)
-    n = Q.shape[1] // 3
-    for a, b in zip(starts[:-1], starts[1:]):
-        try:
-            for i in range(a, b):
-                model.assemble(((V @ (V.T @ Q[i])).reshape(n, 3)), tangent=False)
-            keep[a:b] = True
-        except vc.VisceraError:
-            pass
-    return Q[keep], T[keep]
 
 
 def run_hyper(args, problem, model, sources, Q, T, QP, test, refs, protocol, k, constrained, x, surf, Gt, D, pod):

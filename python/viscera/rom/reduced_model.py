@@ -46,11 +46,22 @@ FORMAT = "viscera-rom"
 #: Version written. 2 adds ``meta["operator"]``: ``"linear"`` (the paper way, ``K_r`` and the creep
 #: table) or ``"hyper"`` (the ECSW hyper-reduced nonlinear viscoelastic operator, arrays
 #: ``hyper/elements``, ``hyper/element_weights``, ``hyper/nodes``, ``hyper/node_weights``).
-VERSION = 2
+#: 3 adds ``"patched"`` (node-patch local bases, :mod:`viscera.rom.patched`): every patch's basis
+#: side by side in ``basis`` (columns ``patched/mode_offsets``), an empty ``k_r``, and the arrays
+#: ``patched/centres``, ``patched/neighbour_offsets`` / ``_ids``, ``patched/element_offsets``,
+#: ``patched/elements``, ``patched/element_weights``, ``patched/node_offsets``, ``patched/nodes``,
+#: ``patched/node_weights``. Only patched models are written as version 3, so readers of versions
+#: 1-2 still read every other file and refuse a patched one by its version.
+VERSION = 3
+#: Version of the files of the linear and hyper operators.
+VERSION_SINGLE = 2
 #: Versions read: version 1 files are paper-way (linear) models.
-READABLE_VERSIONS = (1, 2)
+READABLE_VERSIONS = (1, 2, 3)
 #: The reduced operators a file may hold.
-OPERATORS = ("linear", "hyper")
+OPERATORS = ("linear", "hyper", "patched")
+#: Arrays of a patched model (under ``patched/``).
+PATCHED_ARRAYS = ("centres", "centre_nodes", "mode_offsets", "neighbour_offsets", "neighbour_ids", "element_offsets",
+                  "elements", "element_weights", "node_offsets", "nodes", "node_weights")
 
 
 @dataclass(eq=False)
@@ -72,6 +83,10 @@ class ReducedModel:
         provenance: mesh sha256, problem fingerprint, store, cases, errors table, versions.
         operator: ``"linear"`` (paper way) or ``"hyper"`` (ECSW nonlinear; ``k_r`` is then its
             tangent at rest).
+        patched: for ``"patched"``: the arrays of :data:`PATCHED_ARRAYS` (per-patch sampled
+            entities concatenated, split by their offsets), ``spacing_m``, ``hysteresis``,
+            ``element`` and the build's ``parameters`` / ``patches`` / timings
+            (:func:`viscera.rom.patched.build_patched`).
         hyper: for ``"hyper"``: ``elements``, ``element_weights``, ``nodes``, ``node_weights``
             arrays and the ``element`` name (``"tet4"``/``"tet4anp"``); optionally the training
             design's coverage for the online error indicator: ``coverage_points`` ``(k, 3)`` [m]
@@ -94,6 +109,7 @@ class ReducedModel:
     provenance: dict[str, Any] = field(default_factory=dict)
     operator: str = "linear"
     hyper: dict[str, Any] | None = None
+    patched: dict[str, Any] | None = None
     _cho: Any = field(default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -109,6 +125,16 @@ class ReducedModel:
         n, r = self.points.shape[0], self.basis.shape[1]
         if self.basis.shape[0] != 3 * n:
             raise ValueError(f"the basis has {self.basis.shape[0]} rows but the mesh has {n} nodes ({3 * n} dofs)")
+        if self.operator == "patched":
+            p = self.patched or {}
+            lacking = [k for k in PATCHED_ARRAYS if k not in p]
+            if lacking:
+                raise ValueError(f"a patched model needs patched={{...}} with {', '.join(lacking)}")
+            off = np.asarray(p["mode_offsets"])
+            if off[0] != 0 or off[-1] != r or np.any(np.diff(off) <= 0) or off.size != len(p["centres"]) + 1:
+                raise ValueError(f"patched mode_offsets {off.tolist()} do not split the {r} basis columns into "
+                                 f"{len(p['centres'])} patches")
+            return
         if self.k_r.shape != (r, r):
             raise ValueError(f"k_r has shape {self.k_r.shape} but the basis has {r} modes")
         try:
@@ -161,6 +187,30 @@ class ReducedModel:
                 hyper["coverage"] = {k: float(coverage[k]) for k in ("radius_m", "max_depth_m", "max_force_n")}
             model.operator, model.hyper = "hyper", hyper
         return model
+
+    @classmethod
+    def patched_from(cls, problem, bases: NDArray, patched: dict[str, Any], *,
+                     provenance: dict[str, Any] | None = None) -> ReducedModel:
+        """A patched model of ``problem`` (:func:`viscera.rom.patched.build_patched`): ``bases``
+        ``(3n, sum r_p)`` every patch's orthonormal basis side by side, ``patched`` the table."""
+        fp = problem.fingerprint()
+        prov = {"mesh_sha256": fp["mesh_sha256"], "fingerprint": fp, "viscera_version": vc.__version__,
+                **(provenance or {})}
+        return cls(basis=np.asarray(bases, dtype=np.float64), k_r=np.zeros((0, 0)), stiffness_name="per patch",
+                   eigenvalues=np.empty(0), points=problem.mesh.points, tets=problem.mesh.tets,
+                   surface_triangles=problem.boundary_faces(), surface_nodes=problem.surface_nodes(),
+                   fixed=np.asarray(problem.fixed, dtype=np.int64), material=problem.material.to_dict(),
+                   provenance=prov, operator="patched", patched=dict(patched))
+
+    @property
+    def n_patches(self) -> int:
+        """Number of patches (1 for the single-basis operators)."""
+        return len(self.patched["centres"]) if self.operator == "patched" and self.patched else 1
+
+    def patch_basis(self, p: int) -> NDArray[np.float64]:
+        """The basis ``(3n, r_p)`` of patch ``p`` of a patched model."""
+        off = np.asarray(self.patched["mode_offsets"]) if self.patched else np.array([0, self.n_modes])
+        return self.basis[:, int(off[p]):int(off[p + 1])]
 
     @property
     def n_nodes(self) -> int:
@@ -263,6 +313,8 @@ class ReducedModel:
         nodes = self.runtime_nodes()
         if self.operator == "hyper":
             return self._hyper_runtime(nodes)
+        if self.operator == "patched":
+            return self._patched_runtime(nodes)
         if self.creep is not None:
             terms = self.creep.terms_for(nodes, self.points)
         else:
@@ -277,7 +329,7 @@ class ReducedModel:
         from viscera.materials import from_dict
 
         spec = from_dict(self.material, source="reduced model")
-        element = (self.hyper or {}).get("element")
+        element = (self.hyper or self.patched or {}).get("element")
         return vc.Model(self.mesh().to_core(),
                         spec.material(), element=element, prony=spec.prony(), density=spec.density_kg_m3,
                         fixed=self.fixed.tolist())
@@ -295,6 +347,23 @@ class ReducedModel:
                                   float(cov["max_depth_m"]), float(cov["max_force_n"]))
         return rt
 
+    def _patched_runtime(self, nodes: NDArray[np.int64]):
+        from viscera._core import PatchedRuntime, ReducedRuntime
+
+        p = self.patched or {}
+        model = self.full_model()
+        eo, no, bo = (np.asarray(p[k], np.int64) for k in ("element_offsets", "node_offsets", "neighbour_offsets"))
+        ids = np.asarray(p["neighbour_ids"], np.int64)
+        patches = [ReducedRuntime.hyper(model, np.ascontiguousarray(self.patch_basis(k)), nodes, self.surface_triangles,
+                                        self.fixed, np.asarray(p["elements"][eo[k]:eo[k + 1]], np.int64),
+                                        np.asarray(p["element_weights"][eo[k]:eo[k + 1]], np.float64),
+                                        np.asarray(p["nodes"][no[k]:no[k + 1]], np.int64),
+                                        np.asarray(p["node_weights"][no[k]:no[k + 1]], np.float64))
+                   for k in range(self.n_patches)]
+        neighbours = [ids[bo[k]:bo[k + 1]].tolist() for k in range(self.n_patches)]
+        return PatchedRuntime(patches, np.asarray(p["centres"], np.float64), float(p["spacing_m"]), neighbours,
+                              float(p.get("hysteresis", 0.25)))
+
     # -- file -----------------------------------------------------------------------------------
 
     def save(self, path: str | Path) -> Path:
@@ -306,7 +375,8 @@ class ReducedModel:
             "fixed": self.fixed,
         }
         meta: dict[str, Any] = {
-            "format": FORMAT, "version": VERSION, "stiffness_name": self.stiffness_name,
+            "format": FORMAT, "version": VERSION if self.operator == "patched" else VERSION_SINGLE,
+            "stiffness_name": self.stiffness_name,
             "material": self.material, "provenance": self.provenance, "operator": self.operator,
         }
         if self.operator == "hyper":
@@ -317,6 +387,11 @@ class ReducedModel:
             if h.get("coverage") and "coverage_points" in h:  # optional: version 2 files without it still load
                 arrays["hyper/coverage_points"] = np.asarray(h["coverage_points"], dtype=np.float64)
                 meta["hyper"]["coverage"] = dict(h["coverage"])
+        if self.operator == "patched":
+            p = self.patched or {}
+            for k in PATCHED_ARRAYS:
+                arrays[f"patched/{k}"] = np.asarray(p[k])
+            meta["patched"] = {k: v for k, v in p.items() if k not in PATCHED_ARRAYS}
         if self.creep is not None:
             c = self.creep
             ids = [np.asarray(c.neighbours.get(int(a), (np.empty(0, np.int64),))[0], dtype=np.int64) for a in c.nodes]
@@ -386,7 +461,9 @@ class ReducedModel:
                     provenance=meta.get("provenance", {}), operator=meta.get("operator", "linear"),
                     hyper=({k: arrays[f"hyper/{k}"] for k in ("elements", "element_weights", "nodes", "node_weights",
                                                               "coverage_points") if f"hyper/{k}" in arrays}
-                           | dict(meta.get("hyper") or {})) if meta.get("operator") == "hyper" else None)
+                           | dict(meta.get("hyper") or {})) if meta.get("operator") == "hyper" else None,
+                    patched=({k: arrays[f"patched/{k}"] for k in PATCHED_ARRAYS} | dict(meta.get("patched") or {}))
+                    if meta.get("operator") == "patched" else None)
         stored = model.provenance.get("mesh_sha256")
         own = model.mesh().sha256()
         if stored != own:
@@ -461,6 +538,14 @@ def _read(path: Path) -> tuple[dict[str, NDArray], dict[str, Any]]:
         if lacking:
             raise ReducedModelFileError(f"{path}: hyper-reduced model without {sorted(lacking)}; the file is damaged, "
                                         "rebuild it")
+    if operator == "patched":
+        if meta.get("version") != 3:
+            raise ReducedModelFileError(f"{path}: a patched model in a version {meta.get('version')} file (patched "
+                                        "models are version 3); the file is damaged, rebuild it")
+        lacking = {f"patched/{k}" for k in PATCHED_ARRAYS} - set(arrays)
+        if lacking:
+            raise ReducedModelFileError(f"{path}: patched model without {sorted(lacking)}; the file is damaged, "
+                                        "rebuild it")
     missing = {"basis", "k_r", "eigenvalues", "points", "tets", "surface_triangles", "surface_nodes", "fixed"} - set(arrays)
     if missing:
         raise ReducedModelFileError(f"{path}: missing arrays {sorted(missing)}; the file is damaged, rebuild it")
@@ -477,8 +562,20 @@ def describe(path: str | Path) -> str:
     m = ReducedModel.load(path)
     p = m.provenance
     lam = m.eigenvalues
+    if m.operator == "patched":
+        pt = m.patched or {}
+        r = np.diff(np.asarray(pt["mode_offsets"]))
+        return "\n".join([
+            f"{path}: {FORMAT} version {VERSION}, operator patched; {path.stat().st_size / 1e6:.2f} MB",
+            f"  mesh: {m.n_nodes} nodes, {m.tets.shape[0]} tetrahedra (sha256 {str(p.get('mesh_sha256'))[:12]}...)",
+            f"  patches: {m.n_patches} centres at {1e3 * float(pt['spacing_m']):.3g} mm spacing, {int(r.min())}-"
+            f"{int(r.max())} modes each; sampled per patch (median) "
+            f"{int(np.median(np.diff(pt['element_offsets'])))} elements + {int(np.median(np.diff(pt['node_offsets'])))}"
+            f" nodes; {np.mean(np.diff(pt['neighbour_offsets'])):.1f} neighbours on average",
+            f"  element: {p.get('fingerprint', {}).get('element', '?')}; material: {m.material.get('name', '?')}",
+        ])
     lines = [
-        f"{path}: {FORMAT} version {VERSION}, operator {m.operator}"
+        f"{path}: {FORMAT} version {VERSION_SINGLE}, operator {m.operator}"
         + (f" ({m.hyper['elements'].size} sampled elements, {m.hyper['nodes'].size} sampled nodes)"
            if m.hyper else "") + f"; {path.stat().st_size / 1e6:.2f} MB",
         f"  mesh: {m.n_nodes} nodes, {m.tets.shape[0]} tetrahedra, {m.surface_triangles.shape[0]} surface "

@@ -1,0 +1,268 @@
+"""The patched reduced model: node-patch local bases over the whole free surface, offline.
+
+docs/local-bases.md measured that what spans a probe's dent anywhere is the static footprint
+responses of the few surface nodes nearest to the contact plus their static derivatives
+(:func:`viscera.rom.local_bases.patch_basis`). This module builds one such model per **patch
+centre** and the table the online model (``viscera._core.PatchedRuntime``) switches with:
+
+* **Centres** (:func:`patch_centres`): free surface nodes chosen by farthest-point sampling until
+  every candidate node lies within ``spacing`` of a centre (a spacing of 25-35 mm gives 40-80
+  centres on the level -1 liver).
+* **Per centre**: the node-patch basis of the ``m`` nearest free surface nodes (normal + two
+  tangential footprint responses and the normal response's static derivative: ``r = 4 m``, the
+  docs' choice m = 6, r = 24) and its own ECSW hyper-reduction by the same reductor call as the
+  basis study (:func:`viscera.rom.reductor.reduce` on the training pushes within
+  ``train_radius_m`` plus second-order pseudo-states of the patch's nodes, inadmissible series
+  dropped: :func:`pseudo_snapshots`, :func:`admissible`).
+* **Neighbour table** (:func:`neighbour_table`): the patches whose centres lie within
+  ``neighbour_spacings`` spacings; online, their QLV histories are advanced alongside the active
+  patch so that a switch carries the creep over.
+
+:func:`build_patched` runs it with progress and time left, one part file per patch in
+``parts_dir`` (a patch done is not redone after an interrupt), and returns a
+:class:`~viscera.rom.reduced_model.ReducedModel` with ``operator = "patched"`` (its ``.vrom`` is
+version 3; see that module).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+import viscera as vc
+
+if TYPE_CHECKING:
+    from viscera.rom.problem import OrganProblem
+    from viscera.rom.reduced_model import ReducedModel
+
+__all__ = ["PatchParameters", "patch_centres", "neighbour_table", "pseudo_snapshots", "admissible", "build_patched",
+           "DERIVATIVE_AMPLITUDE_M", "PSEUDO_PEAKS_M"]
+
+#: Largest nodal displacement [m] of the static derivatives' central difference (a mid probe depth).
+DERIVATIVE_AMPLITUDE_M = 0.005
+#: Peak displacements [m] of the second-order pseudo-states that train a patch's ECSW weights.
+PSEUDO_PEAKS_M = (0.002, 0.006, 0.010)
+
+
+@dataclass(frozen=True)
+class PatchParameters:
+    """What defines a patched model (all lengths in metres).
+
+    Attributes:
+        spacing_m: farthest-point sampling spacing of the centres [m].
+        m_nodes: nearest free surface nodes per patch basis.
+        derivatives: add each node's static derivative (``r = 4 m``; without: ``3 m``).
+        tau: ECSW tolerance of each patch's reduction.
+        train_radius_m: training pushes within this distance of a centre train its ECSW weights [m].
+        neighbour_spacings: neighbours are the centres within this many spacings.
+        hysteresis: online switch when another centre is nearer by this fraction of the spacing.
+        radius_m: probe radius of the footprint loads [m].
+    """
+
+    spacing_m: float = 0.03
+    m_nodes: int = 6
+    derivatives: bool = True
+    tau: float = 1e-2
+    train_radius_m: float = 0.03
+    neighbour_spacings: float = 2.0
+    hysteresis: float = 0.25
+    radius_m: float = 0.006
+    #: record time [s] of the one-record pseudo-state series (the probe protocol's ramp)
+    pseudo_time_s: float = 0.1
+
+    def __post_init__(self) -> None:
+        for name in ("spacing_m", "tau", "train_radius_m", "neighbour_spacings", "radius_m", "pseudo_time_s"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise vc.ParameterError(f"patch parameter {name} = {v!r} must be a positive finite number")
+        if not (isinstance(self.m_nodes, (int, np.integer)) and self.m_nodes >= 1):
+            raise vc.ParameterError(f"m_nodes = {self.m_nodes!r} must be an integer >= 1 (nodes per patch)")
+        if not 0.0 <= self.hysteresis <= 1.0:
+            raise vc.ParameterError(f"hysteresis = {self.hysteresis!r} must be a fraction of the spacing in [0, 1]")
+
+    def key(self) -> str:
+        """A short hash of the parameters (part files of other parameters are not reused)."""
+        return hashlib.sha256(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:16]
+
+
+def patch_centres(points: NDArray[np.float64], nodes: NDArray[np.int64], spacing_m: float) -> NDArray[np.int64]:
+    """Farthest-point sampling of ``nodes`` (indices into ``points`` (n, 3) [m]): the first centre
+    is the node nearest to their centroid, each next one the node farthest from the centres so far,
+    until every node lies within ``spacing_m`` of a centre. Returns the centre nodes, in order."""
+    nodes = np.asarray(nodes, dtype=np.int64)
+    if nodes.size == 0:
+        raise vc.ParameterError("no candidate nodes for patch centres")
+    if not (np.isfinite(spacing_m) and spacing_m > 0):
+        raise vc.ParameterError(f"patch spacing {spacing_m!r} m must be a positive length")
+    x = np.asarray(points, dtype=np.float64)[nodes]
+    first = int(np.argmin(np.linalg.norm(x - x.mean(axis=0), axis=1)))
+    chosen = [first]
+    dist = np.linalg.norm(x - x[first], axis=1)
+    while dist.max() > spacing_m:
+        j = int(np.argmax(dist))
+        chosen.append(j)
+        dist = np.minimum(dist, np.linalg.norm(x - x[j], axis=1))
+    return nodes[chosen]
+
+
+def neighbour_table(centres: NDArray[np.float64], radius_m: float) -> list[list[int]]:
+    """Per centre (P, 3) [m], the other centres within ``radius_m``, sorted."""
+    c = np.asarray(centres, dtype=np.float64)
+    d = np.linalg.norm(c[:, None, :] - c[None, :, :], axis=2)
+    return [[int(j) for j in np.flatnonzero(d[i] <= radius_m) if j != i] for i in range(c.shape[0])]
+
+
+def pseudo_snapshots(G: NDArray[np.float64], D: NDArray[np.float64] | None,
+                     peaks_m: tuple[float, ...] = PSEUDO_PEAKS_M) -> NDArray[np.float64]:
+    """Second-order static states ``s g + s^2 d / 2`` of the static responses ``G`` (columns) and
+    their derivatives ``D`` (None: first order), ``s`` scaling each response to the largest nodal
+    displacements ``peaks_m`` [m]: ECSW training states for positions no training push reached,
+    ``(len(peaks) * k, 3n)``."""
+    out = []
+    for j in range(G.shape[1]):
+        g = G[:, j]
+        for peak in peaks_m:
+            s_ = peak / np.abs(g).max()
+            out.append(s_ * g + (0.5 * s_**2 * D[:, j] if D is not None else 0.0))
+    return np.array(out)
+
+
+def admissible(model: vc.Model, V: NDArray[np.float64], Q: NDArray[np.float64],
+               T: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The ECSW training snapshots whose projection ``V V^T u`` (where ECSW evaluates the force)
+    inverts no element, dropping a whole time series (a push) when one of its records does (its QLV
+    history would be broken otherwise); a second-order pseudo-state far beyond its expansion can
+    invert the coarse mesh."""
+    starts = [0] + [i for i in range(1, T.size) if not T[i] > T[i - 1]] + [T.size]
+    keep = np.zeros(T.size, dtype=bool)
+    n = Q.shape[1] // 3
+    for a, b in zip(starts[:-1], starts[1:]):
+        try:
+            for i in range(a, b):
+                model.assemble(((V @ (V.T @ Q[i])).reshape(n, 3)), tangent=False)
+            keep[a:b] = True
+        except vc.VisceraError:
+            pass
+    return Q[keep], T[keep]
+
+
+def _nearest(x: NDArray[np.float64], nodes: NDArray[np.int64], point: NDArray[np.float64], m: int) -> NDArray[np.int64]:
+    """The ``m`` entries of ``nodes`` nearest to ``point`` (positions ``x``), nearest first."""
+    return nodes[np.argsort(np.linalg.norm(x[nodes] - point, axis=1), kind="stable")[:m]]
+
+
+def build_patched(problem: OrganProblem, snapshots: NDArray[np.float64], times: NDArray[np.float64],
+                  snapshot_points: NDArray[np.float64], params: PatchParameters = PatchParameters(), *,
+                  parts_dir: str | Path, candidates: NDArray[np.int64] | None = None,
+                  provenance: dict[str, Any] | None = None, progress: bool = True) -> ReducedModel:
+    """The patched model of ``problem`` (module docstring).
+
+    Args:
+        problem: the organ problem (mesh, supports, material, element).
+        snapshots: ``(m, 3n)`` training displacements [m] (time series of the training pushes).
+        times: ``(m,)`` their record times [s] (a new series wherever the time does not increase).
+        snapshot_points: ``(m, 3)`` the probe position of each snapshot's push [m].
+        params: the patch parameters.
+        parts_dir: folder of the per-patch part files (resume: a part with the same parameters is
+            read, not recomputed).
+        candidates: nodes the centres are sampled from (default: the free surface nodes).
+        provenance: extra provenance entries of the model.
+        progress: progress with time left on stderr.
+    """
+    from viscera.progress import progress as bar_of
+    from viscera.rom import local_bases as lb
+    from viscera.rom.reduced_model import ReducedModel
+    from viscera.rom.reductor import reduce
+
+    t_start = time.perf_counter()
+    Q = np.asarray(snapshots, dtype=np.float64)
+    T = np.asarray(times, dtype=np.float64)
+    QP = np.asarray(snapshot_points, dtype=np.float64)
+    if Q.ndim != 2 or Q.shape[1] != 3 * problem.mesh.n_nodes or T.shape != (Q.shape[0],) or QP.shape != (Q.shape[0], 3):
+        raise vc.ParameterError(f"snapshots must be (m, 3n) with 3n = {3 * problem.mesh.n_nodes}, times (m,) and "
+                                f"snapshot_points (m, 3); got {Q.shape}, {T.shape}, {QP.shape}")
+    x = problem.mesh.points
+    free = problem.surface_nodes()
+    cand = free if candidates is None else np.asarray(candidates, dtype=np.int64)
+    centres = patch_centres(x, cand, params.spacing_m)
+    patch_nodes = [_nearest(x, free, x[c], params.m_nodes) for c in centres]
+    needed = np.unique(np.concatenate(patch_nodes))
+    parts = Path(parts_dir)
+    parts.mkdir(parents=True, exist_ok=True)
+    key = params.key()
+
+    def part_path(k: int) -> Path:
+        return parts / f"patch-{key}-{int(centres[k])}.npz"
+
+    todo = [k for k in range(centres.size) if not part_path(k).exists()]
+    model = problem.model(viscoelastic=True)
+    constrained = np.asarray(model.constrained, dtype=bool).reshape(-1)
+    t_responses = 0.0
+    if todo:
+        # static responses (one LU, back-solves) and derivatives of the nodes the remaining patches use
+        t0 = time.perf_counter()
+        use = np.unique(np.concatenate([patch_nodes[k] for k in todo]))
+        sr = lb.StaticResponses(problem, problem.model())
+        with bar_of(2 * use.size, "patched: static responses and derivatives", "solve", enabled=progress) as bar:
+            G, _ = sr.footprint_responses(use, params.radius_m, tangential=True)
+            bar.update(use.size)
+            D = np.zeros((G.shape[0], use.size)) if params.derivatives else None
+            if D is not None:
+                for j in range(use.size):
+                    D[:, j] = sr.static_derivative(G[:, 3 * j], DERIVATIVE_AMPLITUDE_M)
+                    bar.update(1)
+        t_responses = time.perf_counter() - t0
+        col = {int(a): j for j, a in enumerate(use)}
+        with bar_of(len(todo), "patched: ECSW reduction per patch", "patch", enabled=progress) as bar:
+            for k in todo:
+                c = int(centres[k])
+                near = patch_nodes[k]
+                js = np.array([col[int(a)] for a in near])
+                Gk = G[:, np.ravel([[3 * j, 3 * j + 1, 3 * j + 2] for j in js])]
+                Dk = D[:, js] if D is not None else None
+                V = lb.patch_basis(x[c], params.m_nodes, x, near, Gk, Dk, None, constrained)
+                sel = np.linalg.norm(QP - x[c], axis=1) <= params.train_radius_m
+                P = pseudo_snapshots(Gk[:, ::3], Dk)
+                Qk, Tk = admissible(model, V, np.vstack([Q[sel], P]),
+                                    np.concatenate([T[sel], np.full(P.shape[0], params.pseudo_time_s)]))
+                t0 = time.perf_counter()
+                red = reduce(model, Qk, basis=V, times=Tk, tau=params.tau, progress=False)
+                tmp = part_path(k).with_suffix(".tmp.npz")
+                np.savez(tmp, basis=red.basis, elements=red.elements, element_weights=red.element_weights,
+                         nodes=red.nodes, node_weights=red.node_weights, snapshots=np.int64(Qk.shape[0]),
+                         seconds=np.float64(time.perf_counter() - t0))
+                os.replace(tmp, part_path(k))  # atomic: a part on disk is complete
+                bar.update(1)
+    bases, elements, ew, nodes, nw, info = [], [], [], [], [], []
+    for k in range(centres.size):
+        with np.load(part_path(k)) as z:
+            bases.append(z["basis"])
+            elements.append(z["elements"])
+            ew.append(z["element_weights"])
+            nodes.append(z["nodes"])
+            nw.append(z["node_weights"])
+            info.append({"centre": int(centres[k]), "snapshots": int(z["snapshots"]), "reduce_s": float(z["seconds"]),
+                         "elements": int(z["elements"].size), "nodes": int(z["nodes"].size)})
+    cpts = x[centres]
+    nbr = neighbour_table(cpts, params.neighbour_spacings * params.spacing_m)
+    patched = {
+        "centres": cpts, "centre_nodes": centres, "spacing_m": params.spacing_m, "hysteresis": params.hysteresis,
+        "mode_offsets": np.r_[0, np.cumsum([b.shape[1] for b in bases])].astype(np.int64),
+        "neighbour_offsets": np.r_[0, np.cumsum([len(v) for v in nbr])].astype(np.int64),
+        "neighbour_ids": np.array([j for v in nbr for j in v], dtype=np.int64),
+        "element_offsets": np.r_[0, np.cumsum([e.size for e in elements])].astype(np.int64),
+        "elements": np.concatenate(elements).astype(np.int64), "element_weights": np.concatenate(ew),
+        "node_offsets": np.r_[0, np.cumsum([a.size for a in nodes])].astype(np.int64),
+        "nodes": np.concatenate(nodes).astype(np.int64), "node_weights": np.concatenate(nw),
+        "element": problem.element, "parameters": asdict(params),
+        "patches": info, "static_responses_s": t_responses, "build_s": time.perf_counter() - t_start,
+    }
+    return ReducedModel.patched_from(problem, np.hstack(bases), patched, provenance=provenance)

@@ -1,0 +1,146 @@
+"""The patched reduced model (viscera.rom.patched, viscera._core.PatchedRuntime) on the level -1
+liver with a few large patches (offline in seconds): centres, neighbour table, the .vrom round
+trip and its version, resumable parts, and the online model equal to its patch model at a centre."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import viscera as vc
+from viscera.exceptions import ReducedModelFileError
+from viscera.rom import patched as pt
+from viscera.rom import reduced_model as rm
+from viscera.rom.problem import OrganProblem
+
+SPACING = 0.09
+PARAMS = pt.PatchParameters(spacing_m=SPACING, m_nodes=2)
+
+
+@pytest.fixture(scope="module")
+def problem() -> OrganProblem:
+    return OrganProblem.default_liver(-1)
+
+
+@pytest.fixture(scope="module")
+def built(problem, tmp_path_factory):
+    parts = tmp_path_factory.mktemp("parts")
+    n = problem.mesh.n_nodes
+    # no training push: pseudo-states of the patch nodes alone train the ECSW weights
+    model = pt.build_patched(problem, np.zeros((0, 3 * n)), np.zeros(0), np.zeros((0, 3)), PARAMS, parts_dir=parts,
+                             progress=False)
+    path = model.save(parts / "patched.vrom")
+    return model, path, parts
+
+
+def test_centres_cover_the_surface_within_the_spacing_and_are_farther_apart(problem):
+    x, free = problem.mesh.points, problem.surface_nodes()
+    for spacing in (0.025, 0.05):
+        c = pt.patch_centres(x, free, spacing)
+        d_cover = np.linalg.norm(x[free][:, None] - x[c][None], axis=2).min(axis=1)
+        assert d_cover.max() <= spacing
+        d = np.linalg.norm(x[c][:, None] - x[c][None], axis=2) + np.eye(c.size) * 1e9
+        assert d.min() > spacing  # each centre was farther than the spacing from the earlier ones
+        assert np.isin(c, free).all() and np.unique(c).size == c.size
+    assert pt.patch_centres(x, free, 0.025).size > pt.patch_centres(x, free, 0.05).size
+    with pytest.raises(vc.ParameterError, match="spacing"):
+        pt.patch_centres(x, free, 0.0)
+
+
+def test_neighbour_table_is_symmetric_without_self():
+    c = np.array([[0.0, 0, 0], [0.01, 0, 0], [0.03, 0, 0]])
+    nb = pt.neighbour_table(c, 0.02)
+    assert nb == [[1], [0, 2], [1]]
+
+
+def test_bad_parameters_are_refused():
+    with pytest.raises(vc.ParameterError, match="m_nodes"):
+        pt.PatchParameters(m_nodes=0)
+    with pytest.raises(vc.ParameterError, match="hysteresis"):
+        pt.PatchParameters(hysteresis=1.5)
+    with pytest.raises(vc.ParameterError, match="spacing_m"):
+        pt.PatchParameters(spacing_m=float("nan"))
+
+
+def test_the_vrom_round_trip_keeps_every_patch_and_is_version_3(built, problem):
+    model, path, _ = built
+    assert model.operator == "patched" and model.n_patches >= 3
+    back = rm.ReducedModel.load(path, problem)
+    assert back.operator == "patched" and back.n_patches == model.n_patches
+    np.testing.assert_array_equal(back.basis, model.basis)
+    for k in rm.PATCHED_ARRAYS:
+        np.testing.assert_array_equal(back.patched[k], model.patched[k])
+    for p in range(model.n_patches):
+        V = back.patch_basis(p)
+        assert V.shape[1] == 4 * PARAMS.m_nodes
+        np.testing.assert_allclose(V.T @ V, np.eye(V.shape[1]), atol=1e-10)
+    assert "operator patched" in rm.describe(path)
+    meta = rm._read(path)[1]
+    assert meta["version"] == 3
+
+
+def test_a_reader_of_versions_1_2_refuses_a_patched_file_by_its_version(built, monkeypatch):
+    _, path, _ = built
+    monkeypatch.setattr(rm, "READABLE_VERSIONS", (1, 2))
+    with pytest.raises(ReducedModelFileError, match="version 3.*reads versions 1, 2"):
+        rm.ReducedModel.load(path)
+
+
+def test_single_basis_models_are_still_written_as_version_2(built, tmp_path, problem):
+    model, _, _ = built
+    V = model.patch_basis(0)
+    lin = rm.ReducedModel.create(problem, V, np.eye(V.shape[1]), stiffness_name="initial", eigenvalues=np.ones(3))
+    assert rm._read(lin.save(tmp_path / "lin.vrom"))[1]["version"] == 2
+
+
+def test_a_finished_patch_is_not_redone(built, problem, monkeypatch):
+    model, _, parts = built
+    import viscera.rom.reductor as red
+
+    def fail(*a, **k):
+        raise AssertionError("a finished patch was reduced again")
+
+    monkeypatch.setattr(red, "reduce", fail)
+    n = problem.mesh.n_nodes
+    again = pt.build_patched(problem, np.zeros((0, 3 * n)), np.zeros(0), np.zeros((0, 3)), PARAMS, parts_dir=parts,
+                             progress=False)
+    np.testing.assert_array_equal(again.basis, model.basis)
+
+
+def test_at_a_centre_the_patched_runtime_steps_as_its_patch_model(built, problem):
+    model, _, _ = built
+    rt = model.runtime()
+    assert rt.n_patches == model.n_patches and rt.operator == "patched"
+    p = 1
+    nodes = model.runtime_nodes()
+    from viscera._core import ReducedRuntime
+
+    pt_ = model.patched
+    eo, no = pt_["element_offsets"], pt_["node_offsets"]
+    single = ReducedRuntime.hyper(model.full_model(), np.ascontiguousarray(model.patch_basis(p)), nodes,
+                                  model.surface_triangles, model.fixed, pt_["elements"][eo[p]:eo[p + 1]],
+                                  pt_["element_weights"][eo[p]:eo[p + 1]], pt_["nodes"][no[p]:no[p + 1]],
+                                  pt_["node_weights"][no[p]:no[p + 1]])
+    from viscera.rom.design import vertex_normals
+
+    c = int(pt_["centre_nodes"][p])
+    normal = vertex_normals(problem.mesh.points, problem.boundary_faces())[c]
+    k = rt.default_contact_stiffness
+    a, b = rt.new_state(), single.new_state()
+    for i in range(8):
+        pos = (problem.mesh.points[c] + (0.006 - 0.0005 * (i + 1)) * normal).tolist()
+        x = rt.step(a, pos, 0.02, stiffness=k)
+        y = single.step(b, pos, 0.02, stiffness=k)
+        assert x["patch"] == p and not x["switched"]
+        np.testing.assert_array_equal(x["probe_force"], y["probe_force"])
+        np.testing.assert_array_equal(a.xi, b.xi)
+    assert np.linalg.norm(y["probe_force"]) > 0
+    np.testing.assert_array_equal(rt.displacement(a), single.displacement(b))
+    # a state transfer to another patch reports its error; the transfer back of a patch's own
+    # field is exact
+    xi, err = rt.transfer(p, a.xi, p)
+    np.testing.assert_allclose(xi, a.xi, atol=1e-12 * np.linalg.norm(a.xi))
+    assert err < 1e-10
+    q = rt.neighbours(p)[0]
+    _, err = rt.transfer(p, a.xi, q)
+    assert 0 < err <= 1
