@@ -509,8 +509,8 @@ def main() -> int:
     ap.add_argument("--models", default=",".join(MODELS),
                     help=f"[list] rows to run, comma-separated, of {', '.join(MODELS)} (default all); with a subset, "
                          "the rows are merged into an existing --out JSON of the same cases")
-    ap.add_argument("--patch-spacing-mm", type=float, default=25.0,
-                    help="[mm] patched model: spacing of the patch centres (default 25 mm)")
+    ap.add_argument("--patch-spacing-mm", type=float, default=12.0,
+                    help="[mm] patched model: spacing of the patch centres (default 12 mm)")
     ap.add_argument("--patch-nodes", type=int, default=6,
                     help="[count] patched model: nearest surface nodes per patch basis (r = 4 x this; default 6)")
     ap.add_argument("--patch-tau", type=float, default=1e-2,

@@ -67,7 +67,7 @@ class PatchParameters:
         radius_m: probe radius of the footprint loads [m].
     """
 
-    spacing_m: float = 0.03
+    spacing_m: float = 0.012
     m_nodes: int = 6
     derivatives: bool = True
     tau: float = 1e-2
