@@ -411,3 +411,30 @@ fn bad_patched_models_are_refused_with_a_reason() {
         .to_string()
         .contains("another PatchedRuntime"));
 }
+
+#[test]
+fn a_patch_basis_that_is_not_orthonormal_is_refused() {
+    let fx = fixture();
+    let b = &fx.block;
+    // the same responses, scaled instead of orthonormalised
+    let (basis, r) = orthonormal(&fx.cols[0]);
+    let data = ReducedModelData {
+        basis: basis.iter().map(|v| 2.0 * v).collect(),
+        n_modes: r,
+        points: b.model.mesh().points().to_vec(),
+        surface_nodes: b.surface.clone(),
+        surface_triangles: b.faces.clone(),
+        fixed: b.fixed.clone(),
+        ..Default::default()
+    };
+    let (ne, n) = (b.model.mesh().n_tets(), b.model.mesh().n_nodes());
+    let hyper = HyperReduction {
+        elements: (0..ne).collect(),
+        element_weights: vec![1.0; ne],
+        nodes: (0..n).collect(),
+        node_weights: vec![1.0; n],
+    };
+    let scaled = Arc::new(ReducedRuntime::hyper(&b.model, data, &hyper).unwrap());
+    let err = PatchedRuntime::new(vec![scaled], vec![[0.0; 3]], SPACING, vec![vec![]], 0.25).unwrap_err();
+    assert!(err.to_string().contains("not orthonormal"), "{err}");
+}
