@@ -370,8 +370,11 @@ class ViewerApp:
                 hold_force=None if p.hold is None else p.hold.target_n, stats=self._stats,
                 target_depth=None if placement is None else placement.depth, contacts=contacts,
                 error_estimate=None if error is None else error.estimate, error_flag=None if error is None else error.flag)
-            self._set_text("probe_text", probe_markdown(depth, force, u_node, self._readout.hold_force, contacts,
-                                                        self._readout.target_depth))
+            text = probe_markdown(depth, force, u_node, self._readout.hold_force, contacts, self._readout.target_depth)
+            source = snap.get("force_source")
+            if self._kind == "full" and source in FORCE_SOURCE_TEXT:  # busy: what a device gets meanwhile
+                text += "  \n" + FORCE_SOURCE_TEXT[source]
+            self._set_text("probe_text", text)
             if stats:
                 self._set_text("stats", stats_markdown(self._stats, viewer_hz, self._haptic))
             if plots:
@@ -407,6 +410,13 @@ class ViewerApp:
             bands[flagged_faces(x, tri, (snap or {}).get("probe"), float((snap or {}).get("probe_radius") or 0.0))] \
                 = self.scene.n_bands
         self.scene.draw(x, tri, bands, scale.band_colors)
+
+
+#: the probe readout's line when a haptic device does not get the loop's latest step
+FORCE_SOURCE_TEXT = {
+    "reduced": "Haptic force: the reduced model's (the full step is busy)",
+    "held": "Haptic force: the last one, held (the step is busy)",
+}
 
 
 def flagged_faces(x: NDArray[np.float64], triangles: NDArray[np.int64], probe: Any, radius: float
