@@ -1,6 +1,10 @@
 //! The real-time runtime: a native thread stepping a reduced model at a fixed rate (or the full
 //! model as fast as it goes, for side-by-side comparison), lock-free channels for probe input and
-//! published snapshots, self-measurement, and the haptic UDP server.
+//! published snapshots, self-measurement, and the haptic UDP server. Beside the loop, on threads
+//! of their own: the asynchronous error check of the reduced model's latest state
+//! ([`RealtimeLoop::attach_error_check`], module `checker`) and, for the full model, a reduced
+//! model whose force the server sends while a full step is busy
+//! ([`RealtimeLoop::attach_fallback`], module `fallback`).
 //!
 //! ```no_run
 //! use std::sync::Arc;

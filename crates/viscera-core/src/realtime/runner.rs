@@ -192,12 +192,14 @@ pub struct Snapshot {
     pub contacts: usize,
     /// Newton iterations of the step.
     pub iterations: usize,
-    /// The step's online error indicator (see [`crate::rom::StepOutput::error_estimate`]; 0 when
-    /// the model carries none).
+    /// The online error indicator of `indicator`: the latest asynchronous check's relative
+    /// error estimate, or the step's own (see [`crate::rom::StepOutput::error_estimate`]); 0
+    /// when there is none.
     pub error_estimate: f64,
-    /// The step's answer should not be trusted (see [`crate::rom::StepOutput::error_flag`]).
+    /// The step's answer should not be trusted: the latest check over its threshold (or the
+    /// step's own flag, see [`crate::rom::StepOutput::error_flag`]), or the step not converged.
     pub error_flag: bool,
-    /// The model carries an error indicator (see [`crate::rom::StepOutput::error_available`]).
+    /// An estimate is there (a check has finished, or the model carries its own indicator).
     pub error_available: bool,
     /// The probe input the step used.
     pub probe: ProbeInput,
