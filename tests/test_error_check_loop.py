@@ -126,7 +126,7 @@ def test_the_full_model_loop_takes_the_reduced_model_beside_it(block):
     model, runtime, _ = block
     full = FullRuntime(model, runtime.surface_nodes)
     loop = RealtimeLoop(full, fallback=runtime, log_overruns=False)
-    assert loop._loop.has_fallback and loop.kind == "full"
+    assert loop.has_fallback and loop.kind == "full"
     with loop:
         loop.set_probe([LX / 2, LX / 2, LZ + RADIUS - 0.002])
         t0 = time.monotonic()

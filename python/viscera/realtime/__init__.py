@@ -166,6 +166,11 @@ class RealtimeLoop:
         training design) or ``"none"``."""
         return self._loop.error_indicator
 
+    @property
+    def has_fallback(self) -> bool:
+        """True if a reduced model steps beside this loop's full model (``fallback=``)."""
+        return self._loop.has_fallback
+
     def __repr__(self) -> str:
         return repr(self._loop)
 
