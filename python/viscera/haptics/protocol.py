@@ -72,8 +72,9 @@ FORCE_MODEL_UNCERTAIN = 1 << 9
 #: Force flag: the probe is in contact and the loop's asynchronous error check has not yet
 #: finished a check of this contact (MODEL_UNCERTAIN cannot be trusted to be clear yet).
 FORCE_UNCHECKED = 1 << 10
-#: Force flag (with FORCE_FALLBACK): the reduced model's force, stepped beside the full model
-#: while the full model's step is busy.
+#: Force flag: the reduced model's force, stepped beside the full model at the haptic rate and
+#: corrected toward the full model's last force (continuous); with FORCE_FALLBACK while the full
+#: model's step is busy.
 FORCE_FROM_REDUCED = 1 << 11
 
 #: Largest probe radius the loop applies [m]; a larger pose radius is clamped (counted).

@@ -1,9 +1,11 @@
 //! The reduced model beside the full one: when the loop steps the full model (a step of tens of
 //! milliseconds to seconds), a reduced model of the same organ is stepped on its own thread at a
-//! haptic rate from the same probe commands, so that while a full step is busy the haptic
-//! server sends the reduced model's force (flags FALLBACK | FROM_REDUCED) rather than holding
-//! the last full force (HELD). Its forces go out through two triple buffers: one for the haptic
-//! server, one for the API's snapshots; neither side ever waits for the other.
+//! haptic rate from the same probe commands, and the haptic server sends its force, corrected
+//! toward the full model's last force ([`super::force_correction`]: continuous, no jump when a
+//! full step lands), flagged FROM_REDUCED (and FALLBACK while the full step is busy), rather than
+//! the full model's piecewise-constant force held between its steps (HELD). Its forces go out
+//! through two triple buffers: one for the haptic server, one for the API's snapshots; neither
+//! side ever waits for the other.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -11,6 +13,7 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use super::buffer::{triple_buffer, Reader, Writer};
+use super::force_correction::ForceCorrection;
 use super::haptics::HELD_AFTER;
 use super::online::{LoopModel, LoopState};
 use super::runner::{limit_speed, wait_until, ForceSample, ProbeInput, Shared};
@@ -33,6 +36,8 @@ struct FallbackCore {
     applied: Option<[f64; 3]>,
     seq: u64,
     period: Duration,
+    /// The reduced force's correction toward the full model's (`force_correction`).
+    correction: ForceCorrection,
 }
 
 enum Thread {
@@ -71,6 +76,7 @@ impl Fallback {
             applied: None,
             seq: 0,
             period: Duration::from_secs_f64(1.0 / rate_hz),
+            correction: ForceCorrection::default(),
         };
         Self {
             thread: Thread::Ready(Box::new(core)),
@@ -137,6 +143,7 @@ fn run(mut core: Box<FallbackCore>, shared: &Shared, stop: &AtomicBool, reset: &
         if reset.swap(false, Ordering::Relaxed) {
             core.runtime.reset(&mut core.state);
             core.applied = None;
+            core.correction.reset();
         }
         wait_until(next, SPIN.min(period));
         let begin = Instant::now();
@@ -171,11 +178,18 @@ impl FallbackCore {
             self.runtime.reset(&mut self.state);
         }
         let out = out.filter(|_| finite).unwrap_or_default();
+        // the full model's latest force (a copy; the loop only try-locks this cell)
+        let full = *shared
+            .latest_force
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        let model = (full.seq > 0).then_some((full.seq, full.force, full.probe_active && full.contacts > 0));
+        let force = self.correction.update(out.probe_force, model, dt);
         self.seq += 1;
         let sample = ForceSample {
             seq: self.seq,
             time: LoopModel::time(&self.state),
-            force: out.probe_force,
+            force,
             contacts: out.contacts,
             pose_seq: input.pose_seq,
             probe_active: input.active,

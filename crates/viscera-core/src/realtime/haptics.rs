@@ -73,9 +73,10 @@ pub const FORCE_MODEL_UNCERTAIN: u16 = 1 << 9;
 /// check of a state of this contact (MODEL_UNCERTAIN cannot be trusted to be clear yet). Only
 /// with an error check attached to the loop.
 pub const FORCE_UNCHECKED: u16 = 1 << 10;
-/// Force flag (with [`FORCE_FALLBACK`]): the force is the reduced model's, stepped beside the
-/// full model while the full model's step is busy (the full model's last force is older than
-/// [`HELD_AFTER`]).
+/// Force flag: the force is the reduced model's, stepped beside the full model at the haptic
+/// rate and corrected toward the full model's last force (`realtime::force_correction`), sent
+/// whenever it is fresh; with [`FORCE_FALLBACK`] when the full model's step is busy (its last
+/// force is older than [`HELD_AFTER`]).
 pub const FORCE_FROM_REDUCED: u16 = 1 << 11;
 
 /// A force older than this is flagged [`FORCE_HELD`].
@@ -558,20 +559,22 @@ fn serve(
         let scale = shared.force_scale();
         let now_ns = shared.now_ns();
         let held_ns = HELD_AFTER.as_nanos() as u64;
-        // The loop's force, or (full model busy) the reduced model's beside it, or held.
+        // With a reduced model beside the full one: its corrected force whenever it is fresh
+        // (never alternating with the full model's, which would jump at every full step); else
+        // the loop's force, held while the loop is busy.
         let busy = now_ns.saturating_sub(model.published_ns) > held_ns && (model.seq > 0 || fallback.is_some());
-        let reduced = match (&mut fallback, busy) {
-            (Some(r), true) => {
-                let g = *r.read();
-                (g.seq > 0 && now_ns.saturating_sub(g.published_ns) <= held_ns).then_some(g)
-            }
-            _ => None,
-        };
+        let reduced = fallback.as_mut().and_then(|r| {
+            let g = *r.read();
+            (g.seq > 0 && now_ns.saturating_sub(g.published_ns) <= held_ns).then_some(g)
+        });
         let f = reduced.unwrap_or(model);
         let stats = &shared.stats;
         let mut flags = 0;
         if reduced.is_some() {
-            flags |= FORCE_FALLBACK | FORCE_FROM_REDUCED;
+            flags |= FORCE_FROM_REDUCED;
+            if busy {
+                flags |= FORCE_FALLBACK;
+            }
         } else if busy && model.seq > 0 {
             flags |= FORCE_HELD;
         }

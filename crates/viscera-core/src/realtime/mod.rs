@@ -23,6 +23,7 @@
 mod buffer;
 mod checker;
 mod fallback;
+pub mod force_correction;
 pub mod haptics;
 mod online;
 mod runner;

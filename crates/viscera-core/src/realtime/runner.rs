@@ -233,8 +233,9 @@ pub enum ForceSource {
     /// [`HELD_AFTER`](super::haptics::HELD_AFTER)).
     #[default]
     Model,
-    /// The reduced model stepped beside the full model, while the full step is busy (datagram
-    /// flags FALLBACK | FROM_REDUCED).
+    /// The reduced model stepped beside the full model, corrected toward the full model's last
+    /// force (`realtime::force_correction`), whenever its force is fresh (datagram flag
+    /// FROM_REDUCED, with FALLBACK while the full step is busy).
     Reduced,
     /// The last valid force of the loop's model, held: no step finished lately and no fresh
     /// reduced force beside it (datagram flag HELD).
@@ -322,6 +323,9 @@ pub(crate) struct Shared {
     pub(crate) epoch: Instant,
     /// The companion error check's counters.
     pub(crate) checks: Arc<CheckCounters>,
+    /// The loop's latest force sample, for the reduced model beside the full one (its force
+    /// correction, `force_correction`). The loop only try-locks it, so it never waits here.
+    pub(crate) latest_force: Mutex<ForceSample>,
     /// Test hook: while set, the loop thread waits before each step (a model step that takes
     /// as long as the test wants).
     paused: AtomicBool,
@@ -437,6 +441,7 @@ impl RealtimeLoop {
             epoch: Instant::now(),
             checks: Arc::new(CheckCounters::default()),
             paused: AtomicBool::new(false),
+            latest_force: Mutex::new(ForceSample::default()),
         });
         let core = Core {
             runtime: runtime.clone(),
@@ -750,14 +755,15 @@ impl RealtimeLoop {
         }
         let now = self.shared.now_ns();
         let stale = self.is_running() && now.saturating_sub(s.published_ns) > HELD_AFTER.as_nanos() as u64;
-        let reduced = if stale {
+        // as the haptic server: the reduced model's corrected force whenever it is fresh
+        let reduced = if self.is_running() {
             lock(&self.fallback).as_mut().and_then(|f| f.fresh_force(now))
         } else {
             None
         };
         (s.force_source, s.haptic_force) = match (stale, reduced) {
-            (false, _) => (ForceSource::Model, s.probe_force),
-            (true, Some(f)) => (ForceSource::Reduced, f.force),
+            (_, Some(f)) => (ForceSource::Reduced, f.force),
+            (false, None) => (ForceSource::Model, s.probe_force),
             (true, None) => (ForceSource::Held, s.probe_force),
         };
         s
@@ -920,6 +926,9 @@ impl Core {
             unchecked: indicator.status.pending,
             published_ns,
         };
+        if let Ok(mut latest) = shared.latest_force.try_lock() {
+            *latest = *self.forces.back_mut();
+        }
         self.forces.publish();
     }
 

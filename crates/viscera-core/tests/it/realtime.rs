@@ -429,8 +429,9 @@ fn error_check_beside_the_loop_flags_a_deep_press_and_clears_on_lift() {
 }
 
 /// The full model in the loop with the reduced model beside it: while a full step is busy (the
-/// test hook pauses the full loop) every reply carries the reduced model's force, flagged
-/// FALLBACK | FROM_REDUCED; without the reduced model the last full force is HELD. Counts only.
+/// test hook pauses the full loop) every reply carries the reduced model's (corrected) force,
+/// flagged FALLBACK | FROM_REDUCED; without the reduced model the last full force is HELD.
+/// Counts only.
 #[test]
 fn full_model_busy_sends_the_reduced_force_or_holds() {
     use viscera_core::rom::{FullRuntime, FullRuntimeParams};
@@ -488,7 +489,7 @@ fn full_model_busy_sends_the_reduced_force_or_holds() {
         lp.pause_steps_for_test(false);
         // resumed: a fresh full force again
         until(&client, addr, &mut seq, position, true, |f| {
-            f.flags & (haptics::FORCE_HELD | haptics::FORCE_FROM_REDUCED) == 0
+            f.flags & (haptics::FORCE_HELD | haptics::FORCE_FALLBACK) == 0
         });
         lp.stop();
         eprintln!("with_reduced {with_reduced}: reduced {reduced}, held {held}, other {other}");
