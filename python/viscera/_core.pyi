@@ -492,6 +492,7 @@ class _PatchedStep(_RomStep):
     switched: bool
     transfer_error: float
     history_restarted: bool
+    switch_refused: bool
 
 @final
 class PatchedState:

@@ -178,7 +178,8 @@ impl PyPatchedRuntime {
 
     /// One step, as ``ReducedRuntime.step`` (same arguments and dict), with in addition ``patch``
     /// (the patch that stepped), ``switched``, ``transfer_error`` (at a switch,
-    /// ||(I - V_new V_new^T) u|| / ||u||; 0 otherwise) and ``history_restarted``.
+    /// ||(I - V_new V_new^T) u|| / ||u||; 0 otherwise), ``history_restarted`` and
+    /// ``switch_refused`` (a switch undone because the new patch's step failed).
     #[pyo3(signature = (state, probe=None, dt=1e-3, *, radius=0.006, stiffness=None, surface_force=None))]
     #[allow(clippy::too_many_arguments)]
     fn step<'py>(
@@ -207,6 +208,7 @@ impl PyPatchedRuntime {
         d.set_item("switched", out.switched)?;
         d.set_item("transfer_error", out.transfer_error)?;
         d.set_item("history_restarted", out.history_restarted)?;
+        d.set_item("switch_refused", out.switch_refused)?;
         Ok(d)
     }
 

@@ -27,6 +27,11 @@
 //!   state with no stored history; at the switch itself the new active patch was always in the
 //!   ring (when it was not, e.g. a jump of the load across the organ, the same holds and the step
 //!   output says `history_restarted`).
+//! * **A switch that fails.** The transferred state is not an equilibrium of the new model (by the
+//!   transfer error); if the new patch's Newton fails from it (an iterate inverts an element, or
+//!   no convergence), the switch is undone (the new patch's state restored), the old patch takes
+//!   the step, the output says `switch_refused`, and that switch is not tried again until the
+//!   load point has moved by h s from where it failed.
 
 use std::sync::Arc;
 
@@ -66,6 +71,8 @@ pub struct PatchedState {
     /// of the active patch, and every patch while the organ has not moved).
     current: Vec<bool>,
     switches: u64,
+    /// The last refused switch: the patch and the load point where its step failed.
+    refused: Option<(usize, [f64; 3])>,
     /// Scratch: all-node displacements (3n) at a switch.
     u: Vec<f64>,
     runtime_id: u64,
@@ -109,6 +116,10 @@ pub struct PatchedStepOutput {
     pub transfer_error: f64,
     /// True if the new active patch had no current history (it was outside the neighbour ring).
     pub history_restarted: bool,
+    /// True if a switch was tried and undone because the new patch's step failed from the
+    /// transferred state; the old patch took the step, and the same switch is not tried again
+    /// until the load point has moved by the hysteresis distance.
+    pub switch_refused: bool,
 }
 
 impl PatchedRuntime {
@@ -262,6 +273,7 @@ impl PatchedRuntime {
             states: self.patches.iter().map(|rt| rt.new_state()).collect(),
             current: vec![true; self.patches.len()],
             switches: 0,
+            refused: None,
             u: vec![0.0; 3 * self.n_nodes()],
             runtime_id: self.id,
         }
@@ -369,24 +381,53 @@ impl PatchedRuntime {
             _ => None,
         };
         let mut out = PatchedStepOutput::default();
+        // (the state before a switch, restored if the new patch's step fails)
+        let mut undo = None;
         if let Some(x) = point {
             let a = state.active;
             // At rest every patch holds the same (zero) state and history: choose freely.
             let at_rest = state.states[a].xi.iter().all(|&v| v == 0.0) && state.current.iter().all(|&c| c);
-            let b = self.select(a, &x, at_rest);
+            let mut b = self.select(a, &x, at_rest);
+            // a switch to b that failed is not tried again until the load point has moved on
+            if let Some((r, xr)) = state.refused {
+                if r == b && distance(&xr, &x) < self.hysteresis * self.spacing {
+                    b = a;
+                }
+            }
             if b != a && at_rest {
                 // nothing to transfer: the first load picks its patch
                 self.make_current(state, b);
             } else if b != a {
+                undo = Some((a, state.states[b].clone(), state.current.clone(), x));
                 out.switched = true;
                 out.history_restarted = !state.current[b];
                 out.transfer_error = self.switch(state, a, b);
             }
         }
         let active = state.active;
-        out.patch = active;
-        let rt = &self.patches[active];
-        out.step = rt.step_loaded(&mut state.states[active], probe, surface_force, dt)?;
+        let step = self.patches[active].step_loaded(&mut state.states[active], probe, surface_force, dt);
+        let failed = !matches!(&step, Ok(o) if o.converged);
+        let step = match undo {
+            // The new patch's Newton failed from the transferred state (an iterate inverted an
+            // element, or no convergence): the switch is undone and the old patch steps.
+            Some((a, old_b, current, x)) if failed => {
+                state.states[active] = old_b;
+                state.current = current;
+                state.active = a;
+                state.switches -= 1;
+                state.refused = Some((active, x));
+                out.switched = false;
+                out.switch_refused = true;
+                out.history_restarted = false;
+                self.patches[a].step_loaded(&mut state.states[a], probe, surface_force, dt)?
+            }
+            _ => step?,
+        };
+        if out.switched {
+            state.refused = None;
+        }
+        out.patch = state.active;
+        out.step = step;
         self.advance_neighbours(state, dt);
         Ok(out)
     }

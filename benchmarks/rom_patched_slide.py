@@ -1,0 +1,106 @@
+"""A slow slide of the probe across patch boundaries on the level -1 liver with the patched model
+of ``rom_anywhere.py --models patched`` (cached ``.vrom``): at a fixed depth along a line over the
+free top surface, the force per step, the active patch, the switch count and the transfer errors;
+JSON to ``--out``.
+
+    python benchmarks/rom_patched_slide.py --level -1
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import rom_anywhere as ra  # noqa: E402
+
+from viscera.rom import probe_design as pd  # noqa: E402
+from viscera.rom.design import vertex_normals  # noqa: E402
+from viscera.rom.problem import OrganProblem  # noqa: E402
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--level", type=int, default=-1, help="[integer] liver phantom level (default -1)")
+    ap.add_argument("--model-cache", default="results/cache", help="[folder] cache of the reduced models")
+    ap.add_argument("--patch-spacing-mm", type=float, default=12.0, help="[mm] spacing of the patch centres")
+    ap.add_argument("--patch-nodes", type=int, default=6, help="[count] nearest surface nodes per patch")
+    ap.add_argument("--depth-mm", type=float, default=3.0, help="[mm] indentation of the slide (default 3)")
+    ap.add_argument("--length-mm", type=float, default=60.0, help="[mm] length of the slide (default 60)")
+    ap.add_argument("--step-mm", type=float, default=0.1, help="[mm] probe travel per step (default 0.1)")
+    ap.add_argument("--dt", type=float, default=1e-3, help="[s] time step (default 1e-3)")
+    ap.add_argument("--out", default=None, help="[file] JSON (default benchmarks/results/rom_patched_slide_level<L>.json)")
+    args = ap.parse_args()
+    load0 = os.getloadavg()
+    problem = OrganProblem.default_liver(args.level)
+    m, info = ra.patched_model(problem, args.level, args.model_cache, 1e-3 * args.patch_spacing_mm, args.patch_nodes,
+                               1e-2)
+    rt = m.rt
+    x = problem.mesh.points
+    free = problem.surface_nodes()
+    normals = vertex_normals(x, problem.boundary_faces())
+    # the top: free surface nodes whose normal points up; the slide runs along x through their middle
+    top = free[normals[free, 2] > 0.9]
+    mid = x[top].mean(axis=0)
+    start = top[np.argmin(np.linalg.norm(x[top] - (mid - [0.5e-3 * args.length_mm, 0, 0]), axis=1))]
+    n_steps = int(round(args.length_mm / args.step_mm))
+    radius, depth = pd.PROBE_RADIUS_M, 1e-3 * args.depth_mm
+    k = rt.default_contact_stiffness
+    st = rt.new_state()
+    surf = np.asarray(rt.reference_surface)
+
+    def surface_point(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The nearest top node's position and normal below the line point ``p`` (x, y)."""
+        a = top[np.argmin(np.linalg.norm(x[top, :2] - p[:2], axis=1))]
+        return x[a], normals[a]
+
+    rows, dts = [], []
+    p0 = x[start].copy()
+    for i in range(20):  # press at the start
+        point, nrm = surface_point(p0)
+        rt.step(st, (point + (radius - depth * (i + 1) / 20) * nrm).tolist(), args.dt, radius=radius, stiffness=k)
+    for i in range(n_steps + 1):
+        p = p0 + [1e-3 * args.step_mm * i, 0, 0]
+        # the surface height under the line: interpolated between the nearest top nodes (inverse distance)
+        d = np.linalg.norm(x[top, :2] - p[:2], axis=1)
+        near = np.argsort(d)[:3]
+        w = 1.0 / np.maximum(d[near], 1e-6)
+        point = np.array([p[0], p[1], float(w @ x[top[near], 2] / w.sum())])
+        nrm = (w @ normals[top[near]]) / w.sum()
+        nrm /= np.linalg.norm(nrm)
+        c = time.perf_counter()
+        out = rt.step(st, (point + (radius - depth) * nrm).tolist(), args.dt, radius=radius, stiffness=k)
+        dts.append(time.perf_counter() - c)
+        rows.append({"x_m": float(p[0]), "force_n": [float(v) for v in out["probe_force"]], "patch": out["patch"],
+                     "switched": out["switched"], "switch_refused": out["switch_refused"], "transfer_error": out["transfer_error"],
+                     "converged": out["converged"], "iterations": out["iterations"]})
+    f = np.array([np.linalg.norm(r["force_n"]) for r in rows])
+    sw = np.array([r["switched"] for r in rows])
+    jumps = np.abs(np.diff(f)) / f.max()
+    summary = {"steps": len(rows), "switches": int(sw.sum()), "patches_visited": len({r["patch"] for r in rows}),
+               "force_max_n": float(f.max()), "force_min_n": float(f.min()),
+               "jump_at_switch_max": float(jumps[sw[1:]].max()) if sw[1:].any() else 0.0,
+               "jump_at_switch_median": float(np.median(jumps[sw[1:]])) if sw[1:].any() else 0.0,
+               "jump_plain_max": float(jumps[~sw[1:]].max()), "jump_plain_p99": float(np.quantile(jumps[~sw[1:]], 0.99)),
+               "transfer_error": [r["transfer_error"] for r in rows if r["switched"]],
+               "switches_refused": int(sum(r["switch_refused"] for r in rows)),
+               "not_converged": int(sum(not r["converged"] for r in rows)), "step_median_s": float(np.median(dts))}
+    print(json.dumps(summary, indent=1))
+    doc = {"benchmark": "rom_patched_slide", "level": args.level, "depth_m": depth, "length_m": 1e-3 * args.length_mm,
+           "step_m": 1e-3 * args.step_mm, "dt_s": args.dt, "model": info, "summary": summary, "rows": rows,
+           "jumps": "|F_i - F_{i-1}| / max |F| over the slide", "load_average_start": load0,
+           "load_average_end": os.getloadavg(), "cpu_count": os.cpu_count()}
+    out = Path(args.out or f"benchmarks/results/rom_patched_slide_level{args.level}.json")
+    out.write_text(json.dumps(ra.vc_json(doc), indent=1))
+    print(f"wrote {out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
