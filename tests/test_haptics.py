@@ -1,4 +1,4 @@
-"""The haptic UDP protocol v1 against the server of a running loop.
+"""The haptic UDP protocol (v1 and v2 poses) against the server of a running loop.
 
 Datagrams are built from the byte tables of docs/haptics-protocol.md (parsed here), so the spec,
 the Rust server and the Python client (viscera.haptics) must agree.
@@ -32,8 +32,9 @@ def doc_table(heading: str) -> list[tuple[int, int, str, str]]:
     return [(int(o), int(s), t, f) for o, s, t, f in rows]
 
 
-def pack_by_doc(values: dict) -> bytes:
-    table = doc_table("Pose message")
+def pack_by_doc(values: dict, *, tail: bool = False) -> bytes:
+    """A pose from the spec's tables: the v1 fields, and with ``tail`` the version 2 tail."""
+    table = doc_table("Pose message") + (doc_table("Pose tail (version 2)") if tail else [])
     buf = bytearray(table[-1][0] + table[-1][1])
     for offset, size, kind, field in table:
         assert struct.calcsize("<" + CODES[kind]) == size, field
@@ -56,16 +57,28 @@ def loop():
 
 
 def test_doc_tables_are_contiguous_and_match_the_python_formats():
-    for heading, size in (("Pose message", protocol.POSE_SIZE), ("Force message", protocol.FORCE_SIZE)):
-        table = doc_table(heading)
+    pose, tail = doc_table("Pose message"), doc_table("Pose tail (version 2)")
+    for name, table, size in (("pose v1", pose, protocol.POSE_SIZE), ("pose v2", pose + tail, protocol.POSE_V2_SIZE),
+                              ("force", doc_table("Force message"), protocol.FORCE_SIZE)):
         ends = [o + s for o, s, _, _ in table]
-        assert [o for o, _, _, _ in table[1:]] == ends[:-1], heading
-        assert ends[-1] == size
+        assert [o for o, _, _, _ in table[1:]] == ends[:-1], name
+        assert ends[-1] == size, name
     example = pack_pose(1, [0.02, 0.02, 0.045], client_time_ns=1_000_000, radius=0.005)
     assert example == pack_by_doc({"magic": b"VHAP", "version": 1, "type": 1, "flags": 5, "seq": 1,
                                    "client_time_ns": 1_000_000, "position_x": 0.02, "position_y": 0.02,
                                    "position_z": 0.045, "orientation_w": 1.0, "radius": 0.005})
     assert example[:16].hex(" ") == "56 48 41 50 01 01 05 00 01 00 00 00 00 00 00 00"  # the doc's example
+    # The capsule: version 2, flag TAIL (bit 3), the tail appended at offset 88.
+    capsule = pack_pose(1, [0.02, 0.02, 0.045], client_time_ns=1_000_000, radius=0.005, tail=[0.05, 0.02, 0.045])
+    assert capsule == pack_by_doc({"magic": b"VHAP", "version": 2, "type": 1, "flags": 5 | 8, "seq": 1,
+                                   "client_time_ns": 1_000_000, "position_x": 0.02, "position_y": 0.02,
+                                   "position_z": 0.045, "orientation_w": 1.0, "radius": 0.005,
+                                   "tail_x": 0.05, "tail_y": 0.02, "tail_z": 0.045}, tail=True)
+    assert capsule[4] == 2 and capsule[6:8].hex(" ") == "0d 00"  # as the doc says
+    assert capsule[:88] == example[:4] + b"\x02" + example[5:6] + b"\x0d" + example[7:]
+    decoded = protocol.unpack_pose(capsule)
+    assert decoded["version"] == 2 and decoded["tail"] == (0.05, 0.02, 0.045)
+    assert protocol.unpack_pose(example)["tail"] is None
 
 
 def test_a_datagram_packed_by_the_spec_gets_a_force_by_the_spec(loop):
@@ -115,7 +128,7 @@ def test_garbage_and_out_of_order_datagrams_are_counted_and_ignored(loop):
     before = loop.stats()["udp"]
     good = pack_pose(10_000, probe_above_centre(1e-3))
     bad_version = bytearray(good)
-    bad_version[4] = 2
+    bad_version[4] = 3  # versions 1 and 2 are spoken
     bad_type = bytearray(good)
     bad_type[5] = 2
     nan = pack_pose(10_001, [float("nan"), 0.0, 0.0])

@@ -173,6 +173,7 @@ fn main() -> AnyResult<()> {
         position: [LX / 2.0, LX / 2.0, LZ + 0.006 - 3e-3],
         radius: 0.006,
         stiffness: rt.default_contact_stiffness(),
+        tail: None,
     };
     let mut st = rt.new_state();
     for _ in 0..50 {

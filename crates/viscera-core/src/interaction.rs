@@ -265,6 +265,7 @@ mod tests {
             position: [0.0071, 0.0118, 0.02 + 0.012 - 1.5e-3],
             radius: 0.012,
             stiffness: 800.0,
+            tail: None,
         };
         let c = ProbeContact::frozen(&model, &state, probe, &top).unwrap();
         assert!(c.elements().len() >= 3, "{:?}", c.elements());
@@ -327,6 +328,7 @@ mod tests {
             position: [0.0; 3],
             radius: 0.01,
             stiffness: 1.0,
+            tail: None,
         };
         let state = State::new(&model);
         assert!(ProbeContact::frozen(&model, &state, p, &[10_000]).is_err());

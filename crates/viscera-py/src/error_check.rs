@@ -127,6 +127,7 @@ impl PyErrorCheck {
                         "stiffness [N/m] is required with a probe: pass the runtime's default_contact_stiffness",
                     )
                 })?,
+                tail: None,
             }),
             None => None,
         };

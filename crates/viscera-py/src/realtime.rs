@@ -29,7 +29,7 @@ fn rows3(v: &[f64]) -> Array2<f64> {
 }
 
 /// The online reduced model (immutable): u = B xi, K_r xi_e = B^T f, creep by internal variables,
-/// penalty contact with a spherical probe on the surface nodes. See docs/haptics-protocol.md for
+/// penalty contact with a probe (sphere or capsule) on the surface triangles. See docs/haptics-protocol.md for
 /// the loop that steps it and crates/viscera-core/src/rom/runtime/mod.rs for the equations.
 ///
 /// Parameters
@@ -62,6 +62,46 @@ pub struct PyReducedRuntime {
 #[pyclass(module = "viscera._core", name = "RomState")]
 pub struct PyRomState {
     inner: RomState,
+}
+
+/// An optional point (3,) [m] from a numpy array or a sequence, or a ValueError naming `what`.
+fn read_point(obj: Option<&Bound<'_, PyAny>>, what: &str) -> PyResult<Option<[f64; 3]>> {
+    let Some(obj) = obj.filter(|o| !o.is_none()) else {
+        return Ok(None);
+    };
+    let values: Vec<f64> = obj.extract().map_err(|_| {
+        PyValueError::new_err(format!(
+            "{what} must be 3 coordinates (x, y, z) in metres, e.g. [0.03, 0.03, 0.04], or None; got {}",
+            obj.repr().map_or_else(|_| "?".into(), |r| r.to_string())
+        ))
+    })?;
+    <[f64; 3]>::try_from(values.as_slice()).map(Some).map_err(|_| {
+        PyValueError::new_err(format!(
+            "{what} must be 3 coordinates (x, y, z) in metres, got {} values",
+            values.len()
+        ))
+    })
+}
+
+/// The probe of a runtime step: a sphere at `position`, or the capsule `position`-`tail`.
+fn probe_of(
+    position: Option<[f64; 3]>,
+    tail: Option<[f64; 3]>,
+    radius: f64,
+    stiffness: f64,
+) -> PyResult<Option<Probe>> {
+    match (position, tail) {
+        (None, Some(_)) => Err(PyValueError::new_err(
+            "tail was given without a probe position: pass probe=(x, y, z) [m], the capsule's tip, too",
+        )),
+        (None, None) => Ok(None),
+        (Some(p), t) => Ok(Some(Probe {
+            position: p,
+            radius,
+            stiffness,
+            tail: t,
+        })),
+    }
 }
 
 fn step_dict<'py>(py: Python<'py>, out: &StepOutput) -> PyResult<Bound<'py, PyDict>> {
@@ -325,14 +365,17 @@ impl PyReducedRuntime {
     }
 
     /// One step of length ``dt`` [s] with the probe centre at ``probe`` (3,) [m] (None: no probe)
-    /// and optional external ``surface_force`` (s, 3) [N]. Returns a dict: ``probe_force`` (3,)
+    /// and optional external ``surface_force`` (s, 3) [N]. With ``tail`` (3,) [m] the tool is the
+    /// capsule ``probe``-``tail`` of ``radius`` (axis at most 0.1 m long; ``tail == probe`` is
+    /// exactly the sphere). ``stiffness`` [N/m] defaults to ``default_contact_stiffness``.
+    /// Returns a dict: ``probe_force`` (3,)
     /// [N] (reaction on the probe), ``contacts``, ``iterations``, ``converged``, ``residual`` [N]
     /// (reduced residual norm at the last Newton evaluation), ``error_estimate`` (estimated
     /// relative error, 0 without a training design attached), ``error_flag`` (estimate above the
     /// design's threshold, or the step not converged or a fallback), ``penetration`` [m] (largest
     /// penetration of the tool into the deformed surface), ``tool_inside``, ``force_limited`` and
     /// ``fallback``.
-    #[pyo3(signature = (state, probe=None, dt=1e-3, *, radius=0.006, stiffness=None, surface_force=None))]
+    #[pyo3(signature = (state, probe=None, dt=1e-3, *, radius=0.006, stiffness=None, surface_force=None, tail=None))]
     #[allow(clippy::too_many_arguments)]
     fn step<'py>(
         &self,
@@ -343,7 +386,9 @@ impl PyReducedRuntime {
         radius: f64,
         stiffness: Option<f64>,
         surface_force: Option<&Bound<'py, PyAny>>,
+        tail: Option<&Bound<'py, PyAny>>,
     ) -> PyResult<Bound<'py, PyDict>> {
+        let tail = read_point(tail, "tail")?;
         let force = match surface_force {
             Some(f) => {
                 let rows = crate::convert::read_points(f, "surface_force")?;
@@ -358,11 +403,8 @@ impl PyReducedRuntime {
             }
             None => None,
         };
-        let probe = probe.map(|position| Probe {
-            position,
-            radius,
-            stiffness: stiffness.unwrap_or_else(|| self.inner.default_contact_stiffness()),
-        });
+        let stiffness = stiffness.unwrap_or_else(|| self.inner.default_contact_stiffness());
+        let probe = probe_of(probe, tail, radius, stiffness)?;
         let rt = self.inner.clone();
         let st = &mut state.inner;
         let out = py
@@ -536,10 +578,13 @@ impl PyFullRuntime {
     }
 
     /// One quasi-static step of length ``dt`` [s] with the probe centre at ``probe`` (3,) [m]
-    /// (None: no probe). Returns a dict: ``probe_force`` (3,) [N] (reaction on the probe),
+    /// (None: no probe); with ``tail`` (3,) [m] the tool is the capsule ``probe``-``tail`` (axis
+    /// at most 0.1 m long). ``stiffness`` [N/m] defaults to ``default_contact_stiffness``.
+    /// Returns a dict (the keys of ``ReducedRuntime.step``): ``probe_force`` (3,) [N] (reaction on the probe),
     /// ``contacts``, ``iterations``, ``converged`` (False: Newton failed even after cut-backs;
     /// the state keeps its last converged substep).
-    #[pyo3(signature = (state, probe=None, dt=1e-3, *, radius=0.006, stiffness=None))]
+    #[pyo3(signature = (state, probe=None, dt=1e-3, *, radius=0.006, stiffness=None, tail=None))]
+    #[allow(clippy::too_many_arguments)]
     fn step<'py>(
         &self,
         py: Python<'py>,
@@ -548,12 +593,11 @@ impl PyFullRuntime {
         dt: f64,
         radius: f64,
         stiffness: Option<f64>,
+        tail: Option<&Bound<'py, PyAny>>,
     ) -> PyResult<Bound<'py, PyDict>> {
-        let probe = probe.map(|position| Probe {
-            position,
-            radius,
-            stiffness: stiffness.unwrap_or_else(|| self.inner.default_contact_stiffness()),
-        });
+        let tail = read_point(tail, "tail")?;
+        let stiffness = stiffness.unwrap_or_else(|| self.inner.default_contact_stiffness());
+        let probe = probe_of(probe, tail, radius, stiffness)?;
         let rt = self.inner.clone();
         let st = &mut state.inner;
         let out = py.detach(move || rt.step(st, probe.as_ref(), dt)).map_err(to_pyerr)?;
@@ -658,6 +702,7 @@ fn stats_dict<'py>(py: Python<'py>, s: &LoopStats, udp: Option<HapticCounters>) 
         ("radius_clamped", c.radius_clamped),
         ("position_clamped", c.position_clamped),
         ("force_clamped", c.force_clamped),
+        ("length_clamped", c.length_clamped),
         ("speed_limited", c.speed_limited),
     ] {
         u.set_item(k, v)?;
@@ -688,6 +733,13 @@ fn snapshot_dict<'py>(py: Python<'py>, s: &Snapshot, reference: &[f64]) -> PyRes
         s.probe.active.then(|| PyArray1::from_slice(py, &s.probe.position)),
     )?;
     d.set_item("probe_radius", s.probe.radius)?;
+    d.set_item(
+        "probe_tail",
+        s.probe
+            .tail
+            .filter(|_| s.probe.active)
+            .map(|t| PyArray1::from_slice(py, &t)),
+    )?;
     Ok(d)
 }
 
@@ -756,10 +808,18 @@ impl PyRealtimeLoop {
     fn reset(&self) {
         self.inner.reset()
     }
-    /// Moves the probe centre to ``position`` (3,) [m], or removes the probe (None).
-    #[pyo3(signature = (position=None))]
-    fn set_probe(&self, position: Option<[f64; 3]>) -> PyResult<()> {
-        self.inner.set_probe(position).map_err(to_pyerr)
+    /// Moves the probe centre to ``position`` (3,) [m], or removes the probe (None). With
+    /// ``tail`` (3,) [m] the tool is the capsule ``position``-``tail`` (axis at most 0.1 m long);
+    /// the loop moves both ends at most at its speed limit, so a tail grows out of the tip.
+    #[pyo3(signature = (position=None, *, tail=None))]
+    fn set_probe(&self, position: Option<[f64; 3]>, tail: Option<&Bound<'_, PyAny>>) -> PyResult<()> {
+        let tail = read_point(tail, "tail")?;
+        if position.is_none() && tail.is_some() {
+            return Err(PyValueError::new_err(
+                "tail was given without a probe position: pass position=(x, y, z) [m], the capsule's tip, too",
+            ));
+        }
+        self.inner.set_tool(position, tail).map_err(to_pyerr)
     }
     /// Sets the probe radius [m], in (0, 1].
     fn set_probe_radius(&self, radius: f64) -> PyResult<()> {
@@ -771,7 +831,8 @@ impl PyRealtimeLoop {
     }
     /// The latest published step: dict with ``time`` [s], ``seq``, ``surface_positions`` (s, 3)
     /// [m], ``displacement`` (s, 3) [m], ``probe_force`` (3,) [N], ``contacts``, ``iterations``,
-    /// ``probe`` ((3,) or None) and ``probe_radius`` [m]. Arrays are fresh copies.
+    /// ``probe`` ((3,) or None), ``probe_radius`` [m] and ``probe_tail`` ((3,) [m] for a capsule,
+    /// else None). Arrays are fresh copies.
     fn snapshot<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let s = self.inner.snapshot();
         snapshot_dict(py, &s, self.inner.runtime().reference_surface())

@@ -1,4 +1,5 @@
-"""A small haptic client for protocol v1: send poses, receive forces, run a fixed-rate session."""
+"""A small haptic client for protocol v2 (v1 datagrams unless a capsule tail is sent): send poses,
+receive forces, run a fixed-rate session."""
 
 from __future__ import annotations
 
@@ -55,13 +56,16 @@ class HapticClient:
         *,
         radius: float | None = None,
         orientation: Sequence[float] | None = None,
+        tail: Sequence[float] | None = None,
     ) -> int:
-        """Sends the probe centre ``position`` [m] (None removes the probe); returns its sequence
-        number."""
+        """Sends the probe centre ``position`` [m] (None removes the probe), with ``tail`` [m] the
+        capsule ``position``-``tail`` (a v2 datagram; without it a v1 one, a sphere); returns its
+        sequence number."""
         self.seq = (self.seq + 1) & 0xFFFFFFFF
         active = position is not None
         data = pack_pose(self.seq, position if active else (0.0, 0.0, 0.0), client_time_ns=time.perf_counter_ns(),
-                         active=active, orientation=orientation, radius=radius)
+                         active=active, orientation=orientation, radius=radius,
+                         tail=tail if active else None)
         self._sock.sendto(data, self.address)
         return self.seq
 

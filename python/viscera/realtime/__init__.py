@@ -103,9 +103,14 @@ class RealtimeLoop:
         """Puts the organ at rest at t = 0 and clears the loop statistics."""
         self._loop.reset()
 
-    def set_probe(self, position: Sequence[float] | np.ndarray | None) -> None:
-        """Moves the probe centre to ``position`` (3,) [m]; None removes the probe."""
-        self._loop.set_probe(None if position is None else [float(v) for v in np.asarray(position, dtype=float).reshape(3)])
+    def set_probe(
+        self, position: Sequence[float] | np.ndarray | None, *, tail: Sequence[float] | np.ndarray | None = None
+    ) -> None:
+        """Moves the probe centre to ``position`` (3,) [m]; None removes the probe. With ``tail``
+        (3,) [m] the tool is the capsule ``position``-``tail`` of the probe radius (axis at most
+        0.1 m long; both ends move at most at the loop's speed limit)."""
+        self._loop.set_probe(None if position is None else [float(v) for v in np.asarray(position, dtype=float).reshape(3)],
+                             tail=tail)
 
     def set_probe_radius(self, radius: float) -> None:
         """Sets the probe radius [m], in (0, 1]."""
@@ -118,7 +123,7 @@ class RealtimeLoop:
     def snapshot(self) -> dict:
         """The latest step: ``time``, ``seq``, ``surface_positions`` (s, 3), ``displacement``
         (s, 3), ``probe_force`` (3,) [N], ``contacts``, ``iterations``, ``probe``,
-        ``probe_radius``. Rows follow ``runtime.surface_nodes``; arrays are copies."""
+        ``probe_radius``, ``probe_tail`` (None for a sphere). Rows follow ``runtime.surface_nodes``; arrays are copies."""
         return self._loop.snapshot()
 
     def stats(self) -> dict:

@@ -75,10 +75,11 @@
 //! triangle's exact closest point is used, the tool cannot slip between nodes: it touches every
 //! triangle it overlaps.
 //!
-//! **Limits.** [`MAX_PROBE_RADIUS`], [`MAX_FORCE`], [`MAX_PROBE_SPEED`] and
+//! **Limits.** [`MAX_PROBE_RADIUS`], [`MAX_TOOL_LENGTH`], [`MAX_FORCE`], [`MAX_PROBE_SPEED`] and
 //! [`POSITION_MARGIN`] are the ranges the protocol documents (docs/haptics-protocol.md):
-//! [`Probe::validate`] rejects radii outside (0, [`MAX_PROBE_RADIUS`]]; the runtimes reject
-//! positions outside the model's box grown by [`POSITION_MARGIN`] and bound the reported force
+//! [`Probe::validate`] rejects radii outside (0, [`MAX_PROBE_RADIUS`]] and capsule axes longer
+//! than [`MAX_TOOL_LENGTH`]; the runtimes reject tips and tails outside the model's box grown by
+//! [`POSITION_MARGIN`] ([`Probe::check_within`]) and bound the reported force
 //! by [`MAX_FORCE`] ([`bound_force`], direction kept, so the bound is continuous).
 
 mod geometry;
@@ -127,20 +128,48 @@ pub const MAX_PROBE_SPEED: f64 = 1.0;
 /// Probe positions must lie within the model's bounding box grown by this much [m].
 pub const POSITION_MARGIN: f64 = 0.5;
 
-/// A spherical probe (tool tip).
+/// Longest capsule axis |tail - tip| a probe may have [m]: 0.1 m, the part of an instrument's
+/// shaft that can lie on an organ (a longer axis is rejected by the API and shortened towards the
+/// tip by the haptic server).
+pub const MAX_TOOL_LENGTH: f64 = 0.1;
+
+/// A probe (tool tip): a sphere of centre `position`, or, with a `tail`, a capsule (the segment
+/// `position`-`tail` swept by a sphere of `radius`, e.g. the side of an instrument's shaft).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Probe {
-    /// Centre of the sphere in the reference frame of the mesh [m].
+    /// Centre of the sphere (the capsule's tip) in the reference frame of the mesh [m].
     pub position: [f64; 3],
     /// Sphere radius [m], in (0, [`MAX_PROBE_RADIUS`]].
     pub radius: f64,
     /// Penalty stiffness k_pen [N/m], > 0 (see the runtimes' `default_contact_stiffness`).
     pub stiffness: f64,
+    /// Other end of a capsule's axis [m] (None: a sphere), finite, within
+    /// [`MAX_TOOL_LENGTH`] of `position`; `Some(position)` is exactly the sphere.
+    pub tail: Option<[f64; 3]>,
 }
 
 impl Probe {
-    /// Checks that every field is finite, the radius in (0, [`MAX_PROBE_RADIUS`]] and the
-    /// stiffness positive.
+    /// A spherical probe of centre `position` and `radius` [m] with penalty `stiffness` [N/m].
+    pub fn sphere(position: [f64; 3], radius: f64, stiffness: f64) -> Self {
+        Self {
+            position,
+            radius,
+            stiffness,
+            tail: None,
+        }
+    }
+
+    /// A capsule probe: the axis `tip`-`tail` [m] swept by a sphere of `radius` [m], penalty
+    /// `stiffness` [N/m].
+    pub fn capsule(tip: [f64; 3], tail: [f64; 3], radius: f64, stiffness: f64) -> Self {
+        Self {
+            tail: Some(tail),
+            ..Self::sphere(tip, radius, stiffness)
+        }
+    }
+
+    /// Checks that every field is finite, the radius in (0, [`MAX_PROBE_RADIUS`]], the
+    /// stiffness positive and a tail within [`MAX_TOOL_LENGTH`] of the tip.
     pub fn validate(&self) -> Result<()> {
         if self.position.iter().any(|v| !v.is_finite()) {
             return Err(Error::Parameter(format!(
@@ -156,13 +185,66 @@ impl Probe {
                 self.stiffness
             )));
         }
+        if let Some(tail) = self.tail {
+            check_tail(self.position, tail)?;
+        }
         Ok(())
     }
 
-    /// The probe as a (sphere) tool.
-    pub fn tool(&self) -> Tool {
-        Tool::sphere(self.position, self.radius)
+    /// Checks that the tip and the tail lie within the box `lo`..`hi` grown by
+    /// [`POSITION_MARGIN`] (see [`check_position`]).
+    pub fn check_within(&self, lo: Vec3, hi: Vec3) -> Result<()> {
+        check_position(self.position, lo, hi)?;
+        if let Some(tail) = self.tail {
+            check_position(tail, lo, hi).map_err(|e| Error::Parameter(format!("capsule tail: {e}")))?;
+        }
+        Ok(())
     }
+
+    /// The probe as a tool: the capsule position-tail, or the sphere (tail None or equal to the
+    /// position, which [`Tool`] treats exactly as a sphere).
+    pub fn tool(&self) -> Tool {
+        Tool {
+            tip: self.position,
+            tail: self.tail.unwrap_or(self.position),
+            radius: self.radius,
+        }
+    }
+}
+
+/// Checks a capsule tail against its tip: finite and |tail - tip| <= [`MAX_TOOL_LENGTH`].
+pub fn check_tail(tip: Vec3, tail: Vec3) -> Result<()> {
+    if tail.iter().any(|v| !v.is_finite()) {
+        return Err(Error::Parameter(format!(
+            "capsule tail {tail:?} must be finite (metres)"
+        )));
+    }
+    let length = distance(tip, tail);
+    if !(length <= MAX_TOOL_LENGTH) {
+        return Err(Error::Parameter(format!(
+            "capsule axis length |tail - tip| = {length} m exceeds {MAX_TOOL_LENGTH} m; move the tail \
+             closer to the tip (or pass no tail for a sphere)"
+        )));
+    }
+    Ok(())
+}
+
+/// `tail` moved along the axis towards `tip` so that |tail - tip| <= [`MAX_TOOL_LENGTH`]; true
+/// if it moved (the haptic server's clamp, direction kept).
+pub fn clamp_tail(tip: Vec3, tail: Vec3) -> (Vec3, bool) {
+    let length = distance(tip, tail);
+    if length <= MAX_TOOL_LENGTH {
+        return (tail, false);
+    }
+    let s = MAX_TOOL_LENGTH / length;
+    (
+        [
+            tip[0] + s * (tail[0] - tip[0]),
+            tip[1] + s * (tail[1] - tip[1]),
+            tip[2] + s * (tail[2] - tip[2]),
+        ],
+        true,
+    )
 }
 
 /// Checks a probe radius against (0, [`MAX_PROBE_RADIUS`]].

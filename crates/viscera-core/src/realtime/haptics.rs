@@ -1,10 +1,12 @@
-//! Haptic UDP protocol v1 (the spec is docs/haptics-protocol.md; keep both in agreement) and its
+//! Haptic UDP protocol v2 (the spec is docs/haptics-protocol.md; keep both in agreement) and its
 //! server thread.
 //!
 //! A device or simulator sends a fixed-size little-endian *pose* datagram (probe position,
-//! optional orientation and radius, flags, sequence number, client timestamp); the server writes
-//! it into the loop's probe input and answers at once with a *force* datagram carrying the latest
-//! force the loop published (echoing the sequence number and client timestamp). Datagrams of the
+//! optional orientation and radius, flags, sequence number, client timestamp; version 2 adds an
+//! optional capsule tail); the server writes it into the loop's probe input and answers at once
+//! with a *force* datagram carrying the latest force the loop published (echoing the sequence
+//! number, the client timestamp and the pose's version, so a v1 client only ever sees v1
+//! datagrams). Version 1 poses (88 bytes) stay valid: they describe a sphere. Datagrams of the
 //! wrong size, magic, version or type, with non-finite or out-of-range values, or with a sequence
 //! number not newer than the last one seen from that peer are dropped and counted per reason;
 //! nothing a peer sends can stop the server.
@@ -23,14 +25,16 @@ use crate::error::{Error, Result};
 
 /// First four bytes of every datagram: ASCII "VHAP".
 pub const MAGIC: [u8; 4] = *b"VHAP";
-/// Protocol version this code speaks.
-pub const VERSION: u8 = 1;
+/// Newest protocol version this code speaks (it also speaks every older one: 1).
+pub const VERSION: u8 = 2;
 /// Message type of a pose (client to server).
 pub const TYPE_POSE: u8 = 1;
 /// Message type of a force (server to client).
 pub const TYPE_FORCE: u8 = 2;
-/// Size of a v1 pose datagram [bytes].
+/// Size of a v1 pose datagram [bytes] (a sphere).
 pub const POSE_SIZE: usize = 88;
+/// Size of a v2 pose datagram [bytes]: the v1 fields, then the capsule tail (3 x f64).
+pub const POSE_V2_SIZE: usize = 112;
 /// Size of a v1 force datagram [bytes].
 pub const FORCE_SIZE: usize = 80;
 
@@ -40,6 +44,9 @@ pub const POSE_ACTIVE: u16 = 1 << 0;
 pub const POSE_ORIENTATION: u16 = 1 << 1;
 /// Pose flag: the radius field is valid and replaces the loop's probe radius.
 pub const POSE_RADIUS: u16 = 1 << 2;
+/// Pose flag (v2 only; ignored in v1): the tail field is valid and the tool is the capsule
+/// position-tail (clear: a sphere at the position).
+pub const POSE_TAIL: u16 = 1 << 3;
 
 /// Force flag: at least one surface node touches the probe.
 pub const FORCE_CONTACT: u16 = 1 << 0;
@@ -92,6 +99,18 @@ pub struct PoseMessage {
     pub orientation: [f64; 4],
     /// Probe radius [m]; meaningful if `POSE_RADIUS` is set.
     pub radius: f64,
+    /// Protocol version of the datagram (1 or 2); [`encode_pose`] writes a v1 datagram for
+    /// version 1 and a v2 one otherwise.
+    pub version: u8,
+    /// Capsule tail [m] (v2); meaningful if `POSE_TAIL` is set in a v2 pose.
+    pub tail: [f64; 3],
+}
+
+impl PoseMessage {
+    /// The capsule tail the pose asks for: Some only for a v2 pose with `POSE_TAIL` set.
+    pub fn tool_tail(&self) -> Option<[f64; 3]> {
+        (self.version >= 2 && self.flags & POSE_TAIL != 0).then_some(self.tail)
+    }
 }
 
 /// A force datagram.
@@ -125,9 +144,9 @@ pub struct ForceMessage {
 /// Why a datagram was dropped.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum DropReason {
-    /// Shorter than a pose.
+    /// Shorter than a pose of its version.
     TooShort,
-    /// Longer than a pose.
+    /// Longer than a pose of its version.
     Oversized,
     /// The first four bytes are not "VHAP".
     BadMagic,
@@ -161,36 +180,65 @@ fn u16_at(b: &[u8], at: usize) -> u16 {
 }
 
 /// The common header: magic, version, type, flags (8 bytes) and sequence number.
-fn put_header(out: &mut [u8], kind: u8, flags: u16, seq: u32) {
+fn put_header(out: &mut [u8], version: u8, kind: u8, flags: u16, seq: u32) {
     out[0..4].copy_from_slice(&MAGIC);
-    out[4] = VERSION;
+    out[4] = version;
     out[5] = kind;
     out[6..8].copy_from_slice(&flags.to_le_bytes());
     out[8..12].copy_from_slice(&seq.to_le_bytes());
 }
 
-fn check_header(b: &[u8], size: usize, kind: u8) -> std::result::Result<(), DropReason> {
-    if b.len() < size {
+/// Checks the header of a datagram whose size must be `size(version)` (None: not a version
+/// spoken) and returns its version. Sizes outside every version's are checked first, so the drop
+/// reason of a truncated or padded datagram does not depend on its garbage.
+fn check_header(
+    b: &[u8],
+    sizes: (usize, usize),
+    kind: u8,
+    size: impl Fn(u8) -> Option<usize>,
+) -> std::result::Result<u8, DropReason> {
+    if b.len() < sizes.0 {
         return Err(DropReason::TooShort);
     }
-    if b.len() > size {
+    if b.len() > sizes.1 {
         return Err(DropReason::Oversized);
     }
     if b[0..4] != MAGIC {
         return Err(DropReason::BadMagic);
     }
-    if b[4] != VERSION {
+    let Some(want) = size(b[4]) else {
         return Err(DropReason::BadVersion);
-    }
+    };
     if b[5] != kind {
         return Err(DropReason::BadType);
     }
-    Ok(())
+    if b.len() < want {
+        return Err(DropReason::TooShort);
+    }
+    if b.len() > want {
+        return Err(DropReason::Oversized);
+    }
+    Ok(b[4])
 }
 
-/// Decodes and validates a pose datagram (everything but the sequence order).
+/// Size of a pose of protocol `version`, None if not spoken.
+fn pose_size(version: u8) -> Option<usize> {
+    match version {
+        1 => Some(POSE_SIZE),
+        2 => Some(POSE_V2_SIZE),
+        _ => None,
+    }
+}
+
+/// Decodes and validates a pose datagram, v1 (88 bytes) or v2 (112 bytes: with the capsule
+/// tail), everything but the sequence order.
 pub fn decode_pose(b: &[u8]) -> std::result::Result<PoseMessage, DropReason> {
-    check_header(b, POSE_SIZE, TYPE_POSE)?;
+    let version = check_header(b, (POSE_SIZE, POSE_V2_SIZE), TYPE_POSE, pose_size)?;
+    let tail = if version >= 2 {
+        [f64_at(b, 88), f64_at(b, 96), f64_at(b, 104)]
+    } else {
+        [0.0; 3]
+    };
     let m = PoseMessage {
         flags: u16_at(b, 6),
         seq: u32_at(b, 8),
@@ -198,8 +246,13 @@ pub fn decode_pose(b: &[u8]) -> std::result::Result<PoseMessage, DropReason> {
         position: [f64_at(b, 24), f64_at(b, 32), f64_at(b, 40)],
         orientation: [f64_at(b, 48), f64_at(b, 56), f64_at(b, 64), f64_at(b, 72)],
         radius: f64_at(b, 80),
+        version,
+        tail,
     };
     if m.position.iter().any(|v| !v.is_finite()) {
+        return Err(DropReason::InvalidValue);
+    }
+    if m.tool_tail().is_some_and(|t| t.iter().any(|v| !v.is_finite())) {
         return Err(DropReason::InvalidValue);
     }
     if m.flags & POSE_ORIENTATION != 0 {
@@ -214,10 +267,12 @@ pub fn decode_pose(b: &[u8]) -> std::result::Result<PoseMessage, DropReason> {
     Ok(m)
 }
 
-/// Encodes a pose datagram (for Rust clients and tests).
-pub fn encode_pose(m: &PoseMessage) -> [u8; POSE_SIZE] {
-    let mut b = [0u8; POSE_SIZE];
-    put_header(&mut b, TYPE_POSE, m.flags, m.seq);
+/// Encodes a pose datagram (for Rust clients and tests): v1 (88 bytes) if `m.version` is 1,
+/// else v2 (112 bytes, with the tail).
+pub fn encode_pose(m: &PoseMessage) -> Vec<u8> {
+    let v1 = m.version == 1;
+    let mut b = vec![0u8; if v1 { POSE_SIZE } else { POSE_V2_SIZE }];
+    put_header(&mut b, if v1 { 1 } else { 2 }, TYPE_POSE, m.flags, m.seq);
     b[16..24].copy_from_slice(&m.client_time_ns.to_le_bytes());
     for (k, v) in m.position.iter().enumerate() {
         b[24 + 8 * k..32 + 8 * k].copy_from_slice(&v.to_le_bytes());
@@ -226,13 +281,19 @@ pub fn encode_pose(m: &PoseMessage) -> [u8; POSE_SIZE] {
         b[48 + 8 * k..56 + 8 * k].copy_from_slice(&v.to_le_bytes());
     }
     b[80..88].copy_from_slice(&m.radius.to_le_bytes());
+    if !v1 {
+        for (k, v) in m.tail.iter().enumerate() {
+            b[88 + 8 * k..96 + 8 * k].copy_from_slice(&v.to_le_bytes());
+        }
+    }
     b
 }
 
-/// Encodes a force datagram.
-pub fn encode_force(m: &ForceMessage) -> [u8; FORCE_SIZE] {
+/// Encodes a force datagram of protocol `version` (the answered pose's: the layout is the same
+/// in v1 and v2, only the version byte differs).
+pub fn encode_force(m: &ForceMessage, version: u8) -> [u8; FORCE_SIZE] {
     let mut b = [0u8; FORCE_SIZE];
-    put_header(&mut b, TYPE_FORCE, m.flags, m.seq);
+    put_header(&mut b, version, TYPE_FORCE, m.flags, m.seq);
     b[12..16].copy_from_slice(&m.applied_seq.to_le_bytes());
     b[16..24].copy_from_slice(&m.client_time_ns.to_le_bytes());
     b[24..32].copy_from_slice(&m.server_time_ns.to_le_bytes());
@@ -247,9 +308,11 @@ pub fn encode_force(m: &ForceMessage) -> [u8; FORCE_SIZE] {
     b
 }
 
-/// Decodes a force datagram (for Rust clients and tests).
+/// Decodes a force datagram of any version spoken (for Rust clients and tests).
 pub fn decode_force(b: &[u8]) -> std::result::Result<ForceMessage, DropReason> {
-    check_header(b, FORCE_SIZE, TYPE_FORCE)?;
+    check_header(b, (FORCE_SIZE, FORCE_SIZE), TYPE_FORCE, |v| {
+        (1..=VERSION).contains(&v).then_some(FORCE_SIZE)
+    })?;
     let mut rate = [0u8; 4];
     rate.copy_from_slice(&b[72..76]);
     Ok(ForceMessage {
@@ -302,9 +365,12 @@ pub struct HapticCounters {
     pub recv_errors: u64,
     /// Poses whose radius was above `contact::MAX_PROBE_RADIUS` and clamped to it.
     pub radius_clamped: u64,
-    /// Poses whose position was outside the model's box grown by `contact::POSITION_MARGIN`
-    /// and clamped into it.
+    /// Poses whose position (or capsule tail) was outside the model's box grown by
+    /// `contact::POSITION_MARGIN` and clamped into it.
     pub position_clamped: u64,
+    /// Poses whose capsule axis was longer than `contact::MAX_TOOL_LENGTH` and shortened
+    /// towards the tip (direction kept).
+    pub length_clamped: u64,
     /// Force replies scaled down to the loop's maximum force.
     pub force_clamped: u64,
     /// Loop steps whose probe was speed limited (from the loop, since it was made).
@@ -326,7 +392,7 @@ impl HapticCounters {
 
 /// Atomic twin of [`HapticCounters`], in field order.
 #[derive(Default)]
-struct CounterCell([AtomicU64; 15]);
+struct CounterCell([AtomicU64; 16]);
 
 impl CounterCell {
     fn bump(&self, i: usize) {
@@ -350,6 +416,7 @@ impl CounterCell {
             radius_clamped: v[12],
             position_clamped: v[13],
             force_clamped: v[14],
+            length_clamped: v[15],
             speed_limited: 0,
         }
     }
@@ -363,6 +430,7 @@ const RECV_ERRORS: usize = 11;
 const RADIUS_CLAMPED: usize = 12;
 const POSITION_CLAMPED: usize = 13;
 const FORCE_CLAMPED: usize = 14;
+const LENGTH_CLAMPED: usize = 15;
 
 fn reason_index(r: DropReason) -> usize {
     match r {
@@ -527,9 +595,21 @@ fn serve(
         counters.bump(ACCEPTED);
         // Documented ranges: clamp (counted, flagged in the reply) rather than drop, so the
         // device keeps getting forces.
-        let (position, moved) = crate::contact::clamp_position(pose.position, shared.bbox.0, shared.bbox.1);
+        let (position, mut moved) = crate::contact::clamp_position(pose.position, shared.bbox.0, shared.bbox.1);
+        // The tail: into the box, then within MAX_TOOL_LENGTH of the (clamped) tip.
+        let mut shortened = false;
+        let tail = pose.tool_tail().map(|t| {
+            let (t, out) = crate::contact::clamp_position(t, shared.bbox.0, shared.bbox.1);
+            moved |= out;
+            let (t, short) = crate::contact::clamp_tail(position, t);
+            shortened = short;
+            t
+        });
         if moved {
             counters.bump(POSITION_CLAMPED);
+        }
+        if shortened {
+            counters.bump(LENGTH_CLAMPED);
         }
         let big = pose.flags & POSE_RADIUS != 0 && pose.radius > crate::contact::MAX_PROBE_RADIUS;
         if big {
@@ -538,6 +618,7 @@ fn serve(
         input.lock().unwrap_or_else(PoisonError::into_inner).update(|inp| {
             inp.active = pose.flags & POSE_ACTIVE != 0;
             inp.position = position;
+            inp.tail = tail;
             if pose.flags & POSE_RADIUS != 0 {
                 inp.radius = pose.radius.min(crate::contact::MAX_PROBE_RADIUS);
             }
@@ -569,7 +650,7 @@ fn serve(
         if f.error_flag {
             flags |= FORCE_MODEL_UNCERTAIN;
         }
-        if moved || big || f.pose_limited {
+        if moved || big || shortened || f.pose_limited {
             flags |= FORCE_POSE_LIMITED;
         }
         if f.seq > 0 && now_ns.saturating_sub(f.published_ns) > HELD_AFTER.as_nanos() as u64 {
@@ -595,7 +676,7 @@ fn serve(
             loop_rate_hz: stats.rate() as f32,
             loop_step: f.seq as u32,
         };
-        match socket.send_to(&encode_force(&reply), peer) {
+        match socket.send_to(&encode_force(&reply, pose.version), peer) {
             Ok(_) => counters.bump(REPLIED),
             Err(_) => counters.bump(SEND_ERRORS),
         }
@@ -614,13 +695,33 @@ mod tests {
             position: [0.01, -0.02, 0.03],
             orientation: [1.0, 0.0, 0.0, 0.0],
             radius: 0.005,
+            version: 1,
+            tail: [0.0; 3],
         }
     }
 
     #[test]
     fn pose_and_force_round_trip_through_bytes() {
         let p = pose();
+        assert_eq!(encode_pose(&p).len(), POSE_SIZE);
         assert_eq!(decode_pose(&encode_pose(&p)), Ok(p));
+        assert_eq!(p.tool_tail(), None);
+        // v2 with a tail: 112 bytes, the tail decoded; a v1 pose ignores the (v2) tail flag.
+        let c = PoseMessage {
+            flags: POSE_ACTIVE | POSE_TAIL,
+            version: 2,
+            tail: [0.04, -0.02, 0.03],
+            ..p
+        };
+        assert_eq!(encode_pose(&c).len(), POSE_V2_SIZE);
+        assert_eq!(decode_pose(&encode_pose(&c)), Ok(c));
+        assert_eq!(c.tool_tail(), Some([0.04, -0.02, 0.03]));
+        let v1 = PoseMessage {
+            version: 1,
+            tail: [0.0; 3],
+            ..c
+        };
+        assert_eq!(decode_pose(&encode_pose(&v1)).unwrap().tool_tail(), None);
         let f = ForceMessage {
             flags: FORCE_CONTACT | FORCE_RUNNING,
             seq: 7,
@@ -634,7 +735,11 @@ mod tests {
             loop_rate_hz: 999.5,
             loop_step: 1500,
         };
-        assert_eq!(decode_force(&encode_force(&f)), Ok(f));
+        for version in [1, 2] {
+            let b = encode_force(&f, version);
+            assert_eq!(b[4], version);
+            assert_eq!(decode_force(&b), Ok(f));
+        }
     }
 
     #[test]
@@ -644,19 +749,41 @@ mod tests {
         let mut long = good.to_vec();
         long.push(0);
         assert_eq!(decode_pose(&long), Err(DropReason::Oversized));
-        let mut b = good;
+        let mut b = good.clone();
         b[0] = b'X';
         assert_eq!(decode_pose(&b), Err(DropReason::BadMagic));
-        let mut b = good;
-        b[4] = 2;
+        let mut b = good.clone();
+        b[4] = 3;
         assert_eq!(decode_pose(&b), Err(DropReason::BadVersion));
-        let mut b = good;
+        // The size must be the version's: an 88-byte v2 is short, a 112-byte v1 oversized.
+        let mut b = good.clone();
+        b[4] = 2;
+        assert_eq!(decode_pose(&b), Err(DropReason::TooShort));
+        let mut b = encode_pose(&PoseMessage { version: 2, ..pose() });
+        b[4] = 1;
+        assert_eq!(decode_pose(&b), Err(DropReason::Oversized));
+        let mut b = encode_pose(&PoseMessage { version: 2, ..pose() });
+        b.push(0);
+        assert_eq!(decode_pose(&b), Err(DropReason::Oversized));
+        // A non-finite tail is dropped only when the tail flag says it is valid.
+        let nan_tail = PoseMessage {
+            version: 2,
+            tail: [f64::NAN, 0.0, 0.0],
+            ..pose()
+        };
+        assert!(decode_pose(&encode_pose(&nan_tail)).is_ok());
+        let flagged = PoseMessage {
+            flags: POSE_ACTIVE | POSE_TAIL,
+            ..nan_tail
+        };
+        assert_eq!(decode_pose(&encode_pose(&flagged)), Err(DropReason::InvalidValue));
+        let mut b = good.clone();
         b[5] = TYPE_FORCE;
         assert_eq!(decode_pose(&b), Err(DropReason::BadType));
-        let mut b = good;
+        let mut b = good.clone();
         b[24..32].copy_from_slice(&f64::NAN.to_le_bytes());
         assert_eq!(decode_pose(&b), Err(DropReason::InvalidValue));
-        let mut b = good;
+        let mut b = good.clone();
         b[80..88].copy_from_slice(&(-1.0f64).to_le_bytes());
         assert_eq!(decode_pose(&b), Err(DropReason::InvalidValue));
         // A radius that is too large is not dropped: the server clamps it (and counts it).

@@ -141,10 +141,12 @@ fn check_scale(x: f64) -> Result<()> {
 pub struct ProbeInput {
     /// False: no probe (the organ is free and recovers).
     pub active: bool,
-    /// Probe centre [m].
+    /// Probe centre (a capsule's tip) [m].
     pub position: [f64; 3],
     /// Probe radius [m].
     pub radius: f64,
+    /// Other end of a capsule's axis [m] (None: a sphere); see [`Probe::tail`].
+    pub tail: Option<[f64; 3]>,
     /// Sequence number of the haptic pose that set this input (0 if set through the API).
     pub pose_seq: u32,
 }
@@ -255,9 +257,10 @@ struct Core {
     forces: Writer<ForceSample>,
     stiffness: f64,
     seq: u64,
-    /// Largest probe speed [m/s] and the probe centre applied last (None: no probe).
+    /// Largest probe speed [m/s] and the tool axis (tip, tail) applied last (None: no probe; a
+    /// sphere's tail is its tip).
     max_speed: f64,
-    applied: Option<[f64; 3]>,
+    applied: Option<ToolAxis>,
 }
 
 enum Worker {
@@ -298,6 +301,7 @@ impl RealtimeLoop {
             active: false,
             position: [0.0; 3],
             radius: params.probe_radius,
+            tail: None,
             pose_seq: 0,
         };
         let (iw, ir) = triple_buffer(idle);
@@ -431,16 +435,31 @@ impl RealtimeLoop {
         }
     }
 
-    /// Moves the probe to `position` [m], or removes it (None). Errors: a position that is not
-    /// finite or lies more than `contact::POSITION_MARGIN` outside the model's box.
+    /// Moves the (spherical) probe to `position` [m], or removes it (None): [`Self::set_tool`]
+    /// without a tail.
     pub fn set_probe(&self, position: Option<[f64; 3]>) -> Result<()> {
+        self.set_tool(position, None)
+    }
+
+    /// Moves the probe's tip (a sphere's centre) to `position` [m] with an optional capsule
+    /// `tail` [m] (None: a sphere), or removes the probe (`position` None; the tail is then
+    /// ignored). Errors: a tip or tail that is not finite or lies more than
+    /// `contact::POSITION_MARGIN` outside the model's box, or an axis longer than
+    /// [`contact::MAX_TOOL_LENGTH`].
+    pub fn set_tool(&self, position: Option<[f64; 3]>, tail: Option<[f64; 3]>) -> Result<()> {
         if let Some(p) = position {
             contact::check_position(p, self.shared.bbox.0, self.shared.bbox.1)?;
+            if let Some(t) = tail {
+                contact::check_tail(p, t)?;
+                contact::check_position(t, self.shared.bbox.0, self.shared.bbox.1)
+                    .map_err(|e| Error::Parameter(format!("capsule tail: {e}")))?;
+            }
         }
         lock(&self.input).update(|inp| {
             inp.active = position.is_some();
             if let Some(p) = position {
                 inp.position = p;
+                inp.tail = tail;
             }
             inp.pose_seq = 0;
         });
@@ -551,34 +570,18 @@ impl Core {
     fn step(&mut self, shared: &Shared, dt: f64) {
         let input = *self.input.read();
         let dt = self.runtime.max_dt().map_or(dt, |m| dt.min(m));
-        // commanded position, speed limit => applied position (a device jump becomes a ramp)
-        let mut pose_limited = false;
-        let position = match (input.active, self.applied) {
-            (false, _) => None,
-            (true, None) => Some(input.position),
-            (true, Some(last)) => {
-                let d = [
-                    input.position[0] - last[0],
-                    input.position[1] - last[1],
-                    input.position[2] - last[2],
-                ];
-                let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-                let reach = self.max_speed * dt;
-                if len > reach {
-                    pose_limited = true;
-                    shared.speed_limited.fetch_add(1, Ordering::Relaxed);
-                    let s = reach / len;
-                    Some([last[0] + s * d[0], last[1] + s * d[1], last[2] + s * d[2]])
-                } else {
-                    Some(input.position)
-                }
-            }
-        };
-        self.applied = position;
-        let probe = position.map(|position| Probe {
+        // commanded axis, speed limit => applied axis (a device jump becomes a ramp)
+        let (axis, pose_limited) = limit_speed(&input, self.applied, self.max_speed * dt);
+        if pose_limited {
+            shared.speed_limited.fetch_add(1, Ordering::Relaxed);
+        }
+        self.applied = axis;
+        let probe = axis.map(|(position, tail)| Probe {
             position,
             radius: input.radius,
             stiffness: self.stiffness,
+            // tail == tip is exactly the sphere; None keeps the sphere's own code path.
+            tail: (tail != position).then_some(tail),
         });
         // Inputs are validated where they are written, so a failing step means a broken state.
         let out = self.runtime.step(&mut self.state, probe.as_ref(), dt).ok();
@@ -625,6 +628,41 @@ impl Core {
         };
         self.forces.publish();
     }
+}
+
+/// A tool axis (tip, tail) [m]; a sphere's tail is its tip.
+type ToolAxis = ([f64; 3], [f64; 3]);
+
+/// The tool axis (tip, tail) the loop applies for the commanded `input`, given the axis applied
+/// last and the distance `reach` = max_speed x dt [m] either end may move in this step; true if
+/// it was speed limited. Both ends move along their commands with one common fraction
+/// s = min(1, reach / max(|d_tip|, |d_tail|)), so neither end exceeds the speed and the applied
+/// axis, an interpolation of two admissible axes, is never longer than [`contact::MAX_TOOL_LENGTH`].
+/// A sphere is the axis with tail = tip, so a tail that appears grows out of the tip at the
+/// speed limit and one that is removed shrinks back into it (no force jump either way).
+fn limit_speed(input: &ProbeInput, applied: Option<ToolAxis>, reach: f64) -> (Option<ToolAxis>, bool) {
+    if !input.active {
+        return (None, false);
+    }
+    let target = (input.position, input.tail.unwrap_or(input.position));
+    let Some((tip, tail)) = applied else {
+        return (Some(target), false);
+    };
+    let d_tip = contact::distance(target.0, tip);
+    let d_tail = contact::distance(target.1, tail);
+    let len = d_tip.max(d_tail);
+    if len <= reach {
+        return (Some(target), false);
+    }
+    let s = reach / len;
+    let towards = |a: [f64; 3], b: [f64; 3]| {
+        [
+            a[0] + s * (b[0] - a[0]),
+            a[1] + s * (b[1] - a[1]),
+            a[2] + s * (b[2] - a[2]),
+        ]
+    };
+    (Some((towards(tip, target.0), towards(tail, target.1))), true)
 }
 
 /// Sleeps until `target - spin`, then spins until `target`.
@@ -816,5 +854,51 @@ pub(crate) mod priority {
     /// Always false here.
     pub(crate) fn raise() -> bool {
         false
+    }
+}
+
+#[cfg(test)]
+mod speed_limit_tests {
+    use super::*;
+
+    fn input(position: [f64; 3], tail: Option<[f64; 3]>) -> ProbeInput {
+        ProbeInput {
+            active: true,
+            position,
+            radius: 0.006,
+            tail,
+            pose_seq: 0,
+        }
+    }
+
+    #[test]
+    fn both_ends_of_the_tool_obey_the_speed_limit_and_a_sphere_stays_a_sphere() {
+        let reach = 1e-3;
+        // A tail that appears grows out of the tip at the speed limit, never longer than commanded.
+        let tip = [0.0, 0.0, 0.0];
+        let (axis, limited) = limit_speed(&input(tip, Some([0.03, 0.0, 0.0])), Some((tip, tip)), reach);
+        let (a, t) = axis.unwrap();
+        assert!(limited && a == tip && (contact::distance(t, tip) - reach).abs() < 1e-15);
+        // Both ends moving: one common fraction, neither end beyond the reach.
+        let from = ([0.0, 0.0, 0.0], [0.05, 0.0, 0.0]);
+        let to = input([0.0, 0.01, 0.0], Some([0.05, 0.0, 0.004]));
+        let (axis, limited) = limit_speed(&to, Some(from), reach);
+        let (a, t) = axis.unwrap();
+        assert!(limited);
+        assert!((contact::distance(a, from.0) - reach).abs() < 1e-15);
+        assert!(contact::distance(t, from.1) <= reach);
+        assert!(contact::distance(a, t) <= contact::MAX_TOOL_LENGTH);
+        // A sphere moved fast stays exactly a sphere (tail == tip, bit for bit).
+        let (axis, _) = limit_speed(&input([0.02, -0.01, 0.03], None), Some((tip, tip)), reach);
+        let (a, t) = axis.unwrap();
+        assert_eq!(a, t);
+        // Within reach the command is applied as is; no probe, no axis.
+        let (axis, limited) = limit_speed(&input([1e-4, 0.0, 0.0], None), Some((tip, tip)), reach);
+        assert_eq!((axis, limited), (Some(([1e-4, 0.0, 0.0], [1e-4, 0.0, 0.0])), false));
+        let off = ProbeInput {
+            active: false,
+            ..input(tip, None)
+        };
+        assert_eq!(limit_speed(&off, Some((tip, tip)), reach), (None, false));
     }
 }

@@ -544,6 +544,7 @@ mod tests {
             position: [p0[0], p0[1], p0[2] + r - depth],
             radius: r,
             stiffness: 200.0,
+            tail: None,
         };
         let mut st = State::new(model);
         let mut s = solver();
@@ -709,6 +710,7 @@ mod tests {
                 position: [0.0; 3],
                 radius: -1.0,
                 stiffness: 1.0,
+                tail: None,
             }),
             ..Default::default()
         };

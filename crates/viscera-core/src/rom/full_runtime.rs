@@ -1,5 +1,5 @@
 //! The full nonlinear model as an online model, beside [`ReducedRuntime`](super::ReducedRuntime):
-//! one quasi-static viscoelastic step per call with the spherical probe in penalty contact, so the
+//! one quasi-static viscoelastic step per call with the probe (a sphere or a capsule) in penalty contact, so the
 //! real-time loop can step either and a viewer can switch between them row for row.
 //!
 //! | symbol | size   | field / meaning                                                       |
@@ -34,7 +34,7 @@ use std::sync::Arc;
 
 use super::runtime::{StepOutput, DEFAULT_STIFFNESS_FACTOR};
 use crate::assembly::global::{evaluate, Evaluation};
-use crate::contact::{self, bounding_box, check_position, Probe, SurfaceTopology};
+use crate::contact::{self, bounding_box, Probe, SurfaceTopology};
 use crate::error::{Error, Result};
 use crate::interaction::{local_boundary_triangles, Interaction, ProbeContact};
 use crate::model::Model;
@@ -288,7 +288,7 @@ impl FullRuntime {
         }
         if let Some(p) = probe {
             p.validate()?;
-            check_position(p.position, self.bbox.0, self.bbox.1)?;
+            p.check_within(self.bbox.0, self.bbox.1)?;
         }
         let started = std::time::Instant::now();
         // x_s, probe => contact frozen at the step start

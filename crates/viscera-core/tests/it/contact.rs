@@ -14,7 +14,7 @@ const H: f64 = 0.06;
 const R: f64 = 0.006;
 
 /// An 8 x 8 x 6 cm box (cells of 1 cm, Kuhn tetrahedra) of soft tissue fixed at its base.
-fn box_model(cells: [usize; 3], size: [f64; 3]) -> Model {
+pub(super) fn box_model(cells: [usize; 3], size: [f64; 3]) -> Model {
     let mesh = TetMesh::box_grid(cells, size).unwrap();
     let fixed: Vec<usize> = (0..mesh.n_nodes())
         .filter(|&a| mesh.points()[a][2].abs() < 1e-12)
@@ -24,7 +24,7 @@ fn box_model(cells: [usize; 3], size: [f64; 3]) -> Model {
 }
 
 /// Free boundary nodes and the boundary triangles over them (mesh indices).
-fn surface(model: &Model) -> (Vec<usize>, Vec<[usize; 3]>) {
+pub(super) fn surface(model: &Model) -> (Vec<usize>, Vec<[usize; 3]>) {
     let fixed: Vec<bool> = (0..model.mesh().n_nodes())
         .map(|a| model.mesh().points()[a][2].abs() < 1e-12)
         .collect();
@@ -42,7 +42,7 @@ fn surface(model: &Model) -> (Vec<usize>, Vec<[usize; 3]>) {
 
 /// A Rayleigh-Ritz reduced model: modes z^p x^i y^j e_d (p = 1, 2; i + j <= 2; d = x, y, z), which
 /// vanish on the fixed base, with K_r = B^T K B of the linear stiffness at rest.
-fn reduced(model: &Model, size: [f64; 3]) -> ReducedRuntime {
+pub(super) fn reduced(model: &Model, size: [f64; 3]) -> ReducedRuntime {
     let pts = model.mesh().points();
     let n = pts.len();
     let mut cols: Vec<Vec<f64>> = Vec::new();
@@ -152,6 +152,7 @@ fn probe_at(x: f64, y: f64, top: f64, depth: f64, k: f64) -> Probe {
         position: [x, y, top + R - depth],
         radius: R,
         stiffness: k,
+        tail: None,
     }
 }
 

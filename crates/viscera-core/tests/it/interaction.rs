@@ -40,6 +40,7 @@ fn probe(depth: f64, stiffness: f64) -> Probe {
         position: [L / 2.0, L / 2.0, L + radius - depth],
         radius,
         stiffness,
+        tail: None,
     }
 }
 

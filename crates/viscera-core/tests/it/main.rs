@@ -5,6 +5,7 @@ mod common;
 
 mod analysis;
 mod bad_inputs;
+mod capsule;
 mod contact;
 mod element;
 mod interaction;

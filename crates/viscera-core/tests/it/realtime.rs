@@ -105,6 +105,7 @@ fn probe_at(rt: &ReducedRuntime, depth: f64) -> Probe {
         position: [L / 2.0, L / 2.0, L + radius - depth],
         radius,
         stiffness: rt.default_contact_stiffness(),
+        tail: None,
     }
 }
 
@@ -137,6 +138,7 @@ fn held_probe_on_the_box_creeps_and_the_force_relaxes() {
         position: [L / 2.0, L / 2.0, L + radius - 3e-3],
         radius,
         stiffness: rt.default_contact_stiffness(),
+        tail: None,
     };
     let mut st = rt.new_state();
     let first = rt.step(&mut st, Some(&probe), 1e-3).unwrap().probe_force[2];
@@ -222,6 +224,8 @@ fn haptic_server_answers_every_pose_and_counts_garbage() {
             position,
             orientation: [1.0, 0.0, 0.0, 0.0],
             radius: 0.0,
+            version: 1,
+            tail: [0.0; 3],
         };
         client.send_to(&haptics::encode_pose(&pose), addr).unwrap();
         let (len, _) = client.recv_from(&mut buf).expect("a force for every pose");
@@ -239,10 +243,12 @@ fn haptic_server_answers_every_pose_and_counts_garbage() {
         position,
         orientation: [1.0, 0.0, 0.0, 0.0],
         radius: 0.0,
+        version: 1,
+        tail: [0.0; 3],
     });
     client.send_to(b"hello", addr).unwrap();
     client.send_to(&[0u8; 1500], addr).unwrap();
-    let mut wrong_magic = good;
+    let mut wrong_magic = good.clone();
     wrong_magic[0] = b'Z';
     client.send_to(&wrong_magic, addr).unwrap();
     client.send_to(&good, addr).unwrap();

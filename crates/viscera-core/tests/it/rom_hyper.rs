@@ -397,6 +397,7 @@ fn error_indicator_flags_a_probe_outside_the_training_design() {
             position: [x, y, L + 0.004 - depth],
             radius: 0.004,
             stiffness: k,
+            tail: None,
         };
         rt.step(&mut st, Some(&probe), 1e-3).unwrap()
     };

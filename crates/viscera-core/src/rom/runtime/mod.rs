@@ -1,5 +1,6 @@
 //! The online reduced model: linear reduced statics, creep by exact internal variables, and
-//! penalty contact with a spherical probe, all on the r reduced coordinates.
+//! penalty contact with a probe (a sphere or a capsule, [`Probe::tail`]), all on the r reduced
+//! coordinates.
 //!
 //! | symbol | size      | field / meaning                                                     |
 //! |--------|-----------|---------------------------------------------------------------------|
@@ -47,7 +48,7 @@
 use std::sync::atomic::{AtomicU64, Ordering};
 
 pub use crate::contact::Probe;
-use crate::contact::{self, bounding_box, check_position, SurfaceContact, SurfaceTopology};
+use crate::contact::{self, bounding_box, SurfaceContact, SurfaceTopology};
 use crate::error::{Error, Result};
 use crate::model::Model;
 
@@ -435,7 +436,7 @@ impl ReducedRuntime {
         }
         if let Some(p) = probe {
             p.validate()?;
-            check_position(p.position, self.bbox.0, self.bbox.1)?;
+            p.check_within(self.bbox.0, self.bbox.1)?;
         }
         if let Some(f) = surface_force {
             if f.len() != 3 * self.n_surface() {

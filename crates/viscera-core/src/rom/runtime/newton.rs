@@ -235,6 +235,7 @@ mod tests {
                 position: [0.4 * L, 0.55 * L, 0.02 + 0.005 - depth(i)],
                 radius: 0.005,
                 stiffness: k,
+                tail: None,
             };
             let a = rt.step(&mut fast, Some(&probe), 1e-3).unwrap();
             let b = rt.step(&mut full, Some(&probe), 1e-3).unwrap();
@@ -270,6 +271,7 @@ mod tests {
             position: [0.5 * L, 0.5 * L, 0.02 + 0.005 - d],
             radius: 0.005,
             stiffness: k,
+            tail: None,
         };
         // The first step makes and keeps a tangent; the next ones reuse it and cannot converge in one iteration.
         rt.step(&mut st, Some(&probe(1e-3)), 1e-3).unwrap();

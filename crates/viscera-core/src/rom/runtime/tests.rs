@@ -26,6 +26,7 @@ fn probe_above(delta0: f64, k_pen: f64) -> Probe {
         position: [0.0, 0.0, radius - delta0],
         radius,
         stiffness: k_pen,
+        tail: None,
     }
 }
 
@@ -238,6 +239,7 @@ fn bad_inputs_are_errors_not_panics() {
         position: [f64::NAN, 0.0, 0.0],
         radius: 0.01,
         stiffness: 1.0,
+        tail: None,
     };
     assert!(rt.step(&mut st, Some(&bad), 1e-3).is_err());
     // The fuzz cases: a 1 m or 1e9 m radius, a probe kilometres away.
