@@ -293,3 +293,46 @@ fn udp_pose_with_a_tail_reaches_the_loop_and_old_poses_stay_spheres() {
         "capsule {capsule:?} vs sphere {sphere:?}"
     );
 }
+
+#[test]
+fn footprint_of_a_flat_face_is_a_centred_partition_of_unity() {
+    // The default stiffness's footprint on the flat top face: shares summing to 1 whose centroid
+    // is the node (a uniform disc centred there), the outward normal +z, and only nodes within
+    // the disc's radius plus one cell (1 cm) carry a share.
+    let model = box_model([8, 8, 6], [W, W, H]);
+    let (nodes, tris) = surface(&model);
+    let mut local = vec![usize::MAX; model.mesh().n_nodes()];
+    for (i, &a) in nodes.iter().enumerate() {
+        local[a] = i;
+    }
+    let tris: Vec<[usize; 3]> = tris.iter().map(|t| t.map(|a| local[a])).collect();
+    let topo = SurfaceTopology::new(nodes.len(), &tris);
+    let x: Vec<f64> = nodes.iter().flat_map(|&a| model.mesh().points()[a]).collect();
+    let centre = (0..nodes.len())
+        .find(|&i| {
+            (x[3 * i] - 0.5 * W).abs() < 1e-12
+                && (x[3 * i + 1] - 0.5 * W).abs() < 1e-12
+                && (x[3 * i + 2] - H).abs() < 1e-12
+        })
+        .unwrap();
+    for radius in [0.006, 0.015] {
+        let (n, shares) = viscera_core::contact::footprint(&x, &topo, centre, radius).unwrap();
+        assert!((n[2] - 1.0).abs() < 1e-12, "{n:?}");
+        let total: f64 = shares.iter().map(|s| s.1).sum();
+        assert!((total - 1.0).abs() < 1e-12);
+        let mut c = [0.0; 3];
+        for &(j, w) in &shares {
+            assert!(w > 0.0);
+            for d in 0..3 {
+                c[d] += w * x[3 * j + d];
+            }
+            let r = ((x[3 * j] - 0.5 * W).powi(2) + (x[3 * j + 1] - 0.5 * W).powi(2)).sqrt();
+            assert!(r <= radius + 0.0142, "node {j} at {r} m carries {w}");
+        }
+        // The quadrature's points are not symmetric under the mesh's diagonals: 1% of a cell.
+        assert!(
+            (c[0] - 0.5 * W).abs() < 1e-4 && (c[1] - 0.5 * W).abs() < 1e-4 && (c[2] - H).abs() < 1e-12,
+            "radius {radius}: centroid {c:?}"
+        );
+    }
+}
