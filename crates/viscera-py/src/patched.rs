@@ -7,11 +7,11 @@ use std::sync::Arc;
 use numpy::prelude::*;
 use numpy::{PyArray1, PyArray2};
 use pyo3::prelude::*;
-use viscera_core::rom::{PatchedRuntime, PatchedState, Probe, DEFAULT_HYSTERESIS};
+use viscera_core::rom::{PatchedRuntime, PatchedState, DEFAULT_HYSTERESIS};
 
 use crate::convert::{indices_to_numpy, read_points, triangles_to_numpy};
 use crate::error::to_pyerr;
-use crate::realtime::{read_surface_force, rows3, step_dict, PyReducedRuntime};
+use crate::realtime::{probe_of, read_point, read_surface_force, rows3, step_dict, PyReducedRuntime};
 
 /// Node-patch local bases stepped online: the patch whose centre is nearest to the load point
 /// (probe centre, or the most loaded surface node) steps, with hysteresis; at a switch the state
@@ -180,7 +180,7 @@ impl PyPatchedRuntime {
     /// (the patch that stepped), ``switched``, ``transfer_error`` (at a switch,
     /// ||(I - V_new V_new^T) u|| / ||u||; 0 otherwise), ``history_restarted`` and
     /// ``switch_refused`` (a switch undone because the new patch's step failed).
-    #[pyo3(signature = (state, probe=None, dt=1e-3, *, radius=0.006, stiffness=None, surface_force=None))]
+    #[pyo3(signature = (state, probe=None, dt=1e-3, *, radius=0.006, stiffness=None, surface_force=None, tail=None))]
     #[allow(clippy::too_many_arguments)]
     fn step<'py>(
         &self,
@@ -191,13 +191,12 @@ impl PyPatchedRuntime {
         radius: f64,
         stiffness: Option<f64>,
         surface_force: Option<&Bound<'py, PyAny>>,
+        tail: Option<&Bound<'py, PyAny>>,
     ) -> PyResult<Bound<'py, pyo3::types::PyDict>> {
+        let tail = read_point(tail, "tail")?;
         let force = read_surface_force(surface_force, self.inner.n_surface())?;
-        let probe = probe.map(|position| Probe {
-            position,
-            radius,
-            stiffness: stiffness.unwrap_or_else(|| self.inner.default_contact_stiffness()),
-        });
+        let stiffness = stiffness.unwrap_or_else(|| self.inner.default_contact_stiffness());
+        let probe = probe_of(probe, tail, radius, stiffness)?;
         let rt = self.inner.clone();
         let st = &mut state.inner;
         let out = py

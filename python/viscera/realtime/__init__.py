@@ -58,8 +58,8 @@ class RealtimeLoop:
     probe_radius : float
         Probe sphere radius [m] (default 0.006).
     contact_stiffness : float, optional
-        Penalty stiffness [N/m]; default ``runtime.default_contact_stiffness`` (50 x the median
-        surface point stiffness).
+        Penalty stiffness [N/m]; default ``runtime.default_contact_stiffness`` (20 x the organ's
+        stiffness under a 6 mm footprint: see docs/haptics-protocol.md, Contact stiffness).
     udp_bind : str, optional
         "host:port" for the haptic UDP server, e.g. "127.0.0.1:0" (any free loopback port; see
         :attr:`udp_address`). Default None: no server. Bind a non-loopback address only on a
@@ -107,9 +107,14 @@ class RealtimeLoop:
         """Puts the organ at rest at t = 0 and clears the loop statistics."""
         self._loop.reset()
 
-    def set_probe(self, position: Sequence[float] | np.ndarray | None) -> None:
-        """Moves the probe centre to ``position`` (3,) [m]; None removes the probe."""
-        self._loop.set_probe(None if position is None else [float(v) for v in np.asarray(position, dtype=float).reshape(3)])
+    def set_probe(
+        self, position: Sequence[float] | np.ndarray | None, *, tail: Sequence[float] | np.ndarray | None = None
+    ) -> None:
+        """Moves the probe centre to ``position`` (3,) [m]; None removes the probe. With ``tail``
+        (3,) [m] the tool is the capsule ``position``-``tail`` of the probe radius (axis at most
+        0.1 m long; both ends move at most at the loop's speed limit)."""
+        self._loop.set_probe(None if position is None else [float(v) for v in np.asarray(position, dtype=float).reshape(3)],
+                             tail=tail)
 
     def set_probe_radius(self, radius: float) -> None:
         """Sets the probe radius [m], in (0, 1]."""
@@ -122,10 +127,10 @@ class RealtimeLoop:
     def snapshot(self) -> dict:
         """The latest step: ``time``, ``seq``, ``surface_positions`` (s, 3), ``displacement``
         (s, 3), ``probe_force`` (3,) [N], ``contacts``, ``iterations``, ``probe``,
-        ``probe_radius``, the error indicator (``error_estimate``, ``error_flag``,
-        ``error_indicator``, ``error_check``), ``force_source``, ``haptic_force`` and ``xi``
-        (see :class:`viscera._core.RealtimeLoop`). Rows follow ``runtime.surface_nodes``; arrays
-        are copies."""
+        ``probe_radius``, ``probe_tail`` (None for a sphere), the error indicator
+        (``error_estimate``, ``error_flag``, ``error_indicator``, ``error_check``), ``force_source``,
+        ``haptic_force`` and ``xi`` (see :class:`viscera._core.RealtimeLoop`). Rows follow
+        ``runtime.surface_nodes``; arrays are copies."""
         return self._loop.snapshot()
 
     def stats(self) -> dict:

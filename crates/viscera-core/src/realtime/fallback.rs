@@ -16,7 +16,7 @@ use super::buffer::{triple_buffer, Reader, Writer};
 use super::force_correction::ForceCorrection;
 use super::haptics::HELD_AFTER;
 use super::online::{LoopModel, LoopState};
-use super::runner::{limit_speed, wait_until, ForceSample, ProbeInput, Shared};
+use super::runner::{limit_speed, wait_until, ForceSample, ProbeInput, Shared, ToolAxis};
 use crate::contact::Probe;
 use crate::error::{Error, Result};
 use crate::rom::ReducedRuntime;
@@ -33,7 +33,7 @@ struct FallbackCore {
     api: Writer<ForceSample>,
     stiffness: f64,
     max_speed: f64,
-    applied: Option<[f64; 3]>,
+    applied: Option<ToolAxis>,
     seq: u64,
     period: Duration,
     /// The reduced force's correction toward the full model's (`force_correction`).
@@ -162,12 +162,13 @@ fn run(mut core: Box<FallbackCore>, shared: &Shared, stop: &AtomicBool, reset: &
 impl FallbackCore {
     fn step(&mut self, shared: &Shared, dt: f64) {
         let input = *self.input.read();
-        let (position, pose_limited) = limit_speed(&input, self.applied, self.max_speed, dt);
-        self.applied = position;
-        let probe = position.map(|position| Probe {
+        let (axis, pose_limited) = limit_speed(&input, self.applied, self.max_speed * dt);
+        self.applied = axis;
+        let probe = axis.map(|(position, tail)| Probe {
             position,
             radius: input.radius,
             stiffness: self.stiffness,
+            tail: (tail != position).then_some(tail),
         });
         let out = self.runtime.step(&mut self.state, probe.as_ref(), dt).ok();
         let finite = out

@@ -168,6 +168,7 @@ fn probe(x: f64, depth: f64, k: f64) -> Probe {
         position: [x, 0.01, H + radius - depth],
         radius,
         stiffness: k,
+        tail: None,
     }
 }
 

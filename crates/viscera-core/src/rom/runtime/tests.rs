@@ -26,6 +26,7 @@ fn probe_above(delta0: f64, k_pen: f64) -> Probe {
         position: [0.0, 0.0, radius - delta0],
         radius,
         stiffness: k_pen,
+        tail: None,
     }
 }
 
@@ -69,9 +70,12 @@ fn force_opposes_the_push_and_grows_with_depth() {
 }
 
 #[test]
-fn default_stiffness_is_fifty_times_the_point_stiffness() {
+fn default_stiffness_is_the_factor_times_the_patch_stiffness() {
+    // The triangle moves rigidly along its normal: any footprint on it (shares summing to 1)
+    // has the reduced load v = 1, so the patch stiffness is the mode's k exactly.
     let rt = one_node(123.0, &[]);
-    assert!((rt.default_contact_stiffness() - 50.0 * 123.0).abs() < 1e-9);
+    let expected = DEFAULT_STIFFNESS_FACTOR * 123.0;
+    assert!((rt.default_contact_stiffness() - expected).abs() < 1e-9 * expected);
 }
 
 #[test]
@@ -238,6 +242,7 @@ fn bad_inputs_are_errors_not_panics() {
         position: [f64::NAN, 0.0, 0.0],
         radius: 0.01,
         stiffness: 1.0,
+        tail: None,
     };
     assert!(rt.step(&mut st, Some(&bad), 1e-3).is_err());
     // The fuzz cases: a 1 m or 1e9 m radius, a probe kilometres away.
