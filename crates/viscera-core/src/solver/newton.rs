@@ -365,8 +365,13 @@ impl Solver {
         for d in 0..n {
             r[d] = self.eval.f_int[d] - self.f_ext[d];
         }
+        // The probe's push is a load like f_ext: its size belongs in the reference force (without
+        // it a press from rest, f_ext = f_int = 0, passed the test before the first iteration).
+        let mut contact_norm = 0.0;
         if let Some(c) = contact {
             c.add_force(model, u, -1.0, r);
+            let (f, _) = c.reaction(model, u);
+            contact_norm = (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt();
         }
         let mut inertia_norm = 0.0;
         if let Some((c0, c1, c2, g, dt, p)) = newmark {
@@ -392,6 +397,6 @@ impl Solver {
         let norm = model.free.free.iter().map(|&d| r[d] * r[d]).sum::<f64>().sqrt();
         let fe = self.f_ext.iter().map(|x| x * x).sum::<f64>().sqrt();
         let fi = self.eval.f_int.iter().map(|x| x * x).sum::<f64>().sqrt();
-        (norm, fe.max(fi).max(inertia_norm.sqrt()))
+        (norm, fe.max(fi).max(inertia_norm.sqrt()).max(contact_norm))
     }
 }
