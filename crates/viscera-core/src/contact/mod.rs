@@ -61,6 +61,16 @@
 //!
 //! a sum of rank-one positive semi-definite terms: Newton converges once the active set settles.
 //!
+//! **Weights of the current gaps.** With a stiff penalty the gaps are a small fraction of the
+//! indentation, so weights frozen at one state are a poor guess of the weights at the next: on a
+//! basis that can dent one triangle of the patch without its neighbour, the rounds below
+//! alternated between two weightings and never settled. The reduced runtime therefore iterates
+//! on the weights of the current gaps, w_T(x) = g_T(x)^2 / sum g^2 (normals, barycentrics and
+//! offsets still frozen; its tangent adds the rank-one term of dw/dx, see
+//! [`SurfaceContact::reaction_reweighted`] and the runtime's contact coupling). The full model
+//! keeps the weights frozen within Newton (its sparse pattern has no blocks between nodes of
+//! triangles that share no element) and relies on the rounds.
+//!
 //! **Consistency over a step.** Frozen at the start of a step, the elements describe the surface
 //! before it deformed: pressed from rest, the tool touches one node of the flat surface and the
 //! step's force is that node's, while the dimple it makes spreads the contact over the

@@ -192,6 +192,27 @@ impl SurfaceContact {
         (f, active)
     }
 
+    /// (Reaction on the tool [N], active elements) at the positions `position(node)` with the
+    /// weights of the gaps there, w_e = g_e^2 / sum_{g > 0} g^2, instead of the frozen ones: the
+    /// law the reduced runtime iterates on (its elements' normals, barycentrics and offsets stay
+    /// frozen). At the positions of the freeze it equals [`Self::reaction`].
+    pub fn reaction_reweighted(&self, position: impl Fn(usize) -> Vec3) -> (Vec3, usize) {
+        let mut f = [0.0; 3];
+        let (mut active, mut s2) = (0, 0.0);
+        for e in &self.elements {
+            let g = e.gap(&position);
+            if g > 0.0 {
+                active += 1;
+                s2 += g * g;
+                f = add(f, scale(e.normal, g * g * g));
+            }
+        }
+        if active == 0 {
+            return ([0.0; 3], 0);
+        }
+        (scale(f, self.stiffness / s2), active)
+    }
+
     /// Calls `emit(node, force on that node)` for every node of every active element: the
     /// nodal contact forces f_i = -k w_e b_i max(0, g_e) n_e [N] (they sum to minus the reaction).
     pub fn for_each_nodal_force(&self, position: impl Fn(usize) -> Vec3, mut emit: impl FnMut(usize, Vec3)) {

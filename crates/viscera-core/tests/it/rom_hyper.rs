@@ -459,3 +459,94 @@ fn force_only_evaluation_is_the_force_of_the_force_and_tangent_evaluation() {
         assert!(rel_diff(&f1, &f2) < 1e-12, "{kind:?}: {f1:?} vs {f2:?}");
     }
 }
+
+/// A 4.5 x 4.5 x 2.25 cm block of liver tissue in 7.5 mm cells (the benchmark's spacing) and a
+/// hyper-reduced runtime (every element sampled) whose basis is the static response to a 0.3 N
+/// push at each interior node of its top face: a basis that can dent one node of the top
+/// without its neighbours, like a POD basis of many point pushes.
+fn pushed_block() -> (Arc<Model>, ReducedRuntime) {
+    let size = [0.045, 0.045, 0.0225];
+    let mesh = TetMesh::box_grid([6, 6, 3], size).unwrap();
+    let fixed = nodes_at(&mesh, 2, 0.0);
+    let build = |loads: Vec<Load>| {
+        let mut b = Model::builder(mesh.clone(), Arc::new(ReducedPolynomial::liver()))
+            .viscoelastic(Prony::liver())
+            .fix(fixed.clone());
+        for l in loads {
+            b = b.load(l);
+        }
+        b.build().unwrap()
+    };
+    let p = mesh.points();
+    let cols: Vec<Vec<f64>> = (0..mesh.n_nodes())
+        .filter(|&a| {
+            let x = p[a];
+            (x[2] - size[2]).abs() < 1e-12 && (0..2).all(|k| x[k] > 1e-3 && x[k] < size[k] - 1e-3)
+        })
+        .map(|a| {
+            let m = build(vec![Load::NodalForce {
+                nodes: vec![a],
+                force: [0.0, 0.0, -0.3],
+                time: Default::default(),
+            }]);
+            let mut st = State::new(&m);
+            Solver::default()
+                .solve_static(&m, &mut st, 2, ElasticLimit::Instantaneous)
+                .unwrap();
+            st.displacement().to_vec()
+        })
+        .collect();
+    let r = cols.len();
+    let model = build(vec![]);
+    let rt = hyper_runtime(&model, orthonormal_basis(&cols), r, &everything(&model));
+    (Arc::new(model), rt)
+}
+
+#[test]
+fn contact_rounds_settle_on_a_basis_that_dents_single_nodes_and_the_force_matches_the_full_model() {
+    // A 6 mm sphere held 3 mm into the top over a node (the rom_hyper_rate press): with the
+    // contact weights frozen per round, the rounds alternated between two weightings of the two
+    // triangles under the tool and never settled (5 rounds every step, lateral force flipping).
+    let (model, rt) = pushed_block();
+    let k = rt.default_contact_stiffness();
+    let probe = Probe {
+        position: [0.0225, 0.0225, 0.0225 + 0.006 - 3e-3],
+        radius: 0.006,
+        stiffness: k,
+    };
+    let mut st = rt.new_state();
+    let mut last = None;
+    for i in 0..80 {
+        let out = rt.step(&mut st, Some(&probe), 1e-3).unwrap();
+        assert!(out.converged && !out.fallback, "step {i}: {out:?}");
+        let f = out.probe_force;
+        let fz = f[2];
+        assert!(
+            f[0].hypot(f[1]) <= 0.05 * fz,
+            "step {i}: the press is symmetric but the force leans {f:?}"
+        );
+        if i > 0 {
+            // A held press creeps slowly: one round of a few kept-tangent iterations per step.
+            assert!(out.iterations <= 8, "step {i}: {} iterations ({out:?})", out.iterations);
+        }
+        last = Some(out);
+    }
+    // The full model under the same press, ramped in over 5 ms then held to the same time.
+    let (surface, _) = surface_nodes(&model);
+    let full = viscera_core::rom::FullRuntime::new(model, surface, Default::default()).unwrap();
+    let mut fs = full.new_state();
+    let mut f_full = 0.0;
+    for i in 0..80 {
+        let ramp = ((i + 1) as f64 / 5.0).min(1.0);
+        let mut p = probe;
+        p.position[2] = 0.0225 + 0.006 - 3e-3 * ramp;
+        let out = full.step(&mut fs, Some(&p), 1e-3).unwrap();
+        assert!(out.converged, "full step {i}: {out:?}");
+        f_full = out.probe_force[2];
+    }
+    let f_rom = last.unwrap().probe_force[2];
+    assert!(
+        (f_rom - f_full).abs() <= 0.3 * f_full,
+        "reduced {f_rom} N vs full {f_full} N"
+    );
+}

@@ -40,7 +40,7 @@ impl ReducedRuntime {
     /// ([`contact::reaction_consistent`]).
     pub(super) fn contact_inconsistent(&self, w: &mut Workspace, probe: Option<&Probe>) -> bool {
         let Some(p) = probe else { return false };
-        let (f_step, _) = w.contact.reaction(|i| [w.x[3 * i], w.x[3 * i + 1], w.x[3 * i + 2]]);
+        let (f_step, _) = Self::contact_reaction(w, &w.x);
         let inconsistent =
             !contact::reaction_consistent(f_step, &p.tool(), p.stiffness, &w.x, &self.topology, &mut w.end);
         if inconsistent {
@@ -98,26 +98,106 @@ impl ReducedRuntime {
     }
 
     /// The contact adapter: the contact elements frozen for the step ([`crate::contact`]) at xi =>
-    /// res -= B^T f, jac += B^T K B. Element T with gap g_T = g0_T + (B_T^T n_T) . xi > 0 pushes
-    /// the organ with f_i = -k w_T g_T b_i n_T at its nodes; its stiffness is the rank-one
-    /// k w_T (B_T^T n_T)(B_T^T n_T)^T, so the Jacobian stays symmetric positive definite.
+    /// res -= B^T f, jac += the symmetric part A of the contact tangent, and the rank-one rest
+    /// -c u v^T of it kept in the workspace for [`Self::solve_contact_newton`].
+    ///
+    /// Element T has the gap g_T = g0_T + (B_T^T n_T) . xi (normal, barycentrics and offset frozen
+    /// for the step) and, among the active elements (g > 0), the weight w_T = g_T^2 / S,
+    /// S = sum_U g_U^2, of the *current* gaps: the weights are the law's own, not frozen, because
+    /// with a stiff penalty the gaps are a small fraction of the indentation, so weights frozen at
+    /// the step start swing between rounds (on a basis that dents one triangle without its
+    /// neighbour the rounds alternated between two weightings and never settled). Its force on
+    /// the organ is f_i = -k w_T g_T b_i n_T = -k (g_T^3 / S) b_i n_T, so with b_T = B_T^T n_T
+    ///
+    /// ```text
+    /// R  -= -k sum_T (g_T^3 / S) b_T
+    /// J  += k sum_T (3 g_T^2 / S) b_T b_T^T  -  (2k / S^2) u v^T,   u = sum_T g_T^3 b_T,  v = sum_T g_T b_T
+    /// ```
+    ///
+    /// (the exact derivative; for one element it is k b_T b_T^T). The first part keeps J
+    /// symmetric positive definite for the Cholesky factorisation; the rank-one rest is applied by
+    /// Sherman-Morrison.
+    ///
+    /// With `w.live_weights` false the weights are the frozen ones instead (a linear law, one
+    /// symmetric rank-one term per element): the robust first pass of a round from a state far
+    /// from its solution (see `step_loaded`).
     pub(super) fn add_contact(&self, w: &mut Workspace, xi: &[f64], p: &Probe) {
         let r = self.r;
-        // active contact elements: R -= k w g B_T^T n, J += k w (B_T^T n)(B_T^T n)^T
-        for (j, e) in w.contact.elements().iter().enumerate() {
+        w.rank_one_c = 0.0;
+        if !w.live_weights {
+            for (j, e) in w.contact.elements().iter().enumerate() {
+                let bn = &w.elem_bn[j * r..(j + 1) * r];
+                let pen = w.elem_gap0[j] + dot(bn, xi);
+                if pen <= 0.0 {
+                    continue;
+                }
+                let kw = p.stiffness * e.weight;
+                for a in 0..r {
+                    w.res[a] += kw * pen * bn[a];
+                    for b in 0..r {
+                        w.jac[a * r + b] += kw * bn[a] * bn[b];
+                    }
+                }
+            }
+            return;
+        }
+        let mut s2 = 0.0;
+        for (j, gap0) in w.elem_gap0.iter().enumerate() {
+            let pen = gap0 + dot(&w.elem_bn[j * r..(j + 1) * r], xi);
+            if pen > 0.0 {
+                s2 += pen * pen;
+            }
+        }
+        if s2 <= 0.0 {
+            return;
+        }
+        w.rank_one_u.fill(0.0);
+        w.rank_one_v.fill(0.0);
+        for j in 0..w.elem_gap0.len() {
             let bn = &w.elem_bn[j * r..(j + 1) * r];
             let pen = w.elem_gap0[j] + dot(bn, xi);
             if pen <= 0.0 {
                 continue;
             }
-            let kw = p.stiffness * e.weight;
+            let (force, stiff) = (p.stiffness * pen * pen * pen / s2, 3.0 * p.stiffness * pen * pen / s2);
             for a in 0..r {
-                // f_i = -k w g b_i n on the organ: B^T f = -k w g B_T^T n
-                w.res[a] += kw * pen * bn[a];
+                // f_i = -k w g b_i n on the organ: B^T f = -k (g^3 / S) B_T^T n
+                w.res[a] += force * bn[a];
+                w.rank_one_u[a] += pen * pen * pen * bn[a];
+                w.rank_one_v[a] += pen * bn[a];
                 for b in 0..r {
-                    w.jac[a * r + b] += kw * bn[a] * bn[b];
+                    w.jac[a * r + b] += stiff * bn[a] * bn[b];
                 }
             }
         }
+        w.rank_one_c = 2.0 * p.stiffness / (s2 * s2);
+    }
+
+    /// Solves (A - c u v^T) d = rhs in place, given `chol`, the Cholesky factor of A, and the
+    /// rank-one term left by [`Self::add_contact`] (Sherman-Morrison:
+    /// d = A^-1 rhs + c A^-1 u (v . A^-1 rhs) / (1 - c v . A^-1 u)).
+    pub(super) fn solve_contact_newton(&self, w: &mut Workspace) {
+        let r = self.r;
+        cholesky_solve(&w.jac, r, &mut w.res);
+        if w.rank_one_c == 0.0 {
+            return;
+        }
+        cholesky_solve(&w.jac, r, &mut w.rank_one_u);
+        let denom = 1.0 - w.rank_one_c * dot(&w.rank_one_v, &w.rank_one_u);
+        // J is the derivative of a law whose symmetric part is positive definite: the denominator
+        // stays away from 0; if round-off says otherwise, the symmetric part alone is a safe step.
+        if denom.is_finite() && denom > 1e-12 {
+            let t = w.rank_one_c * dot(&w.rank_one_v, &w.res) / denom;
+            for (d, z) in w.res.iter_mut().zip(&w.rank_one_u) {
+                *d += t * z;
+            }
+        }
+    }
+
+    /// The reaction on the probe k sum_T (g_T^3 / S) n_T at surface positions `x` (3s) with the
+    /// current-gap weights of [`Self::add_contact`], and the number of active elements.
+    pub(super) fn contact_reaction(w: &Workspace, x: &[f64]) -> ([f64; 3], usize) {
+        w.contact
+            .reaction_reweighted(|i| [x[3 * i], x[3 * i + 1], x[3 * i + 2]])
     }
 }

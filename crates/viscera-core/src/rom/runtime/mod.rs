@@ -34,10 +34,14 @@
 //! the surface triangles of [`crate::contact`], frozen at the start of the step (at x = X_s +
 //! B_s xi^n), so that it is piecewise linear in xi with the Jacobian
 //! K_r / c + sum_T k w_T (B_T^T n_T)(B_T^T n_T)^T, B_T = sum_i b_{T,i} B_i (SPD), and Newton
-//! converges once the active set settles (1-3 iterations). If the reaction of the contact frozen
+//! converges once the active set settles (1-3 iterations); the contact weights are those of the
+//! current gaps (see [`crate::contact`], "Weights of the current gaps"). If the reaction of the contact frozen
 //! at the end positions differs from the step's by more than [`crate::contact::CONTACT_RTOL`], the
 //! contact is frozen again there and the step iterated again (at most
-//! [`crate::contact::MAX_CONTACT_ROUNDS`] rounds). The reaction on the probe, the haptic force, is F = k sum_T w_T g_T n_T,
+//! [`crate::contact::MAX_CONTACT_ROUNDS`] rounds). A round whose Newton iteration does not converge
+//! ends the rounds: xi goes back to the round's start (the last converged state, with the contact
+//! frozen there), the step reports `converged = false` and `fallback`, and its force is that
+//! contact's reaction there (bounded, continuous in the probe position). The reaction on the probe, the haptic force, is F = k sum_T w_T g_T n_T,
 //! bounded by [`crate::contact::MAX_FORCE`].
 //!
 //! Files: this one (the model, its state and the step), `build.rs` (validation and precomputation),
@@ -189,10 +193,18 @@ struct Workspace {
     jac: Vec<f64>,
     /// Residual, then Newton update (r).
     res: Vec<f64>,
+    /// Rank-one part -c u v^T of the contact tangent (r, r, c; c = 0: none), see `add_contact`.
+    rank_one_u: Vec<f64>,
+    rank_one_v: Vec<f64>,
+    rank_one_c: f64,
+    /// True while Newton iterates on the contact weights of the current gaps (false: frozen).
+    live_weights: bool,
     /// B_s^T f_ext (r).
     g: Vec<f64>,
     /// xi at the start of the step (r), restored if an iterate inverts an element.
     xi_start: Vec<f64>,
+    /// xi at the start of the contact round (r), restored if the round does not converge.
+    xi_round: Vec<f64>,
     /// Loaded surface nodes with their load magnitudes, for the operator's `begin_step` (at most 3
     /// per contact element plus s).
     loads: Vec<(usize, f64)>,
@@ -358,8 +370,13 @@ impl ReducedRuntime {
                 elem_gap0: Vec::with_capacity(self.triangles.len()),
                 jac: vec![0.0; r * r],
                 res: vec![0.0; r],
+                rank_one_u: vec![0.0; r],
+                rank_one_v: vec![0.0; r],
+                rank_one_c: 0.0,
+                live_weights: false,
                 g: vec![0.0; r],
                 xi_start: vec![0.0; r],
+                xi_round: vec![0.0; r],
                 loads: Vec::with_capacity(3 * self.triangles.len() + s),
             },
             runtime_id: self.id,
@@ -469,10 +486,31 @@ impl ReducedRuntime {
         };
         state.work.xi_start.copy_from_slice(&state.xi);
         for round in 0..contact::MAX_CONTACT_ROUNDS {
-            let (iterations, converged, residual) = self.newton(state, probe);
-            out.iterations += iterations;
-            out.converged &= converged;
+            state.work.xi_round.copy_from_slice(&state.xi);
+            // Round 0 starts from the last converged state, where the frozen weights are the
+            // current gaps' ones: Newton on the law itself (weights of the current gaps, see
+            // `add_contact`). A later round (contact frozen again at the last round's end) or a
+            // failed first attempt starts far from its solution: Newton with the weights frozen
+            // first (a linear law, robust), then on the law from there. Iterating on the weights
+            // of the current gaps is what lets the rounds settle.
+            let mut result = (0, false, 0.0);
+            for attempt in usize::from(round > 0)..2 {
+                state.xi.copy_from_slice(&state.work.xi_round);
+                result = self.round_newton(state, probe, attempt == 1, &mut out.iterations);
+                if result.1 {
+                    break;
+                }
+            }
+            let (_, converged, residual) = result;
             out.residual = residual;
+            if !converged {
+                // No further round on an unconverged state: back to the round's start (the last
+                // converged state, with the contact frozen there), flagged.
+                state.xi.copy_from_slice(&state.work.xi_round);
+                self.reconstruct(&state.xi, &mut state.work.x);
+                out.converged = false;
+                break;
+            }
             self.reconstruct(&state.xi, &mut state.work.x);
             // Contact inconsistent at the end positions: freeze there and iterate again.
             if round + 1 == contact::MAX_CONTACT_ROUNDS || !self.contact_inconsistent(&mut state.work, probe) {
@@ -485,7 +523,7 @@ impl ReducedRuntime {
         // x_s, contact => probe force (bounded), contacts, penetration
         if let Some(p) = probe {
             let w = &state.work;
-            let (force, contacts) = w.contact.reaction(|i| [w.x[3 * i], w.x[3 * i + 1], w.x[3 * i + 2]]);
+            let (force, contacts) = Self::contact_reaction(w, &w.x);
             let (force, limited) = contact::bound_force(force, contact::MAX_FORCE);
             let mut end = SurfaceContact::default();
             let geometry = end.freeze(&p.tool(), p.stiffness, &w.x, &self.topology, None);
@@ -524,6 +562,32 @@ impl ReducedRuntime {
             out.error_flag = true;
         }
         Ok(out)
+    }
+
+    /// One round's Newton from the current xi: with `frozen_first` (and a contact), first with the
+    /// contact weights frozen, then (if that converged) with the weights of the current gaps. Adds the iterations to `iterations`; returns (iterations, converged, |R|) of the
+    /// last pass.
+    fn round_newton(
+        &self,
+        state: &mut RomState,
+        probe: Option<&Probe>,
+        frozen_first: bool,
+        iterations: &mut usize,
+    ) -> (usize, bool, f64) {
+        let mut result = (0, true, 0.0);
+        for live in [false, true] {
+            // (Without contact elements the weights do not matter: one pass.)
+            if !live && !(frozen_first && !state.work.contact.is_empty()) {
+                continue;
+            }
+            state.work.live_weights = live;
+            result = self.newton(state, probe);
+            *iterations += result.0;
+            if !result.1 {
+                break;
+            }
+        }
+        result
     }
 
     /// xi => x = X_s + B_s xi (3s).

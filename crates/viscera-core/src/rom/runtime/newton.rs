@@ -101,7 +101,7 @@ impl ReducedRuntime {
             for v in w.res.iter_mut() {
                 *v = -*v;
             }
-            cholesky_solve(&w.jac, r, &mut w.res);
+            self.solve_contact_newton(w);
             for (x, d) in xi.iter_mut().zip(&w.res) {
                 *x += d;
             }
