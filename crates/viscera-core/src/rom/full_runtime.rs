@@ -24,8 +24,9 @@
 //! only within [`FullRuntimeParams::time_budget_s`]). The reaction on the probe is F = -sum_i f_i, the same
 //! definition as the reduced runtime's, bounded by [`crate::contact::MAX_FORCE`].
 //!
-//! A step whose Newton iteration fails (after its cut-backs) keeps the last converged substep and
-//! reports `fallback`: its force is the frozen contact's reaction at that converged state (the
+//! A step whose Newton iteration fails (after its cut-backs) stops the contact rounds, keeps the
+//! last converged state (its last converged substep in the first round, the previous round's end
+//! in a later one) and reports `converged = false` and `fallback`: its force is the frozen contact's reaction at that converged state (the
 //! force of the new probe position against the last surface the model reached: continuous in
 //! the probe position, bounded), never the unconverged iterate's.
 
@@ -127,6 +128,8 @@ pub struct FullState {
     solver: Solver,
     /// The state at the start of the step, for redoing it with missed contacts.
     backup: State,
+    /// The end of the last converged contact round, restored if the next round fails.
+    round_end: State,
     /// Surface positions x_s (3s) [m] of `state`; written after every step.
     x: Vec<f64>,
     /// Surface positions at the start of the step (3s) [m].
@@ -229,6 +232,7 @@ impl FullRuntime {
         let state = State::new(&self.model);
         FullState {
             backup: state.clone(),
+            round_end: state.clone(),
             state,
             solver,
             x: self.reference.clone(),
@@ -315,6 +319,9 @@ impl FullRuntime {
         let mut scratch = contact::SurfaceContact::default();
         for round in 0..contact::MAX_CONTACT_ROUNDS {
             if round > 0 {
+                // Keep the last round's converged end (restored if this round fails), then redo
+                // the step from its start with the contact frozen at that end.
+                st.round_end.clone_from(&st.state);
                 st.state.clone_from(&st.backup);
             }
             // state_n, interaction => state_{n+1} (Newton, cut-back)
@@ -330,7 +337,14 @@ impl FullRuntime {
                     out.converged = true;
                 }
                 Err(e @ (Error::Parameter(_) | Error::StateMismatch(_))) => return Err(e),
-                Err(_) => out.converged = false,
+                Err(_) => {
+                    out.converged = false;
+                    if round > 0 {
+                        // No further round on an unconverged state: back to the last round's
+                        // converged end, where the contact is frozen (its force is the law's there).
+                        st.state.clone_from(&st.round_end);
+                    }
+                }
             }
             // u => x_s
             self.gather_surface(st);

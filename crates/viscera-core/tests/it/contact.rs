@@ -250,3 +250,69 @@ fn full_force_is_continuous_outward_and_nonzero_through_the_push_and_slide() {
     }
     check_history("full slide", &slide, 0.08);
 }
+
+#[test]
+fn reduced_step_whose_newton_fails_keeps_the_last_converged_state_and_its_force() {
+    let model = box_model([8, 8, 6], [W, W, H]);
+    let rt = reduced(&model, [W, W, H]);
+    // The same runtime with one Newton iteration per pass: no round can pass the test.
+    let starved = rt.clone().with_newton(1, 1e-12).unwrap();
+    let k = rt.default_contact_stiffness();
+    let (x0, y0) = (0.5 * W + 0.0013, 0.5 * W - 0.0021);
+    let mut st = rt.new_state();
+    let mut before = StepOutput::default();
+    for i in 1..=12 {
+        before = rt.step(&mut st, Some(&probe_at(x0, y0, H, 0.25e-3 * i as f64, k)), 5e-3).unwrap();
+        assert!(before.converged, "{before:?}");
+    }
+    let xi = st.xi().to_vec();
+    // Pushed 0.5 mm further with Newton starved: flagged, the organ stays where it converged, and
+    // the force is the contact's against that surface (finite, bounded, outward, and larger than
+    // the last converged one since the tool went deeper).
+    let mut forces = Vec::new();
+    for j in 0..=20 {
+        let mut s = st.clone();
+        let depth = 3e-3 + 0.5e-3 + 0.01e-3 * j as f64;
+        let out = starved.step(&mut s, Some(&probe_at(x0, y0, H, depth, k)), 5e-3).unwrap();
+        assert!(!out.converged && out.fallback && out.error_flag, "{out:?}");
+        assert_eq!(s.xi(), &xi[..], "an unconverged step must not move the organ");
+        let f = out.probe_force;
+        assert!(f.iter().all(|v| v.is_finite()) && f[2] > 0.7 * norm(f), "{out:?}");
+        assert!(norm(f) > norm(before.probe_force) && norm(f) <= viscera_core::contact::MAX_FORCE);
+        forces.push(f);
+    }
+    // Continuous in the probe position: 0.01 mm steps change it by about k x 0.01 mm.
+    for w in forces.windows(2) {
+        let d = norm([w[1][0] - w[0][0], w[1][1] - w[0][1], w[1][2] - w[0][2]]);
+        assert!(d <= 1.5 * k * 0.01e-3, "force jumps by {d} N between 0.01 mm steps");
+    }
+    // And the converging runtime takes over from that state as if nothing happened.
+    let out = rt.step(&mut st, Some(&probe_at(x0, y0, H, 3.25e-3, k)), 5e-3).unwrap();
+    assert!(out.converged && !out.fallback, "{out:?}");
+}
+
+#[test]
+fn full_step_whose_newton_fails_is_flagged_with_a_bounded_outward_force() {
+    let size = [0.04, 0.04, 0.03];
+    let model = Arc::new(box_model([4, 4, 3], size));
+    let (nodes, _) = surface(&model);
+    let params = FullRuntimeParams {
+        newton: viscera_core::NewtonParams {
+            max_iterations: 2,
+            max_cutbacks: 0,
+            ..FullRuntimeParams::default().newton
+        },
+        ..FullRuntimeParams::default()
+    };
+    let rt = FullRuntime::new(model, nodes, params).unwrap();
+    let k = rt.default_contact_stiffness();
+    let (x0, y0) = (0.5 * size[0] + 0.0011, 0.5 * size[1] - 0.0017);
+    let mut st = rt.new_state();
+    // 2 iterations cannot take a 4 mm press from rest.
+    let u0 = rt.displacement(&st).unwrap().to_vec();
+    let out = rt.step(&mut st, Some(&probe_at(x0, y0, size[2], 4e-3, k)), 0.01).unwrap();
+    assert!(!out.converged && out.fallback, "{out:?}");
+    assert_eq!(rt.displacement(&st).unwrap(), &u0[..], "an unconverged step must not move the organ");
+    let f = out.probe_force;
+    assert!(f[2] > 0.7 * norm(f) && norm(f) > 0.0 && norm(f) <= viscera_core::contact::MAX_FORCE, "{out:?}");
+}
