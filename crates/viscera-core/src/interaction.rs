@@ -25,7 +25,7 @@
 //! a symmetric positive semi-definite contact tangent, exact for the frozen law. The reaction on
 //! the probe is F = -sum_i f_i.
 
-use crate::contact::{ContactElement, ContactGeometry, Probe, SurfaceContact, SurfaceTopology};
+use crate::contact::{ContactElement, ContactGeometry, Probe, Proxy, SurfaceContact, SurfaceTopology};
 use crate::error::{Error, Result};
 use crate::model::Model;
 use crate::state::State;
@@ -118,6 +118,24 @@ impl ProbeContact {
     pub(crate) fn freeze(&mut self, x: &[f64], topo: &SurfaceTopology, nodes: &[usize]) -> ContactGeometry {
         self.contact
             .freeze(&self.probe.tool(), self.probe.stiffness, x, topo, Some(nodes))
+    }
+
+    /// [`Self::freeze`] with the contact proxy tracked across steps ([`Proxy`]), updated.
+    pub(crate) fn freeze_tracked(
+        &mut self,
+        x: &[f64],
+        topo: &SurfaceTopology,
+        nodes: &[usize],
+        proxy: &mut Proxy,
+    ) -> ContactGeometry {
+        self.contact.freeze_tracked(
+            &self.probe.tool(),
+            self.probe.stiffness,
+            x,
+            topo,
+            Some(nodes),
+            Some(proxy),
+        )
     }
 
     /// Replaces the probe (the contact must be frozen again).

@@ -295,6 +295,11 @@ impl SurfaceTopology {
         &self.triangles
     }
 
+    /// The triangles around vertex `a`.
+    pub fn triangles_at(&self, a: usize) -> &[usize] {
+        &self.vertex_tris[self.vertex_ptr[a]..self.vertex_ptr[a + 1]]
+    }
+
     /// Vertices of triangle k at positions x (3s).
     pub fn vertices(&self, x: &[f64], k: usize) -> [Vec3; 3] {
         let t = self.triangles[k];

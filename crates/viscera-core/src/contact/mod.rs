@@ -31,10 +31,19 @@
 //!
 //! so the largest gap R' - |q - c*| = R - phi is the same formula on both sides of the surface
 //! (continuous in depth through phi = 0), the contact normals below point from the surface to
-//! q, out of the organ, and the force grows with depth however deep the tool is. (Where the
-//! closest point c* itself jumps, on the medial axis of the organ, half its thickness deep,
-//! the direction turns over; the loop flags such states, see [`MAX_PROBE_RADIUS`] and the
-//! runtimes' `tool_inside`.)
+//! q, out of the organ, and the force grows with depth however deep the tool is.
+//!
+//! **Proxy.** Inside, the global closest point c* jumps wherever the axis nears a medial axis of
+//! the surface around it: the bowl the deformed surface forms over a tool it cannot follow has
+//! its centre of curvature near the axis, so c* (and q, and the force's lateral part) hopped
+//! between the bowl's sides. The runtimes therefore keep a proxy ([`Proxy`], a god-object point:
+//! Zilles & Salisbury 1995; Ruspini et al. 1997) in their states: the triangle of the last
+//! closest point. Outside (phi >= 0) the contact is exactly the one above and the proxy only
+//! records c*'s triangle. Inside, c* is replaced by the local minimum of the distance reached by
+//! descending over the surface from the proxy, which is c* itself as long as c* moves
+//! continuously, in particular where the axis crosses the surface: the force is continuous
+//! through phi = 0 by construction. (A tool set deep at once has no proxy yet and starts from
+//! c*; the loop flags inside states, see the runtimes' `tool_inside`.)
 //!
 //! **Penalty law.** Every triangle T with the gap g_T = R' - |s_T - c_T| > 0 is a contact
 //! element, with n_T = (s_T - c_T)/|s_T - c_T| (the pseudo-normal if the distance vanishes) and
@@ -98,7 +107,7 @@ pub use geometry::{
     closest_on_segment, closest_point_on_triangle, closest_segment_segment, closest_segment_triangle, Feature,
     SurfaceTopology, TrianglePoint, Vec3,
 };
-pub use penalty::{ContactElement, ContactGeometry, SurfaceContact};
+pub use penalty::{ContactElement, ContactGeometry, Proxy, SurfaceContact};
 
 /// Relative difference of the step's reaction and the reaction of the contact frozen at the
 /// step's end above which the step is redone with the latter (see the module documentation).
@@ -109,15 +118,18 @@ pub const MAX_CONTACT_ROUNDS: usize = 5;
 /// True if `f_step` [N], the reaction of a step's frozen contact at the surface positions `x`
 /// (3s, surface-local) the step ended at, agrees within [`CONTACT_RTOL`] with the reaction of the
 /// contact of `tool` frozen at `x` itself (so the step need not be redone). `scratch` is reused.
+/// `proxy` is the step's contact proxy (a copy is tracked, the step's is left as it is).
 pub fn reaction_consistent(
     f_step: Vec3,
     tool: &Tool,
     stiffness: f64,
     x: &[f64],
     topology: &SurfaceTopology,
+    proxy: &Proxy,
     scratch: &mut SurfaceContact,
 ) -> bool {
-    scratch.freeze(tool, stiffness, x, topology, None);
+    let mut proxy = *proxy;
+    scratch.freeze_tracked(tool, stiffness, x, topology, None, Some(&mut proxy));
     let (f_end, _) = scratch.reaction(|i| [x[3 * i], x[3 * i + 1], x[3 * i + 2]]);
     let scale = geometry::norm(f_end).max(geometry::norm(f_step));
     geometry::norm(geometry::sub(f_end, f_step)) <= CONTACT_RTOL * scale

@@ -72,6 +72,22 @@ impl SurfaceContact {
         topo: &SurfaceTopology,
         nodes: Option<&[usize]>,
     ) -> ContactGeometry {
+        self.freeze_tracked(tool, stiffness, x, topo, nodes, None)
+    }
+
+    /// [`Self::freeze`] with the closest point of a tool axis inside the surface taken from the
+    /// proxy tracked across steps (see [`Proxy`]) instead of the global closest point, and the
+    /// proxy updated; outside, exactly [`Self::freeze`] (the proxy only records where the closest
+    /// point is).
+    pub fn freeze_tracked(
+        &mut self,
+        tool: &Tool,
+        stiffness: f64,
+        x: &[f64],
+        topo: &SurfaceTopology,
+        nodes: Option<&[usize]>,
+        proxy: Option<&mut Proxy>,
+    ) -> ContactGeometry {
         self.stiffness = stiffness;
         self.elements.clear();
         let n_tri = topo.triangles().len();
@@ -99,7 +115,28 @@ impl SurfaceContact {
         }
         let psi = topo.pseudo_normal(x, k_star, feature);
         let inside = dot(sub(s_star, c_star), psi) < 0.0;
-        let phi = if inside { -best } else { best };
+        let mut phi = if inside { -best } else { best };
+        if let Some(proxy) = proxy {
+            // Inside, the global closest point jumps where the axis nears the medial axis of the
+            // surface around it (the bowl the deformed surface makes over a tool it cannot
+            // follow); the proxy walks from where it was to the nearest local minimum of the
+            // distance instead (Zilles & Salisbury 1995; Ruspini et al. 1997), which is the
+            // global closest point as long as that moves continuously, in particular when the
+            // axis crosses the surface (phi = 0).
+            if inside {
+                if let Some(k0) = proxy.triangle.filter(|&k| k < n_tri) {
+                    let (d, c, s, k, f) = local_closest(tool, x, topo, k0);
+                    let psi = topo.pseudo_normal(x, k, f);
+                    // (A local minimum outside means the proxy lost the tool: the global closest
+                    // point then restarts it.)
+                    if dot(sub(s, c), psi) < 0.0 {
+                        (c_star, s_star, k_star) = (c, s, k);
+                        phi = -d;
+                    }
+                }
+            }
+            proxy.triangle = Some(k_star);
+        }
         // A tool axis inside is mirrored through its closest surface point and its radius grown:
         // q = s + 2 (c* - s*), R' = R - 2 phi, so that the gap R' - |q - c*| = R - phi stays
         // continuous through phi = 0 and the contact normals point out of the organ.
@@ -247,6 +284,60 @@ impl SurfaceContact {
             }
         }
     }
+}
+
+/// The contact proxy of a tool (god-object point): the surface triangle holding the closest
+/// point of the tool axis, tracked across steps so that a tool axis inside the surface keeps
+/// the contact point it entered with (moved by local descent) instead of jumping to whichever
+/// part of the surface is globally closest. Default: no proxy yet (the global closest point).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Proxy {
+    /// Triangle of the last closest point (index into the surface's triangles), if any.
+    pub triangle: Option<usize>,
+}
+
+impl Proxy {
+    /// Forgets the proxy (no tool, or a reset).
+    pub fn clear(&mut self) {
+        self.triangle = None;
+    }
+}
+
+/// Local descent of the distance from the tool axis over the surface, from triangle `k0`: moves
+/// to the closest of the triangles sharing a vertex with the current one while that is closer.
+/// Returns (distance, surface point, axis point, triangle, feature) of the local minimum.
+fn local_closest(
+    tool: &Tool,
+    x: &[f64],
+    topo: &SurfaceTopology,
+    k0: usize,
+) -> (f64, Vec3, Vec3, usize, super::geometry::Feature) {
+    let eval = |k: usize| {
+        let v = topo.vertices(x, k);
+        let (s, tp) = tool.closest(&v);
+        let c = tp.at(&v);
+        (norm(sub(s, c)), c, s, k, tp.feature)
+    };
+    let mut cur = eval(k0);
+    // Each move strictly decreases the distance, so no triangle is visited twice.
+    for _ in 0..topo.triangles().len() {
+        let mut next = cur;
+        for &a in &topo.triangles()[cur.3] {
+            for &t in topo.triangles_at(a) {
+                if t != cur.3 {
+                    let cand = eval(t);
+                    if cand.0 < next.0 {
+                        next = cand;
+                    }
+                }
+            }
+        }
+        if next.3 == cur.3 {
+            break;
+        }
+        cur = next;
+    }
+    cur
 }
 
 impl Tool {

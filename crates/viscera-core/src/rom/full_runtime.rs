@@ -136,6 +136,9 @@ pub struct FullState {
     x_start: Vec<f64>,
     /// The step's interaction (its buffers are reused).
     interaction: Interaction,
+    /// The contact proxy: where the tool touches the surface, tracked across steps
+    /// ([`contact::Proxy`]).
+    proxy: contact::Proxy,
     runtime_id: u64,
 }
 
@@ -238,6 +241,7 @@ impl FullRuntime {
             x: self.reference.clone(),
             x_start: self.reference.clone(),
             interaction: Interaction::default(),
+            proxy: contact::Proxy::default(),
             runtime_id: self.id,
         }
     }
@@ -256,6 +260,7 @@ impl FullRuntime {
         self.check_state(st)?;
         st.state = State::new(&self.model);
         st.x.copy_from_slice(&self.reference);
+        st.proxy.clear();
         Ok(())
     }
 
@@ -310,7 +315,10 @@ impl FullRuntime {
                 self.freeze(st, false);
                 st.backup.clone_from(&st.state);
             }
-            None => st.interaction.contact = None,
+            None => {
+                st.interaction.contact = None;
+                st.proxy.clear();
+            }
         }
         let mut out = StepOutput {
             converged: true,
@@ -361,7 +369,8 @@ impl FullRuntime {
             let (force, contacts) = c.reaction(&self.model, &st.state.u);
             let (force, limited) = contact::bound_force(force, contact::MAX_FORCE);
             let mut end = contact::SurfaceContact::default();
-            let geometry = end.freeze(&p.tool(), p.stiffness, &st.x, &self.topology, None);
+            let mut proxy = st.proxy;
+            let geometry = end.freeze_tracked(&p.tool(), p.stiffness, &st.x, &self.topology, None, Some(&mut proxy));
             out.probe_force = force;
             out.contacts = contacts;
             out.force_limited = limited;
@@ -387,10 +396,16 @@ impl FullRuntime {
             interaction,
             x,
             x_start,
+            proxy,
             ..
         } = st;
         if let Some(c) = interaction.contact.as_mut() {
-            c.freeze(if at_end { x } else { x_start }, &self.topology, &self.surface_nodes);
+            c.freeze_tracked(
+                if at_end { x } else { x_start },
+                &self.topology,
+                &self.surface_nodes,
+                proxy,
+            );
         }
     }
 
@@ -401,7 +416,15 @@ impl FullRuntime {
             return true;
         };
         let (f_step, _) = c.reaction(&self.model, &st.state.u);
-        contact::reaction_consistent(f_step, &p.tool(), p.stiffness, &st.x, &self.topology, scratch)
+        contact::reaction_consistent(
+            f_step,
+            &p.tool(),
+            p.stiffness,
+            &st.x,
+            &self.topology,
+            &st.proxy,
+            scratch,
+        )
     }
 }
 

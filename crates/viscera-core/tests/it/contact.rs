@@ -120,15 +120,13 @@ fn check_history(what: &str, forces: &[(f64, StepOutput)], jump: f64) {
             norm(f) <= viscera_core::contact::MAX_FORCE * (1.0 + 1e-12),
             "{what} at {x}: {f:?}"
         );
-        // Continuity is asserted while the model follows the tool. Once the tool is inside the
-        // deformed surface (flagged `tool_inside` and `fallback`), the mirrored-tool force is only
-        // asserted bounded, outward and non-zero: its lateral part can still jump there (a known
-        // defect, up to 44% of |F| measured at 26 mm on this coarse basis; a proxy tracked on the
-        // surface across steps is the planned fix).
+        // Continuity is asserted everywhere, with the tool inside the deformed surface too
+        // (flagged `tool_inside` and `fallback`): there the contact point is the proxy tracked
+        // across steps, which does not jump where the global closest point would.
         if o.tool_inside {
             assert!(o.fallback, "{what} at {x}: tool inside but not flagged: {o:?}");
         }
-        if i > 0 && !(o.tool_inside || forces[i - 1].1.tool_inside) {
+        if i > 0 {
             let (xp, p) = &forces[i - 1];
             let d = norm([
                 f[0] - p.probe_force[0],
@@ -169,10 +167,10 @@ fn reduced_force_is_continuous_outward_and_nonzero_from_0_to_50_mm_deep() {
         let out = rt.step(&mut st, Some(&probe_at(x0, y0, H, depth, k)), 5e-3).unwrap();
         history.push((depth, out));
     }
-    // The polynomial basis cannot form a local dent: past ~20 mm the tool is inside the deformed
-    // surface (flagged) and the lateral part of the mirrored-tool force wanders (measured worst
-    // jump 23% of |F| at 24 mm); the force stays outward, non-zero and bounded.
-    check_history("reduced depth sweep", &history, 0.3);
+    // The polynomial basis cannot form a local dent: past ~42 mm the tool is inside the deformed
+    // surface (flagged); the force stays continuous (the slide's bound), outward, non-zero and
+    // bounded.
+    check_history("reduced depth sweep", &history, 0.05);
     let last = history.last().unwrap().1;
     assert!(
         norm(last.probe_force) > 2.0 * norm(history[40].1.probe_force),
@@ -262,7 +260,9 @@ fn reduced_step_whose_newton_fails_keeps_the_last_converged_state_and_its_force(
     let mut st = rt.new_state();
     let mut before = StepOutput::default();
     for i in 1..=12 {
-        before = rt.step(&mut st, Some(&probe_at(x0, y0, H, 0.25e-3 * i as f64, k)), 5e-3).unwrap();
+        before = rt
+            .step(&mut st, Some(&probe_at(x0, y0, H, 0.25e-3 * i as f64, k)), 5e-3)
+            .unwrap();
         assert!(before.converged, "{before:?}");
     }
     let xi = st.xi().to_vec();
@@ -273,7 +273,9 @@ fn reduced_step_whose_newton_fails_keeps_the_last_converged_state_and_its_force(
     for j in 0..=20 {
         let mut s = st.clone();
         let depth = 3e-3 + 0.5e-3 + 0.01e-3 * j as f64;
-        let out = starved.step(&mut s, Some(&probe_at(x0, y0, H, depth, k)), 5e-3).unwrap();
+        let out = starved
+            .step(&mut s, Some(&probe_at(x0, y0, H, depth, k)), 5e-3)
+            .unwrap();
         assert!(!out.converged && out.fallback && out.error_flag, "{out:?}");
         assert_eq!(s.xi(), &xi[..], "an unconverged step must not move the organ");
         let f = out.probe_force;
@@ -310,9 +312,82 @@ fn full_step_whose_newton_fails_is_flagged_with_a_bounded_outward_force() {
     let mut st = rt.new_state();
     // 2 iterations cannot take a 4 mm press from rest.
     let u0 = rt.displacement(&st).unwrap().to_vec();
-    let out = rt.step(&mut st, Some(&probe_at(x0, y0, size[2], 4e-3, k)), 0.01).unwrap();
+    let out = rt
+        .step(&mut st, Some(&probe_at(x0, y0, size[2], 4e-3, k)), 0.01)
+        .unwrap();
     assert!(!out.converged && out.fallback, "{out:?}");
-    assert_eq!(rt.displacement(&st).unwrap(), &u0[..], "an unconverged step must not move the organ");
+    assert_eq!(
+        rt.displacement(&st).unwrap(),
+        &u0[..],
+        "an unconverged step must not move the organ"
+    );
     let f = out.probe_force;
-    assert!(f[2] > 0.7 * norm(f) && norm(f) > 0.0 && norm(f) <= viscera_core::contact::MAX_FORCE, "{out:?}");
+    assert!(
+        f[2] > 0.7 * norm(f) && norm(f) > 0.0 && norm(f) <= viscera_core::contact::MAX_FORCE,
+        "{out:?}"
+    );
+}
+
+/// Pushed in 0.25 mm steps to `depth` at (x0, y0), then slid along x by `length` in `dx` steps:
+/// the slide's history (after the push).
+fn push_then_slide(
+    step: &mut dyn FnMut(Probe) -> StepOutput,
+    (x0, y0, top): (f64, f64, f64),
+    depth: f64,
+    (length, dx): (f64, f64),
+    k: f64,
+) -> Vec<(f64, StepOutput)> {
+    let n_push = (depth / 0.25e-3).round() as usize;
+    for i in 1..=n_push {
+        step(probe_at(x0, y0, top, depth * i as f64 / n_push as f64, k));
+    }
+    let n = (length / dx).round() as usize;
+    (0..=n)
+        .map(|i| {
+            let x = x0 + dx * i as f64;
+            (x, step(probe_at(x, y0, top, depth, k)))
+        })
+        .collect()
+}
+
+#[test]
+fn force_stays_continuous_sliding_with_the_tool_inside_the_deformed_surface() {
+    // Reduced: the coarse polynomial basis stops following past ~40 mm; slid 45 mm deep over
+    // 2 cm (two cells: their edges, diagonals and vertices) in 0.2 mm steps.
+    let model = box_model([8, 8, 6], [W, W, H]);
+    let rt = reduced(&model, [W, W, H]);
+    let k = rt.default_contact_stiffness();
+    let mut st = rt.new_state();
+    let (x0, y0) = (0.5 * W - 0.01 + 0.0013, 0.5 * W - 0.0021);
+    let slide = push_then_slide(
+        &mut |p| rt.step(&mut st, Some(&p), 5e-3).unwrap(),
+        (x0, y0, H),
+        0.045,
+        (0.02, 0.2e-3),
+        k,
+    );
+    assert!(slide.iter().all(|(_, o)| o.tool_inside), "the slide must be inside");
+    check_history("reduced slide inside", &slide, 0.05);
+    // Across the transition (the tool axis crossing the deformed surface) in 0.02 mm steps:
+    // the proxy coincides with the closest point there, so the force is continuous through it.
+    let mut st = rt.new_state();
+    let mut crossing = Vec::new();
+    for i in 1..=300 {
+        let depth = if i <= 164 {
+            0.25e-3 * i as f64
+        } else {
+            0.041 + 0.02e-3 * (i - 164) as f64
+        };
+        let out = rt.step(&mut st, Some(&probe_at(x0, y0, H, depth, k)), 5e-3).unwrap();
+        if i > 164 {
+            crossing.push((depth, out));
+        }
+    }
+    let inside = crossing.iter().filter(|(_, o)| o.tool_inside).count();
+    assert!(
+        inside > 0 && inside < crossing.len(),
+        "the sweep must cross: {inside} of {} inside",
+        crossing.len()
+    );
+    check_history("reduced crossing", &crossing, 0.05);
 }

@@ -6,15 +6,19 @@ use super::*;
 
 impl ReducedRuntime {
     /// x_s, probe => the contact frozen at x_s and its per-element B_T^T n and reference gap.
-    pub(super) fn freeze_contact(&self, w: &mut Workspace, probe: Option<&Probe>) {
+    /// The contact proxy (tracked across steps, see [`contact::Proxy`]) is updated; without a
+    /// probe it is forgotten.
+    pub(super) fn freeze_contact(&self, w: &mut Workspace, proxy: &mut contact::Proxy, probe: Option<&Probe>) {
         let r = self.r;
         w.elem_bn.clear();
         w.elem_gap0.clear();
         let Some(p) = probe else {
             w.contact.clear();
+            proxy.clear();
             return;
         };
-        w.contact.freeze(&p.tool(), p.stiffness, &w.x, &self.topology, None);
+        w.contact
+            .freeze_tracked(&p.tool(), p.stiffness, &w.x, &self.topology, None, Some(proxy));
         for e in w.contact.elements() {
             let mut gap0 = e.offset;
             for (&i, &b) in e.nodes.iter().zip(&e.bary) {
@@ -38,13 +42,18 @@ impl ReducedRuntime {
     /// After a Newton round: true (and the contact frozen again at the end positions) if the
     /// frozen contact's reaction there differs from the reaction of the contact frozen there
     /// ([`contact::reaction_consistent`]).
-    pub(super) fn contact_inconsistent(&self, w: &mut Workspace, probe: Option<&Probe>) -> bool {
+    pub(super) fn contact_inconsistent(
+        &self,
+        w: &mut Workspace,
+        proxy: &mut contact::Proxy,
+        probe: Option<&Probe>,
+    ) -> bool {
         let Some(p) = probe else { return false };
         let (f_step, _) = Self::contact_reaction(w, &w.x);
         let inconsistent =
-            !contact::reaction_consistent(f_step, &p.tool(), p.stiffness, &w.x, &self.topology, &mut w.end);
+            !contact::reaction_consistent(f_step, &p.tool(), p.stiffness, &w.x, &self.topology, proxy, &mut w.end);
         if inconsistent {
-            self.freeze_contact(w, probe);
+            self.freeze_contact(w, proxy, probe);
         }
         inconsistent
     }

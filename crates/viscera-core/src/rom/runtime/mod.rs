@@ -220,6 +220,9 @@ pub struct RomState {
     /// The operator's internal variables (creep variables of the linear model, QLV history of the
     /// hyper-reduced one); written by the begin-step and commit stages.
     op: OperatorState,
+    /// The contact proxy: where the tool touches the surface, tracked across steps (see
+    /// [`contact::Proxy`]); written by the contact freezes.
+    proxy: contact::Proxy,
     /// Scratch (and the cached surface positions).
     work: Workspace,
     runtime_id: u64,
@@ -362,6 +365,7 @@ impl ReducedRuntime {
             xi: vec![0.0; r],
             t: 0.0,
             op: self.operator.new_state(),
+            proxy: contact::Proxy::default(),
             work: Workspace {
                 x: self.reference.clone(),
                 contact: SurfaceContact::with_capacity(self.triangles.len()),
@@ -469,7 +473,7 @@ impl ReducedRuntime {
         // xi^n => x_s (predictor positions)
         self.reconstruct(&state.xi, &mut state.work.x);
         // x_s, probe => contact elements frozen at the step start
-        self.freeze_contact(&mut state.work, probe);
+        self.freeze_contact(&mut state.work, &mut state.proxy, probe);
         // frozen contact forces, loads => operator step constants (creep terms / QLV history)
         let nearest = self.surface_loads(&mut state.work, probe, surface_force);
         let loads = SurfaceLoads {
@@ -513,7 +517,9 @@ impl ReducedRuntime {
             }
             self.reconstruct(&state.xi, &mut state.work.x);
             // Contact inconsistent at the end positions: freeze there and iterate again.
-            if round + 1 == contact::MAX_CONTACT_ROUNDS || !self.contact_inconsistent(&mut state.work, probe) {
+            if round + 1 == contact::MAX_CONTACT_ROUNDS
+                || !self.contact_inconsistent(&mut state.work, &mut state.proxy, probe)
+            {
                 break;
             }
         }
@@ -526,7 +532,8 @@ impl ReducedRuntime {
             let (force, contacts) = Self::contact_reaction(w, &w.x);
             let (force, limited) = contact::bound_force(force, contact::MAX_FORCE);
             let mut end = SurfaceContact::default();
-            let geometry = end.freeze(&p.tool(), p.stiffness, &w.x, &self.topology, None);
+            let mut proxy = state.proxy;
+            let geometry = end.freeze_tracked(&p.tool(), p.stiffness, &w.x, &self.topology, None, Some(&mut proxy));
             out.probe_force = force;
             out.contacts = contacts;
             out.force_limited = limited;
@@ -577,7 +584,7 @@ impl ReducedRuntime {
         let mut result = (0, true, 0.0);
         for live in [false, true] {
             // (Without contact elements the weights do not matter: one pass.)
-            if !live && !(frozen_first && !state.work.contact.is_empty()) {
+            if !live && (!frozen_first || state.work.contact.is_empty()) {
                 continue;
             }
             state.work.live_weights = live;
