@@ -233,7 +233,15 @@ impl Tool {
 pub fn bound_force(f: Vec3, max: f64) -> (Vec3, bool) {
     let m = geometry::norm(f);
     if m > max {
-        (geometry::scale(f, max / m), true)
+        // max / m can round the norm of the result one ulp above max; a device side that checks
+        // |F| <= max must never see that, so shave ulps until it holds.
+        let mut s = max / m;
+        let mut g = geometry::scale(f, s);
+        while geometry::norm(g) > max {
+            s *= 1.0 - f64::EPSILON;
+            g = geometry::scale(f, s);
+        }
+        (g, true)
     } else {
         (f, false)
     }
