@@ -24,8 +24,9 @@
 //! only within [`FullRuntimeParams::time_budget_s`]). The reaction on the probe is F = -sum_i f_i, the same
 //! definition as the reduced runtime's, bounded by [`crate::contact::MAX_FORCE`].
 //!
-//! A step whose Newton iteration fails (after its cut-backs) keeps the last converged substep and
-//! reports `fallback`: its force is the frozen contact's reaction at that converged state (the
+//! A step whose Newton iteration fails (after its cut-backs) stops the contact rounds, keeps the
+//! last converged state (its last converged substep in the first round, the previous round's end
+//! in a later one) and reports `converged = false` and `fallback`: its force is the frozen contact's reaction at that converged state (the
 //! force of the new probe position against the last surface the model reached: continuous in
 //! the probe position, bounded), never the unconverged iterate's.
 
@@ -124,12 +125,17 @@ pub struct FullState {
     solver: Solver,
     /// The state at the start of the step, for redoing it with missed contacts.
     backup: State,
+    /// The end of the last converged contact round, restored if the next round fails.
+    round_end: State,
     /// Surface positions x_s (3s) [m] of `state`; written after every step.
     x: Vec<f64>,
     /// Surface positions at the start of the step (3s) [m].
     x_start: Vec<f64>,
     /// The step's interaction (its buffers are reused).
     interaction: Interaction,
+    /// The contact proxy: where the tool touches the surface, tracked across steps
+    /// ([`contact::Proxy`]).
+    proxy: contact::Proxy,
     runtime_id: u64,
 }
 
@@ -231,11 +237,13 @@ impl FullRuntime {
         let state = State::new(&self.model);
         FullState {
             backup: state.clone(),
+            round_end: state.clone(),
             state,
             solver,
             x: self.reference.clone(),
             x_start: self.reference.clone(),
             interaction: Interaction::default(),
+            proxy: contact::Proxy::default(),
             runtime_id: self.id,
         }
     }
@@ -254,6 +262,7 @@ impl FullRuntime {
         self.check_state(st)?;
         st.state = State::new(&self.model);
         st.x.copy_from_slice(&self.reference);
+        st.proxy.clear();
         Ok(())
     }
 
@@ -308,7 +317,10 @@ impl FullRuntime {
                 self.freeze(st, false);
                 st.backup.clone_from(&st.state);
             }
-            None => st.interaction.contact = None,
+            None => {
+                st.interaction.contact = None;
+                st.proxy.clear();
+            }
         }
         let mut out = StepOutput {
             converged: true,
@@ -317,6 +329,9 @@ impl FullRuntime {
         let mut scratch = contact::SurfaceContact::default();
         for round in 0..contact::MAX_CONTACT_ROUNDS {
             if round > 0 {
+                // Keep the last round's converged end (restored if this round fails), then redo
+                // the step from its start with the contact frozen at that end.
+                st.round_end.clone_from(&st.state);
                 st.state.clone_from(&st.backup);
             }
             // state_n, interaction => state_{n+1} (Newton, cut-back)
@@ -332,7 +347,14 @@ impl FullRuntime {
                     out.converged = true;
                 }
                 Err(e @ (Error::Parameter(_) | Error::StateMismatch(_))) => return Err(e),
-                Err(_) => out.converged = false,
+                Err(_) => {
+                    out.converged = false;
+                    if round > 0 {
+                        // No further round on an unconverged state: back to the last round's
+                        // converged end, where the contact is frozen (its force is the law's there).
+                        st.state.clone_from(&st.round_end);
+                    }
+                }
             }
             // u => x_s
             self.gather_surface(st);
@@ -349,7 +371,8 @@ impl FullRuntime {
             let (force, contacts) = c.reaction(&self.model, &st.state.u);
             let (force, limited) = contact::bound_force(force, contact::MAX_FORCE);
             let mut end = contact::SurfaceContact::default();
-            let geometry = end.freeze(&p.tool(), p.stiffness, &st.x, &self.topology, None);
+            let mut proxy = st.proxy;
+            let geometry = end.freeze_tracked(&p.tool(), p.stiffness, &st.x, &self.topology, None, Some(&mut proxy));
             out.probe_force = force;
             out.contacts = contacts;
             out.force_limited = limited;
@@ -375,10 +398,16 @@ impl FullRuntime {
             interaction,
             x,
             x_start,
+            proxy,
             ..
         } = st;
         if let Some(c) = interaction.contact.as_mut() {
-            c.freeze(if at_end { x } else { x_start }, &self.topology, &self.surface_nodes);
+            c.freeze_tracked(
+                if at_end { x } else { x_start },
+                &self.topology,
+                &self.surface_nodes,
+                proxy,
+            );
         }
     }
 
@@ -389,7 +418,15 @@ impl FullRuntime {
             return true;
         };
         let (f_step, _) = c.reaction(&self.model, &st.state.u);
-        contact::reaction_consistent(f_step, &p.tool(), p.stiffness, &st.x, &self.topology, scratch)
+        contact::reaction_consistent(
+            f_step,
+            &p.tool(),
+            p.stiffness,
+            &st.x,
+            &self.topology,
+            &st.proxy,
+            scratch,
+        )
     }
 }
 
