@@ -514,6 +514,7 @@ fn contact_rounds_settle_on_a_basis_that_dents_single_nodes_and_the_force_matche
         position: [0.0225, 0.0225, 0.0225 + 0.006 - 3e-3],
         radius: 0.006,
         stiffness: k,
+        tail: None,
     };
     let mut st = rt.new_state();
     let mut last = None;
