@@ -365,9 +365,8 @@ impl PyReducedRuntime {
     fn reference_surface<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
         rows3(self.inner.reference_surface()).into_pyarray(py)
     }
-    /// Default penalty stiffness [N/m]: 20 x the patch stiffness, the median over 12 surface
-    /// nodes of the force per metre of mean indentation under a uniform pressure on a 6 mm disc
-    /// (1 / (v^T K_r^-1 v)); the penalty then takes 1/21 of the indentation under the tool.
+    /// Default penalty stiffness [N/m]: 50 x the median surface point stiffness
+    /// 1 / max_d (B_i K_r^-1 B_i^T)_dd.
     #[getter]
     fn default_contact_stiffness(&self) -> f64 {
         self.inner.default_contact_stiffness()
@@ -561,8 +560,8 @@ impl PyFullRuntime {
     fn reference_surface<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
         rows3(self.inner.reference_surface()).into_pyarray(py)
     }
-    /// Default penalty stiffness [N/m]: 20 x the patch stiffness (the reduced runtime's
-    /// definition with the compliance of the full model's initial tangent).
+    /// Default penalty stiffness [N/m]: 50 x the median point stiffness of up to 12 surface nodes
+    /// (compliance of the initial tangent of the full model).
     #[getter]
     fn default_contact_stiffness(&self) -> f64 {
         self.inner.default_contact_stiffness()

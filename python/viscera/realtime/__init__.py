@@ -58,8 +58,8 @@ class RealtimeLoop:
     probe_radius : float
         Probe sphere radius [m] (default 0.006).
     contact_stiffness : float, optional
-        Penalty stiffness [N/m]; default ``runtime.default_contact_stiffness`` (20 x the organ's
-        stiffness under a 6 mm footprint: see docs/haptics-protocol.md, Contact stiffness).
+        Penalty stiffness [N/m]; default ``runtime.default_contact_stiffness`` (50 x the median
+        surface point stiffness).
     udp_bind : str, optional
         "host:port" for the haptic UDP server, e.g. "127.0.0.1:0" (any free loopback port; see
         :attr:`udp_address`). Default None: no server. Bind a non-loopback address only on a

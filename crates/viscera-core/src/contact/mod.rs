@@ -101,11 +101,8 @@
 //! [`POSITION_MARGIN`] ([`Probe::check_within`]) and bound the reported force
 //! by [`MAX_FORCE`] ([`bound_force`], direction kept, so the bound is continuous).
 
-mod footprint;
 mod geometry;
 mod penalty;
-
-pub use footprint::{footprint, sample_nodes};
 
 pub use geometry::{
     closest_on_segment, closest_point_on_triangle, closest_segment_segment, closest_segment_triangle, Feature,
@@ -140,12 +137,6 @@ pub fn reaction_consistent(
 }
 
 use crate::error::{Error, Result};
-
-/// Tool radius [m] the runtimes' default penalty stiffness is tuned for (the loop's default probe
-/// radius): the footprint of the patch stiffness (see `default_contact_stiffness`).
-pub const DEFAULT_PROBE_RADIUS: f64 = 0.006;
-/// Surface nodes sampled for the default penalty stiffness (evenly over the surface list).
-pub const STIFFNESS_SAMPLES: usize = 12;
 
 /// Largest probe (tool) radius [m]: 25 mm, above any surgical instrument tip or fingertip.
 pub const MAX_PROBE_RADIUS: f64 = 0.025;

@@ -78,7 +78,7 @@ impl Default for LoopParams {
     fn default() -> Self {
         Self {
             rate_hz: 1000.0,
-            probe_radius: contact::DEFAULT_PROBE_RADIUS,
+            probe_radius: 0.006,
             max_force: MAX_FORCE,
             max_speed: MAX_PROBE_SPEED,
             contact_stiffness: None,

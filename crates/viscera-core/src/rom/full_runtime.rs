@@ -47,6 +47,9 @@ use crate::state::State;
 /// Source of unique runtime identities (a state is only stepped by the runtime that made it).
 static NEXT_ID: AtomicU64 = AtomicU64::new(1);
 
+/// Surface nodes sampled for the default contact stiffness (evenly over the surface list).
+const STIFFNESS_SAMPLES: usize = 12;
+
 /// Settings of a [`FullRuntime`]; each field gives its default, range and unit.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FullRuntimeParams {
@@ -171,12 +174,9 @@ impl FullRuntime {
         let reference: Vec<f64> = surface_nodes.iter().flat_map(|&a| model.mesh.points()[a]).collect();
         let topology = SurfaceTopology::new(surface_nodes.len(), &triangles);
         let bbox = bounding_box(&model.mesh.points().iter().flatten().copied().collect::<Vec<f64>>());
-        let default_stiffness =
-            patch_stiffness_median(&model, &surface_nodes, &reference, &topology)?.ok_or_else(|| {
-                Error::Parameter(
-                    "no surface node can move (all are fixed): the probe could never deform the model".into(),
-                )
-            })? * DEFAULT_STIFFNESS_FACTOR;
+        let default_stiffness = point_stiffness_median(&model, &surface_nodes)?.ok_or_else(|| {
+            Error::Parameter("no surface node can move (all are fixed): the probe could never deform the model".into())
+        })? * DEFAULT_STIFFNESS_FACTOR;
         Ok(Self {
             id: NEXT_ID.fetch_add(1, Ordering::Relaxed),
             model,
@@ -219,13 +219,11 @@ impl FullRuntime {
         &self.reference
     }
 
-    /// The default penalty stiffness k_pen [N/m]: [`DEFAULT_STIFFNESS_FACTOR`] c = 20 times the
-    /// patch stiffness, the median over [`crate::contact::STIFFNESS_SAMPLES`] (12) movable surface
-    /// nodes of 1 / (f^T K^{-1} f), f the unit uniform pressure on the disc of radius
-    /// [`crate::contact::DEFAULT_PROBE_RADIUS`] (6 mm) around the node
-    /// ([`crate::contact::footprint`]) and K the initial (instantaneous, u = 0) tangent: the
-    /// reduced runtime's definition with the full model's compliance, so the penalty takes
-    /// 1/(1 + c) of the indentation under a tool in either model.
+    /// The default penalty stiffness k_pen [N/m]: [`DEFAULT_STIFFNESS_FACTOR`] (50) times the
+    /// median point stiffness 1 / max_d C_a,dd of up to 12 surface nodes spread over the list,
+    /// C_a the 3 x 3 compliance of node a from the initial (instantaneous, u = 0) tangent: the
+    /// reduced runtime's definition with the full model's compliance (which is softer than a
+    /// reduced basis's, so this default is lower than a reduced model's).
     pub fn default_contact_stiffness(&self) -> f64 {
         self.default_stiffness
     }
@@ -430,40 +428,38 @@ impl FullRuntime {
     }
 }
 
-/// Median over up to [`contact::STIFFNESS_SAMPLES`] movable surface nodes of the patch stiffness
-/// 1 / (f^T K^{-1} f), f the unit uniform pressure on the footprint of radius
-/// [`contact::DEFAULT_PROBE_RADIUS`] ([`contact::footprint`]), K the initial tangent.
-fn patch_stiffness_median(
-    model: &Model,
-    nodes: &[usize],
-    reference: &[f64],
-    topology: &SurfaceTopology,
-) -> Result<Option<f64>> {
+/// Median over up to [`STIFFNESS_SAMPLES`] movable nodes of 1 / max_d C_a,dd (initial tangent).
+fn point_stiffness_median(model: &Model, nodes: &[usize]) -> Result<Option<f64>> {
     let mut ev = Evaluation::default();
     evaluate(model, &vec![0.0; model.n_dofs()], None, true, 0.0, &mut ev)?;
     let fp = &model.free;
     let mut lin = LinearSolver::default();
-    let moves = |i: usize| (0..3).any(|d| fp.to_free[3 * nodes[i] + d] != usize::MAX);
-    let mut k = Vec::new();
+    let movable: Vec<usize> = nodes
+        .iter()
+        .copied()
+        .filter(|&a| (0..3).any(|d| fp.to_free[3 * a + d] != usize::MAX))
+        .collect();
+    if movable.is_empty() {
+        return Ok(None);
+    }
+    let m = STIFFNESS_SAMPLES.min(movable.len());
+    let mut k = Vec::with_capacity(m);
     let mut rhs = vec![0.0; fp.n()];
-    for i in contact::sample_nodes(nodes.len(), contact::STIFFNESS_SAMPLES, moves) {
-        let Some((n, shares)) = contact::footprint(reference, topology, i, contact::DEFAULT_PROBE_RADIUS) else {
-            continue;
-        };
-        rhs.fill(0.0);
-        for &(j, w) in &shares {
-            for d in 0..3 {
-                let f = fp.to_free[3 * nodes[j] + d];
-                if f != usize::MAX {
-                    rhs[f] += w * n[d];
-                }
+    for j in 0..m {
+        let a = movable[j * movable.len() / m];
+        let mut worst = 0.0f64;
+        for d in 0..3 {
+            let f = fp.to_free[3 * a + d];
+            if f == usize::MAX {
+                continue;
             }
+            rhs.fill(0.0);
+            rhs[f] = 1.0;
+            lin.solve(fp, &ev.k, &mut rhs)?;
+            worst = worst.max(rhs[f]);
         }
-        let load = rhs.clone();
-        lin.solve(fp, &ev.k, &mut rhs)?;
-        let c: f64 = load.iter().zip(&rhs).map(|(f, u)| f * u).sum();
-        if c > 0.0 && c.is_finite() {
-            k.push(1.0 / c);
+        if worst > 0.0 && worst.is_finite() {
+            k.push(1.0 / worst);
         }
     }
     if k.is_empty() {

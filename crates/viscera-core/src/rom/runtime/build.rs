@@ -228,7 +228,7 @@ impl ReducedRuntime {
         }
         let topology = SurfaceTopology::new(s, &triangles);
         let bbox = bounding_box(&points.iter().flatten().copied().collect::<Vec<f64>>());
-        let default_stiffness = patch_stiffness_median(&basis_s, &chol, r, &reference, &topology).ok_or_else(|| {
+        let default_stiffness = point_stiffness_median(&basis_s, &chol, r, s).ok_or_else(|| {
             invalid(
                 "no surface node moves in any mode (all surface rows of the basis are zero): the probe \
                      could never deform the model"
@@ -262,39 +262,21 @@ impl ReducedRuntime {
     }
 }
 
-/// Median over up to [`contact::STIFFNESS_SAMPLES`] surface nodes that move of the patch
-/// stiffness 1 / (v^T K_r^{-1} v), v = sum_j w_j B_j^T n the reduced load of a uniform pressure
-/// on the footprint of radius [`contact::DEFAULT_PROBE_RADIUS`] ([`contact::footprint`]); None
-/// if no surface node moves.
-fn patch_stiffness_median(
-    basis_s: &[f64],
-    chol: &[f64],
-    r: usize,
-    reference: &[f64],
-    topology: &SurfaceTopology,
-) -> Option<f64> {
-    let s = reference.len() / 3;
-    let moves = |i: usize| basis_s[3 * i * r..3 * (i + 1) * r].iter().any(|&v| v != 0.0);
-    let mut k = Vec::new();
-    let mut v = vec![0.0; r];
-    for i in contact::sample_nodes(s, contact::STIFFNESS_SAMPLES, moves) {
-        let Some((n, shares)) = contact::footprint(reference, topology, i, contact::DEFAULT_PROBE_RADIUS) else {
-            continue;
-        };
-        v.fill(0.0);
-        for (j, w) in shares {
-            for d in 0..3 {
-                let row = &basis_s[(3 * j + d) * r..(3 * j + d + 1) * r];
-                for (va, b) in v.iter_mut().zip(row) {
-                    *va += w * n[d] * b;
-                }
-            }
+/// Median over surface nodes that move of k_i = 1 / max_d (B_i K_r^{-1} B_i^T)_dd; None if no
+/// surface node moves.
+fn point_stiffness_median(basis_s: &[f64], chol: &[f64], r: usize, s: usize) -> Option<f64> {
+    let mut y = vec![0.0; r];
+    let mut k = Vec::with_capacity(s);
+    for i in 0..s {
+        let mut worst = 0.0f64;
+        for d in 0..3 {
+            let row = &basis_s[(3 * i + d) * r..(3 * i + d + 1) * r];
+            y.copy_from_slice(row);
+            cholesky_solve(chol, r, &mut y);
+            worst = worst.max(dot(row, &y));
         }
-        let mut y = v.clone();
-        cholesky_solve(chol, r, &mut y);
-        let c = dot(&v, &y);
-        if c > 0.0 && c.is_finite() {
-            k.push(1.0 / c);
+        if worst > 0.0 {
+            k.push(1.0 / worst);
         }
     }
     if k.is_empty() {

@@ -70,11 +70,10 @@ mod patched;
 #[cfg(test)]
 mod tests;
 
-/// Default penalty stiffness as a multiple c of the patch stiffness, k_pen = c k_patch (see
-/// [`ReducedRuntime::default_contact_stiffness`] and [`crate::contact::footprint`]): 20, so the
-/// penalty, in series with the organ under the tool, takes 1/21 (5%) of the indentation, while
-/// the contact adds at most c times the organ's own stiffness to the Newton matrix.
-pub const DEFAULT_STIFFNESS_FACTOR: f64 = 20.0;
+/// Default contact stiffness as a multiple of the surface point stiffness (see
+/// [`ReducedRuntime::default_contact_stiffness`]): 50, so that the penetration is about 2% of the
+/// indentation at a typical surface node.
+pub const DEFAULT_STIFFNESS_FACTOR: f64 = 50.0;
 
 /// Source of unique runtime identities, so a state is never stepped by a runtime it was not made
 /// for.
@@ -352,15 +351,12 @@ impl ReducedRuntime {
         &self.k_r
     }
 
-    /// The default penalty stiffness k_pen [N/m]: [`DEFAULT_STIFFNESS_FACTOR`] c = 20 times the
-    /// patch stiffness k_patch, the median over [`crate::contact::STIFFNESS_SAMPLES`] (12)
-    /// movable surface nodes of 1 / (v^T K_r^{-1} v), v = sum_j w_j B_j^T n the reduced load of a
-    /// unit uniform pressure on the disc of radius [`crate::contact::DEFAULT_PROBE_RADIUS`]
-    /// (6 mm) around the node ([`crate::contact::footprint`]): the force per metre the organ's
-    /// surface gives under a tool's footprint. A penalty k in series with it takes the share
-    /// k_patch / (k_patch + k) = 1/21 of the indentation (measured at 1 N on the shipped liver
-    /// models by tests/test_contact_stiffness.py), and the Newton matrix
-    /// K_r / c' + k sum w (B^T n)(B^T n)^T stays within c of the organ's own stiffness.
+    /// The default penalty stiffness k_pen [N/m]: [`DEFAULT_STIFFNESS_FACTOR`] (50) times the
+    /// median over the movable surface nodes of the point stiffness k_i = 1 / max_d C_i,dd, where
+    /// C_i = B_i K_r^{-1} B_i^T is the 3 x 3 reduced compliance of node i (the stiffness of the
+    /// node in its softest axis direction with the rest of the model free). Contact is then stiff
+    /// against the organ (penetration about 2% of the indentation at a median node) while the
+    /// Newton system stays well conditioned.
     pub fn default_contact_stiffness(&self) -> f64 {
         self.default_stiffness
     }

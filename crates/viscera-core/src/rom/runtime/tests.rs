@@ -70,12 +70,9 @@ fn force_opposes_the_push_and_grows_with_depth() {
 }
 
 #[test]
-fn default_stiffness_is_the_factor_times_the_patch_stiffness() {
-    // The triangle moves rigidly along its normal: any footprint on it (shares summing to 1)
-    // has the reduced load v = 1, so the patch stiffness is the mode's k exactly.
+fn default_stiffness_is_fifty_times_the_point_stiffness() {
     let rt = one_node(123.0, &[]);
-    let expected = DEFAULT_STIFFNESS_FACTOR * 123.0;
-    assert!((rt.default_contact_stiffness() - expected).abs() < 1e-9 * expected);
+    assert!((rt.default_contact_stiffness() - 50.0 * 123.0).abs() < 1e-9);
 }
 
 #[test]
