@@ -361,6 +361,9 @@ fn error_check_beside_the_loop_flags_a_deep_press_and_clears_on_lift() {
             rate_hz: 100.0,
             log_overruns: false,
             error_check_rate_hz: 50.0,
+            // 0.2 mm per 10 ms step, the offline ramp's rate (the default 1 m/s would set the
+            // press 10 mm deep in one step: a different, set-at-once equilibrium)
+            max_speed: 0.02,
             ..Default::default()
         },
     )
@@ -397,7 +400,11 @@ fn error_check_beside_the_loop_flags_a_deep_press_and_clears_on_lift() {
             && f.flags & haptics::FORCE_MODEL_UNCERTAIN != 0
             && f.flags & haptics::FORCE_UNCHECKED == 0
     });
-    // Held: the reading of the settled state is the offline estimate of the same equilibrium.
+    // Held: the reading of the settled state is the offline estimate of the same equilibrium
+    // (first the speed-limited ramp reaches the commanded press).
+    until(&client, addr, &mut seq, deep.position, true, |_| {
+        lp.snapshot().applied_probe.is_some_and(|p| p.position == deep.position)
+    });
     let (checks0, _) = lp.error_check_counts();
     until(&client, addr, &mut seq, deep.position, true, |_| {
         lp.error_check_counts().0 >= checks0 + 5
