@@ -16,8 +16,7 @@ use super::buffer::{triple_buffer, Reader, Writer};
 use super::force_correction::ForceCorrection;
 use super::haptics::HELD_AFTER;
 use super::online::{LoopModel, LoopState};
-use super::runner::{limit_speed, wait_until, ForceSample, ProbeInput, Shared, ToolAxis};
-use crate::contact::Probe;
+use super::runner::{limit_speed, probe_on_axis, step_or_rest, wait_until, ForceSample, ProbeInput, Shared, ToolAxis};
 use crate::error::{Error, Result};
 use crate::rom::ReducedRuntime;
 
@@ -164,21 +163,8 @@ impl FallbackCore {
         let input = *self.input.read();
         let (axis, pose_limited) = limit_speed(&input, self.applied, self.max_speed * dt);
         self.applied = axis;
-        let probe = axis.map(|(position, tail)| Probe {
-            position,
-            radius: input.radius,
-            stiffness: self.stiffness,
-            tail: (tail != position).then_some(tail),
-        });
-        let out = self.runtime.step(&mut self.state, probe.as_ref(), dt).ok();
-        let finite = out
-            .as_ref()
-            .is_some_and(|o| o.probe_force.iter().all(|v| v.is_finite()))
-            && LoopModel::is_finite(&self.state);
-        if !finite {
-            self.runtime.reset(&mut self.state);
-        }
-        let out = out.filter(|_| finite).unwrap_or_default();
+        let probe = probe_on_axis(axis, input.radius, self.stiffness);
+        let (out, _) = step_or_rest(&self.runtime, &mut self.state, probe.as_ref(), dt);
         // the full model's latest force (a copy; the loop only try-locks this cell)
         let full = *shared
             .latest_force

@@ -880,25 +880,12 @@ impl Core {
             shared.speed_limited.fetch_add(1, Ordering::Relaxed);
         }
         self.applied = axis;
-        let probe = axis.map(|(position, tail)| Probe {
-            position,
-            radius: input.radius,
-            stiffness: self.stiffness,
-            // tail == tip is exactly the sphere; None keeps the sphere's own code path.
-            tail: (tail != position).then_some(tail),
-        });
-        // Inputs are validated where they are written, so a failing step means a broken state.
-        let out = self.runtime.step(&mut self.state, probe.as_ref(), dt).ok();
-        let finite = out
-            .as_ref()
-            .is_some_and(|o| o.probe_force.iter().all(|v| v.is_finite()))
-            && LoopModel::is_finite(&self.state);
+        let probe = probe_on_axis(axis, input.radius, self.stiffness);
+        let (out, finite) = step_or_rest(&self.runtime, &mut self.state, probe.as_ref(), dt);
         if !finite {
             // Recoverable: back to rest, counted.
-            self.runtime.reset(&mut self.state);
             shared.stats.record_recovery();
         }
-        let out = out.filter(|_| finite).unwrap_or_default();
         if !out.converged && finite {
             shared.stats.record_newton_limit();
         }
@@ -1045,6 +1032,37 @@ pub(crate) fn limit_speed(input: &ProbeInput, applied: Option<ToolAxis>, reach: 
         ]
     };
     (Some((towards(tip, target.0), towards(tail, target.1))), true)
+}
+
+/// The probe of an applied tool axis (tip, tail): a sphere when tail == tip (None keeps the
+/// sphere's own code path), else the capsule.
+pub(crate) fn probe_on_axis(axis: Option<ToolAxis>, radius: f64, stiffness: f64) -> Option<Probe> {
+    axis.map(|(position, tail)| Probe {
+        position,
+        radius,
+        stiffness,
+        tail: (tail != position).then_some(tail),
+    })
+}
+
+/// One step of `runtime`; a step that fails or leaves a non-finite state or force puts `state`
+/// back at rest and gives the default output (false: it did). Inputs are validated where they
+/// are written, so a failing step means a broken state.
+pub(crate) fn step_or_rest(
+    runtime: &LoopModel,
+    state: &mut LoopState,
+    probe: Option<&Probe>,
+    dt: f64,
+) -> (StepOutput, bool) {
+    let out = runtime.step(state, probe, dt).ok();
+    let finite = out
+        .as_ref()
+        .is_some_and(|o| o.probe_force.iter().all(|v| v.is_finite()))
+        && LoopModel::is_finite(state);
+    if !finite {
+        runtime.reset(state);
+    }
+    (out.filter(|_| finite).unwrap_or_default(), finite)
 }
 
 /// Sleeps until `target - spin`, then spins until `target`.
