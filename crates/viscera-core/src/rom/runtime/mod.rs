@@ -197,6 +197,8 @@ struct Workspace {
     g: Vec<f64>,
     /// xi at the start of the step (r), restored if an iterate inverts an element.
     xi_start: Vec<f64>,
+    /// The last fresh (or rest-tangent) Newton update (r), searched back along (`newton.rs`).
+    update: Vec<f64>,
     /// Loaded surface nodes with their load magnitudes, for the operator's `begin_step` (at most 3
     /// per contact element plus s).
     loads: Vec<(usize, f64)>,
@@ -367,6 +369,7 @@ impl ReducedRuntime {
                 res: vec![0.0; r],
                 g: vec![0.0; r],
                 xi_start: vec![0.0; r],
+                update: vec![0.0; r],
                 loads: Vec::with_capacity(3 * self.triangles.len() + s),
             },
             runtime_id: self.id,

@@ -20,6 +20,10 @@ use super::*;
 /// modified iteration costs more force evaluations than a fresh tangent saves).
 pub(crate) const CONTRACTION_MAX: f64 = 0.1;
 
+/// Most halvings of the updates in one Newton call ([`ReducedRuntime::newton`]'s line search):
+/// 2^-12 of an update is below any tolerance a caller sets relative to the state.
+pub(crate) const MAX_BACKTRACKS: usize = 12;
+
 impl ReducedRuntime {
     /// True if the operator state holds a kept tangent to reuse.
     fn keeps_tangent(&self, op: &mut OperatorState) -> bool {
@@ -31,6 +35,15 @@ impl ReducedRuntime {
     /// documentation). Returns (iterations, converged, |R| at the last evaluation). If an iterate
     /// inverts an element of the operator with a fresh tangent, xi goes back to the start of the
     /// step and the step reports not converged.
+    ///
+    /// Line search: a fresh-tangent update whose iterate inverts a sampled element (J <= 0) or
+    /// makes |R| grow is halved (backtracking, at most [`MAX_BACKTRACKS`] halvings per call, not
+    /// counted as iterations), so that a start far from equilibrium (a state just transferred
+    /// from another patch, [`super::PatchedRuntime`]) does not end the step. When the fresh tangent
+    /// is not positive definite (a state outside what the operator was trained on), the update
+    /// uses the tangent at rest K_r(0) plus the contact (SPD) and is searched the same way; it
+    /// never ends the iteration by itself (the next one evaluates a fresh tangent). A converged
+    /// iteration never takes a halved step, so the converged xi is the one without the search.
     pub(super) fn newton(&self, state: &mut RomState, probe: Option<&Probe>) -> (usize, bool, f64) {
         let r = self.r;
         let RomState { xi, work: w, op, .. } = state;
@@ -40,7 +53,12 @@ impl ReducedRuntime {
         let mut last_step = f64::INFINITY;
         // |R| before the last update taken with a kept tangent (infinite: none to check).
         let mut checked_residual = f64::INFINITY;
-        for it in 1..=self.max_iterations {
+        // The line search on the last fresh update (w.update): its fraction taken and |R| before it.
+        let mut search: Option<(f64, f64)> = None;
+        let mut backtracks = 0;
+        let mut it = 0;
+        while it < self.max_iterations {
+            it += 1;
             // R = f_r(xi) - g, J = K_r (fresh, then kept; or the kept one)
             let reused = !fresh;
             let evaluated = if reused {
@@ -57,27 +75,33 @@ impl ReducedRuntime {
                         }
                     })
             };
-            if evaluated.is_err() {
-                // An iterate of the modified iteration inverted an element: start the step again
-                // with fresh tangents.
-                xi.copy_from_slice(&w.xi_start);
-                if reused {
-                    fresh = true;
-                    last_step = f64::INFINITY;
+            if evaluated.is_ok() {
+                for (res, g) in w.res.iter_mut().zip(&w.g) {
+                    *res -= g;
+                }
+                // contact: R -= B^T f, J += B^T K B
+                if let Some(p) = probe {
+                    self.add_contact(w, xi, p);
+                }
+                residual = norm(&w.res);
+            }
+            // Back along the last fresh update while its iterate inverts an element or |R| grew.
+            if let Some((alpha, before)) = search {
+                if (evaluated.is_err() || residual > before) && backtracks < MAX_BACKTRACKS {
+                    backtracks += 1;
+                    let half = 0.5 * alpha;
+                    for (x, d) in xi.iter_mut().zip(&w.update) {
+                        *x -= half * d;
+                    }
+                    search = Some((half, before));
+                    it -= 1;
                     continue;
                 }
-                return (it, false, f64::INFINITY);
             }
-            for (res, g) in w.res.iter_mut().zip(&w.g) {
-                *res -= g;
-            }
-            // contact: R -= B^T f, J += B^T K B
-            if let Some(p) = probe {
-                self.add_contact(w, xi, p);
-            }
-            residual = norm(&w.res);
-            // A kept-tangent update that made the residual grow is undone; a fresh tangent follows.
-            if residual > checked_residual {
+            search = None;
+            // A kept-tangent update whose iterate inverts an element or makes the residual grow
+            // is undone; a fresh tangent follows.
+            if (evaluated.is_err() || residual > checked_residual) && checked_residual.is_finite() {
                 if let Some(c) = self.operator.tangent_cache(op) {
                     for (x, d) in xi.iter_mut().zip(&c.update) {
                         *x -= d;
@@ -89,14 +113,36 @@ impl ReducedRuntime {
                 continue;
             }
             checked_residual = f64::INFINITY;
+            if evaluated.is_err() {
+                // The first iterate of the call, or one the line search could not rescue, inverted
+                // an element: start the step again with fresh tangents.
+                xi.copy_from_slice(&w.xi_start);
+                if reused {
+                    fresh = true;
+                    last_step = f64::INFINITY;
+                    continue;
+                }
+                return (it, false, f64::INFINITY);
+            }
             // J dxi = -R (J is SPD: K_r plus positive semi-definite contact terms)
+            let mut rest = false;
             if !cholesky(&mut w.jac, r) {
                 if reused {
                     fresh = true;
                     last_step = f64::INFINITY;
                     continue;
                 }
-                return (it, false, residual);
+                // The fresh tangent is indefinite: the rest tangent K_r(0) plus the contact.
+                w.update.copy_from_slice(&w.res);
+                w.jac.copy_from_slice(&self.k_r);
+                if let Some(p) = probe {
+                    self.add_contact(w, xi, p);
+                }
+                w.res.copy_from_slice(&w.update);
+                if !cholesky(&mut w.jac, r) {
+                    return (it, false, residual);
+                }
+                rest = true;
             }
             for v in w.res.iter_mut() {
                 *v = -*v;
@@ -114,8 +160,12 @@ impl ReducedRuntime {
             } else {
                 step
             };
-            if step == 0.0 || step.min(left) <= self.rtol * norm(xi).max(self.xi_floor) {
+            if !rest && (step == 0.0 || step.min(left) <= self.rtol * norm(xi).max(self.xi_floor)) {
                 return (it, true, residual);
+            }
+            if !reused {
+                w.update.copy_from_slice(&w.res);
+                search = Some((1.0, residual));
             }
             if reused {
                 if let Some(c) = self.operator.tangent_cache(op) {
@@ -125,8 +175,9 @@ impl ReducedRuntime {
             }
             // Keep the tangent while the iteration contracts fast enough (always try it once), and
             // never let the modified iteration use up the second half of the iteration budget.
-            fresh = !self.keeps_tangent(op) || step > CONTRACTION_MAX * last_step || 2 * it >= self.max_iterations;
-            last_step = step;
+            fresh =
+                rest || !self.keeps_tangent(op) || step > CONTRACTION_MAX * last_step || 2 * it >= self.max_iterations;
+            last_step = if rest { f64::INFINITY } else { step };
         }
         (self.max_iterations, false, residual)
     }
