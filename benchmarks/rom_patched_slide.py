@@ -1,7 +1,10 @@
 """A slow slide of the probe across patch boundaries on the level -1 liver with the patched model
 of ``rom_anywhere.py --models patched`` (cached ``.vrom``): at a fixed depth along a line over the
 free top surface, the force per step, the active patch, the switch count and the transfer errors;
-JSON to ``--out``.
+JSON to ``--out``. At every switch a -> b the same slide is also run from its start with patch b
+alone (a one-patch model, no switch): the force b gives at that step is what the switch should
+land on, so ``switch_error`` = |F_after - F_b alone| / max |F| measures the switch (transfer and
+history) and ``patch_gap`` = |F_before - F_b alone| / max |F| the two patches' disagreement there.
 
     python benchmarks/rom_patched_slide.py --level -1
 """
@@ -23,6 +26,7 @@ import rom_anywhere as ra  # noqa: E402
 from viscera.rom import probe_design as pd  # noqa: E402
 from viscera.rom.design import vertex_normals  # noqa: E402
 from viscera.rom.problem import OrganProblem  # noqa: E402
+from viscera.rom.reduced_model import ReducedModel  # noqa: E402
 
 
 def main() -> int:
@@ -42,6 +46,7 @@ def main() -> int:
     m, info = ra.patched_model(problem, args.level, args.model_cache, 1e-3 * args.patch_spacing_mm, args.patch_nodes,
                                1e-2)
     rt = m.rt
+    model = ReducedModel.load(info["vrom"], problem)
     x = problem.mesh.points
     free = problem.surface_nodes()
     normals = vertex_normals(x, problem.boundary_faces())
@@ -52,20 +57,28 @@ def main() -> int:
     n_steps = int(round(args.length_mm / args.step_mm))
     radius, depth = pd.PROBE_RADIUS_M, 1e-3 * args.depth_mm
     k = rt.default_contact_stiffness
-    st = rt.new_state()
-    surf = np.asarray(rt.reference_surface)
 
     def surface_point(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The nearest top node's position and normal below the line point ``p`` (x, y)."""
         a = top[np.argmin(np.linalg.norm(x[top, :2] - p[:2], axis=1))]
         return x[a], normals[a]
 
-    rows, dts = [], []
     p0 = x[start].copy()
-    for i in range(20):  # press at the start
-        point, nrm = surface_point(p0)
-        rt.step(st, (point + (radius - depth * (i + 1) / 20) * nrm).tolist(), args.dt, radius=radius, stiffness=k)
-    for i in range(n_steps + 1):
+
+    def run(rt, n: int) -> tuple[list[dict], list[float]]:
+        """The press at the start (20 steps) and the first ``n`` + 1 slide steps of ``rt``."""
+        st = rt.new_state()
+        rows, dts = [], []
+        for i in range(20):  # press at the start
+            point, nrm = surface_point(p0)
+            rt.step(st, (point + (radius - depth * (i + 1) / 20) * nrm).tolist(), args.dt, radius=radius,
+                    stiffness=k)
+        for i in range(n + 1):
+            rows.append(slide_step(rt, st, i, dts))
+        return rows, dts
+
+    def slide_step(rt, st, i: int, dts: list[float]) -> dict:
+        """Slide step ``i``: the probe ``i`` steps along x at the depth below the interpolated surface."""
         p = p0 + [1e-3 * args.step_mm * i, 0, 0]
         # the surface height under the line: interpolated between the nearest top nodes (inverse distance)
         d = np.linalg.norm(x[top, :2] - p[:2], axis=1)
@@ -77,10 +90,24 @@ def main() -> int:
         c = time.perf_counter()
         out = rt.step(st, (point + (radius - depth) * nrm).tolist(), args.dt, radius=radius, stiffness=k)
         dts.append(time.perf_counter() - c)
-        rows.append({"x_m": float(p[0]), "force_n": [float(v) for v in out["probe_force"]], "patch": out["patch"],
-                     "switched": out["switched"], "switch_refused": out["switch_refused"], "transfer_error": out["transfer_error"],
-                     "converged": out["converged"], "iterations": out["iterations"]})
+        return {"x_m": float(p[0]), "force_n": [float(v) for v in out["probe_force"]], "patch": out["patch"],
+                "switched": out["switched"], "switch_refused": out["switch_refused"],
+                "transfer_error": out["transfer_error"], "converged": out["converged"],
+                "iterations": out["iterations"]}
+
+    rows, dts = run(rt, n_steps)
     f = np.array([np.linalg.norm(r["force_n"]) for r in rows])
+    # At each switch a -> b: the same slide with patch b alone (one-patch model, no switch).
+    switch_checks = []
+    for i in [i for i, r in enumerate(rows) if r["switched"]]:
+        b, a = rows[i]["patch"], rows[i - 1]["patch"]
+        alone, _ = run(model.single_patch_runtime(b), i)
+        f_alone = float(np.linalg.norm(alone[i]["force_n"]))
+        switch_checks.append({"step": i, "from": a, "to": b, "force_before_n": float(f[i - 1]),
+                              "force_after_n": float(f[i]), "force_patch_alone_n": f_alone,
+                              "patch_alone_converged": bool(alone[i]["converged"]),
+                              "switch_error": abs(float(f[i]) - f_alone) / float(f.max()),
+                              "patch_gap": abs(float(f[i - 1]) - f_alone) / float(f.max())})
     sw = np.array([r["switched"] for r in rows])
     jumps = np.abs(np.diff(f)) / f.max()
     summary = {"steps": len(rows), "switches": int(sw.sum()), "patches_visited": len({r["patch"] for r in rows}),
@@ -90,7 +117,11 @@ def main() -> int:
                "jump_plain_max": float(jumps[~sw[1:]].max()), "jump_plain_p99": float(np.quantile(jumps[~sw[1:]], 0.99)),
                "transfer_error": [r["transfer_error"] for r in rows if r["switched"]],
                "switches_refused": int(sum(r["switch_refused"] for r in rows)),
-               "not_converged": int(sum(not r["converged"] for r in rows)), "step_median_s": float(np.median(dts))}
+               "not_converged": int(sum(not r["converged"] for r in rows)), "step_median_s": float(np.median(dts)),
+               "iterations_median": float(np.median([r["iterations"] for r in rows])),
+               "switch_error_max": max((c["switch_error"] for c in switch_checks), default=0.0),
+               "patch_gap_max": max((c["patch_gap"] for c in switch_checks), default=0.0),
+               "switch_checks": switch_checks}
     print(json.dumps(summary, indent=1))
     doc = {"benchmark": "rom_patched_slide", "level": args.level, "depth_m": depth, "length_m": 1e-3 * args.length_mm,
            "step_m": 1e-3 * args.step_mm, "dt_s": args.dt, "model": info, "summary": summary, "rows": rows,

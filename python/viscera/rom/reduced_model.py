@@ -34,7 +34,7 @@ import scipy.linalg as sla
 from numpy.typing import NDArray
 
 import viscera as vc
-from viscera.exceptions import ReducedModelFileError, ReducedModelMismatchError
+from viscera.exceptions import ParameterError, ReducedModelFileError, ReducedModelMismatchError
 from viscera.jsonvalue import to_json_value
 from viscera.meshing.data import MeshData
 from viscera.rom.creep import CreepTable
@@ -347,22 +347,44 @@ class ReducedModel:
                                   float(cov["max_depth_m"]), float(cov["max_force_n"]))
         return rt
 
-    def _patched_runtime(self, nodes: NDArray[np.int64]):
-        from viscera._core import PatchedRuntime, ReducedRuntime
+    def _patch_runtime(self, model: vc.Model, nodes: NDArray[np.int64], k: int):
+        """Patch ``k``'s hyper-reduced ``ReducedRuntime`` (its basis and its ECSW entities)."""
+        from viscera._core import ReducedRuntime
+
+        p = self.patched or {}
+        eo, no = (np.asarray(p[key], np.int64) for key in ("element_offsets", "node_offsets"))
+        return ReducedRuntime.hyper(model, np.ascontiguousarray(self.patch_basis(k)), nodes, self.surface_triangles,
+                                    self.fixed, np.asarray(p["elements"][eo[k]:eo[k + 1]], np.int64),
+                                    np.asarray(p["element_weights"][eo[k]:eo[k + 1]], np.float64),
+                                    np.asarray(p["nodes"][no[k]:no[k + 1]], np.int64),
+                                    np.asarray(p["node_weights"][no[k]:no[k + 1]], np.float64))
+
+    def _patched_runtime(self, nodes: NDArray[np.int64], only: int | None = None):
+        from viscera._core import PatchedRuntime
 
         p = self.patched or {}
         model = self.full_model()
-        eo, no, bo = (np.asarray(p[k], np.int64) for k in ("element_offsets", "node_offsets", "neighbour_offsets"))
+        ks = range(self.n_patches) if only is None else [only]
+        patches = [self._patch_runtime(model, nodes, k) for k in ks]
+        if only is not None:
+            return PatchedRuntime(patches, np.asarray(p["centres"], np.float64)[[only]], float(p["spacing_m"]), [[]],
+                                  float(p.get("hysteresis", 0.25)))
+        bo = np.asarray(p["neighbour_offsets"], np.int64)
         ids = np.asarray(p["neighbour_ids"], np.int64)
-        patches = [ReducedRuntime.hyper(model, np.ascontiguousarray(self.patch_basis(k)), nodes, self.surface_triangles,
-                                        self.fixed, np.asarray(p["elements"][eo[k]:eo[k + 1]], np.int64),
-                                        np.asarray(p["element_weights"][eo[k]:eo[k + 1]], np.float64),
-                                        np.asarray(p["nodes"][no[k]:no[k + 1]], np.int64),
-                                        np.asarray(p["node_weights"][no[k]:no[k + 1]], np.float64))
-                   for k in range(self.n_patches)]
         neighbours = [ids[bo[k]:bo[k + 1]].tolist() for k in range(self.n_patches)]
         return PatchedRuntime(patches, np.asarray(p["centres"], np.float64), float(p["spacing_m"]), neighbours,
                               float(p.get("hysteresis", 0.25)))
+
+    def single_patch_runtime(self, k: int):
+        """A one-patch ``PatchedRuntime`` of patch ``k`` alone (no switch ever): the reference a
+        switch to ``k`` should land on (``benchmarks/rom_patched_slide.py``). Errors
+        (``ParameterError``): not a patched model, or ``k`` out of range."""
+        if self.operator != "patched":
+            raise ParameterError(f"single_patch_runtime needs a patched model, this one is {self.operator!r}: "
+                                 "load a .vrom built by build_patched")
+        if not 0 <= k < self.n_patches:
+            raise ParameterError(f"patch {k} out of range: the model has {self.n_patches} patches (0..{self.n_patches - 1})")
+        return self._patched_runtime(self.runtime_nodes(), only=k)
 
     # -- file -----------------------------------------------------------------------------------
 

@@ -439,3 +439,60 @@ fn a_patch_basis_that_is_not_orthonormal_is_refused() {
     let err = PatchedRuntime::new(vec![scaled], vec![[0.0; 3]], SPACING, vec![vec![]], 0.25).unwrap_err();
     assert!(err.to_string().contains("not orthonormal"), "{err}");
 }
+
+/// Pressed `depth` at x = 0.01 in 10 steps of 10 ms, then the probe jumps to `x` in one step: the
+/// jump's step output and the state.
+fn press_and_jump(rt: &PatchedRuntime, depth: f64, x: f64) -> (PatchedStepOutput, PatchedState) {
+    let k = rt.default_contact_stiffness();
+    let mut st = rt.new_state();
+    for i in 0..10 {
+        let out = rt
+            .step(&mut st, Some(&probe(0.01, depth * (i + 1) as f64 / 10.0, k)), 1e-2)
+            .unwrap();
+        assert!(out.step.converged, "press step {i}: {out:?}");
+    }
+    let out = rt.step(&mut st, Some(&probe(x, depth, k)), 1e-2).unwrap();
+    (out, st)
+}
+
+#[test]
+fn a_switch_whose_newton_updates_invert_an_element_is_rescued_by_the_line_search() {
+    // Pressed 3.5 mm at patch 0's centre, then the probe jumps 10.5 mm to just past patch 1's
+    // centre: from the transferred state the new patch's full Newton updates fail (before the
+    // line search the switch was refused, and the old patch's step then inverted an element too:
+    // unconverged, |F| at the 20 N bound). Now the switch succeeds and lands on patch 1's equilibrium: the same force as
+    // patch 1 alone (a one-patch model) stepped along the same path, whose state has the same
+    // history of the same load, to the Newton tolerance's scale.
+    let fx = fixture();
+    let (out, st) = press_and_jump(&fx.patched, 3.5e-3, 0.0205);
+    assert!(out.switched && !out.switch_refused && out.patch == 1, "{out:?}");
+    assert!(out.step.converged && !out.step.fallback, "{out:?}");
+    assert!(st.xi().iter().all(|v| v.is_finite()));
+    let alone = PatchedRuntime::new(
+        vec![fx.patched.patches[1].clone()],
+        vec![fx.patched.centres()[1]],
+        SPACING,
+        vec![vec![]],
+        DEFAULT_HYSTERESIS,
+    )
+    .unwrap();
+    let (own, _) = press_and_jump(&alone, 3.5e-3, 0.0205);
+    // (its own contact rounds may end unsettled, which flags the step; its force is bounded)
+    assert!(!own.step.force_limited && own.step.residual.is_finite(), "{own:?}");
+    let (f, f_own) = (norm(&out.step.probe_force), norm(&own.step.probe_force));
+    eprintln!(
+        "rescued switch: |F| = {f:.4} N, patch 1 alone {f_own:.4} N, transfer error {:.3}",
+        out.transfer_error
+    );
+    assert!(
+        f > 0.1 && (f - f_own).abs() <= 0.05 * f_own,
+        "|F| = {f} N, patch 1 alone {f_own} N"
+    );
+    // A sudden 4 mm jump at 4 mm depth within patch 0 (no switch): the full Newton update of the
+    // jump's step inverted an element before the line search (unconverged, |F| at the bound).
+    let (out, _) = press_and_jump(&fx.patched, 4e-3, 0.014);
+    assert!(
+        !out.switched && out.step.converged && !out.step.force_limited,
+        "{out:?}"
+    );
+}
