@@ -28,8 +28,9 @@
 //!   ring (when it was not, e.g. a jump of the load across the organ, the same holds and the step
 //!   output says `history_restarted`).
 //! * **A switch that fails.** The transferred state is not an equilibrium of the new model (by the
-//!   transfer error); if the new patch's Newton fails from it (an iterate inverts an element, or
-//!   no convergence), the switch is undone (the new patch's state restored), the old patch takes
+//!   transfer error); the reduced Newton's line search (`newton.rs`) carries it there from far
+//!   off. If the new patch's Newton still fails from it (an iterate inverts an element, or no
+//!   convergence), the switch is undone (the new patch's state restored), the old patch takes
 //!   the step, the output says `switch_refused`, and that switch is not tried again until the
 //!   load point has moved by h s from where it failed.
 
