@@ -144,3 +144,24 @@ def test_at_a_centre_the_patched_runtime_steps_as_its_patch_model(built, problem
     q = rt.neighbours(p)[0]
     _, err = rt.transfer(p, a.xi, q)
     assert 0 < err <= 1
+
+
+def test_a_single_patch_runtime_steps_as_the_patched_runtime_at_its_centre(built, problem):
+    from viscera.rom.design import vertex_normals
+
+    model, _, _ = built
+    p = 1
+    rt, single = model.runtime(), model.single_patch_runtime(p)
+    assert single.n_patches == 1 and single.neighbours(0) == []
+    c = int(model.patched["centre_nodes"][p])
+    normal = vertex_normals(problem.mesh.points, problem.boundary_faces())[c]
+    k = rt.default_contact_stiffness
+    a, b = rt.new_state(), single.new_state()
+    for i in range(6):
+        pos = (problem.mesh.points[c] + (0.006 - 0.0005 * (i + 1)) * normal).tolist()
+        x, y = rt.step(a, pos, 0.02, stiffness=k), single.step(b, pos, 0.02, stiffness=k)
+        assert x["patch"] == p and y["patch"] == 0
+        np.testing.assert_array_equal(x["probe_force"], y["probe_force"])
+    assert np.linalg.norm(y["probe_force"]) > 0
+    with pytest.raises(vc.ParameterError, match="out of range"):
+        model.single_patch_runtime(model.n_patches)
