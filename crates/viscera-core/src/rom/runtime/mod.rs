@@ -208,6 +208,8 @@ struct Workspace {
     xi_start: Vec<f64>,
     /// xi at the start of the contact round (r), restored if the round does not converge.
     xi_round: Vec<f64>,
+    /// The last fresh (or rest-tangent) Newton update (r), searched back along (`newton.rs`).
+    update: Vec<f64>,
     /// Loaded surface nodes with their load magnitudes, for the operator's `begin_step` (at most 3
     /// per contact element plus s).
     loads: Vec<(usize, f64)>,
@@ -384,6 +386,7 @@ impl ReducedRuntime {
                 g: vec![0.0; r],
                 xi_start: vec![0.0; r],
                 xi_round: vec![0.0; r],
+                update: vec![0.0; r],
                 loads: Vec::with_capacity(3 * self.triangles.len() + s),
             },
             runtime_id: self.id,
