@@ -3,10 +3,9 @@ file or argument and the fix, never an abort, a hang, an escape or a silently wr
 
 from __future__ import annotations
 
-import _thread
 import json
 import os
-import threading
+import signal
 from pathlib import Path
 
 import numpy as np
@@ -82,14 +81,18 @@ def test_the_cli_reports_an_unreadable_mesh_as_a_viscera_error(tmp_path: Path, c
 def test_ctrl_c_interrupts_a_static_solve_between_increments() -> None:
     model = _cantilever(vc.Mesh.box_grid([2, 1, 1], [0.02, 0.01, 0.01]))
     state = model.new_state()
-    # 1e6 increments take far longer than the 0.2 s before the interrupt arrives.
-    timer = threading.Timer(0.2, _thread.interrupt_main)
-    timer.start()
+    # 1e6 increments take far longer than the 0.2 s before the interrupt arrives. The kernel
+    # delivers it (an interval timer whose SIGALRM runs Python's own SIGINT handler), so it does
+    # not wait for a Python thread to get the GIL: a timer thread could starve on a busy machine
+    # while the solve takes the GIL back between increments.
+    previous = signal.signal(signal.SIGALRM, signal.default_int_handler)
+    signal.setitimer(signal.ITIMER_REAL, 0.2)
     try:
         with pytest.raises(KeyboardInterrupt):
             vc.Solver().static(model, state, n_steps=vc.MAX_LOAD_STEPS)
     finally:
-        timer.cancel()
+        signal.setitimer(signal.ITIMER_REAL, 0.0)
+        signal.signal(signal.SIGALRM, previous)
     full = model.new_state()
     vc.Solver().static(model, full, n_steps=2)
     # Stopped part-way: the state holds a converged fraction of the load, not all of it.
