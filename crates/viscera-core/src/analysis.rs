@@ -29,7 +29,7 @@ impl Solver {
     /// answers with its instantaneous or fully relaxed (g_inf) elastic response; no earlier
     /// history is carried. On success the QLV history is set to the one that produces this
     /// equilibrium, so a following quasi-static or dynamic run continues from it (see
-    /// [`seed_history`]): `Instantaneous` is the state just after a step load (h_k = g_k S_e, the
+    /// `seed_history`): `Instantaneous` is the state just after a step load (h_k = g_k S_e, the
     /// material creeps from here), `LongTerm` the fully relaxed state (h_k = 0, no creep).
     /// Returns one `StepInfo` per converged increment (cut-backs add increments).
     pub fn solve_static(
@@ -98,8 +98,8 @@ impl Solver {
         Ok(infos)
     }
 
-    /// Quasi-static analysis in time from the state's time to `t_end` [s] with time step `dt`
-    /// [s], carrying the QLV history. When the state is at t = 0 and its loads are not yet fully
+    /// Quasi-static analysis in time from the state's time to `t_end` \[s\] with time step `dt`
+    /// \[s\], carrying the QLV history. When the state is at t = 0 and its loads are not yet fully
     /// applied, the loads present at t = 0 are first applied (or their application resumed)
     /// instantaneously in `ramp_steps` increments (viscous dt = 0, the exact
     /// response to a step load). After [`Solver::solve_static`] the loads count as applied and
@@ -134,7 +134,7 @@ impl Solver {
     }
 
     /// Implicit dynamics (Newmark, consistent mass, optional Rayleigh damping) from the state's
-    /// time to `t_end` [s] with step `dt` [s], carrying the QLV history. Loads follow their time
+    /// time to `t_end` \[s\] with step `dt` \[s\], carrying the QLV history. Loads follow their time
     /// functions (a load already present at t = 0 acts as a sudden load). `observer` as in
     /// [`Solver::run_quasi_static`].
     pub fn run_dynamic<F: FnMut(&State, &StepInfo) -> bool>(
@@ -158,7 +158,7 @@ impl Solver {
         self.march(model, state, t_end, dt, Some(params), None, &mut u, &mut observer)
     }
 
-    /// One quasi-static step of length `dt` [s] from the state's time, carrying the QLV history,
+    /// One quasi-static step of length `dt` \[s\] from the state's time, carrying the QLV history,
     /// with `interaction` (probe contact, extra nodal forces) added to the model's own loads for
     /// this step only (see [`crate::interaction`]); the model's loads follow their time functions
     /// (no instantaneous ramp). A step that fails is cut back into substeps of the same interval
@@ -460,15 +460,15 @@ fn give_up(e: Error, time: f64, cutbacks: usize, dt: f64) -> Error {
 /// Post-processed fields of a state.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Fields {
-    /// Cauchy stress per element, Voigt [xx, yy, zz, xy, yz, xz] [Pa].
+    /// Cauchy stress per element, Voigt [xx, yy, zz, xy, yz, xz] \[Pa\].
     pub cauchy: Vec<[f64; 6]>,
     /// Volume ratio J per element.
     pub jacobian: Vec<f64>,
-    /// Strain energy [J] of the response in use: the elastic law (instantaneous), g_inf W_e + U
+    /// Strain energy \[J\] of the response in use: the elastic law (instantaneous), g_inf W_e + U
     /// (long-term), or for a viscoelastic history the potential g_inf W_e + (sum_k h_k) : E + U
     /// whose gradient is the current stress.
     pub strain_energy: f64,
-    /// Internal minus external force (3N) [N]: the reactions on constrained dofs, ~0 elsewhere
+    /// Internal minus external force (3N) \[N\]: the reactions on constrained dofs, ~0 elsewhere
     /// (quasi-static); in dynamics it also holds the inertial force.
     pub reactions: Vec<f64>,
 }
@@ -567,9 +567,9 @@ impl SparseMatrix {
 /// displacement field, over all dofs (constraints not applied).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Assembled {
-    /// Stored elastic energy [J].
+    /// Stored elastic energy \[J\].
     pub energy: f64,
-    /// Internal force f_int = dPi/du (3N) [N].
+    /// Internal force f_int = dPi/du (3N) \[N\].
     pub internal_force: Vec<f64>,
     /// Consistent tangent K = d f_int / du (material + geometric part) [N/m].
     pub stiffness: SparseMatrix,
@@ -577,7 +577,7 @@ pub struct Assembled {
 
 impl Model {
     /// Assembles energy, internal force and (when `tangent`) the tangent stiffness of the
-    /// instantaneous elastic law at displacements `u` (3N) [m]. Useful for reduced models
+    /// instantaneous elastic law at displacements `u` (3N) \[m\]. Useful for reduced models
     /// (B^T K B) and for checking the element against finite differences.
     pub fn assemble(&self, u: &[f64], tangent: bool) -> Result<Assembled> {
         if u.len() != self.n_dofs() {

@@ -6,11 +6,11 @@
 //!
 //! | symbol | size    | field / meaning                                                     |
 //! |--------|---------|---------------------------------------------------------------------|
-//! | p      | 3       | [`Probe::position`]: sphere centre [m]                              |
-//! | R      | 1       | [`Probe::radius`] [m]                                               |
+//! | p      | 3       | [`Probe::position`]: sphere centre \[m\]                              |
+//! | R      | 1       | [`Probe::radius`] \[m\]                                               |
 //! | k      | 1       | [`Probe::stiffness`]: penalty stiffness [N/m]                       |
 //! | T      | c       | [`ProbeContact::elements`]: surface triangles in contact, frozen    |
-//! | f_x    | 3N      | [`Interaction::force`]: extra external nodal force [N]              |
+//! | f_x    | 3N      | [`Interaction::force`]: extra external nodal force \[N\]              |
 //!
 //! The contact is the triangle penalty law of [`crate::contact`] (the same as the reduced
 //! runtime's), frozen at the positions the step starts from, with x_i = X_i + u_i:
@@ -162,7 +162,7 @@ impl ProbeContact {
         [x0[0] + u[3 * a], x0[1] + u[3 * a + 1], x0[2] + u[3 * a + 2]]
     }
 
-    /// (Reaction on the probe F = -sum_i f_i [N], triangles with g > 0) at displacements `u`.
+    /// (Reaction on the probe F = -sum_i f_i \[N\], triangles with g > 0) at displacements `u`.
     pub fn reaction(&self, model: &Model, u: &[f64]) -> ([f64; 3], usize) {
         self.contact.reaction(|a| Self::position(model, u, a))
     }
@@ -202,7 +202,7 @@ impl ProbeContact {
 pub struct Interaction {
     /// Probe contact, or None.
     pub contact: Option<ProbeContact>,
-    /// Extra external nodal force f_x (3N, dof 3a + i) [N] held over the step, or empty for none.
+    /// Extra external nodal force f_x (3N, dof 3a + i) \[N\] held over the step, or empty for none.
     pub force: Vec<f64>,
 }
 

@@ -10,17 +10,17 @@ pub enum TimeFunction {
     Constant,
     /// 0 before t0, 1 from t0 on (a load applied at once and held).
     Step {
-        /// Switch-on time [s].
+        /// Switch-on time \[s\].
         t0: f64,
     },
     /// 0 before t0, rising linearly to 1 at t1, then 1.
     Ramp {
-        /// Start [s].
+        /// Start \[s\].
         t0: f64,
-        /// End [s] (> t0).
+        /// End \[s\] (> t0).
         t1: f64,
     },
-    /// Piecewise-linear table of (t [s], value), times increasing; constant beyond the ends.
+    /// Piecewise-linear table of (t \[s\], value), times increasing; constant beyond the ends.
     Table(Vec<(f64, f64)>),
 }
 
@@ -44,7 +44,7 @@ impl TimeFunction {
         }
     }
 
-    /// Value at time t [s], refusing a non-finite t (`Error::Parameter`): the checked entry
+    /// Value at time t \[s\], refusing a non-finite t (`Error::Parameter`): the checked entry
     /// point for users; the solvers call [`TimeFunction::eval`] with times they have validated.
     pub fn value(&self, t: f64) -> Result<f64> {
         if !t.is_finite() {
@@ -90,7 +90,7 @@ pub struct Dirichlet {
     pub nodes: Vec<usize>,
     /// Which of x, y, z are constrained.
     pub dofs: [bool; 3],
-    /// Prescribed displacement [m] (zero for a fixed support).
+    /// Prescribed displacement \[m\] (zero for a fixed support).
     pub value: [f64; 3],
     /// Time function multiplying `value`.
     pub time: TimeFunction,
@@ -111,31 +111,31 @@ impl Dirichlet {
 /// An external load.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Load {
-    /// Point forces [N] on nodes.
+    /// Point forces \[N\] on nodes.
     NodalForce {
         /// Node indices.
         nodes: Vec<usize>,
-        /// Force on each of them [N].
+        /// Force on each of them \[N\].
         force: [f64; 3],
         /// Time function.
         time: TimeFunction,
     },
-    /// Dead traction [Pa] on boundary triangles (per unit reference area, fixed direction).
+    /// Dead traction \[Pa\] on boundary triangles (per unit reference area, fixed direction).
     Traction {
         /// Triangles (node index triples) on the boundary.
         faces: Vec<[usize; 3]>,
-        /// Traction vector [Pa].
+        /// Traction vector \[Pa\].
         traction: [f64; 3],
         /// Time function.
         time: TimeFunction,
     },
-    /// Dead pressure [Pa] on boundary triangles: t = -p N on the reference (outward) normal N.
+    /// Dead pressure \[Pa\] on boundary triangles: t = -p N on the reference (outward) normal N.
     /// Positive p pushes into the body. Faces must be oriented outward (as
     /// `TetMesh::boundary_faces` returns them).
     Pressure {
         /// Outward-oriented triangles.
         faces: Vec<[usize; 3]>,
-        /// Pressure [Pa].
+        /// Pressure \[Pa\].
         pressure: f64,
         /// Time function.
         time: TimeFunction,
@@ -164,7 +164,7 @@ pub(crate) fn check_distinct_nodes(nodes: &[usize], what: &str) -> Result<()> {
 }
 
 impl Load {
-    /// Point forces `force` [N] on each of `nodes`, checked: at least one node, each named once
+    /// Point forces `force` \[N\] on each of `nodes`, checked: at least one node, each named once
     /// (node indices and a finite force are checked when the model is built, which names the load).
     pub fn nodal_force(nodes: Vec<usize>, force: [f64; 3], time: TimeFunction) -> Result<Self> {
         if nodes.is_empty() {

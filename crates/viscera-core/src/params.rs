@@ -29,7 +29,7 @@ pub struct NewtonParams {
     /// Relative tolerance on the free-dof residual norm, relative to the larger of the external
     /// and internal force norms. Default 1e-9, range [1e-14, 1e-2].
     pub rtol: f64,
-    /// Absolute residual tolerance [N]. Default 0.
+    /// Absolute residual tolerance \[N\]. Default 0.
     pub atol: f64,
     /// Projection line search (Bonet & Wood 2008, sec. 7.5.1) on every iteration after the first.
     /// Default true.
@@ -88,7 +88,7 @@ pub struct DynamicParams {
     pub gamma: f64,
     /// Mass-proportional Rayleigh damping alpha [1/s]. Default 0.
     pub alpha_mass: f64,
-    /// Stiffness-proportional Rayleigh damping beta [s], on the initial (small-strain)
+    /// Stiffness-proportional Rayleigh damping beta \[s\], on the initial (small-strain)
     /// stiffness. Default 0.
     pub beta_stiffness: f64,
 }

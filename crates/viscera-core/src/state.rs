@@ -66,7 +66,7 @@ impl State {
         Ok(())
     }
 
-    /// Displacements (3N) [m].
+    /// Displacements (3N) \[m\].
     pub fn displacement(&self) -> &[f64] {
         &self.u
     }
@@ -78,11 +78,11 @@ impl State {
     pub fn acceleration(&self) -> &[f64] {
         &self.a
     }
-    /// Time [s].
+    /// Time \[s\].
     pub fn time(&self) -> f64 {
         self.t
     }
-    /// Sets the displacement field (3N) [m]; velocities and viscous history are kept. A field
+    /// Sets the displacement field (3N) \[m\]; velocities and viscous history are kept. A field
     /// with a NaN or infinite entry is refused (`Error::Parameter`), since every later step would
     /// turn it into NaN results.
     pub fn set_displacement(&mut self, u: &[f64]) -> Result<()> {

@@ -21,7 +21,7 @@
 //! Python code can react without parsing messages.
 //!
 //! `create_exception!` takes a single base class, so the four "bad input" classes that are also
-//! `ValueError`s are made by [`create_value_exception!`] below, which mirrors `create_exception!`
+//! `ValueError`s are made by `create_value_exception!` below, which mirrors `create_exception!`
 //! (lazily created, cached type object; same `new_err` API) but gives the class the two bases.
 
 use pyo3::exceptions::{PyException, PyValueError};

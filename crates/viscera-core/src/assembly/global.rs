@@ -988,11 +988,11 @@ pub struct AssemblyWorkspace {
 }
 
 impl AssemblyWorkspace {
-    /// Energy of the last evaluation [J].
+    /// Energy of the last evaluation \[J\].
     pub fn energy(&self) -> f64 {
         self.eval.energy
     }
-    /// Internal force of the last evaluation (3N) [N].
+    /// Internal force of the last evaluation (3N) \[N\].
     pub fn internal_force(&self) -> &[f64] {
         &self.eval.f_int
     }

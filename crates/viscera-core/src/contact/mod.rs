@@ -6,9 +6,9 @@
 //! | symbol | size  | meaning                                                                |
 //! |--------|-------|------------------------------------------------------------------------|
 //! | s(t)   | 3     | tool axis: the centre p (sphere) or the segment tip + t (tail - tip)    |
-//! | R      | 1     | tool radius [m], in (0, [`MAX_PROBE_RADIUS`]]                          |
+//! | R      | 1     | tool radius \[m\], in (0, [`MAX_PROBE_RADIUS`]]                          |
 //! | k      | 1     | penalty stiffness [N/m]                                                |
-//! | x_i    | 3     | surface node positions (deformed) [m]                                  |
+//! | x_i    | 3     | surface node positions (deformed) \[m\]                                  |
 //! | T      |       | a surface triangle (x_1, x_2, x_3), wound outward                      |
 //! | c_T    | 3     | point of T closest to the axis, c_T = sum_i b_i x_i, b its barycentrics |
 //! | s_T    | 3     | the axis point closest to T                                            |
@@ -116,7 +116,7 @@ pub const CONTACT_RTOL: f64 = 0.01;
 /// Most Newton rounds of one step, each with the contact frozen at the previous round's end.
 pub const MAX_CONTACT_ROUNDS: usize = 5;
 
-/// True if `f_step` [N], the reaction of a step's frozen contact at the surface positions `x`
+/// True if `f_step` \[N\], the reaction of a step's frozen contact at the surface positions `x`
 /// (3s, surface-local) the step ended at, agrees within [`CONTACT_RTOL`] with the reaction of the
 /// contact of `tool` frozen at `x` itself (so the step need not be redone). `scratch` is reused.
 /// `proxy` is the step's contact proxy (a copy is tracked, the step's is left as it is).
@@ -138,19 +138,19 @@ pub fn reaction_consistent(
 
 use crate::error::{Error, Result};
 
-/// Largest probe (tool) radius [m]: 25 mm, above any surgical instrument tip or fingertip.
+/// Largest probe (tool) radius \[m\]: 25 mm, above any surgical instrument tip or fingertip.
 pub const MAX_PROBE_RADIUS: f64 = 0.025;
-/// Largest force magnitude any runtime reports and the haptic server sends [N]; a loop can be
+/// Largest force magnitude any runtime reports and the haptic server sends \[N\]; a loop can be
 /// configured lower (`LoopParams::max_force`), never higher. 20 N is above the peak force of
 /// desktop haptic devices (3-10 N), so clamping to it never hides a force a device could render.
 pub const MAX_FORCE: f64 = 20.0;
 /// Default largest probe speed the loop follows [m/s]: a commanded pose farther than
 /// speed x dt from the applied one is approached at that speed (counted, flagged).
 pub const MAX_PROBE_SPEED: f64 = 1.0;
-/// Probe positions must lie within the model's bounding box grown by this much [m].
+/// Probe positions must lie within the model's bounding box grown by this much \[m\].
 pub const POSITION_MARGIN: f64 = 0.5;
 
-/// Longest capsule axis |tail - tip| a probe may have [m]: 0.1 m, the part of an instrument's
+/// Longest capsule axis |tail - tip| a probe may have \[m\]: 0.1 m, the part of an instrument's
 /// shaft that can lie on an organ (a longer axis is rejected by the API and shortened towards the
 /// tip by the haptic server).
 pub const MAX_TOOL_LENGTH: f64 = 0.1;
@@ -159,19 +159,19 @@ pub const MAX_TOOL_LENGTH: f64 = 0.1;
 /// `position`-`tail` swept by a sphere of `radius`, e.g. the side of an instrument's shaft).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Probe {
-    /// Centre of the sphere (the capsule's tip) in the reference frame of the mesh [m].
+    /// Centre of the sphere (the capsule's tip) in the reference frame of the mesh \[m\].
     pub position: [f64; 3],
-    /// Sphere radius [m], in (0, [`MAX_PROBE_RADIUS`]].
+    /// Sphere radius \[m\], in (0, [`MAX_PROBE_RADIUS`]].
     pub radius: f64,
     /// Penalty stiffness k_pen [N/m], > 0 (see the runtimes' `default_contact_stiffness`).
     pub stiffness: f64,
-    /// Other end of a capsule's axis [m] (None: a sphere), finite, within
+    /// Other end of a capsule's axis \[m\] (None: a sphere), finite, within
     /// [`MAX_TOOL_LENGTH`] of `position`; `Some(position)` is exactly the sphere.
     pub tail: Option<[f64; 3]>,
 }
 
 impl Probe {
-    /// A spherical probe of centre `position` and `radius` [m] with penalty `stiffness` [N/m].
+    /// A spherical probe of centre `position` and `radius` \[m\] with penalty `stiffness` [N/m].
     pub fn sphere(position: [f64; 3], radius: f64, stiffness: f64) -> Self {
         Self {
             position,
@@ -181,7 +181,7 @@ impl Probe {
         }
     }
 
-    /// A capsule probe: the axis `tip`-`tail` [m] swept by a sphere of `radius` [m], penalty
+    /// A capsule probe: the axis `tip`-`tail` \[m\] swept by a sphere of `radius` \[m\], penalty
     /// `stiffness` [N/m].
     pub fn capsule(tip: [f64; 3], tail: [f64; 3], radius: f64, stiffness: f64) -> Self {
         Self {
@@ -282,16 +282,16 @@ pub fn check_radius(r: f64) -> Result<()> {
 /// A tool: the points within `radius` of the segment tip-tail (a sphere if tip == tail).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Tool {
-    /// Tip of the axis [m] (the sphere centre).
+    /// Tip of the axis \[m\] (the sphere centre).
     pub tip: Vec3,
-    /// Other end of the axis [m] (equal to `tip` for a sphere).
+    /// Other end of the axis \[m\] (equal to `tip` for a sphere).
     pub tail: Vec3,
-    /// Radius [m].
+    /// Radius \[m\].
     pub radius: f64,
 }
 
 impl Tool {
-    /// A sphere of centre `centre` and radius `radius` [m].
+    /// A sphere of centre `centre` and radius `radius` \[m\].
     pub fn sphere(centre: Vec3, radius: f64) -> Self {
         Self {
             tip: centre,
@@ -299,7 +299,7 @@ impl Tool {
             radius,
         }
     }
-    /// A capsule: the segment tip-tail swept by a sphere of radius `radius` [m].
+    /// A capsule: the segment tip-tail swept by a sphere of radius `radius` \[m\].
     pub fn capsule(tip: Vec3, tail: Vec3, radius: f64) -> Result<Self> {
         check_radius(radius)?;
         if tip.iter().chain(&tail).any(|v| !v.is_finite()) {
@@ -311,7 +311,7 @@ impl Tool {
     }
 }
 
-/// f scaled to magnitude at most `max` [N] (direction kept: continuous in f); true if it was.
+/// f scaled to magnitude at most `max` \[N\] (direction kept: continuous in f); true if it was.
 pub fn bound_force(f: Vec3, max: f64) -> (Vec3, bool) {
     let m = geometry::norm(f);
     if m > max {
@@ -354,12 +354,12 @@ pub fn clamp_position(p: Vec3, lo: Vec3, hi: Vec3) -> (Vec3, bool) {
     (q, q != p)
 }
 
-/// |a - b| [m].
+/// |a - b| \[m\].
 pub fn distance(a: Vec3, b: Vec3) -> f64 {
     geometry::norm(geometry::sub(a, b))
 }
 
-/// Bounding box (lo, hi) of positions x (3n) [m].
+/// Bounding box (lo, hi) of positions x (3n) \[m\].
 pub fn bounding_box(x: &[f64]) -> (Vec3, Vec3) {
     let mut lo = [f64::INFINITY; 3];
     let mut hi = [f64::NEG_INFINITY; 3];

@@ -16,14 +16,14 @@ pub struct ContactElement {
     pub bary: [f64; 3],
     /// Contact direction n (unit, from the organ towards the tool axis: outward).
     pub normal: Vec3,
-    /// R' - n . s (with s the closest point on the tool axis) [m].
+    /// R' - n . s (with s the closest point on the tool axis) \[m\].
     pub offset: f64,
     /// Share w of the contact force (the weights sum to 1).
     pub weight: f64,
 }
 
 impl ContactElement {
-    /// Gap g = offset + n . sum_i b_i x_i [m] with x_i given by `position(node)`.
+    /// Gap g = offset + n . sum_i b_i x_i \[m\] with x_i given by `position(node)`.
     pub fn gap(&self, position: impl Fn(usize) -> Vec3) -> f64 {
         let mut c = [0.0; 3];
         for (&a, &b) in self.nodes.iter().zip(&self.bary) {
@@ -36,9 +36,9 @@ impl ContactElement {
 /// What [`SurfaceContact::freeze`] found at the positions it was given.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct ContactGeometry {
-    /// Signed distance phi of the tool axis from the surface [m] (negative: the axis is inside).
+    /// Signed distance phi of the tool axis from the surface \[m\] (negative: the axis is inside).
     pub signed_distance: f64,
-    /// Largest gap over the triangles, R - phi for a sphere [m] (> 0: in contact).
+    /// Largest gap over the triangles, R - phi for a sphere \[m\] (> 0: in contact).
     pub penetration: f64,
 }
 
@@ -214,7 +214,7 @@ impl SurfaceContact {
         self.elements.is_empty()
     }
 
-    /// (Reaction on the tool F = k sum_e w_e max(0, g_e) n_e [N], elements with g_e > 0) at the
+    /// (Reaction on the tool F = k sum_e w_e max(0, g_e) n_e \[N\], elements with g_e > 0) at the
     /// positions `position(node)`.
     pub fn reaction(&self, position: impl Fn(usize) -> Vec3) -> (Vec3, usize) {
         let mut f = [0.0; 3];
@@ -229,7 +229,7 @@ impl SurfaceContact {
         (f, active)
     }
 
-    /// (Reaction on the tool [N], active elements) at the positions `position(node)` with the
+    /// (Reaction on the tool \[N\], active elements) at the positions `position(node)` with the
     /// weights of the gaps there, w_e = g_e^2 / sum_{g > 0} g^2, instead of the frozen ones: the
     /// law the reduced runtime iterates on (its elements' normals, barycentrics and offsets stay
     /// frozen). At the positions of the freeze it equals [`Self::reaction`].
@@ -251,7 +251,7 @@ impl SurfaceContact {
     }
 
     /// Calls `emit(node, force on that node)` for every node of every active element: the
-    /// nodal contact forces f_i = -k w_e b_i max(0, g_e) n_e [N] (they sum to minus the reaction).
+    /// nodal contact forces f_i = -k w_e b_i max(0, g_e) n_e \[N\] (they sum to minus the reaction).
     pub fn for_each_nodal_force(&self, position: impl Fn(usize) -> Vec3, mut emit: impl FnMut(usize, Vec3)) {
         for e in &self.elements {
             let g = e.gap(&position);

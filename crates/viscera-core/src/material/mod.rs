@@ -24,13 +24,13 @@ pub type Mat6 = Matrix6<f64>;
 pub struct ElasticResponse {
     /// Strain energy density W_e [Pa = J/m^3], per unit reference volume.
     pub energy: f64,
-    /// Second Piola-Kirchhoff stress S = 2 dW_e/dC [Pa].
+    /// Second Piola-Kirchhoff stress S = 2 dW_e/dC \[Pa\].
     pub stress: Mat3,
-    /// Material tangent D = dS/dE in Voigt notation [Pa].
+    /// Material tangent D = dS/dE in Voigt notation \[Pa\].
     pub tangent: Mat6,
 }
 
-/// Value and first two derivatives of the volumetric energy U(J) [Pa].
+/// Value and first two derivatives of the volumetric energy U(J) \[Pa\].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct VolumetricResponse {
     /// U(J)
@@ -52,9 +52,9 @@ pub trait Hyperelastic: Send + Sync + std::fmt::Debug {
     fn element_part(&self, c: &Mat3) -> ElasticResponse;
     /// U(J) and its first two derivatives.
     fn volumetric(&self, j: f64) -> VolumetricResponse;
-    /// Initial (small-strain) shear modulus mu [Pa].
+    /// Initial (small-strain) shear modulus mu \[Pa\].
     fn shear_modulus(&self) -> f64;
-    /// Initial (small-strain) bulk modulus kappa [Pa].
+    /// Initial (small-strain) bulk modulus kappa \[Pa\].
     fn bulk_modulus(&self) -> f64;
     /// True when kappa/mu is large enough (> 50, nu > 0.48) that plain linear tetrahedra lock;
     /// the model then defaults to the locking-free tetrahedron.

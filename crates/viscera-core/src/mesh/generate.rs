@@ -15,7 +15,7 @@ const KUHN: [[usize; 4]; 6] = [
 ];
 
 impl TetMesh {
-    /// A box [0, lx] x [0, ly] x [0, lz] [m] of nx x ny x nz cubes, each split into 6
+    /// A box [0, lx] x [0, ly] x [0, lz] \[m\] of nx x ny x nz cubes, each split into 6
     /// tetrahedra: (nx+1)(ny+1)(nz+1) nodes, 6 nx ny nz elements. Node (i, j, k) has index
     /// i + (nx+1) (j + (ny+1) k). Fails with `Error::Mesh` beyond [`super::MAX_TETS`]
     /// tetrahedra or [`super::MAX_NODES`] nodes.

@@ -14,12 +14,12 @@ pub const MAX_TETS: usize = 50_000_000;
 /// matches [`MAX_TETS`]).
 pub const MAX_NODES: usize = MAX_TETS / 4;
 
-/// Largest coordinate magnitude accepted [m]: 1 km. Coordinates are SI metres; an organ is
+/// Largest coordinate magnitude accepted \[m\]: 1 km. Coordinates are SI metres; an organ is
 /// ~0.1 m across, so anything beyond this is a units mistake (mm or um given as m), and
 /// coordinates beyond ~1e100 m would overflow the volume computation to inf or NaN.
 pub const MAX_COORDINATE: f64 = 1e3;
 
-/// Smallest bounding-box extent accepted [m]: 1 um. Smaller meshes are a units mistake (e.g.
+/// Smallest bounding-box extent accepted \[m\]: 1 um. Smaller meshes are a units mistake (e.g.
 /// metres scaled twice) and their volumes underflow to 0.
 pub const MIN_EXTENT: f64 = 1e-6;
 
@@ -66,7 +66,7 @@ pub struct TetMesh {
 }
 
 impl TetMesh {
-    /// Builds and validates a mesh from node coordinates [m] and tetrahedra (0-based node indices).
+    /// Builds and validates a mesh from node coordinates \[m\] and tetrahedra (0-based node indices).
     ///
     /// `degenerate_tol` is the relative volume below which an element counts as degenerate:
     /// |V_e| < tol * h_e^3 with h_e the element's longest edge (a regular tetrahedron has
@@ -160,7 +160,7 @@ impl TetMesh {
         Self::with_tolerance(points, tets, 1e-8)
     }
 
-    /// Node coordinates [m].
+    /// Node coordinates \[m\].
     pub fn points(&self) -> &[[f64; 3]] {
         &self.points
     }

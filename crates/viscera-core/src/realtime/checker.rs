@@ -23,7 +23,7 @@ use crate::contact::Probe;
 use crate::error::{Error, Result};
 use crate::rom::{CheckLoads, ErrorCheck, ReducedRuntime};
 
-/// Highest check rate the loop accepts [Hz]: a check costs milliseconds at least.
+/// Highest check rate the loop accepts \[Hz\]: a check costs milliseconds at least.
 pub const MAX_CHECK_RATE_HZ: f64 = 1000.0;
 
 /// How long the companion sleeps when the loop has published nothing new.
@@ -70,7 +70,7 @@ pub struct CheckReading {
     pub contact: bool,
     /// Step counter of the state checked.
     pub state_seq: u64,
-    /// Simulated time of the state checked [s].
+    /// Simulated time of the state checked \[s\].
     pub state_time: f64,
     /// The loop's contact episode of the state (incremented each time a contact begins).
     pub(crate) episode: u64,
@@ -85,7 +85,7 @@ pub struct CheckStatus {
     pub reading: Option<CheckReading>,
     /// The probe is in contact and no check of a state of this contact has finished yet.
     pub pending: bool,
-    /// Simulated time since the state the reading refers to [s] (the loop's time is wall time).
+    /// Simulated time since the state the reading refers to \[s\] (the loop's time is wall time).
     pub age_s: f64,
 }
 

@@ -11,7 +11,7 @@
 //! the correction fades with it, so the device never feels a push the reduced contact does not
 //! carry. Every term is continuous in time and in f_red.
 
-/// Time constant of the correction's lag [s]: a full step of the default liver takes 0.1-0.3 s, so
+/// Time constant of the correction's lag \[s\]: a full step of the default liver takes 0.1-0.3 s, so
 /// the correction settles within one full step and changes at most |d - c| dt / 0.05 s per slot.
 pub const CORRECTION_TIME: f64 = 0.05;
 
@@ -30,8 +30,8 @@ pub struct ForceCorrection {
 }
 
 impl ForceCorrection {
-    /// Advances the correction by `dt` [s] and returns the force to send for the reduced force
-    /// `reduced` [N]. `model` is the full model's latest (step number, force [N], probe in
+    /// Advances the correction by `dt` \[s\] and returns the force to send for the reduced force
+    /// `reduced` \[N\]. `model` is the full model's latest (step number, force \[N\], probe in
     /// contact), if any; a new step number sets a new target (zero when that step had no probe).
     pub fn update(&mut self, reduced: [f64; 3], model: Option<(u64, [f64; 3], bool)>, dt: f64) -> [f64; 3] {
         if let Some((seq, force, active)) = model {
@@ -61,7 +61,7 @@ impl ForceCorrection {
         ]
     }
 
-    /// The current correction c [N] (before the contact weight).
+    /// The current correction c \[N\] (before the contact weight).
     pub fn correction(&self) -> [f64; 3] {
         self.correction
     }

@@ -31,11 +31,11 @@ pub const VERSION: u8 = 2;
 pub const TYPE_POSE: u8 = 1;
 /// Message type of a force (server to client).
 pub const TYPE_FORCE: u8 = 2;
-/// Size of a v1 pose datagram [bytes] (a sphere).
+/// Size of a v1 pose datagram \[bytes\] (a sphere).
 pub const POSE_SIZE: usize = 88;
-/// Size of a v2 pose datagram [bytes]: the v1 fields, then the capsule tail (3 x f64).
+/// Size of a v2 pose datagram \[bytes\]: the v1 fields, then the capsule tail (3 x f64).
 pub const POSE_V2_SIZE: usize = 112;
-/// Size of a v1 force datagram [bytes].
+/// Size of a v1 force datagram \[bytes\].
 pub const FORCE_SIZE: usize = 80;
 
 /// Pose flag: the probe is present (clear: remove the probe from the organ).
@@ -101,18 +101,18 @@ pub struct PoseMessage {
     pub flags: u16,
     /// Sequence number, increasing per datagram (wrapping, compared in serial-number arithmetic).
     pub seq: u32,
-    /// Client timestamp [ns], opaque to the server and echoed.
+    /// Client timestamp \[ns\], opaque to the server and echoed.
     pub client_time_ns: u64,
-    /// Probe centre [m].
+    /// Probe centre \[m\].
     pub position: [f64; 3],
     /// Orientation quaternion (w, x, y, z); meaningful if `POSE_ORIENTATION` is set.
     pub orientation: [f64; 4],
-    /// Probe radius [m]; meaningful if `POSE_RADIUS` is set.
+    /// Probe radius \[m\]; meaningful if `POSE_RADIUS` is set.
     pub radius: f64,
     /// Protocol version of the datagram (1 or 2); [`encode_pose`] writes a v1 datagram for
     /// version 1 and a v2 one otherwise.
     pub version: u8,
-    /// Capsule tail [m] (v2); meaningful if `POSE_TAIL` is set in a v2 pose.
+    /// Capsule tail \[m\] (v2); meaningful if `POSE_TAIL` is set in a v2 pose.
     pub tail: [f64; 3],
 }
 
@@ -133,19 +133,19 @@ pub struct ForceMessage {
     /// Sequence number of the last pose (from any peer) the loop had applied in the step that
     /// produced the force; 0 if the probe was last set through the API.
     pub applied_seq: u32,
-    /// The pose's client timestamp, echoed [ns].
+    /// The pose's client timestamp, echoed \[ns\].
     pub client_time_ns: u64,
-    /// Server time when the answer was sent, since the loop's creation [ns].
+    /// Server time when the answer was sent, since the loop's creation \[ns\].
     pub server_time_ns: u64,
-    /// Reaction force on the probe times the loop's force scale [N].
+    /// Reaction force on the probe times the loop's force scale \[N\].
     pub force: [f64; 3],
     /// Surface nodes in contact.
     pub contacts: u32,
     /// Deadline misses since the loop's last reset (saturating).
     pub deadline_misses: u32,
-    /// Simulated time of the step that produced the force [s].
+    /// Simulated time of the step that produced the force \[s\].
     pub sim_time: f64,
-    /// The loop's measured rate [Hz].
+    /// The loop's measured rate \[Hz\].
     pub loop_rate_hz: f32,
     /// Low 32 bits of the loop's step counter.
     pub loop_step: u32,

@@ -58,7 +58,7 @@ impl LoopModel {
             Self::Full(r) => r.surface_nodes(),
         }
     }
-    /// Reference surface positions X_s (3s) [m].
+    /// Reference surface positions X_s (3s) \[m\].
     pub fn reference_surface(&self) -> &[f64] {
         match self {
             Self::Reduced(r) => r.reference_surface(),
@@ -72,7 +72,7 @@ impl LoopModel {
             Self::Full(r) => r.default_contact_stiffness(),
         }
     }
-    /// The longest step the loop gives the model [s] (None: no cap, the reduced model's exact
+    /// The longest step the loop gives the model \[s\] (None: no cap, the reduced model's exact
     /// creep recurrence takes any dt).
     pub fn max_dt(&self) -> Option<f64> {
         match self {

@@ -31,18 +31,18 @@ use crate::error::{Error, Result};
 use crate::rom::StepOutput;
 use crate::rom::{ErrorCheck, ReducedRuntime, DEFAULT_ERROR_THRESHOLD};
 
-/// Highest rate the loop accepts [Hz] (a 10 us period; above this the clock itself dominates).
+/// Highest rate the loop accepts \[Hz\] (a 10 us period; above this the clock itself dominates).
 pub const MAX_RATE_HZ: f64 = 100_000.0;
 
 /// Loop settings; each field gives its default, range and unit.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LoopParams {
-    /// Step rate [Hz]. Default 1000, range (0, 100000], or 0 for free-running (as fast as the
+    /// Step rate \[Hz\]. Default 1000, range (0, 100000], or 0 for free-running (as fast as the
     /// model goes, see the module documentation; never with real-time priority).
     pub rate_hz: f64,
-    /// Probe sphere radius [m]. Default 0.006, range (0, [`MAX_PROBE_RADIUS`](contact::MAX_PROBE_RADIUS)] = (0, 0.025].
+    /// Probe sphere radius \[m\]. Default 0.006, range (0, [`MAX_PROBE_RADIUS`](contact::MAX_PROBE_RADIUS)] = (0, 0.025].
     pub probe_radius: f64,
-    /// Largest force magnitude sent to haptic devices [N] (after `force_scale`; larger forces
+    /// Largest force magnitude sent to haptic devices \[N\] (after `force_scale`; larger forces
     /// are scaled down to it, direction kept, and flagged). Default and upper bound
     /// [`MAX_FORCE`] (20 N); range (0, 20].
     pub max_force: f64,
@@ -56,7 +56,7 @@ pub struct LoopParams {
     /// range finite.
     pub force_scale: f64,
     /// How long before each slot the thread stops sleeping and spins, absorbing the OS's sleep
-    /// overshoot [s]. Default 200e-6, range [0, period].
+    /// overshoot \[s\]. Default 200e-6, range [0, period].
     pub spin_s: f64,
     /// Print deadline misses to stderr (at most once per second). Default true.
     pub log_overruns: bool,
@@ -69,7 +69,7 @@ pub struct LoopParams {
     /// [`RealtimeLoop::attach_error_check`] is given none (the model's own calibrated threshold
     /// takes precedence). Default [`DEFAULT_ERROR_THRESHOLD`] (0.05), range (0, inf).
     pub error_threshold: f64,
-    /// Most error checks per second the companion thread runs [Hz] (fewer if a check takes
+    /// Most error checks per second the companion thread runs \[Hz\] (fewer if a check takes
     /// longer than 1 / rate). Default 10, range (0, 1000].
     pub error_check_rate_hz: f64,
 }
@@ -169,11 +169,11 @@ fn check_scale(x: f64) -> Result<()> {
 pub struct ProbeInput {
     /// False: no probe (the organ is free and recovers).
     pub active: bool,
-    /// Probe centre (a capsule's tip) [m].
+    /// Probe centre (a capsule's tip) \[m\].
     pub position: [f64; 3],
-    /// Probe radius [m].
+    /// Probe radius \[m\].
     pub radius: f64,
-    /// Other end of a capsule's axis [m] (None: a sphere); see [`Probe::tail`].
+    /// Other end of a capsule's axis \[m\] (None: a sphere); see [`Probe::tail`].
     pub tail: Option<[f64; 3]>,
     /// Sequence number of the haptic pose that set this input (0 if set through the API).
     pub pose_seq: u32,
@@ -182,13 +182,13 @@ pub struct ProbeInput {
 /// What the loop publishes after every step.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Snapshot {
-    /// Simulated time [s] (equal to the wall time since the start, slots skipped included).
+    /// Simulated time \[s\] (equal to the wall time since the start, slots skipped included).
     pub time: f64,
     /// Step counter (0 before the first step).
     pub seq: u64,
-    /// Surface positions (3s, node order of `LoopModel::surface_nodes`) [m].
+    /// Surface positions (3s, node order of `LoopModel::surface_nodes`) \[m\].
     pub surface_positions: Vec<f64>,
-    /// Reaction force on the probe (physical, unscaled) [N].
+    /// Reaction force on the probe (physical, unscaled) \[N\].
     pub probe_force: [f64; 3],
     /// Surface nodes in contact.
     pub contacts: usize,
@@ -217,14 +217,14 @@ pub struct Snapshot {
     /// Where the force a haptic device gets now comes from (see [`ForceSource`]); set when the
     /// snapshot is read.
     pub force_source: ForceSource,
-    /// The force a haptic device gets now (physical, unscaled) [N]: `probe_force`, or the
+    /// The force a haptic device gets now (physical, unscaled) \[N\]: `probe_force`, or the
     /// reduced model's while the full step is busy (see [`ForceSource`]).
     pub haptic_force: [f64; 3],
     /// Contact episode: incremented each time a probe contact begins.
     pub contact_episode: u64,
     /// Reset generation: incremented by each reset.
     pub generation: u64,
-    /// When the step was published, on the loop's clock [ns].
+    /// When the step was published, on the loop's clock \[ns\].
     pub published_ns: u64,
 }
 
@@ -547,7 +547,7 @@ impl RealtimeLoop {
     }
 
     /// Steps the reduced model `reduced` beside the full model of this loop, on its own thread
-    /// at `rate_hz` [Hz] (e.g. 1000) from the same probe commands, so that while a full step is
+    /// at `rate_hz` \[Hz\] (e.g. 1000) from the same probe commands, so that while a full step is
     /// busy the haptic server sends the reduced model's force (flags FALLBACK | FROM_REDUCED)
     /// instead of holding the last full one (HELD), and snapshots say so (`force_source`). Call
     /// before `start` and before `start_udp`.
@@ -704,14 +704,14 @@ impl RealtimeLoop {
         }
     }
 
-    /// Moves the (spherical) probe to `position` [m], or removes it (None): [`Self::set_tool`]
+    /// Moves the (spherical) probe to `position` \[m\], or removes it (None): [`Self::set_tool`]
     /// without a tail.
     pub fn set_probe(&self, position: Option<[f64; 3]>) -> Result<()> {
         self.set_tool(position, None)
     }
 
-    /// Moves the probe's tip (a sphere's centre) to `position` [m] with an optional capsule
-    /// `tail` [m] (None: a sphere), or removes the probe (`position` None; the tail is then
+    /// Moves the probe's tip (a sphere's centre) to `position` \[m\] with an optional capsule
+    /// `tail` \[m\] (None: a sphere), or removes the probe (`position` None; the tail is then
     /// ignored). Errors: a tip or tail that is not finite or lies more than
     /// `contact::POSITION_MARGIN` outside the model's box, or an axis longer than
     /// [`contact::MAX_TOOL_LENGTH`].
@@ -735,7 +735,7 @@ impl RealtimeLoop {
         Ok(())
     }
 
-    /// Changes the probe radius [m], in (0, 0.025].
+    /// Changes the probe radius \[m\], in (0, 0.025].
     pub fn set_probe_radius(&self, radius: f64) -> Result<()> {
         check_radius(radius)?;
         lock(&self.input).update(|inp| inp.radius = radius);

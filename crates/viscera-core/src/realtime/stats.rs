@@ -19,15 +19,15 @@ const BINS: usize = 814;
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct LoopStats {
     /// Steps per second over the last complete one-second window (the average since the start
-    /// until the first window completes) [Hz].
+    /// until the first window completes) \[Hz\].
     pub rate_hz: f64,
-    /// The rate the loop was asked for [Hz].
+    /// The rate the loop was asked for \[Hz\].
     pub target_hz: f64,
-    /// Median wall time of a step (input read, solve, publish) [s].
+    /// Median wall time of a step (input read, solve, publish) \[s\].
     pub step_median_s: f64,
-    /// 99.9th percentile of the step time [s].
+    /// 99.9th percentile of the step time \[s\].
     pub step_p999_s: f64,
-    /// Longest step [s].
+    /// Longest step \[s\].
     pub step_max_s: f64,
     /// Steps that ended after their deadline (the start of the next slot).
     pub deadline_misses: u64,

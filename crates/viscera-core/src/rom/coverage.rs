@@ -34,9 +34,9 @@ pub struct Coverage {
 }
 
 impl Coverage {
-    /// A design of trained contact `points` (reference positions [m]) with coverage `radius` h [m]
+    /// A design of trained contact `points` (reference positions \[m\]) with coverage `radius` h \[m\]
     /// (> 0; e.g. the largest distance from a surface node to its nearest trained point), deepest
-    /// trained indentation `max_depth` [m] (> 0), largest trained probe force `max_force` [N]
+    /// trained indentation `max_depth` \[m\] (> 0), largest trained probe force `max_force` \[N\]
     /// (> 0), the offline relative error `base_error` e_0 (>= 0) and the flag `threshold` (> 0).
     ///
     /// Errors ([`Error::ReducedModel`]): no points, non-finite values, or values out of range.
@@ -86,19 +86,19 @@ impl Coverage {
         })
     }
 
-    /// Trained contact positions (p) [m].
+    /// Trained contact positions (p) \[m\].
     pub fn points(&self) -> &[[f64; 3]] {
         &self.points
     }
-    /// Coverage radius h [m].
+    /// Coverage radius h \[m\].
     pub fn radius(&self) -> f64 {
         self.radius
     }
-    /// Deepest trained indentation [m].
+    /// Deepest trained indentation \[m\].
     pub fn max_depth(&self) -> f64 {
         self.max_depth
     }
-    /// Largest trained probe force [N].
+    /// Largest trained probe force \[N\].
     pub fn max_force(&self) -> f64 {
         self.max_force
     }
@@ -111,7 +111,7 @@ impl Coverage {
         self.threshold
     }
 
-    /// Distance [m] from `x` to the nearest trained point (O(p); p is a few hundred at most).
+    /// Distance \[m\] from `x` to the nearest trained point (O(p); p is a few hundred at most).
     pub fn distance(&self, x: &[f64; 3]) -> f64 {
         let mut best = f64::INFINITY;
         for p in &self.points {
@@ -121,8 +121,8 @@ impl Coverage {
         best.sqrt()
     }
 
-    /// The estimate e for a contact at `contact` [m] with indentation `depth` [m] and probe force
-    /// `force` [N] (module documentation).
+    /// The estimate e for a contact at `contact` \[m\] with indentation `depth` \[m\] and probe force
+    /// `force` \[N\] (module documentation).
     pub fn estimate(&self, contact: &[f64; 3], depth: f64, force: f64) -> f64 {
         let d = self.distance(contact) / self.radius;
         self.base_error * (1.0 + d * d)

@@ -33,14 +33,14 @@ use super::kernel::element_terms;
 pub struct EcswContributions {
     /// Rows m r (snapshots times modes).
     pub n_rows: usize,
-    /// Element columns (E x m r) [N].
+    /// Element columns (E x m r) \[N\].
     pub elements: Vec<f64>,
-    /// Node columns for the T4ANP volumetric part (N x m r) [N]; empty for T4.
+    /// Node columns for the T4ANP volumetric part (N x m r) \[N\]; empty for T4.
     pub nodes: Vec<f64>,
 }
 
 /// The contributions of every element and node on `snapshots` (m x 3n row-major displacements
-/// [m]) projected on `basis` (3n x r row-major). `times` (m, [s]), when given, makes the element
+/// \[m\]) projected on `basis` (3n x r row-major). `times` (m, \[s\]), when given, makes the element
 /// columns carry the QLV history (see the module documentation); without them (or without a Prony
 /// series) the instantaneous elastic response is used.
 ///

@@ -65,10 +65,10 @@ use crate::model::Model;
 pub struct CheckLoads<'a> {
     /// The probe touching the surface, or None.
     pub probe: Option<Probe>,
-    /// External nodal forces (3N, dof 3a + i) [N], or None. Force-controlled pushes pass the
+    /// External nodal forces (3N, dof 3a + i) \[N\], or None. Force-controlled pushes pass the
     /// patch force here.
     pub nodal_forces: Option<&'a [f64]>,
-    /// Time [s] at which the model's own loads (if any) are evaluated; 0 by default.
+    /// Time \[s\] at which the model's own loads (if any) are evaluated; 0 by default.
     pub time: f64,
 }
 
@@ -77,15 +77,15 @@ pub struct CheckLoads<'a> {
 /// force-weighted mean of the nodes carrying `nodal_forces` (weights |f_a| / sum |f_a|).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ProbePointEstimate {
-    /// Displacement of the probe point in the reduced state [m].
+    /// Displacement of the probe point in the reduced state \[m\].
     pub displacement: [f64; 3],
-    /// Its Newton correction [m] (the same weights applied to delta).
+    /// Its Newton correction \[m\] (the same weights applied to delta).
     pub correction: [f64; 3],
     /// |correction| / |displacement + correction|: the probe-point displacement error estimate.
     pub relative: f64,
-    /// Reaction on the probe at u_r [N] (probe only).
+    /// Reaction on the probe at u_r \[N\] (probe only).
     pub force: Option<[f64; 3]>,
-    /// Change of the reaction from u_r to u_r + delta [N], the frozen contact (probe only).
+    /// Change of the reaction from u_r to u_r + delta \[N\], the frozen contact (probe only).
     pub force_correction: Option<[f64; 3]>,
 }
 
@@ -94,13 +94,13 @@ pub struct ProbePointEstimate {
 pub struct ErrorEstimate {
     /// e = |delta| / |u_r + delta|: the relative field (L2 over all dofs) error estimate.
     pub relative: f64,
-    /// |delta| [m].
+    /// |delta| \[m\].
     pub correction_norm: f64,
-    /// |u_r| [m].
+    /// |u_r| \[m\].
     pub displacement_norm: f64,
-    /// |R| on the free dofs [N].
+    /// |R| on the free dofs \[N\].
     pub residual_norm: f64,
-    /// |f_ext| + |f_c| on the free dofs [N] (scale of the residual).
+    /// |f_ext| + |f_c| on the free dofs \[N\] (scale of the residual).
     pub load_norm: f64,
     /// Active contact elements m (the rank of K_c).
     pub contacts: usize,

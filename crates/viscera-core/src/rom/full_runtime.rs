@@ -53,7 +53,7 @@ const STIFFNESS_SAMPLES: usize = 12;
 /// Settings of a [`FullRuntime`]; each field gives its default, range and unit.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FullRuntimeParams {
-    /// Longest step the real-time loop takes [s]: the wall time elapsed since the last step is
+    /// Longest step the real-time loop takes \[s\]: the wall time elapsed since the last step is
     /// capped to it (so a stall does not produce one huge creep step). Default 0.05, range
     /// (0, 10]. Direct calls of [`FullRuntime::step`] use their `dt` as given.
     pub max_dt: f64,
@@ -62,7 +62,7 @@ pub struct FullRuntimeParams {
     /// `converged = false`, `fallback = true`): a failing step costs at most about 3 x 12
     /// iterations instead of seconds.
     pub newton: NewtonParams,
-    /// Wall-time budget of one step [s]: no contact round starts after it is spent (the step
+    /// Wall-time budget of one step \[s\]: no contact round starts after it is spent (the step
     /// then ends with the contact it has). Default 0.2, range (0, 60].
     pub time_budget_s: f64,
 }
@@ -147,7 +147,7 @@ impl FullState {
     pub fn state(&self) -> &State {
         &self.state
     }
-    /// Time t [s].
+    /// Time t \[s\].
     pub fn time(&self) -> f64 {
         self.state.time()
     }
@@ -214,7 +214,7 @@ impl FullRuntime {
     pub fn surface_triangles(&self) -> &[[usize; 3]] {
         &self.triangles
     }
-    /// Reference surface positions X_s (3s) [m].
+    /// Reference surface positions X_s (3s) \[m\].
     pub fn reference_surface(&self) -> &[f64] {
         &self.reference
     }
@@ -264,7 +264,7 @@ impl FullRuntime {
         Ok(())
     }
 
-    /// Surface positions x_s (3s) [m] of `st`, node order of [`Self::surface_nodes`] (cached).
+    /// Surface positions x_s (3s) \[m\] of `st`, node order of [`Self::surface_nodes`] (cached).
     pub fn surface_positions(&self, st: &FullState, out: &mut [f64]) -> Result<()> {
         self.check_state(st)?;
         if out.len() != st.x.len() {
@@ -278,13 +278,13 @@ impl FullRuntime {
         Ok(())
     }
 
-    /// Displacements of all nodes u (3N) [m] of `st`.
+    /// Displacements of all nodes u (3N) \[m\] of `st`.
     pub fn displacement<'a>(&self, st: &'a FullState) -> Result<&'a [f64]> {
         self.check_state(st)?;
         Ok(st.state.displacement())
     }
 
-    /// One quasi-static step of length `dt` [s] with an optional probe; see the module
+    /// One quasi-static step of length `dt` \[s\] with an optional probe; see the module
     /// documentation. Newton failure (after cut-backs) is not an error: the state keeps its last
     /// converged substep and the output says `converged = false`. Errors: invalid `dt` or probe,
     /// or a state of another runtime.

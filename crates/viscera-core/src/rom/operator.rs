@@ -18,7 +18,7 @@ use crate::error::Result;
 use super::hyper::{HyperOperator, HyperState};
 use super::linear::{LinearOperator, LinearState};
 
-/// Where the surface is loaded at the start of a step: (surface-local node, weight [N]) pairs (the
+/// Where the surface is loaded at the start of a step: (surface-local node, weight \[N\]) pairs (the
 /// frozen contact elements' forces shared out with their barycentric weights, then the external
 /// nodal force magnitudes) and the most loaded node. Operators whose response depends on where the load acts (the fitted
 /// creep terms of [`LinearOperator`]) read it; the others ignore it.
@@ -86,7 +86,7 @@ pub trait ReducedOperator {
     fn n_modes(&self) -> usize;
     /// A state at rest at t = 0.
     fn new_state(&self) -> Self::State;
-    /// dt [s], loads => the step's constants.
+    /// dt \[s\], loads => the step's constants.
     fn begin_step(&self, state: &mut Self::State, dt: f64, loads: &SurfaceLoads<'_>);
     /// xi => f_r(xi) into `f` (r) and K_r(xi) into `k` (r x r row-major, symmetric), overwritten.
     /// Errors: an element or node patch inverts at xi ([`crate::Error::Inverted`]).

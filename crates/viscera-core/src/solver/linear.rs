@@ -39,7 +39,7 @@ use super::supernodal32::SupernodalF32;
 use crate::assembly::pattern::FreePattern;
 use crate::error::{Error, Result};
 
-/// Wall-clock time spent in each phase [s], accumulated.
+/// Wall-clock time spent in each phase \[s\], accumulated.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct Timings {
     /// Element loops and scatter into the global matrix.

@@ -19,7 +19,7 @@ use crate::state::State;
 pub struct StepInfo {
     /// Newton iterations (linear solves).
     pub iterations: usize,
-    /// Free-dof residual norm after each evaluation [N].
+    /// Free-dof residual norm after each evaluation \[N\].
     pub residuals: Vec<f64>,
 }
 

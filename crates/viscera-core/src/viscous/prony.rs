@@ -12,7 +12,7 @@
 
 use crate::error::{Error, Result};
 
-/// The human liver's Prony terms (g_k, tau_k [s]) of the founding paper: the one place they
+/// The human liver's Prony terms (g_k, tau_k \[s\]) of the founding paper: the one place they
 /// are written (exposed to Python as `viscera.LIVER_PRONY_TERMS`).
 pub const LIVER_PRONY: [(f64, f64); 2] = [(0.5054, 0.5784), (0.1485, 6.8863)];
 
@@ -23,7 +23,7 @@ pub struct Prony {
 }
 
 impl Prony {
-    /// Builds the series from (g_k, tau_k [s]) pairs: each g_k >= 0, tau_k > 0, sum g_k < 1.
+    /// Builds the series from (g_k, tau_k \[s\]) pairs: each g_k >= 0, tau_k > 0, sum g_k < 1.
     pub fn new(terms: &[(f64, f64)]) -> Result<Self> {
         for (k, &(g, tau)) in terms.iter().enumerate() {
             if !(g.is_finite() && g >= 0.0) {
@@ -70,7 +70,7 @@ impl Prony {
     pub fn g_inf(&self) -> f64 {
         1.0 - self.terms.iter().map(|t| t.0).sum::<f64>()
     }
-    /// G(t) for a time t >= 0 [s] since the load was applied. A negative or non-finite t is
+    /// G(t) for a time t >= 0 \[s\] since the load was applied. A negative or non-finite t is
     /// refused with `Error::Parameter`: G is only defined after the step (the exponentials would
     /// grow without bound before it).
     pub fn relaxation(&self, t: f64) -> Result<f64> {

@@ -82,7 +82,7 @@ static NEXT_ID: AtomicU64 = AtomicU64::new(1);
 /// What one step reports.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct StepOutput {
-    /// Reaction force on the probe, -sum of the nodal contact forces [N] (the haptic feedback).
+    /// Reaction force on the probe, -sum of the nodal contact forces \[N\] (the haptic feedback).
     pub probe_force: [f64; 3],
     /// Number of surface nodes in contact (inside the probe along their contact normal) at the
     /// end of the step.
@@ -92,7 +92,7 @@ pub struct StepOutput {
     /// False if Newton stopped at its iteration limit before reaching the tolerance (the state is
     /// still advanced with the last iterate, which is finite).
     pub converged: bool,
-    /// Norm of the reduced residual |R(xi)| at the last Newton evaluation [N] (0 for models that
+    /// Norm of the reduced residual |R(xi)| at the last Newton evaluation \[N\] (0 for models that
     /// do not report it).
     pub residual: f64,
     /// True if the model carries an online error indicator (a training design): only then do
@@ -104,7 +104,7 @@ pub struct StepOutput {
     /// True when `error_estimate` exceeds the model's threshold: the answer should not be trusted.
     pub error_flag: bool,
     /// Largest penetration of the tool into the deformed surface at the end of the step, R - phi
-    /// [m] (negative: apart; 0 without a probe).
+    /// \[m\] (negative: apart; 0 without a probe).
     pub penetration: f64,
     /// True if the tool axis ended inside the deformed surface: the model could not follow the
     /// tool (beyond its valid depth); the force is then the mirrored-tool contact force of
@@ -129,13 +129,13 @@ pub struct ReducedModelData {
     pub n_modes: usize,
     /// Reduced stiffness K_r = B^T K B, r x r row-major, symmetric positive definite [N/m].
     pub stiffness: Vec<f64>,
-    /// Reference node positions (n) [m].
+    /// Reference node positions (n) \[m\].
     pub points: Vec<[f64; 3]>,
     /// Surface node indices (s), distinct, < n.
     pub surface_nodes: Vec<usize>,
     /// Surface triangles as node indices (each node must be a surface node); may be empty.
     pub surface_triangles: Vec<[usize; 3]>,
-    /// Creep terms (a_k, th_k [s]) per surface node, s x K x 2 row-major; a_k >= 0, th_k > 0.
+    /// Creep terms (a_k, th_k \[s\]) per surface node, s x K x 2 row-major; a_k >= 0, th_k > 0.
     pub creep_terms: Vec<f64>,
     /// Number of creep terms K >= 0.
     pub n_creep_terms: usize,
@@ -234,7 +234,7 @@ pub struct RomState {
 }
 
 impl RomState {
-    /// Time t [s].
+    /// Time t \[s\].
     pub fn time(&self) -> f64 {
         self.t
     }
@@ -257,7 +257,7 @@ impl RomState {
             OperatorState::Hyper(_) => &[],
         }
     }
-    /// Creep terms (a_k, th_k [s]) the last loaded step of the linear model used (empty otherwise).
+    /// Creep terms (a_k, th_k \[s\]) the last loaded step of the linear model used (empty otherwise).
     pub fn creep_coefficients(&self) -> (&[f64], &[f64]) {
         match &self.op {
             OperatorState::Linear(s) => (&s.creep_a, &s.creep_theta),
@@ -302,7 +302,7 @@ impl ReducedRuntime {
         &self.operator
     }
 
-    /// Reduced internal force f_r(xi) (r) [N] and tangent K_r(xi) (r x r row-major) [N/m] of the
+    /// Reduced internal force f_r(xi) (r) \[N\] and tangent K_r(xi) (r x r row-major) [N/m] of the
     /// operator at `xi` for the instantaneous elastic response at rest (no history; the linear
     /// model's K_r xi): for checks and offline comparisons, not the loop (it allocates).
     pub fn reduced_force(&self, xi: &[f64], force: &mut [f64], tangent: &mut [f64]) -> Result<()> {
@@ -344,7 +344,7 @@ impl ReducedRuntime {
     pub fn surface_triangles(&self) -> &[[usize; 3]] {
         &self.triangles
     }
-    /// Reference surface positions X_s (3s) [m].
+    /// Reference surface positions X_s (3s) \[m\].
     pub fn reference_surface(&self) -> &[f64] {
         &self.reference
     }
@@ -402,7 +402,7 @@ impl ReducedRuntime {
         Ok(())
     }
 
-    /// Surface positions x_s = X_s + B_s xi of the state (3s) [m], node order of
+    /// Surface positions x_s = X_s + B_s xi of the state (3s) \[m\], node order of
     /// [`Self::surface_nodes`]. Copies positions cached by the last step (O(s)).
     pub fn surface_positions(&self, state: &RomState, out: &mut [f64]) -> Result<()> {
         self.check_state(state)?;
@@ -417,13 +417,13 @@ impl ReducedRuntime {
         Ok(())
     }
 
-    /// Displacements of all nodes u = B xi (3n) [m] (an O(n r) reconstruction, not for the loop).
+    /// Displacements of all nodes u = B xi (3n) \[m\] (an O(n r) reconstruction, not for the loop).
     pub fn displacement(&self, state: &RomState, out: &mut [f64]) -> Result<()> {
         self.check_state(state)?;
         self.displacement_of(&state.xi, out)
     }
 
-    /// Displacements u = B xi (3n) [m] of reduced coordinates `xi` (r), e.g. from a loop
+    /// Displacements u = B xi (3n) \[m\] of reduced coordinates `xi` (r), e.g. from a loop
     /// snapshot (the error check off the loop thread reconstructs its field this way).
     pub fn displacement_of(&self, xi: &[f64], out: &mut [f64]) -> Result<()> {
         if xi.len() != self.r {
@@ -453,13 +453,13 @@ impl ReducedRuntime {
         Ok(())
     }
 
-    /// One step of length `dt` [s] with an optional probe: see the module documentation.
+    /// One step of length `dt` \[s\] with an optional probe: see the module documentation.
     pub fn step(&self, state: &mut RomState, probe: Option<&Probe>, dt: f64) -> Result<StepOutput> {
         self.step_loaded(state, probe, None, dt)
     }
 
     /// [`Self::step`] with additional external forces on the surface nodes (3s, node order of
-    /// [`Self::surface_nodes`]) [N], held constant over the step.
+    /// [`Self::surface_nodes`]) \[N\], held constant over the step.
     pub fn step_loaded(
         &self,
         state: &mut RomState,

@@ -88,7 +88,7 @@ impl PatchedState {
     pub fn switches(&self) -> u64 {
         self.switches
     }
-    /// Time t [s].
+    /// Time t \[s\].
     pub fn time(&self) -> f64 {
         self.states[self.active].t
     }
@@ -125,7 +125,7 @@ pub struct PatchedStepOutput {
 
 impl PatchedRuntime {
     /// Builds the patched model from one reduced runtime per patch (each with orthonormal basis
-    /// columns), the patch centres (P) [m], the centre spacing [m] (> 0), the neighbour table (per
+    /// columns), the patch centres (P) \[m\], the centre spacing \[m\] (> 0), the neighbour table (per
     /// patch, the other patches whose histories are kept current while it is active) and the
     /// hysteresis fraction h in [0, 1].
     ///
@@ -224,11 +224,11 @@ impl PatchedRuntime {
     pub fn patch(&self, p: usize) -> &ReducedRuntime {
         &self.patches[p]
     }
-    /// Patch centres (P) [m].
+    /// Patch centres (P) \[m\].
     pub fn centres(&self) -> &[[f64; 3]] {
         &self.centres
     }
-    /// Centre spacing [m].
+    /// Centre spacing \[m\].
     pub fn spacing(&self) -> f64 {
         self.spacing
     }
@@ -256,7 +256,7 @@ impl PatchedRuntime {
     pub fn surface_triangles(&self) -> &[[usize; 3]] {
         self.patches[0].surface_triangles()
     }
-    /// Reference surface positions X_s (3s) [m].
+    /// Reference surface positions X_s (3s) \[m\].
     pub fn reference_surface(&self) -> &[f64] {
         self.patches[0].reference_surface()
     }
@@ -296,7 +296,7 @@ impl PatchedRuntime {
         Ok(())
     }
 
-    /// The nearest centre to `x` and its distance [m].
+    /// The nearest centre to `x` and its distance \[m\].
     pub fn nearest_centre(&self, x: &[f64; 3]) -> (usize, f64) {
         let mut best = (0, f64::INFINITY);
         for (p, c) in self.centres.iter().enumerate() {
@@ -350,7 +350,7 @@ impl PatchedRuntime {
         self.step_loaded(state, probe, None, dt)
     }
 
-    /// [`Self::step`] with external surface forces (3s) [N]: selection, transfer at a switch,
+    /// [`Self::step`] with external surface forces (3s) \[N\]: selection, transfer at a switch,
     /// the active patch's [`ReducedRuntime::step_loaded`], then the neighbours' histories.
     pub fn step_loaded(
         &self,
@@ -494,13 +494,13 @@ impl PatchedRuntime {
         }
     }
 
-    /// Surface positions (3s) [m] of the state (the active patch's).
+    /// Surface positions (3s) \[m\] of the state (the active patch's).
     pub fn surface_positions(&self, state: &PatchedState, out: &mut [f64]) -> Result<()> {
         self.check_state(state)?;
         self.patches[state.active].surface_positions(&state.states[state.active], out)
     }
 
-    /// Displacements of all nodes (3n) [m] of the state (the active patch's u = V_a xi_a).
+    /// Displacements of all nodes (3n) \[m\] of the state (the active patch's u = V_a xi_a).
     pub fn displacement(&self, state: &PatchedState, out: &mut [f64]) -> Result<()> {
         self.check_state(state)?;
         self.patches[state.active].displacement(&state.states[state.active], out)
