@@ -46,6 +46,17 @@ pub struct PyPatchedState {
     inner: PatchedState,
 }
 
+/// An IndexError unless `p` names one of `rt`'s patches.
+fn check_patch(rt: &PatchedRuntime, p: usize) -> PyResult<()> {
+    if p >= rt.n_patches() {
+        return Err(pyo3::exceptions::PyIndexError::new_err(format!(
+            "patch {p} out of range (P = {})",
+            rt.n_patches()
+        )));
+    }
+    Ok(())
+}
+
 #[pymethods]
 impl PyPatchedRuntime {
     #[new]
@@ -94,22 +105,12 @@ impl PyPatchedRuntime {
     }
     /// Neighbours of patch ``p``.
     fn neighbours(&self, p: usize) -> PyResult<Vec<usize>> {
-        if p >= self.inner.n_patches() {
-            return Err(pyo3::exceptions::PyIndexError::new_err(format!(
-                "patch {p} out of range (P = {})",
-                self.inner.n_patches()
-            )));
-        }
+        check_patch(&self.inner, p)?;
         Ok(self.inner.neighbours(p).to_vec())
     }
     /// Number of modes of patch ``p``.
     fn n_modes_of(&self, p: usize) -> PyResult<usize> {
-        if p >= self.inner.n_patches() {
-            return Err(pyo3::exceptions::PyIndexError::new_err(format!(
-                "patch {p} out of range (P = {})",
-                self.inner.n_patches()
-            )));
-        }
+        check_patch(&self.inner, p)?;
         Ok(self.inner.patch(p).n_modes())
     }
     /// Number of nodes n.
@@ -145,12 +146,7 @@ impl PyPatchedRuntime {
     /// The patch selected for a load at ``point`` (3,) [m] from active patch ``active`` (with the
     /// hysteresis).
     fn select(&self, active: usize, point: [f64; 3]) -> PyResult<usize> {
-        if active >= self.inner.n_patches() {
-            return Err(pyo3::exceptions::PyIndexError::new_err(format!(
-                "patch {active} out of range (P = {})",
-                self.inner.n_patches()
-            )));
-        }
+        check_patch(&self.inner, active)?;
         Ok(self.inner.select(active, &point, false))
     }
     /// ``xi`` (r_from,) of patch ``from_patch`` projected on patch ``to``: (xi_to, transfer error
