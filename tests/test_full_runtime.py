@@ -31,9 +31,13 @@ def _block_model(material: vc.Material, prony: vc.Prony | None) -> vc.Model:
 
 
 def _wait_for_steps(loop: RealtimeLoop, steps: int, timeout_s: float = 120.0) -> None:
-    """Polls until the loop has done ``steps`` steps (the timeout only guards against a hang)."""
+    """Polls until the loop has done ``steps`` more steps than when called (the timeout only guards
+    against a hang). Counted from the call, not from the loop's start: a free-running loop may have
+    stepped many times before the probe was set, and the step running during the call may have
+    read the old input, so callers ask for at least 2."""
+    target = loop.stats()["steps"] + steps
     end = time.monotonic() + timeout_s
-    while loop.stats()["steps"] < steps:
+    while loop.stats()["steps"] < target:
         assert time.monotonic() < end, f"the loop did not reach {steps} steps in {timeout_s} s"
         time.sleep(0.05)
 
@@ -169,7 +173,7 @@ def test_full_loop_runs_free_and_reports_its_own_rate(reduced, full):
     with RealtimeLoop(reduced, log_overruns=False) as loop:
         assert loop.kind == "reduced" and loop._loop.rate_hz == 1000.0
         loop.set_probe(probe_above_centre(2e-3))
-        _wait_for_steps(loop, 1)
+        _wait_for_steps(loop, 2)
         rsnap = loop.snapshot()
     assert rsnap["surface_positions"].shape == snap["surface_positions"].shape
 
