@@ -64,8 +64,11 @@ def test_saved_model_steps_like_the_in_memory_reduction(built, liver):
     f_file, out = _press(loaded.runtime(), c.point, c.normal)
     assert np.linalg.norm(f_mem) > 0.05  # the press loads the organ
     assert np.linalg.norm(f_file - f_mem) <= 1e-9 * np.linalg.norm(f_mem)
-    # at a trained position and depth the indicator does not flag
-    assert out["error_estimate"] < 0.05 and not out["error_flag"]
+    # at a trained position and depth the coverage indicator says the model's own error: its
+    # measured e_0 (the median field error on the selection case), so this 4-mode model is
+    # flagged even where it was trained, as it should be (e_0 is far above 5 %)
+    e0 = loaded.hyper["coverage"]["base_error"]
+    assert e0 <= out["error_estimate"] <= 1.1 * e0 and out["error_flag"] == (out["error_estimate"] > 0.05)
 
 
 def test_build_reports_solves_basis_samples_and_file_size(built, liver):
@@ -216,3 +219,34 @@ def test_paper_region_model_keeps_its_trained_dots(tmp_path_factory):
         assert len(catalog.open("reduced", "liver").geometry.trained) > 0
     finally:
         catalog.close()
+
+
+def test_build_calibrates_the_error_check_on_its_selection_case(built, liver):
+    """The build steps the model through its selection case, checks each ramp record on the full
+    model and writes the threshold that flags every record above 5 % into the file; the viewer's
+    loop then compares with that threshold. Recomputed here from the store: the same readings."""
+    import viscera._core as core
+    from viscera.rom.error_calibration import selection_readings
+    from viscera.viewer.sources import error_check_for
+
+    d, config, model, results = built
+    c = results["error_check"]
+    assert c is not None and c["n_cases"] == 1 and c["tangent"] == "initial"
+    assert c["n_records"] == config.design.protocol.n_ramp
+    assert c["flagged_above_target"] == c["n_above_target"]  # no selection record above 5 % missed
+    assert 0 < c["threshold"] <= c["threshold_ratio_rule"] and c["base_error"] > 0
+    loaded = ReducedModel.load(d / "m.vrom", liver)
+    assert loaded.hyper["error_check"]["threshold"] == pytest.approx(c["threshold"], rel=1e-15)
+    assert loaded.hyper["coverage"]["base_error"] == pytest.approx(c["base_error"], rel=1e-15)
+    rt = loaded.runtime()
+    check, threshold, _ = error_check_for(loaded, rt)
+    assert threshold == pytest.approx(c["threshold"], rel=1e-15)
+    store = pd.probe_store(d / "s.zarr", liver, config.design)
+    sel = [x for x in pd.store_cases(store) if x.role == "select"]
+    refs = {x.index: store.case(x.index).displacements for x in sel}
+    est, truth = selection_readings(check, rt, liver, sel, refs, config.design.protocol,
+                                    pd.probe_stiffness(liver, config.design.protocol))
+    assert np.all(truth > 0) and np.all(np.isfinite(est))
+    assert np.sum(truth > c["target"]) == c["n_above_target"]
+    assert np.all(est[truth > c["target"]] > c["threshold"])
+    assert isinstance(core.DEFAULT_ERROR_THRESHOLD, float)

@@ -48,6 +48,7 @@ __all__ = [
     "LIVER_COEFFICIENTS_PA",
     "LIVER_PRONY_TERMS",
     "DEFAULT_BULK_PER_SHEAR",
+    "DEFAULT_ERROR_THRESHOLD",
     "MAX_TETS",
     "MAX_NODES",
     "MAX_TIME_STEPS",
@@ -61,6 +62,8 @@ LIVER_COEFFICIENTS_PA: list[float]
 LIVER_PRONY_TERMS: list[tuple[float, float]]
 #: Default bulk modulus per initial shear modulus (kappa = 1000 mu).
 DEFAULT_BULK_PER_SHEAR: float
+#: Default threshold on a relative error estimate (0.05): the error a user is told about.
+DEFAULT_ERROR_THRESHOLD: float
 #: Most tetrahedra / nodes a mesh may have.
 MAX_TETS: int
 MAX_NODES: int

@@ -93,6 +93,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     )?;
     m.add("LIVER_PRONY_TERMS", viscera_core::viscous::LIVER_PRONY.to_vec())?;
     m.add("DEFAULT_BULK_PER_SHEAR", viscera_core::material::DEFAULT_BULK_PER_SHEAR)?;
+    m.add("DEFAULT_ERROR_THRESHOLD", viscera_core::rom::DEFAULT_ERROR_THRESHOLD)?;
     m.add("MAX_TETS", viscera_core::mesh::MAX_TETS)?;
     m.add("MAX_NODES", viscera_core::mesh::MAX_NODES)?;
     m.add("MAX_TIME_STEPS", viscera_core::MAX_TIME_STEPS)?;

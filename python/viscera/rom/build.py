@@ -741,6 +741,68 @@ def _reduce_on_worker(store, config: HyperConfig, expected_s: float, progress: b
     return results[0]
 
 
+def _calibrate_error_check(rom: ReducedModel, problem, store, design, progress: bool) -> dict[str, Any] | None:
+    """The online error check's threshold calibrated on the design's SELECTION cases
+    (:mod:`viscera.rom.error_calibration`; never its test cases), or ``None`` when the design has
+    none or no check can be built for the model (the loop then uses its default threshold)."""
+    import viscera._core as core
+    from viscera.rom import probe_design as pd
+    from viscera.rom.error_calibration import calibrate_error_check
+
+    done = set(store.completed())
+    cases = [c for c in pd.store_cases(store) if c.role == "select" and c.index in done]
+    if not cases or not hasattr(core, "ErrorCheck"):
+        return None
+    runtime = rom.runtime()
+    try:
+        check = core.ErrorCheck(rom.full_model(), runtime.surface_nodes)
+    except (vc.VisceraError, ValueError) as e:  # e.g. supports that leave a rigid motion (singular K_0)
+        print(f"calibrate: no error check can be built for this model ({e}); the loop's default threshold "
+              f"applies", file=sys.stderr, flush=True)
+        return None
+    refs = {c.index: np.asarray(store.case(c.index).displacements) for c in cases}
+    k = pd.probe_stiffness(problem, design.protocol)
+    return calibrate_error_check(check, runtime, problem, cases, refs, design.protocol, k, progress=progress)
+
+
+def calibrate_saved_model(model_path: str | Path, store_path: str | Path | None = None, *,
+                          progress: bool = True) -> dict[str, Any] | None:
+    """Calibrates the error check of the hyper-reduced model saved at ``model_path`` on the
+    selection cases of the snapshot store it was trained from (``store_path``, default the store
+    its provenance names) and rewrites the file (atomically) with ``hyper["error_check"]`` and the
+    coverage's ``base_error``: what :func:`build_hyper_model` does for a new model, for a file
+    built before it did. Returns the calibration (``None`` when the store has no selection case).
+
+    Raises ``viscera.VisceraError`` if the model is not hyper-reduced, or the store is not the
+    one it was trained from (another store's selection cases may be its training cases)."""
+    from viscera.rom import probe_design as pd
+    from viscera.rom.store import SnapshotStore
+
+    rom = ReducedModel.load(model_path)
+    if rom.operator != "hyper":
+        raise vc.VisceraError(f"{model_path} holds a {rom.operator!r} model; only a hyper-reduced model carries the "
+                              "Newton-step error check")
+    prov = rom.provenance
+    path = Path(store_path or prov.get("store") or "")
+    if not str(path) or not path.exists():
+        raise vc.VisceraError(f"{model_path}: its snapshot store {str(path)!r} does not exist; pass store_path, "
+                              "or rebuild the model (`viscera train --design probe --reduce`)")
+    store = SnapshotStore.open(path, clean=False)
+    if prov.get("store_uuid") is not None and store.uuid != prov["store_uuid"]:
+        raise vc.VisceraError(f"{model_path} was trained from the store {prov['store_uuid']}, not {path} "
+                              f"({store.uuid}): its selection cases might be the model's training cases")
+    design = pd.ProbeDesign.from_dict(store.meta["probe_design"])
+    rom.check_compatible(store.problem, source=str(model_path))
+    calibration = _calibrate_error_check(rom, store.problem, store, design, progress)
+    if calibration is None:
+        return None
+    rom.hyper["error_check"] = calibration
+    if calibration.get("base_error") is not None and rom.hyper.get("coverage"):
+        rom.hyper["coverage"]["base_error"] = calibration["base_error"]
+    rom.save(model_path)
+    return calibration
+
+
 @_closes_phases
 def build_hyper_model(config: HyperConfig, store_path: str | Path, out_path: str | Path, *, problem=None,
                       cases=None, progress: bool = True) -> tuple[ReducedModel, dict[str, Any]]:
@@ -750,7 +812,8 @@ def build_hyper_model(config: HyperConfig, store_path: str | Path, out_path: str
     design's full nonlinear viscoelastic solves on Dask into the snapshot store at ``store_path``:
     resumable, finished cases are kept); **snapshots** (the training cases' records and times);
     **reduce** (:func:`viscera.rom.reductor.reduce`: POD + ECSW on the training snapshots,
-    ``hyper="ecsw"``); **save** (one ``.vrom``, operator ``"hyper"``, with the design's coverage for
+    ``hyper="ecsw"``); **calibrate** (the online error check's threshold on the design's
+    selection cases, :mod:`viscera.rom.error_calibration`); **save** (one ``.vrom``, operator ``"hyper"``, with the design's coverage for
     the online error indicator). Selection and test cases of the design stay out of the snapshots.
 
     Args:
@@ -767,7 +830,8 @@ def build_hyper_model(config: HyperConfig, store_path: str | Path, out_path: str
         ``seconds`` of this call, ``case_seconds`` summed over every case, scheduler, workers),
         ``n_snapshots``, ``n_modes``, ``sampled_elements``, ``sampled_nodes`` (each
         ``{"sampled", "of"}``), ``ecsw`` (achieved residuals),
-        ``vrom_bytes``, ``timings_s`` per phase and ``out``.
+        ``vrom_bytes``, ``error_check`` (the calibration, or ``None``), ``timings_s`` per phase
+        and ``out``.
     """
     from viscera.rom import probe_design as pd
     from viscera.rom.problem import OrganProblem
@@ -820,6 +884,12 @@ def build_hyper_model(config: HyperConfig, store_path: str | Path, out_path: str
         "element": problem.element,
     }
     rom = ReducedModel.from_reduction(problem, red, provenance=provenance, coverage=coverage)
+    calibration = _calibrate_error_check(rom, problem, store, design, progress)
+    if calibration is not None:
+        rom.hyper["error_check"] = calibration
+        if calibration.get("base_error") is not None:
+            rom.hyper["coverage"]["base_error"] = calibration["base_error"]
+    lap("calibrate")
     with _phase("save", progress):
         rom.save(out_path)
     lap("save")
@@ -834,6 +904,7 @@ def build_hyper_model(config: HyperConfig, store_path: str | Path, out_path: str
         "ecsw": {k: d[k] for k in ("ecsw_elements", "ecsw_nodes") if k in d},
         "pod_energy": d.get("pod_energy"),
         "vrom_bytes": Path(out_path).stat().st_size,
+        "error_check": calibration,
         "timings_s": {**timings, **{k: v for k, v in d.items() if k.startswith("time_")}},
     }
     return rom, results
@@ -849,8 +920,18 @@ def format_hyper_results(results: dict[str, Any]) -> str:
         f"basis: {results['n_modes']} modes from {results['n_snapshots']} snapshots",
         f"ECSW: {e['sampled']} of {e['of']} elements, {n['sampled']} of {n['of']} nodes sampled",
         f"model file: {results['out']} ({results['vrom_bytes'] / 1e6:.2f} MB)",
+        *([] if not results.get("error_check") else [_format_calibration(results["error_check"])]),
         "phases [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in t.items()),
     ])
+
+
+def _format_calibration(c: dict[str, Any]) -> str:
+    """One report line of an error check calibration (:mod:`viscera.rom.error_calibration`)."""
+    rho = "n/a" if c.get("spearman") is None else f"{c['spearman']:.2f}"
+    return (f"error check: threshold {c['threshold']:.3g} ({c['rule']} rule, target {c['target']:.3g}) on "
+            f"{c['n_records']} ramp records of {c['n_cases']} selection cases: {c['flagged_above_target']} of "
+            f"{c['n_above_target']} above the target flagged, {c['flagged_below_target']} false alarms, "
+            f"Spearman {rho}, estimate / truth {c['ratio_median']:.2f} (median)")
 
 
 def default_liver_model(level: int = 0, cache_dir: str | Path = "results/cache", *,

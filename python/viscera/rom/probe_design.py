@@ -452,6 +452,18 @@ def patch_weights(problem: OrganProblem, point: NDArray[np.float64],
 # one case, full model
 
 
+def probe_stiffness(problem: OrganProblem, protocol: ProbeProtocol) -> float:
+    """The probe's penalty stiffness [N/m] under ``protocol`` on ``problem``: its
+    ``stiffness_n_m``, or the full model's default (``FullRuntime.default_contact_stiffness`` on
+    every boundary node), which the references and every model replaying them then share."""
+    if protocol.stiffness_n_m is not None:
+        return float(protocol.stiffness_n_m)
+    from viscera.realtime import FullRuntime
+
+    return float(FullRuntime(problem.model(viscoelastic=True), np.unique(problem.boundary_faces()))
+                 .default_contact_stiffness)
+
+
 def solve_probe_case(problem: OrganProblem, case: ProbeCase, protocol: ProbeProtocol) -> dict[str, Any]:
     """The full nonlinear viscoelastic model under ``case`` (module docstring), recorded at the
     protocol's times.
@@ -471,7 +483,6 @@ def solve_probe_case(problem: OrganProblem, case: ProbeCase, protocol: ProbeProt
     t0, c0 = _time.perf_counter(), _time.process_time()
     times, values = protocol.schedule(case)
     n = problem.mesh.n_nodes
-    stiffness = protocol.stiffness_n_m
     nodes, w = patch_weights(problem, np.asarray(case.point), protocol.radius_m)
     inward = -np.asarray(case.normal)
     U = np.zeros((times.size, 3 * n))
@@ -482,7 +493,7 @@ def solve_probe_case(problem: OrganProblem, case: ProbeCase, protocol: ProbeProt
 
         rows = np.unique(problem.boundary_faces())
         rt = FullRuntime(problem.model(viscoelastic=True), rows)
-        k = rt.default_contact_stiffness if stiffness is None else stiffness
+        k = rt.default_contact_stiffness if protocol.stiffness_n_m is None else protocol.stiffness_n_m
         state = rt.new_state()
         t_prev, d_prev, j = 0.0, 0.0, 0
         for t, d, recorded in zip(*protocol.steps(case)):
@@ -518,7 +529,7 @@ def solve_probe_case(problem: OrganProblem, case: ProbeCase, protocol: ProbeProt
                 F[j] = -values[j] * inward
                 j += 1
             t_prev = float(t)
-        k = stiffness
+        k = protocol.stiffness_n_m
     Un = U.reshape(times.size, n, 3)
     probe_u = np.einsum("a,kai->ki", w, Un[:, nodes, :])
     # cpu_seconds: this process's CPU time, what the case costs an idle core (the wall time depends

@@ -91,7 +91,10 @@ class ReducedModel:
             arrays and the ``element`` name (``"tet4"``/``"tet4anp"``); optionally the training
             design's coverage for the online error indicator: ``coverage_points`` ``(k, 3)`` [m]
             (the trained probe positions) and ``coverage`` ``{"radius_m", "max_depth_m",
-            "max_force_n"}`` (:meth:`runtime` hands them to ``ReducedRuntime.with_coverage``).
+            "max_force_n"}`` and optionally ``"base_error"`` (:meth:`runtime` hands them to
+            ``ReducedRuntime.with_coverage``); optionally ``error_check``, the online error
+            check's threshold calibrated on the selection cases
+            (:func:`viscera.rom.error_calibration.calibrate_error_check`).
     """
 
     basis: NDArray[np.float64]
@@ -185,6 +188,8 @@ class ReducedModel:
             if coverage is not None:
                 hyper["coverage_points"] = np.asarray(coverage["points"], dtype=np.float64).reshape(-1, 3)
                 hyper["coverage"] = {k: float(coverage[k]) for k in ("radius_m", "max_depth_m", "max_force_n")}
+                if coverage.get("base_error") is not None:
+                    hyper["coverage"]["base_error"] = float(coverage["base_error"])
             model.operator, model.hyper = "hyper", hyper
         return model
 
@@ -343,8 +348,11 @@ class ReducedModel:
                                   np.asarray(h["nodes"], np.int64), np.asarray(h["node_weights"], np.float64))
         cov = h.get("coverage")
         if cov and "coverage_points" in h:  # the error indicator's distance to the training design
+            # base_error: the model's median field error on its selection cases, where the build
+            # measured it (error_calibration); older files take the runtime's default
+            extra = {} if cov.get("base_error") is None else {"base_error": float(cov["base_error"])}
             rt = rt.with_coverage(np.ascontiguousarray(h["coverage_points"], dtype=np.float64), float(cov["radius_m"]),
-                                  float(cov["max_depth_m"]), float(cov["max_force_n"]))
+                                  float(cov["max_depth_m"]), float(cov["max_force_n"]), **extra)
         return rt
 
     def _patch_runtime(self, model: vc.Model, nodes: NDArray[np.int64], k: int):
@@ -409,6 +417,8 @@ class ReducedModel:
             if h.get("coverage") and "coverage_points" in h:  # optional: version 2 files without it still load
                 arrays["hyper/coverage_points"] = np.asarray(h["coverage_points"], dtype=np.float64)
                 meta["hyper"]["coverage"] = dict(h["coverage"])
+            if h.get("error_check"):  # the calibrated error check threshold (rom/error_calibration.py)
+                meta["hyper"]["error_check"] = to_json_value(h["error_check"])
         if self.operator == "patched":
             p = self.patched or {}
             for k in PATCHED_ARRAYS:
