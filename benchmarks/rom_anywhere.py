@@ -47,8 +47,11 @@ from typing import Any
 
 import numpy as np
 
+from viscera.rom import build
 from viscera.rom import probe_design as pd
 from viscera.rom import probe_metrics as pm
+from viscera.rom.error_calibration import calibrate_threshold, selection_readings
+from viscera.rom.probe_run import ProbeRecord, case_loads, run_probe_case
 from viscera.rom.problem import OrganProblem
 
 DEPTHS_M = (0.002, 0.005, 0.010)
@@ -151,42 +154,13 @@ class RuntimeModel:
         self.check, self.check_tangents, self.check_s = None, ("initial",), []
 
     def run(self, case: pd.ProbeCase, protocol: pd.ProbeProtocol, k: float) -> tuple[dict[str, np.ndarray], list[float]]:
-        nodes, w = pd.patch_weights(self.problem, np.asarray(case.point), protocol.radius_m)
-        state = self.rt.new_state()
-        U, F, W, E, FL, NC, dts = [], [], [], [], [], [], []
-        t_prev = 0.0
-        for t, v, recorded in zip(*protocol.steps(case)):
-            if case.control == "depth":
-                c = time.perf_counter()
-                out = self.rt.step(state, case.probe_centre(float(v), protocol.radius_m).tolist(), float(t - t_prev),
-                                   radius=protocol.radius_m, stiffness=k)
-                dts.append(time.perf_counter() - c)
-                force = np.asarray(out["probe_force"])
-            else:
-                sf = np.zeros((self.rows.size, 3))
-                for a, wa in zip(nodes, w):
-                    sf[self.pos[int(a)]] = -wa * v * np.asarray(case.normal)
-                c = time.perf_counter()
-                out = self.rt.step(state, None, float(t - t_prev), surface_force=sf)
-                dts.append(time.perf_counter() - c)
-                force = v * np.asarray(case.normal)
-            t_prev = float(t)
-            if recorded:
-                u = np.asarray(self.rt.displacement(state)).reshape(-1, 3)
-                U.append(u.ravel())
-                F.append(force)
-                W.append(w @ u[nodes])
-                # None without an indicator; the runtime estimates only a step with probe contacts
-                # (a force-controlled push has no probe: its 0 is no estimate)
-                est = out.get("error_estimate")
-                E.append(np.nan if est is None or not out.get("contacts", 0) else float(est))
-                FL.append(bool(out.get("error_flag", False)))
-                if self.check is not None:
-                    NC.append(self._newton_check(u, case, v, t, protocol, k, nodes, w))
-        res = {"displacements": np.array(U), "probe_force": np.array(F), "probe_displacement": np.array(W)}
-        if np.isfinite(E).any():
-            res["error_estimate"] = np.array(E)
-            res["error_flag"] = np.array(FL)
+        NC: list[dict[str, float]] = []
+
+        def check(rec: ProbeRecord) -> None:
+            NC.append(self._newton_check(rec.u, case, rec.value, protocol, k))
+
+        res, dts = run_probe_case(self.rt, self.problem, case, protocol, k,
+                                  on_record=check if self.check is not None else None)
         if NC:
             for tg in self.check_tangents:
                 res[f"newton_{tg}"] = np.array([x[tg] for x in NC])
@@ -195,17 +169,10 @@ class RuntimeModel:
                                                           res["newton_initial"])
         return res, dts
 
-    def _newton_check(self, u, case, v, t, protocol, k, nodes, w) -> dict[str, float]:
+    def _newton_check(self, u, case, v, protocol, k) -> dict[str, float]:
         """The Newton-step estimate |delta| / |u + delta| of the state ``u`` (n, 3) under the case's
         load at this record (probe at depth ``v``, or the patch force ``v`` [N]), per tangent."""
-        kw: dict[str, Any] = {}
-        if case.control == "depth":
-            kw = {"probe": case.probe_centre(float(v), protocol.radius_m).tolist(), "radius": protocol.radius_m,
-                  "stiffness": k}
-        else:
-            f = np.zeros_like(u)
-            f[nodes] = -np.asarray(w)[:, None] * v * np.asarray(case.normal)
-            kw = {"nodal_forces": f}
+        kw = case_loads(self.problem, case, protocol, v, k, u.shape)
         out = {}
         for tg in self.check_tangents:
             c = time.perf_counter()
@@ -292,12 +259,9 @@ class PrecomputedLinear:
 
 
 def design_store_path(problem: OrganProblem, design: pd.ProbeDesign, level: int, cache_dir: str) -> Path:
-    """Where the default probe design's snapshot store of ``problem`` is cached (keyed by the
-    problem's identity and the design)."""
-    fp = problem.fingerprint()
-    key = hashlib.sha256(json.dumps({"problem": {k: fp[k] for k in ("mesh_sha256", "material", "fixed_sha256", "element")},
-                                     "design": design.to_dict()}, sort_keys=True).encode()).hexdigest()[:16]
-    return Path(cache_dir) / f"probe-l{level}-{key}.zarr"
+    """Where the default probe design's snapshot store of ``problem`` is cached: the path
+    ``rom.build.default_liver_model`` uses (keyed by the problem's identity and the design)."""
+    return Path(cache_dir) / f"probe-l{level}-{build.probe_store_key(problem, design)}.zarr"
 
 
 def patched_model(problem: OrganProblem, level: int, cache_dir: str, spacing_m: float, m_nodes: int, tau: float,
@@ -346,56 +310,40 @@ def patched_model(problem: OrganProblem, level: int, cache_dir: str, spacing_m: 
 
 def hyper_model(problem: OrganProblem, level: int, cache_dir: str, n_modes: int, scheduler, n_workers,
                 tau: float = 1e-3):
-    """The hyper-reduced model trained on the default whole-surface probe design
-    (``probe_design.default_probe_design``: its training cases only, solved once into a snapshot
-    store under ``cache_dir``) by ``viscera.rom.reductor.reduce`` (POD + ECSW with tolerance
-    ``tau``, the QLV history trained with the records' times), in its native runtime with the online
-    error indicator attached (``probe_design.design_coverage``; its base error e_0 is the model's
-    median field L2 error on the design's SELECTION cases, measured here); ``(None, reason)`` if this
-    tree has no reductor."""
+    """The hyper-reduced model as a user gets it (``rom.build.default_liver_model`` with these
+    settings: the default whole-surface probe design's training cases solved once into a snapshot
+    store under ``cache_dir``, POD + ECSW with tolerance ``tau``, the error check calibrated on the
+    design's SELECTION cases, cached as a ``.vrom``), loaded from its file into its native runtime
+    with its coverage indicator; ``(None, reason)`` if this tree has no reductor."""
     try:
-        from viscera.rom.reductor import reduce
+        from viscera.rom.reductor import reduce  # noqa: F401 - only whether this tree has it
     except ImportError as e:
         return None, f"not in this tree ({e})"
-    design = pd.default_probe_design(level)
+    from viscera.rom.reduced_model import ReducedModel
+
+    config = build.HyperConfig(level=level, n_modes=n_modes, tau=tau, scheduler=scheduler, n_workers=n_workers)
+    design = config.probe_design()
     print(f"models: hyper (probe design {design.n_train} + {design.n_select} cases, then POD + ECSW) ...",
           file=sys.stderr, flush=True)
     t0 = time.perf_counter()
-    store, summary = pd.train_probe_design(problem, design_store_path(problem, design, level, cache_dir), design,
-                                           scheduler=scheduler, n_workers=n_workers)
-    t1 = time.perf_counter()
+    path, results = build.default_liver_model(level, cache_dir, config=config)
+    rom = ReducedModel.load(path, problem)
+    store = pd.probe_store(design_store_path(problem, design, level, cache_dir), problem, design)
     done = set(store.completed())
-    train = [c.index for c in pd.store_cases(store) if c.role == "train" and c.index in done]
-    Q = np.vstack([store.case(i).displacements for i in train])
-    T = np.concatenate([np.asarray(store.case(i).stats["times_s"], dtype=np.float64) for i in train])
-    model = problem.model(viscoelastic=True)
-    red = reduce(model, Q, n_modes=n_modes, hyper="ecsw", tau=tau, times=T)
-    t2 = time.perf_counter()
-    faces = problem.boundary_faces()
-    rt = red.runtime(model, np.unique(faces), faces, problem.fixed)
-    # e_0: the median field error on the selection cases (never the test set)
-    from viscera.realtime import FullRuntime
-
-    k_sel = design.protocol.stiffness_n_m or FullRuntime(model, np.unique(faces)).default_contact_stiffness
-    sel_err = []
-    for c in pd.store_cases(store):
-        if c.role == "select" and c.index in done:
-            out, _ = RuntimeModel("hyper", rt, problem, "").run(c, design.protocol, k_sel)
-            sel_err.append(pm.field_l2_error(out["displacements"][design.protocol.n_ramp - 1],
-                                             store.case(c.index).displacements[design.protocol.n_ramp - 1]))
-    e0 = float(np.median(sel_err)) if sel_err else 0.01
-    cov = pd.design_coverage(store)
-    rt = rt.with_coverage(cov["points"], cov["radius"], cov["max_depth"], cov["max_force"], base_error=e0)
-    info = {"train_cases": len(train), "failed_cases": len(store.failed()), "snapshots": int(Q.shape[0]),
-            "n_modes": n_modes, "tau": tau, "train_s": t1 - t0, "reduce_s": t2 - t1,
-            "coverage": {"radius_m": cov["radius"], "max_depth_m": cov["max_depth"], "max_force_n": cov["max_force"],
-                         "base_error": e0, "select_field_l2": sel_err},
-            "diagnostics": {k: v for k, v in red.diagnostics.items() if isinstance(v, (int, float, str, dict))}}
-    m = RuntimeModel("hyper", rt, problem, "one hyper-reduced ReducedRuntime.step (reduced Newton on the ECSW "
-                     "elements, contact, probe force, QLV update)")
-    # the selection cases and their references (``--newton-check`` chooses its threshold on them)
-    m.select = [(c, store.case(c.index).displacements, design.protocol, k_sel)
-                for c in pd.store_cases(store) if c.role == "select" and c.index in done]
+    prov = rom.provenance
+    info = {"vrom": str(path), "train_cases": prov.get("design", {}).get("n_train_cases"),
+            "failed_cases": len(store.failed()), "snapshots": prov.get("n_snapshots"), "n_modes": rom.n_modes,
+            "tau": tau, "build_s": time.perf_counter() - t0, "cached": results is None,
+            "coverage": rom.hyper.get("coverage"), "error_check": rom.hyper.get("error_check"),
+            "diagnostics": {k: v for k, v in (prov.get("reduction") or {}).items()
+                            if isinstance(v, (int, float, str, dict))}}
+    m = RuntimeModel("hyper", rom.runtime(), problem, "one hyper-reduced ReducedRuntime.step (reduced Newton on the "
+                     "ECSW elements, contact, probe force, QLV update)")
+    # the selection cases and their references (``--newton-check`` calibrates on them, as the build)
+    m.select = [c for c in pd.store_cases(store) if c.role == "select" and c.index in done]
+    m.select_refs = {c.index: store.case(c.index).displacements for c in m.select}
+    m.select_protocol = design.protocol
+    m.select_k = pd.probe_stiffness(problem, design.protocol)
     return m, info
 
 
@@ -429,21 +377,16 @@ def evaluate(model, cases, refs, protocol, k) -> tuple[list[dict[str, Any]], lis
 def newton_check_summary(m, rows, cases, refs, protocol) -> dict[str, Any]:
     """Spearman of the Newton-step estimate against the true field error (ramp-end records of every
     test case; held records of the held cases apart), and the cases above 5 % it flags with, per
-    tangent, two thresholds chosen on the SELECTION cases: the smallest estimate of a selection
-    ramp-end record whose true error is above 5 % (all of them flagged; 0.05 if none is), and the
-    calibrated 0.05 x the median ratio estimate / true error of the selection records."""
+    tangent, the threshold calibrated on the SELECTION cases by the build's own rule
+    (``viscera.rom.error_calibration``: the smaller of 0.05 x the median estimate / truth and the
+    smallest estimate of a selection record above 5 %)."""
     from scipy.stats import spearmanr
 
     held = {c.index for c in cases if c.hold_s > 0}
     nr = protocol.n_ramp
-    sel = []
-    for c, ref, prot, k in m.select:
-        out, _ = m.run(c, prot, k)
-        sel.append((out, float(pm.field_l2_error(out["displacements"][prot.n_ramp - 1], ref[prot.n_ramp - 1])),
-                    prot.n_ramp))
     res: dict[str, Any] = {"check_build_s": getattr(m, "check_build_s", None),
                            "estimate_median_s": float(np.median(m.check_s)) if m.check_s else None,
-                           "n_select": len(sel)}
+                           "n_select": len(m.select)}
     tangents = list(m.check_tangents) + (["state_or_initial"] if {"initial", "state"} <= set(m.check_tangents) else [])
     for tg in tangents:
         key = f"newton_{tg}"
@@ -454,17 +397,14 @@ def newton_check_summary(m, rows, cases, refs, protocol) -> dict[str, Any]:
         e_h = np.array([v for x in r if x["case"] in held for v in x[key][nr:]])
         t_h = np.array([v for x in r if x["case"] in held for v in x["field_l2_records"][nr:]])
         okh = np.isfinite(e_h) & np.isfinite(t_h)
-        s_e = np.array([o[key][n - 1] for o, _, n in sel])
-        s_t = np.array([t for _, t, _ in sel])
-        s_ok = np.isfinite(s_e) & np.isfinite(s_t)
-        s_above = s_ok & (s_t > 0.05)
-        thr = float(np.min(s_e[s_above])) if s_above.any() else 0.05
-        # calibrated rule: the estimate scaled by its median ratio to the truth on the selection set
-        ratio = float(np.median(s_e[s_ok] / s_t[s_ok])) if s_ok.any() else 1.0
-        thr_cal = 0.05 * ratio
+        cal = None
+        if m.select and tg in ("initial", "state"):
+            s_e, s_t = selection_readings(m.check, m.rt, m.problem, m.select, m.select_refs, m.select_protocol,
+                                          m.select_k, tangent=tg)
+            cal = calibrate_threshold(s_e, s_t)
+        thr = cal["threshold"] if cal is not None else 0.05
         above = ok & (t_end > 0.05)
-        flag = ok & (e_end >= thr)
-        flag_cal = ok & (e_end >= thr_cal)
+        flag = ok & (e_end > thr)
         ctrl = np.array([next(c.control for c in cases if c.index == x["case"]) for x in r])
         by = {}
         for cname in ("depth", "force"):
@@ -475,14 +415,10 @@ def newton_check_summary(m, rows, cases, refs, protocol) -> dict[str, Any]:
             "spearman_ramp_end": float(spearmanr(e_end[ok], t_end[ok]).statistic) if ok.sum() >= 3 else None,
             "n_ramp_end": int(ok.sum()), "n_without_estimate": int((~ok).sum()), "by_control": by,
             "spearman_held": float(spearmanr(e_h[okh], t_h[okh]).statistic) if okh.sum() >= 3 else None,
-            "n_held_records": int(okh.sum()),
-            "select_spearman": float(spearmanr(s_e[s_ok], s_t[s_ok]).statistic) if s_ok.sum() >= 3 else None,
+            "n_held_records": int(okh.sum()), "calibration": cal,
             "threshold": thr, "cases_above_5pct": int(above.sum()), "flagged_above_5pct": int((above & flag).sum()),
             "flagged_below_5pct": int((ok & ~above & flag).sum()),
             "missed": [int(x["case"]) for x, a, f in zip(r, above, flag) if a and not f],
-            "threshold_calibrated": thr_cal, "select_estimate_over_truth_median": ratio,
-            "flagged_above_5pct_calibrated": int((above & flag_cal).sum()),
-            "flagged_below_5pct_calibrated": int((ok & ~above & flag_cal).sum()),
             "estimate_over_truth_median": float(np.median(e_end[ok] / t_end[ok])) if ok.any() else None}
     return res
 
