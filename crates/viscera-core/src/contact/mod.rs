@@ -101,6 +101,7 @@
 //! [`POSITION_MARGIN`] ([`Probe::check_within`]) and bound the reported force
 //! by [`MAX_FORCE`] ([`bound_force`], direction kept, so the bound is continuous).
 
+mod broad_phase;
 mod geometry;
 mod penalty;
 
