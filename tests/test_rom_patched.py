@@ -1,6 +1,7 @@
 """The patched reduced model (viscera.rom.patched, viscera._core.PatchedRuntime) on the level -1
-liver with a few large patches (offline in seconds): centres, neighbour table, the .vrom round
-trip and its version, resumable parts, and the online model equal to its patch model at a centre."""
+liver with a few large patches (offline in seconds): centres, neighbour table, the compact .vrom
+round trip (bases formed at load, same steps), its version and the older one, resumable parts, and
+the online model equal to its patch model at a centre."""
 
 from __future__ import annotations
 
@@ -62,28 +63,98 @@ def test_bad_parameters_are_refused():
         pt.PatchParameters(spacing_m=float("nan"))
 
 
-def test_the_vrom_round_trip_keeps_every_patch_and_is_version_3(built, problem):
+def test_the_vrom_round_trip_keeps_every_patch_and_is_compact_version_4(built, problem):
     model, path, _ = built
     assert model.operator == "patched" and model.n_patches >= 3
     back = rm.ReducedModel.load(path, problem)
     assert back.operator == "patched" and back.n_patches == model.n_patches
-    np.testing.assert_array_equal(back.basis, model.basis)
     for k in rm.PATCHED_ARRAYS:
         np.testing.assert_array_equal(back.patched[k], model.patched[k])
+    for k, v in model.patched["columns"].arrays().items():
+        np.testing.assert_array_equal(getattr(back.patched["columns"], k), v)
+    # The ECSW weights of each patch were fitted with the build's basis (its part file): the basis
+    # formed at load from the stored columns must be that basis to round-off, not merely its span.
+    assert np.abs(back.basis - model.basis).max() <= 1e-12
     for p in range(model.n_patches):
         V = back.patch_basis(p)
         assert V.shape[1] == 4 * PARAMS.m_nodes
         np.testing.assert_allclose(V.T @ V, np.eye(V.shape[1]), atol=1e-10)
-    assert "operator patched" in rm.describe(path)
-    meta = rm._read(path)[1]
-    assert meta["version"] == 3
+    meta, arrays = rm._read(path)[1], rm._read(path)[0]
+    assert meta["version"] == 4 and arrays["basis"].size == 0  # no basis stored: the columns instead
+    cols = model.patched["columns"]
+    assert cols.responses.shape == (cols.free_dofs.size, 3 * cols.nodes.size)
+    assert cols.free_dofs.size == 3 * (problem.mesh.n_nodes - problem.fixed.size)  # fixed rows not stored
+    assert "operator patched (compact" in rm.describe(path)
 
 
-def test_a_reader_of_versions_1_2_refuses_a_patched_file_by_its_version(built, monkeypatch):
+def test_the_compact_file_steps_as_the_model_in_memory(built, problem):
+    """A saved and loaded patched model answers as the built one (the build's bases, ECSW weights
+    fitted with them) to round-off, at every patch and across switches."""
+    from viscera.rom.design import vertex_normals
+
+    model, path, _ = built
+    back = rm.ReducedModel.load(path, problem)
+    a_rt, b_rt = model.runtime(), back.runtime()
+    x = problem.mesh.points
+    normals = vertex_normals(x, problem.boundary_faces())
+    k = a_rt.default_contact_stiffness
+    a, b = a_rt.new_state(), b_rt.new_state()
+    patches = set()
+    for c in model.patched["centre_nodes"]:  # press at each centre in turn: every patch, switches between
+        for i in range(4):
+            pos = (x[c] + (0.006 - 0.0008 * (i + 1)) * normals[c]).tolist()
+            s, t = a_rt.step(a, pos, 0.02, stiffness=k), b_rt.step(b, pos, 0.02, stiffness=k)
+            assert s["patch"] == t["patch"] and s["switched"] == t["switched"]
+            patches.add(s["patch"])
+            f = np.asarray(s["probe_force"])
+            assert np.linalg.norm(np.asarray(t["probe_force"]) - f) <= 1e-10 * max(np.linalg.norm(f), 1e-12)
+            assert np.linalg.norm(b.xi - a.xi) <= 1e-10 * max(np.linalg.norm(a.xi), 1e-30)
+        assert np.linalg.norm(f) > 0
+    assert patches == set(range(model.n_patches))
+    ua, ub = a_rt.displacement(a), b_rt.displacement(b)
+    assert np.linalg.norm(ub - ua) <= 1e-10 * np.linalg.norm(ua)
+
+
+def test_a_version_3_file_with_whole_bases_still_loads(built, problem, tmp_path):
+    model, _, _ = built
+    old = rm.ReducedModel.patched_from(problem, model.basis, {k: v for k, v in model.patched.items() if k != "columns"})
+    path = old.save(tmp_path / "v3.vrom")
+    arrays, meta = rm._read(path)
+    assert meta["version"] == 3 and arrays["basis"].shape == model.basis.shape
+    back = rm.ReducedModel.load(path, problem)
+    np.testing.assert_array_equal(back.basis, model.basis)
+    assert back.patched.get("columns") is None and back.file_version() == 3
+    assert "version 3, operator patched;" in rm.describe(path)
+
+
+def test_a_reader_of_versions_1_3_refuses_a_compact_file_and_names_the_fix(built, monkeypatch):
     _, path, _ = built
-    monkeypatch.setattr(rm, "READABLE_VERSIONS", (1, 2))
-    with pytest.raises(ReducedModelFileError, match="version 3.*reads versions 1, 2"):
+    monkeypatch.setattr(rm, "READABLE_VERSIONS", (1, 2, 3))
+    with pytest.raises(ReducedModelFileError, match="version 4.*reads versions 1, 2, 3.*Rebuild the model"):
         rm.ReducedModel.load(path)
+    monkeypatch.setattr(rm, "READABLE_VERSIONS", (1, 2))
+    with pytest.raises(ReducedModelFileError, match="version 4.*reads versions 1, 2\\."):
+        rm.ReducedModel.load(path)
+
+
+def _rewrite(path, arrays):
+    with open(path, "wb") as fh:  # np.savez(path) would append .npz
+        np.savez(fh, **arrays)
+
+
+def test_damaged_patch_columns_are_refused(built, tmp_path):
+    _, path, _ = built
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays[rm.COLUMNS_PREFIX + "patch_offsets"] = arrays[rm.COLUMNS_PREFIX + "patch_offsets"][:-1]
+    bad = tmp_path / "bad.vrom"
+    _rewrite(bad, arrays)
+    with pytest.raises(ReducedModelFileError, match="patch columns.*damaged"):
+        rm.ReducedModel.load(bad)
+    del arrays[rm.COLUMNS_PREFIX + "responses"]
+    _rewrite(bad, arrays)
+    with pytest.raises(ReducedModelFileError, match="columns/responses.*damaged"):
+        rm.ReducedModel.load(bad)
 
 
 def test_single_basis_models_are_still_written_as_version_2(built, tmp_path, problem):
@@ -95,16 +166,39 @@ def test_single_basis_models_are_still_written_as_version_2(built, tmp_path, pro
 
 def test_a_finished_patch_is_not_redone(built, problem, monkeypatch):
     model, _, parts = built
+    import viscera.rom.local_bases as lb
     import viscera.rom.reductor as red
 
     def fail(*a, **k):
-        raise AssertionError("a finished patch was reduced again")
+        raise AssertionError("a finished patch was reduced again, or its static responses solved again")
 
     monkeypatch.setattr(red, "reduce", fail)
+    monkeypatch.setattr(lb, "StaticResponses", fail)
     n = problem.mesh.n_nodes
     again = pt.build_patched(problem, np.zeros((0, 3 * n)), np.zeros(0), np.zeros((0, 3)), PARAMS, parts_dir=parts,
                              progress=False)
     np.testing.assert_array_equal(again.basis, model.basis)
+    np.testing.assert_array_equal(again.patched["columns"].responses, model.patched["columns"].responses)
+
+
+def test_a_part_reduced_with_another_basis_is_refused(built, problem, tmp_path):
+    """A part's ECSW weights belong to its basis: a part whose basis the stored columns do not form
+    (other static responses) stops the build with the fix instead of pairing weights and basis wrongly."""
+    import shutil
+
+    _, _, parts = built
+    copy = tmp_path / "parts"
+    shutil.copytree(parts, copy)
+    part = sorted(copy.glob("patch-*.npz"))[0]
+    with np.load(part) as z:
+        arrays = {k: z[k] for k in z.files}
+    V = arrays["basis"]
+    arrays["basis"] = np.linalg.qr(V + 1e-6 * np.roll(V, 1, axis=0))[0]  # nearly the span, not the basis
+    _rewrite(part, arrays)
+    n = problem.mesh.n_nodes
+    with pytest.raises(vc.VisceraError, match="another basis.*delete"):
+        pt.build_patched(problem, np.zeros((0, 3 * n)), np.zeros(0), np.zeros((0, 3)), PARAMS, parts_dir=copy,
+                         progress=False)
 
 
 def test_at_a_centre_the_patched_runtime_steps_as_its_patch_model(built, problem):

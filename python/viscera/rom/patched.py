@@ -20,8 +20,14 @@ centre** and the table the online model (``viscera._core.PatchedRuntime``) switc
 
 :func:`build_patched` runs it with progress and time left, one part file per patch in
 ``parts_dir`` (a patch done is not redone after an interrupt), and returns a
-:class:`~viscera.rom.reduced_model.ReducedModel` with ``operator = "patched"`` (its ``.vrom`` is
-version 3; see that module).
+:class:`~viscera.rom.reduced_model.ReducedModel` with ``operator = "patched"``.
+
+**Compact storage** (:class:`PatchColumns`, :func:`patch_bases`): a patch basis is only the QR of
+its ``m`` nodes' unit-normalised columns (three footprint responses and one static derivative per
+node), and neighbouring patches share nodes. The model keeps each used node's columns once, on
+the free dofs (the fixed dofs' rows are exactly zero), and every patch's node list; the ``.vrom``
+(version 4) stores these, and loading forms each basis by the same :func:`patch_bases` call the
+build used for its ECSW reduction, so the loaded bases equal the build's to round-off.
 """
 
 from __future__ import annotations
@@ -43,13 +49,17 @@ if TYPE_CHECKING:
     from viscera.rom.problem import OrganProblem
     from viscera.rom.reduced_model import ReducedModel
 
-__all__ = ["PatchParameters", "patch_centres", "neighbour_table", "pseudo_snapshots", "admissible", "build_patched",
-           "DERIVATIVE_AMPLITUDE_M", "PSEUDO_PEAKS_M"]
+__all__ = ["PatchParameters", "PatchColumns", "patch_centres", "neighbour_table", "pseudo_snapshots", "admissible",
+           "patch_bases", "build_patched", "DERIVATIVE_AMPLITUDE_M", "PSEUDO_PEAKS_M", "BASIS_MATCH_TOL"]
 
 #: Largest nodal displacement [m] of the static derivatives' central difference (a mid probe depth).
 DERIVATIVE_AMPLITUDE_M = 0.005
 #: Peak displacements [m] of the second-order pseudo-states that train a patch's ECSW weights.
 PSEUDO_PEAKS_M = (0.002, 0.006, 0.010)
+#: Largest entry-wise difference [1] allowed between a part file's basis (the one its ECSW weights
+#: were fitted with) and the basis formed again from the stored columns: round-off of orthonormal
+#: columns (a larger difference means the part came from other static responses).
+BASIS_MATCH_TOL = 1e-10
 
 
 @dataclass(frozen=True)
@@ -159,6 +169,98 @@ def _nearest(x: NDArray[np.float64], nodes: NDArray[np.int64], point: NDArray[np
     return nodes[np.argsort(np.linalg.norm(x[nodes] - point, axis=1), kind="stable")[:m]]
 
 
+@dataclass
+class PatchColumns:
+    """What every patch basis of a patched model is formed from (module docstring, "Compact storage").
+
+    Attributes:
+        nodes: ``(u,)`` the surface nodes some patch uses, sorted.
+        free_dofs: ``(f,)`` the unconstrained dofs (rows of the columns), sorted; every other row
+            of a response is exactly zero.
+        responses: ``(f, 3u)`` per node of ``nodes`` its three unit footprint responses [m/N]
+            (inward normal, two tangential: :meth:`~viscera.rom.local_bases.StaticResponses.footprint_responses`).
+        derivatives: ``(f, u)`` per node the normal response's static derivative [m], or
+            ``(f, 0)`` for patches without derivatives.
+        centre_nodes: ``(P,)`` the patch centres.
+        patch_offsets: ``(P + 1,)`` split ``patch_nodes`` per patch.
+        patch_nodes: the patches' nodes, nearest to their centre first, concatenated.
+    """
+
+    nodes: NDArray[np.int64]
+    free_dofs: NDArray[np.int64]
+    responses: NDArray[np.float64]
+    derivatives: NDArray[np.float64]
+    centre_nodes: NDArray[np.int64]
+    patch_offsets: NDArray[np.int64]
+    patch_nodes: NDArray[np.int64]
+
+    #: names of the arrays, as in the ``.vrom`` (under ``patched/columns/``)
+    ARRAYS = ("nodes", "free_dofs", "responses", "derivatives", "centre_nodes", "patch_offsets", "patch_nodes")
+
+    def __post_init__(self) -> None:
+        for name in ("nodes", "free_dofs", "centre_nodes", "patch_offsets", "patch_nodes"):
+            setattr(self, name, np.ascontiguousarray(getattr(self, name), dtype=np.int64))
+        self.responses = np.ascontiguousarray(self.responses, dtype=np.float64)
+        self.derivatives = np.ascontiguousarray(self.derivatives, dtype=np.float64)
+        u, f = self.nodes.size, self.free_dofs.size
+        off = self.patch_offsets
+        problems = []
+        if self.responses.shape != (f, 3 * u):
+            problems.append(f"responses {self.responses.shape} is not (free dofs, 3 x nodes) = ({f}, {3 * u})")
+        if self.derivatives.shape not in ((f, u), (f, 0)):
+            problems.append(f"derivatives {self.derivatives.shape} is not ({f}, {u}) or ({f}, 0)")
+        if off.size != self.centre_nodes.size + 1 or off[0] != 0 or off[-1] != self.patch_nodes.size \
+                or np.any(np.diff(off) <= 0):
+            problems.append(f"patch_offsets do not split {self.patch_nodes.size} patch nodes into "
+                            f"{self.centre_nodes.size} patches")
+        if not np.isin(self.patch_nodes, self.nodes).all():
+            problems.append("a patch uses a node without stored columns")
+        if problems:
+            raise vc.ParameterError("inconsistent patch columns: " + "; ".join(problems))
+
+    @property
+    def has_derivatives(self) -> bool:
+        """Whether each node brings its static derivative (``r = 4 m``; else ``3 m``)."""
+        return self.derivatives.shape[1] > 0
+
+    def arrays(self) -> dict[str, NDArray]:
+        """The arrays by name (:attr:`ARRAYS`)."""
+        return {k: getattr(self, k) for k in self.ARRAYS}
+
+    def patch(self, k: int) -> NDArray[np.int64]:
+        """The nodes of patch ``k``, nearest to its centre first."""
+        return self.patch_nodes[self.patch_offsets[k]:self.patch_offsets[k + 1]]
+
+
+def patch_bases(columns: PatchColumns, points: NDArray[np.float64],
+                patches: list[int] | range | None = None) -> list[NDArray[np.float64]]:
+    """The orthonormal basis ``(3n, r_k)`` of each patch in ``patches`` (default: all) formed from
+    ``columns`` by :func:`viscera.rom.local_bases.patch_basis` (QR of the unit-normalised columns
+    of the patch's nodes, fixed dofs zero), deterministically: the build fits each patch's ECSW
+    weights with this basis and loading a ``.vrom`` forms it again with this same call.
+    ``points`` ``(n, 3)`` [m] are the mesh's nodes."""
+    from viscera.rom import local_bases as lb
+
+    x = np.asarray(points, dtype=np.float64)
+    ndof = 3 * x.shape[0]
+    constrained = np.ones(ndof, dtype=bool)
+    constrained[columns.free_dofs] = False
+    where = {int(a): j for j, a in enumerate(columns.nodes)}
+    out = []
+    for k in (range(columns.centre_nodes.size) if patches is None else patches):
+        near = columns.patch(k)
+        js = np.array([where[int(a)] for a in near], dtype=np.int64)
+        G = np.zeros((ndof, 3 * js.size))
+        G[columns.free_dofs] = columns.responses[:, (3 * js[:, None] + np.arange(3)).ravel()]
+        D = None
+        if columns.has_derivatives:
+            D = np.zeros((ndof, js.size))
+            D[columns.free_dofs] = columns.derivatives[:, js]
+        c = int(columns.centre_nodes[k])
+        out.append(lb.patch_basis(x[c], near.size, x, near, G, D, None, constrained))
+    return out
+
+
 def build_patched(problem: OrganProblem, snapshots: NDArray[np.float64], times: NDArray[np.float64],
                   snapshot_points: NDArray[np.float64], params: PatchParameters = PatchParameters(), *,
                   parts_dir: str | Path, candidates: NDArray[np.int64] | None = None,
@@ -178,7 +280,6 @@ def build_patched(problem: OrganProblem, snapshots: NDArray[np.float64], times: 
         progress: progress with time left on stderr.
     """
     from viscera.progress import progress as bar_of
-    from viscera.rom import local_bases as lb
     from viscera.rom.reduced_model import ReducedModel
     from viscera.rom.reductor import reduce
 
@@ -194,7 +295,6 @@ def build_patched(problem: OrganProblem, snapshots: NDArray[np.float64], times: 
     cand = free if candidates is None else np.asarray(candidates, dtype=np.int64)
     centres = patch_centres(x, cand, params.spacing_m)
     patch_nodes = [_nearest(x, free, x[c], params.m_nodes) for c in centres]
-    needed = np.unique(np.concatenate(patch_nodes))
     parts = Path(parts_dir)
     parts.mkdir(parents=True, exist_ok=True)
     key = params.key()
@@ -205,32 +305,24 @@ def build_patched(problem: OrganProblem, snapshots: NDArray[np.float64], times: 
     todo = [k for k in range(centres.size) if not part_path(k).exists()]
     model = problem.model(viscoelastic=True)
     constrained = np.asarray(model.constrained, dtype=bool).reshape(-1)
-    t_responses = 0.0
+    t0 = time.perf_counter()
+    columns = _patch_columns(problem, centres, patch_nodes, params, constrained, parts / f"responses-{key}.npz",
+                             progress)
+    t_responses = time.perf_counter() - t0
     if todo:
-        # static responses (one LU, back-solves) and derivatives of the nodes the remaining patches use
-        t0 = time.perf_counter()
-        use = np.unique(np.concatenate([patch_nodes[k] for k in todo]))
-        sr = lb.StaticResponses(problem, problem.model())
-        with bar_of(2 * use.size, "patched: static responses and derivatives", "solve", enabled=progress) as bar:
-            G, _ = sr.footprint_responses(use, params.radius_m, tangential=True)
-            bar.update(use.size)
-            D = np.zeros((G.shape[0], use.size)) if params.derivatives else None
-            if D is not None:
-                for j in range(use.size):
-                    D[:, j] = sr.static_derivative(G[:, 3 * j], DERIVATIVE_AMPLITUDE_M)
-                    bar.update(1)
-        t_responses = time.perf_counter() - t0
-        col = {int(a): j for j, a in enumerate(use)}
         with bar_of(len(todo), "patched: ECSW reduction per patch", "patch", enabled=progress) as bar:
             for k in todo:
                 c = int(centres[k])
-                near = patch_nodes[k]
-                js = np.array([col[int(a)] for a in near])
-                Gk = G[:, np.ravel([[3 * j, 3 * j + 1, 3 * j + 2] for j in js])]
-                Dk = D[:, js] if D is not None else None
-                V = lb.patch_basis(x[c], params.m_nodes, x, near, Gk, Dk, None, constrained)
+                (V,) = patch_bases(columns, x, [k])
+                js = np.searchsorted(columns.nodes, patch_nodes[k])
+                G0 = np.zeros((constrained.size, js.size))  # the normal responses, for the pseudo-states
+                G0[columns.free_dofs] = columns.responses[:, 3 * js]
+                Dk = None
+                if columns.has_derivatives:
+                    Dk = np.zeros((constrained.size, js.size))
+                    Dk[columns.free_dofs] = columns.derivatives[:, js]
                 sel = np.linalg.norm(QP - x[c], axis=1) <= params.train_radius_m
-                P = pseudo_snapshots(Gk[:, ::3], Dk)
+                P = pseudo_snapshots(G0, Dk)
                 Qk, Tk = admissible(model, V, np.vstack([Q[sel], P]),
                                     np.concatenate([T[sel], np.full(P.shape[0], params.pseudo_time_s)]))
                 t0 = time.perf_counter()
@@ -242,15 +334,27 @@ def build_patched(problem: OrganProblem, snapshots: NDArray[np.float64], times: 
                 os.replace(tmp, part_path(k))  # atomic: a part on disk is complete
                 bar.update(1)
     bases, elements, ew, nodes, nw, info = [], [], [], [], [], []
-    for k in range(centres.size):
-        with np.load(part_path(k)) as z:
-            bases.append(z["basis"])
-            elements.append(z["elements"])
-            ew.append(z["element_weights"])
-            nodes.append(z["nodes"])
-            nw.append(z["node_weights"])
-            info.append({"centre": int(centres[k]), "snapshots": int(z["snapshots"]), "reduce_s": float(z["seconds"]),
-                         "elements": int(z["elements"].size), "nodes": int(z["nodes"].size)})
+    with bar_of(centres.size, "patched: patch parts, bases checked against the columns", "patch",
+                enabled=progress) as bar:
+        for k in range(centres.size):
+            with np.load(part_path(k)) as z:
+                bases.append(z["basis"])
+                elements.append(z["elements"])
+                ew.append(z["element_weights"])
+                nodes.append(z["nodes"])
+                nw.append(z["node_weights"])
+                info.append({"centre": int(centres[k]), "snapshots": int(z["snapshots"]),
+                             "reduce_s": float(z["seconds"]), "elements": int(z["elements"].size),
+                             "nodes": int(z["nodes"].size)})
+            # The ECSW weights were fitted with the part's basis; the file keeps only the columns,
+            # so the basis formed from them must be that basis (to round-off) or the weights are stale.
+            (V,) = patch_bases(columns, x, [k])
+            gap = float(np.abs(V - bases[-1]).max()) if V.shape == bases[-1].shape else np.inf
+            if not gap <= BASIS_MATCH_TOL:
+                raise vc.VisceraError(f"patch part {part_path(k)} was reduced with another basis than its stored "
+                                      f"columns form (largest difference {gap:.3g}, allowed {BASIS_MATCH_TOL:g}): "
+                                      f"the parts come from other static responses; delete {parts} and rebuild")
+            bar.update(1)
     cpts = x[centres]
     nbr = neighbour_table(cpts, params.neighbour_spacings * params.spacing_m)
     patched = {
@@ -262,7 +366,61 @@ def build_patched(problem: OrganProblem, snapshots: NDArray[np.float64], times: 
         "elements": np.concatenate(elements).astype(np.int64), "element_weights": np.concatenate(ew),
         "node_offsets": np.r_[0, np.cumsum([a.size for a in nodes])].astype(np.int64),
         "nodes": np.concatenate(nodes).astype(np.int64), "node_weights": np.concatenate(nw),
+        "columns": columns,
         "element": problem.element, "parameters": asdict(params),
         "patches": info, "static_responses_s": t_responses, "build_s": time.perf_counter() - t_start,
     }
     return ReducedModel.patched_from(problem, np.hstack(bases), patched, provenance=provenance)
+
+
+def _patch_columns(problem: OrganProblem, centres: NDArray[np.int64], patch_nodes: list[NDArray[np.int64]],
+                   params: PatchParameters, constrained: NDArray[np.bool_], path: Path,
+                   progress: bool) -> PatchColumns:
+    """The :class:`PatchColumns` of the patches: the static responses (and derivatives) of every
+    node a patch uses, read from the part file ``path`` for the nodes it holds and solved for the
+    others (one LU, back-solves; progress with time left), the part file then rewritten atomically
+    (a resumed build solves only the nodes it lacks)."""
+    from viscera.progress import progress as bar_of
+    from viscera.rom import local_bases as lb
+
+    free = np.flatnonzero(~constrained).astype(np.int64)
+    needed = np.unique(np.concatenate(patch_nodes)).astype(np.int64)
+    have = np.empty(0, np.int64)
+    R = np.zeros((free.size, 0))
+    Dr = np.zeros((free.size, 0))
+    if path.exists():
+        with np.load(path) as z:
+            if np.array_equal(z["free_dofs"], free):
+                have, R, Dr = z["nodes"], z["responses"], z["derivatives"]
+    missing = np.setdiff1d(needed, have)
+    if missing.size:
+        sr = lb.StaticResponses(problem, problem.model())
+        n_work = missing.size * (2 if params.derivatives else 1)
+        with bar_of(n_work, "patched: static responses and derivatives", "solve", enabled=progress) as bar:
+            G = np.zeros((free.size, 3 * missing.size))
+            D = np.zeros((free.size, missing.size if params.derivatives else 0))
+            chunk = 16  # back-solves in blocks, so the bar moves
+            for a in range(0, missing.size, chunk):
+                block = missing[a:a + chunk]
+                Gb, _ = sr.footprint_responses(block, params.radius_m, tangential=True)
+                G[:, 3 * a:3 * (a + block.size)] = Gb[free]
+                bar.update(block.size)
+                if params.derivatives:
+                    for j in range(block.size):
+                        D[:, a + j] = sr.static_derivative(Gb[:, 3 * j], DERIVATIVE_AMPLITUDE_M)[free]
+                        bar.update(1)
+        nodes = np.concatenate([have, missing])
+        order = np.argsort(nodes, kind="stable")
+        R = np.hstack([R, G]).reshape(free.size, -1, 3)[:, order].reshape(free.size, -1)
+        Dr = np.hstack([Dr, D])[:, order] if params.derivatives else np.zeros((free.size, 0))
+        have = nodes[order]
+        tmp = path.with_suffix(".tmp.npz")
+        np.savez(tmp, nodes=have, free_dofs=free, responses=R, derivatives=Dr)
+        os.replace(tmp, path)  # atomic
+    keep = np.searchsorted(have, needed)
+    R = R.reshape(free.size, -1, 3)[:, keep].reshape(free.size, -1)
+    Dr = Dr[:, keep] if params.derivatives else np.zeros((free.size, 0))
+    lens = [len(v) for v in patch_nodes]
+    return PatchColumns(nodes=needed, free_dofs=free, responses=R, derivatives=Dr, centre_nodes=centres,
+                        patch_offsets=np.r_[0, np.cumsum(lens)].astype(np.int64),
+                        patch_nodes=np.concatenate(patch_nodes).astype(np.int64))

@@ -43,25 +43,34 @@ from viscera.rom.levels import LoadLevels
 __all__ = ["FORMAT", "VERSION", "ReducedModel", "ReducedModelMismatchError", "ReducedModelFileError", "describe"]
 
 FORMAT = "viscera-rom"
-#: Version written. 2 adds ``meta["operator"]``: ``"linear"`` (the paper way, ``K_r`` and the creep
-#: table) or ``"hyper"`` (the ECSW hyper-reduced nonlinear viscoelastic operator, arrays
-#: ``hyper/elements``, ``hyper/element_weights``, ``hyper/nodes``, ``hyper/node_weights``).
-#: 3 adds ``"patched"`` (node-patch local bases, :mod:`viscera.rom.patched`): every patch's basis
-#: side by side in ``basis`` (columns ``patched/mode_offsets``), an empty ``k_r``, and the arrays
-#: ``patched/centres``, ``patched/neighbour_offsets`` / ``_ids``, ``patched/element_offsets``,
-#: ``patched/elements``, ``patched/element_weights``, ``patched/node_offsets``, ``patched/nodes``,
-#: ``patched/node_weights``. Only patched models are written as version 3, so readers of versions
-#: 1-2 still read every other file and refuse a patched one by its version.
-VERSION = 3
+#: Version written for the patched operator. 2 adds ``meta["operator"]``: ``"linear"`` (the paper
+#: way, ``K_r`` and the creep table) or ``"hyper"`` (the ECSW hyper-reduced nonlinear viscoelastic
+#: operator, arrays ``hyper/elements``, ``hyper/element_weights``, ``hyper/nodes``,
+#: ``hyper/node_weights``). 3 adds ``"patched"`` (node-patch local bases, :mod:`viscera.rom.patched`):
+#: every patch's basis side by side in ``basis`` (columns ``patched/mode_offsets``), an empty
+#: ``k_r``, and the arrays ``patched/centres``, ``patched/neighbour_offsets`` / ``_ids``,
+#: ``patched/element_offsets``, ``patched/elements``, ``patched/element_weights``,
+#: ``patched/node_offsets``, ``patched/nodes``, ``patched/node_weights``. 4 stores a patched model
+#: compactly: no ``basis``, but the arrays of :class:`viscera.rom.patched.PatchColumns` under
+#: ``patched/columns/`` (each used node's columns once, on the free dofs, and each patch's nodes),
+#: from which loading forms every basis (:func:`viscera.rom.patched.patch_bases`, the build's own
+#: call). Only patched models are written as version 3 or 4, so readers of versions 1-2 still read
+#: every other file and refuse a patched one by its version; a patched model without its columns
+#: (loaded from a version 3 file) is written as version 3 again.
+VERSION = 4
+#: Version of a patched model that keeps its bases whole (no columns: read from a version 3 file).
+VERSION_PATCHED_BASES = 3
 #: Version of the files of the linear and hyper operators.
 VERSION_SINGLE = 2
 #: Versions read: version 1 files are paper-way (linear) models.
-READABLE_VERSIONS = (1, 2, 3)
+READABLE_VERSIONS = (1, 2, 3, 4)
 #: The reduced operators a file may hold.
 OPERATORS = ("linear", "hyper", "patched")
 #: Arrays of a patched model (under ``patched/``).
 PATCHED_ARRAYS = ("centres", "centre_nodes", "mode_offsets", "neighbour_offsets", "neighbour_ids", "element_offsets",
                   "elements", "element_weights", "node_offsets", "nodes", "node_weights")
+#: Prefix of the :class:`viscera.rom.patched.PatchColumns` arrays of a version 4 file.
+COLUMNS_PREFIX = "patched/columns/"
 
 
 @dataclass(eq=False)
@@ -388,16 +397,24 @@ class ReducedModel:
 
     # -- file -----------------------------------------------------------------------------------
 
+    def file_version(self) -> int:
+        """The ``.vrom`` version :meth:`save` writes: 4 for a patched model with its columns
+        (compact), 3 for one with whole bases only, 2 for the single-basis operators."""
+        if self.operator != "patched":
+            return VERSION_SINGLE
+        return VERSION if (self.patched or {}).get("columns") is not None else VERSION_PATCHED_BASES
+
     def save(self, path: str | Path) -> Path:
         """Writes the model to ``path`` (one ``.npz`` file, conventionally ``.vrom``), atomically."""
         path = Path(path)
+        columns = (self.patched or {}).get("columns") if self.operator == "patched" else None
         arrays: dict[str, NDArray] = {
-            "basis": self.basis, "k_r": self.k_r, "eigenvalues": self.eigenvalues, "points": self.points,
+            "basis": self.basis if columns is None else np.empty((0, 0)), "k_r": self.k_r, "eigenvalues": self.eigenvalues, "points": self.points,
             "tets": self.tets, "surface_triangles": self.surface_triangles, "surface_nodes": self.surface_nodes,
             "fixed": self.fixed,
         }
         meta: dict[str, Any] = {
-            "format": FORMAT, "version": VERSION if self.operator == "patched" else VERSION_SINGLE,
+            "format": FORMAT, "version": self.file_version(),
             "stiffness_name": self.stiffness_name,
             "material": self.material, "provenance": self.provenance, "operator": self.operator,
         }
@@ -413,7 +430,10 @@ class ReducedModel:
             p = self.patched or {}
             for k in PATCHED_ARRAYS:
                 arrays[f"patched/{k}"] = np.asarray(p[k])
-            meta["patched"] = {k: v for k, v in p.items() if k not in PATCHED_ARRAYS}
+            if columns is not None:  # version 4: the columns instead of the bases (formed again at load)
+                for k, v in columns.arrays().items():
+                    arrays[COLUMNS_PREFIX + k] = v
+            meta["patched"] = {k: v for k, v in p.items() if k not in PATCHED_ARRAYS and k != "columns"}
         if self.creep is not None:
             c = self.creep
             ids = [np.asarray(c.neighbours.get(int(a), (np.empty(0, np.int64),))[0], dtype=np.int64) for a in c.nodes]
@@ -476,7 +496,13 @@ class ReducedModel:
                                                                   "node_displacement_m", "xi_unit", "factors",
                                                                   "positions")},
                             info=meta["levels"].get("info", {}))
-        model = cls(basis=arrays["basis"], k_r=arrays["k_r"], stiffness_name=meta["stiffness_name"],
+        basis = arrays["basis"]
+        patched = None
+        if meta.get("operator") == "patched":
+            patched = {k: arrays[f"patched/{k}"] for k in PATCHED_ARRAYS} | dict(meta.get("patched") or {})
+            if meta["version"] >= VERSION:
+                patched["columns"], basis = _patched_bases(path, arrays, patched)
+        model = cls(basis=basis, k_r=arrays["k_r"], stiffness_name=meta["stiffness_name"],
                     eigenvalues=arrays["eigenvalues"], points=arrays["points"], tets=arrays["tets"],
                     surface_triangles=arrays["surface_triangles"], surface_nodes=arrays["surface_nodes"],
                     fixed=arrays["fixed"], creep=c, levels=lv, material=meta.get("material", {}),
@@ -484,8 +510,7 @@ class ReducedModel:
                     hyper=({k: arrays[f"hyper/{k}"] for k in ("elements", "element_weights", "nodes", "node_weights",
                                                               "coverage_points") if f"hyper/{k}" in arrays}
                            | dict(meta.get("hyper") or {})) if meta.get("operator") == "hyper" else None,
-                    patched=({k: arrays[f"patched/{k}"] for k in PATCHED_ARRAYS} | dict(meta.get("patched") or {}))
-                    if meta.get("operator") == "patched" else None)
+                    patched=patched)
         stored = model.provenance.get("mesh_sha256")
         own = model.mesh().sha256()
         if stored != own:
@@ -561,10 +586,15 @@ def _read(path: Path) -> tuple[dict[str, NDArray], dict[str, Any]]:
             raise ReducedModelFileError(f"{path}: hyper-reduced model without {sorted(lacking)}; the file is damaged, "
                                         "rebuild it")
     if operator == "patched":
-        if meta.get("version") != 3:
+        if meta.get("version") not in (VERSION_PATCHED_BASES, VERSION):
             raise ReducedModelFileError(f"{path}: a patched model in a version {meta.get('version')} file (patched "
-                                        "models are version 3); the file is damaged, rebuild it")
+                                        f"models are version {VERSION_PATCHED_BASES} or {VERSION}); the file is "
+                                        "damaged, rebuild it")
+        from viscera.rom.patched import PatchColumns
+
         lacking = {f"patched/{k}" for k in PATCHED_ARRAYS} - set(arrays)
+        if meta["version"] == VERSION:
+            lacking |= {COLUMNS_PREFIX + k for k in PatchColumns.ARRAYS} - set(arrays)
         if lacking:
             raise ReducedModelFileError(f"{path}: patched model without {sorted(lacking)}; the file is damaged, "
                                         "rebuild it")
@@ -578,6 +608,28 @@ def _read(path: Path) -> tuple[dict[str, NDArray], dict[str, Any]]:
     return arrays, meta
 
 
+def _patched_bases(path: Path, arrays: dict[str, NDArray], patched: dict[str, Any]):
+    """``(columns, bases (3n, sum r_p))`` of a version 4 patched file: every patch basis formed
+    from the stored columns by the build's own call (:func:`viscera.rom.patched.patch_bases`)."""
+    from viscera.rom.patched import PatchColumns, patch_bases
+
+    try:
+        columns = PatchColumns(**{k: arrays[COLUMNS_PREFIX + k] for k in PatchColumns.ARRAYS})
+        points = arrays["points"]
+        if columns.free_dofs.size and (columns.free_dofs[0] < 0 or columns.free_dofs[-1] >= 3 * points.shape[0]):
+            raise ParameterError("free dofs outside the mesh")
+        if not np.array_equal(columns.centre_nodes, patched["centre_nodes"]):
+            raise ParameterError("the columns' patch centres are not the model's")
+        bases = patch_bases(columns, points)
+    except (ParameterError, IndexError, KeyError, ValueError, np.linalg.LinAlgError) as e:
+        raise ReducedModelFileError(f"{path}: the patch columns do not form the patch bases ({e}); the file is "
+                                    "damaged, rebuild it") from None
+    if not np.array_equal(np.r_[0, np.cumsum([b.shape[1] for b in bases])], patched["mode_offsets"]):
+        raise ReducedModelFileError(f"{path}: the patch columns form bases of other sizes than mode_offsets "
+                                    "records; the file is damaged, rebuild it")
+    return columns, np.hstack(bases)
+
+
 def describe(path: str | Path) -> str:
     """A human-readable summary of a ``.vrom`` file (``viscera info``)."""
     path = Path(path)
@@ -588,7 +640,9 @@ def describe(path: str | Path) -> str:
         pt = m.patched or {}
         r = np.diff(np.asarray(pt["mode_offsets"]))
         return "\n".join([
-            f"{path}: {FORMAT} version {VERSION}, operator patched; {path.stat().st_size / 1e6:.2f} MB",
+            f"{path}: {FORMAT} version {m.file_version()}, operator patched"
+            + (f" (compact: columns of {pt['columns'].nodes.size} nodes, bases formed at load)"
+               if pt.get("columns") is not None else "") + f"; {path.stat().st_size / 1e6:.2f} MB",
             f"  mesh: {m.n_nodes} nodes, {m.tets.shape[0]} tetrahedra (sha256 {str(p.get('mesh_sha256'))[:12]}...)",
             f"  patches: {m.n_patches} centres at {1e3 * float(pt['spacing_m']):.3g} mm spacing, {int(r.min())}-"
             f"{int(r.max())} modes each; sampled per patch (median) "
