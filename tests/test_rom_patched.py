@@ -193,7 +193,7 @@ def test_a_part_reduced_with_another_basis_is_refused(built, problem, tmp_path):
     with np.load(part) as z:
         arrays = {k: z[k] for k in z.files}
     V = arrays["basis"]
-    arrays["basis"] = np.linalg.qr(V + 1e-6 * np.roll(V, 1, axis=0))[0]  # nearly the span, not the basis
+    arrays["basis"] = np.linalg.qr(V + 1e-3 * np.roll(V, 1, axis=0))[0]  # other responses: not the basis
     _rewrite(part, arrays)
     n = problem.mesh.n_nodes
     with pytest.raises(vc.VisceraError, match="another basis.*delete"):
@@ -259,3 +259,46 @@ def test_a_single_patch_runtime_steps_as_the_patched_runtime_at_its_centre(built
     assert np.linalg.norm(y["probe_force"]) > 0
     with pytest.raises(vc.ParameterError, match="out of range"):
         model.single_patch_runtime(model.n_patches)
+
+
+def _train_parser():
+    import argparse
+
+    from viscera.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    return sub.choices["train"]
+
+
+def test_the_train_command_offers_the_patched_build_with_units(capsys):
+    actions = {a.dest: a for a in _train_parser()._actions}
+    assert actions["patched"].help.startswith("[flag]")
+    assert actions["patch_spacing_mm"].help.startswith("[mm]") and "12 mm" in actions["patch_spacing_mm"].help
+    assert actions["patch_nodes"].help.startswith("[count]") and "(default: 6)" in actions["patch_nodes"].help
+    for a in actions.values():  # every option of `viscera train` states its unit
+        if a.dest != "help":
+            assert a.help and a.help.startswith("["), (a.dest, a.help)
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--patch-spacing-mm", "12"], "add --patched"),
+    (["--patched"], "add --reduce"),
+    (["--patched", "--reduce", "--modes", "8"], "--patch-nodes"),
+    (["--patched", "--reduce", "--ship"], "not shipped"),
+    (["--patched", "--reduce", "--patch-spacing-mm", "-5"], "spacing_m"),
+    (["--patched", "--reduce", "--patch-nodes", "0"], "m_nodes"),
+])
+def test_bad_patched_options_are_refused_before_any_training(argv, needle, capsys, tmp_path):
+    from viscera.cli import main
+
+    code = main(["train", "--design", "probe", "--level", "-1", "--store", str(tmp_path / "s.zarr"), *argv])
+    err = capsys.readouterr().err
+    assert code == 2 and needle in err and "Traceback" not in err, err
+    assert not (tmp_path / "s.zarr").exists()  # refused before the store or any solve
+
+
+def test_the_patched_options_need_the_probe_design(capsys):
+    from viscera.cli import main
+
+    assert main(["train", "--patched", "--reduce"]) == 2
+    assert "need --design probe" in capsys.readouterr().err

@@ -216,3 +216,35 @@ def test_paper_region_model_keeps_its_trained_dots(tmp_path_factory):
         assert len(catalog.open("reduced", "liver").geometry.trained) > 0
     finally:
         catalog.close()
+
+
+def test_the_patched_model_is_built_and_cached_like_the_default_one(built, liver):
+    """`HyperConfig(patched=True)` runs the same pipeline (store resumed, no solve) into a compact
+    patched .vrom; `default_patched_liver` caches it and a second call reuses the file."""
+    import shutil
+    from dataclasses import replace
+
+    from viscera.rom.patched import PatchColumns
+
+    d, config, _, _ = built
+    cfg = replace(config, patched=True, patch_spacing_m=0.09, patch_nodes=2)
+    assert build.hyper_config_key(liver, cfg) != build.hyper_config_key(liver, config)
+    cache = d / "cache"
+    store = cache / f"probe-l-1-{build.probe_store_key(liver, config.probe_design())}.zarr"
+    shutil.copytree(d / "s.zarr", store)  # the trained store, where default_liver_model looks for it
+    path, r = build.default_patched_liver(-1, cache, config=cfg, progress=False)
+    assert path.name.startswith("liver-patched-l-1-") and r["solves"]["done"] == 0
+    model = ReducedModel.load(path, liver)
+    assert model.operator == "patched" and model.n_patches == r["n_patches"] >= 3
+    assert r["n_modes"] == 8 and isinstance(model.patched["columns"], PatchColumns)
+    assert model.provenance["config_key"] == build.hyper_config_key(liver, cfg)
+    assert r["vrom_bytes"] == path.stat().st_size
+    text = build.format_hyper_results(r)
+    assert "patches of 8 modes" in text and "per patch" in text and "MB" in text
+    assert build.patched_parts_dir(path).is_dir() and any(build.patched_parts_dir(path).glob("responses-*.npz"))
+    again, none = build.default_patched_liver(-1, cache, config=cfg, progress=False)
+    assert again == path and none is None
+    import viscera as vc
+
+    with pytest.raises(vc.ParameterError, match="spacing_m"):
+        build.HyperConfig(level=-1, patched=True, patch_spacing_m=0.0)

@@ -11,6 +11,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from viscera.rom.patched import DEFAULT_M_NODES, DEFAULT_SPACING_M
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Adds the `train` subcommand."""
@@ -78,12 +80,26 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--reduce", action="store_true",
                    help="[flag] after training, reduce the training cases' snapshots with the reductor (POD + ECSW, "
                         "the hyper-reduced nonlinear viscoelastic model) and save the model to --out")
-    g.add_argument("--out", default="results/liver-hyper.vrom", metavar="FILE",
-                   help="[file] the reduced model (.vrom) written by --reduce (default: %(default)s)")
+    g.add_argument("--out", default=None, metavar="FILE",
+                   help="[file] the reduced model (.vrom) written by --reduce (default: results/liver-hyper.vrom, "
+                        "with --patched results/liver-patched.vrom; a patched model keeps its part files in "
+                        "FILE's name with .parts)")
     g.add_argument("--modes", type=int, default=None, metavar="N",
-                   help="[count] POD modes of the reduced model (default: 12)")
+                   help="[count] POD modes of the reduced model (default: 12; not with --patched, where each patch "
+                        "has 4 x --patch-nodes modes)")
     g.add_argument("--tau", type=float, default=None, metavar="TAU",
-                   help="[1] ECSW tolerance, relative residual in (0, 1) (default: 0.01)")
+                   help="[1] ECSW tolerance, relative residual in (0, 1), of the model or of each patch "
+                        "(default: 0.01)")
+    g.add_argument("--patched", action="store_true",
+                   help="[flag] with --reduce: build the patched model (one node-patch basis and ECSW reduction per "
+                        "patch centre over the whole free surface, the online model switching by the probe "
+                        "position) instead of one global basis; resumable from its part files")
+    g.add_argument("--patch-spacing-mm", type=float, default=None, metavar="MM",
+                   help=f"[mm] with --patched: spacing of the patch centres on the free surface (default: "
+                        f"{1e3 * DEFAULT_SPACING_M:g} mm, 165 patches at level -1)")
+    g.add_argument("--patch-nodes", type=int, default=None, metavar="N",
+                   help=f"[count] with --patched: nearest free surface nodes per patch basis, 4 modes each "
+                        f"(default: {DEFAULT_M_NODES})")
     g.add_argument("--ship", action="store_true",
                    help="[flag] with --reduce: also copy the model into the package as the shipped real-time "
                         "liver of --level and record its sha256 and settings in the manifest (maintainers)")
@@ -96,8 +112,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.design == "probe":
         return _run_probe(args)
-    if args.reduce or args.ship:
-        raise CliError("--reduce and --ship need --design probe (the whole-surface training of the hyper-reduced "
+    if args.reduce or args.ship or _patched_options_given(args):
+        raise CliError("--reduce, --ship and the --patched options need --design probe (the whole-surface training of the hyper-reduced "
                        "model)", hint="add --design probe, or build the paper-way model with `viscera demo "
                        "--paper-model`")
     if args.cases is None:
@@ -164,6 +180,7 @@ def _run_probe(args: argparse.Namespace) -> int:
     n_train = pd.DEFAULT_TRAIN_POSITIONS.get(args.level, 96) if args.cases is None else args.cases
     if args.ship and not args.reduce:
         raise CliError("--ship copies the model --reduce builds", hint="add --reduce")
+    _check_patched_options(args)
     if args.workers is not None and args.scheduler is not None:
         raise CliError("--workers sizes the local cluster and cannot be combined with --scheduler",
                        hint="size an existing cluster when starting its workers")
@@ -205,22 +222,59 @@ def _run_probe(args: argparse.Namespace) -> int:
     return 0
 
 
+def _patched_options_given(args: argparse.Namespace) -> bool:
+    return bool(args.patched or args.patch_spacing_mm is not None or args.patch_nodes is not None)
+
+
+def _check_patched_options(args: argparse.Namespace) -> None:
+    """The --patched options' combinations, refused with the fix before any training."""
+    from viscera.cli import CliError
+
+    if (args.patch_spacing_mm is not None or args.patch_nodes is not None) and not args.patched:
+        raise CliError("--patch-spacing-mm and --patch-nodes set the patched model", hint="add --patched")
+    if args.patched and not args.reduce:
+        raise CliError("--patched chooses the model --reduce builds", hint="add --reduce")
+    if args.patched and args.modes is not None:
+        raise CliError("--modes is the global basis's size; a patched model has 4 x --patch-nodes modes per patch",
+                       hint="drop --modes, or set --patch-nodes")
+    if args.patched and args.ship:
+        raise CliError("the patched model is not shipped in the package (tens of MB; the shipped file is at most "
+                       "20 MB)", hint="drop --ship; `default_patched_liver` builds and caches it")
+    if args.patched:  # the parameters' own checks, before the training
+        import viscera as vc
+        from viscera.rom.patched import PatchParameters
+
+        try:
+            PatchParameters(spacing_m=1e-3 * (args.patch_spacing_mm if args.patch_spacing_mm is not None
+                                              else 1e3 * DEFAULT_SPACING_M),
+                            m_nodes=args.patch_nodes if args.patch_nodes is not None else DEFAULT_M_NODES)
+        except vc.ParameterError as e:
+            raise CliError(str(e), hint="--patch-spacing-mm is a positive length in mm, --patch-nodes a count "
+                                        ">= 1") from None
+
+
 def _reduce_probe(args: argparse.Namespace, problem, design) -> None:
-    """`--reduce` (and `--ship`): the hyper-reduced model of the trained store."""
+    """`--reduce` (and `--ship`): the hyper-reduced (or, with `--patched`, the patched) model of the
+    trained store."""
     import viscera as vc
     from viscera.cli import CliError
     from viscera.rom import build
 
+    out = args.out if args.out is not None else f"results/liver-{'patched' if args.patched else 'hyper'}.vrom"
     try:
         config = build.HyperConfig(level=args.level,
                                    n_modes=args.modes if args.modes is not None else build.DEFAULT_HYPER_MODES,
                                    tau=args.tau if args.tau is not None else build.DEFAULT_HYPER_TAU, design=design,
-                                   scheduler=args.scheduler, n_workers=args.workers)
+                                   scheduler=args.scheduler, n_workers=args.workers, patched=args.patched,
+                                   patch_spacing_m=1e-3 * (args.patch_spacing_mm if args.patch_spacing_mm is not None
+                                                           else 1e3 * DEFAULT_SPACING_M),
+                                   patch_nodes=args.patch_nodes if args.patch_nodes is not None else DEFAULT_M_NODES)
     except vc.ParameterError as e:
-        raise CliError(str(e), hint="--modes >= 1 and 0 < --tau < 1") from None
-    _, results = build.build_hyper_model(config, args.store, args.out, problem=problem, progress=not args.no_progress)
+        raise CliError(str(e), hint="--modes >= 1, 0 < --tau < 1, --patch-spacing-mm (mm) > 0 and --patch-nodes "
+                                    ">= 1") from None
+    _, results = build.build_hyper_model(config, args.store, out, problem=problem, progress=not args.no_progress)
     print(f"viscera train: reduced model\n{build.format_hyper_results(results)}", file=sys.stderr)
     if args.ship:
-        entry = build.write_shipped_model(args.out, args.level, results)
+        entry = build.write_shipped_model(out, args.level, results)
         print(f"viscera train: shipped as {build.SHIPPED_DIR / entry['file']} (sha256 {entry['sha256'][:16]}...)",
               file=sys.stderr)

@@ -22,8 +22,11 @@ That is the founding paper's linear model (``build_reduced_model``, ``default_re
 The default real-time liver is the hyper-reduced nonlinear viscoelastic model
 (``build_hyper_model``, ``default_liver_model``): the whole-surface probe design
 (:mod:`viscera.rom.probe_design`) solved into a snapshot store, then the same reductor with
-``hyper="ecsw"``. Both pipelines resume from their store and show progress with time left in
-every phase.
+``hyper="ecsw"``. With ``HyperConfig(patched=True)`` the same pipeline reduces the store's
+training pushes into the patched model instead (node-patch local bases over the whole free surface,
+:func:`viscera.rom.patched.build_patched`; ``default_patched_liver``). Both pipelines resume from
+their store (the patched one also from its part files) and show progress with time left in every
+phase.
 """
 
 from __future__ import annotations
@@ -43,10 +46,12 @@ from typing import Any
 import numpy as np
 
 import viscera as vc
+from viscera.rom.patched import DEFAULT_M_NODES, DEFAULT_SPACING_M
 from viscera.rom.reduced_model import ReducedModel, ReducedModelFileError, ReducedModelMismatchError
 
 __all__ = ["BuildConfig", "build_reduced_model", "default_reduced_liver", "DEFAULT_REGION", "linear_enrichment",
-           "HyperConfig", "build_hyper_model", "default_liver_model", "format_hyper_results", "probe_store_key",
+           "HyperConfig", "build_hyper_model", "default_liver_model", "default_patched_liver", "format_hyper_results",
+           "probe_store_key",
            "DEFAULT_HYPER_MODES", "DEFAULT_HYPER_TAU", "real_time_liver", "shipped_liver_model", "shipped_levels",
            "write_shipped_model", "SHIPPED_DIR"]
 
@@ -635,6 +640,11 @@ class HyperConfig:
         scheduler: Dask scheduler for the training solves (``None``: a local cluster; an address of
             a running one; ``"serial"``).
         n_workers: local cluster size (default: all cores).
+        patched: build the patched model (one node-patch basis and ECSW reduction per patch centre,
+            :func:`viscera.rom.patched.build_patched`) instead of one POD basis; ``n_modes`` is then
+            unused (each patch has ``4 patch_nodes`` modes) and ``tau`` is each patch's tolerance.
+        patch_spacing_m: spacing of the patch centres [m] (``patched`` only).
+        patch_nodes: nearest free surface nodes per patch basis (``patched`` only).
     """
 
     level: int = 0
@@ -644,6 +654,9 @@ class HyperConfig:
     qlv: bool = True
     scheduler: str | None = None
     n_workers: int | None = None
+    patched: bool = False
+    patch_spacing_m: float = DEFAULT_SPACING_M
+    patch_nodes: int = DEFAULT_M_NODES
 
     def __post_init__(self) -> None:
         if int(self.n_modes) != self.n_modes or self.n_modes < 1:
@@ -652,6 +665,13 @@ class HyperConfig:
             raise vc.ParameterError(f"tau = {self.tau} must lie in (0, 1): it is the relative ECSW residual")
         if self.n_workers is not None and self.n_workers < 1:
             raise vc.ParameterError(f"n_workers = {self.n_workers}: need at least one worker")
+        if self.patched:
+            self.patch_parameters()  # its own checks: spacing a positive length, nodes >= 1
+
+    @property
+    def operator(self) -> str:
+        """The reduced operator built: ``"patched"`` or ``"hyper"``."""
+        return "patched" if self.patched else "hyper"
 
     def probe_design(self):
         """The design used (``design`` or the level's default)."""
@@ -659,10 +679,22 @@ class HyperConfig:
 
         return self.design if self.design is not None else default_probe_design(self.level)
 
+    def patch_parameters(self):
+        """The :class:`viscera.rom.patched.PatchParameters` of a patched build: the spacing, nodes
+        and ``tau`` given here, the probe radius and ramp time of the design's protocol."""
+        from viscera.rom.patched import PatchParameters
+
+        protocol = self.probe_design().protocol
+        return PatchParameters(spacing_m=float(self.patch_spacing_m), m_nodes=self.patch_nodes, tau=float(self.tau),
+                               radius_m=protocol.radius_m, pseudo_time_s=protocol.ramp_s)
+
     def physics(self) -> dict[str, Any]:
         """The settings that change the model (not where or how fast it is computed)."""
-        return {"level": self.level, "n_modes": int(self.n_modes), "tau": float(self.tau), "qlv": bool(self.qlv),
-                "design": self.probe_design().to_dict()}
+        out = {"level": self.level, "tau": float(self.tau), "qlv": bool(self.qlv),
+               "design": self.probe_design().to_dict()}
+        if self.patched:
+            return {**out, "patch": asdict(self.patch_parameters())}
+        return {**out, "n_modes": int(self.n_modes)}
 
 
 def _problem_identity(problem) -> dict[str, Any]:
@@ -679,8 +711,8 @@ def probe_store_key(problem, design) -> str:
 
 def hyper_config_key(problem, config: HyperConfig) -> str:
     """Hash of what determines a hyper-reduced model: the problem's identity and the physics settings."""
-    text = json.dumps({"problem": _problem_identity(problem), "config": config.physics(), "operator": "hyper"},
-                      sort_keys=True)
+    text = json.dumps({"problem": _problem_identity(problem), "config": config.physics(),
+                       "operator": config.operator}, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()
 
 
@@ -693,8 +725,9 @@ def reduce_expected_s(n_snapshots: int, n_modes: int, n_entities: int, tau: floa
     return 1.0e-7 * n_snapshots * n_modes * n_entities * max(1.0, math.log10(1.0 / tau)) ** 2
 
 
-def _training_snapshots(store, roles: tuple[str, ...] = ("train",)):
-    """``(Q (m, 3n) [m], times (m,) [s], cases)`` of the completed probe cases with ``roles``."""
+def _training_snapshots(store, roles: tuple[str, ...] = ("train",), *, points: bool = False):
+    """``(Q (m, 3n) [m], times (m,) [s], cases)`` of the completed probe cases with ``roles``; with
+    ``points``, also ``(m, 3)`` each snapshot's probe position [m] (last)."""
     from viscera.rom.probe_design import store_cases
 
     done = set(store.completed())
@@ -702,11 +735,14 @@ def _training_snapshots(store, roles: tuple[str, ...] = ("train",)):
     if not cases:
         raise vc.VisceraError(f"no {'/'.join(roles)} probe case of the store {store.path} completed (failures: "
                               f"{store.failed()}); nothing to reduce: lower the design's depths or forces")
-    Q, T = [], []
+    Q, T, P = [], [], []
     for c in cases:
         data = store.case(c.index)
         Q.append(np.asarray(data.displacements, dtype=np.float64))
         T.append(np.asarray(data.stats["times_s"], dtype=np.float64)[: data.displacements.shape[0]])
+        P.append(np.repeat(np.asarray(c.point, dtype=np.float64).reshape(1, 3), Q[-1].shape[0], axis=0))
+    if points:
+        return np.vstack(Q), np.concatenate(T), cases, np.vstack(P)
     return np.vstack(Q), np.concatenate(T), cases
 
 
@@ -752,6 +788,9 @@ def build_hyper_model(config: HyperConfig, store_path: str | Path, out_path: str
     **reduce** (:func:`viscera.rom.reductor.reduce`: POD + ECSW on the training snapshots,
     ``hyper="ecsw"``); **save** (one ``.vrom``, operator ``"hyper"``, with the design's coverage for
     the online error indicator). Selection and test cases of the design stay out of the snapshots.
+    With ``config.patched`` the reduce phase is :func:`viscera.rom.patched.build_patched` on the
+    same snapshots (static responses, one ECSW reduction per patch, each with its bar; part files
+    in :func:`patched_parts_dir`, resumable) and the file holds operator ``"patched"``.
 
     Args:
         config: the settings.
@@ -786,8 +825,11 @@ def build_hyper_model(config: HyperConfig, store_path: str | Path, out_path: str
     summary = train(store, scheduler=config.scheduler, n_workers=config.n_workers, progress=progress)
     lap("train")
     with _phase("snapshots: training cases from the store", progress):
-        Q, T, used = _training_snapshots(store)
+        Q, T, used, QP = _training_snapshots(store, points=True)
     lap("snapshots")
+    if config.patched:
+        return _build_patched_model(config, problem, store, store_path, out_path, Q, T, QP, used, summary, timings,
+                                    lap, progress)
     n_entities = problem.mesh.n_tets + problem.mesh.n_nodes
     expected = reduce_expected_s(Q.shape[0], config.n_modes, n_entities, config.tau)
     red = _reduce_on_worker(store, config, expected, progress)
@@ -801,24 +843,9 @@ def build_hyper_model(config: HyperConfig, store_path: str | Path, out_path: str
         "probe_force_n", [[0.0, 0.0, 0.0]])), axis=-1).max()) for c in used])
     coverage = {"points": positions, "radius_m": pd.coverage_radius(problem.mesh.points, eligible, positions),
                 "max_depth_m": design.max_depth_m, "max_force_n": trained_force}
-    complete = store.completed()
-    # what the whole training cost, also when this call resumed it: each case's own wall time
-    case_seconds = float(sum(float(store.case(i).stats.get("seconds", 0.0)) for i in complete))
-    solves = {"done": summary.done, "complete": len(complete), "failed": len(store.failed()),
-              "seconds": summary.seconds, "case_seconds": case_seconds, "scheduler": summary.scheduler,
-              "n_workers": summary.n_workers}
-    provenance = {
-        "store": str(Path(store_path).resolve()),
-        "store_uuid": getattr(store, "uuid", None),
-        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "config": config.physics(),
-        "config_key": hyper_config_key(problem, config),
-        "design": {"kind": "probe, whole free surface", "n_train_cases": len(used),
-                   "train_cases": [c.index for c in used], "failed_cases": sorted(store.failed()),
-                   "coverage_radius_m": coverage["radius_m"]},
-        "n_snapshots": int(Q.shape[0]),
-        "element": problem.element,
-    }
+    solves = _solves(store, summary)
+    provenance = _provenance(config, problem, store, store_path, used, Q)
+    provenance["design"]["coverage_radius_m"] = coverage["radius_m"]
     rom = ReducedModel.from_reduction(problem, red, provenance=provenance, coverage=coverage)
     with _phase("save", progress):
         rom.save(out_path)
@@ -839,15 +866,87 @@ def build_hyper_model(config: HyperConfig, store_path: str | Path, out_path: str
     return rom, results
 
 
+def _solves(store, summary) -> dict[str, Any]:
+    """The training solves' summary of a build's results (this call's and the whole store's)."""
+    complete = store.completed()
+    # what the whole training cost, also when this call resumed it: each case's own wall time
+    case_seconds = float(sum(float(store.case(i).stats.get("seconds", 0.0)) for i in complete))
+    return {"done": summary.done, "complete": len(complete), "failed": len(store.failed()),
+            "seconds": summary.seconds, "case_seconds": case_seconds, "scheduler": summary.scheduler,
+            "n_workers": summary.n_workers}
+
+
+def _provenance(config: HyperConfig, problem, store, store_path, used, Q) -> dict[str, Any]:
+    """The provenance of a model built from the probe store: store, settings and their hash, design."""
+    return {
+        "store": str(Path(store_path).resolve()),
+        "store_uuid": getattr(store, "uuid", None),
+        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "config": config.physics(),
+        "config_key": hyper_config_key(problem, config),
+        "design": {"kind": "probe, whole free surface", "n_train_cases": len(used),
+                   "train_cases": [c.index for c in used], "failed_cases": sorted(store.failed())},
+        "n_snapshots": int(Q.shape[0]),
+        "element": problem.element,
+    }
+
+
+def patched_parts_dir(out_path: str | Path) -> Path:
+    """The folder of a patched model's part files (per patch, and the static responses) next to
+    its ``.vrom``: ``<model>.parts``."""
+    return Path(out_path).with_suffix(".parts")
+
+
+def _build_patched_model(config: HyperConfig, problem, store, store_path, out_path, Q, T, QP, used, summary,
+                         timings: dict[str, float], lap, progress: bool) -> tuple[ReducedModel, dict[str, Any]]:
+    """The reduce and save phases of :func:`build_hyper_model` for ``config.patched``:
+    :func:`viscera.rom.patched.build_patched` on the training pushes (its own bars: static
+    responses, one ECSW reduction per patch, the parts checked), parts in :func:`patched_parts_dir`."""
+    from viscera.rom.patched import build_patched
+
+    provenance = _provenance(config, problem, store, store_path, used, Q)
+    rom = build_patched(problem, Q, T, QP, config.patch_parameters(), parts_dir=patched_parts_dir(out_path),
+                        provenance=provenance, progress=progress)
+    lap("reduce")
+    with _phase("save", progress):
+        rom.save(out_path)
+    lap("save")
+    pt = rom.patched or {}
+    results = {
+        "out": str(out_path),
+        "operator": "patched",
+        "solves": _solves(store, summary),
+        "n_snapshots": int(Q.shape[0]),
+        "n_patches": rom.n_patches,
+        "n_modes": int(np.max(np.diff(pt["mode_offsets"]))),
+        "sampled_elements": {"sampled": int(np.median(np.diff(pt["element_offsets"]))),
+                             "of": int(problem.mesh.n_tets), "per": "patch (median)"},
+        "sampled_nodes": {"sampled": int(np.median(np.diff(pt["node_offsets"]))),
+                          "of": int(problem.mesh.n_nodes), "per": "patch (median)"},
+        "column_nodes": int(pt["columns"].nodes.size),
+        "vrom_bytes": Path(out_path).stat().st_size,
+        "timings_s": {**timings, "static_responses": float(pt.get("static_responses_s", 0.0))},
+    }
+    return rom, results
+
+
 def format_hyper_results(results: dict[str, Any]) -> str:
     """The report lines of :func:`build_hyper_model`'s results: solves, basis, samples, size, times."""
     s, e, n = results["solves"], results["sampled_elements"], results["sampled_nodes"]
     t = results["timings_s"]
+    if results.get("operator") == "patched":
+        basis = (f"basis: {results['n_patches']} patches of {results['n_modes']} modes (columns of "
+                 f"{results['column_nodes']} surface nodes), ECSW on {results['n_snapshots']} snapshots + pseudo-states")
+        ecsw = (f"ECSW per patch (median): {e['sampled']} of {e['of']} elements, {n['sampled']} of {n['of']} nodes "
+                "sampled")
+    else:
+        basis = f"basis: {results['n_modes']} modes from {results['n_snapshots']} snapshots"
+        ecsw = f"ECSW: {e['sampled']} of {e['of']} elements, {n['sampled']} of {n['of']} nodes sampled"
     return "\n".join([
         f"solves: {s['complete']} complete ({s['done']} in this run, {s['seconds']:.1f} s, {s['scheduler']}, "
         f"{s['n_workers']} workers), {s['failed']} failed; {s['case_seconds']:.0f} s of case solves in all",
-        f"basis: {results['n_modes']} modes from {results['n_snapshots']} snapshots",
-        f"ECSW: {e['sampled']} of {e['of']} elements, {n['sampled']} of {n['of']} nodes sampled",
+        basis,
+        ecsw,
         f"model file: {results['out']} ({results['vrom_bytes'] / 1e6:.2f} MB)",
         "phases [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in t.items()),
     ])
@@ -861,8 +960,10 @@ def default_liver_model(level: int = 0, cache_dir: str | Path = "results/cache",
 
     The snapshot store is ``cache_dir/probe-l{level}-<design key>.zarr`` (shared with
     ``benchmarks/rom_anywhere.py``; an interrupted build resumes from it), the model
-    ``cache_dir/liver-hyper-l{level}-<settings hash>.vrom``; a cached file is reused only if it
-    loads, belongs to this problem and records the same settings hash.
+    ``cache_dir/liver-{operator}-l{level}-<settings hash>.vrom`` (``hyper``, or ``patched`` for a
+    ``config`` with ``patched=True``: :func:`default_patched_liver`, parts in
+    ``<model>.parts``); a cached file is reused only if it loads, belongs to this problem and
+    records the same settings hash.
 
     Returns ``(path, results)``: ``results`` of the build, or ``None`` when the cached file was reused.
     """
@@ -875,12 +976,28 @@ def default_liver_model(level: int = 0, cache_dir: str | Path = "results/cache",
         problem = OrganProblem.default_liver(level=level)
     key = hyper_config_key(problem, config)
     cache = Path(cache_dir)
-    out = cache / f"liver-hyper-l{level}-{key[:16]}.vrom"
+    out = cache / f"liver-{config.operator}-l{level}-{key[:16]}.vrom"
     if _cached_model_is_current(out, problem, key):
         return out, None
     store = cache / f"probe-l{level}-{probe_store_key(problem, config.probe_design())}.zarr"
     _, results = build_hyper_model(config, store, out, problem=problem, progress=progress)
     return out, results
+
+
+def default_patched_liver(level: int = 0, cache_dir: str | Path = "results/cache", *,
+                          spacing_m: float = DEFAULT_SPACING_M, m_nodes: int = DEFAULT_M_NODES,
+                          config: HyperConfig | None = None, progress: bool = True) -> tuple[Path, dict[str, Any] | None]:
+    """The patched liver of phantom ``level`` (node-patch local bases over the whole free surface,
+    docs/local-bases.md "The patched model"): :func:`default_liver_model` with
+    ``HyperConfig(patched=True, patch_spacing_m=spacing_m [m], patch_nodes=m_nodes)`` (or
+    ``config``, made patched), trained on the same probe store, built once into ``cache_dir``
+    (``liver-patched-l{level}-<settings hash>.vrom``, resumable from its part files) and reused
+    afterwards. Returns ``(path, results or None)`` as :func:`default_liver_model`."""
+    if config is None:
+        config = HyperConfig(level=level, patched=True, patch_spacing_m=spacing_m, patch_nodes=m_nodes)
+    elif not config.patched:
+        config = replace(config, patched=True)
+    return default_liver_model(level, cache_dir, config=config, progress=progress)
 
 
 # ----------------------------------------------------------------------------------------------

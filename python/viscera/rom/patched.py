@@ -50,16 +50,23 @@ if TYPE_CHECKING:
     from viscera.rom.reduced_model import ReducedModel
 
 __all__ = ["PatchParameters", "PatchColumns", "patch_centres", "neighbour_table", "pseudo_snapshots", "admissible",
-           "patch_bases", "build_patched", "DERIVATIVE_AMPLITUDE_M", "PSEUDO_PEAKS_M", "BASIS_MATCH_TOL"]
+           "patch_bases", "build_patched", "DEFAULT_SPACING_M", "DEFAULT_M_NODES", "DERIVATIVE_AMPLITUDE_M", "PSEUDO_PEAKS_M", "BASIS_MATCH_TOL"]
 
+#: Default spacing of the patch centres [m] (165 patches at level -1; docs/local-bases.md, "The patched model").
+DEFAULT_SPACING_M = 0.012
+#: Default nearest free surface nodes per patch basis (r = 4 x 6 = 24 with derivatives).
+DEFAULT_M_NODES = 6
 #: Largest nodal displacement [m] of the static derivatives' central difference (a mid probe depth).
 DERIVATIVE_AMPLITUDE_M = 0.005
 #: Peak displacements [m] of the second-order pseudo-states that train a patch's ECSW weights.
 PSEUDO_PEAKS_M = (0.002, 0.006, 0.010)
 #: Largest entry-wise difference [1] allowed between a part file's basis (the one its ECSW weights
-#: were fitted with) and the basis formed again from the stored columns: round-off of orthonormal
-#: columns (a larger difference means the part came from other static responses).
-BASIS_MATCH_TOL = 1e-10
+#: were fitted with) and the basis formed from the stored columns. Formed from the same columns the
+#: two are equal to round-off (1e-16); static responses solved again in another run (parts written
+#: before their responses were kept) differ at round-off, which the QR amplifies by the condition
+#: number of the patch's columns: measured on the level -1 liver at 12 mm, median 7e-12 and at most
+#: 3.9e-9 (condition 7e4). Parts fitted with other responses differ by O(1).
+BASIS_MATCH_TOL = 1e-6
 
 
 @dataclass(frozen=True)
@@ -77,8 +84,8 @@ class PatchParameters:
         radius_m: probe radius of the footprint loads [m].
     """
 
-    spacing_m: float = 0.012
-    m_nodes: int = 6
+    spacing_m: float = DEFAULT_SPACING_M
+    m_nodes: int = DEFAULT_M_NODES
     derivatives: bool = True
     tau: float = 1e-2
     train_radius_m: float = 0.03
