@@ -304,29 +304,17 @@ def patched_model(problem: OrganProblem, level: int, cache_dir: str, spacing_m: 
                   scheduler=None, n_workers=None):
     """The patched model (``viscera.rom.patched.build_patched``: node-patch bases at farthest-point
     centres ``spacing_m`` apart, m nearest nodes with static derivatives, one ECSW reduction per
-    patch trained on the default probe design's training pushes near it plus pseudo-states),
-    built once into ``cache_dir`` (per-patch parts: resumable) and loaded from its ``.vrom``."""
-    from viscera.rom.patched import PatchParameters, build_patched
+    patch trained on the default probe design's training pushes near it plus pseudo-states), built
+    once into ``cache_dir`` by ``viscera.rom.build.default_patched_liver`` (the default probe
+    design's store, per-patch parts: resumable) and loaded from its ``.vrom``."""
+    from viscera.rom.build import HyperConfig, default_patched_liver
     from viscera.rom.reduced_model import ReducedModel
 
-    design = pd.default_probe_design(level)
-    path = design_store_path(problem, design, level, cache_dir)
-    store = (pd.probe_store(path, problem, design) if path.exists() else
-             pd.train_probe_design(problem, path, design, scheduler=scheduler, n_workers=n_workers)[0])
-    params = PatchParameters(spacing_m=spacing_m, m_nodes=m_nodes, tau=tau, radius_m=design.protocol.radius_m,
-                             pseudo_time_s=design.protocol.ramp_s)
-    vrom = path.with_name(f"{path.stem.replace('probe-', 'patched-')}-{params.key()}.vrom")
+    config = HyperConfig(level=level, tau=tau, scheduler=scheduler, n_workers=n_workers, patched=True,
+                         patch_spacing_m=spacing_m, patch_nodes=m_nodes)
+    params = config.patch_parameters()
     print(f"models: patched ({json.dumps(dataclasses.asdict(params))}) ...", file=sys.stderr, flush=True)
-    if not vrom.exists():
-        done = set(store.completed())
-        train = [c for c in pd.store_cases(store) if c.role == "train" and c.index in done]
-        Q = np.vstack([store.case(c.index).displacements for c in train])
-        T = np.concatenate([np.asarray(store.case(c.index).stats["times_s"], dtype=np.float64) for c in train])
-        QP = np.vstack([np.repeat(np.asarray(c.point)[None], store.case(c.index).displacements.shape[0], axis=0)
-                        for c in train])
-        m = build_patched(problem, Q, T, QP, params, parts_dir=vrom.with_suffix(".parts"),
-                          provenance={"store": str(path), "n_train_cases": len(train)})
-        m.save(vrom)
+    vrom, _ = default_patched_liver(level, cache_dir, config=config)
     m = ReducedModel.load(vrom, problem)
     pt = m.patched or {}
     info = {"parameters": dataclasses.asdict(params), "n_patches": m.n_patches,
