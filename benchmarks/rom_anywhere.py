@@ -315,7 +315,7 @@ def patched_model(problem: OrganProblem, level: int, cache_dir: str, spacing_m: 
     params = config.patch_parameters()
     print(f"models: patched ({json.dumps(dataclasses.asdict(params))}) ...", file=sys.stderr, flush=True)
     vrom, _ = default_patched_liver(level, cache_dir, config=config)
-    m = ReducedModel.load(vrom, problem)
+    m = ReducedModel.load(vrom, problem, progress=True)
     pt = m.patched or {}
     info = {"parameters": dataclasses.asdict(params), "n_patches": m.n_patches,
             "modes": [int(v) for v in np.diff(pt["mode_offsets"])],

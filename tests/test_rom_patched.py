@@ -87,6 +87,14 @@ def test_the_vrom_round_trip_keeps_every_patch_and_is_compact_version_4(built, p
     assert "operator patched (compact" in rm.describe(path)
 
 
+def test_forming_the_bases_at_load_shows_progress(built, capsys):
+    _, path, _ = built
+    rm.ReducedModel.load(path, progress=True)
+    assert "patch bases from the stored columns" in capsys.readouterr().err
+    rm.ReducedModel.load(path)
+    assert capsys.readouterr().err == ""
+
+
 def test_the_compact_file_steps_as_the_model_in_memory(built, problem):
     """A saved and loaded patched model answers as the built one (the build's bases, ECSW weights
     fitted with them) to round-off, at every patch and across switches."""

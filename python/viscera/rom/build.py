@@ -541,13 +541,14 @@ def _close_phase() -> None:
     bar.close()
 
 
-def _cached_model_is_current(path: Path, problem, key: str) -> bool:
+def _cached_model_is_current(path: Path, problem, key: str, progress: bool = False) -> bool:
     """True if ``path`` holds a model that loads, belongs to ``problem`` and records the settings
-    hash ``key`` (a damaged or stale file is False: the caller rebuilds it)."""
+    hash ``key`` (a damaged or stale file is False: the caller rebuilds it); ``progress``: the
+    load's bar (:meth:`ReducedModel.load`)."""
     if not path.exists():
         return False
     try:
-        return ReducedModel.load(path, problem).provenance.get("config_key") == key
+        return ReducedModel.load(path, problem, progress=progress).provenance.get("config_key") == key
     except (ReducedModelFileError, ReducedModelMismatchError):
         return False
 
@@ -977,7 +978,7 @@ def default_liver_model(level: int = 0, cache_dir: str | Path = "results/cache",
     key = hyper_config_key(problem, config)
     cache = Path(cache_dir)
     out = cache / f"liver-{config.operator}-l{level}-{key[:16]}.vrom"
-    if _cached_model_is_current(out, problem, key):
+    if _cached_model_is_current(out, problem, key, progress):
         return out, None
     store = cache / f"probe-l{level}-{probe_store_key(problem, config.probe_design())}.zarr"
     _, results = build_hyper_model(config, store, out, problem=problem, progress=progress)

@@ -239,13 +239,15 @@ class PatchColumns:
         return self.patch_nodes[self.patch_offsets[k]:self.patch_offsets[k + 1]]
 
 
-def patch_bases(columns: PatchColumns, points: NDArray[np.float64],
-                patches: list[int] | range | None = None) -> list[NDArray[np.float64]]:
+def patch_bases(columns: PatchColumns, points: NDArray[np.float64], patches: list[int] | range | None = None, *,
+                progress: bool = False) -> list[NDArray[np.float64]]:
     """The orthonormal basis ``(3n, r_k)`` of each patch in ``patches`` (default: all) formed from
     ``columns`` by :func:`viscera.rom.local_bases.patch_basis` (QR of the unit-normalised columns
     of the patch's nodes, fixed dofs zero), deterministically: the build fits each patch's ECSW
     weights with this basis and loading a ``.vrom`` forms it again with this same call.
-    ``points`` ``(n, 3)`` [m] are the mesh's nodes."""
+    ``points`` ``(n, 3)`` [m] are the mesh's nodes; ``progress``: a bar with time left on stderr
+    (165 QRs of 2790 x 24 take seconds on a loaded machine)."""
+    from viscera.progress import progress as bar_of
     from viscera.rom import local_bases as lb
 
     x = np.asarray(points, dtype=np.float64)
@@ -253,18 +255,21 @@ def patch_bases(columns: PatchColumns, points: NDArray[np.float64],
     constrained = np.ones(ndof, dtype=bool)
     constrained[columns.free_dofs] = False
     where = {int(a): j for j, a in enumerate(columns.nodes)}
-    out = []
-    for k in (range(columns.centre_nodes.size) if patches is None else patches):
-        near = columns.patch(k)
-        js = np.array([where[int(a)] for a in near], dtype=np.int64)
-        G = np.zeros((ndof, 3 * js.size))
-        G[columns.free_dofs] = columns.responses[:, (3 * js[:, None] + np.arange(3)).ravel()]
-        D = None
-        if columns.has_derivatives:
-            D = np.zeros((ndof, js.size))
-            D[columns.free_dofs] = columns.derivatives[:, js]
-        c = int(columns.centre_nodes[k])
-        out.append(lb.patch_basis(x[c], near.size, x, near, G, D, None, constrained))
+    out: list[NDArray[np.float64]] = []
+    ks = range(columns.centre_nodes.size) if patches is None else patches
+    with bar_of(len(ks), "patched: patch bases from the stored columns", "patch", enabled=progress) as bar:
+        for k in ks:
+            near = columns.patch(k)
+            js = np.array([where[int(a)] for a in near], dtype=np.int64)
+            G = np.zeros((ndof, 3 * js.size))
+            G[columns.free_dofs] = columns.responses[:, (3 * js[:, None] + np.arange(3)).ravel()]
+            D = None
+            if columns.has_derivatives:
+                D = np.zeros((ndof, js.size))
+                D[columns.free_dofs] = columns.derivatives[:, js]
+            c = int(columns.centre_nodes[k])
+            out.append(lb.patch_basis(x[c], near.size, x, near, G, D, None, constrained))
+            bar.update(1)
     return out
 
 

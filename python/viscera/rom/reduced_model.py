@@ -465,7 +465,8 @@ class ReducedModel:
         return path
 
     @classmethod
-    def load(cls, path: str | Path, mesh: MeshData | vc.Mesh | Any | None = None) -> ReducedModel:
+    def load(cls, path: str | Path, mesh: MeshData | vc.Mesh | Any | None = None, *,
+             progress: bool = False) -> ReducedModel:
         """Reads a model written by :meth:`save`.
 
         Args:
@@ -473,6 +474,8 @@ class ReducedModel:
             mesh: optional :class:`MeshData`, ``viscera.Mesh`` or ``OrganProblem`` the model will
                 be used with. Its mesh hash must equal the model's (and, for a problem, its
                 supports, material and element too).
+            progress: a bar with time left on stderr while a compact patched model's bases are
+                formed (the one part of loading that takes seconds).
 
         Raises:
             ReducedModelFileError: not a reduced-model file, another version, or damaged.
@@ -501,7 +504,7 @@ class ReducedModel:
         if meta.get("operator") == "patched":
             patched = {k: arrays[f"patched/{k}"] for k in PATCHED_ARRAYS} | dict(meta.get("patched") or {})
             if meta["version"] >= VERSION:
-                patched["columns"], basis = _patched_bases(path, arrays, patched)
+                patched["columns"], basis = _patched_bases(path, arrays, patched, progress)
         model = cls(basis=basis, k_r=arrays["k_r"], stiffness_name=meta["stiffness_name"],
                     eigenvalues=arrays["eigenvalues"], points=arrays["points"], tets=arrays["tets"],
                     surface_triangles=arrays["surface_triangles"], surface_nodes=arrays["surface_nodes"],
@@ -608,7 +611,7 @@ def _read(path: Path) -> tuple[dict[str, NDArray], dict[str, Any]]:
     return arrays, meta
 
 
-def _patched_bases(path: Path, arrays: dict[str, NDArray], patched: dict[str, Any]):
+def _patched_bases(path: Path, arrays: dict[str, NDArray], patched: dict[str, Any], progress: bool = False):
     """``(columns, bases (3n, sum r_p))`` of a version 4 patched file: every patch basis formed
     from the stored columns by the build's own call (:func:`viscera.rom.patched.patch_bases`)."""
     from viscera.rom.patched import PatchColumns, patch_bases
@@ -620,7 +623,7 @@ def _patched_bases(path: Path, arrays: dict[str, NDArray], patched: dict[str, An
             raise ParameterError("free dofs outside the mesh")
         if not np.array_equal(columns.centre_nodes, patched["centre_nodes"]):
             raise ParameterError("the columns' patch centres are not the model's")
-        bases = patch_bases(columns, points)
+        bases = patch_bases(columns, points, progress=progress)
     except (ParameterError, IndexError, KeyError, ValueError, np.linalg.LinAlgError) as e:
         raise ReducedModelFileError(f"{path}: the patch columns do not form the patch bases ({e}); the file is "
                                     "damaged, rebuild it") from None
