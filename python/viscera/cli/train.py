@@ -113,8 +113,8 @@ def run(args: argparse.Namespace) -> int:
     if args.design == "probe":
         return _run_probe(args)
     if args.reduce or args.ship or _patched_options_given(args):
-        raise CliError("--reduce, --ship and the --patched options need --design probe (the whole-surface training of the hyper-reduced "
-                       "model)", hint="add --design probe, or build the paper-way model with `viscera demo "
+        raise CliError("--reduce, --ship and the --patched options need --design probe (the whole-surface "
+                       "training of the hyper-reduced and patched models)", hint="add --design probe, or build the paper-way model with `viscera demo "
                        "--paper-model`")
     if args.cases is None:
         args.cases = 64

@@ -937,7 +937,8 @@ def format_hyper_results(results: dict[str, Any]) -> str:
     t = results["timings_s"]
     if results.get("operator") == "patched":
         basis = (f"basis: {results['n_patches']} patches of {results['n_modes']} modes (columns of "
-                 f"{results['column_nodes']} surface nodes), ECSW on {results['n_snapshots']} snapshots + pseudo-states")
+                 f"{results['column_nodes']} surface nodes), ECSW on {results['n_snapshots']} snapshots + "
+                 "pseudo-states")
         ecsw = (f"ECSW per patch (median): {e['sampled']} of {e['of']} elements, {n['sampled']} of {n['of']} nodes "
                 "sampled")
     else:
@@ -987,7 +988,8 @@ def default_liver_model(level: int = 0, cache_dir: str | Path = "results/cache",
 
 def default_patched_liver(level: int = 0, cache_dir: str | Path = "results/cache", *,
                           spacing_m: float = DEFAULT_SPACING_M, m_nodes: int = DEFAULT_M_NODES,
-                          config: HyperConfig | None = None, progress: bool = True) -> tuple[Path, dict[str, Any] | None]:
+                          config: HyperConfig | None = None,
+                          progress: bool = True) -> tuple[Path, dict[str, Any] | None]:
     """The patched liver of phantom ``level`` (node-patch local bases over the whole free surface,
     docs/local-bases.md "The patched model"): :func:`default_liver_model` with
     ``HyperConfig(patched=True, patch_spacing_m=spacing_m [m], patch_nodes=m_nodes)`` (or

@@ -50,7 +50,8 @@ if TYPE_CHECKING:
     from viscera.rom.reduced_model import ReducedModel
 
 __all__ = ["PatchParameters", "PatchColumns", "patch_centres", "neighbour_table", "pseudo_snapshots", "admissible",
-           "patch_bases", "build_patched", "DEFAULT_SPACING_M", "DEFAULT_M_NODES", "DERIVATIVE_AMPLITUDE_M", "PSEUDO_PEAKS_M", "BASIS_MATCH_TOL"]
+           "patch_bases", "build_patched", "DEFAULT_SPACING_M", "DEFAULT_M_NODES", "DERIVATIVE_AMPLITUDE_M",
+           "PSEUDO_PEAKS_M", "BASIS_MATCH_TOL"]
 
 #: Default spacing of the patch centres [m] (165 patches at level -1; docs/local-bases.md, "The patched model").
 DEFAULT_SPACING_M = 0.012

@@ -43,7 +43,7 @@ from viscera.rom.levels import LoadLevels
 __all__ = ["FORMAT", "VERSION", "ReducedModel", "ReducedModelMismatchError", "ReducedModelFileError", "describe"]
 
 FORMAT = "viscera-rom"
-#: Version written for the patched operator. 2 adds ``meta["operator"]``: ``"linear"`` (the paper
+#: Newest version (written for a compact patched model). History: 2 adds ``meta["operator"]``: ``"linear"`` (the paper
 #: way, ``K_r`` and the creep table) or ``"hyper"`` (the ECSW hyper-reduced nonlinear viscoelastic
 #: operator, arrays ``hyper/elements``, ``hyper/element_weights``, ``hyper/nodes``,
 #: ``hyper/node_weights``). 3 adds ``"patched"`` (node-patch local bases, :mod:`viscera.rom.patched`):
@@ -409,7 +409,9 @@ class ReducedModel:
         path = Path(path)
         columns = (self.patched or {}).get("columns") if self.operator == "patched" else None
         arrays: dict[str, NDArray] = {
-            "basis": self.basis if columns is None else np.empty((0, 0)), "k_r": self.k_r, "eigenvalues": self.eigenvalues, "points": self.points,
+            # version 4 keeps the columns instead of the bases (formed again at load)
+            "basis": self.basis if columns is None else np.empty((0, 0)), "k_r": self.k_r,
+            "eigenvalues": self.eigenvalues, "points": self.points,
             "tets": self.tets, "surface_triangles": self.surface_triangles, "surface_nodes": self.surface_nodes,
             "fixed": self.fixed,
         }
@@ -430,7 +432,7 @@ class ReducedModel:
             p = self.patched or {}
             for k in PATCHED_ARRAYS:
                 arrays[f"patched/{k}"] = np.asarray(p[k])
-            if columns is not None:  # version 4: the columns instead of the bases (formed again at load)
+            if columns is not None:
                 for k, v in columns.arrays().items():
                     arrays[COLUMNS_PREFIX + k] = v
             meta["patched"] = {k: v for k, v in p.items() if k not in PATCHED_ARRAYS and k != "columns"}
