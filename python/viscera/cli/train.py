@@ -82,8 +82,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "the hyper-reduced nonlinear viscoelastic model) and save the model to --out")
     g.add_argument("--out", default=None, metavar="FILE",
                    help="[file] the reduced model (.vrom) written by --reduce (default: results/liver-hyper.vrom, "
-                        "with --patched results/liver-patched.vrom; a patched model keeps its part files in "
-                        "FILE's name with .parts)")
+                        "with --patched results/liver-patched.vrom; a patched model keeps its part files next to it, "
+                        "in FILE with .parts in place of .vrom)")
     g.add_argument("--modes", type=int, default=None, metavar="N",
                    help="[count] POD modes of the reduced model (default: 12; not with --patched, where each patch "
                         "has 4 x --patch-nodes modes)")
