@@ -1176,6 +1176,11 @@ def write_shipped_model(model_path: str | Path, level: int, results: dict[str, A
         "n_modes": model.n_modes,
         "sampled_elements": int(model.hyper["elements"].size) if model.hyper else 0,
         "sampled_nodes": int(model.hyper["nodes"].size) if model.hyper else 0,
+        # the error check's calibration on the selection cases (rom/error_calibration.py)
+        "error_check": {k: v for k, v in ((model.hyper or {}).get("error_check") or {}).items()
+                        if k in ("threshold", "rule", "n_cases", "n_records", "n_above_target",
+                                 "flagged_above_target", "flagged_below_target", "spearman", "ratio_median",
+                                 "base_error")} or None,
     }
     if results is not None:
         entry["build"] = {k: results[k] for k in ("solves", "n_snapshots", "timings_s") if k in results}
