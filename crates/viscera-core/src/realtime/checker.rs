@@ -18,10 +18,11 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use super::buffer::{Reader, Writer};
+use super::online::LoopModel;
 use super::runner::Snapshot;
 use crate::contact::Probe;
 use crate::error::{Error, Result};
-use crate::rom::{CheckLoads, ErrorCheck, ReducedRuntime};
+use crate::rom::{CheckLoads, ErrorCheck};
 
 /// Highest check rate the loop accepts \[Hz\]: a check costs milliseconds at least.
 pub const MAX_CHECK_RATE_HZ: f64 = 1000.0;
@@ -99,7 +100,8 @@ pub(crate) struct CheckCounters {
 /// What the companion thread needs.
 pub(crate) struct CheckerSetup {
     pub(crate) check: Arc<ErrorCheck>,
-    pub(crate) runtime: Arc<ReducedRuntime>,
+    /// The loop's reduced or patched model (u of a snapshot: `LoopModel::displacement_of`).
+    pub(crate) runtime: LoopModel,
     pub(crate) threshold: f64,
     pub(crate) max_rate_hz: f64,
 }
@@ -115,14 +117,14 @@ fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
     m.lock().unwrap_or_else(PoisonError::into_inner)
 }
 
-/// Checks the check against the runtime and the settings.
-pub(crate) fn validate(check: &ErrorCheck, runtime: &ReducedRuntime, threshold: f64, max_rate_hz: f64) -> Result<()> {
-    if check.model().n_dofs() != 3 * runtime.n_nodes() {
+/// Checks the check against the runtime's node count `n_nodes` and the settings.
+pub(crate) fn validate(check: &ErrorCheck, n_nodes: usize, threshold: f64, max_rate_hz: f64) -> Result<()> {
+    if check.model().n_dofs() != 3 * n_nodes {
         return Err(Error::Parameter(format!(
             "the error check's model has {} nodes but the reduced runtime has {}: build the check from the \
              reduced model's own full model",
             check.model().n_dofs() / 3,
-            runtime.n_nodes()
+            n_nodes
         )));
     }
     if !(threshold.is_finite() && threshold > 0.0) {
@@ -173,7 +175,8 @@ impl Checker {
     }
 }
 
-/// The companion's body: latest snapshot => u = B xi => estimate => published reading.
+/// The companion's body: latest snapshot => u = V xi (of the snapshot's active patch for a
+/// patched model) => estimate => published reading.
 fn run(
     setup: Box<CheckerSetup>,
     mut out: Writer<CheckReading>,
@@ -182,26 +185,25 @@ fn run(
     counters: &CheckCounters,
 ) -> (Box<CheckerSetup>, Writer<CheckReading>) {
     let period = Duration::from_secs_f64(1.0 / setup.max_rate_hz);
-    let mut xi = vec![0.0; setup.runtime.n_modes()];
+    let mut xi = Vec::with_capacity(setup.runtime.xi_len().unwrap_or(0));
     let mut u = vec![0.0; 3 * setup.runtime.n_nodes()];
     let mut last: Option<(u64, u64)> = None;
     while !stop.load(Ordering::Relaxed) {
         let begin = Instant::now();
         // Copy the little the check needs (the API shares this reader; the loop never locks it).
-        let (seq, time, probe, episode, generation) = {
+        let (seq, time, probe, episode, generation, patch) = {
             let mut reader = lock(snapshots);
             let s = reader.read();
-            if s.xi.len() == xi.len() {
-                xi.copy_from_slice(&s.xi);
-            }
-            (s.seq, s.time, s.applied_probe, s.contact_episode, s.generation)
+            xi.clear();
+            xi.extend_from_slice(&s.xi);
+            (s.seq, s.time, s.applied_probe, s.contact_episode, s.generation, s.patch)
         };
         if seq == 0 || last == Some((generation, seq)) {
             std::thread::sleep(IDLE_POLL);
             continue;
         }
         last = Some((generation, seq));
-        let reading = check_state(&setup, &xi, &mut u, probe, time);
+        let reading = check_state(&setup, patch, &xi, &mut u, probe, time);
         counters.checks.fetch_add(1, Ordering::Relaxed);
         if reading.failed {
             counters.failures.fetch_add(1, Ordering::Relaxed);
@@ -227,7 +229,14 @@ fn run(
 }
 
 /// The reading of one state (without its identity fields).
-fn check_state(setup: &CheckerSetup, xi: &[f64], u: &mut [f64], probe: Option<Probe>, time: f64) -> CheckReading {
+fn check_state(
+    setup: &CheckerSetup,
+    patch: Option<usize>,
+    xi: &[f64],
+    u: &mut [f64],
+    probe: Option<Probe>,
+    time: f64,
+) -> CheckReading {
     let threshold = setup.threshold;
     let nothing = CheckReading {
         threshold,
@@ -244,7 +253,7 @@ fn check_state(setup: &CheckerSetup, xi: &[f64], u: &mut [f64], probe: Option<Pr
         contact: true,
         ..Default::default()
     };
-    if setup.runtime.displacement_of(xi, u).is_err() {
+    if setup.runtime.displacement_of(patch, xi, u).is_err() {
         return failed;
     }
     let loads = CheckLoads {

@@ -17,8 +17,8 @@ use super::force_correction::ForceCorrection;
 use super::haptics::HELD_AFTER;
 use super::online::{LoopModel, LoopState};
 use super::runner::{limit_speed, probe_on_axis, step_or_rest, wait_until, ForceSample, ProbeInput, Shared, ToolAxis};
+use super::switch_blend::SwitchBlend;
 use crate::error::{Error, Result};
-use crate::rom::ReducedRuntime;
 
 /// Spin before each fallback slot [s], as the loop's default.
 const SPIN: Duration = Duration::from_micros(200);
@@ -37,6 +37,10 @@ struct FallbackCore {
     period: Duration,
     /// The reduced force's correction toward the full model's (`force_correction`).
     correction: ForceCorrection,
+    /// A patched model's force across its switches (`switch_blend`), before the correction, and
+    /// its switch count after the last step.
+    blend: SwitchBlend,
+    switches: u64,
 }
 
 enum Thread {
@@ -55,13 +59,12 @@ pub(crate) struct Fallback {
 
 impl Fallback {
     pub(crate) fn new(
-        runtime: Arc<ReducedRuntime>,
+        runtime: LoopModel,
         input: Reader<ProbeInput>,
         stiffness: f64,
         max_speed: f64,
         rate_hz: f64,
     ) -> Self {
-        let runtime = LoopModel::from(runtime);
         let (sw, sr) = triple_buffer(ForceSample::default());
         let (aw, ar) = triple_buffer(ForceSample::default());
         let core = FallbackCore {
@@ -76,6 +79,8 @@ impl Fallback {
             seq: 0,
             period: Duration::from_secs_f64(1.0 / rate_hz),
             correction: ForceCorrection::default(),
+            blend: SwitchBlend::default(),
+            switches: 0,
         };
         Self {
             thread: Thread::Ready(Box::new(core)),
@@ -143,6 +148,8 @@ fn run(mut core: Box<FallbackCore>, shared: &Shared, stop: &AtomicBool, reset: &
             core.runtime.reset(&mut core.state);
             core.applied = None;
             core.correction.reset();
+            core.blend.reset();
+            core.switches = 0;
         }
         wait_until(next, SPIN.min(period));
         let begin = Instant::now();
@@ -165,13 +172,16 @@ impl FallbackCore {
         self.applied = axis;
         let probe = probe_on_axis(axis, input.radius, self.stiffness);
         let (out, _) = step_or_rest(&self.runtime, &mut self.state, probe.as_ref(), dt);
+        let switches = LoopModel::patch(&self.state).map_or(0, |p| p.1);
+        let sent = self.blend.update(out.probe_force, switches > self.switches, dt);
+        self.switches = switches;
         // the full model's latest force (a copy; the loop only try-locks this cell)
         let full = *shared
             .latest_force
             .lock()
             .unwrap_or_else(std::sync::PoisonError::into_inner);
         let model = (full.seq > 0).then_some((full.seq, full.force, full.probe_active && full.contacts > 0));
-        let force = self.correction.update(out.probe_force, model, dt);
+        let force = self.correction.update(sent.force, model, dt);
         self.seq += 1;
         let sample = ForceSample {
             seq: self.seq,
@@ -182,10 +192,11 @@ impl FallbackCore {
             probe_active: input.active,
             converged: out.converged,
             fallback: out.fallback,
-            limited: out.force_limited,
+            limited: out.force_limited || sent.limited,
             error_flag: out.error_flag,
             pose_limited,
             unchecked: false,
+            blending: sent.blending,
             published_ns: shared.now_ns(),
         };
         *self.server.back_mut() = sample;

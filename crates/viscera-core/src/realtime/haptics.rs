@@ -85,6 +85,11 @@ pub const FORCE_UNCHECKED: u16 = 1 << 10;
 /// whenever it is fresh; with [`FORCE_FALLBACK`] when the full model's step is busy (its last
 /// force is older than [`HELD_AFTER`]).
 pub const FORCE_FROM_REDUCED: u16 = 1 << 11;
+/// The patched model switched its active patch lately and the force is blended from the force
+/// sent before the switch to the new patch's (`realtime::switch_blend`: continuous, time constant
+/// 30 ms, never against the model's force, within the force bound); it differs from the model's
+/// own force by more than 1 mN.
+pub const FORCE_PATCH_BLEND: u16 = 1 << 12;
 
 /// A force older than this is flagged [`FORCE_HELD`].
 pub const HELD_AFTER: Duration = Duration::from_millis(2);
@@ -661,6 +666,9 @@ fn serve(
         }
         if f.unchecked {
             flags |= FORCE_UNCHECKED;
+        }
+        if f.blending {
+            flags |= FORCE_PATCH_BLEND;
         }
         if f.contacts > 0 {
             flags |= FORCE_CONTACT;

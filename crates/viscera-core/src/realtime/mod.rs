@@ -4,7 +4,8 @@
 //! of their own: the asynchronous error check of the reduced model's latest state
 //! ([`RealtimeLoop::attach_error_check`], module `checker`) and, for the full model, a reduced
 //! model whose force the server sends while a full step is busy
-//! ([`RealtimeLoop::attach_fallback`], module `fallback`).
+//! ([`RealtimeLoop::attach_fallback`], module `fallback`). A patched model's force is blended
+//! across its patch switches (module `switch_blend`), so a device never feels a switch as a step.
 //!
 //! ```no_run
 //! use std::sync::Arc;
@@ -28,6 +29,7 @@ pub mod haptics;
 mod online;
 mod runner;
 mod stats;
+pub mod switch_blend;
 
 pub use buffer::{triple_buffer, Reader, Writer};
 pub use checker::{CheckReading, CheckStatus, ErrorIndicator, MAX_CHECK_RATE_HZ};
@@ -35,3 +37,4 @@ pub use haptics::{ForceMessage, HapticCounters, PoseMessage};
 pub use online::LoopModel;
 pub use runner::{ForceSource, LoopParams, ProbeInput, RealtimeLoop, Snapshot, MAX_RATE_HZ};
 pub use stats::LoopStats;
+pub use switch_blend::{BlendedForce, SwitchBlend, SWITCH_BLEND_TIME};

@@ -1,18 +1,21 @@
 //! The models a [`RealtimeLoop`](super::RealtimeLoop) can step: the reduced runtime (1 kHz and
-//! more) or the full nonlinear model (at whatever rate it reaches), behind one enum so the loop,
-//! its snapshots and the haptic server are the same for both.
+//! more), the patched model (one reduced runtime per surface patch, [`PatchedRuntime`]) or the
+//! full nonlinear model (at whatever rate it reaches), behind one enum so the loop, its
+//! snapshots, the error check and the haptic server are the same for all.
 
 use std::sync::Arc;
 
 use crate::error::Result;
-use crate::rom::{FullRuntime, FullState, Probe, ReducedRuntime, RomState, StepOutput};
+use crate::rom::{FullRuntime, FullState, PatchedRuntime, PatchedState, Probe, ReducedRuntime, RomState, StepOutput};
 
-/// An online model for the loop; build it with `From` (`Arc<ReducedRuntime>` or
-/// `Arc<FullRuntime>`).
+/// An online model for the loop; build it with `From` (`Arc<ReducedRuntime>`,
+/// `Arc<PatchedRuntime>` or `Arc<FullRuntime>`).
 #[derive(Debug, Clone)]
 pub enum LoopModel {
     /// The reduced model ([`ReducedRuntime`]).
     Reduced(Arc<ReducedRuntime>),
+    /// The patched model ([`PatchedRuntime`]): the reduced model of the patch nearest to the load.
+    Patched(Arc<PatchedRuntime>),
     /// The full nonlinear model ([`FullRuntime`]).
     Full(Arc<FullRuntime>),
 }
@@ -20,6 +23,12 @@ pub enum LoopModel {
 impl From<Arc<ReducedRuntime>> for LoopModel {
     fn from(r: Arc<ReducedRuntime>) -> Self {
         Self::Reduced(r)
+    }
+}
+
+impl From<Arc<PatchedRuntime>> for LoopModel {
+    fn from(r: Arc<PatchedRuntime>) -> Self {
+        Self::Patched(r)
     }
 }
 
@@ -33,14 +42,16 @@ impl From<Arc<FullRuntime>> for LoopModel {
 #[derive(Debug)]
 pub(crate) enum LoopState {
     Reduced(Box<RomState>),
+    Patched(Box<PatchedState>),
     Full(Box<FullState>),
 }
 
 impl LoopModel {
-    /// "reduced" or "full".
+    /// "reduced", "patched" or "full".
     pub fn kind(&self) -> &'static str {
         match self {
             Self::Reduced(_) => "reduced",
+            Self::Patched(_) => "patched",
             Self::Full(_) => "full",
         }
     }
@@ -48,6 +59,7 @@ impl LoopModel {
     pub fn n_surface(&self) -> usize {
         match self {
             Self::Reduced(r) => r.n_surface(),
+            Self::Patched(r) => r.n_surface(),
             Self::Full(r) => r.n_surface(),
         }
     }
@@ -55,6 +67,7 @@ impl LoopModel {
     pub fn surface_nodes(&self) -> &[usize] {
         match self {
             Self::Reduced(r) => r.surface_nodes(),
+            Self::Patched(r) => r.surface_nodes(),
             Self::Full(r) => r.surface_nodes(),
         }
     }
@@ -62,6 +75,7 @@ impl LoopModel {
     pub fn reference_surface(&self) -> &[f64] {
         match self {
             Self::Reduced(r) => r.reference_surface(),
+            Self::Patched(r) => r.reference_surface(),
             Self::Full(r) => r.reference_surface(),
         }
     }
@@ -69,6 +83,7 @@ impl LoopModel {
     pub fn default_contact_stiffness(&self) -> f64 {
         match self {
             Self::Reduced(r) => r.default_contact_stiffness(),
+            Self::Patched(r) => r.default_contact_stiffness(),
             Self::Full(r) => r.default_contact_stiffness(),
         }
     }
@@ -76,16 +91,45 @@ impl LoopModel {
     /// creep recurrence takes any dt).
     pub fn max_dt(&self) -> Option<f64> {
         match self {
-            Self::Reduced(_) => None,
+            Self::Reduced(_) | Self::Patched(_) => None,
             Self::Full(r) => Some(r.params().max_dt),
         }
     }
 
-    /// Number of reduced coordinates r of the reduced model (None for the full model).
+    /// Number of reduced coordinates r of the reduced model, the largest r_p over the patches of
+    /// the patched model (its snapshots hold the active patch's r_a <= r), None for the full model.
     pub fn xi_len(&self) -> Option<usize> {
         match self {
             Self::Reduced(r) => Some(r.n_modes()),
+            Self::Patched(r) => (0..r.n_patches()).map(|p| r.patch(p).n_modes()).max(),
             Self::Full(_) => None,
+        }
+    }
+
+    /// Number of mesh nodes n.
+    pub fn n_nodes(&self) -> usize {
+        match self {
+            Self::Reduced(r) => r.n_nodes(),
+            Self::Patched(r) => r.n_nodes(),
+            Self::Full(r) => r.n_nodes(),
+        }
+    }
+
+    /// The displacements u (3n) \[m\] of reduced coordinates `xi`: u = V xi of the reduced model,
+    /// u = V_p xi of patch `patch` of the patched model (the snapshot's active patch). Errors
+    /// ([`crate::Error::Parameter`]): the full model (it has no reduced coordinates), a patch out
+    /// of range or missing, a length that does not match.
+    pub fn displacement_of(&self, patch: Option<usize>, xi: &[f64], out: &mut [f64]) -> Result<()> {
+        match (self, patch) {
+            (Self::Reduced(r), _) => r.displacement_of(xi, out),
+            (Self::Patched(r), Some(p)) if p < r.n_patches() => r.patch(p).displacement_of(xi, out),
+            (Self::Patched(r), p) => Err(crate::Error::Parameter(format!(
+                "patch {p:?} is not one of the {} patches of the patched model",
+                r.n_patches()
+            ))),
+            (Self::Full(_), _) => Err(crate::Error::Parameter(
+                "the full model has no reduced coordinates".into(),
+            )),
         }
     }
 
@@ -94,6 +138,7 @@ impl LoopModel {
     pub fn coverage_indicator(&self) -> super::ErrorIndicator {
         match self {
             Self::Reduced(r) if r.coverage().is_some() => super::ErrorIndicator::Coverage,
+            Self::Patched(r) if r.patch(0).coverage().is_some() => super::ErrorIndicator::Coverage,
             _ => super::ErrorIndicator::None,
         }
     }
@@ -102,13 +147,23 @@ impl LoopModel {
     pub(crate) fn xi(st: &LoopState) -> Option<&[f64]> {
         match st {
             LoopState::Reduced(s) => Some(s.xi()),
+            LoopState::Patched(s) => Some(s.xi()),
             LoopState::Full(_) => None,
+        }
+    }
+
+    /// The active patch and the number of patch switches of a patched state (None otherwise).
+    pub(crate) fn patch(st: &LoopState) -> Option<(usize, u64)> {
+        match st {
+            LoopState::Patched(s) => Some((s.active_patch(), s.switches())),
+            _ => None,
         }
     }
 
     pub(crate) fn new_state(&self) -> LoopState {
         match self {
             Self::Reduced(r) => LoopState::Reduced(Box::new(r.new_state())),
+            Self::Patched(r) => LoopState::Patched(Box::new(r.new_state())),
             Self::Full(r) => LoopState::Full(Box::new(r.new_state())),
         }
     }
@@ -127,6 +182,7 @@ impl LoopModel {
     pub(crate) fn step(&self, st: &mut LoopState, probe: Option<&Probe>, dt: f64) -> Result<StepOutput> {
         match (self, st) {
             (Self::Reduced(r), LoopState::Reduced(s)) => r.step(s, probe, dt),
+            (Self::Patched(r), LoopState::Patched(s)) => r.step(s, probe, dt).map(|o| o.step),
             (Self::Full(r), LoopState::Full(s)) => r.step(s, probe, dt),
             (_, st) => {
                 // Cannot happen (states come from new_state of the same model); recover anyway.
@@ -141,6 +197,7 @@ impl LoopModel {
     pub(crate) fn surface_positions(&self, st: &LoopState, out: &mut [f64]) -> Result<()> {
         match (self, st) {
             (Self::Reduced(r), LoopState::Reduced(s)) => r.surface_positions(s, out),
+            (Self::Patched(r), LoopState::Patched(s)) => r.surface_positions(s, out),
             (Self::Full(r), LoopState::Full(s)) => r.surface_positions(s, out),
             _ => Err(crate::Error::StateMismatch("loop state of another model kind".into())),
         }
@@ -149,6 +206,7 @@ impl LoopModel {
     pub(crate) fn time(st: &LoopState) -> f64 {
         match st {
             LoopState::Reduced(s) => s.time(),
+            LoopState::Patched(s) => s.time(),
             LoopState::Full(s) => s.time(),
         }
     }
@@ -157,6 +215,7 @@ impl LoopModel {
     pub(crate) fn is_finite(st: &LoopState) -> bool {
         match st {
             LoopState::Reduced(s) => s.xi().iter().all(|v| v.is_finite()),
+            LoopState::Patched(s) => s.xi().iter().all(|v| v.is_finite()),
             LoopState::Full(s) => s.state().displacement().iter().all(|v| v.is_finite()),
         }
     }

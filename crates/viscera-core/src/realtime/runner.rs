@@ -26,10 +26,11 @@ use super::checker::{self, CheckCounters, CheckReading, CheckStatus, Checker, Ch
 use super::haptics::{bind_socket, HapticCounters, HapticServer, HELD_AFTER};
 use super::online::{LoopModel, LoopState};
 use super::stats::{LoopStats, StatsCell};
+use super::switch_blend::SwitchBlend;
 use crate::contact::{self, Probe, MAX_FORCE, MAX_PROBE_SPEED};
 use crate::error::{Error, Result};
 use crate::rom::StepOutput;
-use crate::rom::{ErrorCheck, ReducedRuntime, DEFAULT_ERROR_THRESHOLD};
+use crate::rom::{ErrorCheck, DEFAULT_ERROR_THRESHOLD};
 
 /// Highest rate the loop accepts \[Hz\] (a 10 us period; above this the clock itself dominates).
 pub const MAX_RATE_HZ: f64 = 100_000.0;
@@ -208,8 +209,17 @@ pub struct Snapshot {
     /// The probe the step applied (the commanded position after the speed limit, the radius and
     /// the penalty stiffness), None without a probe.
     pub applied_probe: Option<Probe>,
-    /// Reduced coordinates xi of the state (r; empty for the full model).
+    /// Reduced coordinates xi of the state (r; the active patch's r_a for a patched model; empty
+    /// for the full model).
     pub xi: Vec<f64>,
+    /// The active patch of a patched model (the basis `xi` refers to), None for the others.
+    pub patch: Option<usize>,
+    /// Patch switches of a patched model since the last reset (0 for the others).
+    pub patch_switches: u64,
+    /// The model's force is blended across a recent patch switch: `haptic_force` (the force a
+    /// device gets) differs from `probe_force` (`realtime::switch_blend`; datagram flag
+    /// PATCH_BLEND).
+    pub blending: bool,
     /// Which error indicator `error_estimate` and `error_flag` come from.
     pub indicator: ErrorIndicator,
     /// The asynchronous error check's status (default when no check is attached).
@@ -217,8 +227,9 @@ pub struct Snapshot {
     /// Where the force a haptic device gets now comes from (see [`ForceSource`]); set when the
     /// snapshot is read.
     pub force_source: ForceSource,
-    /// The force a haptic device gets now (physical, unscaled) \[N\]: `probe_force`, or the
-    /// reduced model's while the full step is busy (see [`ForceSource`]).
+    /// The force a haptic device gets now (physical, unscaled) \[N\]: `probe_force` (blended
+    /// across a patch switch, see `blending`), or the reduced model's while the full step is busy
+    /// (see [`ForceSource`]).
     pub haptic_force: [f64; 3],
     /// Contact episode: incremented each time a probe contact begins.
     pub contact_episode: u64,
@@ -277,6 +288,8 @@ pub(crate) struct ForceSample {
     pub(crate) pose_limited: bool,
     /// The probe is in contact and no asynchronous error check of this contact has finished yet.
     pub(crate) unchecked: bool,
+    /// The force is blended across a patch switch (`switch_blend`).
+    pub(crate) blending: bool,
     /// When the sample was published, on the loop's clock [ns].
     pub(crate) published_ns: u64,
 }
@@ -362,6 +375,9 @@ struct Core {
     episode: u64,
     in_contact: bool,
     generation: u64,
+    /// The force sent across patch switches, and the switch count after the last step.
+    blend: SwitchBlend,
+    switches: u64,
 }
 
 enum Worker {
@@ -392,8 +408,8 @@ pub struct RealtimeLoop {
 }
 
 impl RealtimeLoop {
-    /// A stopped loop over `runtime` (an `Arc<ReducedRuntime>`, an `Arc<FullRuntime>` or a
-    /// [`LoopModel`]) at rest; `start` launches the thread.
+    /// A stopped loop over `runtime` (an `Arc<ReducedRuntime>`, an `Arc<PatchedRuntime>`, an
+    /// `Arc<FullRuntime>` or a [`LoopModel`]) at rest; `start` launches the thread.
     pub fn new(runtime: impl Into<LoopModel>, params: LoopParams) -> Result<Self> {
         let runtime: LoopModel = runtime.into();
         params.validate()?;
@@ -422,7 +438,11 @@ impl RealtimeLoop {
             error_available: false,
             probe: idle,
             applied_probe: None,
+            // the largest r: a patched model's snapshots then never allocate
             xi: runtime.xi_len().map_or_else(Vec::new, |r| vec![0.0; r]),
+            patch: LoopModel::patch(&state).map(|p| p.0),
+            patch_switches: 0,
+            blending: false,
             indicator: runtime.coverage_indicator(),
             check: CheckStatus::default(),
             force_source: ForceSource::Model,
@@ -462,6 +482,8 @@ impl RealtimeLoop {
             episode: 0,
             in_contact: false,
             generation: 0,
+            blend: SwitchBlend::default(),
+            switches: 0,
         };
         Ok(Self {
             runtime,
@@ -492,13 +514,18 @@ impl RealtimeLoop {
     /// loop is running, a check is already attached, the check's model is not the runtime's
     /// (node count), or the threshold is not positive and finite.
     pub fn attach_error_check(&self, check: Arc<ErrorCheck>, threshold: Option<f64>) -> Result<()> {
-        let LoopModel::Reduced(runtime) = &self.runtime else {
+        if matches!(self.runtime, LoopModel::Full(_)) {
             return Err(Error::Parameter(
-                "the error check judges a reduced model: this loop steps the full model".into(),
+                "the error check judges a reduced or patched model: this loop steps the full model".into(),
             ));
-        };
+        }
         let threshold = threshold.unwrap_or(self.params.error_threshold);
-        checker::validate(&check, runtime, threshold, self.params.error_check_rate_hz)?;
+        checker::validate(
+            &check,
+            self.runtime.n_nodes(),
+            threshold,
+            self.params.error_check_rate_hz,
+        )?;
         let mut slot = lock(&self.checker);
         if slot.is_some() {
             return Err(Error::Parameter(
@@ -516,7 +543,7 @@ impl RealtimeLoop {
         core.last_check = None;
         let setup = CheckerSetup {
             check,
-            runtime: runtime.clone(),
+            runtime: self.runtime.clone(),
             threshold,
             max_rate_hz: self.params.error_check_rate_hz,
         };
@@ -546,16 +573,23 @@ impl RealtimeLoop {
         }
     }
 
-    /// Steps the reduced model `reduced` beside the full model of this loop, on its own thread
+    /// Steps the reduced model `reduced` (an `Arc<ReducedRuntime>` or `Arc<PatchedRuntime>`, whose
+    /// force is then blended across its patch switches) beside the full model of this loop, on its own thread
     /// at `rate_hz` \[Hz\] (e.g. 1000) from the same probe commands, so that while a full step is
     /// busy the haptic server sends the reduced model's force (flags FALLBACK | FROM_REDUCED)
     /// instead of holding the last full one (HELD), and snapshots say so (`force_source`). Call
     /// before `start` and before `start_udp`.
     ///
-    /// Errors ([`Error::Parameter`]): the loop steps a reduced model, the loop or the haptic
-    /// server is running, a fallback is already attached, the reduced model's surface rows
-    /// differ from the full model's, or the rate is out of (0, 100000].
-    pub fn attach_fallback(&self, reduced: Arc<ReducedRuntime>, rate_hz: f64) -> Result<()> {
+    /// Errors ([`Error::Parameter`]): the loop steps a reduced model, `reduced` is a full model,
+    /// the loop or the haptic server is running, a fallback is already attached, the reduced
+    /// model's surface rows differ from the full model's, or the rate is out of (0, 100000].
+    pub fn attach_fallback(&self, reduced: impl Into<LoopModel>, rate_hz: f64) -> Result<()> {
+        let reduced: LoopModel = reduced.into();
+        if matches!(reduced, LoopModel::Full(_)) {
+            return Err(Error::Parameter(
+                "the fallback beside the full model must be a reduced or patched model, not a full one".into(),
+            ));
+        }
         if !matches!(self.runtime, LoopModel::Full(_)) {
             return Err(Error::Parameter(
                 "a reduced fallback is for a loop that steps the full model; this one steps a reduced model".into(),
@@ -782,8 +816,8 @@ impl RealtimeLoop {
         };
         (s.force_source, s.haptic_force) = match (stale, reduced) {
             (_, Some(f)) => (ForceSource::Reduced, f.force),
-            (false, None) => (ForceSource::Model, s.probe_force),
-            (true, None) => (ForceSource::Held, s.probe_force),
+            (false, None) => (ForceSource::Model, s.haptic_force),
+            (true, None) => (ForceSource::Held, s.haptic_force),
         };
         s
     }
@@ -855,6 +889,8 @@ impl Core {
         self.generation += 1;
         self.last_check = None;
         self.in_contact = false;
+        self.blend.reset();
+        self.switches = 0;
         let snap = self.output.back_mut();
         snap.surface_positions.copy_from_slice(self.runtime.reference_surface());
         snap.time = 0.0;
@@ -864,6 +900,10 @@ impl Core {
         snap.iterations = 0;
         snap.applied_probe = None;
         snap.xi.iter_mut().for_each(|v| *v = 0.0);
+        snap.patch = LoopModel::patch(&self.state).map(|p| p.0);
+        snap.patch_switches = 0;
+        snap.blending = false;
+        snap.haptic_force = [0.0; 3];
         snap.check = CheckStatus::default();
         snap.generation = self.generation;
         snap.contact_episode = self.episode;
@@ -889,6 +929,15 @@ impl Core {
         if !out.converged && finite {
             shared.stats.record_newton_limit();
         }
+        // a patched model's switch: the force sent is blended from the one sent before it
+        let patch = LoopModel::patch(&self.state);
+        let switches = patch.map_or(0, |p| p.1);
+        let switched = switches > self.switches;
+        self.switches = switches;
+        let sent = self.blend.update(out.probe_force, switched, dt);
+        if patch.is_some() {
+            shared.stats.record_patch_step(switched, sent.blending);
+        }
         self.seq += 1;
         let time = LoopModel::time(&self.state);
         let indicator = self.error_reading(&out, time);
@@ -909,29 +958,33 @@ impl Core {
         snap.probe = input;
         snap.applied_probe = probe;
         if let Some(xi) = LoopModel::xi(&self.state) {
-            if snap.xi.len() == xi.len() {
-                snap.xi.copy_from_slice(xi);
-            }
+            // within the capacity of the largest r (see `RealtimeLoop::new`): no allocation
+            snap.xi.clear();
+            snap.xi.extend_from_slice(xi);
         }
+        snap.patch = patch.map(|p| p.0);
+        snap.patch_switches = switches;
+        snap.blending = sent.blending;
         snap.contact_episode = self.episode;
         snap.generation = self.generation;
         snap.published_ns = published_ns;
         snap.force_source = ForceSource::Model;
-        snap.haptic_force = out.probe_force;
+        snap.haptic_force = sent.force;
         self.output.publish();
         *self.forces.back_mut() = ForceSample {
             seq: self.seq,
             time: LoopModel::time(&self.state),
-            force: out.probe_force,
+            force: sent.force,
             contacts: out.contacts,
             pose_seq: input.pose_seq,
             probe_active: input.active,
             converged: out.converged,
             fallback: out.fallback,
-            limited: out.force_limited,
+            limited: out.force_limited || sent.limited,
             error_flag: indicator.flag,
             pose_limited,
             unchecked: indicator.status.pending,
+            blending: sent.blending,
             published_ns,
         };
         if let Ok(mut latest) = shared.latest_force.try_lock() {
@@ -1258,6 +1311,10 @@ pub(crate) mod priority {
         false
     }
 }
+
+#[cfg(test)]
+#[path = "patched_loop_tests.rs"]
+mod patched_loop_tests;
 
 #[cfg(test)]
 mod speed_limit_tests {

@@ -39,6 +39,10 @@ pub struct LoopStats {
     pub newton_limit_hits: u64,
     /// Times the state was reset because it became non-finite.
     pub recoveries: u64,
+    /// Patch switches of a patched model (0 for the other models).
+    pub patch_switches: u64,
+    /// Steps whose haptic force was blended across a patch switch (datagram flag PATCH_BLEND).
+    pub blended_steps: u64,
     /// True while the loop thread runs.
     pub running: bool,
     /// True if the loop thread got real-time (SCHED_FIFO) scheduling.
@@ -53,6 +57,8 @@ pub(crate) struct StatsCell {
     skipped: AtomicU64,
     newton: AtomicU64,
     recoveries: AtomicU64,
+    switches: AtomicU64,
+    blended: AtomicU64,
     max_ns: AtomicU64,
     rate_bits: AtomicU64,
     /// Time of the last deadline miss since the loop's epoch [ns] + 1 (0: never).
@@ -80,6 +86,8 @@ impl StatsCell {
             skipped: AtomicU64::new(0),
             newton: AtomicU64::new(0),
             recoveries: AtomicU64::new(0),
+            switches: AtomicU64::new(0),
+            blended: AtomicU64::new(0),
             max_ns: AtomicU64::new(0),
             rate_bits: AtomicU64::new(0),
             last_miss_ns: AtomicU64::new(0),
@@ -107,6 +115,16 @@ impl StatsCell {
 
     pub(crate) fn record_recovery(&self) {
         self.recoveries.fetch_add(1, Ordering::Relaxed);
+    }
+
+    /// A step that began with a patch switch (`switched`) and/or sent a blended force.
+    pub(crate) fn record_patch_step(&self, switched: bool, blended: bool) {
+        if switched {
+            self.switches.fetch_add(1, Ordering::Relaxed);
+        }
+        if blended {
+            self.blended.fetch_add(1, Ordering::Relaxed);
+        }
     }
 
     pub(crate) fn set_rate(&self, hz: f64) {
@@ -141,6 +159,8 @@ impl StatsCell {
             &self.skipped,
             &self.newton,
             &self.recoveries,
+            &self.switches,
+            &self.blended,
             &self.max_ns,
             &self.rate_bits,
             &self.last_miss_ns,
@@ -178,6 +198,8 @@ impl StatsCell {
             steps: self.steps.load(Ordering::Relaxed),
             newton_limit_hits: self.newton.load(Ordering::Relaxed),
             recoveries: self.recoveries.load(Ordering::Relaxed),
+            patch_switches: self.switches.load(Ordering::Relaxed),
+            blended_steps: self.blended.load(Ordering::Relaxed),
             running,
             realtime_priority: false,
         }

@@ -29,6 +29,8 @@ pub use hyper::{HyperOperator, HyperReduction, HyperState};
 pub use linear::{LinearOperator, LinearState};
 pub use operator::{Operator, OperatorState, ReducedOperator, SurfaceLoads, TangentCache};
 
+#[cfg(test)]
+pub(crate) use runtime::patched_fixture;
 pub use runtime::{
     PatchedRuntime, PatchedState, PatchedStepOutput, Probe, ReducedModelData, ReducedRuntime, RomState, StepOutput,
     DEFAULT_HYSTERESIS, DEFAULT_STIFFNESS_FACTOR,

@@ -55,6 +55,9 @@ pub use crate::contact::Probe;
 use crate::contact::{self, bounding_box, SurfaceContact, SurfaceTopology};
 use crate::error::{Error, Result};
 use crate::model::Model;
+/// The patched runtime's test fixture (a three-patch block), for the loop's tests.
+#[cfg(test)]
+pub(crate) use patched::tests as patched_fixture;
 pub use patched::{PatchedRuntime, PatchedState, PatchedStepOutput, DEFAULT_HYSTERESIS};
 
 use super::coverage::Coverage;

@@ -585,4 +585,4 @@ fn distance(a: &[f64; 3], b: &[f64; 3]) -> f64 {
 
 #[cfg(test)]
 #[path = "patched_tests.rs"]
-mod tests;
+pub(crate) mod tests;

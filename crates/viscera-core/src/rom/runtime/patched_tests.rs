@@ -12,12 +12,12 @@ use crate::mesh::TetMesh;
 use crate::rom::HyperReduction;
 use crate::{ElasticLimit, Load, Prony, Solver, State};
 
-const H: f64 = 0.02;
-const SPACING: f64 = 0.01;
+pub(crate) const H: f64 = 0.02;
+pub(crate) const SPACING: f64 = 0.01;
 const PATCH_NODES: usize = 9;
 
-struct Block {
-    model: Model,
+pub(crate) struct Block {
+    pub(crate) model: Model,
     fixed: Vec<usize>,
     top: Vec<usize>,
     surface: Vec<usize>,
@@ -124,9 +124,9 @@ fn patch_runtime(b: &Block, cols: &[Vec<f64>]) -> ReducedRuntime {
     ReducedRuntime::hyper(&b.model, data, &hyper).unwrap()
 }
 
-struct Fixture {
-    block: Block,
-    patched: PatchedRuntime,
+pub(crate) struct Fixture {
+    pub(crate) block: Block,
+    pub(crate) patched: PatchedRuntime,
     /// The response columns of each patch (before orthonormalisation).
     cols: Vec<Vec<Vec<f64>>>,
     centres: Vec<usize>,
@@ -158,7 +158,8 @@ fn fixture_with(neighbours: Vec<Vec<usize>>, hysteresis: f64) -> Fixture {
     }
 }
 
-fn fixture() -> Fixture {
+/// The three-patch block (module documentation), every patch the neighbour of the others.
+pub(crate) fn fixture() -> Fixture {
     fixture_with(vec![vec![1, 2], vec![0, 2], vec![0, 1]], DEFAULT_HYSTERESIS)
 }
 
