@@ -627,7 +627,7 @@ class FullRuntime:
 class RealtimeLoop:
     def __new__(
         cls,
-        runtime: ReducedRuntime | FullRuntime,
+        runtime: ReducedRuntime | PatchedRuntime | FullRuntime,
         rate_hz: float | None = None,
         probe_radius: float = 0.006,
         contact_stiffness: float | None = None,
@@ -642,7 +642,7 @@ class RealtimeLoop:
         error_check: ErrorCheck | None = None,
         error_threshold: float | None = None,
         error_check_rate_hz: float = 10.0,
-        fallback: ReducedRuntime | None = None,
+        fallback: ReducedRuntime | PatchedRuntime | None = None,
         fallback_rate_hz: float = 1000.0,
     ) -> RealtimeLoop: ...
     def start(self) -> None: ...
@@ -660,13 +660,13 @@ class RealtimeLoop:
     @property
     def contact_stiffness(self) -> float: ...
     @property
-    def kind(self) -> Literal["reduced", "full"]: ...
+    def kind(self) -> Literal["reduced", "patched", "full"]: ...
     @property
     def rate_hz(self) -> float: ...
     @property
     def force_scale(self) -> float: ...
     @property
-    def runtime(self) -> ReducedRuntime | FullRuntime: ...
+    def runtime(self) -> ReducedRuntime | PatchedRuntime | FullRuntime: ...
     @property
     def error_indicator(self) -> Literal["newton_check", "coverage", "none"]: ...
     @property

@@ -37,7 +37,7 @@ use crate::realtime::{probe_of, read_point, read_surface_force, rows3, step_dict
 ///     No patch, mismatched counts or surfaces, a basis that is not orthonormal, a bad neighbour.
 #[pyclass(module = "viscera._core", name = "PatchedRuntime", frozen)]
 pub struct PyPatchedRuntime {
-    inner: Arc<PatchedRuntime>,
+    pub(crate) inner: Arc<PatchedRuntime>,
 }
 
 /// The state of a PatchedRuntime: the active patch and one RomState per patch.

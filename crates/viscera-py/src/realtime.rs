@@ -638,18 +638,21 @@ impl PyFullState {
     }
 }
 
-/// A native thread stepping a ReducedRuntime at a fixed rate on an absolute-deadline clock; it
+/// A native thread stepping a ReducedRuntime or a PatchedRuntime at a fixed rate on an
+/// absolute-deadline clock (or a FullRuntime as fast as it goes); it
 /// never holds or waits for the GIL. Probe commands go in and snapshots come out through
 /// lock-free triple buffers; an optional UDP server speaks the haptic protocol v1
 /// (docs/haptics-protocol.md).
 ///
 /// Parameters
 /// ----------
-/// runtime : ReducedRuntime or FullRuntime
+/// runtime : ReducedRuntime, PatchedRuntime or FullRuntime
+///     A PatchedRuntime's force sent to haptic devices is blended across its patch switches
+///     (time constant 30 ms; flag PATCH_BLEND, snapshot ``blending``).
 /// rate_hz : float, optional
 ///     Step rate (at most 100000), or 0 to step as fast as the model goes (free-running: no
 ///     deadlines, each step covers the elapsed wall time, capped at the runtime's max_dt).
-///     Default: 1000 for a ReducedRuntime, 0 for a FullRuntime.
+///     Default: 1000 for a ReducedRuntime or PatchedRuntime, 0 for a FullRuntime.
 /// probe_radius : float
 ///     Probe sphere radius [m] (default 0.006).
 /// contact_stiffness : float, optional
@@ -667,7 +670,8 @@ impl PyFullState {
 ///     Print deadline misses to stderr at most once per second (default True).
 /// error_check : ErrorCheck, optional
 ///     Run this Newton-step error estimate (built from the reduced model's full model) on the
-///     latest state in a companion thread beside the loop (reduced runtimes only); snapshots and
+///     latest state in a companion thread beside the loop (reduced and patched runtimes; for a
+///     patched one the state of the active patch); snapshots and
 ///     haptic replies then carry its reading (``error_indicator`` "newton_check"). Default None:
 ///     the runtime's own coverage indicator, if it carries one.
 /// error_threshold : float, optional
@@ -675,7 +679,7 @@ impl PyFullState {
 ///     the latest reading is over it.
 /// error_check_rate_hz : float
 ///     Most checks per second (default 10, range (0, 1000]).
-/// fallback : ReducedRuntime, optional
+/// fallback : ReducedRuntime or PatchedRuntime, optional
 ///     For a FullRuntime loop: a reduced model of the same surface stepped beside it at
 ///     ``fallback_rate_hz`` [Hz] (default 1000), whose force the haptic server sends while a
 ///     full step is busy (flags FALLBACK | FROM_REDUCED; snapshot ``force_source`` "reduced").
@@ -702,6 +706,8 @@ fn stats_dict<'py>(
     d.set_item("steps", s.steps)?;
     d.set_item("newton_limit_hits", s.newton_limit_hits)?;
     d.set_item("recoveries", s.recoveries)?;
+    d.set_item("patch_switches", s.patch_switches)?;
+    d.set_item("blended_steps", s.blended_steps)?;
     d.set_item("running", s.running)?;
     d.set_item("realtime_priority", s.realtime_priority)?;
     let (checks, failures) = checks;
@@ -759,6 +765,9 @@ fn snapshot_dict<'py>(py: Python<'py>, s: &Snapshot, reference: &[f64]) -> PyRes
     d.set_item("force_source", s.force_source.name())?;
     d.set_item("haptic_force", PyArray1::from_slice(py, &s.haptic_force))?;
     d.set_item("xi", PyArray1::from_slice(py, &s.xi))?;
+    d.set_item("patch", s.patch)?;
+    d.set_item("patch_switches", s.patch_switches)?;
+    d.set_item("blending", s.blending)?;
     d.set_item(
         "probe",
         s.probe.active.then(|| PyArray1::from_slice(py, &s.probe.position)),
@@ -793,6 +802,23 @@ fn check_dict<'py>(py: Python<'py>, s: &Snapshot) -> PyResult<Option<Bound<'py, 
     Ok(Some(d))
 }
 
+/// The loop model of a ReducedRuntime, PatchedRuntime or FullRuntime (a TypeError naming
+/// `what` otherwise).
+fn loop_model(runtime: &Bound<'_, PyAny>, what: &str) -> PyResult<LoopModel> {
+    if let Ok(r) = runtime.cast::<PyReducedRuntime>() {
+        Ok(r.get().inner.clone().into())
+    } else if let Ok(p) = runtime.cast::<crate::patched::PyPatchedRuntime>() {
+        Ok(p.get().inner.clone().into())
+    } else if let Ok(f) = runtime.cast::<PyFullRuntime>() {
+        Ok(f.get().inner.clone().into())
+    } else {
+        Err(PyTypeError::new_err(format!(
+            "{what} must be a ReducedRuntime, a PatchedRuntime or a FullRuntime, got {}",
+            runtime.get_type().name()?
+        )))
+    }
+}
+
 #[pymethods]
 impl PyRealtimeLoop {
     #[new]
@@ -813,21 +839,12 @@ impl PyRealtimeLoop {
         error_check: Option<PyRef<'_, crate::error_check::PyErrorCheck>>,
         error_threshold: Option<f64>,
         error_check_rate_hz: f64,
-        fallback: Option<PyRef<'_, PyReducedRuntime>>,
+        fallback: Option<&Bound<'_, PyAny>>,
         fallback_rate_hz: f64,
     ) -> PyResult<Self> {
-        let model: LoopModel = if let Ok(r) = runtime.cast::<PyReducedRuntime>() {
-            r.get().inner.clone().into()
-        } else if let Ok(f) = runtime.cast::<PyFullRuntime>() {
-            f.get().inner.clone().into()
-        } else {
-            return Err(PyTypeError::new_err(format!(
-                "runtime must be a ReducedRuntime or a FullRuntime, got {}",
-                runtime.get_type().name()?
-            )));
-        };
+        let model = loop_model(runtime, "runtime")?;
         let rate_hz = rate_hz.unwrap_or(match model {
-            LoopModel::Reduced(_) => 1000.0,
+            LoopModel::Reduced(_) | LoopModel::Patched(_) => 1000.0,
             LoopModel::Full(_) => 0.0,
         });
         let params = LoopParams {
@@ -850,9 +867,13 @@ impl PyRealtimeLoop {
                 .map_err(to_pyerr)?;
         }
         if let Some(reduced) = fallback {
-            inner
-                .attach_fallback(reduced.inner.clone(), fallback_rate_hz)
-                .map_err(to_pyerr)?;
+            let reduced = loop_model(reduced, "fallback")?;
+            if matches!(reduced, LoopModel::Full(_)) {
+                return Err(PyTypeError::new_err(
+                    "fallback must be a ReducedRuntime or a PatchedRuntime (the fast model beside the full one)",
+                ));
+            }
+            inner.attach_fallback(reduced, fallback_rate_hz).map_err(to_pyerr)?;
         }
         if let Some(bind) = udp_bind {
             inner.start_udp(bind).map_err(to_pyerr)?;
@@ -902,15 +923,20 @@ impl PyRealtimeLoop {
     /// none), ``error_flag``, ``error_indicator`` ("newton_check", "coverage" or "none"),
     /// ``error_check`` (None without a check, else ``pending``, ``estimate``, ``threshold``,
     /// ``over``, ``failed``, ``contact``, ``state_seq``, ``state_time`` [s], ``age_s`` [s]),
-    /// ``force_source`` ("model", "reduced" or "held"), ``haptic_force`` (3,) [N], ``xi`` (r,)
-    /// and ``probe_tail`` ((3,) [m] for a capsule, else None). Arrays are fresh copies.
+    /// ``force_source`` ("model", "reduced" or "held"), ``haptic_force`` (3,) [N] (the force a
+    /// device gets: for a patched model blended across its switches), ``xi`` (r,) (of the
+    /// active patch for a patched model), ``patch`` (the active patch, None unless patched),
+    /// ``patch_switches``, ``blending`` (``haptic_force`` differs from ``probe_force`` by the
+    /// blend after a switch) and ``probe_tail`` ((3,) [m] for a capsule, else None). Arrays are
+    /// fresh copies.
     fn snapshot<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let s = self.inner.snapshot();
         snapshot_dict(py, &s, self.inner.runtime().reference_surface())
     }
     /// Loop statistics: ``rate_hz`` (last full second), ``target_hz``, ``step_median_s``,
     /// ``step_p999_s``, ``step_max_s``, ``deadline_misses``, ``skipped_slots``, ``steps``,
-    /// ``newton_limit_hits``, ``recoveries``, ``running``, ``realtime_priority``,
+    /// ``newton_limit_hits``, ``recoveries``, ``patch_switches``, ``blended_steps`` (steps whose
+    /// haptic force was blended across a patch switch), ``running``, ``realtime_priority``,
     /// ``error_checks``, ``error_check_failures`` and ``udp``
     /// (a dict of the haptic server's counters, zeros without a server).
     fn stats<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
@@ -936,7 +962,7 @@ impl PyRealtimeLoop {
     fn contact_stiffness(&self) -> f64 {
         self.inner.contact_stiffness()
     }
-    /// "reduced" or "full": the kind of model being stepped.
+    /// "reduced", "patched" or "full": the kind of model being stepped.
     #[getter]
     fn kind(&self) -> &'static str {
         self.inner.runtime().kind()
@@ -962,7 +988,7 @@ impl PyRealtimeLoop {
     fn force_scale(&self) -> f64 {
         self.inner.force_scale()
     }
-    /// The model being stepped (the ReducedRuntime or FullRuntime passed in).
+    /// The model being stepped (the ReducedRuntime, PatchedRuntime or FullRuntime passed in).
     #[getter]
     fn runtime(&self, py: Python<'_>) -> Py<PyAny> {
         self.runtime.clone_ref(py)

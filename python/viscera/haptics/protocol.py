@@ -86,6 +86,10 @@ FORCE_UNCHECKED = 1 << 10
 #: corrected toward the full model's last force (continuous); with FORCE_FALLBACK while the full
 #: model's step is busy.
 FORCE_FROM_REDUCED = 1 << 11
+#: Force flag: a patched model switched its active patch lately and the force is blended from
+#: the force sent before the switch to the new patch's (time constant 30 ms; continuous, never
+#: against the model's force, within the force bound); it differs from the model's by > 1 mN.
+FORCE_PATCH_BLEND = 1 << 12
 
 #: Largest probe radius the loop applies [m]; a larger pose radius is clamped (counted).
 MAX_PROBE_RADIUS = 0.025
@@ -183,7 +187,7 @@ def unpack_pose(data: bytes) -> dict:
 
 __all__ = [
     "FORCE_CONTACT", "FORCE_FALLBACK", "FORCE_FORMAT", "FORCE_FROM_REDUCED", "FORCE_HELD", "FORCE_LIMITED",
-    "FORCE_MODEL_UNCERTAIN", "FORCE_NOT_CONVERGED", "FORCE_OVERRUN", "FORCE_POSE_LIMITED", "FORCE_PROBE_ACTIVE",
+    "FORCE_MODEL_UNCERTAIN", "FORCE_NOT_CONVERGED", "FORCE_OVERRUN", "FORCE_PATCH_BLEND", "FORCE_POSE_LIMITED", "FORCE_PROBE_ACTIVE",
     "FORCE_RUNNING", "FORCE_SIZE", "FORCE_UNCHECKED",
     "ForceMessage", "MAGIC", "MAX_FORCE", "MAX_PROBE_RADIUS", "MAX_PROBE_SPEED", "MAX_TOOL_LENGTH", "POSITION_MARGIN",
     "POSE_ACTIVE", "POSE_FORMAT", "POSE_ORIENTATION", "POSE_RADIUS", "POSE_SIZE", "POSE_TAIL", "POSE_V2_FORMAT",

@@ -39,21 +39,26 @@ from typing import Any
 import numpy as np
 
 from viscera._core import RealtimeLoop as _NativeLoop
-from viscera._core import FullRuntime, FullState, ReducedRuntime, RomState
+from viscera._core import FullRuntime, FullState, PatchedRuntime, ReducedRuntime, RomState
 
 
 class RealtimeLoop:
-    """A loop over a :class:`ReducedRuntime` (fixed rate) or a :class:`FullRuntime` (as fast as
-    it goes); a context manager that starts the loop on entry and stops it on exit.
+    """A loop over a :class:`ReducedRuntime` or a :class:`PatchedRuntime` (fixed rate) or a
+    :class:`FullRuntime` (as fast as it goes); a context manager that starts the loop on entry and
+    stops it on exit.
 
     Parameters
     ----------
-    runtime : ReducedRuntime or FullRuntime
-        The model to step.
+    runtime : ReducedRuntime, PatchedRuntime or FullRuntime
+        The model to step. A PatchedRuntime (one reduced model per surface patch, e.g.
+        ``ReducedModel.load(path).runtime()`` of a patched ``.vrom``) steps its patch nearest to
+        the probe; its force sent to haptic devices is blended across patch switches (time
+        constant 30 ms, snapshot ``blending``, datagram flag PATCH_BLEND) so a device never feels
+        a switch as a step.
     rate_hz : float, optional
         Step rate [Hz], at most 100000, in practice what the machine holds (see
         benchmarks/realtime_rate.py); 0 steps as fast as the model goes, without deadlines.
-        Default: 1000 for a ReducedRuntime, 0 for a FullRuntime (whose steps take milliseconds
+        Default: 1000 for a reduced or patched runtime, 0 for a FullRuntime (whose steps take milliseconds
         to seconds; give it a rate it reaches, e.g. 20, to count its misses against that).
     probe_radius : float
         Probe sphere radius [m] (default 0.006).
@@ -75,16 +80,17 @@ class RealtimeLoop:
 
     def __init__(
         self,
-        runtime: ReducedRuntime | FullRuntime,
+        runtime: ReducedRuntime | PatchedRuntime | FullRuntime,
         rate_hz: float | None = None,
         probe_radius: float = 0.006,
         contact_stiffness: float | None = None,
         udp_bind: str | None = None,
         **options: Any,
     ) -> None:
-        if not isinstance(runtime, (ReducedRuntime, FullRuntime)):
+        if not isinstance(runtime, (ReducedRuntime, PatchedRuntime, FullRuntime)):
             raise TypeError(
-                f"runtime must be a viscera.realtime.ReducedRuntime or FullRuntime, got {type(runtime).__name__}"
+                "runtime must be a viscera.realtime.ReducedRuntime, PatchedRuntime or FullRuntime, "
+                f"got {type(runtime).__name__}"
             )
         self._loop = _NativeLoop(runtime, rate_hz, probe_radius, contact_stiffness, udp_bind, **options)
 
@@ -129,14 +135,16 @@ class RealtimeLoop:
         (s, 3), ``probe_force`` (3,) [N], ``contacts``, ``iterations``, ``probe``,
         ``probe_radius``, ``probe_tail`` (None for a sphere), the error indicator
         (``error_estimate``, ``error_flag``, ``error_indicator``, ``error_check``), ``force_source``,
-        ``haptic_force`` and ``xi`` (see :class:`viscera._core.RealtimeLoop`). Rows follow
+        ``haptic_force``, ``xi``, and for a patched model ``patch`` (the active one),
+        ``patch_switches`` and ``blending`` (see :class:`viscera._core.RealtimeLoop`). Rows follow
         ``runtime.surface_nodes``; arrays are copies."""
         return self._loop.snapshot()
 
     def stats(self) -> dict:
         """``rate_hz``, ``target_hz``, ``step_median_s``, ``step_p999_s``, ``step_max_s``,
         ``deadline_misses``, ``skipped_slots``, ``steps``, ``newton_limit_hits``,
-        ``recoveries``, ``running``, ``realtime_priority`` and ``udp`` (haptic counters)."""
+        ``recoveries``, ``patch_switches``, ``blended_steps``, ``running``, ``realtime_priority``
+        and ``udp`` (haptic counters)."""
         return self._loop.stats()
 
     @property
@@ -155,13 +163,13 @@ class RealtimeLoop:
         return self._loop.contact_stiffness
 
     @property
-    def runtime(self) -> ReducedRuntime | FullRuntime:
+    def runtime(self) -> ReducedRuntime | PatchedRuntime | FullRuntime:
         """The model being stepped."""
         return self._loop.runtime
 
     @property
     def kind(self) -> str:
-        """``"reduced"`` or ``"full"``."""
+        """``"reduced"``, ``"patched"`` or ``"full"``."""
         return self._loop.kind
 
     @property
@@ -180,4 +188,4 @@ class RealtimeLoop:
         return repr(self._loop)
 
 
-__all__ = ["FullRuntime", "FullState", "RealtimeLoop", "ReducedRuntime", "RomState"]
+__all__ = ["FullRuntime", "FullState", "PatchedRuntime", "RealtimeLoop", "ReducedRuntime", "RomState"]

@@ -170,7 +170,8 @@ def full_model_unavailable_reason() -> str | None:
 def reduced_runtime(model: Any) -> Any:
     """``viscera._core.ReducedRuntime`` of a loaded ``ReducedModel`` (``ReducedModel.runtime()``:
     on every surface-triangle node, free and fixed, with each node's creep terms from the nearest
-    recorded creep node)."""
+    recorded creep node); for a patched model (``operator == "patched"``) its
+    ``viscera._core.PatchedRuntime``, which the loop steps the same way."""
     return model.runtime()
 
 
@@ -198,15 +199,16 @@ def full_runtime(model: Any, surface_nodes: NDArray[np.int64]) -> Any:
 def error_check_for(model: Any, runtime: Any) -> tuple[Any, float | None, str]:
     """The asynchronous error check for a reduced model's loop: ``(check, threshold, why)``.
 
-    A hyper-reduced model's file holds its full model (mesh, material, element, supports), so
-    ``viscera._core.ErrorCheck`` is built from it on the runtime's surface (one factorisation of
-    the initial tangent, about one full solve); ``threshold`` is the calibrated one the file
-    records (``hyper["error_check"]["threshold"]``) or ``None`` (the loop's default, 0.05).
+    A hyper-reduced or patched model's file holds its full model (mesh, material, element,
+    supports), so ``viscera._core.ErrorCheck`` is built from it on the runtime's surface (one
+    factorisation of the initial tangent, about one full solve; a patched loop checks the state
+    of its active patch); ``threshold`` is the calibrated one the file records
+    (``hyper["error_check"]["threshold"]``) or ``None`` (the loop's default, 0.05).
     Otherwise ``check`` is ``None`` and ``why`` says why (the viewer falls back to the runtime's
     coverage indicator, or to none)."""
     import viscera._core as core
 
-    if getattr(model, "operator", None) != "hyper":
+    if getattr(model, "operator", None) not in ("hyper", "patched"):
         return None, None, "the paper-way linear model carries no error check"
     if not hasattr(core, "ErrorCheck"):
         return None, None, "this build of viscera._core has no ErrorCheck"
@@ -298,7 +300,9 @@ def reduced_model_catalog(
             loop = make_loop(runtime, rate_hz=rate_hz, probe_radius=probe_radius, udp_bind=udp_bind, **extra)
             indicator = ("error check: Newton step on the full model" if check is not None
                          else f"error indicator: {getattr(loop, 'error_indicator', 'none')} ({why})")
-            label = f"reduced model {path.name} ({model.n_modes} modes; {indicator})"
+            size = (f"{model.n_patches} patches" if getattr(model, "operator", None) == "patched"
+                    else f"{model.n_modes} modes")
+            label = f"reduced model {path.name} ({size}; {indicator})"
         else:
             loop = make_loop(full_runtime(model, nodes), rate_hz=full_rate_hz, probe_radius=probe_radius,
                              fallback=runtime)

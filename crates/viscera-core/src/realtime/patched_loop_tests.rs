@@ -148,8 +148,8 @@ fn a_slide_across_patch_boundaries_sends_a_continuous_force() {
     assert!(stats.blended_steps >= 2, "{stats:?}");
 }
 
-/// The thread steps the patched model: a press at patch 1's centre selects patch 1 (from rest,
-/// no switch), pushes back, and the asynchronous error check judges the state of the snapshot's
+/// The thread steps the patched model: after free steps (round-off, no exact zero) a press at
+/// patch 1's centre selects patch 1 as from rest (no switch), pushes back, and the asynchronous error check judges the state of the snapshot's
 /// active patch (its reading equals the offline estimate of u = V_1 xi); a reset puts it at rest.
 #[test]
 fn the_loop_runs_a_patched_model_with_its_error_check() {
@@ -170,8 +170,10 @@ fn the_loop_runs_a_patched_model_with_its_error_check() {
     lp.attach_error_check(check.clone(), Some(1e3)).unwrap();
     assert_eq!(lp.error_indicator(), ErrorIndicator::NewtonCheck);
     let target = press(0.02, 1.5e-3);
-    lp.set_probe(Some(press(0.02, -1e-3))).unwrap();
+    // the organ steps free first (as in every session: the tool comes later)
     lp.start().unwrap();
+    until("free steps", || lp.snapshot().seq > 5);
+    lp.set_probe(Some(press(0.02, -1e-3))).unwrap();
     until("a step above the surface", || lp.snapshot().applied_probe.is_some());
     lp.set_probe(Some(target)).unwrap();
     let s0 = lp.snapshot().seq;

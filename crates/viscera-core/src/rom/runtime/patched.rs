@@ -41,6 +41,11 @@ use super::*;
 /// Default hysteresis: switch when the new centre is nearer by a quarter of the centre spacing.
 pub const DEFAULT_HYSTERESIS: f64 = 0.25;
 
+/// A state whose displacement ||u|| = ||xi|| (orthonormal basis) is below this is at rest \[m\]: the
+/// free steps of an unloaded organ leave round-off (1e-17 m), not an exact zero, and a loop steps
+/// many of them before the first touch.
+const REST_DISPLACEMENT: f64 = 1e-12;
+
 /// Largest deviation of V_p^T V_p from the identity accepted for a patch basis (the transfer
 /// xi_b = V_b^T u assumes orthonormal columns).
 const ORTHONORMAL_TOL: f64 = 1e-8;
@@ -387,7 +392,7 @@ impl PatchedRuntime {
         if let Some(x) = point {
             let a = state.active;
             // At rest every patch holds the same (zero) state and history: choose freely.
-            let at_rest = state.states[a].xi.iter().all(|&v| v == 0.0) && state.current.iter().all(|&c| c);
+            let at_rest = norm(&state.states[a].xi) < REST_DISPLACEMENT && state.current.iter().all(|&c| c);
             let mut b = self.select(a, &x, at_rest);
             // a switch to b that failed is not tried again until the load point has moved on
             if let Some((r, xr)) = state.refused {
