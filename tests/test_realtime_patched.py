@@ -108,3 +108,13 @@ def test_the_error_check_judges_the_active_patch_of_a_patched_loop(vrom, problem
     assert s["patch"] == p
     assert not c["failed"] and c["estimate"] is not None and 0 < c["estimate"] < np.inf, c
     assert s["error_estimate"] == c["estimate"]
+
+
+def test_the_viewer_names_the_active_patch_of_a_patched_model():
+    from viscera.viewer.panel import patch_markdown
+
+    assert patch_markdown({"patch": None}) is None
+    assert patch_markdown({}) is None
+    assert patch_markdown({"patch": 3, "patch_switches": 1, "blending": False}) == "Active patch 3 (1 switch)"
+    text = patch_markdown({"patch": 0, "patch_switches": 2, "blending": True})
+    assert text.startswith("Active patch 0 (2 switches)") and "blended" in text

@@ -35,7 +35,7 @@ from numpy.typing import NDArray
 from viscera.viewer.colormap import DisplacementColors, ErrorColors
 from viscera.viewer.indicator import NOT_AVAILABLE, ErrorReading, badge_html, read_error
 from viscera.viewer.interaction import ProbeControl
-from viscera.viewer.panel import COLOUR_BY, build_panel, hint_markdown, probe_markdown, stats_markdown
+from viscera.viewer.panel import COLOUR_BY, build_panel, hint_markdown, patch_markdown, probe_markdown, stats_markdown
 from viscera.viewer.picking import Hit, vertex_normals
 from viscera.viewer.plots import PLOT_HZ
 from viscera.viewer.scene import MM, OrganScene
@@ -374,6 +374,8 @@ class ViewerApp:
             source = snap.get("force_source")
             if self._kind == "full" and source in FORCE_SOURCE_TEXT:  # busy: what a device gets meanwhile
                 text += "  \n" + FORCE_SOURCE_TEXT[source]
+            if (patch := patch_markdown(snap)) is not None:  # a patched model: where it is
+                text += "  \n" + patch
             self._set_text("probe_text", text)
             if stats:
                 self._set_text("stats", stats_markdown(self._stats, viewer_hz, self._haptic))

@@ -103,6 +103,19 @@ def probe_markdown(depth: float | None, force: float, u_node: float, hold: float
             f"Probe: {where}")
 
 
+def patch_markdown(snapshot: dict[str, Any]) -> str | None:
+    """The patched model's active patch and switch count, and whether the force is blended across
+    a switch (snapshot ``patch``, ``patch_switches``, ``blending``); None for the other models."""
+    patch = snapshot.get("patch")
+    if patch is None:
+        return None
+    switches = int(snapshot.get("patch_switches") or 0)
+    text = f"Active patch {int(patch)} ({switches} switch{'' if switches == 1 else 'es'})"
+    if snapshot.get("blending"):
+        text += " · force blended across the switch"
+    return text
+
+
 def stats_markdown(stats: dict[str, Any], viewer_hz: float, haptic: str | None = None) -> str:
     """The loop's statistics: achieved and target rate [Hz], step times [µs], deadline misses,
     real-time priority, the haptic UDP address and the viewer's frame rate."""
