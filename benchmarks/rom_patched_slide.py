@@ -5,6 +5,9 @@ JSON to ``--out``. At every switch a -> b the same slide is also run from its st
 alone (a one-patch model, no switch): the force b gives at that step is what the switch should
 land on, so ``switch_error`` = |F_after - F_b alone| / max |F| measures the switch (transfer and
 history) and ``patch_gap`` = |F_before - F_b alone| / max |F| the two patches' disagreement there.
+``blended_*``: the same force sequence as a haptic device gets it from the real-time loop
+(``viscera._core.SwitchBlend``, the loop's blend across switches; ``--replay`` recomputes them
+from a JSON written earlier without stepping the model again).
 
     python benchmarks/rom_patched_slide.py --level -1
 """
@@ -29,6 +32,35 @@ from viscera.rom.problem import OrganProblem  # noqa: E402
 from viscera.rom.reduced_model import ReducedModel  # noqa: E402
 
 
+def blended_summary(rows: list[dict], dt: float) -> dict:
+    """The force steps |F_i - F_{i-1}| / max |F| of the forces the real-time loop sends for the
+    slide's model forces (``rows``, steps of ``dt`` [s]): blended across each switch by the loop's
+    own ``SwitchBlend``."""
+    from viscera._core import SwitchBlend
+
+    blend = SwitchBlend()
+    f = np.array([r["force_n"] for r in rows], dtype=np.float64)
+    sent = np.array([blend.update(v.tolist(), bool(r["switched"]), dt)[0] for v, r in zip(f, rows)])
+    fmax = float(np.linalg.norm(f, axis=1).max())
+    sw = np.array([r["switched"] for r in rows])[1:]
+    model_steps = np.linalg.norm(np.diff(f, axis=0), axis=1) / fmax
+    sent_steps = np.linalg.norm(np.diff(sent, axis=0), axis=1) / fmax
+    # within 5 tau after each switch (where the blend acts): the largest sent step, and its largest
+    # excess over the model's own step of the same slot (the blend's share, <= |d| dt / tau)
+    window = int(np.ceil(5 * SwitchBlend.TIME_CONSTANT / dt))
+    after = [float(sent_steps[i:i + window].max()) for i in np.flatnonzero(sw)]
+    excess = [float((sent_steps[i + 1:i + window] - model_steps[i + 1:i + window]).max()) for i in np.flatnonzero(sw)]
+    return {"blend_time_constant_s": SwitchBlend.TIME_CONSTANT,
+            "blended_vector_jump_at_switch_model": [float(v) for v in model_steps[sw]],
+            "blended_vector_jump_at_switch_sent": [float(v) for v in sent_steps[sw]],
+            "blended_vector_step_max_after_switch_sent": after,
+            "blended_vector_step_excess_after_switch": excess,
+            "blended_vector_step_plain_max_model": float(model_steps[~sw].max()),
+            "blended_vector_step_p99_model": float(np.quantile(model_steps[~sw], 0.99)),
+            "blended_steps_note": "|F_i - F_{i-1}| / max |F| of the force vectors: the model's, and the loop's "
+                                  "sent force (blended across switches); after: the largest sent step within 5 tau"}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--level", type=int, default=-1, help="[integer] liver phantom level (default -1)")
@@ -39,8 +71,16 @@ def main() -> int:
     ap.add_argument("--length-mm", type=float, default=60.0, help="[mm] length of the slide (default 60)")
     ap.add_argument("--step-mm", type=float, default=0.1, help="[mm] probe travel per step (default 0.1)")
     ap.add_argument("--dt", type=float, default=1e-3, help="[s] time step (default 1e-3)")
+    ap.add_argument("--replay", default=None,
+                    help="[file] a JSON of this benchmark: only recompute its blended_* numbers from its rows")
     ap.add_argument("--out", default=None, help="[file] JSON (default benchmarks/results/rom_patched_slide_level<L>.json)")
     args = ap.parse_args()
+    if args.replay is not None:
+        doc = json.loads(Path(args.replay).read_text())
+        doc["summary"].update(blended_summary(doc["rows"], float(doc["dt_s"])))
+        print(json.dumps({k: v for k, v in doc["summary"].items() if k.startswith("blended") or "jump" in k}, indent=1))
+        Path(args.out or args.replay).write_text(json.dumps(doc, indent=1))
+        return 0
     load0 = os.getloadavg()
     problem = OrganProblem.default_liver(args.level)
     m, info = ra.patched_model(problem, args.level, args.model_cache, 1e-3 * args.patch_spacing_mm, args.patch_nodes,
@@ -121,7 +161,7 @@ def main() -> int:
                "iterations_median": float(np.median([r["iterations"] for r in rows])),
                "switch_error_max": max((c["switch_error"] for c in switch_checks), default=0.0),
                "patch_gap_max": max((c["patch_gap"] for c in switch_checks), default=0.0),
-               "switch_checks": switch_checks}
+               "switch_checks": switch_checks, **blended_summary(rows, args.dt)}
     print(json.dumps(summary, indent=1))
     doc = {"benchmark": "rom_patched_slide", "level": args.level, "depth_m": depth, "length_m": 1e-3 * args.length_mm,
            "step_m": 1e-3 * args.step_mm, "dt_s": args.dt, "model": info, "summary": summary, "rows": rows,

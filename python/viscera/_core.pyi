@@ -624,6 +624,16 @@ class FullRuntime:
     def displacement(self, state: FullState) -> _Float64Array: ...
 
 @final
+class SwitchBlend:
+    """The force sent across a patched model's patch switch, as the real-time loop computes it."""
+
+    TIME_CONSTANT: float
+    def __init__(self) -> None: ...
+    def update(
+        self, model: Sequence[float] | _Float64Array, switched: bool, dt: float
+    ) -> tuple[_Float64Array, bool, bool]: ...
+    def reset(self) -> None: ...
+
 class RealtimeLoop:
     def __new__(
         cls,

@@ -111,6 +111,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<realtime::PyFullRuntime>()?;
     m.add_class::<realtime::PyFullState>()?;
     m.add_class::<realtime::PyRealtimeLoop>()?;
+    m.add_class::<realtime::PySwitchBlend>()?;
     m.add_class::<patched::PyPatchedRuntime>()?;
     m.add_class::<patched::PyPatchedState>()?;
     m.add_class::<error_check::PyErrorCheck>()?;

@@ -1004,3 +1004,54 @@ impl PyRealtimeLoop {
         )
     }
 }
+
+/// The force sent to haptic devices across a patch switch of a patched model, as the real-time
+/// loop computes it (crates/viscera-core/src/realtime/switch_blend.rs): at a switch the jump
+/// d = F_new - F_sent is kept and F_new - w d exp(-t / SWITCH_BLEND_TIME) is sent, with the
+/// contact weight w = min(1, |F_new| / |F_new at the switch|), no component against the model's
+/// force and |F| <= 20 N. For replaying a recorded force sequence (benchmarks).
+#[pyclass(module = "viscera._core", name = "SwitchBlend")]
+#[derive(Default)]
+pub struct PySwitchBlend {
+    inner: viscera_core::realtime::SwitchBlend,
+}
+
+#[pymethods]
+impl PySwitchBlend {
+    #[new]
+    fn new() -> Self {
+        Self::default()
+    }
+
+    /// The blend's time constant tau [s].
+    #[classattr]
+    #[allow(non_snake_case)]
+    fn TIME_CONSTANT() -> f64 {
+        viscera_core::realtime::SWITCH_BLEND_TIME
+    }
+
+    /// The force to send (3,) [N] for the model's force ``model`` (3,) [N] of a step of ``dt``
+    /// [s] that began with a patch switch if ``switched``; returns ``(force, blending, limited)``
+    /// (``blending``: the sent force differs from the model's by more than 1 mN; ``limited``:
+    /// scaled down to the force bound).
+    fn update<'py>(
+        &mut self,
+        py: Python<'py>,
+        model: [f64; 3],
+        switched: bool,
+        dt: f64,
+    ) -> PyResult<(Bound<'py, PyArray1<f64>>, bool, bool)> {
+        if !(model.iter().all(|v| v.is_finite()) && dt.is_finite() && dt >= 0.0) {
+            return Err(PyValueError::new_err(format!(
+                "model force {model:?} must be finite and dt = {dt} a non-negative time in seconds"
+            )));
+        }
+        let b = self.inner.update(model, switched, dt);
+        Ok((PyArray1::from_slice(py, &b.force), b.blending, b.limited))
+    }
+
+    /// Forgets the blend (as a loop reset).
+    fn reset(&mut self) {
+        self.inner.reset()
+    }
+}
