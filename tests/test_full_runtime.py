@@ -212,5 +212,5 @@ def test_bad_inputs_raise_named_errors(full):
     other = FullRuntime(model, full.surface_nodes)
     with pytest.raises(vc.StateMismatchError):
         other.step(full.new_state(), None, 1e-3)
-    with pytest.raises(TypeError, match="ReducedRuntime or FullRuntime"):
+    with pytest.raises(TypeError, match="ReducedRuntime, PatchedRuntime or FullRuntime"):
         RealtimeLoop(model)
