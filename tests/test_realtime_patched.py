@@ -118,3 +118,35 @@ def test_the_viewer_names_the_active_patch_of_a_patched_model():
     assert patch_markdown({"patch": 3, "patch_switches": 1, "blending": False}) == "Active patch 3 (1 switch)"
     text = patch_markdown({"patch": 0, "patch_switches": 2, "blending": True})
     assert text.startswith("Active patch 0 (2 switches)") and "blended" in text
+
+
+def test_a_patched_runtime_steps_beside_the_full_model_and_a_full_one_cannot(vrom, problem):
+    from viscera.viewer.sources import full_runtime
+
+    model = rm.ReducedModel.load(vrom, problem)
+    rt = model.runtime()
+    full = full_runtime(model, np.asarray(rt.surface_nodes, dtype=np.int64))
+    loop = RealtimeLoop(full, fallback=rt)
+    assert loop.kind == "full" and loop.has_fallback
+    with pytest.raises(TypeError, match="ReducedRuntime or a PatchedRuntime"):
+        RealtimeLoop(full, fallback=full)
+
+
+def test_the_switch_blend_binding_keeps_the_force_at_a_switch_and_approaches_the_new_one():
+    from viscera._core import SwitchBlend
+
+    tau, dt = SwitchBlend.TIME_CONSTANT, 1e-3
+    assert 0.02 <= tau <= 0.05
+    b = SwitchBlend()
+    old, new = np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, 1.5])
+    np.testing.assert_array_equal(b.update(old, False, dt)[0], old)
+    f, blending, limited = b.update(new, True, dt)
+    np.testing.assert_allclose(f, old, atol=1e-15)
+    assert blending and not limited
+    for k in range(1, 200):
+        f, blending, _ = b.update(new, False, dt)
+        # F_new - d exp(-t / tau), d = F_new - F_old at the switch
+        np.testing.assert_allclose(f, new - (new - old) * np.exp(-k * dt / tau), rtol=1e-12)
+    assert not blending
+    with pytest.raises(ValueError, match="finite"):
+        b.update([np.nan, 0.0, 0.0], False, dt)
