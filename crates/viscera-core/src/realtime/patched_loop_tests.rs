@@ -170,7 +170,7 @@ fn the_loop_runs_a_patched_model_with_its_error_check() {
     lp.attach_error_check(check.clone(), Some(1e3)).unwrap();
     assert_eq!(lp.error_indicator(), ErrorIndicator::NewtonCheck);
     let target = press(0.02, 1.5e-3);
-    // the organ steps free first (as in every session: the tool comes later)
+    // the organ steps free first (as in real use: the tool comes later)
     lp.start().unwrap();
     until("free steps", || lp.snapshot().seq > 5);
     lp.set_probe(Some(press(0.02, -1e-3))).unwrap();
