@@ -627,10 +627,20 @@ class FullRuntime:
     def displacement(self, state: FullState) -> _Float64Array: ...
 
 @final
+class SwitchBlend:
+    """The force sent across a patched model's patch switch, as the real-time loop computes it."""
+
+    TIME_CONSTANT: float
+    def __init__(self) -> None: ...
+    def update(
+        self, model: Sequence[float] | _Float64Array, switched: bool, dt: float
+    ) -> tuple[_Float64Array, bool, bool]: ...
+    def reset(self) -> None: ...
+
 class RealtimeLoop:
     def __new__(
         cls,
-        runtime: ReducedRuntime | FullRuntime,
+        runtime: ReducedRuntime | PatchedRuntime | FullRuntime,
         rate_hz: float | None = None,
         probe_radius: float = 0.006,
         contact_stiffness: float | None = None,
@@ -645,7 +655,7 @@ class RealtimeLoop:
         error_check: ErrorCheck | None = None,
         error_threshold: float | None = None,
         error_check_rate_hz: float = 10.0,
-        fallback: ReducedRuntime | None = None,
+        fallback: ReducedRuntime | PatchedRuntime | None = None,
         fallback_rate_hz: float = 1000.0,
     ) -> RealtimeLoop: ...
     def start(self) -> None: ...
@@ -663,13 +673,13 @@ class RealtimeLoop:
     @property
     def contact_stiffness(self) -> float: ...
     @property
-    def kind(self) -> Literal["reduced", "full"]: ...
+    def kind(self) -> Literal["reduced", "patched", "full"]: ...
     @property
     def rate_hz(self) -> float: ...
     @property
     def force_scale(self) -> float: ...
     @property
-    def runtime(self) -> ReducedRuntime | FullRuntime: ...
+    def runtime(self) -> ReducedRuntime | PatchedRuntime | FullRuntime: ...
     @property
     def error_indicator(self) -> Literal["newton_check", "coverage", "none"]: ...
     @property
