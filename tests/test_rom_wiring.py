@@ -122,6 +122,28 @@ def test_demo_and_serve_pick_the_hyper_model_by_default(monkeypatch, tmp_path):
     assert cfg.n_modes == 8 and cfg.scheduler == "tcp://127.0.0.1:8786"
 
 
+def test_demo_and_serve_build_the_patched_model_on_request(monkeypatch, tmp_path):
+    from viscera.cli import CliError, build_parser
+    from viscera.cli.demo import default_model
+
+    calls = []
+    monkeypatch.setattr(build, "default_patched_liver",
+                        lambda level, cache, **kw: calls.append((level, kw["config"])) or (tmp_path / "pt.vrom", None))
+    parser = build_parser()
+    assert default_model(parser.parse_args(["demo", "--patched", "--level", "-1"])) == tmp_path / "pt.vrom"
+    assert default_model(parser.parse_args(["serve", "--patched", "--patch-spacing-mm", "20"])) == tmp_path / "pt.vrom"
+    (lv0, c0), (lv1, c1) = calls
+    assert (lv0, lv1) == (-1, 0) and c0.patched and c1.patched
+    assert c1.patch_spacing_m == pytest.approx(0.020)  # mm at the edge, m inside
+    for argv, what in ((["demo", "--patch-spacing-mm", "20"], "add --patched"),
+                       (["demo", "--patched", "--paper-model"], "choose one"),
+                       (["demo", "--patched", "--patch-spacing-mm", "-5"], "patch-spacing-mm")):
+        with pytest.raises(CliError) as e:
+            default_model(parser.parse_args(argv))
+        assert what in (str(e.value) + " " + str(getattr(e.value, "hint", ""))), (argv, e.value)
+    assert "[mm]" in parser._subparsers._group_actions[0].choices["demo"].format_help()
+
+
 def test_shipped_model_is_hash_checked_and_a_damaged_file_names_the_fix(built, tmp_path):
     d, _, _, results = built
     entry = build.write_shipped_model(d / "m.vrom", -1, results, directory=tmp_path)

@@ -4,7 +4,8 @@ The default model is the hyper-reduced nonlinear viscoelastic liver trained over
 surface: shipped with viscera for the default level (ready at once), otherwise built once (minutes,
 with progress and time left in every phase; --scheduler uses a running Dask cluster) into
 --cache-dir and reused afterwards. --paper-model serves the founding paper's linear model instead
-(trained in a patch around the top of the liver, built likewise). Then the real-time loop runs at
+(trained in a patch around the top of the liver, built likewise); --patched the node-patch local
+bases (built once from the same training). Then the real-time loop runs at
 --rate-hz and the viewer is served at http://HOST:PORT (127.0.0.1 unless --host says otherwise).
 Press on the organ and drag to push it; the loop's achieved rate is printed every few seconds and
 shown in the viewer. Beside the hyper-reduced model's loop a Newton-step error check of the
@@ -40,6 +41,14 @@ def add_model_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--paper-model", action="store_true",
                    help="[flag] the founding paper's linear reduced model (trained around the top of the liver) "
                         "instead of the hyper-reduced whole-surface model")
+    p.add_argument("--patched", action="store_true",
+                   help="[flag] the patched model (node-patch local bases over the whole free surface, switched by "
+                        "the probe: 9 %% median field error on held-out pushes at level -1 against 46 %% for the "
+                        "default global basis), built here once into --cache-dir from the same training (about "
+                        "6 min at level -1 on a loaded 2-core machine, a 51 MB file; level 0 is larger), then "
+                        "reused")
+    p.add_argument("--patch-spacing-mm", type=float, default=None, metavar="MM",
+                   help="[mm] with --patched: spacing of the patch centres (default 12 mm)")
     p.add_argument("--rebuild", action="store_true",
                    help="[flag] build the hyper-reduced model here (or reuse the cached build) instead of the "
                         "shipped file")
@@ -64,10 +73,30 @@ def default_model(args: argparse.Namespace) -> Path:
     if args.workers is not None and args.scheduler is not None:
         raise CliError("--workers sizes the local cluster and cannot be combined with --scheduler",
                        hint="size an existing cluster when starting its workers")
+    if args.patch_spacing_mm is not None and not args.patched:
+        raise CliError("--patch-spacing-mm sets the patched model", hint="add --patched")
     if args.paper_model:
+        if args.patched:
+            raise CliError("--paper-model and --patched name two different models", hint="choose one")
         print(f"viscera {args.command}: paper-way reduced liver (level {args.level}) in {args.cache_dir} "
               "(built once, then reused)", flush=True)
         return build.default_reduced_liver(cache_dir=args.cache_dir, level=args.level)
+    if args.patched:
+        from viscera.rom.patched import DEFAULT_M_NODES, DEFAULT_SPACING_M
+
+        spacing = DEFAULT_SPACING_M if args.patch_spacing_mm is None else 1e-3 * args.patch_spacing_mm
+        try:
+            config = build.HyperConfig(level=args.level, patched=True, patch_spacing_m=spacing,
+                                       patch_nodes=DEFAULT_M_NODES, scheduler=args.scheduler, n_workers=args.workers,
+                                       **({} if args.tau is None else {"tau": args.tau}))
+        except vc.ParameterError as e:
+            raise CliError(str(e), hint="--patch-spacing-mm > 0, 0 < --tau < 1, --workers >= 1") from None
+        print(f"viscera {args.command}: patched real-time liver (level {args.level}, node-patch bases "
+              f"{1e3 * spacing:g} mm apart) in {args.cache_dir} (built once, then reused)", flush=True)
+        path, results = build.default_patched_liver(args.level, args.cache_dir, config=config)
+        if results is not None:
+            print(build.format_hyper_results(results), flush=True)
+        return path
     config = None
     if any(v is not None for v in (args.modes, args.tau, args.scheduler, args.workers)):
         try:
