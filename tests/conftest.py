@@ -99,3 +99,26 @@ def mirrored_box_grid(cells: Sequence[int], lengths: Sequence[float]) -> vc.Mesh
 def bar() -> vc.Mesh:
     """A 4 cm x 1 cm x 1 cm bar of 8 x 2 x 2 cubes (81 nodes, 192 tetrahedra)."""
     return vc.Mesh.box_grid([8, 2, 2], [0.04, 0.01, 0.01])
+
+
+#: the small patched liver of :func:`small_patched`: a few large patches, 2 nodes (8 modes) each
+SMALL_PATCH_SPACING_M = 0.09
+SMALL_PATCH_NODES = 2
+
+
+@pytest.fixture(scope="session")
+def small_patched(tmp_path_factory):
+    """A patched model of the level -1 liver with a few large patches (centres 9 cm apart, 2
+    nodes each), built in seconds with no training push (the pseudo-states of the patch nodes alone
+    train the ECSW weights), and saved: ``(problem, model, vrom path, parts folder)``. Shared by
+    tests/test_rom_patched.py and tests/test_realtime_patched.py; tests must not change its files."""
+    from viscera.rom import patched as pt
+    from viscera.rom.problem import OrganProblem
+
+    problem = OrganProblem.default_liver(-1)
+    params = pt.PatchParameters(spacing_m=SMALL_PATCH_SPACING_M, m_nodes=SMALL_PATCH_NODES)
+    parts = tmp_path_factory.mktemp("small_patched")
+    n = problem.mesh.n_nodes
+    model = pt.build_patched(problem, np.zeros((0, 3 * n)), np.zeros(0), np.zeros((0, 3)), params, parts_dir=parts,
+                             progress=False)
+    return problem, model, model.save(parts / "patched.vrom"), parts

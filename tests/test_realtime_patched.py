@@ -14,27 +14,22 @@ import numpy as np
 import pytest
 
 from viscera.realtime import PatchedRuntime, RealtimeLoop
-from viscera.rom import patched as pt
 from viscera.rom import reduced_model as rm
 from viscera.rom.design import vertex_normals
 from viscera.rom.problem import OrganProblem
 
-PARAMS = pt.PatchParameters(spacing_m=0.09, m_nodes=2)
 RADIUS = 0.006
 
 
 @pytest.fixture(scope="module")
-def problem() -> OrganProblem:
-    return OrganProblem.default_liver(-1)
+def problem(small_patched) -> OrganProblem:
+    return small_patched[0]
 
 
 @pytest.fixture(scope="module")
-def vrom(problem, tmp_path_factory):
-    parts = tmp_path_factory.mktemp("parts")
-    n = problem.mesh.n_nodes
-    model = pt.build_patched(problem, np.zeros((0, 3 * n)), np.zeros(0), np.zeros((0, 3)), PARAMS, parts_dir=parts,
-                             progress=False)
-    return model.save(parts / "patched.vrom")
+def vrom(small_patched):
+    """conftest's small patched liver, saved."""
+    return small_patched[2]
 
 
 def until(what: str, cond, timeout: float = 30.0) -> None:

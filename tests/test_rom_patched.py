@@ -19,18 +19,15 @@ PARAMS = pt.PatchParameters(spacing_m=SPACING, m_nodes=2)
 
 
 @pytest.fixture(scope="module")
-def problem() -> OrganProblem:
-    return OrganProblem.default_liver(-1)
+def problem(small_patched) -> OrganProblem:
+    return small_patched[0]
 
 
 @pytest.fixture(scope="module")
-def built(problem, tmp_path_factory):
-    parts = tmp_path_factory.mktemp("parts")
-    n = problem.mesh.n_nodes
-    # no training push: pseudo-states of the patch nodes alone train the ECSW weights
-    model = pt.build_patched(problem, np.zeros((0, 3 * n)), np.zeros(0), np.zeros((0, 3)), PARAMS, parts_dir=parts,
-                             progress=False)
-    path = model.save(parts / "patched.vrom")
+def built(small_patched):
+    """conftest's small patched liver (PARAMS): ``(model, vrom path, parts folder)``."""
+    _, model, path, parts = small_patched
+    assert model.patched["spacing_m"] == SPACING
     return model, path, parts
 
 
