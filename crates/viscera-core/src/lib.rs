@@ -58,6 +58,6 @@ pub use interaction::{Interaction, ProbeContact};
 pub use loads::{Dirichlet, Load, TimeFunction};
 pub use model::{Model, ModelBuilder};
 pub use params::{DynamicParams, ElasticLimit, NewtonParams, MAX_LOAD_STEPS, MAX_TIME_STEPS};
-pub use solver::{Solver, StepInfo, Timings};
+pub use solver::{AnpSolve, Solver, StepInfo, Timings};
 pub use state::{Response, State};
 pub use viscous::Prony;

@@ -51,6 +51,14 @@ pub(crate) struct Evaluation {
     /// T4ANP: current volume v_e and its gradient dv_e/dx (node-major) of each element, from
     /// stage 1, reused by the node-patch pass.
     pub vol_grad: Vec<(f64, [f64; 12])>,
+    /// T4ANP with the tangent: the rows g_a = dv_a/dx of the constraint gradient G over each
+    /// node's patch dofs (3 per patch node, `AnpData::patch` order, row a from 3 patch_ptr[a]).
+    pub anp_g: Vec<f64>,
+    /// T4ANP with the tangent: D_a = U''(J_a)/V_a of each node [Pa/m^3].
+    pub anp_d: Vec<f64>,
+    /// Whether `k` leaves out the T4ANP patch coupling G^T D G (set by [`evaluate_split`]):
+    /// the tangent is then k + G^T D G.
+    pub anp_split: bool,
 }
 
 /// Chooses, by measurement, whether the element pass runs its parts on rayon's threads or one
@@ -743,56 +751,14 @@ fn assemble_part_batched(model: &Model, cx: &PartContext<'_>, part: usize) -> Op
     None
 }
 
-/// Stage 3 of T4ANP for node `a`: adds U''(J_a)/V_a g_a g_a^T to the matrix, with
-/// g_a = dv_a/dx = sum_{e∋a} (1/4) dv_e/dx over the patch dofs (`g` is scratch space).
-/// Compiled for AVX2 when the CPU has it (same results: no fused multiply-adds).
-fn patch_coupling(
-    model: &Model,
-    nr: &[VolumetricResponse],
-    vol_grad: &[(f64, [f64; 12])],
-    a: usize,
-    g: &mut Vec<f64>,
-    k: Shared,
-) {
-    #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU supports AVX2 (checked just above).
-        return unsafe { patch_coupling_avx2(model, nr, vol_grad, a, g, k) };
-    }
-    patch_coupling_body(model, nr, vol_grad, a, g, k)
-}
-
-/// [`patch_coupling_body`] compiled with AVX2.
-///
-/// # Safety
-/// Only call on a CPU with AVX2.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn patch_coupling_avx2(
-    model: &Model,
-    nr: &[VolumetricResponse],
-    vol_grad: &[(f64, [f64; 12])],
-    a: usize,
-    g: &mut Vec<f64>,
-    k: Shared,
-) {
-    patch_coupling_body(model, nr, vol_grad, a, g, k)
-}
-
-#[inline(always)]
-fn patch_coupling_body(
-    model: &Model,
-    nr: &[VolumetricResponse],
-    vol_grad: &[(f64, [f64; 12])],
-    a: usize,
-    g: &mut Vec<f64>,
-    k: Shared,
-) {
+/// g_a = dv_a/dx = sum_{e∋a} (1/4) dv_e/dx of node `a` over its patch dofs, written to `g`
+/// (3 entries per patch node, in the order of `AnpData::patch`): row a of the constraint
+/// gradient G of the augmented system (see `solver::augmented`).
+fn patch_gradient(model: &Model, vol_grad: &[(f64, [f64; 12])], a: usize, g: &mut [f64]) {
     let anp = model.anp.as_ref().expect("T4ANP data");
     let patch = &anp.patch[anp.patch_ptr[a]..anp.patch_ptr[a + 1]];
-    let p = patch.len();
-    g.clear();
-    g.resize(3 * p, 0.0);
+    assert!(g.len() == 3 * patch.len(), "patch gradient of node {a}");
+    g.iter_mut().for_each(|v| *v = 0.0);
     for &e in &anp.elems[anp.elem_ptr[a]..anp.elem_ptr[a + 1]] {
         let ge = &vol_grad[e].1;
         for (ln, &node) in model.mesh.tets()[e].iter().enumerate() {
@@ -802,7 +768,35 @@ fn patch_coupling_body(
             }
         }
     }
-    let coef = nr[a].second / anp.vol0[a];
+}
+
+/// Stage 3 of T4ANP for node `a`: adds coef g_a g_a^T to the matrix, with coef = U''(J_a)/V_a
+/// and g_a = dv_a/dx from [`patch_gradient`]. Compiled for AVX2 when the CPU has it (same
+/// results: no fused multiply-adds).
+fn patch_coupling(model: &Model, coef: f64, g: &[f64], a: usize, k: Shared) {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU supports AVX2 (checked just above).
+        return unsafe { patch_coupling_avx2(model, coef, g, a, k) };
+    }
+    patch_coupling_body(model, coef, g, a, k)
+}
+
+/// [`patch_coupling_body`] compiled with AVX2.
+///
+/// # Safety
+/// Only call on a CPU with AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn patch_coupling_avx2(model: &Model, coef: f64, g: &[f64], a: usize, k: Shared) {
+    patch_coupling_body(model, coef, g, a, k)
+}
+
+#[inline(always)]
+fn patch_coupling_body(model: &Model, coef: f64, g: &[f64], a: usize, k: Shared) {
+    let anp = model.anp.as_ref().expect("T4ANP data");
+    let patch = &anp.patch[anp.patch_ptr[a]..anp.patch_ptr[a + 1]];
+    let p = patch.len();
     let bases = &anp.pair_base[anp.pair_ptr[a]..anp.pair_ptr[a + 1]];
     assert!(bases.len() == p * p && g.len() == 3 * p, "patch data of node {a}");
     // Column by column (node cn, dof jj): the three rows of each patch node r are consecutive
@@ -827,6 +821,30 @@ fn patch_coupling_body(
     }
 }
 
+/// Adds the T4ANP patch coupling sum_a D_a g_a g_a^T (stage 3) to a tangent evaluated by
+/// [`evaluate_split`], which left it out: afterwards `out.k` is the full tangent, as
+/// [`evaluate`] gives it (the same sums in the same order, so the same values).
+pub(crate) fn add_patch_coupling(model: &Model, out: &mut Evaluation) {
+    let Some(anp) = &model.anp else {
+        return;
+    };
+    if !out.anp_split {
+        return;
+    }
+    let k_ptr = Shared(out.k.as_mut_ptr());
+    let (g, d) = (&out.anp_g, &out.anp_d);
+    let ptr = &anp.patch_ptr;
+    for group in &anp.node_colours {
+        let couple = |&a: &usize| patch_coupling(model, d[a], &g[3 * ptr[a]..3 * ptr[a + 1]], a, k_ptr);
+        if out.parallel {
+            group.par_iter().for_each(couple);
+        } else {
+            group.iter().for_each(couple);
+        }
+    }
+    out.anp_split = false;
+}
+
 /// Evaluates energy, internal force, optionally the tangent, for displacements `u`.
 /// Fails with `Error::Inverted` on the first element (or nodal patch) with J <= 0.
 pub(crate) fn evaluate(
@@ -837,11 +855,28 @@ pub(crate) fn evaluate(
     time: f64,
     out: &mut Evaluation,
 ) -> Result<()> {
-    evaluate_with(model, u, visc, tangent, time, out, true)
+    evaluate_with(model, u, visc, tangent, time, out, true, false)
+}
+
+/// [`evaluate`] with the tangent, except that for T4ANP the patch coupling sum_a D_a g_a g_a^T
+/// (stage 3) is left out of `out.k` and kept factored: `out.anp_g` holds the rows g_a of G,
+/// `out.anp_d` the D_a = U''(J_a)/V_a, and `out.anp_split` is set. The tangent is then
+/// K = out.k + G^T D G (solved through the augmented system of `solver::augmented`;
+/// [`add_patch_coupling`] forms it). For T4 it is [`evaluate`].
+pub(crate) fn evaluate_split(
+    model: &Model,
+    u: &[f64],
+    visc: Option<Visc<'_>>,
+    time: f64,
+    out: &mut Evaluation,
+) -> Result<()> {
+    evaluate_with(model, u, visc, true, time, out, true, model.anp.is_some())
 }
 
 /// [`evaluate`], with the batched kernel allowed or not (`batched = false`: the per-element
-/// kernels, kept as the reference the batched one is tested against).
+/// kernels, kept as the reference the batched one is tested against), and the T4ANP patch
+/// coupling added to the tangent or kept factored (`split`, see [`evaluate_split`]).
+#[allow(clippy::too_many_arguments)]
 fn evaluate_with(
     model: &Model,
     u: &[f64],
@@ -850,6 +885,7 @@ fn evaluate_with(
     time: f64,
     out: &mut Evaluation,
     batched: bool,
+    split: bool,
 ) -> Result<()> {
     let ne = model.mesh.n_tets();
     let ndof = model.n_dofs();
@@ -959,21 +995,32 @@ fn evaluate_with(
     let mut energy: f64 = out.elem_energy.iter().sum();
 
     // Stage 3 (T4ANP): nodal volumetric energy and the patch coupling U''/V_a g_a g_a^T.
+    out.anp_split = false;
     if let (Some(anp), Some(nr)) = (&model.anp, nodal_ref) {
         energy += nr.iter().zip(&anp.vol0).map(|(r, v0)| v0 * r.energy).sum::<f64>();
         if tangent {
+            // Rows g_a of G and D_a = U''(J_a)/V_a, then (unless kept factored) D_a g_a g_a^T.
+            out.anp_d.clear();
+            out.anp_d.extend(nr.iter().zip(&anp.vol0).map(|(r, v0)| r.second / v0));
+            out.anp_g.resize(3 * anp.patch.len(), 0.0);
             let vol_grad = &out.vol_grad;
-            for group in &anp.node_colours {
-                if parallel {
-                    group
-                        .par_iter()
-                        .for_each_init(Vec::new, |g, &a| patch_coupling(model, nr, vol_grad, a, g, k_ptr));
-                } else {
-                    let mut g = Vec::new();
-                    for &a in group {
-                        patch_coupling(model, nr, vol_grad, a, &mut g, k_ptr);
-                    }
-                }
+            let ptr = &anp.patch_ptr;
+            let mut rows: Vec<(usize, &mut [f64])> = Vec::with_capacity(ptr.len() - 1);
+            let mut rest = out.anp_g.as_mut_slice();
+            for a in 0..ptr.len() - 1 {
+                let (row, tail) = rest.split_at_mut(3 * (ptr[a + 1] - ptr[a]));
+                rows.push((a, row));
+                rest = tail;
+            }
+            let gradient = |(a, row): &mut (usize, &mut [f64])| patch_gradient(model, vol_grad, *a, row);
+            if parallel {
+                rows.par_iter_mut().for_each(gradient);
+            } else {
+                rows.iter_mut().for_each(gradient);
+            }
+            out.anp_split = true;
+            if !split {
+                add_patch_coupling(model, out);
             }
         }
     }
@@ -1086,8 +1133,8 @@ mod tests {
                         }),
                     ] {
                         let (mut a, mut b) = (Evaluation::default(), Evaluation::default());
-                        evaluate_with(m, &u, visc, true, 0.0, &mut a, true).unwrap();
-                        evaluate_with(m, &u, visc, true, 0.0, &mut b, false).unwrap();
+                        evaluate_with(m, &u, visc, true, 0.0, &mut a, true, false).unwrap();
+                        evaluate_with(m, &u, visc, true, 0.0, &mut b, false, false).unwrap();
                         assert!((a.energy - b.energy).abs() <= 1e-13 * b.energy.abs());
                         assert!(close(&a.f_int, &b.f_int), "force, {kind:?}");
                         assert!(close(&a.k, &b.k), "tangent, {kind:?}");
@@ -1110,8 +1157,8 @@ mod tests {
         let n = model.mesh.n_nodes() / 2;
         u[3 * n] = -1.0;
         let (mut a, mut b) = (Evaluation::default(), Evaluation::default());
-        let ea = evaluate_with(&model, &u, None, true, 0.5, &mut a, true).unwrap_err();
-        let eb = evaluate_with(&model, &u, None, true, 0.5, &mut b, false).unwrap_err();
+        let ea = evaluate_with(&model, &u, None, true, 0.5, &mut a, true, false).unwrap_err();
+        let eb = evaluate_with(&model, &u, None, true, 0.5, &mut b, false, false).unwrap_err();
         match (ea, eb) {
             (
                 Error::Inverted {

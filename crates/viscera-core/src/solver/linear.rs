@@ -64,16 +64,16 @@ pub struct Timings {
 /// Relative residual |b - K x| / |b| every solve reaches. Far below what Newton needs (its
 /// residual after a step is |K dx + R| plus the quadratic term), so the iterates are those of an
 /// exact solve.
-const REL_TOL: f64 = 1e-10;
+pub(crate) const REL_TOL: f64 = 1e-10;
 /// Relative residual above which a solve is reported as singular.
-const SINGULAR_TOL: f64 = 1e-6;
+pub(crate) const SINGULAR_TOL: f64 = 1e-6;
 /// Most CG iterations spent with a factor of an earlier matrix before refactorising. A
 /// single-precision factorisation costs about as much as 15-20 of them.
-const MAX_STALE_ITERATIONS: usize = 10;
+pub(crate) const MAX_STALE_ITERATIONS: usize = 10;
 /// Most CG iterations to refine the solution with a fresh single-precision factor of K itself
 /// (2-3 for a well-conditioned K); beyond, K is too ill-conditioned for f32 and the solver
 /// moves to f64 factors.
-const MAX_FRESH_ITERATIONS: usize = 12;
+pub(crate) const MAX_FRESH_ITERATIONS: usize = 12;
 
 /// How the numeric Cholesky factorisation runs: sequential (`Par::Seq`) or faer's parallel
 /// supernodal path, always after an AMD fill-reducing ordering.
@@ -109,7 +109,7 @@ impl FactorSetup {
     }
 
     /// faer's parallelism for this setting.
-    fn par(&self) -> Par {
+    pub(crate) fn par(&self) -> Par {
         if self.threads <= 1 {
             Par::Seq
         } else {
@@ -129,13 +129,13 @@ impl FactorSetup {
 
 /// Precision in which the Cholesky factor was computed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Precision {
+pub(crate) enum Precision {
     F32,
     F64,
 }
 
 /// How a preconditioned CG solve ended.
-enum Cg {
+pub(crate) enum Cg {
     /// After this many iterations.
     Converged(usize),
     /// Too slow, or broke down (K not positive definite along a search direction).
@@ -143,7 +143,7 @@ enum Cg {
 }
 
 impl Cg {
-    fn describe(&self) -> String {
+    pub(crate) fn describe(&self) -> String {
         match self {
             Cg::Converged(k) => format!("CG converged in {k} iteration(s)"),
             Cg::Failed => "CG too slow, abandoned".into(),
@@ -198,8 +198,9 @@ impl std::fmt::Debug for LinearSolver {
 
 /// CG vectors (free-dof length).
 #[derive(Debug, Default)]
-struct CgWork {
-    x: Vec<f64>,
+pub(crate) struct CgWork {
+    /// The solution of the last [`pcg_with`].
+    pub(crate) x: Vec<f64>,
     r: Vec<f64>,
     r_old: Vec<f64>,
     z: Vec<f64>,
@@ -208,7 +209,7 @@ struct CgWork {
 }
 
 impl CgWork {
-    fn resize(&mut self, n: usize) {
+    pub(crate) fn resize(&mut self, n: usize) {
         for v in [
             &mut self.x,
             &mut self.r,
@@ -223,7 +224,7 @@ impl CgWork {
 }
 
 #[inline]
-fn dot(a: &[f64], b: &[f64]) -> f64 {
+pub(crate) fn dot(a: &[f64], b: &[f64]) -> f64 {
     a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
 
@@ -262,9 +263,8 @@ impl Preconditioner<'_> {
     }
 }
 
-/// Preconditioned conjugate gradients for K x = b from x = 0, with the flexible (Polak-Ribiere)
-/// beta, which tolerates the slight non-linearity of a single-precision preconditioner. Gives
-/// up when the observed rate predicts more than `max_it` iterations.
+/// Preconditioned conjugate gradients for K x = b from x = 0 (K stored as the lower triangle
+/// `k` on `fp`, preconditioned by `pre`): [`pcg_with`].
 fn pcg(
     fp: &FreePattern,
     k: &[f64],
@@ -274,11 +274,26 @@ fn pcg(
     pre: &mut Preconditioner<'_>,
     w: &mut CgWork,
 ) -> Cg {
+    pcg_with(b, tol, max_it, |x, y| fp.sym_matvec(k, x, y), |r, z| pre.apply(r, z), w)
+}
+
+/// Preconditioned conjugate gradients for K x = b from x = 0, with the flexible (Polak-Ribiere)
+/// beta, which tolerates the slight non-linearity of a single-precision preconditioner. Gives
+/// up when the observed rate predicts more than `max_it` iterations. `matvec(x, y)` sets
+/// y = K x, `precondition(r, z)` sets z = M^-1 r; the solution is left in `w.x`.
+pub(crate) fn pcg_with(
+    b: &[f64],
+    tol: f64,
+    max_it: usize,
+    mut matvec: impl FnMut(&[f64], &mut [f64]),
+    mut precondition: impl FnMut(&[f64], &mut [f64]),
+    w: &mut CgWork,
+) -> Cg {
     let CgWork { x, r, r_old, z, p, q } = w;
     let b_norm = dot(b, b).sqrt();
     x.iter_mut().for_each(|v| *v = 0.0);
     r.copy_from_slice(b);
-    pre.apply(r, z);
+    precondition(r, z);
     let mut rz = dot(r, z);
     if !(rz > 0.0 && rz.is_finite()) {
         return Cg::Failed;
@@ -287,7 +302,7 @@ fn pcg(
     let mut it = 0;
     while it < max_it {
         it += 1;
-        fp.sym_matvec(k, p, q);
+        matvec(p, q);
         let pq = dot(p, q);
         if !(pq > 0.0 && pq.is_finite()) {
             return Cg::Failed;
@@ -301,7 +316,7 @@ fn pcg(
         let mut r_norm = dot(r, r).sqrt();
         if r_norm <= tol {
             // Confirm with the true residual (the recursive one drifts by round-off).
-            fp.sym_matvec(k, x, q);
+            matvec(x, q);
             r.iter_mut()
                 .zip(b)
                 .zip(q.iter())
@@ -326,7 +341,7 @@ fn pcg(
                 return Cg::Failed;
             }
         }
-        pre.apply(r, z);
+        precondition(r, z);
         let rz_new = dot(r, z);
         let beta = (rz_new - dot(r_old, z)) / rz;
         if !(rz_new > 0.0 && beta.is_finite()) {

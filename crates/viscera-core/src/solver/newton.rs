@@ -5,12 +5,13 @@
 
 use std::time::Instant;
 
-use crate::assembly::global::{evaluate, Evaluation, Visc};
+use crate::assembly::global::{add_patch_coupling, evaluate, evaluate_split, Evaluation, Visc};
 use crate::error::{Error, Result};
 use crate::interaction::{Interaction, ProbeContact};
 use crate::material::Mat3;
 use crate::model::Model;
 use crate::params::{DynamicParams, ElasticLimit, NewtonParams};
+use crate::solver::augmented::{add_coupling_diagonal, subtract_coupling_product, AnpSolve, AugmentedSolver};
 use crate::solver::linear::{LinearSolver, Timings};
 use crate::state::State;
 
@@ -71,6 +72,10 @@ pub struct Solver {
     /// viscous history) with tangent: a step starting there reuses it instead of assembling
     /// again (static load stepping starts each increment where the last one converged).
     eval_u: Option<Vec<f64>>,
+    /// How T4ANP systems are solved; None: [`AnpSolve::from_env`].
+    anp_solve: Option<AnpSolve>,
+    /// The augmented T4ANP solver (built on first use for the bound model).
+    pub(crate) augmented: Option<AugmentedSolver>,
 }
 
 impl Solver {
@@ -87,6 +92,12 @@ impl Solver {
         self.lin.timings
     }
 
+    /// Chooses how the Newton systems of a T4ANP model are solved (default
+    /// [`AnpSolve::from_env`]); the converged answers are the same either way.
+    pub fn set_anp_solve(&mut self, mode: AnpSolve) {
+        self.anp_solve = Some(mode);
+    }
+
     /// Resets the accumulated timings.
     pub fn reset_timings(&mut self) {
         self.lin.timings = Timings::default();
@@ -96,8 +107,9 @@ impl Solver {
     pub(crate) fn bind(&mut self, model: &Model) {
         let id = model.id;
         if self.model_id != Some(id) {
-            let params = self.params;
+            let (params, anp_solve) = (self.params, self.anp_solve);
             *self = Solver::new(params);
+            self.anp_solve = anp_solve;
             self.model_id = Some(id);
         }
     }
@@ -161,6 +173,15 @@ impl Solver {
             (c0, c1, c2, d.params.gamma, d.dt, d.params)
         });
 
+        // T4ANP through the augmented system (`solver::augmented`): the patch coupling is kept
+        // factored. Static and quasi-static steps without probe contact only: the dynamic
+        // tangent's stiffness-proportional damping and the contact tangent are added on the
+        // model's pattern, which the augmented form would have to re-derive.
+        let split = model.anp.is_some()
+            && newmark.is_none()
+            && contact.is_none()
+            && self.anp_solve.unwrap_or_else(AnpSolve::from_env) == AnpSolve::Augmented;
+
         // Start from the last converged displacements; the predictor applies prescribed values.
         u.clear();
         u.extend_from_slice(&state.u);
@@ -171,11 +192,14 @@ impl Solver {
             .collect();
         let has_du_c = du_c.iter().any(|&x| x != 0.0);
 
-        let reusable = cacheable && self.eval_u.as_deref() == Some(&u[..]) && self.eval.k.len() == model.nnz();
+        let reusable = cacheable
+            && self.eval_u.as_deref() == Some(&u[..])
+            && self.eval.k.len() == model.nnz()
+            && self.eval.anp_split == split;
         if !reusable {
             self.eval_u = None;
             let t_asm = Instant::now();
-            evaluate(model, u, visc, true, target.t, &mut self.eval)?;
+            evaluate_tangent(model, u, visc, split, target.t, &mut self.eval)?;
             self.lin.timings.assembly += t_asm.elapsed().as_secs_f64();
             self.lin.timings.assembly_passes += 1;
             self.lin.timings.assembly_parallel_passes += usize::from(self.eval.parallel);
@@ -185,13 +209,19 @@ impl Solver {
         }
         self.x_scale = model.mesh.points().iter().flatten().fold(0.0f64, |a, b| a.max(b.abs()))
             + u.iter().fold(0.0f64, |a, b| a.max(b.abs()));
+        // Diagonal of the full tangent (with the patch coupling of a split evaluation).
+        let mut coupling_diag = Vec::new();
+        if self.eval.anp_split {
+            coupling_diag.resize(n, 0.0);
+            add_coupling_diagonal(model, &self.eval.anp_g, &self.eval.anp_d, &mut coupling_diag);
+        }
         self.kdiag_max = model.free.free.iter().fold(0.0f64, |a, &d| {
             let (lo, hi) = (model.pattern.col_ptr[d], model.pattern.col_ptr[d + 1]);
             let k = lo
                 + model.pattern.row_idx[lo..hi]
                     .binary_search(&d)
                     .expect("diagonal in pattern");
-            a.max(self.eval.k[k].abs())
+            a.max((self.eval.k[k] + coupling_diag.get(d).copied().unwrap_or(0.0)).abs())
         });
 
         let mut info = StepInfo::default();
@@ -248,24 +278,20 @@ impl Solver {
                 c.add_tangent(model, u, &mut self.eval.k);
             }
             // Effective tangent values (dynamics adds mass and damping terms).
-            let k_eff: Vec<f64>;
-            let k_ref: &[f64] = if let Some((c0, _, _, g, dt, p)) = newmark {
+            let k_eff: Option<Vec<f64>> = newmark.map(|(c0, _, _, g, dt, p)| {
                 let c_damp = g / (p.beta * dt);
-                k_eff = self
-                    .eval
+                self.eval
                     .k
                     .iter()
                     .zip(&self.mass)
                     .zip(&self.k0)
                     .map(|((k, m), k0)| k + c0 * m + c_damp * (p.alpha_mass * m + p.beta_stiffness * k0))
-                    .collect();
-                &k_eff
-            } else {
-                &self.eval.k
-            };
+                    .collect()
+            });
             // RHS: -R_f, minus K_fc du_c on the predictor iteration.
             let mut rhs: Vec<f64> = fp.free.iter().map(|&d| -r[d]).collect();
             if first && has_du_c {
+                let k_ref: &[f64] = k_eff.as_deref().unwrap_or(&self.eval.k);
                 let pat = &model.pattern;
                 for col in 0..n {
                     if du_c[col] != 0.0 {
@@ -277,10 +303,40 @@ impl Solver {
                         }
                     }
                 }
+                if self.eval.anp_split {
+                    // The patch coupling's part of K_fc du_c.
+                    let mut gdu = vec![0.0; n];
+                    subtract_coupling_product(model, &self.eval.anp_g, &self.eval.anp_d, &du_c, &mut gdu);
+                    for (fr, &d) in fp.free.iter().enumerate() {
+                        rhs[fr] += gdu[d];
+                    }
+                }
             }
             // Linear residuals below 1% of Newton's tolerance leave its convergence unchanged.
             self.lin.factor_every_solve = !self.params.reuse_factor;
-            self.lin.solve_to(fp, k_ref, &mut rhs, 1e-2 * tol)?;
+            let mut solved = false;
+            if self.eval.anp_split {
+                let aug = self.augmented.get_or_insert_with(|| AugmentedSolver::new(model));
+                solved = aug.solve(
+                    &self.eval.k,
+                    &self.eval.anp_g,
+                    &self.eval.anp_d,
+                    &mut rhs,
+                    1e-2 * tol,
+                    !self.params.reuse_factor,
+                    &mut self.lin.timings,
+                )?;
+                if !solved {
+                    // The augmented form does not apply here: form the condensed tangent.
+                    let t_asm = Instant::now();
+                    add_patch_coupling(model, &mut self.eval);
+                    self.lin.timings.assembly += t_asm.elapsed().as_secs_f64();
+                }
+            }
+            if !solved {
+                let k_ref: &[f64] = k_eff.as_deref().unwrap_or(&self.eval.k);
+                self.lin.solve_to(fp, k_ref, &mut rhs, 1e-2 * tol)?;
+            }
             info.iterations += 1;
             let r0_dot: f64 = fp.free.iter().zip(&rhs).map(|(&d, x)| r[d] * x).sum();
 
@@ -302,7 +358,7 @@ impl Solver {
                     }
                 }
                 let t_asm = Instant::now();
-                let ok = evaluate(model, &trial_u, visc, true, target.t, &mut self.trial);
+                let ok = evaluate_tangent(model, &trial_u, visc, split, target.t, &mut self.trial);
                 self.lin.timings.assembly += t_asm.elapsed().as_secs_f64();
                 self.lin.timings.assembly_passes += 1;
                 self.lin.timings.assembly_parallel_passes += usize::from(self.trial.parallel);
@@ -398,5 +454,22 @@ impl Solver {
         let fe = self.f_ext.iter().map(|x| x * x).sum::<f64>().sqrt();
         let fi = self.eval.f_int.iter().map(|x| x * x).sum::<f64>().sqrt();
         (norm, fe.max(fi).max(inertia_norm.sqrt()).max(contact_norm))
+    }
+}
+
+/// Energy, force and tangent at `u`: with the T4ANP patch coupling kept factored when `split`
+/// (see `assembly::global::evaluate_split`), else assembled.
+fn evaluate_tangent(
+    model: &Model,
+    u: &[f64],
+    visc: Option<Visc<'_>>,
+    split: bool,
+    time: f64,
+    out: &mut Evaluation,
+) -> Result<()> {
+    if split {
+        evaluate_split(model, u, visc, time, out)
+    } else {
+        evaluate(model, u, visc, true, time, out)
     }
 }
