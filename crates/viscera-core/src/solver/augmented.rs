@@ -25,12 +25,12 @@
 //! solve ends with the true residual of the condensed system below the same tolerance as the
 //! condensed solver's, so the Newton iterates are those of the condensed solve.
 //!
-//! When the augmented form does not apply the caller falls back to the condensed tangent (see
-//! [`AugmentedSolver::solve`]): a node with D_a <= 0 (a volumetric law with U''(J_a) <= 0 at the
-//! current nodal volume ratio) has no -D^-1 entry (D_a = 0) or makes the system indefinite in a
-//! way that LDL^T without pivoting need not survive; and when the double-precision factor does
-//! not solve the condensed system (K_e far from definite), LBL^T and LU of the condensed
-//! solver take over.
+//! Nodes with D_a <= 0 (a volumetric law with U''(J_a) <= 0 at the current nodal volume
+//! ratio) are kept through the signed scaling of [`AugmentedSolver::solve`] (the matrix is then
+//! not quasi-definite, which CG's residual check covers). When the double-precision factor does
+//! not solve the condensed system (K_e or K far from definite) the caller falls back to the
+//! condensed tangent, whose solver has the LBL^T and LU fallbacks for indefinite tangents; so
+//! does a non-finite D_a.
 
 use std::time::Instant;
 
@@ -86,8 +86,9 @@ pub(crate) struct AugmentedSolver {
     k_map: Vec<(usize, usize)>,
     /// G entries: (position in `values`, index in `Evaluation::anp_g`).
     g_map: Vec<(usize, usize)>,
-    /// Node of each pressure unknown.
+    /// Node of each pressure unknown, and of each free displacement dof.
     p_node: Vec<usize>,
+    free_node: Vec<usize>,
     values: Vec<f64>,
     values32: Vec<f32>,
     /// D_a of each pressure unknown at the current iterate.
@@ -188,6 +189,7 @@ impl AugmentedSolver {
             k_map,
             g_map,
             p_node,
+            free_node: fp.free.iter().map(|&d| d / 3).collect(),
             values32: Vec::new(),
             d: vec![0.0; np],
             symbolic: None,
@@ -217,7 +219,8 @@ impl AugmentedSolver {
     /// Solves (K_e + G^T D G) x = b on the free dofs in place (b on entry, x on return), with K_e
     /// the full tangent values `k_full` of a split evaluation (`Evaluation::anp_split`), G its
     /// `anp_g` and D its `anp_d`. Returns false, `b` untouched, when the augmented form does not
-    /// apply (see the module notes): the caller then solves the condensed tangent.
+    /// apply (a non-finite D_a, or the f64 factor does not solve the condensed system): the caller
+    /// then solves the condensed tangent.
     #[allow(clippy::too_many_arguments)]
     pub(crate) fn solve(
         &mut self,
@@ -233,10 +236,9 @@ impl AugmentedSolver {
             return Ok(false);
         }
         let (nf, np) = (self.nf, self.np);
-        // D_a <= 0 (U''(J_a) <= 0): no -1/D_a entry, or a block that breaks quasi-definiteness.
         for (q, &a) in self.p_node.iter().enumerate() {
             let da = d_nodes[a];
-            if !(da > 0.0 && da.is_finite()) {
+            if !da.is_finite() {
                 return Ok(false);
             }
             self.d[q] = da;
@@ -254,20 +256,24 @@ impl AugmentedSolver {
         for &(pos, src) in &self.k_map {
             self.values[pos] = k_full[src];
         }
-        // Pressure unknowns scaled by sqrt(D_a) (y_a = sqrt(D_a) (G dx)_a): the blocks become
-        // sqrt(D) G and -I, of the size of K_e's entries, instead of G ~ h^2 and -1/D_a ~ h^3 /
-        // kappa (1e-12 for the liver), which cost the factorisation most of its accuracy. The
-        // Schur complement is still K_e + G^T D G.
+        // Pressure unknowns scaled by |D_a|^(1/2) (y_a = |D_a|^(1/2) (G dx)_a): the blocks become
+        // |D|^(1/2) G and -sign(D), of the size of K_e's entries, instead of G ~ h^2 and
+        // -1/D_a ~ h^3 / kappa (1e-12 for the liver), which cost the factorisation most of its
+        // accuracy. The Schur complement is still K_e + G^T D G, and D_a = 0 is just a zero row.
+        // A node with D_a < 0 (U''(J_a) < 0: `LogSquared` beyond J = e, which a large sag reaches
+        // at a few nodes) makes its diagonal +1: the matrix is then no longer quasi-definite, so
+        // the LDL^T without pivoting is not guaranteed; it is still tried, since CG checks the
+        // condensed residual and a failure falls back to the condensed tangent.
         for &(pos, src) in &self.g_map {
             self.values[pos] = g[src];
         }
         for j in 0..nf {
             for k in self.k_end[j]..self.col_ptr[j + 1] {
-                self.values[k] *= self.d[self.row_idx[k] - nf].sqrt();
+                self.values[k] *= self.d[self.row_idx[k] - nf].abs().sqrt();
             }
         }
         for q in 0..np {
-            self.values[self.col_ptr[nf + q]] = -1.0;
+            self.values[self.col_ptr[nf + q]] = if self.d[q] < 0.0 { 1.0 } else { -1.0 };
         }
         if self.symbolic.is_none() {
             self.analyse()?;
@@ -349,15 +355,18 @@ impl AugmentedSolver {
         }
     }
 
-    /// Symbolic analysis (AMD ordering) and workspaces, once per pattern.
+    /// Symbolic analysis (node-graph AMD ordering, see [`Self::node_ordering`]) and workspaces,
+    /// once per pattern.
     fn analyse(&mut self) -> Result<()> {
         let n = self.nf + self.np;
         // SAFETY: built above sorted, without duplicates, indices in range.
         let sym = unsafe { SymbolicSparseColMatRef::new_unchecked(n, n, &self.col_ptr, None, &self.row_idx) };
+        let (fwd, inv) = self.node_ordering()?;
+        let perm = faer::perm::PermRef::new_checked(&fwd, &inv, n);
         let symbolic = factorize_symbolic_cholesky(
             sym,
             Side::Lower,
-            SymmetricOrdering::Amd,
+            SymmetricOrdering::Custom(perm),
             CholeskySymbolicParams::default(),
         )
         .map_err(|e| Error::Singular(format!("symbolic factorisation failed: {e:?}")))?;
@@ -384,6 +393,75 @@ impl AugmentedSolver {
         self.symbolic = Some(symbolic);
         self.factor = None;
         Ok(())
+    }
+
+    /// The fill-reducing ordering: AMD on the node graph (nodes coupled through a common element),
+    /// each node's unknowns (its free displacement dofs, then its pressure) kept together. AMD on
+    /// the unknowns themselves does not see that a node's pressure shares its displacements'
+    /// couplings and gave a factor 2.6x tet4's (16.2 M entries on the 12.3k-dof liver, against
+    /// the 1.8x of four unknowns per node).
+    fn node_ordering(&self) -> Result<(Vec<usize>, Vec<usize>)> {
+        let (nf, np) = (self.nf, self.np);
+        let n = nf + np;
+        let node_of = |x: usize| {
+            if x < nf {
+                self.free_node[x]
+            } else {
+                self.p_node[x - nf]
+            }
+        };
+        // Active nodes (with an unknown), numbered in order of appearance.
+        let n_nodes = self.free_node.iter().chain(&self.p_node).max().map_or(0, |m| m + 1);
+        let mut active = vec![usize::MAX; n_nodes];
+        let mut members: Vec<Vec<usize>> = Vec::new();
+        for x in 0..n {
+            let a = node_of(x);
+            if active[a] == usize::MAX {
+                active[a] = members.len();
+                members.push(Vec::new());
+            }
+            members[active[a]].push(x);
+        }
+        let m = members.len();
+        // Node adjacency (both triangles), from the augmented pattern.
+        let mut adj: Vec<Vec<usize>> = vec![Vec::new(); m];
+        for j in 0..n {
+            let cj = active[node_of(j)];
+            for &i in &self.row_idx[self.col_ptr[j]..self.col_ptr[j + 1]] {
+                let ci = active[node_of(i)];
+                if ci != cj {
+                    adj[cj].push(ci);
+                    adj[ci].push(cj);
+                }
+            }
+        }
+        let mut col_ptr = vec![0usize];
+        let mut row_idx = Vec::new();
+        for list in &mut adj {
+            list.sort_unstable();
+            list.dedup();
+            row_idx.extend_from_slice(list);
+            col_ptr.push(row_idx.len());
+        }
+        // SAFETY: sorted, deduplicated, in range.
+        let graph = unsafe { SymbolicSparseColMatRef::new_unchecked(m, m, &col_ptr, None, &row_idx) };
+        let (mut node_fwd, mut node_inv) = (vec![0usize; m], vec![0usize; m]);
+        let mut mem = MemBuffer::try_new(faer::sparse::linalg::amd::order_scratch::<usize>(m, row_idx.len()))
+            .map_err(|_| Error::Singular("out of memory".into()))?;
+        faer::sparse::linalg::amd::order(
+            &mut node_fwd,
+            &mut node_inv,
+            graph,
+            Default::default(),
+            MemStack::new(&mut mem),
+        )
+        .map_err(|e| Error::Singular(format!("fill-reducing ordering failed: {e:?}")))?;
+        let fwd: Vec<usize> = node_fwd.iter().flat_map(|&c| members[c].iter().copied()).collect();
+        let mut inv = vec![0usize; n];
+        for (k, &x) in fwd.iter().enumerate() {
+            inv[x] = k;
+        }
+        Ok((fwd, inv))
     }
 
     /// Numeric LDL^T of the current values; false on a zero pivot or a non-finite factor.
@@ -496,8 +574,8 @@ impl AugmentedSolver {
 }
 
 /// y = (K_e + G^T D G) x over the free dofs, from the augmented lower triangle: K_e from its
-/// symmetric lower part, then with the scaled block B = D^(1/2) G, t = B x, y += B^T t
-/// (G^T D G is never formed).
+/// symmetric lower part, then with the scaled block B = |D|^(1/2) G, t = B x,
+/// y += B^T sign(D) t (G^T D G is never formed).
 #[allow(clippy::too_many_arguments)]
 fn condensed_matvec(
     nf: usize,
@@ -526,6 +604,10 @@ fn condensed_matvec(
         for k in ke..hi {
             t[row_idx[k] - nf] += values[k] * xj;
         }
+    }
+    // sign(D_a) = -(diagonal of pressure unknown a).
+    for (q, tq) in t.iter_mut().enumerate() {
+        *tq *= -values[col_ptr[nf + q]];
     }
     for j in 0..nf {
         let mut acc = 0.0;
@@ -579,7 +661,7 @@ mod tests {
     use std::sync::Arc;
 
     use super::*;
-    use crate::assembly::global::{evaluate, evaluate_split, Evaluation};
+    use crate::assembly::global::{add_patch_coupling, evaluate, evaluate_split, Evaluation};
     use crate::element::ElementKind;
     use crate::loads::{Dirichlet, Load, TimeFunction};
     use crate::material::ReducedPolynomial;
@@ -730,27 +812,46 @@ mod tests {
         }
     }
 
-    /// A node with D_a = U''(J_a)/V_a <= 0 makes the augmented form inapplicable: the solve
-    /// declines (b untouched) and the Newton step falls back to the condensed tangent.
+    /// A node with D_a = U''(J_a)/V_a <= 0 (U'' < 0 beyond J = e for `LogSquared`) is kept by the
+    /// signed scaling: the solve still inverts K_e + G^T D G; a non-finite D_a declines the
+    /// augmented form (b untouched) and the Newton step falls back to the condensed tangent.
     #[test]
-    fn non_positive_nodal_stiffness_declines_the_augmented_form() {
+    fn non_positive_nodal_stiffness_is_solved_and_non_finite_declined() {
         let model = bar(false);
         let u = vec![0.0; model.n_dofs()];
         let mut split = Evaluation::default();
         evaluate_split(&model, &u, None, 0.0, &mut split).unwrap();
         let fp = &model.free;
         let b: Vec<f64> = (0..fp.n()).map(|i| 1.0 + i as f64).collect();
-        let mut aug = AugmentedSolver::new(&model);
-        for bad in [0.0, -1.0, f64::NAN] {
+        let mut t = Timings::default();
+        let a = AugmentedSolver::new(&model).p_node[fp.n() / 6];
+        // A small negative D_a (K stays positive definite; a large one makes K itself indefinite).
+        for bad in [0.0, -1e-4, f64::NAN] {
             let mut d = split.anp_d.clone();
-            let a = aug.p_node[aug.p_node.len() / 2];
-            d[a] = bad;
+            d[a] *= bad;
+            let mut aug = AugmentedSolver::new(&model);
             let mut x = b.clone();
-            let mut t = Timings::default();
-            assert!(!aug
+            let solved = aug
                 .solve(&split.k, &split.anp_g, &d, &mut x, 0.0, false, &mut t)
-                .unwrap());
-            assert_eq!(x, b);
+                .unwrap();
+            if bad.is_nan() {
+                assert!(!solved);
+                assert_eq!(x, b);
+                continue;
+            }
+            assert!(solved, "D_a scaled by {bad}");
+            // The condensed tangent with this D, assembled densely from K_e and G.
+            let mut ev = split.clone();
+            ev.anp_d = d.clone();
+            add_patch_coupling(&model, &mut ev);
+            let lower: Vec<f64> = fp.src.iter().map(|&s| ev.k[s]).collect();
+            let mut kx = vec![0.0; fp.n()];
+            fp.sym_matvec(&lower, &x, &mut kx);
+            let res = kx.iter().zip(&b).map(|(p, q)| (p - q) * (p - q)).sum::<f64>().sqrt();
+            assert!(
+                res <= 1e-9 * dot(&b, &b).sqrt(),
+                "D_a scaled by {bad}: residual {res:e}"
+            );
         }
     }
 }
