@@ -61,12 +61,13 @@ pub enum AnpSolve {
 
 impl AnpSolve {
     /// The process-wide default: `VISCERA_ANP_SOLVE=condensed` or `augmented` (read once),
-    /// else [`AnpSolve::Condensed`].
+    /// else [`AnpSolve::Augmented`] (measured twice as fast on the liver benchmark, the same
+    /// Newton iterations; see `docs/performance.md`).
     pub fn from_env() -> Self {
         static MODE: std::sync::OnceLock<AnpSolve> = std::sync::OnceLock::new();
         *MODE.get_or_init(|| match std::env::var("VISCERA_ANP_SOLVE").as_deref().map(str::trim) {
-            Ok("augmented") => AnpSolve::Augmented,
-            _ => AnpSolve::Condensed,
+            Ok("condensed") => AnpSolve::Condensed,
+            _ => AnpSolve::Augmented,
         })
     }
 }
