@@ -64,7 +64,9 @@ impl Aabb {
     fn distance_to(&self, margin: f64, lo: Vec3, hi: Vec3) -> f64 {
         let mut s = 0.0;
         for k in 0..3 {
-            let gap = (lo[k] - (self.hi[k] + margin)).max((self.lo[k] - margin) - hi[k]).max(0.0);
+            let gap = (lo[k] - (self.hi[k] + margin))
+                .max((self.lo[k] - margin) - hi[k])
+                .max(0.0);
             s += gap * gap;
         }
         s.sqrt()
@@ -268,7 +270,11 @@ impl TriangleTree {
                 let dl = self.nodes[l as usize].bounds.distance_to(margin, lo, hi);
                 let dr = self.nodes[r as usize].bounds.distance_to(margin, lo, hi);
                 // push the farther first, so the nearer is visited first
-                let (first, second) = if dl <= dr { ((l, dl), (r, dr)) } else { ((r, dr), (l, dl)) };
+                let (first, second) = if dl <= dr {
+                    ((l, dl), (r, dr))
+                } else {
+                    ((r, dr), (l, dl))
+                };
                 stack[top] = second;
                 stack[top + 1] = first;
                 top += 2;
@@ -338,7 +344,11 @@ mod tests {
         let delta = tree.max_displacement(&x);
         assert!(delta > 0.02 && delta < 0.07, "{delta}");
         let mut out = Vec::new();
-        for (c, reach) in [([0.3, 0.6, 0.1], 0.006), ([0.9, 0.1, -0.05], 0.02), ([0.5, 0.5, 0.5], 0.01)] {
+        for (c, reach) in [
+            ([0.3, 0.6, 0.1], 0.006),
+            ([0.9, 0.1, -0.05], 0.02),
+            ([0.5, 0.5, 0.5], 0.01),
+        ] {
             tree.overlapping(c, c, reach, delta, &mut out);
             let brute: Vec<usize> = (0..tris.len())
                 .filter(|&k| {
@@ -346,7 +356,10 @@ mod tests {
                     (0..3).all(|i| hi[i] >= c[i] - reach && lo[i] <= c[i] + reach)
                 })
                 .collect();
-            assert!(brute.iter().all(|k| out.binary_search(k).is_ok()), "{c:?}: a touching triangle was missed");
+            assert!(
+                brute.iter().all(|k| out.binary_search(k).is_ok()),
+                "{c:?}: a touching triangle was missed"
+            );
             assert!(out.windows(2).all(|w| w[0] < w[1]));
             // a broad phase: far fewer than all triangles near the sheet (none above it)
             assert!(out.len() < tris.len() / 4, "{} of {}", out.len(), tris.len());
@@ -365,7 +378,12 @@ mod tests {
         let (x0, x, tris) = sheet(20, 0.02);
         let tree = TriangleTree::new(&x0, &tris);
         let delta = tree.max_displacement(&x);
-        for p in [[0.31, 0.62, 0.04], [0.5, 0.5, 0.4], [-0.3, 1.4, 0.0], [0.77, 0.05, -0.02]] {
+        for p in [
+            [0.31, 0.62, 0.04],
+            [0.5, 0.5, 0.4],
+            [-0.3, 1.4, 0.0],
+            [0.77, 0.05, -0.02],
+        ] {
             let dist = |k: usize| {
                 let v = verts(&x, tris[k]);
                 norm(sub(p, closest_point_on_triangle(p, &v).at(&v)))
@@ -386,7 +404,11 @@ mod tests {
             }
             assert_eq!(got, want, "{p:?}");
             if p[2].abs() < 0.1 {
-                assert!(evaluated < tris.len() / 4, "{p:?}: {evaluated} of {} evaluated", tris.len());
+                assert!(
+                    evaluated < tris.len() / 4,
+                    "{p:?}: {evaluated} of {} evaluated",
+                    tris.len()
+                );
             }
         }
         // a shared vertex: several triangles at the same distance, the lowest index wins

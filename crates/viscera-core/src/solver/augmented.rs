@@ -60,14 +60,25 @@ pub enum AnpSolve {
 }
 
 impl AnpSolve {
-    /// The process-wide default: `VISCERA_ANP_SOLVE=condensed` or `augmented` (read once),
-    /// else [`AnpSolve::Augmented`] (measured twice as fast on the liver benchmark, the same
+    /// The process-wide default: `VISCERA_ANP_SOLVE=condensed` or `augmented` (read once; any
+    /// other value is reported on stderr), else [`AnpSolve::Augmented`] (measured twice as fast on the liver benchmark, the same
     /// Newton iterations; see `docs/performance.md`).
     pub fn from_env() -> Self {
         static MODE: std::sync::OnceLock<AnpSolve> = std::sync::OnceLock::new();
         *MODE.get_or_init(|| match std::env::var("VISCERA_ANP_SOLVE").as_deref().map(str::trim) {
             Ok("condensed") => AnpSolve::Condensed,
-            _ => AnpSolve::Augmented,
+            Ok("augmented") | Err(std::env::VarError::NotPresent) => AnpSolve::Augmented,
+            Ok(other) => {
+                // read once per process: a typo must not pass unnoticed
+                eprintln!(
+                    "viscera: VISCERA_ANP_SOLVE={other:?} is neither \"condensed\" nor \"augmented\"; using augmented"
+                );
+                AnpSolve::Augmented
+            }
+            Err(std::env::VarError::NotUnicode(_)) => {
+                eprintln!("viscera: VISCERA_ANP_SOLVE is not valid unicode; using augmented");
+                AnpSolve::Augmented
+            }
         })
     }
 }
