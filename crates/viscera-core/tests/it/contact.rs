@@ -392,3 +392,89 @@ fn force_stays_continuous_sliding_with_the_tool_inside_the_deformed_surface() {
     );
     check_history("reduced crossing", &crossing, 0.05);
 }
+
+/// The box's free surface at rest as a contact topology: (topology, positions 3s, top z).
+fn rigid_surface(model: &Model) -> (viscera_core::contact::SurfaceTopology, Vec<f64>) {
+    let (nodes, tris) = surface(model);
+    let mut local = vec![usize::MAX; model.mesh().n_nodes()];
+    for (i, &a) in nodes.iter().enumerate() {
+        local[a] = i;
+    }
+    let tris: Vec<[usize; 3]> = tris.iter().map(|t| t.map(|a| local[a])).collect();
+    let topo = viscera_core::contact::SurfaceTopology::new(nodes.len(), &tris);
+    let x: Vec<f64> = nodes.iter().flat_map(|&a| model.mesh().points()[a]).collect();
+    (topo, x)
+}
+
+#[test]
+fn force_on_a_flat_face_is_normal_to_it_through_phi_0_for_sphere_and_capsule() {
+    // The top face of the box at rest (1 cm Kuhn cells: each square split along one diagonal,
+    // so no triangulation symmetry about the tool), sphere and capsule axes at heights h from
+    // 0.8 R above to 0.5 R below the face (the mirrored tool of radius up to 2 R touches no
+    // triangle next to the box's edges), over cell interiors, edges, diagonals and vertices.
+    // By symmetry the force of a tool on a flat face is normal to it; the per-triangle
+    // directions leaned it up to 37 degrees at h = 0 (every triangle beside the one under the
+    // axis has its closest point on its border, so its direction lay in the face).
+    use viscera_core::contact::{SurfaceContact, Tool};
+    let model = box_model([8, 8, 6], [W, W, H]);
+    let (topo, x) = rigid_surface(&model);
+    let at = |i: usize| [x[3 * i], x[3 * i + 1], x[3 * i + 2]];
+    let k = 500.0;
+    let mut c = SurfaceContact::default();
+    let r = 0.008;
+    let mut worst: f64 = 0.0;
+    let mut count = 0;
+    for (ix, iy) in [
+        (0.0, 0.0),
+        (0.5, 0.0),
+        (0.5, 0.5),
+        (0.3, 0.1),
+        (0.13, 0.71),
+        (0.0, 0.37),
+        (0.25, 0.75),
+    ] {
+        let (cx, cy) = (0.035 + 0.01 * ix, 0.035 + 0.01 * iy);
+        for capsule in [false, true] {
+            let mut last: Option<[f64; 3]> = None;
+            for i in 0..=16 {
+                // h from +0.8 R to -0.5 R, through 0 (i = 8) and +-1e-9 R around it
+                let h = match i {
+                    7 => 1e-9 * r,
+                    9 => -1e-9 * r,
+                    _ if i < 8 => 0.8 * r * (8.0 - i as f64) / 8.0,
+                    _ => -0.5 * r * (i as f64 - 8.0) / 8.0,
+                };
+                let z = H + h;
+                let tool = if capsule {
+                    Tool::capsule([cx - 0.008, cy - 0.003, z], [cx + 0.008, cy + 0.003, z], r).unwrap()
+                } else {
+                    Tool::sphere([cx, cy, z], r)
+                };
+                let g = c.freeze(&tool, k, &x, &topo, None);
+                let (f, n) = c.reaction(at);
+                assert!(n > 0 && (g.penetration - (r - h)).abs() < 1e-12 * r, "{g:?}");
+                let lateral = f[0].hypot(f[1]);
+                let angle = lateral.atan2(f[2]);
+                worst = worst.max(angle.abs());
+                count += 1;
+                assert!(
+                    f[2] > 0.0 && angle.abs() < 1e-9,
+                    "({cx}, {cy}) h = {h:e} capsule {capsule}: force {f:?} leans {:.3e} rad off the face normal",
+                    angle
+                );
+                // Bounded by the flat-punch value k (R - h), reached under the axis.
+                assert!(f[2] <= k * (r - h) * (1.0 + 1e-12) && f[2] > 0.5 * k * (r - h), "{f:?}");
+                if matches!(i, 8 | 9) {
+                    // continuous through phi = 0 (1e-9 R on either side)
+                    let p = last.unwrap();
+                    assert!(
+                        norm([f[0] - p[0], f[1] - p[1], f[2] - p[2]]) < 1e-6 * norm(f),
+                        "({cx}, {cy}) capsule {capsule}: {p:?} -> {f:?} at h = {h:e}, {n} contacts"
+                    );
+                }
+                last = Some(f);
+            }
+        }
+    }
+    eprintln!("{count} tools on the flat face: largest lean {worst:.2e} rad");
+}
