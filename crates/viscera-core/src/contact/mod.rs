@@ -344,6 +344,25 @@ pub fn bound_force(f: Vec3, max: f64) -> (Vec3, bool) {
     }
 }
 
+/// `f` \[N\] with its component along `outward` (a unit vector: the reference surface's outward
+/// pseudo-normal where the tool entered) made non-negative by reflection,
+/// f - 2 min(0, f . outward) outward; true if it was inward.
+///
+/// A converged reaction on a deformed state can point into the organ where the state is not
+/// the one the tool made (a press set deep at once with a stiff penalty folds the surface over
+/// the tool, whose closest point is then on the far side of the fold). Such a force is never
+/// sent: the reflection keeps its magnitude (never zero while in contact, bounded as before)
+/// and is continuous in f (the identity where f . outward = 0), and the runtimes flag it as a
+/// fallback.
+pub fn outward_force(f: Vec3, outward: Vec3) -> (Vec3, bool) {
+    let along = geometry::dot(f, outward);
+    if along < 0.0 {
+        (geometry::add(f, geometry::scale(outward, -2.0 * along)), true)
+    } else {
+        (f, false)
+    }
+}
+
 /// Checks that `p` lies within the box `lo`..`hi` grown by [`POSITION_MARGIN`].
 pub fn check_position(p: Vec3, lo: Vec3, hi: Vec3) -> Result<()> {
     if p.iter().any(|v| !v.is_finite()) {

@@ -493,6 +493,7 @@ impl ReducedRuntime {
         self.reconstruct(&state.xi, &mut state.work.x);
         // x_s, probe => contact elements frozen at the step start
         self.freeze_contact(&mut state.work, &mut state.proxy, probe);
+        let entry = state.proxy.triangle;
         // frozen contact forces, loads => operator step constants (creep terms / QLV history)
         let nearest = self.surface_loads(&mut state.work, probe, surface_force);
         let loads = SurfaceLoads {
@@ -549,6 +550,13 @@ impl ReducedRuntime {
         if let Some(p) = probe {
             let w = &state.work;
             let (force, contacts) = Self::contact_reaction(w, &w.x);
+            // Never into the organ: the reaction's part against the outward normal, in the
+            // reference configuration, of the proxy's triangle at the step start (where the tool
+            // is tracked from; the way it came in) is reflected and flagged.
+            let (force, inward) = match entry {
+                Some(k) if contacts > 0 => contact::outward_force(force, self.topology.face_normal(&self.reference, k)),
+                _ => (force, false),
+            };
             let (force, limited) = contact::bound_force(force, contact::MAX_FORCE);
             let mut end = SurfaceContact::default();
             let mut proxy = state.proxy;
@@ -558,7 +566,7 @@ impl ReducedRuntime {
             out.force_limited = limited;
             out.penetration = geometry.penetration;
             out.tool_inside = geometry.signed_distance < 0.0;
-            out.fallback = out.tool_inside || !out.converged;
+            out.fallback = out.tool_inside || !out.converged || inward;
         }
         // contact point, depth, force => error indicator. The depth is the design's geometric
         // indentation: the tool's penetration into the reference surface (the contact geometry at
