@@ -46,23 +46,8 @@
 //! c*; the loop flags inside states, see the runtimes' `tool_inside`.)
 //!
 //! **Penalty law.** Every triangle T with the gap g_T = R' - |s_T - c_T| > 0 is a contact
-//! element, with the direction
-//!
-//! ```text
-//! d_T = (s_T - c_T)/|s_T - c_T|   (the pseudo-normal if the distance vanishes)
-//! n_T = unit((1 - lambda_T) d_T + lambda_T (d_T . N_T) N_T)   (N_T if that vanishes)
-//! ```
-//!
-//! (N_T the face normal, lambda_T in [0, 1] the flatness of T's one-ring: 1 if every triangle
-//! sharing a vertex with T is within 1 degree of its plane, 0 from 5 degrees, smooth between)
-//! and the weight w_T = g_T^2 / sum_T' g_T'^2. On a flat face the triangles beside the one under
-//! the axis have their closest points on their borders, so d_T leans towards the axis in the
-//! face's plane (it lies in the plane at phi = 0): their in-plane parts are an artefact of
-//! treating the surface as separate triangles, and dropping them makes the force of any tool on
-//! a flat face normal to it, whatever the triangulation (it leaned up to 37 degrees). Where the
-//! surface bends each triangle keeps d_T, the direction from its own closest point: frozen per
-//! step, face normals alone made the lateral force of a stiff penalty flip sign every step on a
-//! dented coarse surface (the dent's tilt and the lateral force feed each other). The weights are a partition of unity over the
+//! element, with n_T = (s_T - c_T)/|s_T - c_T| (the pseudo-normal if the distance vanishes) and
+//! the weight w_T = g_T^2 / sum_T' g_T'^2. The weights are a partition of unity over the
 //! touching triangles that is continuous when the contact set changes (a triangle enters and
 //! leaves with g = 0) and counts once an edge or vertex shared by several triangles (each of
 //! them has the same closest point and gap there), so the force neither jumps between triangles
@@ -76,7 +61,7 @@
 //!
 //! **Linearisation.** Within a step, n_T, b_T, s_T (hence g_T's offset) and w_T are frozen at
 //! the positions the step starts from (and re-frozen at its end if the contact set changed, as
-//! the runtimes do), so g_T(x) = g_T(x0) + n_T . sum_i b_{T,i} (x_i - x0_i) is affine in the
+//! the runtimes do), so g_T(x) = R' - n_T . s_T + n_T . sum_i b_{T,i} x_i is affine in the
 //! node positions and the law is piecewise linear with the exact (consistent) tangent
 //!
 //! ```text

@@ -2,7 +2,7 @@
 //! module documentation of [`crate::contact`] for the equations).
 
 use super::geometry::{
-    add, closest_point_on_triangle, closest_segment_triangle, dot, norm, scale, sub, unit, SurfaceTopology, Vec3,
+    add, closest_point_on_triangle, closest_segment_triangle, dot, norm, scale, sub, SurfaceTopology, Vec3,
 };
 use super::Tool;
 
@@ -14,12 +14,9 @@ pub struct ContactElement {
     pub nodes: [usize; 3],
     /// Barycentric weights b_i of the triangle's closest point.
     pub bary: [f64; 3],
-    /// Contact direction n (unit, outward: from the triangle's closest point towards the tool
-    /// axis, without its part in the triangle's plane where the surface is flat; see the module
-    /// documentation).
+    /// Contact direction n (unit, from the organ towards the tool axis: outward).
     pub normal: Vec3,
-    /// g - n . c at the freeze, g = R' - |s - c| the triangle's gap, c its closest point and s
-    /// the tool axis point closest to it \[m\].
+    /// R' - n . s (with s the closest point on the tool axis) \[m\].
     pub offset: f64,
     /// Share w of the contact force (the weights sum to 1).
     pub weight: f64,
@@ -51,19 +48,6 @@ pub struct SurfaceContact {
     stiffness: f64,
     elements: Vec<ContactElement>,
     geometry: ContactGeometry,
-    /// Scratch of the freeze: the touching triangles (parallel to `elements`).
-    touching: Vec<Touching>,
-}
-
-/// A triangle touching the tool at the freeze: its distance from the tool axis, its own contact
-/// direction (from its closest point to the axis), that closest point and its unit face normal.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
-struct Touching {
-    triangle: usize,
-    dist: f64,
-    own: Vec3,
-    point: Vec3,
-    face: Vec3,
 }
 
 impl SurfaceContact {
@@ -73,7 +57,6 @@ impl SurfaceContact {
             stiffness: 0.0,
             elements: Vec::with_capacity(capacity),
             geometry: ContactGeometry::default(),
-            touching: Vec::with_capacity(capacity),
         }
     }
 
@@ -164,23 +147,19 @@ impl SurfaceContact {
         };
         let t = tool.translated(shift, radius);
         let mut total = 0.0;
-        self.touching.clear();
         for k in 0..n_tri {
             let v = topo.vertices(x, k);
             if !t.may_reach(&v, t.radius) {
                 continue;
             }
             let (s, tp) = t.closest(&v);
-            let c = tp.at(&v);
-            let d = sub(s, c);
+            let d = sub(s, tp.at(&v));
             let dist = norm(d);
             let g = t.radius - dist;
             if g <= 0.0 {
                 continue;
             }
-            // The triangle's own direction, from its closest point to the axis (the pseudo-normal
-            // of the feature holding that point if the axis touches it).
-            let own = if dist > 1e-9 * t.radius {
+            let n = if dist > 1e-9 * t.radius {
                 scale(d, 1.0 / dist)
             } else {
                 topo.pseudo_normal(x, k, tp.feature)
@@ -191,25 +170,13 @@ impl SurfaceContact {
             // when a triangle enters or leaves (its g is 0 there) and counts a vertex or edge
             // shared by several triangles once.
             total += g * g;
-            self.touching.push(Touching {
-                triangle: k,
-                dist,
-                own,
-                point: c,
-                face: topo.face_normal(x, k),
-            });
             self.elements.push(ContactElement {
                 nodes: [map(tri[0]), map(tri[1]), map(tri[2])],
                 bary: tp.bary,
-                normal: own,
-                // g = offset + n . c at the freeze, whatever n is (set below)
-                offset: g,
+                normal: n,
+                offset: t.radius - dot(n, s),
                 weight: g * g,
             });
-        }
-        self.shadowed_directions(x, topo);
-        for (e, tch) in self.elements.iter_mut().zip(&self.touching) {
-            e.offset -= dot(e.normal, tch.point);
         }
         for e in &mut self.elements {
             e.weight /= total;
@@ -219,44 +186,6 @@ impl SurfaceContact {
             penetration: tool.radius - phi,
         };
         self.geometry
-    }
-
-    /// Every element's direction loses the part of it that lies in its triangle's plane where
-    /// the surface around the triangle is flat: n_T = unit((1 - lambda_T) d_T + lambda_T (d_T . N_T) N_T),
-    /// d_T its own direction (from its closest point to the axis), N_T its face normal and
-    /// lambda_T the flatness of its one-ring ([`flatness`] of the largest angle between N_T and
-    /// the normal of a triangle sharing a vertex with it).
-    ///
-    /// A triangle whose closest point lies on its border is shadowed by a closer neighbour: on a
-    /// flat face every triangle beside the one under the axis has its closest point on its
-    /// border, so its own direction leans towards the axis in the face's plane (and lies in it
-    /// when the axis is on the surface, phi = 0). Their sum leaned up to 37 degrees off the face
-    /// normal on a triangulation without the tool's symmetry. Where the surface is flat the
-    /// in-plane part is that artefact, and every element of a flat face now pushes along its
-    /// normal, exactly; where it bends (lambda = 0 from [`SHADOW_NONE_ANGLE`]: a dimple, an
-    /// edge) each triangle keeps the direction from its own closest point, which the stiff
-    /// penalty needs to stay stable (face normals alone, frozen per step, made the lateral force
-    /// flip sign every step on a dented coarse surface). The direction is continuous in the tool
-    /// position (d_T is, lambda_T depends on the surface only) and through phi = 0, where d_T
-    /// of a flat face's neighbours lies in the plane and its normal part vanishes (then N_T).
-    fn shadowed_directions(&mut self, x: &[f64], topo: &SurfaceTopology) {
-        for (e, t) in self.elements.iter_mut().zip(&self.touching) {
-            let mut cos = 1.0f64;
-            for &a in &topo.triangles()[t.triangle] {
-                for &u in topo.triangles_at(a) {
-                    cos = cos.min(dot(topo.face_normal(x, u), t.face));
-                }
-            }
-            let lambda = flatness(cos);
-            if lambda == 0.0 {
-                continue;
-            }
-            // (d_T . N_T is round-off on a flat face's neighbours with the axis on the face: its
-            // sign must not flip the direction into the organ.)
-            let along = dot(t.own, t.face);
-            let along = if along.abs() <= 1e-9 { along.abs() } else { along };
-            e.normal = unit(add(scale(t.own, 1.0 - lambda), scale(t.face, lambda * along))).unwrap_or(t.face);
-        }
     }
 
     /// Empties the contact (no probe), keeping its memory.
@@ -356,20 +285,6 @@ impl SurfaceContact {
         }
     }
 }
-
-/// Flatness lambda of a triangle's one-ring from the cosine of the largest angle between its face
-/// normal and a neighbour's: 1 up to [`SHADOW_FULL_ANGLE`], 0 from [`SHADOW_NONE_ANGLE`], a
-/// smoothstep of the angle between (so the direction is continuous as the surface bends).
-fn flatness(cos: f64) -> f64 {
-    let angle = cos.clamp(-1.0, 1.0).acos();
-    let t = ((SHADOW_NONE_ANGLE - angle) / (SHADOW_NONE_ANGLE - SHADOW_FULL_ANGLE)).clamp(0.0, 1.0);
-    t * t * (3.0 - 2.0 * t)
-}
-
-/// One-ring angle up to which a triangle's direction has no part in its plane (rad): 1 degree.
-const SHADOW_FULL_ANGLE: f64 = 1.0 * std::f64::consts::PI / 180.0;
-/// One-ring angle from which a triangle keeps its own direction (rad): 5 degrees.
-const SHADOW_NONE_ANGLE: f64 = 5.0 * std::f64::consts::PI / 180.0;
 
 /// The contact proxy of a tool (god-object point): the surface triangle holding the closest
 /// point of the tool axis, tracked across steps so that a tool axis inside the surface keeps

@@ -72,10 +72,8 @@ fn capsule_lying_on_a_rigid_flat_face_gives_the_closed_form_penalty_force() {
     // The top face z = H of the box, undeformed, and a capsule at height h = R - depth above it,
     // oblique to the mesh lines. Each triangle T of the face within R of the axis is at the
     // distance d_T = sqrt(h^2 + |e_T|^2) (e_T its planar gap to the axis, 0 where the axis
-    // passes over it), with the gap g_T = R - d_T; its direction is the face normal e_z (the
-    // direction at the local minimum of the distance, under the axis), so the penalty law's force
-    // is the closed form F = k e_z sum_T g_T^3 / sum_T g_T^2 (weights g^2): normal to the face
-    // whatever the triangulation under the oblique axis.
+    // passes over it), with the gap g_T = R - d_T and the normal (e_T, h) / d_T, so the penalty
+    // law's force is the closed form F = k sum_T g_T^3 n_T / sum_T g_T^2 (weights g^2).
     let model = box_model([8, 8, 6], [W, W, H]);
     let (nodes, tris) = surface(&model);
     let mut local = vec![usize::MAX; model.mesh().n_nodes()];
@@ -109,7 +107,7 @@ fn capsule_lying_on_a_rigid_flat_face_gives_the_closed_form_penalty_force() {
             if gap > 0.0 {
                 count += 1;
                 den += gap * gap;
-                for (n, comp) in num.iter_mut().zip([0.0, 0.0, 1.0]) {
+                for (n, comp) in num.iter_mut().zip([e[0] / d, e[1] / d, h / d]) {
                     *n += gap * gap * gap * comp;
                 }
             }
