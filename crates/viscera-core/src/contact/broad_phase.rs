@@ -80,7 +80,7 @@ impl Aabb {
 
 /// A node: its box and either two children (`left`, `left + 1`... stored as indices) or a leaf
 /// range of `order`.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq)]
 struct Node {
     bounds: Aabb,
     /// Leaf: (start, end) in `order`; inner: (left child, right child).
@@ -91,7 +91,7 @@ struct Node {
 
 /// The bounding-volume tree of a surface's triangles in their reference configuration (module
 /// documentation).
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct TriangleTree {
     nodes: Vec<Node>,
     /// Triangle indices, leaf ranges contiguous.
@@ -166,16 +166,6 @@ impl TriangleTree {
             leaf: false,
         };
         id
-    }
-
-    /// Number of triangles.
-    pub fn len(&self) -> usize {
-        self.order.len()
-    }
-
-    /// True for a surface without triangles.
-    pub fn is_empty(&self) -> bool {
-        self.order.is_empty()
     }
 
     /// delta = max_a |x_a - X_a| \[m\] of the deformed positions `x` (3s) from the reference
@@ -371,6 +361,38 @@ mod tests {
         assert!(d.is_infinite());
         tree.overlapping([0.0; 3], [0.0; 3], 0.0, d, &mut out);
         assert_eq!(out.len(), tris.len());
+    }
+
+    #[test]
+    fn the_contact_with_the_broad_phase_is_the_brute_force_contact() {
+        use crate::contact::{Proxy, SurfaceContact, SurfaceTopology, Tool};
+        // on an open wavy sheet: the same elements, weights and signed distance
+        // (bit for bit) with and without the tree, above, at and below the deformed surface
+        let (x0, x, tris) = sheet(16, 0.01);
+        let plain = SurfaceTopology::new(x0.len() / 3, &tris);
+        let fast = SurfaceTopology::new(x0.len() / 3, &tris).with_reference(&x0);
+        assert!(fast.tree().is_some() && plain.tree().is_none());
+        let mut tested = 0;
+        for (i, j) in [(3, 4), (8, 8), (12, 5), (15, 15)] {
+            let a = i * 17 + j;
+            let p = [x[3 * a], x[3 * a + 1], x[3 * a + 2]];
+            for dz in [0.01, 0.003, 0.0, -0.002, -0.01] {
+                let c = [p[0] + 0.001, p[1] - 0.0007, p[2] + dz];
+                for tool in [
+                    Tool::sphere(c, 0.006),
+                    Tool::capsule(c, [c[0] + 0.02, c[1], c[2] + 0.01], 0.004).unwrap(),
+                ] {
+                    let (mut f, mut b) = (SurfaceContact::default(), SurfaceContact::default());
+                    let (mut pf, mut pb) = (Proxy::default(), Proxy::default());
+                    let gf = f.freeze_tracked(&tool, 100.0, &x, &fast, None, Some(&mut pf));
+                    let gb = b.freeze_tracked(&tool, 100.0, &x, &plain, None, Some(&mut pb));
+                    assert_eq!((gf, pf), (gb, pb), "{c:?}");
+                    assert_eq!(f, b, "{c:?}");
+                    tested += usize::from(!f.is_empty());
+                }
+            }
+        }
+        assert!(tested >= 20, "{tested} poses in contact");
     }
 
     #[test]

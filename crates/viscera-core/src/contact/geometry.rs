@@ -239,6 +239,9 @@ pub struct SurfaceTopology {
     /// Triangles around each vertex, CSR (`vertex_ptr` has s + 1 entries).
     vertex_ptr: Vec<usize>,
     vertex_tris: Vec<usize>,
+    /// Broad phase over the reference configuration ([`Self::with_reference`]); None: the
+    /// contact loops visit every triangle.
+    tree: Option<super::broad_phase::TriangleTree>,
 }
 
 impl SurfaceTopology {
@@ -287,7 +290,24 @@ impl SurfaceTopology {
             across,
             vertex_ptr: count,
             vertex_tris,
+            tree: None,
         }
+    }
+
+    /// This topology with the contact's broad phase built over the reference positions
+    /// `reference` (3s) \[m\] of its nodes (contact/broad_phase.rs): the contact then visits only
+    /// the triangles near the tool, with the same result. A `reference` of the wrong length
+    /// leaves the topology without one.
+    pub fn with_reference(mut self, reference: &[f64]) -> Self {
+        let s = self.vertex_ptr.len() - 1;
+        self.tree =
+            (reference.len() == 3 * s).then(|| super::broad_phase::TriangleTree::new(reference, &self.triangles));
+        self
+    }
+
+    /// The broad phase, if built ([`Self::with_reference`]).
+    pub(crate) fn tree(&self) -> Option<&super::broad_phase::TriangleTree> {
+        self.tree.as_ref()
     }
 
     /// The triangles (local node indices).

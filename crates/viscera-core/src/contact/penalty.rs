@@ -43,11 +43,20 @@ pub struct ContactGeometry {
 }
 
 /// The contact of one step: the frozen elements and the penalty stiffness. Reuses its memory.
-#[derive(Debug, Clone, PartialEq, Default)]
+#[derive(Debug, Clone, Default)]
 pub struct SurfaceContact {
     stiffness: f64,
     elements: Vec<ContactElement>,
     geometry: ContactGeometry,
+    /// Scratch of the freeze: the broad phase's candidate triangles (not part of the contact).
+    candidates: Vec<usize>,
+}
+
+/// Equal contacts: the same stiffness, elements and geometry (the scratch is not compared).
+impl PartialEq for SurfaceContact {
+    fn eq(&self, other: &Self) -> bool {
+        self.stiffness == other.stiffness && self.elements == other.elements && self.geometry == other.geometry
+    }
 }
 
 impl SurfaceContact {
@@ -57,6 +66,7 @@ impl SurfaceContact {
             stiffness: 0.0,
             elements: Vec::with_capacity(capacity),
             geometry: ContactGeometry::default(),
+            candidates: Vec::with_capacity(capacity),
         }
     }
 
@@ -101,16 +111,34 @@ impl SurfaceContact {
         // phi, c*, s*: the closest pair of tool axis and surface, signed by the pseudo-normal.
         let (mut best, mut c_star, mut s_star, mut k_star) = (f64::INFINITY, [0.0; 3], [0.0; 3], 0);
         let mut feature = super::geometry::Feature::Face;
-        for k in 0..n_tri {
+        // Broad phase (contact/broad_phase.rs): the same closest triangle, the same tie-break,
+        // without visiting the whole surface; delta bounds how far x moved from the reference.
+        let delta = topo.tree().map(|t| t.max_displacement(x));
+        let (lo, hi) = tool.axis_box();
+        let nearest = topo.tree().zip(delta).and_then(|(tree, delta)| {
+            tree.nearest(lo, hi, delta, |k| {
+                let v = topo.vertices(x, k);
+                let (s, tp) = tool.closest(&v);
+                norm(sub(s, tp.at(&v)))
+            })
+        });
+        if let Some((k, _)) = nearest {
             let v = topo.vertices(x, k);
-            if !tool.may_reach(&v, best) {
-                continue;
-            }
             let (s, tp) = tool.closest(&v);
             let c = tp.at(&v);
-            let d = norm(sub(s, c));
-            if d < best {
-                (best, c_star, s_star, k_star, feature) = (d, c, s, k, tp.feature);
+            (best, c_star, s_star, k_star, feature) = (norm(sub(s, c)), c, s, k, tp.feature);
+        } else {
+            for k in 0..n_tri {
+                let v = topo.vertices(x, k);
+                if !tool.may_reach(&v, best) {
+                    continue;
+                }
+                let (s, tp) = tool.closest(&v);
+                let c = tp.at(&v);
+                let d = norm(sub(s, c));
+                if d < best {
+                    (best, c_star, s_star, k_star, feature) = (d, c, s, k, tp.feature);
+                }
             }
         }
         let psi = topo.pseudo_normal(x, k_star, feature);
@@ -147,7 +175,18 @@ impl SurfaceContact {
         };
         let t = tool.translated(shift, radius);
         let mut total = 0.0;
-        for k in 0..n_tri {
+        let mut candidates = std::mem::take(&mut self.candidates);
+        match topo.tree().zip(delta) {
+            Some((tree, delta)) => {
+                let (lo, hi) = t.axis_box();
+                tree.overlapping(lo, hi, t.radius, delta, &mut candidates);
+            }
+            None => {
+                candidates.clear();
+                candidates.extend(0..n_tri);
+            }
+        }
+        for &k in &candidates {
             let v = topo.vertices(x, k);
             if !t.may_reach(&v, t.radius) {
                 continue;
@@ -178,6 +217,7 @@ impl SurfaceContact {
                 weight: g * g,
             });
         }
+        self.candidates = candidates;
         for e in &mut self.elements {
             e.weight /= total;
         }
@@ -349,6 +389,17 @@ impl Tool {
             let (s, tp) = closest_segment_triangle(self.tip, self.tail, v);
             (add(self.tip, scale(sub(self.tail, self.tip), s)), tp)
         }
+    }
+
+    /// The box (lo, hi) of the tool axis (tip and tail) \[m\], without the radius.
+    pub(crate) fn axis_box(&self) -> (Vec3, Vec3) {
+        let mut lo = self.tip;
+        let mut hi = self.tip;
+        for k in 0..3 {
+            lo[k] = lo[k].min(self.tail[k]);
+            hi[k] = hi[k].max(self.tail[k]);
+        }
+        (lo, hi)
     }
 
     /// False if triangle `v` is certainly farther than `reach` from the axis (box test).

@@ -138,7 +138,8 @@ impl ErrorCheck {
             ));
         }
         let triangles = local_boundary_triangles(&model, &surface_nodes)?;
-        let topology = SurfaceTopology::new(surface_nodes.len(), &triangles);
+        let reference: Vec<f64> = surface_nodes.iter().flat_map(|&a| model.mesh.points()[a]).collect();
+        let topology = SurfaceTopology::new(surface_nodes.len(), &triangles).with_reference(&reference);
         let fp = &model.free;
         if fp.n() == 0 {
             return Err(Error::Parameter("the model has no free dof: nothing to check".into()));

@@ -172,7 +172,7 @@ impl FullRuntime {
         }
         let triangles = local_boundary_triangles(&model, &surface_nodes)?;
         let reference: Vec<f64> = surface_nodes.iter().flat_map(|&a| model.mesh.points()[a]).collect();
-        let topology = SurfaceTopology::new(surface_nodes.len(), &triangles);
+        let topology = SurfaceTopology::new(surface_nodes.len(), &triangles).with_reference(&reference);
         let bbox = bounding_box(&model.mesh.points().iter().flatten().copied().collect::<Vec<f64>>());
         let default_stiffness = point_stiffness_median(&model, &surface_nodes)?.ok_or_else(|| {
             Error::Parameter("no surface node can move (all are fixed): the probe could never deform the model".into())

@@ -226,7 +226,7 @@ impl ReducedRuntime {
                     .into(),
             ));
         }
-        let topology = SurfaceTopology::new(s, &triangles);
+        let topology = SurfaceTopology::new(s, &triangles).with_reference(&reference);
         let bbox = bounding_box(&points.iter().flatten().copied().collect::<Vec<f64>>());
         let default_stiffness = point_stiffness_median(&basis_s, &chol, r, s).ok_or_else(|| {
             invalid(
