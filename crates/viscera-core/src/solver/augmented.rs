@@ -54,7 +54,7 @@ use crate::model::Model;
 pub enum AnpSolve {
     /// Condensed: the assembled tangent K_e + G^T D G (2-ring pattern), factorised by Cholesky.
     Condensed,
-    /// Augmented: the nodal-pressure system of [`crate::solver`]'s `augmented` module (tet4
+    /// Augmented: the nodal-pressure system of the solver's `augmented` module (tet4
     /// pattern per field), factorised by LDL^T; same Newton iterates.
     Augmented,
 }
