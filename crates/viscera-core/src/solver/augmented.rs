@@ -34,17 +34,15 @@
 
 use std::time::Instant;
 
-use faer::dyn_stack::{MemBuffer, MemStack, StackReq};
+use faer::dyn_stack::{MemBuffer, MemStack};
 use faer::linalg::cholesky::ldlt::factor::LdltRegularization;
-use faer::sparse::linalg::cholesky::{
-    factorize_symbolic_cholesky, CholeskySymbolicParams, LdltRef, SymbolicCholesky, SymmetricOrdering,
-};
+use faer::sparse::linalg::cholesky::{LdltRef, SymbolicCholesky, SymmetricOrdering};
 use faer::sparse::{SparseColMatRef, SymbolicSparseColMatRef};
 use faer::{Conj, MatMut, Side};
 
 use super::linear::{
-    dot, pcg_with, Cg, CgWork, FactorSetup, Precision, Timings, MAX_FRESH_ITERATIONS, MAX_STALE_ITERATIONS, REL_TOL,
-    SINGULAR_TOL,
+    dot, pcg_with, symbolic_with_workspaces, Cg, CgWork, FactorSetup, Numeric, Precision, Timings,
+    MAX_FRESH_ITERATIONS, MAX_STALE_ITERATIONS, REL_TOL, SINGULAR_TOL,
 };
 use crate::error::{Error, Result};
 use crate::model::Model;
@@ -375,24 +373,9 @@ impl AugmentedSolver {
         let sym = unsafe { SymbolicSparseColMatRef::new_unchecked(n, n, &self.col_ptr, None, &self.row_idx) };
         let (fwd, inv) = self.node_ordering()?;
         let perm = faer::perm::PermRef::new_checked(&fwd, &inv, n);
-        let symbolic = factorize_symbolic_cholesky(
-            sym,
-            Side::Lower,
-            SymmetricOrdering::Custom(perm),
-            CholeskySymbolicParams::default(),
-        )
-        .map_err(|e| Error::Singular(format!("symbolic factorisation failed: {e:?}")))?;
-        let par = FactorSetup::current().par();
-        let numeric = StackReq::or(
-            symbolic.factorize_numeric_ldlt_scratch::<f32>(par, Default::default()),
-            symbolic.factorize_numeric_ldlt_scratch::<f64>(par, Default::default()),
-        );
-        let solve = StackReq::or(
-            symbolic.solve_in_place_scratch::<f32>(1, par),
-            symbolic.solve_in_place_scratch::<f64>(1, par),
-        );
-        self.numeric_mem = Some(MemBuffer::try_new(numeric).map_err(|_| Error::Singular("out of memory".into()))?);
-        self.solve_mem = Some(MemBuffer::try_new(solve).map_err(|_| Error::Singular("out of memory".into()))?);
+        let (symbolic, numeric, solve) = symbolic_with_workspaces(sym, SymmetricOrdering::Custom(perm), Numeric::Ldlt)?;
+        self.numeric_mem = Some(numeric);
+        self.solve_mem = Some(solve);
         if std::env::var_os("VISCERA_DEBUG").is_some() {
             eprintln!(
                 "  linear (augmented): symbolic LDL^T of {} + {} unknowns, {} lower entries, {} in the factor",

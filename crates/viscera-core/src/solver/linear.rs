@@ -223,6 +223,49 @@ impl CgWork {
     }
 }
 
+/// Which numeric factorisation a symbolic analysis serves: Cholesky L L^T (the condensed
+/// tangent, positive definite) or L D L^T (the quasi-definite augmented T4ANP system).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Numeric {
+    /// L L^T.
+    Llt,
+    /// L D L^T.
+    Ldlt,
+}
+
+/// The symbolic factorisation of the lower triangle `sym` with `ordering`, and the workspaces
+/// its numeric factorisations (f32 and f64, of `numeric`) and its one-column solves need,
+/// allocated once per pattern so no factorisation allocates.
+pub(crate) fn symbolic_with_workspaces(
+    sym: SymbolicSparseColMatRef<'_, usize>,
+    ordering: SymmetricOrdering<'_, usize>,
+    numeric: Numeric,
+) -> Result<(SymbolicCholesky<usize>, MemBuffer, MemBuffer)> {
+    let symbolic = factorize_symbolic_cholesky(sym, Side::Lower, ordering, CholeskySymbolicParams::default())
+        .map_err(|e| Error::Singular(format!("symbolic factorisation failed: {e:?}")))?;
+    let par = FactorSetup::current().par();
+    let factor = match numeric {
+        Numeric::Llt => StackReq::or(
+            symbolic.factorize_numeric_llt_scratch::<f32>(par, Default::default()),
+            symbolic.factorize_numeric_llt_scratch::<f64>(par, Default::default()),
+        ),
+        Numeric::Ldlt => StackReq::or(
+            symbolic.factorize_numeric_ldlt_scratch::<f32>(par, Default::default()),
+            symbolic.factorize_numeric_ldlt_scratch::<f64>(par, Default::default()),
+        ),
+    };
+    let solve = StackReq::or(
+        symbolic.solve_in_place_scratch::<f32>(1, par),
+        symbolic.solve_in_place_scratch::<f64>(1, par),
+    );
+    let oom = |_| Error::Singular("out of memory for the sparse factorisation's workspace".into());
+    Ok((
+        symbolic,
+        MemBuffer::try_new(factor).map_err(oom)?,
+        MemBuffer::try_new(solve).map_err(oom)?,
+    ))
+}
+
 #[inline]
 pub(crate) fn dot(a: &[f64], b: &[f64]) -> f64 {
     a.iter().zip(b).map(|(x, y)| x * y).sum()
@@ -373,24 +416,9 @@ impl LinearSolver {
         // SAFETY: the free pattern is built sorted, without duplicates, indices in range.
         let sym = unsafe { SymbolicSparseColMatRef::new_unchecked(n, n, &fp.col_ptr, None, &fp.row_idx) };
         if self.symbolic.is_none() {
-            let symbolic = factorize_symbolic_cholesky(
-                sym,
-                Side::Lower,
-                SymmetricOrdering::Amd,
-                CholeskySymbolicParams::default(),
-            )
-            .map_err(|e| Error::Singular(format!("symbolic factorisation failed: {e:?}")))?;
-            let par = FactorSetup::current().par();
-            let numeric = StackReq::or(
-                symbolic.factorize_numeric_llt_scratch::<f32>(par, Default::default()),
-                symbolic.factorize_numeric_llt_scratch::<f64>(par, Default::default()),
-            );
-            let solve = StackReq::or(
-                symbolic.solve_in_place_scratch::<f32>(1, par),
-                symbolic.solve_in_place_scratch::<f64>(1, par),
-            );
-            self.numeric_mem = Some(MemBuffer::try_new(numeric).map_err(|_| Error::Singular("out of memory".into()))?);
-            self.solve_mem = Some(MemBuffer::try_new(solve).map_err(|_| Error::Singular("out of memory".into()))?);
+            let (symbolic, numeric, solve) = symbolic_with_workspaces(sym, SymmetricOrdering::Amd, Numeric::Llt)?;
+            self.numeric_mem = Some(numeric);
+            self.solve_mem = Some(solve);
             if std::env::var_os("VISCERA_DEBUG").is_some() {
                 eprintln!(
                     "  linear: symbolic Cholesky of {n} dofs, {} stored entries in the factor ({})",
