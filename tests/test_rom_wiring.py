@@ -297,6 +297,15 @@ def test_the_patched_model_is_built_and_cached_like_the_default_one(built, liver
     assert r["vrom_bytes"] == path.stat().st_size
     text = build.format_hyper_results(r)
     assert "patches of 8 modes" in text and "per patch" in text and "MB" in text
+    # the error check calibrated on the selection case as for the single-basis model, and read back
+    c = r["error_check"]
+    assert c is not None and c["n_cases"] == 1 and c["flagged_above_target"] == c["n_above_target"]
+    assert model.patched["error_check"]["threshold"] == pytest.approx(c["threshold"], rel=1e-15)
+    from viscera.viewer.sources import error_check_for
+
+    _, threshold, _ = error_check_for(model, model.runtime())
+    assert threshold == pytest.approx(c["threshold"], rel=1e-15)
+    assert "error check: threshold" in text
     assert build.patched_parts_dir(path).is_dir() and any(build.patched_parts_dir(path).glob("responses-*.npz"))
     again, none = build.default_patched_liver(-1, cache, config=cfg, progress=False)
     assert again == path and none is None

@@ -981,6 +981,11 @@ def _build_patched_model(config: HyperConfig, problem, store, store_path, out_pa
     rom = build_patched(problem, Q, T, QP, config.patch_parameters(), parts_dir=patched_parts_dir(out_path),
                         provenance=provenance, progress=progress)
     lap("reduce")
+    # the same calibration as the single-basis model, on the same selection cases
+    calibration = _calibrate_error_check(rom, problem, store, config.probe_design(), progress)
+    if calibration is not None:
+        rom.patched["error_check"] = calibration
+    lap("calibrate")
     with _phase("save", progress):
         rom.save(out_path)
     lap("save")
@@ -998,6 +1003,7 @@ def _build_patched_model(config: HyperConfig, problem, store, store_path, out_pa
                           "of": int(problem.mesh.n_nodes), "per": "patch (median)"},
         "column_nodes": int(pt["columns"].nodes.size),
         "vrom_bytes": Path(out_path).stat().st_size,
+        "error_check": calibration,
         "timings_s": {**timings, "static_responses": float(pt.get("static_responses_s", 0.0))},
     }
     return rom, results
