@@ -210,7 +210,7 @@ mod tests {
             }
             b.build().unwrap()
         };
-        let mut cols: Vec<Vec<f64>> = Vec::new();
+        let mut responses: Vec<Vec<f64>> = Vec::new();
         for (k, &a) in top.iter().enumerate().filter(|(k, _)| k % 3 == 0) {
             let f = if k % 2 == 0 { -0.05 } else { -0.3 };
             let model = build(vec![Load::NodalForce {
@@ -222,21 +222,9 @@ mod tests {
             Solver::default()
                 .solve_static(&model, &mut st, 2, ElasticLimit::Instantaneous)
                 .unwrap();
-            // Gram-Schmidt, twice.
-            let mut v = st.displacement().to_vec();
-            for _ in 0..2 {
-                for q in &cols {
-                    let d = dot(&v, q);
-                    v.iter_mut().zip(q).for_each(|(x, y)| *x -= d * y);
-                }
-            }
-            let n = norm(&v);
-            v.iter_mut().for_each(|x| *x /= n);
-            cols.push(v);
+            responses.push(st.displacement().to_vec());
         }
-        let r = cols.len();
-        let nd = cols[0].len();
-        let basis: Vec<f64> = (0..nd * r).map(|i| cols[i % r][i / r]).collect();
+        let (basis, r) = crate::rom::runtime::patched::tests::orthonormal(&responses);
         let model = build(vec![]);
         let faces = model.mesh().boundary_faces();
         let mut surface: Vec<usize> = faces.iter().flatten().copied().collect();

@@ -64,8 +64,9 @@ fn response(b: &Block, a: usize, f: f64) -> Vec<f64> {
     st.displacement().to_vec()
 }
 
-/// Orthonormal columns (Gram-Schmidt, twice) as a 3n x r row-major basis.
-fn orthonormal(cols: &[Vec<f64>]) -> (Vec<f64>, usize) {
+/// Orthonormal columns (Gram-Schmidt, twice) as a 3n x r row-major basis (also the basis of
+/// rom/runtime/newton.rs's test block).
+pub(crate) fn orthonormal(cols: &[Vec<f64>]) -> (Vec<f64>, usize) {
     let mut q: Vec<Vec<f64>> = Vec::new();
     for c in cols {
         let mut v = c.clone();
