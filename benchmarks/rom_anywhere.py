@@ -454,9 +454,7 @@ def main() -> int:
     train_cases = pd.design_probe_cases(problem, design)
     exclude = np.array([c.point for c in train_cases])
     cases = test_cases(problem, args.n_positions, args.seed, exclude)
-    from viscera.realtime import FullRuntime
-
-    k = FullRuntime(problem.model(viscoelastic=True), np.unique(problem.boundary_faces())).default_contact_stiffness
+    k = pd.probe_stiffness(problem, protocol)  # the full model's default, as the references use
     protocol = pd.ProbeProtocol(stiffness_n_m=k, max_hold_step_s=HOLD_STEP_S)
     refs = references(problem, cases, protocol, Path(args.cache), args.scheduler, args.workers)
     full_step = [float(refs[c.index]["seconds"]) / protocol.steps(c)[0].size for c in cases if c.index in refs]

@@ -833,9 +833,7 @@ def calibrate_saved_model(model_path: str | Path, store_path: str | Path | None 
     calibration = _calibrate_error_check(rom, store.problem, store, design, progress)
     if calibration is None:
         return None
-    rom.hyper["error_check"] = calibration
-    if calibration.get("base_error") is not None and rom.hyper.get("coverage"):
-        rom.hyper["coverage"]["base_error"] = calibration["base_error"]
+    rom.record_error_calibration(calibration)
     rom.save(model_path)
     return calibration
 
@@ -915,9 +913,7 @@ def build_hyper_model(config: HyperConfig, store_path: str | Path, out_path: str
     rom = ReducedModel.from_reduction(problem, red, provenance=provenance, coverage=coverage)
     calibration = _calibrate_error_check(rom, problem, store, design, progress)
     if calibration is not None:
-        rom.hyper["error_check"] = calibration
-        if calibration.get("base_error") is not None:
-            rom.hyper["coverage"]["base_error"] = calibration["base_error"]
+        rom.record_error_calibration(calibration)
     lap("calibrate")
     with _phase("save", progress):
         rom.save(out_path)
@@ -984,7 +980,7 @@ def _build_patched_model(config: HyperConfig, problem, store, store_path, out_pa
     # the same calibration as the single-basis model, on the same selection cases
     calibration = _calibrate_error_check(rom, problem, store, config.probe_design(), progress)
     if calibration is not None:
-        rom.patched["error_check"] = calibration
+        rom.record_error_calibration(calibration)
     lap("calibrate")
     with _phase("save", progress):
         rom.save(out_path)
@@ -1183,7 +1179,7 @@ def write_shipped_model(model_path: str | Path, level: int, results: dict[str, A
         "sampled_elements": int(model.hyper["elements"].size) if model.hyper else 0,
         "sampled_nodes": int(model.hyper["nodes"].size) if model.hyper else 0,
         # the error check's calibration on the selection cases (rom/error_calibration.py)
-        "error_check": {k: v for k, v in ((model.hyper or {}).get("error_check") or {}).items()
+        "error_check": {k: v for k, v in (model.error_calibration or {}).items()
                         if k in ("threshold", "rule", "n_cases", "n_records", "n_above_target",
                                  "flagged_above_target", "flagged_below_target", "spearman", "ratio_median",
                                  "base_error")} or None,

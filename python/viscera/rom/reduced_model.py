@@ -227,6 +227,28 @@ class ReducedModel:
         return self.basis[:, int(off[p]):int(off[p + 1])]
 
     @property
+    def error_calibration(self) -> dict[str, Any] | None:
+        """The online error check's calibration on the selection cases this file records
+        (:func:`viscera.rom.error_calibration.calibrate_error_check`: ``threshold``, its rule and
+        counts), or ``None``: ``hyper["error_check"]``, or ``patched["error_check"]`` for a patched
+        model; the paper-way model carries none."""
+        table = self.patched if self.operator == "patched" else self.hyper
+        return (table or {}).get("error_check") or None
+
+    def record_error_calibration(self, calibration: dict[str, Any]) -> None:
+        """Records ``calibration`` (:func:`viscera.rom.error_calibration.calibrate_error_check`)
+        as the model's :attr:`error_calibration`; a hyper-reduced model's coverage indicator also
+        takes its ``base_error`` (the measured selection error) as e_0. Raises ``ValueError`` for
+        the paper-way model, which has no error check."""
+        if self.operator not in ("hyper", "patched"):
+            raise ValueError(f"a {self.operator!r} model carries no error check to calibrate")
+        table = self.patched if self.operator == "patched" else self.hyper
+        table["error_check"] = calibration
+        coverage = table.get("coverage") if self.operator == "hyper" else None
+        if coverage and calibration.get("base_error") is not None:
+            coverage["base_error"] = calibration["base_error"]
+
+    @property
     def n_nodes(self) -> int:
         """Number of mesh nodes ``n``."""
         return int(self.points.shape[0])

@@ -203,8 +203,7 @@ def error_check_for(model: Any, runtime: Any) -> tuple[Any, float | None, str]:
     supports), so ``viscera._core.ErrorCheck`` is built from it on the runtime's surface (one
     factorisation of the initial tangent, about one full solve; a patched loop checks the state
     of its active patch); ``threshold`` is the calibrated one the file records
-    (``hyper["error_check"]["threshold"]``, or ``patched[...]`` for a patched model) or ``None``
-    (the loop's default, 0.05).
+    (``ReducedModel.error_calibration``) or ``None`` (the loop's default, 0.05).
     Otherwise ``check`` is ``None`` and ``why`` says why (the viewer falls back to the runtime's
     coverage indicator, or to none)."""
     import viscera._core as core
@@ -219,8 +218,7 @@ def error_check_for(model: Any, runtime: Any) -> tuple[Any, float | None, str]:
         check = core.ErrorCheck(model.full_model(), runtime.surface_nodes)
     except (VisceraError, ValueError) as e:  # e.g. supports that leave a rigid motion (singular K_0)
         return None, None, f"no error check can be built for this model ({e})"
-    table = model.patched if getattr(model, "operator", None) == "patched" else model.hyper
-    recorded = ((table or {}).get("error_check") or {}).get("threshold")
+    recorded = (model.error_calibration or {}).get("threshold")
     return check, None if recorded is None else float(recorded), ""
 
 
