@@ -469,42 +469,11 @@ impl AugmentedSolver {
         let par = FactorSetup::current().par();
         self.factor = None;
         let ok = match precision {
-            Precision::F64 => {
-                self.l64.resize(symbolic.len_val(), 0.0);
-                let mat = SparseColMatRef::new(sym, &self.values);
-                symbolic
-                    .factorize_numeric_ldlt(
-                        &mut self.l64,
-                        mat,
-                        Side::Lower,
-                        LdltRegularization::default(),
-                        par,
-                        stack,
-                        Default::default(),
-                    )
-                    .is_ok()
-                    && self.l64.iter().all(|v| v.is_finite())
-            }
+            Precision::F64 => ldlt_numeric(symbolic, sym, &self.values, &mut self.l64, par, stack),
             Precision::F32 => {
                 self.values32.clear();
                 self.values32.extend(self.values.iter().map(|&v| v as f32));
-                if self.values32.iter().any(|v| !v.is_finite()) {
-                    return false;
-                }
-                self.l32.resize(symbolic.len_val(), 0.0);
-                let mat = SparseColMatRef::new(sym, &self.values32);
-                symbolic
-                    .factorize_numeric_ldlt(
-                        &mut self.l32,
-                        mat,
-                        Side::Lower,
-                        LdltRegularization::default(),
-                        par,
-                        stack,
-                        Default::default(),
-                    )
-                    .is_ok()
-                    && self.l32.iter().all(|v| v.is_finite())
+                ldlt_numeric(symbolic, sym, &self.values32, &mut self.l32, par, stack)
             }
         };
         if ok {
@@ -536,36 +505,91 @@ impl AugmentedSolver {
         let symbolic = symbolic.as_ref().expect("symbolic analysis done");
         let mem = solve_mem.as_mut().expect("allocated with the symbolic analysis");
         let precision = factor.expect("a factor to precondition with");
-        let n = rhs.len();
         let matvec = |x: &[f64], y: &mut [f64]| condensed_matvec(nf, col_ptr, row_idx, k_end, values, t, x, y);
         // z = first block of M^-1 [r; 0], M the factorised augmented matrix.
         let precondition = |r: &[f64], z: &mut [f64]| match precision {
-            Precision::F64 => {
-                rhs[..nf].copy_from_slice(r);
-                rhs[nf..].iter_mut().for_each(|v| *v = 0.0);
-                LdltRef::new(symbolic, l64).solve_in_place_with_conj(
-                    Conj::No,
-                    MatMut::from_column_major_slice_mut(rhs, n, 1),
-                    faer::Par::Seq,
-                    MemStack::new(mem),
-                );
-                z.copy_from_slice(&rhs[..nf]);
-            }
-            Precision::F32 => {
-                rhs32.clear();
-                rhs32.extend(r.iter().map(|&v| v as f32));
-                rhs32.resize(n, 0.0);
-                LdltRef::new(symbolic, l32).solve_in_place_with_conj(
-                    Conj::No,
-                    MatMut::from_column_major_slice_mut(rhs32, n, 1),
-                    faer::Par::Seq,
-                    MemStack::new(mem),
-                );
-                z.iter_mut().zip(rhs32.iter()).for_each(|(zi, v)| *zi = f64::from(*v));
-            }
+            Precision::F64 => ldlt_first_block(symbolic, l64, rhs, r, z, MemStack::new(mem)),
+            Precision::F32 => ldlt_first_block(symbolic, l32, rhs32, r, z, MemStack::new(mem)),
         };
         pcg_with(b, tol, max_it, matvec, precondition, cg)
     }
+}
+
+/// A precision the augmented matrix is factorised in (f32 for the cheap factor that CG refines,
+/// f64 when single precision is not enough): one code path for both.
+trait Lane: faer::traits::RealField + Copy {
+    fn from_f64(v: f64) -> Self;
+    fn to_f64(self) -> f64;
+}
+
+impl Lane for f64 {
+    fn from_f64(v: f64) -> Self {
+        v
+    }
+    fn to_f64(self) -> f64 {
+        self
+    }
+}
+
+impl Lane for f32 {
+    fn from_f64(v: f64) -> Self {
+        v as f32
+    }
+    fn to_f64(self) -> f64 {
+        f64::from(self)
+    }
+}
+
+/// Numeric LDL^T of the lower triangle `values` (pattern `sym`) into `l`; false on a non-finite
+/// entry, a zero pivot or a non-finite factor.
+fn ldlt_numeric<T: Lane>(
+    symbolic: &SymbolicCholesky<usize>,
+    sym: SymbolicSparseColMatRef<'_, usize>,
+    values: &[T],
+    l: &mut Vec<T>,
+    par: faer::Par,
+    stack: &mut MemStack,
+) -> bool {
+    if values.iter().any(|v| !v.to_f64().is_finite()) {
+        return false;
+    }
+    l.resize(symbolic.len_val(), T::from_f64(0.0));
+    let mat = SparseColMatRef::new(sym, values);
+    symbolic
+        .factorize_numeric_ldlt(
+            l,
+            mat,
+            Side::Lower,
+            LdltRegularization::default(),
+            par,
+            stack,
+            Default::default(),
+        )
+        .is_ok()
+        && l.iter().all(|v| v.to_f64().is_finite())
+}
+
+/// z = first block of M^-1 [r; 0], M = L D L^T the augmented factor `l` (in its precision `T`),
+/// `rhs` the augmented right-hand side's scratch.
+fn ldlt_first_block<T: Lane>(
+    symbolic: &SymbolicCholesky<usize>,
+    l: &[T],
+    rhs: &mut Vec<T>,
+    r: &[f64],
+    z: &mut [f64],
+    stack: &mut MemStack,
+) {
+    let n = symbolic.nrows();
+    rhs.clear();
+    rhs.extend(r.iter().map(|&v| T::from_f64(v)));
+    rhs.resize(n, T::from_f64(0.0));
+    LdltRef::new(symbolic, l).solve_in_place_with_conj(
+        Conj::No,
+        MatMut::from_column_major_slice_mut(rhs, n, 1),
+        faer::Par::Seq,
+        stack,
+    );
+    z.iter_mut().zip(rhs.iter()).for_each(|(zi, v)| *zi = v.to_f64());
 }
 
 /// y = (K_e + G^T D G) x over the free dofs, from the augmented lower triangle: K_e from its
