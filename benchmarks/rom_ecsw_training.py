@@ -46,7 +46,32 @@ from viscera.rom.patch_training import ReducedPushes, reduced_training_states, u
 from viscera.rom.patched import DERIVATIVE_AMPLITUDE_M, admissible, pseudo_snapshots  # noqa: E402
 from viscera.rom.problem import OrganProblem  # noqa: E402
 
+BASES = ("patch+d", "patch+d+d10", "patch+d+nl")
 MODELS = ("best", "galerkin", "ecsw-pushes+pseudo", "ecsw-reduced", "ecsw-reduced+pseudo")
+
+
+def enriched_basis(kind, problem, protocol, near, G, V, sr, constrained) -> np.ndarray:
+    """``V`` with, per patch node, its normal response's static derivative at a 10 mm amplitude
+    (``+d10``) or the full model's displacements at 0.48 and 1.2 N of a force-controlled push at the
+    node (``+nl``: two records of one full solve per node), unit-normalised and orthonormalised
+    after ``V`` (its span is kept)."""
+    from viscera.rom.design import vertex_normals
+
+    cols = []
+    if kind == "patch+d+d10":
+        cols = [sr.static_derivative(G[:, 3 * j], 0.010) for j in range(near.size)]
+    else:
+        normals = vertex_normals(problem.mesh.points, problem.boundary_faces())
+        for a in near:
+            case = pd.ProbeCase(0, int(a), tuple(problem.mesh.points[a]), tuple(normals[a]), "force", 1.2, 0.0, "train")
+            U = pd.solve_probe_case(problem, case, protocol)["displacements"]
+            cols += [U[1], U[-1]]
+    A = np.column_stack(cols)
+    A[constrained] = 0.0
+    A = A - V @ (V.T @ A)
+    A /= np.linalg.norm(A, axis=0)
+    W, _ = np.linalg.qr(np.hstack([V, A]))
+    return np.ascontiguousarray(W)
 
 
 def main() -> int:
@@ -66,6 +91,10 @@ def main() -> int:
                     help="[N] forces of the reduced training pushes (default 1.2)")
     ap.add_argument("--train-hold-s", type=float, default=0.0, help="[s] hold of the centre node's pushes")
     ap.add_argument("--train-nodes", type=int, default=None, help="[count] patch nodes pushed (default all)")
+    ap.add_argument("--basis", default="patch+d", choices=BASES,
+                    help="patch+d: today's node-patch basis; +d10: also each node's static derivative at a 10 mm "
+                         "amplitude; +nl: also the full model's states of a 1.2 N push at each patch node (0.48 and "
+                         "1.2 N records; full solves, the remedy measurement)")
     ap.add_argument("--models", nargs="*", default=list(MODELS), choices=MODELS, help="models to run")
     ap.add_argument("--out", default=None, help="[file] JSON (default benchmarks/results/rom_ecsw_training_level<L>.json)")
     args = ap.parse_args()
@@ -107,6 +136,8 @@ def main() -> int:
         G, _ = sr.footprint_responses(near, protocol.radius_m, tangential=True)
         D = np.column_stack([sr.static_derivative(G[:, 3 * j], DERIVATIVE_AMPLITUDE_M) for j in range(near.size)])
         V = lb.patch_basis(p, near.size, x, near, G, D, None, constrained)
+        if args.basis != "patch+d":
+            V = enriched_basis(args.basis, problem, protocol, near, G, V, sr, constrained)
         info: dict[str, Any] = {"position": ip, "node": int(near[0]), "r": int(V.shape[1])}
         t0 = time.perf_counter()
         uw = unit_weight_runtime(problem, model, V)
@@ -176,7 +207,7 @@ def main() -> int:
         print(f"{name:21s} " + " ".join(f"{100 * f[lab]['median']:6.1f}/{100 * pr[lab]['median']:6.1f} %" if lab in f
                                         else f"{'':>16s}" for lab in order) + f"  failed {summary[name]['failed']}")
     doc = {"benchmark": "rom_ecsw_training", "level": args.level, "positions": args.positions,
-           "patch_nodes": args.patch_nodes, "tau": args.tau, "train_radius_mm": args.train_radius_mm,
+           "patch_nodes": args.patch_nodes, "basis": args.basis, "tau": args.tau, "train_radius_mm": args.train_radius_mm,
            "reduced_pushes": {"depths_m": list(pushes.depths_m), "forces_n": list(pushes.forces_n),
                               "hold_s": pushes.hold_s, "n_nodes": pushes.n_nodes},
            "cells": "field L2 / probe error at the end of the ramp (probe: force for depth control, probe-point "

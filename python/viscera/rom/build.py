@@ -694,7 +694,7 @@ class HyperConfig:
         out = {"level": self.level, "tau": float(self.tau), "qlv": bool(self.qlv),
                "design": self.probe_design().to_dict()}
         if self.patched:
-            return {**out, "patch": asdict(self.patch_parameters())}
+            return {**out, "patch": self.patch_parameters().to_dict()}
         return {**out, "n_modes": int(self.n_modes)}
 
 

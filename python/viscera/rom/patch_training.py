@@ -36,7 +36,7 @@ import viscera as vc
 if TYPE_CHECKING:
     from viscera.rom.problem import OrganProblem
 
-__all__ = ["ReducedPushes", "unit_weight_runtime", "push_cases", "reduced_training_states"]
+__all__ = ["ReducedPushes", "unit_weight_runtime", "push_cases", "reduced_training_states", "patch_states"]
 
 
 @dataclass(frozen=True)
@@ -140,9 +140,14 @@ def reduced_training_states(problem: OrganProblem, model: vc.Model, V: NDArray[n
     failed = 0
     cases = push_cases(problem, nodes, pushes)
     for case in cases:
+        unconverged: list[bool] = []
         try:
-            rec, _ = run_probe_case(rt, problem, case, protocol, stiffness_n_m)
+            rec, _ = run_probe_case(rt, problem, case, protocol, stiffness_n_m,
+                                    on_record=lambda r: unconverged.append(not r.out.get("converged", True)))
         except vc.VisceraError:
+            failed += 1
+            continue
+        if any(unconverged):  # a record that is no equilibrium would train the weights on a wrong state
             failed += 1
             continue
         times, _ = protocol.schedule(case)
@@ -157,3 +162,18 @@ def reduced_training_states(problem: OrganProblem, model: vc.Model, V: NDArray[n
                                    "Galerkin model does not converge under them (lower the depths or forces)")
     Qa, Ta = np.vstack(Q), np.concatenate(T)
     return Qa, Ta, {"pushes": len(cases), "failed": failed, "records": int(Qa.shape[0])}
+
+
+def patch_states(problem: OrganProblem, model: vc.Model, V: NDArray[np.float64], nodes: NDArray[np.int64],
+                 pushes: ReducedPushes, radius_m: float, ramp_s: float
+                 ) -> tuple[NDArray[np.float64], NDArray[np.float64], dict[str, Any]]:
+    """:func:`reduced_training_states` with the probe protocol of the online model: a sphere of
+    ``radius_m`` [m], a ramp of ``ramp_s`` [s] in five records, holds substepped by at most 0.5 s,
+    and the full model's default penalty stiffness (the online contact's); what
+    :func:`viscera.rom.patched.build_patched` calls for the ``reduced`` ECSW source."""
+    from viscera.realtime import FullRuntime
+    from viscera.rom import probe_design as pd
+
+    k = FullRuntime(model, np.unique(problem.boundary_faces())).default_contact_stiffness
+    protocol = pd.ProbeProtocol(radius_m=radius_m, ramp_s=ramp_s, stiffness_n_m=k, max_hold_step_s=0.5)
+    return reduced_training_states(problem, model, V, nodes, pushes, protocol, k)

@@ -44,6 +44,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 import viscera as vc
+from viscera.rom.patch_training import ReducedPushes
 
 if TYPE_CHECKING:
     from viscera.rom.problem import OrganProblem
@@ -51,7 +52,7 @@ if TYPE_CHECKING:
 
 __all__ = ["PatchParameters", "PatchColumns", "patch_centres", "neighbour_table", "pseudo_snapshots", "admissible",
            "patch_bases", "build_patched", "DEFAULT_SPACING_M", "DEFAULT_M_NODES", "DERIVATIVE_AMPLITUDE_M",
-           "PSEUDO_PEAKS_M", "BASIS_MATCH_TOL"]
+           "PSEUDO_PEAKS_M", "BASIS_MATCH_TOL", "ECSW_STATE_SOURCES", "DEFAULT_ECSW_STATES"]
 
 #: Default spacing of the patch centres [m] (165 patches at level -1; docs/local-bases.md, "The patched model").
 DEFAULT_SPACING_M = 0.012
@@ -61,6 +62,10 @@ DEFAULT_M_NODES = 6
 DERIVATIVE_AMPLITUDE_M = 0.005
 #: Peak displacements [m] of the second-order pseudo-states that train a patch's ECSW weights.
 PSEUDO_PEAKS_M = (0.002, 0.006, 0.010)
+#: Sources of a patch's ECSW training states (:attr:`PatchParameters.ecsw_states`).
+ECSW_STATE_SOURCES = ("pushes", "pseudo", "reduced")
+#: The default ECSW training states: training pushes near the centre and second-order pseudo-states.
+DEFAULT_ECSW_STATES = "pushes+pseudo"
 #: Largest entry-wise difference [1] allowed between a part file's basis (the one its ECSW weights
 #: were fitted with) and the basis formed from the stored columns. Formed from the same columns the
 #: two are equal to round-off (1e-16); static responses solved again in another run (parts written
@@ -83,6 +88,12 @@ class PatchParameters:
         neighbour_spacings: neighbours are the centres within this many spacings.
         hysteresis: online switch when another centre is nearer by this fraction of the spacing.
         radius_m: probe radius of the footprint loads [m].
+        ecsw_states: the states that train each patch's ECSW weights, ``+``-joined sources:
+            ``pushes`` (the training pushes within ``train_radius_m``), ``pseudo`` (second-order
+            pseudo-states of the patch's nodes), ``reduced`` (the recorded equilibria of the patch's
+            unit-weight Galerkin model under ``reduced_pushes`` at its nodes:
+            :mod:`viscera.rom.patch_training`). Default ``pushes+pseudo``.
+        reduced_pushes: the reduced pushes of the ``reduced`` source.
     """
 
     spacing_m: float = DEFAULT_SPACING_M
@@ -95,6 +106,8 @@ class PatchParameters:
     radius_m: float = 0.006
     #: record time [s] of the one-record pseudo-state series (the probe protocol's ramp)
     pseudo_time_s: float = 0.1
+    ecsw_states: str = DEFAULT_ECSW_STATES
+    reduced_pushes: ReducedPushes = ReducedPushes()
 
     def __post_init__(self) -> None:
         for name in ("spacing_m", "tau", "train_radius_m", "neighbour_spacings", "radius_m", "pseudo_time_s"):
@@ -105,10 +118,31 @@ class PatchParameters:
             raise vc.ParameterError(f"m_nodes = {self.m_nodes!r} must be an integer >= 1 (nodes per patch)")
         if not 0.0 <= self.hysteresis <= 1.0:
             raise vc.ParameterError(f"hysteresis = {self.hysteresis!r} must be a fraction of the spacing in [0, 1]")
+        parts = self.ecsw_states.split("+")
+        if not parts or len(set(parts)) != len(parts) or not set(parts) <= set(ECSW_STATE_SOURCES):
+            raise vc.ParameterError(f"ecsw_states = {self.ecsw_states!r}: join distinct sources of "
+                                    f"{', '.join(ECSW_STATE_SOURCES)} with '+' (e.g. 'pushes+pseudo' or 'reduced')")
+
+    @property
+    def ecsw_sources(self) -> frozenset[str]:
+        """The sources of :attr:`ecsw_states`."""
+        return frozenset(self.ecsw_states.split("+"))
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON types; the ECSW training-state fields only when they differ from the default
+        (so the hash of a model trained the default way is the one it had before they existed)."""
+        d = asdict(self)
+        if self.ecsw_states == DEFAULT_ECSW_STATES:
+            d.pop("ecsw_states")
+        if "reduced" not in self.ecsw_sources:
+            d.pop("reduced_pushes")
+        else:
+            d["reduced_pushes"] = {k: list(v) if isinstance(v, tuple) else v for k, v in d["reduced_pushes"].items()}
+        return d
 
     def key(self) -> str:
         """A short hash of the parameters (part files of other parameters are not reused)."""
-        return hashlib.sha256(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:16]
+        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
 
 
 def patch_centres(points: NDArray[np.float64], nodes: NDArray[np.int64], spacing_m: float) -> NDArray[np.int64]:
@@ -293,6 +327,7 @@ def build_patched(problem: OrganProblem, snapshots: NDArray[np.float64], times: 
         progress: progress with time left on stderr.
     """
     from viscera.progress import progress as bar_of
+    from viscera.rom.patch_training import patch_states
     from viscera.rom.reduced_model import ReducedModel
     from viscera.rom.reductor import reduce
 
@@ -334,10 +369,17 @@ def build_patched(problem: OrganProblem, snapshots: NDArray[np.float64], times: 
                 if columns.has_derivatives:
                     Dk = np.zeros((constrained.size, js.size))
                     Dk[columns.free_dofs] = columns.derivatives[:, js]
+                src = params.ecsw_sources
                 sel = np.linalg.norm(QP - x[c], axis=1) <= params.train_radius_m
-                P = pseudo_snapshots(G0, Dk)
+                if "pushes" not in src:
+                    sel[:] = False
+                P = pseudo_snapshots(G0, Dk) if "pseudo" in src else np.zeros((0, constrained.size))
                 Qk, Tk = admissible(model, V, np.vstack([Q[sel], P]),
                                     np.concatenate([T[sel], np.full(P.shape[0], params.pseudo_time_s)]))
+                if "reduced" in src:  # equilibria of the patch's own Galerkin model: admissible by construction
+                    Qr, Tr, _ = patch_states(problem, model, V, patch_nodes[k], params.reduced_pushes,
+                                             params.radius_m, params.pseudo_time_s)
+                    Qk, Tk = np.vstack([Qk, Qr]), np.concatenate([Tk, Tr])
                 t0 = time.perf_counter()
                 red = reduce(model, Qk, basis=V, times=Tk, tau=params.tau, progress=False)
                 tmp = part_path(k).with_suffix(".tmp.npz")
@@ -380,7 +422,7 @@ def build_patched(problem: OrganProblem, snapshots: NDArray[np.float64], times: 
         "node_offsets": np.r_[0, np.cumsum([a.size for a in nodes])].astype(np.int64),
         "nodes": np.concatenate(nodes).astype(np.int64), "node_weights": np.concatenate(nw),
         "columns": columns,
-        "element": problem.element, "parameters": asdict(params),
+        "element": problem.element, "parameters": params.to_dict(),
         "patches": info, "static_responses_s": t_responses, "build_s": time.perf_counter() - t_start,
     }
     return ReducedModel.patched_from(problem, np.hstack(bases), patched, provenance=provenance)
