@@ -16,7 +16,12 @@ responses and one static derivative each, r = 4 m, as in ``benchmarks/rom_basis_
   second-order pseudo-states of the patch's nodes, inadmissible series dropped (``patched.build_patched``);
 * ``ecsw-reduced``: ECSW (tau) on the recorded equilibria of the Galerkin model itself pushed at the
   patch's nodes (``patch_training.reduced_training_states``, ``--train-depth-mm``, ``--train-force-n``);
-* ``ecsw-reduced+pseudo``: both sets.
+* ``ecsw-reduced+pseudo``: both sets;
+* ``ecsw-nl+pushes+pseudo`` (``--basis patch+d+nl``): the full model's pushes at the patch nodes
+  that enrich the basis, with today's states.
+
+``--basis`` measures a remedy of the Galerkin model's error (docs/local-bases.md): the basis
+enriched by higher-amplitude static derivatives or by the full model's nonlinear push states.
 
 Every model is stepped through the position's 6 cases (``rom_anywhere.RuntimeModel``, the same
 protocol, contact stiffness and references as ``rom_anywhere``); errors by ``probe_metrics.case_errors``.
@@ -47,43 +52,56 @@ from viscera.rom.patched import DERIVATIVE_AMPLITUDE_M, admissible, pseudo_snaps
 from viscera.rom.problem import OrganProblem  # noqa: E402
 
 BASES = ("patch+d", "patch+d+d10", "patch+d+nl")
-MODELS = ("best", "galerkin", "ecsw-pushes+pseudo", "ecsw-reduced", "ecsw-reduced+pseudo")
+MODELS = ("best", "galerkin", "ecsw-pushes+pseudo", "ecsw-reduced", "ecsw-reduced+pseudo", "ecsw-nl+pushes+pseudo")
 
 
-def enriched_basis(kind, problem, protocol, near, G, V, sr, constrained) -> np.ndarray:
+def enriched_basis(kind, problem, protocol, near, G, V, sr, constrained) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``V`` with, per patch node, its normal response's static derivative at a 10 mm amplitude
     (``+d10``) or the full model's displacements at 0.48 and 1.2 N of a force-controlled push at the
     node (``+nl``: two records of one full solve per node), unit-normalised and orthonormalised
-    after ``V`` (its span is kept)."""
+    after ``V`` (its span is kept); with the full pushes' record series and times (``+nl``; empty
+    otherwise), the ECSW training states of ``ecsw-nl+pushes+pseudo``."""
     from viscera.rom.design import vertex_normals
 
-    cols = []
+    cols, QS, TS = [], [], []
     if kind == "patch+d+d10":
         cols = [sr.static_derivative(G[:, 3 * j], 0.010) for j in range(near.size)]
     else:
         normals = vertex_normals(problem.mesh.points, problem.boundary_faces())
         for a in near:
             case = pd.ProbeCase(0, int(a), tuple(problem.mesh.points[a]), tuple(normals[a]), "force", 1.2, 0.0, "train")
-            U = pd.solve_probe_case(problem, case, protocol)["displacements"]
+            sol = pd.solve_probe_case(problem, case, protocol)
+            U = sol["displacements"]
             cols += [U[1], U[-1]]
+            QS.append(U)
+            TS.append(sol["times"])
     A = np.column_stack(cols)
     A[constrained] = 0.0
     A = A - V @ (V.T @ A)
     A /= np.linalg.norm(A, axis=0)
     W, _ = np.linalg.qr(np.hstack([V, A]))
-    return np.ascontiguousarray(W)
+    n3 = V.shape[0]
+    return (np.ascontiguousarray(W), np.vstack(QS) if QS else np.zeros((0, n3)),
+            np.concatenate(TS) if TS else np.zeros(0))
+
+
+def model_name(name: str, tau: float, taus: list[float]) -> str:
+    """The label of an ECSW model: ``name``, with ``@tau`` when several tolerances are run."""
+    return name if len(taus) == 1 else f"{name}@{tau:g}"
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--level", type=int, default=-1, help="[integer] liver phantom level (default -1)")
     ap.add_argument("--positions", type=int, default=10, help="[count] first test positions studied (default 10)")
+    ap.add_argument("--first-position", type=int, default=0, help="[index] first test position studied (default 0)")
     ap.add_argument("--n-positions", type=int, default=40, help="[count] rom_anywhere's test positions (default 40)")
     ap.add_argument("--seed", type=int, default=20260, help="[integer] rom_anywhere's test seed")
     ap.add_argument("--cache", default="benchmarks/results/cache/rom_anywhere", help="[folder] reference cache")
     ap.add_argument("--model-cache", default="results/cache", help="[folder] probe-design store cache")
     ap.add_argument("--patch-nodes", type=int, default=6, help="[count] nearest surface nodes (default 6)")
-    ap.add_argument("--tau", type=float, default=1e-2, help="[relative] ECSW tolerance (default 1e-2)")
+    ap.add_argument("--tau", type=float, nargs="+", default=[1e-2],
+                    help="[relative] ECSW tolerances (default 1e-2; several: one model per tolerance, named @tau)")
     ap.add_argument("--train-radius-mm", type=float, default=30.0, help="[mm] training pushes for ECSW today")
     ap.add_argument("--train-depth-mm", type=float, nargs="*", default=[12.0],
                     help="[mm] depths of the reduced training pushes (default 12)")
@@ -96,7 +114,8 @@ def main() -> int:
                          "amplitude; +nl: also the full model's states of a 1.2 N push at each patch node (0.48 and "
                          "1.2 N records; full solves, the remedy measurement)")
     ap.add_argument("--models", nargs="*", default=list(MODELS), choices=MODELS, help="models to run")
-    ap.add_argument("--out", default=None, help="[file] JSON (default benchmarks/results/rom_ecsw_training_level<L>.json)")
+    ap.add_argument("--out", default=None,
+                    help="[file] JSON (default benchmarks/results/rom_ecsw_training_level<L>.json)")
     args = ap.parse_args()
     t_start, load0 = time.perf_counter(), os.getloadavg()
 
@@ -113,7 +132,7 @@ def main() -> int:
     positions: dict[tuple, list] = {}
     for c in test:
         positions.setdefault(c.point, []).append(c)
-    chosen = list(positions.items())[:args.positions]
+    chosen = list(positions.items())[args.first_position:args.first_position + args.positions]
     cases = [c for _, cs in chosen for c in cs]
     refs = ra.references(problem, cases, protocol, Path(args.cache), "serial", 1)
     train = [c for c in pd.store_cases(store) if c.index in set(store.completed()) and c.role == "train"]
@@ -130,15 +149,20 @@ def main() -> int:
     n_ramp = protocol.n_ramp
     rows: list[dict[str, Any]] = []
     groups: list[dict[str, Any]] = []
-    for ip, (point, pcases) in enumerate(chosen):
+    for ip, (point, pcases) in enumerate(chosen, start=args.first_position):
         p = np.asarray(point)
         near = surf[np.argsort(np.linalg.norm(x[surf] - p, axis=1), kind="stable")[:args.patch_nodes]]
         G, _ = sr.footprint_responses(near, protocol.radius_m, tangential=True)
         D = np.column_stack([sr.static_derivative(G[:, 3 * j], DERIVATIVE_AMPLITUDE_M) for j in range(near.size)])
         V = lb.patch_basis(p, near.size, x, near, G, D, None, constrained)
+        Qn, Tn = np.zeros((0, V.shape[0])), np.zeros(0)
         if args.basis != "patch+d":
-            V = enriched_basis(args.basis, problem, protocol, near, G, V, sr, constrained)
+            t0 = time.perf_counter()
+            V, Qn, Tn = enriched_basis(args.basis, problem, protocol, near, G, V, sr, constrained)
+            enrich_s = time.perf_counter() - t0
         info: dict[str, Any] = {"position": ip, "node": int(near[0]), "r": int(V.shape[1])}
+        if args.basis != "patch+d":
+            info["enrichment_s"] = enrich_s
         t0 = time.perf_counter()
         uw = unit_weight_runtime(problem, model, V)
         info["unit_weight_build_s"] = time.perf_counter() - t0
@@ -153,21 +177,25 @@ def main() -> int:
         training = {"ecsw-pushes+pseudo": lambda: admissible(model, V, np.vstack([Q[sel], P]), np.concatenate(
                         [T[sel], np.full(P.shape[0], protocol.ramp_s)])),
                     "ecsw-reduced": lambda: (Qr, Tr),
+                    "ecsw-nl+pushes+pseudo": lambda: admissible(model, V, np.vstack([Qn, Q[sel], P]), np.concatenate(
+                        [Tn, T[sel], np.full(P.shape[0], protocol.ramp_s)])),
                     "ecsw-reduced+pseudo": lambda: admissible(model, V, np.vstack([Qr, P]), np.concatenate(
                         [Tr, np.full(P.shape[0], protocol.ramp_s)]))}
         for name in args.models:
             if name not in training:
                 continue
             Qk, Tk = training[name]()
-            t0 = time.perf_counter()
-            try:
-                red = reduce(model, Qk, basis=V, times=Tk, tau=args.tau, progress=False)
-            except Exception as e:  # a reduction that fails is a result
-                info[name] = {"failed": f"{type(e).__name__}: {e}"}
-                continue
-            info[name] = {"snapshots": int(Qk.shape[0]), "elements": int(red.elements.size),
-                          "nodes": int(red.nodes.size), "reduce_s": time.perf_counter() - t0}
-            runtimes[name] = red.runtime(model, np.unique(faces), faces, problem.fixed)
+            for tau in args.tau:
+                label = model_name(name, tau, args.tau)
+                t0 = time.perf_counter()
+                try:
+                    red = reduce(model, Qk, basis=V, times=Tk, tau=tau, progress=False)
+                except Exception as e:  # a reduction that fails is a result
+                    info[label] = {"failed": f"{type(e).__name__}: {e}"}
+                    continue
+                info[label] = {"snapshots": int(Qk.shape[0]), "elements": int(red.elements.size),
+                               "nodes": int(red.nodes.size), "reduce_s": time.perf_counter() - t0}
+                runtimes[label] = red.runtime(model, np.unique(faces), faces, problem.fixed)
         for c in pcases:
             ref = refs[c.index]
             base = {"case": c.index, "position": ip, "control": c.control, "target": c.target, "hold_s": c.hold_s}
@@ -180,8 +208,6 @@ def main() -> int:
                     e["probe"] = pm.relative_error(w @ up.reshape(-1, 3)[nodes], w @ u.reshape(-1, 3)[nodes])
                 rows.append({**base, "model": "best", **e})
             for name, rt in runtimes.items():
-                if name not in args.models:
-                    continue
                 try:
                     out, _ = ra.RuntimeModel(name, rt, problem, "").run(c, protocol, k)
                     e = pm.case_errors(c.control, n_ramp, out, ref)
@@ -189,25 +215,28 @@ def main() -> int:
                     e = {"failed": f"{type(ex).__name__}: {ex}"}
                 rows.append({**base, "model": name, **e})
         groups.append(info)
-        line = "  ".join(f"{m} {100 * np.median([r['field_l2'] for r in rows if r['model'] == m and r['position'] == ip and 'field_l2' in r]):.1f}"
-                         for m in args.models)
+        here = [r for r in rows if r["position"] == ip and "field_l2" in r]
+        line = "  ".join(f"{m} {100 * np.median([r['field_l2'] for r in here if r['model'] == m]):.1f}"
+                         for m in dict.fromkeys(r["model"] for r in here))
         print(f"position {ip} (node {info['node']}): field median % {line}", file=sys.stderr, flush=True)
 
     labels = {c.index: c.label().replace(f" held {ra.HOLD_S:.3g} s", "") for c in cases}
     summary: dict[str, Any] = {}
-    for name in args.models:
+    names = list(dict.fromkeys(r["model"] for r in rows))
+    for name in names:
         rs = [r for r in rows if r["model"] == name]
         summary[name] = {m: pm.summarise([r.get(m, np.nan) for r in rs], [labels[r["case"]] for r in rs])
                          for m in ("field_l2", "probe", "curve_max")}
         summary[name]["failed"] = sum("failed" in r for r in rs)
     order = ["all"] + sorted({labels[c.index] for c in cases}, key=lambda s: (s.split()[0], float(s.split()[1])))
-    print("model                 " + " ".join(f"{lab:>16s}" for lab in order))
-    for name in args.models:
+    print("model                       " + " ".join(f"{lab:>16s}" for lab in order))
+    for name in names:
         f, pr = summary[name]["field_l2"], summary[name]["probe"]
-        print(f"{name:21s} " + " ".join(f"{100 * f[lab]['median']:6.1f}/{100 * pr[lab]['median']:6.1f} %" if lab in f
+        print(f"{name:27s} " + " ".join(f"{100 * f[lab]['median']:6.1f}/{100 * pr[lab]['median']:6.1f} %" if lab in f
                                         else f"{'':>16s}" for lab in order) + f"  failed {summary[name]['failed']}")
     doc = {"benchmark": "rom_ecsw_training", "level": args.level, "positions": args.positions,
-           "patch_nodes": args.patch_nodes, "basis": args.basis, "tau": args.tau, "train_radius_mm": args.train_radius_mm,
+           "patch_nodes": args.patch_nodes, "basis": args.basis, "tau": args.tau,
+           "train_radius_mm": args.train_radius_mm,
            "reduced_pushes": {"depths_m": list(pushes.depths_m), "forces_n": list(pushes.forces_n),
                               "hold_s": pushes.hold_s, "n_nodes": pushes.n_nodes},
            "cells": "field L2 / probe error at the end of the ramp (probe: force for depth control, probe-point "
