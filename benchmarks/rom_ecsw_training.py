@@ -121,11 +121,10 @@ def main() -> int:
 
     problem = OrganProblem.default_liver(args.level)
     design, store = open_store(problem, args.level, args.model_cache)
-    from viscera.realtime import FullRuntime
     from viscera.rom.reductor import reduce
 
     model = problem.model(viscoelastic=True)
-    k = FullRuntime(model, np.unique(problem.boundary_faces())).default_contact_stiffness
+    k = pd.probe_stiffness(problem, pd.ProbeProtocol())  # the full model's default, as the references use
     protocol = pd.ProbeProtocol(stiffness_n_m=k, max_hold_step_s=ra.HOLD_STEP_S)
     exclude = np.array([c.point for c in pd.design_probe_cases(problem, design)])
     test = ra.test_cases(problem, args.n_positions, args.seed, exclude)

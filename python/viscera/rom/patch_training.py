@@ -169,11 +169,10 @@ def patch_states(problem: OrganProblem, model: vc.Model, V: NDArray[np.float64],
                  ) -> tuple[NDArray[np.float64], NDArray[np.float64], dict[str, Any]]:
     """:func:`reduced_training_states` with the probe protocol of the online model: a sphere of
     ``radius_m`` [m], a ramp of ``ramp_s`` [s] in five records, holds substepped by at most 0.5 s,
-    and the full model's default penalty stiffness (the online contact's); what
+    and the full model's default penalty stiffness (``probe_design.probe_stiffness``); what
     :func:`viscera.rom.patched.build_patched` calls for the ``reduced`` ECSW source."""
-    from viscera.realtime import FullRuntime
     from viscera.rom import probe_design as pd
 
-    k = FullRuntime(model, np.unique(problem.boundary_faces())).default_contact_stiffness
-    protocol = pd.ProbeProtocol(radius_m=radius_m, ramp_s=ramp_s, stiffness_n_m=k, max_hold_step_s=0.5)
+    protocol = pd.ProbeProtocol(radius_m=radius_m, ramp_s=ramp_s, max_hold_step_s=0.5)
+    k = pd.probe_stiffness(problem, protocol)
     return reduced_training_states(problem, model, V, nodes, pushes, protocol, k)
