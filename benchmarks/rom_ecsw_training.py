@@ -165,7 +165,7 @@ def main() -> int:
         t0 = time.perf_counter()
         uw = unit_weight_runtime(problem, model, V)
         info["unit_weight_build_s"] = time.perf_counter() - t0
-        runtimes: dict[str, Any] = {"galerkin": uw}
+        runtimes: dict[str, Any] = {"galerkin": uw} if "galerkin" in args.models else {}
         need_red = any(m.startswith("ecsw-reduced") for m in args.models)
         if need_red:
             t0 = time.perf_counter()
