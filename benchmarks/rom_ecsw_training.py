@@ -51,14 +51,15 @@ from viscera.rom.patch_training import ReducedPushes, reduced_training_states, u
 from viscera.rom.patched import DERIVATIVE_AMPLITUDE_M, admissible, pseudo_snapshots  # noqa: E402
 from viscera.rom.problem import OrganProblem  # noqa: E402
 
-BASES = ("patch+d", "patch+d+d10", "patch+d+nl")
+BASES = ("patch+d", "patch+d+d10", "patch+d+nl", "patch+d+nl+depth")
 MODELS = ("best", "galerkin", "ecsw-pushes+pseudo", "ecsw-reduced", "ecsw-reduced+pseudo", "ecsw-nl+pushes+pseudo")
 
 
 def enriched_basis(kind, problem, protocol, near, G, V, sr, constrained) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``V`` with, per patch node, its normal response's static derivative at a 10 mm amplitude
     (``+d10``) or the full model's displacements at 0.48 and 1.2 N of a force-controlled push at the
-    node (``+nl``: two records of one full solve per node), unit-normalised and orthonormalised
+    node (``+nl``: two records of one full solve per node; ``+nl+depth``: also at 4.8 and 12 mm of
+    a sphere pushed to 12 mm at the node), unit-normalised and orthonormalised
     after ``V`` (its span is kept); with the full pushes' record series and times (``+nl``; empty
     otherwise), the ECSW training states of ``ecsw-nl+pushes+pseudo``."""
     from viscera.rom.design import vertex_normals
@@ -68,13 +69,16 @@ def enriched_basis(kind, problem, protocol, near, G, V, sr, constrained) -> tupl
         cols = [sr.static_derivative(G[:, 3 * j], 0.010) for j in range(near.size)]
     else:
         normals = vertex_normals(problem.mesh.points, problem.boundary_faces())
+        pushes = [("force", 1.2)] + ([("depth", 0.012)] if kind == "patch+d+nl+depth" else [])
         for a in near:
-            case = pd.ProbeCase(0, int(a), tuple(problem.mesh.points[a]), tuple(normals[a]), "force", 1.2, 0.0, "train")
-            sol = pd.solve_probe_case(problem, case, protocol)
-            U = sol["displacements"]
-            cols += [U[1], U[-1]]
-            QS.append(U)
-            TS.append(sol["times"])
+            for control, target in pushes:
+                case = pd.ProbeCase(0, int(a), tuple(problem.mesh.points[a]), tuple(normals[a]), control, target,
+                                    0.0, "train")
+                sol = pd.solve_probe_case(problem, case, protocol)
+                U = sol["displacements"]
+                cols += [U[1], U[-1]]
+                QS.append(U)
+                TS.append(sol["times"])
     A = np.column_stack(cols)
     A[constrained] = 0.0
     A = A - V @ (V.T @ A)
@@ -112,7 +116,8 @@ def main() -> int:
     ap.add_argument("--basis", default="patch+d", choices=BASES,
                     help="patch+d: today's node-patch basis; +d10: also each node's static derivative at a 10 mm "
                          "amplitude; +nl: also the full model's states of a 1.2 N push at each patch node (0.48 and "
-                         "1.2 N records; full solves, the remedy measurement)")
+                         "1.2 N records; full solves, the remedy measurement); +nl+depth: also those of a 12 mm "
+                         "sphere push (4.8 and 12 mm records)")
     ap.add_argument("--models", nargs="*", default=list(MODELS), choices=MODELS, help="models to run")
     ap.add_argument("--out", default=None,
                     help="[file] JSON (default benchmarks/results/rom_ecsw_training_level<L>.json)")
