@@ -13,7 +13,8 @@ centre** and the table the online model (``viscera._core.PatchedRuntime``) switc
   docs' choice m = 6, r = 24) and its own ECSW hyper-reduction by the same reductor call as the
   basis study (:func:`viscera.rom.reductor.reduce` on the training pushes within
   ``train_radius_m`` plus second-order pseudo-states of the patch's nodes, inadmissible series
-  dropped: :func:`pseudo_snapshots`, :func:`admissible`).
+  dropped: :func:`pseudo_snapshots`, :func:`admissible`; ``PatchParameters.ecsw_states`` selects
+  these sources or the patch's own reduced pushes, :mod:`viscera.rom.patch_training`).
 * **Neighbour table** (:func:`neighbour_table`): the patches whose centres lie within
   ``neighbour_spacings`` spacings; online, their QLV histories are advanced alongside the active
   patch so that a switch carries the creep over.
