@@ -6,17 +6,21 @@ fitted on training states (Farhat, Avery, Chapman & Cortial 2014): the energy-co
 quadrature must reproduce ``V^T f_int`` on the states the reduced model will reach online. The
 first training set of the patched model was the full-model training pushes within 30 mm plus
 second-order pseudo-states ``s g + s^2 d / 2`` of the patch's nodes; none of them is a state of a
-push at the patch itself, and the pseudo-states are off the equilibrium manifold beyond a few mm
-(docs/local-bases.md, "ECSW training on reduced pushes").
+push at the patch itself, and the pseudo-states are off the equilibrium manifold beyond a few mm.
 
 Here the training states are the equilibria of the patch's **unit-weight Galerkin model** (every
 element and node sampled at weight 1: its reduced force is ``V^T f_int`` to round-off) pushed by
 the probe protocol at the patch's own nodes: a 6 mm sphere pressed along the inward normal to
 ``depths_m`` and force-controlled pushes of ``forces_n`` spread over the footprint, each a ramp of
 ``n_ramp`` records (so one deep push trains every intermediate depth), optionally held. Farhat et
-al. (2014, sec. 5) train ECSW on such reduced-order snapshots: the cost is a reduced Newton on all
-elements (``r`` unknowns), not a full solve, and the states are exactly those of the Galerkin model
-the ECSW model approximates.
+al. (2014) discuss training ECSW on such reduced-order snapshots: the cost is a reduced Newton on
+all elements (``r`` unknowns), not a full solve, and the states are exactly those of the Galerkin
+model the ECSW model approximates.
+
+Measured (docs/local-bases.md, "Where the node-patch hyper model loses against its basis"): on the
+level -1 liver these states do not make the hyper model better than today's (the gap to the basis
+is the Galerkin model's volumetric locking, not the training states), and the reduced pushes cost
+about as much as full solves there; they stay selectable for the comparison.
 
 :func:`reduced_training_states` returns them as a snapshot series with record times (QLV
 training); :class:`ReducedPushes` is what defines them (part of
