@@ -47,7 +47,11 @@ if TYPE_CHECKING:
     from viscera.rom.problem import OrganProblem
 
 __all__ = ["SurfacePartition", "StaticResponses", "footprint_load", "tangent_frame", "pod_columns", "local_bases",
-           "LocalBases", "patch_basis"]
+           "LocalBases", "patch_basis", "DERIVATIVE_HALVINGS"]
+
+#: Halvings of a static derivative's amplitude tried when the central difference inverts an
+#: element (5 mm -> 0.16 mm at most; the level 0 liver needs them, the level -1 one does not).
+DERIVATIVE_HALVINGS = 5
 
 
 def footprint_load(problem: OrganProblem, point: NDArray[np.float64], direction: NDArray[np.float64],
@@ -91,6 +95,8 @@ class StaticResponses:
         self.free = ~np.asarray(self.model.constrained, dtype=bool).reshape(-1)
         self.k0 = k0
         self.lu = spla.splu(k0[self.free][:, self.free].tocsc())
+        #: static derivatives whose amplitude had to be halved (an element inverted at the asked one)
+        self.amplitude_halved = 0
 
     def solve(self, f: NDArray[np.float64]) -> NDArray[np.float64]:
         """``u`` with ``K_0 u = f`` on the free dofs and ``u = 0`` on the fixed ones; ``f`` is
@@ -125,17 +131,42 @@ class StaticResponses:
         linear response ``g`` (module docstring), ``H(g, g)`` taken as the central difference
         ``(f(s g) + f(-s g) - 2 f(0)) / s^2`` of the internal force with ``s`` scaling ``g`` to a
         largest nodal displacement of ``amplitude_m`` [m] (the order of the probe depths: the
-        difference then also holds the higher even orders at that amplitude)."""
+        difference then also holds the higher even orders at that amplitude).
+
+        Where ``+-s g`` inverts an element (a footprint response is concentrated under the load,
+        and on a fine mesh a 5 mm peak can turn a small surface element inside out), the amplitude
+        is halved until both states are admissible, at most :data:`DERIVATIVE_HALVINGS` times: the
+        difference then approximates the same second derivative with fewer of the higher orders.
+        Each such case is counted in :attr:`amplitude_halved`.
+
+        Raises:
+            viscera.ParameterError: the amplitude is not a positive length, or ``g`` still inverts
+                an element at ``amplitude_m / 2**DERIVATIVE_HALVINGS``.
+        """
+        if not (np.isfinite(amplitude_m) and amplitude_m > 0):
+            raise vc.ParameterError(f"static derivative amplitude {amplitude_m!r} m must be a positive length")
         n = self.problem.mesh.n_nodes
         g = np.asarray(g, dtype=np.float64).reshape(-1)
         peak = float(np.abs(g).max())
         if not peak > 0.0:
             return np.zeros_like(g)
-        s = amplitude_m / peak
-        fp = np.asarray(self.model.assemble((s * g).reshape(n, 3), tangent=False)["internal_force"]).reshape(-1)
-        fm = np.asarray(self.model.assemble((-s * g).reshape(n, 3), tangent=False)["internal_force"]).reshape(-1)
-        h = (fp + fm) / s**2  # f(0) = 0 at rest
-        return self.solve(-h)
+        amp = float(amplitude_m)
+        for halving in range(DERIVATIVE_HALVINGS + 1):
+            s = amp / peak
+            try:
+                fp = np.asarray(self.model.assemble((s * g).reshape(n, 3), tangent=False)["internal_force"])
+                fm = np.asarray(self.model.assemble((-s * g).reshape(n, 3), tangent=False)["internal_force"])
+            except vc.InvertedError:
+                amp *= 0.5
+                continue
+            if halving:
+                self.amplitude_halved += 1
+            h = (fp.reshape(-1) + fm.reshape(-1)) / s**2  # f(0) = 0 at rest
+            return self.solve(-h)
+        raise vc.ParameterError(f"the static derivative along this response inverts an element even at a "
+                                f"{1e3 * amp * 2:.3g} mm peak displacement ({DERIVATIVE_HALVINGS} halvings of "
+                                f"{1e3 * amplitude_m:.3g} mm): the mesh is too distorted under this load; check "
+                                "the mesh quality near the loaded node")
 
 
 @dataclass

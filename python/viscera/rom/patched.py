@@ -35,6 +35,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -422,6 +423,9 @@ def _patch_columns(problem: OrganProblem, centres: NDArray[np.int64], patch_node
                     for j in range(block.size):
                         D[:, a + j] = sr.static_derivative(Gb[:, 3 * j], DERIVATIVE_AMPLITUDE_M)[free]
                         bar.update(1)
+        if progress and sr.amplitude_halved:
+            print(f"patched: {sr.amplitude_halved} of {missing.size} static derivatives taken at a smaller amplitude "
+                  f"than {1e3 * DERIVATIVE_AMPLITUDE_M:g} mm (an element inverted at it)", file=sys.stderr, flush=True)
         nodes = np.concatenate([have, missing])
         order = np.argsort(nodes, kind="stable")
         R = np.hstack([R, G]).reshape(free.size, -1, 3)[:, order].reshape(free.size, -1)
