@@ -144,34 +144,33 @@ def test_static_derivative_is_the_second_order_term_of_the_static_response(block
     assert second[0] < 0.2 * first[0]
 
 
-def test_static_derivative_halves_an_amplitude_that_inverts_an_element(block):
-    """A central difference at an amplitude that turns an element inside out is taken at the first
-    admissible halving of it (counted), the same derivative as asked there directly; one that
-    inverts at every halving is refused with the amplitude named, not returned as garbage."""
+def test_static_derivative_lowers_an_amplitude_that_flattens_an_element(block):
+    """A central difference whose states +-s g compress a tetrahedron below the volume ratio
+    DERIVATIVE_MIN_J (or invert it) is taken at a lower amplitude where they do not (counted), the
+    same derivative as asked there directly; a mild amplitude is kept as asked."""
     responses = lb.StaticResponses(block)
     x, n = block.mesh.points, block.mesh.n_nodes
     tip = int(np.argmax(x[:, 0] + x[:, 2]))
     f = np.zeros(3 * n)
     f[3 * tip + 2] = -1.0
     G = responses.solve(f)
-    big = 0.32  # a 32 cm tip displacement of a 6 cm long block: inverts (and its first halving too)
+    big = 0.32  # a 32 cm tip displacement of a 6 cm long block: inverts
 
-    def admissible(amp):
+    def worst_j(amp):
         s = amp / np.abs(G).max()
-        try:
-            for sign in (1.0, -1.0):
-                responses.model.assemble((sign * s * G).reshape(n, 3), tangent=False)
-        except vc.InvertedError:
-            return False
-        return True
+        return min(responses.min_volume_ratio(s * G), responses.min_volume_ratio(-s * G))
 
-    assert not admissible(big)
-    k = next(k for k in range(1, lb.DERIVATIVE_HALVINGS + 1) if admissible(big / 2**k))
-    assert k >= 2
+    assert worst_j(big) < 0.0
     D = responses.static_derivative(G, big)
-    assert responses.amplitude_halved == 1
-    np.testing.assert_array_equal(D, responses.static_derivative(G, big / 2**k))
-    assert responses.amplitude_halved == 1  # an admissible amplitude is not counted
+    used = responses.last_amplitude_m
+    assert responses.amplitude_reduced == 1
+    assert used < big and lb.DERIVATIVE_MIN_J <= worst_j(used) < lb.DERIVATIVE_MIN_J + 0.1
+    np.testing.assert_array_equal(D, responses.static_derivative(G, used))
+    assert responses.amplitude_reduced == 1  # an amplitude that meets the bound is not lowered
     assert np.isfinite(D).all() and np.abs(D).max() > 0
-    with pytest.raises(vc.ParameterError, match="inverts an element"):
-        responses.static_derivative(G, 10.0)
+    mild = 1e-3
+    assert worst_j(mild) > lb.DERIVATIVE_MIN_J
+    responses.static_derivative(G, mild)
+    assert responses.last_amplitude_m == mild and responses.amplitude_reduced == 1
+    with pytest.raises(vc.ParameterError, match="min_j"):
+        responses.static_derivative(G, mild, min_j=1.0)

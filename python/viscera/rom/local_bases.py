@@ -47,10 +47,14 @@ if TYPE_CHECKING:
     from viscera.rom.problem import OrganProblem
 
 __all__ = ["SurfacePartition", "StaticResponses", "footprint_load", "tangent_frame", "pod_columns", "local_bases",
-           "LocalBases", "patch_basis", "DERIVATIVE_HALVINGS"]
+           "LocalBases", "patch_basis", "DERIVATIVE_HALVINGS", "DERIVATIVE_MIN_J"]
 
-#: Halvings of a static derivative's amplitude tried when the central difference inverts an
-#: element (5 mm -> 0.16 mm at most; the level 0 liver needs them, the level -1 one does not).
+#: Smallest tetrahedron volume ratio J of the states +-s g of a static derivative's central
+#: difference (its amplitude is lowered to keep it): measured on the level 0 liver, the derivative's
+#: second-order term stays of the order of the first one (ratio 0.14 median at a 1 mm peak) where
+#: J >= 0.7 at 5 mm, and explodes below 0.5 (the volumetric stress of a nearly flattened element).
+DERIVATIVE_MIN_J = 0.7
+#: Halvings of a static derivative's amplitude tried when the element law still inverts.
 DERIVATIVE_HALVINGS = 5
 
 
@@ -95,8 +99,13 @@ class StaticResponses:
         self.free = ~np.asarray(self.model.constrained, dtype=bool).reshape(-1)
         self.k0 = k0
         self.lu = spla.splu(k0[self.free][:, self.free].tocsc())
-        #: static derivatives whose amplitude had to be halved (an element inverted at the asked one)
-        self.amplitude_halved = 0
+        #: static derivatives taken at a lower amplitude than asked (:meth:`static_derivative`)
+        self.amplitude_reduced = 0
+        #: the amplitude [m] of the last static derivative
+        self.last_amplitude_m = float("nan")
+        self._tets = np.asarray(problem.mesh.tets, dtype=np.int64)
+        x = problem.mesh.points
+        self._det0 = np.linalg.det(x[self._tets[:, 1:]] - x[self._tets[:, :1]])
 
     def solve(self, f: NDArray[np.float64]) -> NDArray[np.float64]:
         """``u`` with ``K_0 u = f`` on the free dofs and ``u = 0`` on the fixed ones; ``f`` is
@@ -126,32 +135,55 @@ class StaticResponses:
             return np.zeros((3 * self.problem.mesh.n_nodes, 0)), np.empty(0, np.int64)
         return self.solve(np.column_stack(cols)), np.asarray(owner, dtype=np.int64)
 
-    def static_derivative(self, g: NDArray[np.float64], amplitude_m: float) -> NDArray[np.float64]:
+    def min_volume_ratio(self, u: NDArray[np.float64]) -> float:
+        """The smallest tetrahedron volume ratio ``J = det(I + grad u)`` of the displacement ``u``
+        ``(3n,)`` [m] (exact for the linear tetrahedra: the deformed over the reference volume)."""
+        y = self.problem.mesh.points + np.asarray(u, dtype=np.float64).reshape(-1, 3)
+        return float((np.linalg.det(y[self._tets[:, 1:]] - y[self._tets[:, :1]]) / self._det0).min())
+
+    def static_derivative(self, g: NDArray[np.float64], amplitude_m: float, *,
+                          min_j: float = DERIVATIVE_MIN_J) -> NDArray[np.float64]:
         """``D`` with ``K_0 D = -H(g, g)``: the second-order term of the static response along the
         linear response ``g`` (module docstring), ``H(g, g)`` taken as the central difference
         ``(f(s g) + f(-s g) - 2 f(0)) / s^2`` of the internal force with ``s`` scaling ``g`` to a
         largest nodal displacement of ``amplitude_m`` [m] (the order of the probe depths: the
         difference then also holds the higher even orders at that amplitude).
 
-        Where ``+-s g`` inverts an element (a footprint response is concentrated under the load,
-        and on a fine mesh a 5 mm peak can turn a small surface element inside out), the amplitude
-        is halved until both states are admissible, at most :data:`DERIVATIVE_HALVINGS` times: the
-        difference then approximates the same second derivative with fewer of the higher orders.
-        Each such case is counted in :attr:`amplitude_halved`.
+        The amplitude is lowered where ``+-s g`` compresses a tetrahedron below the volume ratio
+        ``min_j``: a footprint response is concentrated under its load, and on a fine mesh a 5 mm
+        peak squeezes the small surface elements there towards inversion, where the liver law's
+        volumetric stress grows without bound and the difference measures that element instead of
+        the organ's stiffening (level 0 liver at 5 mm: second-order term at a 1 mm peak 0.14x the
+        first-order one, median, where J >= 0.7; 70x at J in [0.4, 0.5); up to 2e9 below 0.2).
+        If the element law still inverts, the amplitude is halved, at most
+        :data:`DERIVATIVE_HALVINGS` times. The amplitude used is :attr:`last_amplitude_m`; each
+        lowered one is counted in :attr:`amplitude_reduced`.
 
         Raises:
-            viscera.ParameterError: the amplitude is not a positive length, or ``g`` still inverts
-                an element at ``amplitude_m / 2**DERIVATIVE_HALVINGS``.
+            viscera.ParameterError: the amplitude is not a positive length or ``min_j`` not in
+                (0, 1), or ``g`` still inverts an element after the halvings.
         """
         if not (np.isfinite(amplitude_m) and amplitude_m > 0):
             raise vc.ParameterError(f"static derivative amplitude {amplitude_m!r} m must be a positive length")
+        if not 0.0 < min_j < 1.0:
+            raise vc.ParameterError(f"min_j = {min_j!r} must be a volume ratio in (0, 1)")
         n = self.problem.mesh.n_nodes
         g = np.asarray(g, dtype=np.float64).reshape(-1)
         peak = float(np.abs(g).max())
         if not peak > 0.0:
             return np.zeros_like(g)
         amp = float(amplitude_m)
-        for halving in range(DERIVATIVE_HALVINGS + 1):
+
+        def worst_j(a: float) -> float:
+            return min(self.min_volume_ratio(a / peak * g), self.min_volume_ratio(-a / peak * g))
+
+        if worst_j(amp) < min_j:  # bisection on the amplitude (J = 1 at rest): the largest that keeps min_j
+            lo, hi = 0.0, amp
+            for _ in range(24):
+                mid = 0.5 * (lo + hi)
+                lo, hi = (mid, hi) if worst_j(mid) >= min_j else (lo, mid)
+            amp = lo
+        for _ in range(DERIVATIVE_HALVINGS + 1):
             s = amp / peak
             try:
                 fp = np.asarray(self.model.assemble((s * g).reshape(n, 3), tangent=False)["internal_force"])
@@ -159,14 +191,14 @@ class StaticResponses:
             except vc.InvertedError:
                 amp *= 0.5
                 continue
-            if halving:
-                self.amplitude_halved += 1
+            if amp < amplitude_m:
+                self.amplitude_reduced += 1
+            self.last_amplitude_m = amp
             h = (fp.reshape(-1) + fm.reshape(-1)) / s**2  # f(0) = 0 at rest
             return self.solve(-h)
         raise vc.ParameterError(f"the static derivative along this response inverts an element even at a "
-                                f"{1e3 * amp * 2:.3g} mm peak displacement ({DERIVATIVE_HALVINGS} halvings of "
-                                f"{1e3 * amplitude_m:.3g} mm): the mesh is too distorted under this load; check "
-                                "the mesh quality near the loaded node")
+                                f"{1e3 * amp * 2:.3g} mm peak displacement: the mesh is too distorted under this "
+                                "load; check the mesh quality near the loaded node")
 
 
 @dataclass

@@ -339,15 +339,30 @@ def build_patched(problem: OrganProblem, snapshots: NDArray[np.float64], times: 
                 P = pseudo_snapshots(G0, Dk)
                 Qk, Tk = admissible(model, V, np.vstack([Q[sel], P]),
                                     np.concatenate([T[sel], np.full(P.shape[0], params.pseudo_time_s)]))
+                scale = 1.0
+                while Qk.shape[0] == 0 and scale > 1.0 / 16:
+                    # no push near the patch and every pseudo-state inverts its projection (a fine
+                    # mesh under a concentrated response): train on smaller pseudo-states
+                    scale *= 0.5
+                    P = pseudo_snapshots(G0, Dk, tuple(scale * p for p in PSEUDO_PEAKS_M))
+                    Qk, Tk = admissible(model, V, P, np.full(P.shape[0], params.pseudo_time_s))
+                if Qk.shape[0] == 0:
+                    raise vc.VisceraError(f"patch {k} (centre node {c}) has no admissible ECSW training state: no "
+                                          f"training push within {1e3 * params.train_radius_m:g} mm projects without "
+                                          "inverting an element, nor any pseudo-state down to 1/16 of "
+                                          f"{1e3 * PSEUDO_PEAKS_M[0]:g} mm; raise train_radius_m or check the mesh "
+                                          "near that node")
                 t0 = time.perf_counter()
                 red = reduce(model, Qk, basis=V, times=Tk, tau=params.tau, progress=False)
                 tmp = part_path(k).with_suffix(".tmp.npz")
                 np.savez(tmp, basis=red.basis, elements=red.elements, element_weights=red.element_weights,
                          nodes=red.nodes, node_weights=red.node_weights, snapshots=np.int64(Qk.shape[0]),
+                         pseudo_scale=np.float64(scale),
                          seconds=np.float64(time.perf_counter() - t0))
                 os.replace(tmp, part_path(k))  # atomic: a part on disk is complete
                 bar.update(1)
     bases, elements, ew, nodes, nw, info = [], [], [], [], [], []
+    small_pseudo = 0  # patches trained on pseudo-states below PSEUDO_PEAKS_M (none admissible there)
     with bar_of(centres.size, "patched: patch parts, bases checked against the columns", "patch",
                 enabled=progress) as bar:
         for k in range(centres.size):
@@ -357,6 +372,7 @@ def build_patched(problem: OrganProblem, snapshots: NDArray[np.float64], times: 
                 ew.append(z["element_weights"])
                 nodes.append(z["nodes"])
                 nw.append(z["node_weights"])
+                small_pseudo += int("pseudo_scale" in z.files and float(z["pseudo_scale"]) < 1.0)
                 info.append({"centre": int(centres[k]), "snapshots": int(z["snapshots"]),
                              "reduce_s": float(z["seconds"]), "elements": int(z["elements"].size),
                              "nodes": int(z["nodes"].size)})
@@ -369,6 +385,10 @@ def build_patched(problem: OrganProblem, snapshots: NDArray[np.float64], times: 
                                       f"columns form (largest difference {gap:.3g}, allowed {BASIS_MATCH_TOL:g}): "
                                       f"the parts come from other static responses; delete {parts} and rebuild")
             bar.update(1)
+    if progress and small_pseudo:
+        print(f"patched: {small_pseudo} of {centres.size} patches trained on pseudo-states smaller than "
+              f"{1e3 * PSEUDO_PEAKS_M[0]:g}-{1e3 * PSEUDO_PEAKS_M[-1]:g} mm (no push near them, every one of those "
+              "inverted an element)", file=sys.stderr, flush=True)
     cpts = x[centres]
     nbr = neighbour_table(cpts, params.neighbour_spacings * params.spacing_m)
     patched = {
@@ -404,7 +424,9 @@ def _patch_columns(problem: OrganProblem, centres: NDArray[np.int64], patch_node
     Dr = np.zeros((free.size, 0))
     if path.exists():
         with np.load(path) as z:
-            if np.array_equal(z["free_dofs"], free):
+            # responses of other dofs, or derivatives of another amplitude rule, are solved again
+            rule = float(z["derivative_min_j"]) if "derivative_min_j" in z.files else None
+            if np.array_equal(z["free_dofs"], free) and rule == lb.DERIVATIVE_MIN_J:
                 have, R, Dr = z["nodes"], z["responses"], z["derivatives"]
     missing = np.setdiff1d(needed, have)
     if missing.size:
@@ -423,16 +445,18 @@ def _patch_columns(problem: OrganProblem, centres: NDArray[np.int64], patch_node
                     for j in range(block.size):
                         D[:, a + j] = sr.static_derivative(Gb[:, 3 * j], DERIVATIVE_AMPLITUDE_M)[free]
                         bar.update(1)
-        if progress and sr.amplitude_halved:
-            print(f"patched: {sr.amplitude_halved} of {missing.size} static derivatives taken at a smaller amplitude "
-                  f"than {1e3 * DERIVATIVE_AMPLITUDE_M:g} mm (an element inverted at it)", file=sys.stderr, flush=True)
+        if progress and sr.amplitude_reduced:
+            print(f"patched: {sr.amplitude_reduced} of {missing.size} static derivatives taken at a lower amplitude "
+                  f"than {1e3 * DERIVATIVE_AMPLITUDE_M:g} mm (an element compressed below J = {lb.DERIVATIVE_MIN_J:g} "
+                  "there)", file=sys.stderr, flush=True)
         nodes = np.concatenate([have, missing])
         order = np.argsort(nodes, kind="stable")
         R = np.hstack([R, G]).reshape(free.size, -1, 3)[:, order].reshape(free.size, -1)
         Dr = np.hstack([Dr, D])[:, order] if params.derivatives else np.zeros((free.size, 0))
         have = nodes[order]
         tmp = path.with_suffix(".tmp.npz")
-        np.savez(tmp, nodes=have, free_dofs=free, responses=R, derivatives=Dr)
+        np.savez(tmp, nodes=have, free_dofs=free, responses=R, derivatives=Dr,
+                 derivative_min_j=np.float64(lb.DERIVATIVE_MIN_J))
         os.replace(tmp, path)  # atomic
     keep = np.searchsorted(have, needed)
     R = R.reshape(free.size, -1, 3)[:, keep].reshape(free.size, -1)
