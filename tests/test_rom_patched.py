@@ -307,3 +307,34 @@ def test_the_patched_options_need_the_probe_design(capsys):
 
     assert main(["train", "--patched", "--reduce"]) == 2
     assert "need --design probe" in capsys.readouterr().err
+
+
+def test_a_patch_without_admissible_training_states_trains_on_smaller_pseudo_states(built, problem, tmp_path,
+                                                                                     monkeypatch):
+    """Where every training state inverts an element in the patch's basis (the level 0 liver's thin
+    lobe edge), the patch is trained on pseudo-states at a fraction of the peaks, and recorded as such;
+    where none is admissible even then, the build stops naming the patch instead of a reductor error."""
+    import shutil
+
+    _, _, parts = built
+    copy = tmp_path / "parts"
+    shutil.copytree(parts, copy)
+    part = sorted(copy.glob("patch-*.npz"))[0]
+    part.unlink()
+    real = pt.admissible
+
+    def only_small(model, V, Q, T):  # as if every state beyond a 1.5 mm peak inverted an element
+        keep = np.abs(Q).max(axis=1) < 1.5e-3
+        return real(model, V, Q[keep], T[keep])
+
+    monkeypatch.setattr(pt, "admissible", only_small)
+    n = problem.mesh.n_nodes
+    pt.build_patched(problem, np.zeros((0, 3 * n)), np.zeros(0), np.zeros((0, 3)), PARAMS, parts_dir=copy,
+                     progress=False)
+    with np.load(part) as z:
+        assert float(z["pseudo_scale"]) == 0.5 and int(z["snapshots"]) >= 1
+    part.unlink()
+    monkeypatch.setattr(pt, "admissible", lambda model, V, Q, T: (Q[:0], T[:0]))
+    with pytest.raises(vc.VisceraError, match="no admissible ECSW training state"):
+        pt.build_patched(problem, np.zeros((0, 3 * n)), np.zeros(0), np.zeros((0, 3)), PARAMS, parts_dir=copy,
+                         progress=False)
