@@ -87,7 +87,7 @@ def test_the_vrom_round_trip_keeps_every_patch_and_is_compact_version_4(built, p
 def test_forming_the_bases_at_load_shows_progress(built, capsys):
     _, path, _ = built
     rm.ReducedModel.load(path, progress=True)
-    assert "patch bases from the stored columns" in capsys.readouterr().err
+    assert "patch bases from the columns" in capsys.readouterr().err
     rm.ReducedModel.load(path)
     assert capsys.readouterr().err == ""
 

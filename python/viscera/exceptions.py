@@ -181,6 +181,12 @@ class ReducedModelFileError(VisceraError, ValueError):
     """A file is not a reduced model, is of an unsupported version, or is damaged."""
 
 
+class PatchColumnsMismatchError(ReducedModelFileError):
+    """The patch columns a version 5 patched ``.vrom`` recomputes at load (static responses of its
+    own problem) do not match the fingerprint its build stored: the file's problem or fingerprint
+    was changed, or this viscera computes the responses otherwise than the one that wrote it."""
+
+
 class StoreError(VisceraError):
     """A snapshot store is missing, unreadable, of another format, or does not hold what was asked."""
 

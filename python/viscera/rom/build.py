@@ -816,9 +816,9 @@ def calibrate_saved_model(model_path: str | Path, store_path: str | Path | None 
     from viscera.rom.store import SnapshotStore
 
     rom = ReducedModel.load(model_path)
-    if rom.operator != "hyper":
-        raise vc.VisceraError(f"{model_path} holds a {rom.operator!r} model; only a hyper-reduced model carries the "
-                              "Newton-step error check")
+    if rom.operator not in ("hyper", "patched"):
+        raise vc.VisceraError(f"{model_path} holds a {rom.operator!r} model; only a hyper-reduced or patched model "
+                              "carries the Newton-step error check")
     prov = rom.provenance
     path = Path(store_path or prov.get("store") or "")
     if not str(path) or not path.exists():

@@ -32,6 +32,7 @@ build used for its ECSW reduction, so the loaded bases equal the build's to roun
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -50,8 +51,10 @@ if TYPE_CHECKING:
     from viscera.rom.reduced_model import ReducedModel
 
 __all__ = ["PatchParameters", "PatchColumns", "patch_centres", "neighbour_table", "pseudo_snapshots", "admissible",
-           "patch_bases", "build_patched", "DEFAULT_SPACING_M", "DEFAULT_M_NODES", "DERIVATIVE_AMPLITUDE_M",
-           "PSEUDO_PEAKS_M", "BASIS_MATCH_TOL"]
+           "patch_bases", "build_patched", "solve_patch_columns", "column_fingerprint", "fingerprint_gap",
+           "probe_vectors", "recompute_columns", "columns_cache_key", "one_blas_thread", "DEFAULT_SPACING_M",
+           "DEFAULT_M_NODES", "DERIVATIVE_AMPLITUDE_M", "PSEUDO_PEAKS_M", "BASIS_MATCH_TOL", "COLUMN_MATCH_TOL",
+           "FINGERPRINT_PROBES", "FINGERPRINT_SEED", "COLUMNS_CACHE_PREFIX"]
 
 #: Default spacing of the patch centres [m] (165 patches at level -1; docs/local-bases.md, "The patched model").
 DEFAULT_SPACING_M = 0.012
@@ -258,7 +261,8 @@ def patch_bases(columns: PatchColumns, points: NDArray[np.float64], patches: lis
     where = {int(a): j for j, a in enumerate(columns.nodes)}
     out: list[NDArray[np.float64]] = []
     ks = range(columns.centre_nodes.size) if patches is None else patches
-    with bar_of(len(ks), "patched: patch bases from the stored columns", "patch", enabled=progress) as bar:
+    with bar_of(len(ks), "patched: patch bases from the columns", "patch", enabled=progress) as bar, \
+            one_blas_thread():
         for k in ks:
             near = columns.patch(k)
             js = np.array([where[int(a)] for a in near], dtype=np.int64)
@@ -393,9 +397,6 @@ def _patch_columns(problem: OrganProblem, centres: NDArray[np.int64], patch_node
     node a patch uses, read from the part file ``path`` for the nodes it holds and solved for the
     others (one LU, back-solves; progress with time left), the part file then rewritten atomically
     (a resumed build solves only the nodes it lacks)."""
-    from viscera.progress import progress as bar_of
-    from viscera.rom import local_bases as lb
-
     free = np.flatnonzero(~constrained).astype(np.int64)
     needed = np.unique(np.concatenate(patch_nodes)).astype(np.int64)
     have = np.empty(0, np.int64)
@@ -407,21 +408,8 @@ def _patch_columns(problem: OrganProblem, centres: NDArray[np.int64], patch_node
                 have, R, Dr = z["nodes"], z["responses"], z["derivatives"]
     missing = np.setdiff1d(needed, have)
     if missing.size:
-        sr = lb.StaticResponses(problem, problem.model())
-        n_work = missing.size * (2 if params.derivatives else 1)
-        with bar_of(n_work, "patched: static responses and derivatives", "solve", enabled=progress) as bar:
-            G = np.zeros((free.size, 3 * missing.size))
-            D = np.zeros((free.size, missing.size if params.derivatives else 0))
-            chunk = 16  # back-solves in blocks, so the bar moves
-            for a in range(0, missing.size, chunk):
-                block = missing[a:a + chunk]
-                Gb, _ = sr.footprint_responses(block, params.radius_m, tangential=True)
-                G[:, 3 * a:3 * (a + block.size)] = Gb[free]
-                bar.update(block.size)
-                if params.derivatives:
-                    for j in range(block.size):
-                        D[:, a + j] = sr.static_derivative(Gb[:, 3 * j], DERIVATIVE_AMPLITUDE_M)[free]
-                        bar.update(1)
+        G, D = solve_patch_columns(problem, missing, radius_m=params.radius_m, derivatives=params.derivatives,
+                                   progress=progress)
         nodes = np.concatenate([have, missing])
         order = np.argsort(nodes, kind="stable")
         R = np.hstack([R, G]).reshape(free.size, -1, 3)[:, order].reshape(free.size, -1)
@@ -437,3 +425,192 @@ def _patch_columns(problem: OrganProblem, centres: NDArray[np.int64], patch_node
     return PatchColumns(nodes=needed, free_dofs=free, responses=R, derivatives=Dr, centre_nodes=centres,
                         patch_offsets=np.r_[0, np.cumsum(lens)].astype(np.int64),
                         patch_nodes=np.concatenate(patch_nodes).astype(np.int64))
+
+
+def solve_patch_columns(problem: OrganProblem, nodes: NDArray[np.int64], *, radius_m: float, derivatives: bool,
+                        amplitude_m: float = DERIVATIVE_AMPLITUDE_M, progress: bool = False,
+                        desc: str = "patched: static responses and derivatives",
+                        ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The columns of :class:`PatchColumns` for ``nodes`` (sorted surface nodes) of ``problem``, on
+    its free dofs: ``(responses (f, 3u) [m/N], derivatives (f, u) [m] or (f, 0))``. One LU of
+    ``K_0`` (:class:`~viscera.rom.local_bases.StaticResponses`), then per node the three unit
+    footprint responses of radius ``radius_m`` [m] (inward normal, two tangential) and, with
+    ``derivatives``, the normal response's static derivative at ``amplitude_m`` [m]; progress with
+    time left. The one function that computes them: the build (:func:`build_patched`) and the
+    loader of a version 5 file (:func:`recompute_columns`) both call it."""
+    from viscera.progress import progress as bar_of
+    from viscera.rom import local_bases as lb
+
+    nodes = np.asarray(nodes, dtype=np.int64)
+    sr = lb.StaticResponses(problem, problem.model())
+    free = np.flatnonzero(sr.free).astype(np.int64)
+    n_work = nodes.size * (2 if derivatives else 1)
+    G = np.zeros((free.size, 3 * nodes.size))
+    D = np.zeros((free.size, nodes.size if derivatives else 0))
+    with bar_of(n_work, desc, "solve", enabled=progress) as bar:
+        chunk = 16  # back-solves in blocks, so the bar moves
+        for a in range(0, nodes.size, chunk):
+            block = nodes[a:a + chunk]
+            Gb, _ = sr.footprint_responses(block, radius_m, tangential=True)
+            G[:, 3 * a:3 * (a + block.size)] = Gb[free]
+            bar.update(block.size)
+            if derivatives:
+                for j in range(block.size):
+                    D[:, a + j] = sr.static_derivative(Gb[:, 3 * j], amplitude_m)[free]
+                    bar.update(1)
+    return G, D
+
+
+# ----------------------------------------------------------------------------------------------
+# version 5 files: the columns recomputed at load, checked against a fingerprint, cached
+
+#: Pseudo-random probe vectors per column fingerprint (:func:`column_fingerprint`).
+FINGERPRINT_PROBES = 4
+#: Seed of the probe vectors: PCG64 raw bits, the same on every platform and numpy version.
+FINGERPRINT_SEED = 20261218
+#: Largest relative difference [1] between a column's stored fingerprint and that of the column
+#: recomputed at load: each entry compared relative to ``||c||`` (the norm) or ``||c|| ||z_k||``
+#: (the inner product with probe ``k``, its Cauchy-Schwarz bound). The responses are solved again
+#: by the same LU and assemblies, so they differ from the build's at round-off (measured at level
+#: -1: at most 2e-13 relative, the derivatives' central difference amplifying ``eps`` about 20x);
+#: another material, support or mesh changes them by O(1). The ECSW weights depend only on the
+#: bases' span (docs/local-bases.md), which round-off moves by far less than 1e-8.
+COLUMN_MATCH_TOL = 1e-8
+#: Name prefix of the recomputed-columns cache files (in the reduced models' cache folder).
+COLUMNS_CACHE_PREFIX = "patch-columns-"
+
+
+def probe_vectors(n_rows: int, k: int = FINGERPRINT_PROBES, seed: int = FINGERPRINT_SEED) -> NDArray[np.float64]:
+    """``(n_rows, k)`` probe vectors uniform in [-1, 1), from PCG64's raw 64-bit stream (stable
+    across numpy versions, unlike its distributions): the fingerprint's fixed test vectors."""
+    raw = np.random.PCG64(seed).random_raw(int(n_rows) * int(k)).reshape(int(n_rows), int(k))
+    return (raw >> np.uint64(11)).astype(np.float64) * 2.0**-52 - 1.0
+
+
+def column_fingerprint(responses: NDArray[np.float64], derivatives: NDArray[np.float64], *,
+                       k: int = FINGERPRINT_PROBES, seed: int = FINGERPRINT_SEED) -> NDArray[np.float64]:
+    """Per column of ``[responses, derivatives]`` (``(f, c)`` in all) its norm and its inner
+    products with :func:`probe_vectors` ``(f, k)``: ``(c, 1 + k)`` float64, a few numbers per
+    column that change with any change of the column beyond round-off."""
+    C = np.hstack([np.asarray(responses, dtype=np.float64), np.asarray(derivatives, dtype=np.float64)])
+    Z = probe_vectors(C.shape[0], k, seed)
+    return np.ascontiguousarray(np.column_stack([np.linalg.norm(C, axis=0), C.T @ Z]))
+
+
+def fingerprint_gap(stored: NDArray[np.float64], fresh: NDArray[np.float64], *, seed: int = FINGERPRINT_SEED,
+                    n_rows: int) -> tuple[float, int]:
+    """``(largest relative difference, its column)`` of two :func:`column_fingerprint` s of columns
+    with ``n_rows`` rows (entries scaled as :data:`COLUMN_MATCH_TOL` says); ``inf`` when the
+    shapes differ or a value is not finite."""
+    a, b = np.asarray(stored, dtype=np.float64), np.asarray(fresh, dtype=np.float64)
+    if a.shape != b.shape or a.ndim != 2 or a.shape[1] < 1 or not (np.isfinite(a).all() and np.isfinite(b).all()):
+        return np.inf, -1
+    zn = np.linalg.norm(probe_vectors(n_rows, a.shape[1] - 1, seed), axis=0)
+    scale = np.maximum(a[:, :1], np.finfo(float).tiny) * np.r_[1.0, zn][None, :]
+    rel = (np.abs(a - b) / scale).max(axis=1)
+    j = int(np.argmax(rel)) if rel.size else -1
+    return (float(rel[j]) if rel.size else 0.0), j
+
+
+def one_blas_thread():
+    """A context in which numpy's BLAS runs on one thread (``threadpoolctl``): the patch QRs are
+    small (``3n x 24``), and BLAS threads competing for a loaded machine made forming the level -1
+    bases 27 s instead of 5 s. Without ``threadpoolctl`` installed it does nothing; then set
+    ``OPENBLAS_NUM_THREADS=1`` (or ``OMP_NUM_THREADS=1``) in the environment before starting Python."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
+
+
+def columns_cache_key(fingerprint: NDArray[np.float64], recipe: dict[str, Any], problem_fingerprint: dict[str, Any],
+                      nodes: NDArray[np.int64], free_dofs: NDArray[np.int64]) -> str:
+    """The cache key of a version 5 file's recomputed columns: a hash of the file's column
+    fingerprint, the recipe they are computed with, the nodes, the free dofs and the problem's
+    fingerprint (mesh, material, supports, element)."""
+    h = hashlib.sha256(json.dumps({"recipe": recipe, "problem": problem_fingerprint}, sort_keys=True,
+                                  default=str).encode())
+    for a in (np.ascontiguousarray(fingerprint, dtype=np.float64), np.ascontiguousarray(nodes, dtype=np.int64),
+              np.ascontiguousarray(free_dofs, dtype=np.int64)):
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def recompute_columns(problem: OrganProblem, skeleton: dict[str, NDArray], fingerprint: NDArray[np.float64],
+                      recipe: dict[str, Any], *, cache_dir: str | Path | None, source: str = "patched model",
+                      progress: bool = False) -> PatchColumns:
+    """The :class:`PatchColumns` of a version 5 file: ``skeleton`` its arrays without the columns
+    (``nodes``, ``free_dofs``, ``centre_nodes``, ``patch_offsets``, ``patch_nodes``), the columns
+    solved again for ``problem`` by :func:`solve_patch_columns` with ``recipe`` (``radius_m`` [m],
+    ``derivatives``, ``derivative_amplitude_m`` [m], ``seed``) and checked against the file's
+    ``fingerprint`` within :data:`COLUMN_MATCH_TOL`.
+
+    ``cache_dir`` (None: no cache) keeps them in ``patch-columns-<key>.npz``
+    (:func:`columns_cache_key`, written atomically); a later load reads that file (its
+    fingerprint checked again: a damaged cache is recomputed) instead of solving.
+
+    Raises:
+        PatchColumnsMismatchError: the recomputed columns do not match the fingerprint.
+    """
+    from viscera.exceptions import PatchColumnsMismatchError
+
+    nodes = np.asarray(skeleton["nodes"], dtype=np.int64)
+    free = np.asarray(skeleton["free_dofs"], dtype=np.int64)
+    own_free = np.flatnonzero(~np.asarray(problem.model().constrained, dtype=bool).reshape(-1))
+    derivatives, seed = bool(recipe["derivatives"]), int(recipe.get("seed", FINGERPRINT_SEED))
+    if not np.array_equal(own_free, free):
+        raise PatchColumnsMismatchError(
+            f"{source}: its free dofs ({free.size}) are not those of the problem it records ({own_free.size}): "
+            "the file's supports were changed; rebuild the model (viscera train --design probe --reduce --patched)")
+    key = columns_cache_key(fingerprint, recipe, problem.fingerprint(), nodes, free)
+    cache = None if cache_dir is None else Path(cache_dir) / f"{COLUMNS_CACHE_PREFIX}{key[:24]}.npz"
+    R = D = None
+    if cache is not None and cache.exists():
+        try:
+            with np.load(cache, allow_pickle=False) as z:
+                R, D = z["responses"], z["derivatives"]
+            gap, _ = fingerprint_gap(fingerprint, column_fingerprint(R, D, k=fingerprint.shape[1] - 1, seed=seed),
+                                     seed=seed, n_rows=free.size)
+            if not gap <= COLUMN_MATCH_TOL:
+                R = D = None  # damaged or foreign: solved again below and rewritten
+        except (OSError, ValueError, KeyError, EOFError):
+            R = D = None
+    if R is None:
+        R, D = solve_patch_columns(problem, nodes, radius_m=float(recipe["radius_m"]), derivatives=derivatives,
+                                   amplitude_m=float(recipe["derivative_amplitude_m"]), progress=progress,
+                                   desc="patched: patch columns recomputed (once; then cached)")
+        gap, j = fingerprint_gap(fingerprint, column_fingerprint(R, D, k=fingerprint.shape[1] - 1, seed=seed),
+                                 seed=seed, n_rows=free.size)
+        if not gap <= COLUMN_MATCH_TOL:
+            kind = "derivative" if j >= 3 * nodes.size else "footprint response"
+            node = int(nodes[j - 3 * nodes.size] if j >= 3 * nodes.size else nodes[j // 3]) if j >= 0 else -1
+            raise PatchColumnsMismatchError(
+                f"{source}: the patch columns recomputed from the problem the file records differ from the "
+                f"fingerprint its build stored (largest relative difference {gap:.3g} at the {kind} of node {node}, "
+                f"allowed {COLUMN_MATCH_TOL:g}): the file's mesh, material or supports, or its fingerprint, were "
+                "changed, or this viscera computes static responses otherwise than the one that wrote it. Rebuild "
+                "the model with this viscera (viscera train --design probe --reduce --patched), or use a version 4 "
+                "copy that stores the columns")
+        if cache is not None:
+            _write_columns_cache(cache, R, D)
+    return PatchColumns(nodes=nodes, free_dofs=free, responses=R, derivatives=D, centre_nodes=skeleton["centre_nodes"],
+                        patch_offsets=skeleton["patch_offsets"], patch_nodes=skeleton["patch_nodes"])
+
+
+def _write_columns_cache(path: Path, responses: NDArray[np.float64], derivatives: NDArray[np.float64]) -> None:
+    """Writes the recomputed columns to ``path`` atomically (temporary file, then rename); a cache
+    folder that cannot be written only costs the recompute next time (said on stderr)."""
+    import sys
+
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(tmp, "wb") as fh:
+            np.savez(fh, responses=responses, derivatives=derivatives)
+        os.replace(tmp, path)
+    except OSError as e:
+        print(f"patched: cannot cache the recomputed patch columns in {path.parent} ({e.strerror or e}); they "
+              "are recomputed at the next load (pass a writable cache folder)", file=sys.stderr, flush=True)
+        with contextlib.suppress(OSError):
+            tmp.unlink()

@@ -40,7 +40,8 @@ from viscera.meshing.data import MeshData
 from viscera.rom.creep import CreepTable
 from viscera.rom.levels import LoadLevels
 
-__all__ = ["FORMAT", "VERSION", "ReducedModel", "ReducedModelMismatchError", "ReducedModelFileError", "describe"]
+__all__ = ["FORMAT", "VERSION", "ReducedModel", "ReducedModelMismatchError", "ReducedModelFileError", "describe",
+           "read_header", "DEFAULT_CACHE_DIR"]
 
 FORMAT = "viscera-rom"
 #: Newest version (written for a compact patched model). History: 2 adds ``meta["operator"]``: ``"linear"`` (the paper
@@ -56,21 +57,36 @@ FORMAT = "viscera-rom"
 #: from which loading forms every basis (:func:`viscera.rom.patched.patch_bases`, the build's own
 #: call). Only patched models are written as version 3 or 4, so readers of versions 1-2 still read
 #: every other file and refuse a patched one by its version; a patched model without its columns
-#: (loaded from a version 3 file) is written as version 3 again.
-VERSION = 4
+#: (loaded from a version 3 file) is written as version 3 again. 5 stores a patched model without
+#: its columns' values: the same ``patched/columns/`` arrays except ``responses`` and
+#: ``derivatives``, plus ``patched/columns/fingerprint`` (per column its norm and inner products
+#: with fixed pseudo-random vectors, :func:`viscera.rom.patched.column_fingerprint`) and
+#: ``meta["patched"]["columns_recipe"]`` (what they are computed with); loading solves the columns
+#: again for the problem the file records (:func:`viscera.rom.patched.recompute_columns`, the build's
+#: own function), checks them against the fingerprint and caches them.
+VERSION = 5
+#: Version of a patched model that stores its columns (compact; :class:`viscera.rom.patched.PatchColumns`).
+VERSION_PATCHED_COLUMNS = 4
 #: Version of a patched model that keeps its bases whole (no columns: read from a version 3 file).
 VERSION_PATCHED_BASES = 3
 #: Version of the files of the linear and hyper operators.
 VERSION_SINGLE = 2
 #: Versions read: version 1 files are paper-way (linear) models.
-READABLE_VERSIONS = (1, 2, 3, 4)
+READABLE_VERSIONS = (1, 2, 3, 4, 5)
+#: Versions of patched models.
+PATCHED_VERSIONS = (VERSION_PATCHED_BASES, VERSION_PATCHED_COLUMNS, VERSION)
+#: Where reduced models are built and cached, and a version 5 file's recomputed columns kept
+#: (relative to the working directory; `viscera demo --cache-dir` and the builds take another).
+DEFAULT_CACHE_DIR = Path("results/cache")
 #: The reduced operators a file may hold.
 OPERATORS = ("linear", "hyper", "patched")
 #: Arrays of a patched model (under ``patched/``).
 PATCHED_ARRAYS = ("centres", "centre_nodes", "mode_offsets", "neighbour_offsets", "neighbour_ids", "element_offsets",
                   "elements", "element_weights", "node_offsets", "nodes", "node_weights")
-#: Prefix of the :class:`viscera.rom.patched.PatchColumns` arrays of a version 4 file.
+#: Prefix of the :class:`viscera.rom.patched.PatchColumns` arrays of a version 4 or 5 file.
 COLUMNS_PREFIX = "patched/columns/"
+#: The :class:`viscera.rom.patched.PatchColumns` arrays a version 5 file stores (not the columns).
+SKELETON_ARRAYS = ("nodes", "free_dofs", "centre_nodes", "patch_offsets", "patch_nodes")
 
 
 @dataclass(eq=False)
@@ -104,6 +120,9 @@ class ReducedModel:
             ``ReducedRuntime.with_coverage``); optionally ``error_check``, the online error
             check's threshold calibrated on the selection cases
             (:func:`viscera.rom.error_calibration.calibrate_error_check`).
+        columns_recomputed: a patched model with its columns is saved with only their
+            fingerprint, the columns solved again at load (version 5; default for a model read
+            from a version 5 file), else with the columns (version 4).
     """
 
     basis: NDArray[np.float64]
@@ -122,6 +141,7 @@ class ReducedModel:
     operator: str = "linear"
     hyper: dict[str, Any] | None = None
     patched: dict[str, Any] | None = None
+    columns_recomputed: bool = False
     _cho: Any = field(default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -427,17 +447,54 @@ class ReducedModel:
 
     # -- file -----------------------------------------------------------------------------------
 
-    def file_version(self) -> int:
-        """The ``.vrom`` version :meth:`save` writes: 4 for a patched model with its columns
-        (compact), 3 for one with whole bases only, 2 for the single-basis operators."""
+    def file_version(self, recompute_columns: bool | None = None) -> int:
+        """The ``.vrom`` version :meth:`save` writes: for a patched model with its columns 5 (only
+        their fingerprint, ``recompute_columns``; default :attr:`columns_recomputed`) or 4 (the
+        columns), 3 for one with whole bases only; 2 for the single-basis operators."""
         if self.operator != "patched":
             return VERSION_SINGLE
-        return VERSION if (self.patched or {}).get("columns") is not None else VERSION_PATCHED_BASES
+        if (self.patched or {}).get("columns") is None:
+            return VERSION_PATCHED_BASES
+        recompute = self.columns_recomputed if recompute_columns is None else recompute_columns
+        return VERSION if recompute else VERSION_PATCHED_COLUMNS
 
-    def save(self, path: str | Path) -> Path:
-        """Writes the model to ``path`` (one ``.npz`` file, conventionally ``.vrom``), atomically."""
+    def organ_problem(self):
+        """The :class:`~viscera.rom.problem.OrganProblem` this model was built for, rebuilt from
+        the file (mesh, material, supports, element)."""
+        from viscera.materials import from_dict
+        from viscera.rom.problem import OrganProblem
+
+        element = (self.hyper or self.patched or {}).get("element") or "tet4anp"
+        return OrganProblem(self.mesh(), from_dict(self.material, source="reduced model"), self.fixed, element)
+
+    def _columns_recipe(self) -> dict[str, Any]:
+        """What a patched model's columns are computed with (:func:`viscera.rom.patched.solve_patch_columns`),
+        and its fingerprint's probes: kept in a version 5 file."""
+        from viscera.rom import patched as pt
+
+        p = self.patched or {}
+        old = dict(p.get("columns_recipe") or {})  # read from a version 5 file: keep what it was made with
+        params = dict(p.get("parameters") or {})
+        cols = p["columns"]
+        return {"radius_m": float(old.get("radius_m", params.get("radius_m", pt.PatchParameters().radius_m))),
+                "derivatives": bool(cols.has_derivatives),
+                "derivative_amplitude_m": float(old.get("derivative_amplitude_m", pt.DERIVATIVE_AMPLITUDE_M)),
+                "probes": int(old.get("probes", pt.FINGERPRINT_PROBES)),
+                "seed": int(old.get("seed", pt.FINGERPRINT_SEED)),
+                "tolerance": pt.COLUMN_MATCH_TOL}
+
+    def save(self, path: str | Path, *, recompute_columns: bool | None = None,
+             columns_cache_dir: str | Path | None = None) -> Path:
+        """Writes the model to ``path`` (one ``.npz`` file, conventionally ``.vrom``), atomically.
+
+        ``recompute_columns`` (patched models with columns; default :attr:`columns_recomputed`):
+        write version 5, the columns' fingerprint instead of the columns (a few hundred kB instead
+        of tens of MB; loading solves them again once, then reads them from its cache);
+        ``columns_cache_dir``: also put the columns in that cache now, so the first load of the
+        file reads them instead of solving."""
         path = Path(path)
         columns = (self.patched or {}).get("columns") if self.operator == "patched" else None
+        version = self.file_version(recompute_columns)
         arrays: dict[str, NDArray] = {
             # version 4 keeps the columns instead of the bases (formed again at load)
             "basis": self.basis if columns is None else np.empty((0, 0)), "k_r": self.k_r,
@@ -446,7 +503,7 @@ class ReducedModel:
             "fixed": self.fixed,
         }
         meta: dict[str, Any] = {
-            "format": FORMAT, "version": self.file_version(),
+            "format": FORMAT, "version": version,
             "stiffness_name": self.stiffness_name,
             "material": self.material, "provenance": self.provenance, "operator": self.operator,
         }
@@ -464,10 +521,26 @@ class ReducedModel:
             p = self.patched or {}
             for k in PATCHED_ARRAYS:
                 arrays[f"patched/{k}"] = np.asarray(p[k])
-            if columns is not None:
+            meta["patched"] = {k: v for k, v in p.items() if k not in PATCHED_ARRAYS and k != "columns"}
+            if columns is not None and version == VERSION:
+                from viscera.rom import patched as pt
+
+                for k in SKELETON_ARRAYS:
+                    arrays[COLUMNS_PREFIX + k] = getattr(columns, k)
+                recipe = self._columns_recipe()
+                fp = pt.column_fingerprint(columns.responses, columns.derivatives, k=int(recipe["probes"]),
+                                           seed=int(recipe["seed"]))
+                arrays[COLUMNS_PREFIX + "fingerprint"] = fp
+                meta["patched"]["columns_recipe"] = recipe
+                if columns_cache_dir is not None:
+                    problem = self.organ_problem()
+                    key = pt.columns_cache_key(fp, recipe, problem.fingerprint(), columns.nodes, columns.free_dofs)
+                    pt._write_columns_cache(Path(columns_cache_dir) / f"{pt.COLUMNS_CACHE_PREFIX}{key[:24]}.npz",
+                                            columns.responses, columns.derivatives)
+            elif columns is not None:
                 for k, v in columns.arrays().items():
                     arrays[COLUMNS_PREFIX + k] = v
-            meta["patched"] = {k: v for k, v in p.items() if k not in PATCHED_ARRAYS and k != "columns"}
+                meta["patched"].pop("columns_recipe", None)
         if self.creep is not None:
             c = self.creep
             ids = [np.asarray(c.neighbours.get(int(a), (np.empty(0, np.int64),))[0], dtype=np.int64) for a in c.nodes]
@@ -500,7 +573,7 @@ class ReducedModel:
 
     @classmethod
     def load(cls, path: str | Path, mesh: MeshData | vc.Mesh | Any | None = None, *,
-             progress: bool = False) -> ReducedModel:
+             progress: bool = False, cache_dir: str | Path | None = DEFAULT_CACHE_DIR) -> ReducedModel:
         """Reads a model written by :meth:`save`.
 
         Args:
@@ -508,11 +581,15 @@ class ReducedModel:
             mesh: optional :class:`MeshData`, ``viscera.Mesh`` or ``OrganProblem`` the model will
                 be used with. Its mesh hash must equal the model's (and, for a problem, its
                 supports, material and element too).
-            progress: a bar with time left on stderr while a compact patched model's bases are
-                formed (the one part of loading that takes seconds).
+            progress: a bar with time left on stderr while a compact patched model's columns are
+                recomputed (version 5, first load only) and its bases formed (seconds).
+            cache_dir: where a version 5 file's recomputed columns are cached
+                (:func:`viscera.rom.patched.recompute_columns`; ``None``: solved at every load).
 
         Raises:
-            ReducedModelFileError: not a reduced-model file, another version, or damaged.
+            ReducedModelFileError: not a reduced-model file, another version, or damaged;
+                ``PatchColumnsMismatchError`` (a subclass) when a version 5 file's recomputed
+                columns do not match its fingerprint.
             ReducedModelMismatchError: the model belongs to another mesh or problem.
         """
         path = Path(path)
@@ -537,7 +614,10 @@ class ReducedModel:
         patched = None
         if meta.get("operator") == "patched":
             patched = {k: arrays[f"patched/{k}"] for k in PATCHED_ARRAYS} | dict(meta.get("patched") or {})
-            if meta["version"] >= VERSION:
+            if meta["version"] == VERSION:  # the columns solved again (or read from the cache), then checked
+                _check_mesh(path, meta.get("provenance", {}), arrays["points"], arrays["tets"], mesh)
+                arrays.update(_recomputed_columns(path, arrays, meta, patched, cache_dir, progress))
+            if meta["version"] >= VERSION_PATCHED_COLUMNS:
                 patched["columns"], basis = _patched_bases(path, arrays, patched, progress)
         model = cls(basis=basis, k_r=arrays["k_r"], stiffness_name=meta["stiffness_name"],
                     eigenvalues=arrays["eigenvalues"], points=arrays["points"], tets=arrays["tets"],
@@ -547,38 +627,106 @@ class ReducedModel:
                     hyper=({k: arrays[f"hyper/{k}"] for k in ("elements", "element_weights", "nodes", "node_weights",
                                                               "coverage_points") if f"hyper/{k}" in arrays}
                            | dict(meta.get("hyper") or {})) if meta.get("operator") == "hyper" else None,
-                    patched=patched)
-        stored = model.provenance.get("mesh_sha256")
-        own = model.mesh().sha256()
-        if stored != own:
-            raise ReducedModelFileError(f"{path}: the mesh inside the file (sha256 {own[:12]}...) does not match the "
-                                        f"hash it was saved with ({str(stored)[:12]}...): the file is damaged; rebuild it")
-        if mesh is not None:
-            model.check_compatible(mesh, source=str(path))
+                    patched=patched, columns_recomputed=meta["version"] == VERSION and patched is not None)
+        _check_mesh(path, model.provenance, model.points, model.tets, mesh)
         return model
 
     def check_compatible(self, mesh: MeshData | vc.Mesh | Any, *, source: str = "reduced model") -> None:
         """Raises :class:`ReducedModelMismatchError` unless ``mesh`` (a :class:`MeshData`,
         ``viscera.Mesh`` or ``OrganProblem``) is the one this model was built from."""
-        problem = mesh if hasattr(mesh, "fingerprint") else None
-        data = problem.mesh if problem is not None else (mesh if isinstance(mesh, MeshData) else MeshData.from_core(mesh))
-        own = self.provenance.get("mesh_sha256")
-        given = data.sha256()
-        if given != own:
-            raise ReducedModelMismatchError(
-                f"{source} was built for another mesh: it has {self.n_nodes} nodes and {self.tets.shape[0]} "
-                f"tetrahedra (sha256 {str(own)[:12]}...), the given mesh {data.n_nodes} nodes and {data.n_tets} "
-                f"tetrahedra (sha256 {given[:12]}...). Build a reduced model for this mesh "
-                "(viscera train / build_reduced_model) or load the one that belongs to it."
-            )
-        stored_fp = self.provenance.get("fingerprint")
-        if problem is not None and stored_fp:
-            from viscera.rom.problem import identity_differences
+        _check_compatible(self.provenance, self.points.shape[0], self.tets.shape[0], mesh, source)
 
-            diffs = identity_differences(stored_fp, problem.fingerprint())
-            if diffs:
-                raise ReducedModelMismatchError(f"{source} was built for another problem on this mesh: "
-                                                f"{'; '.join(diffs)}. Rebuild it for this problem.")
+
+def _check_mesh(path: Path, provenance: dict[str, Any], points: NDArray, tets: NDArray, mesh: Any) -> None:
+    """The mesh inside a file against the hash it was saved with (else the file is damaged), then,
+    when ``mesh`` is given, :func:`_check_compatible`."""
+    stored = provenance.get("mesh_sha256")
+    own = MeshData(points, tets).sha256()
+    if stored != own:
+        raise ReducedModelFileError(f"{path}: the mesh inside the file (sha256 {own[:12]}...) does not match the "
+                                    f"hash it was saved with ({str(stored)[:12]}...): the file is damaged; rebuild it")
+    if mesh is not None:
+        _check_compatible(provenance, np.asarray(points).shape[0], np.asarray(tets).shape[0], mesh, str(path))
+
+
+def _check_compatible(provenance: dict[str, Any], n_nodes: int, n_tets: int, mesh: Any, source: str) -> None:
+    """Raises :class:`ReducedModelMismatchError` unless ``mesh`` (a :class:`MeshData`,
+    ``viscera.Mesh`` or ``OrganProblem``) is the one a model of ``provenance`` was built from."""
+    problem = mesh if hasattr(mesh, "fingerprint") else None
+    data = problem.mesh if problem is not None else (mesh if isinstance(mesh, MeshData) else MeshData.from_core(mesh))
+    own = provenance.get("mesh_sha256")
+    given = data.sha256()
+    if given != own:
+        raise ReducedModelMismatchError(
+            f"{source} was built for another mesh: it has {n_nodes} nodes and {n_tets} "
+            f"tetrahedra (sha256 {str(own)[:12]}...), the given mesh {data.n_nodes} nodes and {data.n_tets} "
+            f"tetrahedra (sha256 {given[:12]}...). Build a reduced model for this mesh "
+            "(viscera train / build_reduced_model) or load the one that belongs to it."
+        )
+    stored_fp = provenance.get("fingerprint")
+    if problem is not None and stored_fp:
+        from viscera.rom.problem import identity_differences
+
+        diffs = identity_differences(stored_fp, problem.fingerprint())
+        if diffs:
+            raise ReducedModelMismatchError(f"{source} was built for another problem on this mesh: "
+                                            f"{'; '.join(diffs)}. Rebuild it for this problem.")
+
+
+def read_header(path: str | Path) -> dict[str, Any]:
+    """The metadata of a ``.vrom`` file (format, version, operator, material, provenance, the
+    patched table's settings) without reading its arrays or forming a basis: the cheap check of a
+    cached or shipped model before the one full :meth:`ReducedModel.load`.
+
+    Raises:
+        ReducedModelFileError: not a reduced-model file, of an unreadable version, or damaged.
+    """
+    import zipfile
+
+    path = Path(path)
+    try:
+        with zipfile.ZipFile(path) as z, z.open("meta.npy") as fh:
+            raw = np.lib.format.read_array(fh, allow_pickle=False)
+        meta = json.loads(raw.tobytes().decode())
+    except FileNotFoundError:
+        raise ReducedModelFileError(f"reduced model file {path} does not exist") from None
+    except (zipfile.BadZipFile, KeyError, ValueError, OSError, EOFError, UnicodeDecodeError) as e:
+        raise ReducedModelFileError(f"{path} is not a viscera reduced model (.vrom) or is damaged "
+                                    f"({type(e).__name__}); rebuild it or give another file") from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT or meta.get("version") not in READABLE_VERSIONS:
+        raise ReducedModelFileError(f"{path}: not a {FORMAT} file of a version this viscera reads "
+                                    f"({', '.join(map(str, READABLE_VERSIONS))}); rebuild it with this viscera")
+    meta.setdefault("operator", "linear")
+    return meta
+
+
+def _recomputed_columns(path: Path, arrays: dict[str, NDArray], meta: dict[str, Any], patched: dict[str, Any],
+                        cache_dir: str | Path | None, progress: bool) -> dict[str, NDArray]:
+    """The ``patched/columns/responses`` and ``derivatives`` arrays of a version 5 file, solved
+    again for the problem it records (:func:`viscera.rom.patched.recompute_columns`: checked
+    against its fingerprint, cached in ``cache_dir``)."""
+    from viscera.materials import from_dict
+    from viscera.rom.patched import recompute_columns
+    from viscera.rom.problem import OrganProblem
+
+    try:
+        problem = OrganProblem(MeshData(arrays["points"], arrays["tets"]),
+                               from_dict(dict(meta.get("material") or {}), source=str(path)), arrays["fixed"],
+                               str(patched.get("element") or "tet4anp"))
+        recipe = dict(patched["columns_recipe"])
+        skeleton = {k: arrays[COLUMNS_PREFIX + k] for k in SKELETON_ARRAYS}
+        fingerprint = np.asarray(arrays[COLUMNS_PREFIX + "fingerprint"], dtype=np.float64)
+        n_cols = skeleton["nodes"].size * (4 if recipe["derivatives"] else 3)
+        if fingerprint.ndim != 2 or fingerprint.shape[0] != n_cols or fingerprint.shape[1] < 2:
+            raise ParameterError(f"fingerprint {fingerprint.shape} is not ({n_cols} columns, 1 + probes)")
+    except (ParameterError, KeyError, ValueError, TypeError, vc.VisceraError) as e:
+        if isinstance(e, ReducedModelFileError):
+            raise
+        raise ReducedModelFileError(f"{path}: the version 5 patch table cannot be read ({e}); the file is damaged, "
+                                    "rebuild it") from None
+    cols = recompute_columns(problem, skeleton, fingerprint, recipe, cache_dir=cache_dir, source=str(path),
+                             progress=progress)
+    return {COLUMNS_PREFIX + "responses": cols.responses, COLUMNS_PREFIX + "derivatives": cols.derivatives}
 
 
 def _read(path: Path) -> tuple[dict[str, NDArray], dict[str, Any]]:
@@ -623,15 +771,17 @@ def _read(path: Path) -> tuple[dict[str, NDArray], dict[str, Any]]:
             raise ReducedModelFileError(f"{path}: hyper-reduced model without {sorted(lacking)}; the file is damaged, "
                                         "rebuild it")
     if operator == "patched":
-        if meta.get("version") not in (VERSION_PATCHED_BASES, VERSION):
+        if meta.get("version") not in PATCHED_VERSIONS:
             raise ReducedModelFileError(f"{path}: a patched model in a version {meta.get('version')} file (patched "
-                                        f"models are version {VERSION_PATCHED_BASES} or {VERSION}); the file is "
+                                        f"models are version {', '.join(map(str, PATCHED_VERSIONS))}); the file is "
                                         "damaged, rebuild it")
         from viscera.rom.patched import PatchColumns
 
         lacking = {f"patched/{k}" for k in PATCHED_ARRAYS} - set(arrays)
-        if meta["version"] == VERSION:
+        if meta["version"] == VERSION_PATCHED_COLUMNS:
             lacking |= {COLUMNS_PREFIX + k for k in PatchColumns.ARRAYS} - set(arrays)
+        if meta["version"] == VERSION:
+            lacking |= {COLUMNS_PREFIX + k for k in (*SKELETON_ARRAYS, "fingerprint")} - set(arrays)
         if lacking:
             raise ReducedModelFileError(f"{path}: patched model without {sorted(lacking)}; the file is damaged, "
                                         "rebuild it")
@@ -646,7 +796,7 @@ def _read(path: Path) -> tuple[dict[str, NDArray], dict[str, Any]]:
 
 
 def _patched_bases(path: Path, arrays: dict[str, NDArray], patched: dict[str, Any], progress: bool = False):
-    """``(columns, bases (3n, sum r_p))`` of a version 4 patched file: every patch basis formed
+    """``(columns, bases (3n, sum r_p))`` of a version 4 (or 5, columns recomputed) patched file: every patch basis formed
     from the stored columns by the build's own call (:func:`viscera.rom.patched.patch_bases`)."""
     from viscera.rom.patched import PatchColumns, patch_bases
 
@@ -678,7 +828,9 @@ def describe(path: str | Path) -> str:
         r = np.diff(np.asarray(pt["mode_offsets"]))
         return "\n".join([
             f"{path}: {FORMAT} version {m.file_version()}, operator patched"
-            + (f" (compact: columns of {pt['columns'].nodes.size} nodes, bases formed at load)"
+            + ((f" (columns of {pt['columns'].nodes.size} nodes recomputed at load from the problem and checked "
+                "against their fingerprint, bases formed at load)" if m.columns_recomputed else
+                f" (compact: columns of {pt['columns'].nodes.size} nodes, bases formed at load)")
                if pt.get("columns") is not None else "") + f"; {path.stat().st_size / 1e6:.2f} MB",
             f"  mesh: {m.n_nodes} nodes, {m.tets.shape[0]} tetrahedra (sha256 {str(p.get('mesh_sha256'))[:12]}...)",
             f"  patches: {m.n_patches} centres at {1e3 * float(pt['spacing_m']):.3g} mm spacing, {int(r.min())}-"
