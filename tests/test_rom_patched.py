@@ -289,7 +289,6 @@ def test_the_train_command_offers_the_patched_build_with_units(capsys):
     (["--patch-spacing-mm", "12"], "add --patched"),
     (["--patched"], "add --reduce"),
     (["--patched", "--reduce", "--modes", "8"], "--patch-nodes"),
-    (["--patched", "--reduce", "--ship"], "not shipped"),
     (["--patched", "--reduce", "--patch-spacing-mm", "-5"], "spacing_m"),
     (["--patched", "--reduce", "--patch-nodes", "0"], "m_nodes"),
 ])
@@ -307,3 +306,169 @@ def test_the_patched_options_need_the_probe_design(capsys):
 
     assert main(["train", "--patched", "--reduce"]) == 2
     assert "need --design probe" in capsys.readouterr().err
+
+
+# -- version 5: the columns recomputed at load -------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def v5(built, tmp_path_factory):
+    """The small patched model saved as version 5: ``(path, its version 4 twin)``."""
+    model, path4, _ = built
+    d = tmp_path_factory.mktemp("v5")
+    return model.save(d / "v5.vrom", recompute_columns=True), path4
+
+
+def _spy_solves(monkeypatch) -> list[int]:
+    """Counts the calls of the one function that solves patch columns."""
+    calls: list[int] = []
+    real = pt.solve_patch_columns
+
+    def spy(*a, **kw):
+        calls.append(1)
+        return real(*a, **kw)
+
+    monkeypatch.setattr(pt, "solve_patch_columns", spy)
+    return calls
+
+
+def test_a_version_5_file_stores_no_columns_and_steps_as_the_model_in_memory(built, problem, v5, tmp_path):
+    model, _, _ = built
+    path5, path4 = v5
+    arrays, meta = rm._read(path5)
+    assert meta["version"] == 5 and meta["operator"] == "patched"
+    assert rm.COLUMNS_PREFIX + "responses" not in arrays and rm.COLUMNS_PREFIX + "derivatives" not in arrays
+    cols = model.patched["columns"]
+    assert arrays[rm.COLUMNS_PREFIX + "fingerprint"].shape == (4 * cols.nodes.size, 1 + pt.FINGERPRINT_PROBES)
+    assert path5.stat().st_size < 0.5 * path4.stat().st_size
+    back = rm.ReducedModel.load(path5, problem, cache_dir=tmp_path)
+    assert back.file_version() == 5 and back.columns_recomputed
+    # solved again by the build's own function: the columns and bases equal the build's to round-off
+    rel = np.abs(back.patched["columns"].responses - cols.responses).max() / np.abs(cols.responses).max()
+    assert rel <= 1e-10
+    assert np.abs(back.basis - model.basis).max() <= 1e-10
+    _assert_same_steps(model, back, problem)
+    assert "recomputed at load" in rm.describe(path5)
+
+
+def _assert_same_steps(model, back, problem) -> None:
+    """Presses at every patch centre give the same patch, force and coordinates to 1e-10 relative."""
+    from viscera.rom.design import vertex_normals
+
+    a_rt, b_rt = model.runtime(), back.runtime()
+    x = problem.mesh.points
+    normals = vertex_normals(x, problem.boundary_faces())
+    k = a_rt.default_contact_stiffness
+    a, b = a_rt.new_state(), b_rt.new_state()
+    for c in model.patched["centre_nodes"]:
+        for i in range(3):
+            pos = (x[c] + (0.006 - 0.001 * (i + 1)) * normals[c]).tolist()
+            s, t = a_rt.step(a, pos, 0.02, stiffness=k), b_rt.step(b, pos, 0.02, stiffness=k)
+            assert s["patch"] == t["patch"]
+            f = np.asarray(s["probe_force"])
+            assert np.linalg.norm(f) > 0
+            assert np.linalg.norm(np.asarray(t["probe_force"]) - f) <= 1e-10 * np.linalg.norm(f)
+            assert np.linalg.norm(b.xi - a.xi) <= 1e-10 * max(np.linalg.norm(a.xi), 1e-30)
+
+
+def test_a_version_5_file_is_solved_once_then_read_from_the_cache(v5, tmp_path, monkeypatch, capsys):
+    path5, _ = v5
+    calls = _spy_solves(monkeypatch)
+    first = rm.ReducedModel.load(path5, cache_dir=tmp_path, progress=True)
+    assert len(calls) == 1 and "patch columns recomputed" in capsys.readouterr().err
+    cached = sorted(tmp_path.glob(pt.COLUMNS_CACHE_PREFIX + "*.npz"))
+    assert len(cached) == 1 and not list(tmp_path.glob("*.tmp"))
+    second = rm.ReducedModel.load(path5, cache_dir=tmp_path, progress=True)
+    assert len(calls) == 1  # read from the cache, not solved again
+    assert "patch columns recomputed" not in capsys.readouterr().err
+    np.testing.assert_array_equal(second.basis, first.basis)
+    cached[0].write_bytes(b"damaged")  # a damaged cache is solved again and rewritten, not trusted
+    rm.ReducedModel.load(path5, cache_dir=tmp_path)
+    assert len(calls) == 2
+    rm.ReducedModel.load(path5, cache_dir=tmp_path)
+    assert len(calls) == 2
+    rm.ReducedModel.load(path5, cache_dir=None)  # no cache: solved at every load
+    assert len(calls) == 3
+
+
+def test_the_version_4_file_and_the_build_write_no_cache(built, tmp_path, monkeypatch):
+    _, path4, _ = built
+    calls = _spy_solves(monkeypatch)
+    rm.ReducedModel.load(path4, cache_dir=tmp_path)
+    assert calls == [] and not list(tmp_path.iterdir())
+
+
+def test_saving_with_a_cache_folder_primes_the_cache(built, tmp_path, monkeypatch):
+    model, _, _ = built
+    path = model.save(tmp_path / "m.vrom", recompute_columns=True, columns_cache_dir=tmp_path / "cache")
+    calls = _spy_solves(monkeypatch)
+    rm.ReducedModel.load(path, cache_dir=tmp_path / "cache")
+    assert calls == []
+
+
+def _rewritten(path, tmp_path, name, change) -> object:
+    """A copy of the .vrom at ``path`` with ``change(arrays, meta)`` applied."""
+    import json
+
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    meta = json.loads(arrays.pop("meta").tobytes().decode())
+    change(arrays, meta)
+    arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+    out = tmp_path / name
+    _rewrite(out, arrays)
+    return out
+
+
+def test_a_tampered_fingerprint_or_another_problem_is_refused_by_name(v5, tmp_path):
+    from viscera.exceptions import PatchColumnsMismatchError
+
+    path5, _ = v5
+
+    def tamper(arrays, meta):
+        arrays[rm.COLUMNS_PREFIX + "fingerprint"][3, 1] *= 1.0 + 1e-6  # far above round-off, below any eye
+
+    with pytest.raises(PatchColumnsMismatchError, match="differ from the fingerprint.*Rebuild the model") as e:
+        rm.ReducedModel.load(_rewritten(path5, tmp_path, "tampered.vrom", tamper), cache_dir=tmp_path)
+    assert "footprint response of node" in str(e.value) and "allowed 1e-08" in str(e.value)
+
+    def stiffer(arrays, meta):  # another material: every column changes
+        meta["material"]["hyperelastic"]["coefficients_pa"][0] *= 1.1
+
+    with pytest.raises(PatchColumnsMismatchError, match="material"):
+        rm.ReducedModel.load(_rewritten(path5, tmp_path, "stiffer.vrom", stiffer), cache_dir=tmp_path)
+    assert not list(tmp_path.glob(pt.COLUMNS_CACHE_PREFIX + "*"))  # nothing wrong was cached
+
+    def no_fingerprint(arrays, meta):
+        del arrays[rm.COLUMNS_PREFIX + "fingerprint"]
+
+    with pytest.raises(ReducedModelFileError, match="columns/fingerprint.*damaged"):
+        rm.ReducedModel.load(_rewritten(path5, tmp_path, "nofp.vrom", no_fingerprint), cache_dir=tmp_path)
+
+
+def test_a_version_5_file_refuses_another_problem_before_solving(v5, tmp_path, monkeypatch):
+    from viscera.exceptions import ReducedModelMismatchError
+
+    path5, _ = v5
+    calls = _spy_solves(monkeypatch)
+    other = OrganProblem.default_liver(-1)
+    other = OrganProblem(other.mesh, other.material, other.fixed[:-3], other.element)
+    with pytest.raises(ReducedModelMismatchError, match="another problem"):
+        rm.ReducedModel.load(path5, other, cache_dir=tmp_path)
+    assert calls == []
+
+
+def test_the_fingerprint_sees_a_change_beyond_round_off_only():
+    rng = np.random.default_rng(0)
+    R, D = rng.standard_normal((300, 6)), rng.standard_normal((300, 2))
+    fp = pt.column_fingerprint(R, D)
+    assert fp.shape == (8, 1 + pt.FINGERPRINT_PROBES)
+    assert pt.fingerprint_gap(fp, pt.column_fingerprint(R * (1 + 1e-14), D), n_rows=300)[0] <= 1e-12
+    R2 = R.copy()
+    R2[17, 4] += 1e-6 * np.linalg.norm(R[:, 4])
+    gap, col = pt.fingerprint_gap(fp, pt.column_fingerprint(R2, D), n_rows=300)
+    assert gap > pt.COLUMN_MATCH_TOL and col == 4
+    # the probe vectors come from PCG64's raw stream: fixed values, whatever numpy's distributions do
+    z = pt.probe_vectors(3, 2)
+    assert z.shape == (3, 2) and np.all(np.abs(z) <= 1.0)
+    np.testing.assert_array_equal(z, pt.probe_vectors(3, 2))

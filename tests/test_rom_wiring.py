@@ -170,7 +170,8 @@ def test_every_shipped_model_matches_its_manifest_and_is_package_data():
         assert entry["mesh_sha256"] == model.provenance["mesh_sha256"]
     import subprocess
 
-    names = ["manifest.json"] + [e["file"] for e in manifest["models"].values()]
+    names = ["manifest.json"] + [e["file"] for section in build.SHIPPED_SECTIONS.values()
+                                 for e in manifest.get(section, {}).values()]
     root = Path(__file__).resolve().parent.parent
     tracked = subprocess.run(["git", "ls-files", "python/viscera/rom/shipped"], cwd=root, capture_output=True,
                              text=True, check=False)
@@ -313,3 +314,55 @@ def test_the_patched_model_is_built_and_cached_like_the_default_one(built, liver
 
     with pytest.raises(vc.ParameterError, match="spacing_m"):
         build.HyperConfig(level=-1, patched=True, patch_spacing_m=0.0)
+
+
+def test_the_patched_model_is_shipped_small_hash_checked_calibrated_and_version_5():
+    from viscera.rom.reduced_model import VERSION, read_header
+
+    manifest = json.loads((build.SHIPPED_DIR / "manifest.json").read_text())
+    assert manifest["patched_models"], "no patched liver is shipped"
+    for level, entry in manifest["patched_models"].items():
+        path = build.shipped_liver_model(int(level), operator="patched")
+        assert path is not None and path.name == entry["file"]
+        assert path.stat().st_size == entry["bytes"] <= build.SHIPPED_MAX_BYTES
+        assert entry["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
+        meta = read_header(path)
+        assert meta["operator"] == "patched" and meta["version"] == VERSION == entry["file_version"]
+        assert meta["provenance"]["mesh_sha256"] == entry["mesh_sha256"]
+        check = meta["patched"]["error_check"]  # the build's calibration, in the shipped file itself
+        assert check["threshold"] > 0 and entry["error_check"]["threshold"] == check["threshold"]
+        assert meta["patched"]["columns_recipe"]["tolerance"] > 0
+    assert build.shipped_levels(operator="patched") == sorted(int(k) for k in manifest["patched_models"])
+
+
+def test_the_default_real_time_liver_is_the_shipped_patched_model(monkeypatch, tmp_path):
+    if -1 not in build.shipped_levels(operator="patched"):
+        pytest.skip("no patched liver of level -1 is shipped")
+    primed = []
+    monkeypatch.setattr(build, "prime_patched_columns", lambda path, cache, **kw: primed.append((path, cache)))
+    monkeypatch.setattr(build, "default_liver_model", lambda *a, **kw: pytest.fail("nothing should be built"))
+    path, results = build.real_time_liver(-1, tmp_path, progress=False)
+    assert results is None and path == build.shipped_liver_model(-1, operator="patched")
+    assert primed == [(path, tmp_path)]  # the columns solved once into the cache, before the viewer's load
+    path, _ = build.real_time_liver(-1, tmp_path, global_model=True, progress=False)
+    assert path == build.shipped_liver_model(-1) and len(primed) == 1
+
+
+def test_demo_and_serve_take_the_global_model_on_request(monkeypatch, tmp_path, capsys):
+    from viscera.cli import CliError, build_parser
+    from viscera.cli.demo import default_model
+
+    calls = []
+    monkeypatch.setattr(build, "real_time_liver",
+                        lambda level, cache, **kw: calls.append((level, kw["global_model"])) or (tmp_path / "m", None))
+    parser = build_parser()
+    default_model(parser.parse_args(["demo", "--level", "-1"]))
+    shipped_patched = -1 in build.shipped_levels(operator="patched")
+    assert ("patched, node-patch local bases" in capsys.readouterr().out) == shipped_patched
+    default_model(parser.parse_args(["serve", "--level", "-1", "--global-model"]))
+    assert "one global basis" in capsys.readouterr().out
+    assert calls == [(-1, False), (-1, True)]
+    for argv in (["demo", "--global-model", "--patched"], ["serve", "--global-model", "--paper-model"]):
+        with pytest.raises(CliError, match="name different models"):
+            default_model(parser.parse_args(argv))
+    assert "--global-model" in parser._subparsers._group_actions[0].choices["demo"].format_help()

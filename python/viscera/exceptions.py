@@ -240,6 +240,7 @@ __all__ = [
     "MaterialFileError",
     "MeshCheckError",
     "ReducedModelFileError",
+    "PatchColumnsMismatchError",
     "ReducedModelMismatchError",
     "StoreBusyError",
     "StoreDamagedError",

@@ -1,11 +1,15 @@
 """`viscera demo`: push the default real-time liver in your browser.
 
-The default model is the hyper-reduced nonlinear viscoelastic liver trained over its whole free
-surface: shipped with viscera for the default level (ready at once), otherwise built once (minutes,
-with progress and time left in every phase; --scheduler uses a running Dask cluster) into
---cache-dir and reused afterwards. --paper-model serves the founding paper's linear model instead
-(trained in a patch around the top of the liver, built likewise); --patched the node-patch local
-bases (built once from the same training). Then the real-time loop runs at
+The default model is the shipped patched liver of the requested level when viscera ships one
+(node-patch local bases over the whole free surface, switched by the probe: the most accurate
+reduced model, 9.1 % median field error on held-out pushes at level -1; its columns are
+recomputed once into --cache-dir, then read from there), else the shipped hyper-reduced nonlinear
+viscoelastic liver with one global basis trained over the whole free surface (--global-model
+picks it always), otherwise that model built once (minutes, with progress and time left in every
+phase; --scheduler uses a running Dask cluster) into --cache-dir and reused afterwards.
+--paper-model serves the founding paper's linear model instead (trained in a patch around the top
+of the liver, built likewise); --patched builds the node-patch local bases here (once, from the
+same training). Then the real-time loop runs at
 --rate-hz and the viewer is served at http://HOST:PORT (127.0.0.1 unless --host says otherwise).
 Press on the organ and drag to push it; the loop's achieved rate is printed every few seconds and
 shown in the viewer. Beside the hyper-reduced model's loop a Newton-step error check of the
@@ -20,6 +24,7 @@ import argparse
 from pathlib import Path
 
 from viscera.cli.serve import add_server_options, check_server_options, plain_help
+from viscera.rom.reduced_model import DEFAULT_CACHE_DIR
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -36,17 +41,22 @@ def add_model_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--level", type=int, default=0,
                    help="[integer] liver phantom refinement level (default 0: about 4000 nodes, the paper's size; "
                         "-1 is coarse and quick to build)")
-    p.add_argument("--cache-dir", type=Path, default=Path("results/cache"),
-                   help="[folder] where reduced models are built and reused (default results/cache)")
+    p.add_argument("--cache-dir", type=Path, default=DEFAULT_CACHE_DIR,
+                   help=f"[folder] where reduced models are built and reused, and a shipped patched model's "
+                        f"recomputed columns cached (default {DEFAULT_CACHE_DIR})")
     p.add_argument("--paper-model", action="store_true",
                    help="[flag] the founding paper's linear reduced model (trained around the top of the liver) "
                         "instead of the hyper-reduced whole-surface model")
+    p.add_argument("--global-model", action="store_true",
+                   help="[flag] the hyper-reduced model with one global basis (shipped, or built here) even where "
+                        "a patched model is shipped for --level (default: the shipped patched model when there is "
+                        "one: 9 %% median field error on held-out pushes at level -1 against 46 %% for the global "
+                        "basis)")
     p.add_argument("--patched", action="store_true",
-                   help="[flag] the patched model (node-patch local bases over the whole free surface, switched by "
-                        "the probe: 9 %% median field error on held-out pushes at level -1 against 46 %% for the "
-                        "default global basis), built here once into --cache-dir from the same training (about "
-                        "6 min at level -1 on a loaded 2-core machine, a 51 MB file; level 0 is larger), then "
-                        "reused")
+                   help="[flag] build the patched model (node-patch local bases over the whole free surface, "
+                        "switched by the probe) here once into --cache-dir from the same training (about 6 min at "
+                        "level -1 on a loaded 2-core machine, a 51 MB file; level 0 is larger), then reuse it; "
+                        "without it the shipped patched model of --level is used when there is one")
     p.add_argument("--patch-spacing-mm", type=float, default=None, metavar="MM",
                    help="[mm] with --patched: spacing of the patch centres (default 12 mm)")
     p.add_argument("--rebuild", action="store_true",
@@ -75,9 +85,11 @@ def default_model(args: argparse.Namespace) -> Path:
                        hint="size an existing cluster when starting its workers")
     if args.patch_spacing_mm is not None and not args.patched:
         raise CliError("--patch-spacing-mm sets the patched model", hint="add --patched")
+    chosen = [name for name, on in (("--paper-model", args.paper_model), ("--patched", args.patched),
+                                    ("--global-model", args.global_model)) if on]
+    if len(chosen) > 1:
+        raise CliError(f"{' and '.join(chosen)} name different models", hint="choose one")
     if args.paper_model:
-        if args.patched:
-            raise CliError("--paper-model and --patched name two different models", hint="choose one")
         print(f"viscera {args.command}: paper-way reduced liver (level {args.level}) in {args.cache_dir} "
               "(built once, then reused)", flush=True)
         return build.default_reduced_liver(cache_dir=args.cache_dir, level=args.level)
@@ -106,10 +118,14 @@ def default_model(args: argparse.Namespace) -> Path:
                                        scheduler=args.scheduler, n_workers=args.workers)
         except vc.ParameterError as e:
             raise CliError(str(e), hint="--modes >= 1, 0 < --tau < 1, --workers >= 1") from None
-    shipped = not args.rebuild and config is None and args.level in build.shipped_levels()
-    print(f"viscera {args.command}: real-time liver (level {args.level}, hyper-reduced, whole surface) "
+    shipped = not args.rebuild and config is None
+    patched = shipped and not args.global_model and args.level in build.shipped_levels(operator="patched")
+    shipped = shipped and (patched or args.level in build.shipped_levels())
+    kind = "patched, node-patch local bases" if patched else "hyper-reduced, one global basis"
+    print(f"viscera {args.command}: real-time liver (level {args.level}, {kind}, whole surface) "
           + ("shipped with viscera" if shipped else f"in {args.cache_dir} (built once, then reused)"), flush=True)
-    path, results = build.real_time_liver(args.level, args.cache_dir, rebuild=args.rebuild, config=config)
+    path, results = build.real_time_liver(args.level, args.cache_dir, rebuild=args.rebuild, config=config,
+                                          global_model=args.global_model)
     if results is not None:
         print(build.format_hyper_results(results), flush=True)
     return path
@@ -135,7 +151,7 @@ def run(args: argparse.Namespace) -> int:
         missing = {name: "the real-time model is trained for the liver preset (--paper-model offers cached others)"
                    for name in PRESETS if name != "liver"}
     catalog = reduced_model_catalog(models, rate_hz=args.rate_hz, missing=missing,
-                                    error_check=not args.no_error_check)
+                                    error_check=not args.no_error_check, cache_dir=args.cache_dir)
     app = ViewerApp(catalog, host=args.host, port=args.port, preset=next(iter(models)))
     return run_viewer(app, open_browser=not args.no_browser, report_every_s=args.report_every_s)
 

@@ -1,7 +1,8 @@
 """`viscera serve [MODEL_FILE]`: the browser viewer for a saved reduced model.
 
 Loads the reduced model (.vrom; without MODEL_FILE the default real-time liver, as `viscera demo`
-picks it: the shipped hyper-reduced whole-surface model, or --paper-model for the paper way's),
+picks it: the shipped patched model of --level when there is one, else the shipped hyper-reduced
+global model (--global-model always), or --paper-model for the paper way's),
 starts the real-time loop on it at --rate-hz and serves the viewer at http://HOST:PORT (127.0.0.1
 unless --host says otherwise). --udp HOST:PORT also serves the loop to a haptic device over UDP
 and prints the address it listens on. Host names that
@@ -133,18 +134,28 @@ def run(args: argparse.Namespace) -> int:
         require_realtime()
     except RuntimeError as e:
         raise CliError(str(e)) from None
-    from viscera.rom.reduced_model import ReducedModel
+    from viscera.rom.reduced_model import ReducedModelFileError, read_header
 
     if path is None:
         from viscera.cli.demo import default_model
 
         path = default_model(args)
+    else:  # a version 5 patched file: its columns recomputed once with progress (then cached)
+        from viscera.rom.build import prime_patched_columns
 
-    model = ReducedModel.load(path)
-    preset = material_name(model.material, fallback=path.stem)
+        try:
+            prime_patched_columns(path, args.cache_dir)
+        except ReducedModelFileError as e:
+            raise CliError(str(e)) from None
+
+    try:  # the header names the material; the catalog's load is the one that forms the bases
+        material = read_header(path).get("material") or {}
+    except ReducedModelFileError as e:
+        raise CliError(str(e)) from None
+    preset = material_name(material, fallback=path.stem)
     catalog = reduced_model_catalog({preset: path}, rate_hz=args.rate_hz, udp_bind=udp,
                                     error_check=not args.no_error_check,
-                                    missing=_other_presets(preset))
+                                    missing=_other_presets(preset), cache_dir=args.cache_dir)
     app = ViewerApp(catalog, host=args.host, port=args.port)
     return run_viewer(app, open_browser=not args.no_browser, report_every_s=args.report_every_s)
 

@@ -102,7 +102,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         f"(default: {DEFAULT_M_NODES})")
     g.add_argument("--ship", action="store_true",
                    help="[flag] with --reduce: also copy the model into the package as the shipped real-time "
-                        "liver of --level and record its sha256 and settings in the manifest (maintainers)")
+                        "liver of --level (with --patched: the shipped patched model, written as a version 5 file "
+                        "whose columns are recomputed at load) and record its sha256, size and settings in the "
+                        "manifest (maintainers)")
     p.set_defaults(func=run)
 
 
@@ -237,9 +239,6 @@ def _check_patched_options(args: argparse.Namespace) -> None:
     if args.patched and args.modes is not None:
         raise CliError("--modes is the global basis's size; a patched model has 4 x --patch-nodes modes per patch",
                        hint="drop --modes, or set --patch-nodes")
-    if args.patched and args.ship:
-        raise CliError("the patched model is not shipped in the package (tens of MB; the shipped file is at most "
-                       "20 MB)", hint="drop --ship; `default_patched_liver` builds and caches it")
     if args.patched:  # the parameters' own checks, before the training
         import viscera as vc
         from viscera.rom.patched import PatchParameters

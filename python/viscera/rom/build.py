@@ -47,13 +47,14 @@ import numpy as np
 
 import viscera as vc
 from viscera.rom.patched import DEFAULT_M_NODES, DEFAULT_SPACING_M
-from viscera.rom.reduced_model import ReducedModel, ReducedModelFileError, ReducedModelMismatchError
+from viscera.rom.reduced_model import (DEFAULT_CACHE_DIR, ReducedModel, ReducedModelFileError,
+                                       ReducedModelMismatchError, read_header)
 
 __all__ = ["BuildConfig", "build_reduced_model", "default_reduced_liver", "DEFAULT_REGION", "linear_enrichment",
            "HyperConfig", "build_hyper_model", "default_liver_model", "default_patched_liver", "format_hyper_results",
            "probe_store_key",
            "DEFAULT_HYPER_MODES", "DEFAULT_HYPER_TAU", "real_time_liver", "shipped_liver_model", "shipped_levels",
-           "write_shipped_model", "SHIPPED_DIR"]
+           "write_shipped_model", "SHIPPED_DIR", "prime_patched_columns"]
 
 #: The default training region (a ``viscera.regions.select`` table, mm): the upper surface within
 #: 30 mm of the top surface node, where the paper loads the liver; a 6 mm probe has room to push
@@ -541,16 +542,25 @@ def _close_phase() -> None:
     bar.close()
 
 
-def _cached_model_is_current(path: Path, problem, key: str, progress: bool = False) -> bool:
-    """True if ``path`` holds a model that loads, belongs to ``problem`` and records the settings
-    hash ``key`` (a damaged or stale file is False: the caller rebuilds it); ``progress``: the
-    load's bar (:meth:`ReducedModel.load`)."""
+def _cached_model_is_current(path: Path, problem, key: str | None = None) -> bool:
+    """True if ``path`` holds a reduced model (its header: :func:`read_header`, no arrays read and
+    no basis formed, so the caller's one load is the only one) that belongs to ``problem`` (mesh,
+    material, supports, element) and records the settings hash ``key`` (``None``: any); a damaged
+    or stale header is False (the caller rebuilds). A file whose arrays are damaged behind a sound
+    header fails at that load, with the file named."""
+    from viscera.rom.problem import identity_differences
+
     if not path.exists():
         return False
     try:
-        return ReducedModel.load(path, problem, progress=progress).provenance.get("config_key") == key
-    except (ReducedModelFileError, ReducedModelMismatchError):
+        prov = read_header(path).get("provenance") or {}
+    except ReducedModelFileError:
         return False
+    if key is not None and prov.get("config_key") != key:
+        return False
+    fp = prov.get("fingerprint")
+    return bool(fp) and prov.get("mesh_sha256") == problem.mesh.sha256() and not identity_differences(
+        fp, problem.fingerprint())
 
 
 def _lap_timer(timings: dict[str, float]) -> Callable[[str], None]:
@@ -587,7 +597,7 @@ def config_key(problem, config: BuildConfig) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-def default_reduced_liver(cache_dir: str | Path = "results/cache", level: int = 0, *,
+def default_reduced_liver(cache_dir: str | Path = DEFAULT_CACHE_DIR, level: int = 0, *,
                           config: BuildConfig | None = None, progress: bool = True) -> Path:
     """The reduced model of the paper's liver (``OrganProblem.default_liver(level)``), built once
     into ``cache_dir`` and reused afterwards. Without ``config``: the default :class:`BuildConfig`
@@ -1038,7 +1048,7 @@ def _format_calibration(c: dict[str, Any]) -> str:
             f"Spearman {rho}, estimate / truth {c['ratio_median']:.2f} (median)")
 
 
-def default_liver_model(level: int = 0, cache_dir: str | Path = "results/cache", *,
+def default_liver_model(level: int = 0, cache_dir: str | Path = DEFAULT_CACHE_DIR, *,
                         config: HyperConfig | None = None, progress: bool = True) -> tuple[Path, dict[str, Any] | None]:
     """The default real-time liver of phantom ``level``: the hyper-reduced model trained on the
     whole-surface probe design (:func:`build_hyper_model` with :class:`HyperConfig`'s defaults),
@@ -1063,14 +1073,14 @@ def default_liver_model(level: int = 0, cache_dir: str | Path = "results/cache",
     key = hyper_config_key(problem, config)
     cache = Path(cache_dir)
     out = cache / f"liver-{config.operator}-l{level}-{key[:16]}.vrom"
-    if _cached_model_is_current(out, problem, key, progress):
+    if _cached_model_is_current(out, problem, key):
         return out, None
     store = cache / f"probe-l{level}-{probe_store_key(problem, config.probe_design())}.zarr"
     _, results = build_hyper_model(config, store, out, problem=problem, progress=progress)
     return out, results
 
 
-def default_patched_liver(level: int = 0, cache_dir: str | Path = "results/cache", *,
+def default_patched_liver(level: int = 0, cache_dir: str | Path = DEFAULT_CACHE_DIR, *,
                           spacing_m: float = DEFAULT_SPACING_M, m_nodes: int = DEFAULT_M_NODES,
                           config: HyperConfig | None = None,
                           progress: bool = True) -> tuple[Path, dict[str, Any] | None]:
@@ -1092,10 +1102,13 @@ def default_patched_liver(level: int = 0, cache_dir: str | Path = "results/cache
 
 #: folder of the shipped real-time liver models and their manifest (package data)
 SHIPPED_DIR: Path = Path(__file__).resolve().parent / "shipped"
-#: manifest of the shipped models: per phantom level the file, its sha256 and what it was built with
+#: manifest of the shipped models: per operator and phantom level the file, its sha256, size, calibration
+#: and what it was built with (``models``: the global hyper-reduced ones; ``patched_models``: the patched ones)
 SHIPPED_MANIFEST: Path = SHIPPED_DIR / "manifest.json"
 #: largest model file worth shipping in the package [bytes]
 SHIPPED_MAX_BYTES = 20_000_000
+#: the manifest's section of each shipped operator
+SHIPPED_SECTIONS = {"hyper": "models", "patched": "patched_models"}
 
 
 def _shipped_manifest(directory: Path = SHIPPED_DIR) -> dict[str, Any]:
@@ -1109,26 +1122,36 @@ def _shipped_manifest(directory: Path = SHIPPED_DIR) -> dict[str, Any]:
                                     "installation is incomplete: reinstall viscera") from None
 
 
-def shipped_levels(directory: Path = SHIPPED_DIR) -> list[int]:
-    """Phantom levels whose real-time liver is shipped in the package."""
-    return sorted(int(k) for k in _shipped_manifest(directory).get("models", {}))
+def _shipped_section(operator: str) -> str:
+    if operator not in SHIPPED_SECTIONS:
+        raise vc.ParameterError(f"no shipped model of operator {operator!r}; shipped are "
+                                f"{', '.join(SHIPPED_SECTIONS)}")
+    return SHIPPED_SECTIONS[operator]
 
 
-def shipped_liver_model(level: int = 0, directory: Path = SHIPPED_DIR) -> Path | None:
-    """The shipped real-time liver of phantom ``level`` (``rom/shipped/``), after checking its sha256
-    against ``rom/shipped/manifest.json``; ``None`` if no model of that level is shipped.
+def shipped_levels(directory: Path = SHIPPED_DIR, operator: str = "hyper") -> list[int]:
+    """Phantom levels whose real-time liver of ``operator`` (``"hyper"``: the global basis;
+    ``"patched"``) is shipped in the package."""
+    return sorted(int(k) for k in _shipped_manifest(directory).get(_shipped_section(operator), {}))
+
+
+def shipped_liver_model(level: int = 0, directory: Path = SHIPPED_DIR, operator: str = "hyper") -> Path | None:
+    """The shipped real-time liver of phantom ``level`` and ``operator`` (``"hyper"`` or
+    ``"patched"``; ``rom/shipped/``), after checking its sha256 against ``rom/shipped/manifest.json``;
+    ``None`` if no such model is shipped.
 
     Raises:
         ReducedModelFileError: the file is missing, damaged or was changed (the message says how to
             restore or rebuild it).
     """
-    entry = _shipped_manifest(directory).get("models", {}).get(str(int(level)))
+    entry = _shipped_manifest(directory).get(_shipped_section(operator), {}).get(str(int(level)))
     if entry is None:
         return None
     path = directory / entry["file"]
+    patched = " --patched" if operator == "patched" else ""
     fix = (f"reinstall viscera to restore it, or build the model on this machine with `viscera demo --level "
-           f"{level} --rebuild` (regenerate the shipped file with `viscera train --design probe --level {level} "
-           "--reduce --ship`)")
+           f"{level}{patched or ' --rebuild'}` (regenerate the shipped file with `viscera train --design probe "
+           f"--level {level} --reduce{patched} --ship`)")
     try:
         raw = path.read_bytes()
     except OSError as e:
@@ -1143,27 +1166,42 @@ def shipped_liver_model(level: int = 0, directory: Path = SHIPPED_DIR) -> Path |
 
 
 def write_shipped_model(model_path: str | Path, level: int, results: dict[str, Any] | None = None, *,
-                        directory: Path = SHIPPED_DIR) -> dict[str, Any]:
-    """Copies the built real-time liver ``model_path`` of phantom ``level`` into the package
-    (``directory/liver_l{level}.vrom``) and records its sha256, size and build settings in the
-    manifest (how the shipped file is regenerated; run on purpose only). Refuses a file above
-    :data:`SHIPPED_MAX_BYTES`. Returns the manifest entry."""
+                        directory: Path = SHIPPED_DIR, columns_cache_dir: str | Path | None = None) -> dict[str, Any]:
+    """Writes the built real-time liver ``model_path`` of phantom ``level`` into the package and
+    records its sha256, size, error check calibration and build settings in the manifest (how the
+    shipped file is regenerated; run on purpose only). A hyper-reduced model is copied as
+    ``directory/liver_l{level}.vrom`` (section ``models``); a patched one is written as version 5
+    (columns recomputed at load, :meth:`ReducedModel.save`) to ``liver_patched_l{level}.vrom``
+    (section ``patched_models``), its columns also cached in ``columns_cache_dir`` if given.
+    Refuses a file above :data:`SHIPPED_MAX_BYTES` and a hyper or patched model without its
+    error check calibration (:func:`calibrate_saved_model` adds it). Returns the manifest entry."""
     import shutil
 
     from viscera.jsonvalue import to_json_value
 
     src = Path(model_path)
-    size = src.stat().st_size
-    if size > SHIPPED_MAX_BYTES:
-        raise vc.ParameterError(f"{src} has {size / 1e6:.1f} MB, more than the {SHIPPED_MAX_BYTES / 1e6:.0f} MB "
-                                "worth shipping; build it with fewer modes or leave it to be built on first run")
     model = ReducedModel.load(src)
+    section = _shipped_section(model.operator)
+    if model.error_calibration is None:
+        raise vc.ParameterError(f"{src} carries no error check calibration: the shipped model must; add it with "
+                                f"`python -m viscera.rom.build --write-shipped {src} --level {level} --store STORE` "
+                                "(STORE: the probe store it was trained from) or rebuild it")
     directory.mkdir(parents=True, exist_ok=True)
-    name = f"liver_l{int(level)}.vrom"
+    name = f"liver_patched_l{int(level)}.vrom" if model.operator == "patched" else f"liver_l{int(level)}.vrom"
     tmp = directory / (name + ".tmp")
-    shutil.copyfile(src, tmp)
+    if model.operator == "patched":
+        model.save(tmp, recompute_columns=True, columns_cache_dir=columns_cache_dir)
+    else:
+        shutil.copyfile(src, tmp)
+    size = tmp.stat().st_size
+    if size > SHIPPED_MAX_BYTES:
+        tmp.unlink()
+        raise vc.ParameterError(f"{src} gives a {size / 1e6:.1f} MB shipped file, more than the "
+                                f"{SHIPPED_MAX_BYTES / 1e6:.0f} MB worth shipping; build it with fewer modes (or "
+                                "patches) or leave it to be built on first run")
     tmp.replace(directory / name)
     prov = model.provenance
+    patched = " --patched" if model.operator == "patched" else ""
     entry = {
         "file": name,
         "sha256": hashlib.sha256((directory / name).read_bytes()).hexdigest(),
@@ -1174,8 +1212,9 @@ def write_shipped_model(model_path: str | Path, level: int, results: dict[str, A
         "built_with": {**(prov.get("config") or {}), "viscera_version": prov.get("viscera_version"),
                        "created": prov.get("created"),
                        "note": "built with the reductor's defaults of its time; rebuild with `viscera train "
-                               f"--design probe --level {level} --reduce --ship`"},
-        "n_modes": model.n_modes,
+                               f"--design probe --level {level} --reduce{patched} --ship`"},
+        "n_modes": model.n_modes if model.operator != "patched"
+        else int(np.max(np.diff(model.patched["mode_offsets"]))),
         "sampled_elements": int(model.hyper["elements"].size) if model.hyper else 0,
         "sampled_nodes": int(model.hyper["nodes"].size) if model.hyper else 0,
         # the error check's calibration on the selection cases (rom/error_calibration.py)
@@ -1184,30 +1223,105 @@ def write_shipped_model(model_path: str | Path, level: int, results: dict[str, A
                                  "flagged_above_target", "flagged_below_target", "spearman", "ratio_median",
                                  "base_error")} or None,
     }
+    if model.operator == "patched":
+        pt = model.patched or {}
+        entry |= {"n_patches": model.n_patches, "column_nodes": int(pt["columns"].nodes.size),
+                  "file_version": model.file_version(True),
+                  "sampled_elements": int(np.median(np.diff(pt["element_offsets"]))),
+                  "sampled_nodes": int(np.median(np.diff(pt["node_offsets"]))), "sampled_per": "patch (median)"}
     if results is not None:
         entry["build"] = {k: results[k] for k in ("solves", "n_snapshots", "timings_s") if k in results}
     doc = _shipped_manifest(directory)
-    doc.setdefault("models", {})[str(int(level))] = to_json_value(entry)
+    doc.setdefault(section, {})[str(int(level))] = to_json_value(entry)
     (directory / "manifest.json").write_text(json.dumps(doc, indent=2, sort_keys=True) + "\n", encoding="utf-8")
     return entry
 
 
-def real_time_liver(level: int = 0, cache_dir: str | Path = "results/cache", *, rebuild: bool = False,
-                    config: HyperConfig | None = None, progress: bool = True) -> tuple[Path, dict[str, Any] | None]:
-    """The real-time liver ``viscera demo`` and ``viscera serve`` use by default: the shipped model
-    of ``level`` when there is one (hash checked) and it belongs to this viscera's default liver,
-    else :func:`default_liver_model` (built once into ``cache_dir``, then reused). ``rebuild`` or a
-    ``config`` skip the shipped file. Returns ``(path, build results or None)``."""
+def real_time_liver(level: int = 0, cache_dir: str | Path = DEFAULT_CACHE_DIR, *, rebuild: bool = False,
+                    config: HyperConfig | None = None, global_model: bool = False,
+                    progress: bool = True) -> tuple[Path, dict[str, Any] | None]:
+    """The real-time liver ``viscera demo`` and ``viscera serve`` use by default: the shipped
+    patched model of ``level`` when there is one (docs/local-bases.md, the most accurate reduced
+    model), else (or with ``global_model``) the shipped global hyper-reduced model of ``level``,
+    each hash checked and used only if it belongs to this viscera's default liver; without a
+    shipped model, :func:`default_liver_model` (built once into ``cache_dir``, then reused).
+    ``rebuild`` or a ``config`` skip the shipped files. Only the files' headers are read here
+    (:func:`read_header`): the caller's load is the one that forms the bases. A shipped patched
+    model's columns are recomputed and cached in ``cache_dir`` here (once, with progress; later
+    runs read the cache). Returns ``(path, build results or None)``."""
     if not rebuild and config is None:
-        path = shipped_liver_model(level)
-        if path is not None:
-            from viscera.rom.problem import OrganProblem
+        from viscera.rom.problem import OrganProblem
 
-            with _phase(f"liver phantom (level {level})", progress):
-                problem = OrganProblem.default_liver(level=level)
-            try:
-                ReducedModel.load(path, problem)
-                return path, None
-            except ReducedModelMismatchError as e:
-                print(f"the shipped real-time liver does not fit this liver ({e}); building it", file=sys.stderr)
+        problem = None
+        for operator in (("hyper",) if global_model else ("patched", "hyper")):
+            path = shipped_liver_model(level, operator=operator)
+            if path is None:
+                continue
+            if problem is None:
+                with _phase(f"liver phantom (level {level})", progress):
+                    problem = OrganProblem.default_liver(level=level)
+            if not _cached_model_is_current(path, problem):
+                print(f"the shipped real-time liver {path.name} does not fit this viscera's liver of level {level}; "
+                      + ("trying the next one" if operator == "patched" and not global_model else "building it"),
+                      file=sys.stderr)
+                continue
+            if operator == "patched":
+                prime_patched_columns(path, cache_dir, progress=progress)
+            return path, None
     return default_liver_model(level, cache_dir, config=config, progress=progress)
+
+
+def prime_patched_columns(path: str | Path, cache_dir: str | Path = DEFAULT_CACHE_DIR, *,
+                          progress: bool = True) -> None:
+    """Puts the recomputed columns of the version 5 patched file ``path`` into ``cache_dir`` (the
+    cache :meth:`ReducedModel.load` reads) if they are not there yet, with progress and time left,
+    without forming the bases: a first `viscera demo` then shows the one step that takes seconds.
+    Nothing to do for other files."""
+    from viscera.rom import reduced_model as rm
+
+    meta = read_header(path)
+    if meta.get("operator") != "patched" or meta.get("version") != rm.VERSION:
+        return
+    arrays, meta = rm._read(Path(path))
+    patched = {k: arrays[f"patched/{k}"] for k in rm.PATCHED_ARRAYS} | dict(meta.get("patched") or {})
+    rm._recomputed_columns(Path(path), arrays, meta, patched, cache_dir, progress)
+
+
+def _main(argv: list[str] | None = None) -> int:
+    """``python -m viscera.rom.build --write-shipped MODEL --level L [--store STORE]``: ship a
+    built model (docstring of :func:`write_shipped_model`), calibrating its error check first on
+    the selection cases of ``STORE`` (default: the store its provenance names) when it has none."""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m viscera.rom.build",
+                                 description="Write a built real-time liver into the package as its shipped model "
+                                             "(patched models as version 5 files, columns recomputed at load).")
+    ap.add_argument("--write-shipped", metavar="MODEL", type=Path, required=True,
+                    help="[file] the built .vrom (hyper-reduced or patched), e.g. "
+                         "results/cache/liver-patched-l0-<hash>.vrom")
+    ap.add_argument("--level", type=int, required=True, help="[integer] its liver phantom level")
+    ap.add_argument("--store", type=Path, default=None,
+                    help="[folder] the probe snapshot store it was trained from, to calibrate its error check if it "
+                         "has none (default: the store its provenance names)")
+    ap.add_argument("--cache-dir", type=Path, default=DEFAULT_CACHE_DIR,
+                    help="[folder] where the shipped patched file's recomputed columns are cached (default "
+                         f"{DEFAULT_CACHE_DIR})")
+    args = ap.parse_args(argv)
+    try:
+        header = read_header(args.write_shipped)
+        table = (header.get("patched") if header.get("operator") == "patched" else header.get("hyper")) or {}
+        if not table.get("error_check"):
+            print(f"calibrating the error check of {args.write_shipped} on its selection cases", file=sys.stderr)
+            if calibrate_saved_model(args.write_shipped, args.store) is None:
+                raise vc.VisceraError("the store has no selection case to calibrate the error check on")
+        entry = write_shipped_model(args.write_shipped, args.level, directory=SHIPPED_DIR,
+                                    columns_cache_dir=args.cache_dir)
+    except vc.VisceraError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"shipped as {SHIPPED_DIR / entry['file']} ({entry['bytes'] / 1e6:.2f} MB, sha256 {entry['sha256'][:16]}...)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_main())

@@ -28,6 +28,14 @@ node), and neighbouring patches share nodes. The model keeps each used node's co
 the free dofs (the fixed dofs' rows are exactly zero), and every patch's node list; the ``.vrom``
 (version 4) stores these, and loading forms each basis by the same :func:`patch_bases` call the
 build used for its ECSW reduction, so the loaded bases equal the build's to round-off.
+
+**Recomputed columns** (version 5; :func:`solve_patch_columns`, :func:`recompute_columns`): the
+columns are a deterministic function of the problem (one LU of ``K_0``, back-solves, two
+internal-force assemblies per node), so the file may keep only per column a fingerprint
+(:func:`column_fingerprint`: its norm and inner products with fixed pseudo-random vectors);
+loading solves them again with the build's own :func:`solve_patch_columns`, checks them against
+the fingerprint within :data:`COLUMN_MATCH_TOL` and caches them (the ECSW weights depend only on
+each basis's span, so round-off in the columns leaves them valid).
 """
 
 from __future__ import annotations

@@ -242,6 +242,7 @@ def reduced_model_catalog(
     udp_bind: str | None = None,
     missing: Mapping[str, str] | None = None,
     error_check: bool = True,
+    cache_dir: str | Path | None = None,
 ) -> Catalog:
     """A :class:`Catalog` of saved reduced models: ``models`` maps a material preset's name to its
     reduced-model file; ``missing`` maps presets without a model to the reason (shown as a hint).
@@ -261,7 +262,8 @@ def reduced_model_catalog(
 
     Each (kind, preset) is loaded once and its loop kept: switching back and forth swaps which
     loop the viewer drives (the viewer stops the other one). Call ``catalog.close()`` at the end
-    (:class:`ViewerApp` does).
+    (:class:`ViewerApp` does). ``cache_dir``: where a version 5 patched file's recomputed columns
+    are cached (default: :meth:`ReducedModel.load`'s).
     """
     if not models:
         raise ValueError("reduced_model_catalog needs at least one model file")
@@ -274,7 +276,8 @@ def reduced_model_catalog(
         if preset_name not in loaded:
             from viscera.rom.reduced_model import ReducedModel
 
-            model = ReducedModel.load(Path(models[preset_name]))
+            model = ReducedModel.load(Path(models[preset_name]),
+                                      **({} if cache_dir is None else {"cache_dir": cache_dir}))
             loaded[preset_name] = (model, reduced_runtime(model))
         return loaded[preset_name]
 
