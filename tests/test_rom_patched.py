@@ -361,14 +361,14 @@ def _assert_same_steps(model, back, problem) -> None:
     k = a_rt.default_contact_stiffness
     a, b = a_rt.new_state(), b_rt.new_state()
     for c in model.patched["centre_nodes"]:
-        for i in range(3):
-            pos = (x[c] + (0.006 - 0.001 * (i + 1)) * normals[c]).tolist()
+        for i in range(4):
+            pos = (x[c] + (0.006 - 0.0008 * (i + 1)) * normals[c]).tolist()
             s, t = a_rt.step(a, pos, 0.02, stiffness=k), b_rt.step(b, pos, 0.02, stiffness=k)
             assert s["patch"] == t["patch"]
             f = np.asarray(s["probe_force"])
-            assert np.linalg.norm(f) > 0
-            assert np.linalg.norm(np.asarray(t["probe_force"]) - f) <= 1e-10 * np.linalg.norm(f)
+            assert np.linalg.norm(np.asarray(t["probe_force"]) - f) <= 1e-10 * max(np.linalg.norm(f), 1e-12)
             assert np.linalg.norm(b.xi - a.xi) <= 1e-10 * max(np.linalg.norm(a.xi), 1e-30)
+        assert np.linalg.norm(f) > 0  # the deepest press loads the organ
 
 
 def test_a_version_5_file_is_solved_once_then_read_from_the_cache(v5, tmp_path, monkeypatch, capsys):
@@ -426,7 +426,7 @@ def test_a_tampered_fingerprint_or_another_problem_is_refused_by_name(v5, tmp_pa
     path5, _ = v5
 
     def tamper(arrays, meta):
-        arrays[rm.COLUMNS_PREFIX + "fingerprint"][3, 1] *= 1.0 + 1e-6  # far above round-off, below any eye
+        arrays[rm.COLUMNS_PREFIX + "fingerprint"][3, 0] *= 1.0 + 1e-6  # a norm: far above round-off
 
     with pytest.raises(PatchColumnsMismatchError, match="differ from the fingerprint.*Rebuild the model") as e:
         rm.ReducedModel.load(_rewritten(path5, tmp_path, "tampered.vrom", tamper), cache_dir=tmp_path)
