@@ -796,8 +796,9 @@ def _read(path: Path) -> tuple[dict[str, NDArray], dict[str, Any]]:
 
 
 def _patched_bases(path: Path, arrays: dict[str, NDArray], patched: dict[str, Any], progress: bool = False):
-    """``(columns, bases (3n, sum r_p))`` of a version 4 (or 5, columns recomputed) patched file: every patch basis formed
-    from the stored columns by the build's own call (:func:`viscera.rom.patched.patch_bases`)."""
+    """``(columns, bases (3n, sum r_p))`` of a version 4 (or 5, columns recomputed) patched file:
+    every patch basis formed from the columns by the build's own call
+    (:func:`viscera.rom.patched.patch_bases`)."""
     from viscera.rom.patched import PatchColumns, patch_bases
 
     try:
