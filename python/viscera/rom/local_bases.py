@@ -142,7 +142,7 @@ class StaticResponses:
         return float((np.linalg.det(y[self._tets[:, 1:]] - y[self._tets[:, :1]]) / self._det0).min())
 
     def static_derivative(self, g: NDArray[np.float64], amplitude_m: float, *,
-                          min_j: float = DERIVATIVE_MIN_J) -> NDArray[np.float64]:
+                          min_j: float | None = DERIVATIVE_MIN_J) -> NDArray[np.float64]:
         """``D`` with ``K_0 D = -H(g, g)``: the second-order term of the static response along the
         linear response ``g`` (module docstring), ``H(g, g)`` taken as the central difference
         ``(f(s g) + f(-s g) - 2 f(0)) / s^2`` of the internal force with ``s`` scaling ``g`` to a
@@ -155,6 +155,8 @@ class StaticResponses:
         volumetric stress grows without bound and the difference measures that element instead of
         the organ's stiffening (level 0 liver at 5 mm: second-order term at a 1 mm peak 0.14x the
         first-order one, median, where J >= 0.7; 70x at J in [0.4, 0.5); up to 2e9 below 0.2).
+        ``min_j=None`` is the rule of the models built before that limit (the full amplitude where
+        no element inverts), so their columns are computed again as they were made.
         If the element law still inverts, the amplitude is halved, at most
         :data:`DERIVATIVE_HALVINGS` times. The amplitude used is :attr:`last_amplitude_m`; each
         lowered one is counted in :attr:`amplitude_reduced`.
@@ -165,7 +167,7 @@ class StaticResponses:
         """
         if not (np.isfinite(amplitude_m) and amplitude_m > 0):
             raise vc.ParameterError(f"static derivative amplitude {amplitude_m!r} m must be a positive length")
-        if not 0.0 < min_j < 1.0:
+        if min_j is not None and not 0.0 < min_j < 1.0:
             raise vc.ParameterError(f"min_j = {min_j!r} must be a volume ratio in (0, 1)")
         n = self.problem.mesh.n_nodes
         g = np.asarray(g, dtype=np.float64).reshape(-1)
@@ -177,7 +179,7 @@ class StaticResponses:
         def worst_j(a: float) -> float:
             return min(self.min_volume_ratio(a / peak * g), self.min_volume_ratio(-a / peak * g))
 
-        if worst_j(amp) < min_j:  # bisection on the amplitude (J = 1 at rest): the largest that keeps min_j
+        if min_j is not None and worst_j(amp) < min_j:  # bisection (J = 1 at rest): the largest amplitude keeping min_j
             lo, hi = 0.0, amp
             for _ in range(24):
                 mid = 0.5 * (lo + hi)
