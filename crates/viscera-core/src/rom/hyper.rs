@@ -95,6 +95,18 @@ pub struct HyperOperator {
     /// M_a,0 = sum V_e^T H_e(X) V_e and M_a,q+1 = sum V_e^T H_e(V_:q) V_e. Per node r + 1 symmetric
     /// r x r matrices, packed upper triangles (r (r + 1) / 2 each, node-major).
     node_hess: Vec<f64>,
+    /// Sampled nodes' patch volume sums at the reference, s_a,0 = sum_{e in P(a)} v_e(X) (p), and
+    /// projected gradients g_a,0 = sum_{e in P(a)} V_e^T dv_e/dx(X) (p x r): with `node_hess`
+    /// the exact cubic expansion of the patch volume in xi (see [`Self::node_polynomial`]).
+    node_s0: Vec<f64>,
+    node_g0: Vec<f64>,
+    /// True: the force-only evaluation takes the node part from that expansion (O(p r^3), no
+    /// patch element visited); false: from the patch elements' volumes at the current positions
+    /// (O(patch elements)). Chosen by operation count at construction (see [`node_cost`]).
+    node_polynomial: bool,
+    /// Local nodes 0..n_elem_local are those of the sampled elements (numbered first): the only
+    /// positions the element part and the commit need.
+    n_elem_local: usize,
 }
 
 /// The mutable part of the hyper-reduced operator: QLV variables at the sampled elements, the
@@ -116,13 +128,10 @@ pub struct HyperState {
     /// Scratch: V_e (12 x r) and K_e V_e (12 x r).
     ve: Vec<f64>,
     kv: Vec<f64>,
-    /// Scratch (T4ANP): volumes v_e, projected gradients V_e^T dv_e/dx (r each), per sampled node
-    /// the pressure coefficient w_a U'(J_a) / 4, and the packed pressure tangent (r (r + 1) / 2).
+    /// Scratch (T4ANP): patch element volumes v_e and the packed pressure tangent (r (r + 1) / 2).
     vol: Vec<f64>,
-    grad_r: Vec<f64>,
-    coef: Vec<f64>,
     kp: Vec<f64>,
-    /// Scratch: V^T g_a (r).
+    /// Scratch: G_a(xi), then V^T g_a (r).
     ga: Vec<f64>,
     /// The last tangent, reused by the runtime's Newton stage (modified Newton).
     tangent: TangentCache,
@@ -131,6 +140,10 @@ pub struct HyperState {
     fx: Vec<f64>,
     cvol: Vec<f64>,
     vgrad: Vec<[f64; 12]>,
+    /// Scratch of the node expansion: M_a(xi) - M_a,0 (packed, r (r + 1) / 2) and two r-vectors.
+    mx: Vec<f64>,
+    y0: Vec<f64>,
+    y1: Vec<f64>,
 }
 
 impl HyperState {
@@ -220,7 +233,11 @@ impl HyperOperator {
                 node_vol0.push(anp.vol0[a]);
             }
         }
+        let n_elem_local = elem_nodes.iter().flatten().map(|&a| a + 1).max().unwrap_or(0);
         let node_hess = node_hessians(&x_ref, &rows, r, &vol_nodes, &node_ptr, &node_patch);
+        let (node_s0, node_g0) = node_reference_terms(&x_ref, &rows, r, &vol_nodes, &node_ptr, &node_patch);
+        let n_local = x_ref.len() / 3;
+        let node_polynomial = node_cost(r, node_vol0.len(), vol_nodes.len(), n_local - n_elem_local);
         Ok(Self {
             r,
             material: model.material.clone(),
@@ -240,7 +257,24 @@ impl HyperOperator {
             node_patch,
             node_global: hyper.nodes.clone(),
             node_hess,
+            node_s0,
+            node_g0,
+            node_polynomial,
+            n_elem_local,
         })
+    }
+
+    /// Forces the force-only evaluation's node part through the cubic expansion (`true`) or the
+    /// patch elements (`false`), whatever the operation count says: both are exact to round-off
+    /// (for comparing them).
+    pub fn with_node_polynomial(mut self, on: bool) -> Self {
+        self.node_polynomial = on;
+        self
+    }
+
+    /// True if the force-only evaluation takes the node part from the cubic expansion.
+    pub fn node_polynomial(&self) -> bool {
+        self.node_polynomial
     }
 
     /// Number of modes r.
@@ -280,14 +314,15 @@ impl HyperOperator {
             ve: vec![0.0; 12 * r],
             kv: vec![0.0; 12 * r],
             vol: vec![0.0; self.vol_nodes.len()],
-            grad_r: vec![0.0; self.vol_nodes.len() * r],
-            coef: vec![0.0; self.node_w.len()],
             kp: vec![0.0; r * (r + 1) / 2],
             ga: vec![0.0; r],
             tangent: TangentCache::new(r),
             fx: vec![0.0; self.x_ref.len()],
             cvol: vec![0.0; self.vol_nodes.len()],
             vgrad: vec![[0.0; 12]; self.vol_nodes.len()],
+            mx: vec![0.0; r * (r + 1) / 2],
+            y0: vec![0.0; r],
+            y1: vec![0.0; r],
         }
     }
 
@@ -308,10 +343,15 @@ impl HyperOperator {
         }
     }
 
-    /// xi => local node positions x = X + V xi.
-    fn positions(&self, st: &mut HyperState, xi: &[f64]) {
+    /// xi => local node positions x = X + V xi of the first `n` local nodes.
+    fn positions(&self, st: &mut HyperState, xi: &[f64], n: usize) {
         let r = self.r;
-        for ((x, x0), row) in st.x.iter_mut().zip(&self.x_ref).zip(self.rows.chunks_exact(r)) {
+        let m = 3 * n;
+        for ((x, x0), row) in st.x[..m]
+            .iter_mut()
+            .zip(&self.x_ref[..m])
+            .zip(self.rows.chunks_exact(r))
+        {
             let mut s = *x0;
             for (b, z) in row.iter().zip(xi) {
                 s += b * z;
@@ -402,10 +442,17 @@ impl HyperOperator {
     #[inline(always)]
     fn evaluate_force(&self, st: &mut HyperState, xi: &[f64], f: &mut [f64]) -> Result<()> {
         let r = self.r;
-        self.positions(st, xi);
+        // The expansion needs the element nodes' positions only; the patch elements need theirs.
+        let expand = self.node_polynomial;
+        let n = if expand {
+            self.n_elem_local
+        } else {
+            self.x_ref.len() / 3
+        };
+        self.positions(st, xi, n);
         let material = self.material.as_ref();
         let visc = self.prony.is_some();
-        st.fx.fill(0.0);
+        st.fx[..3 * n].fill(0.0);
         for i in 0..self.elem_nodes.len() {
             let nodes = &self.elem_nodes[i];
             let x = Self::element_positions(&st.x, nodes);
@@ -418,7 +465,7 @@ impl HyperOperator {
                 }
             }
         }
-        if !self.node_w.is_empty() {
+        if !self.node_w.is_empty() && !expand {
             for j in 0..self.vol_nodes.len() {
                 let x = Self::element_positions(&st.x, &self.vol_nodes[j]);
                 let (v, g) = volume_and_gradient(&x);
@@ -447,10 +494,21 @@ impl HyperOperator {
         }
         // f_r = V_loc^T F
         f.fill(0.0);
-        for (row, &fd) in self.rows.chunks_exact(r).zip(&st.fx) {
+        for (row, &fd) in self.rows.chunks_exact(r).zip(&st.fx[..3 * n]) {
             if fd != 0.0 {
                 for (o, b) in f.iter_mut().zip(row) {
                     *o += fd * b;
+                }
+            }
+        }
+        if expand {
+            // f_r += sum_a w_a U'(J_a) G_a / 4 (`node_expansion`)
+            let HyperState { mx, y0, ga, .. } = st;
+            for a in 0..self.node_w.len() {
+                let s_a = self.node_expansion(a, xi, mx, y0, ga);
+                let c = 0.25 * self.node_w[a] * material.volumetric(self.node_ratio(a, s_a)?).first;
+                for (o, g) in f.iter_mut().zip(ga.iter()) {
+                    *o += c * g;
                 }
             }
         }
@@ -471,7 +529,8 @@ impl HyperOperator {
         if let Some(k) = k.as_deref_mut() {
             k.fill(0.0);
         }
-        self.positions(st, xi);
+        // (the node part needs no positions: `node_expansion`)
+        self.positions(st, xi, self.n_elem_local);
         let material = self.material.as_ref();
         let visc = self.prony.is_some();
         // Element entities: f_r += w V_e^T f_e, K_r += w V_e^T K_e V_e.
@@ -506,64 +565,40 @@ impl HyperOperator {
             }
             return Ok(());
         }
-        // Volume elements of the sampled nodes' patches: v_e and V_e^T dv_e/dx.
-        for j in 0..self.vol_nodes.len() {
-            let x = Self::element_positions(&st.x, &self.vol_nodes[j]);
-            let (v, g) = volume_and_gradient(&x);
-            st.vol[j] = v;
-            let HyperState { ve, grad_r, .. } = st;
-            self.gather_rows(&self.vol_nodes[j], ve);
-            let gr = &mut grad_r[j * r..(j + 1) * r];
-            gr.fill(0.0);
-            for d in 0..12 {
-                for (ga, b) in gr.iter_mut().zip(&ve[d * r..(d + 1) * r]) {
-                    *ga += g[d] * b;
-                }
-            }
-        }
-        // Node entities: J_a from the patch volumes; f_r += w U' V^T g_a, K_r += w U''/V_a (V^T g_a)(..)^T.
+        // Node entities from the cubic expansion of their patch volumes (`node_expansion`):
+        // J_a = s_a / (4 V_a), V^T g_a = G_a / 4;
+        // f_r += w U' V^T g_a, K_r += w U''/V_a (V^T g_a)(..)^T + (w U' / 4) M_a(xi).
+        let np = r * (r + 1) / 2;
+        let HyperState { kp, mx, y0, ga, .. } = st;
+        kp.fill(0.0);
         for a in 0..self.node_w.len() {
-            let (patch, jac) = self.node_jacobian(&st.vol, a)?;
+            let s_a = self.node_expansion(a, xi, mx, y0, ga);
+            let jac = self.node_ratio(a, s_a)?;
             let resp = material.volumetric(jac);
             let w = self.node_w[a];
-            st.ga.fill(0.0);
-            for &j in patch {
-                for (g, gr) in st.ga.iter_mut().zip(&st.grad_r[j * r..(j + 1) * r]) {
-                    *g += 0.25 * gr;
-                }
+            for g in ga.iter_mut() {
+                *g *= 0.25;
             }
-            st.coef[a] = 0.25 * w * resp.first;
-            for (fa, g) in f.iter_mut().zip(&st.ga) {
+            for (fa, g) in f.iter_mut().zip(ga.iter()) {
                 *fa += w * resp.first * g;
             }
             if let Some(k) = k.as_deref_mut() {
                 let c = w * resp.second / self.node_vol0[a];
                 for p in 0..r {
-                    let cp = c * st.ga[p];
-                    for (o, g) in k[p * r + p..(p + 1) * r].iter_mut().zip(&st.ga[p..]) {
+                    let cp = c * ga[p];
+                    for (o, g) in k[p * r + p..(p + 1) * r].iter_mut().zip(&ga[p..]) {
                         *o += cp * g;
                     }
                 }
+                // the pressure part: M_a(xi) = M_a,0 + M'(xi), O(r^2) per node once M' is formed
+                let c = 0.25 * w * resp.first;
+                let m0 = &self.node_hess[a * (r + 1) * np..a * (r + 1) * np + np];
+                for ((o, v0), v1) in kp.iter_mut().zip(m0).zip(mx.iter()) {
+                    *o += c * (v0 + v1);
+                }
             }
         }
-        // The pressure part of the tangent: sum_a (w_a U'_a / 4) M_a(xi), M_a(xi) = M_a,0 + sum_q xi_q M_a,q+1
-        // (precomputed, see `node_hess`): O(p r^3) instead of projecting every patch element's H_e.
         if let Some(k) = k {
-            let np = r * (r + 1) / 2;
-            let HyperState { kp, coef, .. } = st;
-            kp.fill(0.0);
-            for (a, &c) in coef.iter().enumerate() {
-                if c == 0.0 {
-                    continue;
-                }
-                let blocks = &self.node_hess[a * (r + 1) * np..(a + 1) * (r + 1) * np];
-                for (j, m) in blocks.chunks_exact(np).enumerate() {
-                    let cj = if j == 0 { c } else { c * xi[j - 1] };
-                    for (o, v) in kp.iter_mut().zip(m) {
-                        *o += cj * v;
-                    }
-                }
-            }
             let mut idx = 0;
             for p in 0..r {
                 for (o, v) in k[p * r + p..(p + 1) * r].iter_mut().zip(&kp[idx..idx + r - p]) {
@@ -576,11 +611,64 @@ impl HyperOperator {
         Ok(())
     }
 
+    /// Node `a`'s patch volume sum s_a(xi) = sum_{e in P(a)} v_e(X + V xi) (returned) and its
+    /// projected gradient G_a(xi) = sum_{e in P(a)} V_e^T dv_e/dx (into `grad`, r), exactly, from
+    /// the precomputed reference terms: v_e is a cubic form of the nodal positions, so dv_e/dx is
+    /// quadratic and H_e = d^2 v_e/dx^2 linear in them, and about X (Taylor, terminating)
+    ///
+    /// ```text
+    /// s_a(xi) = s_a,0 + g_a,0 . xi + xi^T M_a,0 xi / 2 + xi^T M'(xi) xi / 6
+    /// G_a(xi) = g_a,0 + M_a,0 xi + M'(xi) xi / 2,          M'(xi) = sum_q xi_q M_a,q+1
+    /// ```
+    ///
+    /// (M'(xi) into `mx`, packed: the patch's projected volume Hessian is M_a,0 + M'(xi); `y0`
+    /// scratch, r). O(r^3 / 2) per node, whatever the size of its patch.
+    #[inline(always)]
+    fn node_expansion(&self, a: usize, xi: &[f64], mx: &mut [f64], y0: &mut [f64], grad: &mut [f64]) -> f64 {
+        let r = self.r;
+        let np = r * (r + 1) / 2;
+        let blocks = &self.node_hess[a * (r + 1) * np..(a + 1) * (r + 1) * np];
+        let (m0, mq) = blocks.split_at(np);
+        mx.fill(0.0);
+        for (m, &z) in mq.chunks_exact(np).zip(xi) {
+            if z != 0.0 {
+                for (o, v) in mx.iter_mut().zip(m) {
+                    *o += z * v;
+                }
+            }
+        }
+        packed_symv(m0, xi, y0, r);
+        packed_symv(mx, xi, grad, r);
+        let g0 = &self.node_g0[a * r..(a + 1) * r];
+        let mut s = 0.0;
+        for (((g, &y), &b), &z) in grad.iter_mut().zip(y0.iter()).zip(g0).zip(xi) {
+            s += z * (b + 0.5 * y + *g / 6.0);
+            *g = b + y + 0.5 * *g;
+        }
+        self.node_s0[a] + s
+    }
+
+    /// J_a = s_a / (4 V_a) of sampled node `a` from its patch volume sum; [`Error::Inverted`]
+    /// naming the patch's first element if J_a <= 0 or not finite.
+    #[inline(always)]
+    fn node_ratio(&self, a: usize, s_a: f64) -> Result<f64> {
+        let jac = 0.25 * s_a / self.node_vol0[a];
+        if !(jac > 0.0) || !jac.is_finite() {
+            let first = self.node_patch[self.node_ptr[a]..self.node_ptr[a + 1]].first();
+            return Err(Error::Inverted {
+                element: first.map_or(usize::MAX, |&j| self.vol_global[j]),
+                jacobian: jac,
+                time: 0.0,
+            });
+        }
+        Ok(jac)
+    }
+
     /// xi^{n+1} => S_e^{n+1} at the sampled elements; h_k^{n+1} = a_k h_k^n + b_k (S_e^{n+1} - S_e^n).
     pub fn commit(&self, st: &mut HyperState, xi: &[f64]) {
         let Some(p) = self.prony.as_ref() else { return };
         let kk = p.len();
-        self.positions(st, xi);
+        self.positions(st, xi, self.n_elem_local);
         for i in 0..self.elem_nodes.len() {
             let x = Self::element_positions(&st.x, &self.elem_nodes[i]);
             let s_new = element_stress(self.material.as_ref(), &self.elem_geo[i], &x);
@@ -685,6 +773,74 @@ fn mirror_upper(k: &mut [f64], r: usize) {
             k[q * r + p] = k[p * r + q];
         }
     }
+}
+
+/// y = M x for a symmetric r x r M given as its packed upper triangle (row p: entries p..r).
+#[inline(always)]
+fn packed_symv(m: &[f64], x: &[f64], y: &mut [f64], r: usize) {
+    y.fill(0.0);
+    let mut idx = 0;
+    for p in 0..r {
+        let row = &m[idx..idx + r - p];
+        let xp = x[p];
+        let mut acc = row[0] * xp;
+        for ((v, xq), yq) in row[1..].iter().zip(&x[p + 1..]).zip(&mut y[p + 1..]) {
+            acc += v * xq;
+            *yq += v * xp;
+        }
+        y[p] += acc;
+        idx += r - p;
+    }
+}
+
+/// The sampled nodes' patch volume sums s_a,0 = sum_{e in P(a)} v_e(X) (p) and projected
+/// gradients g_a,0 = sum_{e in P(a)} V_e^T dv_e/dx(X) (p x r) at the reference positions.
+fn node_reference_terms(
+    x_ref: &[f64],
+    rows: &[f64],
+    r: usize,
+    vol_nodes: &[[usize; 4]],
+    node_ptr: &[usize],
+    node_patch: &[usize],
+) -> (Vec<f64>, Vec<f64>) {
+    let elem: Vec<(f64, Vec<f64>)> = vol_nodes
+        .iter()
+        .map(|nodes| {
+            let x = nodes.map(|a| [x_ref[3 * a], x_ref[3 * a + 1], x_ref[3 * a + 2]]);
+            let (v, g) = volume_and_gradient(&x);
+            let mut gr = vec![0.0; r];
+            for (ln, &a) in nodes.iter().enumerate() {
+                for d in 0..3 {
+                    let gd = g[3 * ln + d];
+                    for (o, b) in gr.iter_mut().zip(&rows[(3 * a + d) * r..(3 * a + d + 1) * r]) {
+                        *o += gd * b;
+                    }
+                }
+            }
+            (v, gr)
+        })
+        .collect();
+    let p = node_ptr.len().saturating_sub(1);
+    let mut s0 = vec![0.0; p];
+    let mut g0 = vec![0.0; p * r];
+    for a in 0..p {
+        for &j in &node_patch[node_ptr[a]..node_ptr[a + 1]] {
+            s0[a] += elem[j].0;
+            for (o, v) in g0[a * r..(a + 1) * r].iter_mut().zip(&elem[j].1) {
+                *o += v;
+            }
+        }
+    }
+    (s0, g0)
+}
+
+/// True if the cubic expansion (`HyperOperator::node_expansion`) is the cheaper way to the node
+/// part of a force-only evaluation, by instruction counts measured under callgrind (one AVX2
+/// vector FMA and its load per 4 entries): the expansion costs about p r^2 (r + 1) / 4 for `p`
+/// sampled nodes and r modes, the patch elements about 400 each (positions, volume gradient,
+/// scatter) plus the positions and projection of the `extra_nodes` only they bring (3 r each).
+fn node_cost(r: usize, p: usize, patch_elements: usize, extra_nodes: usize) -> bool {
+    p * r * r * (r + 1) / 4 < 400 * patch_elements + 3 * r * extra_nodes
 }
 
 fn check_entities(what: &str, idx: &[usize], w: &[f64], bound: usize) -> Result<()> {

@@ -552,3 +552,50 @@ fn contact_rounds_settle_on_a_basis_that_dents_single_nodes_and_the_force_matche
         "reduced {f_rom} N vs full {f_full} N"
     );
 }
+
+#[test]
+fn node_part_from_the_cubic_expansion_equals_the_patch_elements_one() {
+    // The force-only evaluation takes the T4ANP node part either from the patch elements'
+    // volumes at the current positions or from the exact cubic expansion of the patch volumes in
+    // xi; both must give the same force to round-off, at small and large deformations, with QLV
+    // history, on a sparse weighted sample.
+    let model = liver_box(ElementKind::Tet4Anp, true);
+    let r = 6;
+    let basis = random_basis(&model, r, 1.0, 17);
+    let mut rng = Rng(9);
+    let elements: Vec<usize> = (0..model.mesh().n_tets()).step_by(4).collect();
+    let nodes: Vec<usize> = (0..model.mesh().n_nodes()).step_by(3).collect();
+    let hyper = HyperReduction {
+        element_weights: elements.iter().map(|_| 1.0 + 0.5 * rng.next()).collect(),
+        node_weights: nodes.iter().map(|_| 1.0 + 0.5 * rng.next()).collect(),
+        elements,
+        nodes,
+    };
+    let patches = HyperOperator::new(&model, &basis, r, &hyper)
+        .unwrap()
+        .with_node_polynomial(false);
+    let expansion = patches.clone().with_node_polynomial(true);
+    let (mut sp, mut se) = (patches.new_state(), expansion.new_state());
+    for (op, st) in [(&patches, &mut sp), (&expansion, &mut se)] {
+        op.begin_step(st, 0.05);
+        op.commit(st, &[1e-3, -2e-3, 0.5e-3, 1e-3, 0.0, -1e-3]);
+        op.begin_step(st, 0.05);
+    }
+    for scale in [1e-4, 1e-3, 4e-3] {
+        let xi: Vec<f64> = (0..r).map(|i| scale * rng.next() * (1.0 + i as f64)).collect();
+        let (mut fp, mut fe) = (vec![0.0; r], vec![0.0; r]);
+        patches.force(&mut sp, &xi, &mut fp).unwrap();
+        expansion.force(&mut se, &xi, &mut fe).unwrap();
+        assert!(
+            rel_diff(&fe, &fp) < 1e-10,
+            "scale {scale:e}: expansion {fe:?} vs patch elements {fp:?}"
+        );
+        // and the tangent evaluation's force (always from the expansion) is the same force
+        let (mut ft, mut k) = (vec![0.0; r], vec![0.0; r * r]);
+        patches.force_and_tangent(&mut sp, &xi, &mut ft, Some(&mut k)).unwrap();
+        assert!(
+            rel_diff(&ft, &fp) < 1e-10,
+            "scale {scale:e}: tangent path {ft:?} vs {fp:?}"
+        );
+    }
+}
