@@ -78,7 +78,8 @@ fn quantile(v: &[f64], q: f64) -> f64 {
     v[((v.len() - 1) as f64 * q).round() as usize]
 }
 
-/// Either runtime with its state.
+/// Either runtime with its state (one, held for the run: the size difference does not matter).
+#[allow(clippy::large_enum_variant)]
 enum Stepper {
     Global(ReducedRuntime, Box<viscera_core::rom::RomState>),
     Patched(PatchedRuntime, Box<PatchedState>),
