@@ -72,7 +72,11 @@ fn triples<T: Copy + Default, const N: usize>(v: &[T]) -> Vec<[T; N]> {
         .collect()
 }
 
+/// The q-quantile of `v` (0 for no values: a phase of 0 steps).
 fn quantile(v: &[f64], q: f64) -> f64 {
+    if v.is_empty() {
+        return 0.0;
+    }
     let mut v = v.to_vec();
     v.sort_by(f64::total_cmp);
     v[((v.len() - 1) as f64 * q).round() as usize]

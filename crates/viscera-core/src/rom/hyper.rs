@@ -835,12 +835,15 @@ fn node_reference_terms(
 }
 
 /// True if the cubic expansion (`HyperOperator::node_expansion`) is the cheaper way to the node
-/// part of a force-only evaluation, by instruction counts measured under callgrind (one AVX2
-/// vector FMA and its load per 4 entries): the expansion costs about p r^2 (r + 1) / 4 for `p`
-/// sampled nodes and r modes, the patch elements about 400 each (positions, volume gradient,
-/// scatter) plus the positions and projection of the `extra_nodes` only they bring (3 r each).
+/// part of a force-only evaluation. The expansion streams the sampled nodes' precomputed
+/// Hessians, p (r + 1) r (r + 1) / 2 numbers for `p` nodes and r modes, through one multiply-add
+/// each; the patch elements cost about 400 instructions each (positions, volume gradient, scatter;
+/// callgrind) plus the positions and projection of the `extra_nodes` only they bring (6 r each).
+/// A streamed number is counted as 4 instructions: measured on the liver models, the expansion
+/// is 4x faster at r = 12 with 95 nodes (0.8 MB streamed against 4046 patch elements) but 1.5x
+/// slower at r = 24 with 42 nodes (2.5 MB against 904), where fewer instructions wait on memory.
 fn node_cost(r: usize, p: usize, patch_elements: usize, extra_nodes: usize) -> bool {
-    p * r * r * (r + 1) / 4 < 400 * patch_elements + 3 * r * extra_nodes
+    4 * p * (r + 1) * r * (r + 1) / 2 < 400 * patch_elements + 6 * r * extra_nodes
 }
 
 fn check_entities(what: &str, idx: &[usize], w: &[f64], bound: usize) -> Result<()> {
