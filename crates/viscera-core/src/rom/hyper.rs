@@ -839,9 +839,9 @@ fn node_reference_terms(
 /// Hessians, p (r + 1) r (r + 1) / 2 numbers for `p` nodes and r modes, through one multiply-add
 /// each; the patch elements cost about 400 instructions each (positions, volume gradient, scatter;
 /// callgrind) plus the positions and projection of the `extra_nodes` only they bring (6 r each).
-/// A streamed number is counted as 4 instructions: measured on the liver models, the expansion
-/// is 4x faster at r = 12 with 95 nodes (0.8 MB streamed against 4046 patch elements) but 1.5x
-/// slower at r = 24 with 42 nodes (2.5 MB against 904), where fewer instructions wait on memory.
+/// A streamed number is counted as 4 instructions: measured on the liver models (callgrind and
+/// wall), the expansion is 3x cheaper per evaluation at r = 12 with 95 nodes (0.8 MB streamed
+/// against 4046 patch elements) but 1.6x dearer at r = 24 with 42 nodes (2.5 MB against 904).
 fn node_cost(r: usize, p: usize, patch_elements: usize, extra_nodes: usize) -> bool {
     4 * p * (r + 1) * r * (r + 1) / 2 < 400 * patch_elements + 6 * r * extra_nodes
 }
