@@ -114,8 +114,31 @@ pub use penalty::{ContactElement, ContactGeometry, Proxy, SurfaceContact};
 /// Relative difference of the step's reaction and the reaction of the contact frozen at the
 /// step's end above which the step is redone with the latter (see the module documentation).
 pub const CONTACT_RTOL: f64 = 0.01;
-/// Most Newton rounds of one step, each with the contact frozen at the previous round's end.
+/// Most Newton rounds of one step, each with the contact frozen again ([`next_freeze`]).
 pub const MAX_CONTACT_ROUNDS: usize = 5;
+
+/// The positions `y` (3s) \[m\] the contact is frozen at for the round after `round`, whose end
+/// positions `x` were inconsistent with the contact frozen at `y`: `x` after the first round,
+/// then the midpoint (y + x) / 2.
+///
+/// The rounds are a fixed-point iteration y -> x(y), x(y) the equilibrium under the contact
+/// frozen at y. Where the frozen law is a poor model of the surface over the motion it causes,
+/// that map overshoots: a press set 4-8 mm deep at once on the test block (outside the nodes its
+/// basis was trained on, where pressing also slides the top sideways) reached, under the contact
+/// frozen at rest, a state whose surface had left the tool (no triangle touching), and the
+/// contact frozen there sent the next round back to rest: a two-cycle between rest and that
+/// state, every other step 0 N with the tool in the organ (tests/it/contact_block.rs). Halving
+/// the move of the freeze from the second round on damps the cycle (it converges where the map's
+/// slope is near -1, as in a two-cycle) and leaves a convergent iteration convergent.
+pub fn next_freeze(y: &mut [f64], x: &[f64], round: usize) {
+    if round == 0 {
+        y.copy_from_slice(x);
+    } else {
+        for (a, b) in y.iter_mut().zip(x) {
+            *a = 0.5 * (*a + b);
+        }
+    }
+}
 
 /// True if `f_step` \[N\], the reaction of a step's frozen contact at the surface positions `x`
 /// (3s, surface-local) the step ended at, agrees within [`CONTACT_RTOL`] with the reaction of the
@@ -347,6 +370,40 @@ pub fn outward_force(f: Vec3, outward: Vec3) -> (Vec3, bool) {
     } else {
         (f, false)
     }
+}
+
+/// The probe force `f` \[N\] of a step, never into the organ: its part against the outward
+/// normal, in the reference configuration `reference` (3s) of `topology`, of `entry` (the
+/// proxy's triangle at the step start: where the tool is tracked from, the way it came in) is
+/// reflected by [`outward_force`]; true if it was. Without an entry triangle or with no active
+/// contact (`contacts` 0) `f` is returned as it is. Both runtimes report their force through it
+/// (and flag a reflected one as a fallback).
+pub fn outward_reaction(
+    f: Vec3,
+    contacts: usize,
+    entry: Option<usize>,
+    topology: &SurfaceTopology,
+    reference: &[f64],
+) -> (Vec3, bool) {
+    match entry {
+        Some(k) if contacts > 0 && k < topology.triangles().len() => {
+            outward_force(f, topology.face_normal(reference, k))
+        }
+        _ => (f, false),
+    }
+}
+
+/// The triangles a tool can touch: `triangles` without those whose three nodes are all fixed
+/// (`fixed(node)`), i.e. the organ's support (a base on a table, a clamped face). A fixed face
+/// cannot move, so pressing on it is not a deformation the model describes, and kept in the
+/// contact surface it made "outward" point through the base for a tool set deep into the organ
+/// (its closest point was on the base: the force pointed into the organ, -20 N).
+pub fn touchable_triangles(triangles: &[[usize; 3]], fixed: impl Fn(usize) -> bool) -> Vec<[usize; 3]> {
+    triangles
+        .iter()
+        .copied()
+        .filter(|t| !t.iter().all(|&a| fixed(a)))
+        .collect()
 }
 
 /// Checks that `p` lies within the box `lo`..`hi` grown by [`POSITION_MARGIN`].

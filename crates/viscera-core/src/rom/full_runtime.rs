@@ -172,7 +172,18 @@ impl FullRuntime {
         }
         let triangles = local_boundary_triangles(&model, &surface_nodes)?;
         let reference: Vec<f64> = surface_nodes.iter().flat_map(|&a| model.mesh.points()[a]).collect();
-        let topology = SurfaceTopology::new(surface_nodes.len(), &triangles).with_reference(&reference);
+        // The contact surface: the triangles not all of whose nodes are fixed.
+        let constrained = model.constrained();
+        let touchable = contact::touchable_triangles(&triangles, |i| {
+            let a = surface_nodes[i];
+            constrained[3 * a..3 * a + 3].iter().all(|&c| c)
+        });
+        if touchable.is_empty() {
+            return Err(Error::Parameter(
+                "every surface triangle has all its nodes fixed: the probe could never deform the model".into(),
+            ));
+        }
+        let topology = SurfaceTopology::new(surface_nodes.len(), &touchable).with_reference(&reference);
         let bbox = bounding_box(&model.mesh.points().iter().flatten().copied().collect::<Vec<f64>>());
         let default_stiffness = point_stiffness_median(&model, &surface_nodes)?.ok_or_else(|| {
             Error::Parameter("no surface node can move (all are fixed): the probe could never deform the model".into())
@@ -302,6 +313,7 @@ impl FullRuntime {
         let started = std::time::Instant::now();
         // x_s, probe => contact frozen at the step start
         st.x_start.copy_from_slice(&st.x);
+        let mut entry = None;
         match probe {
             Some(p) => {
                 let c = match st.interaction.contact.take() {
@@ -313,6 +325,7 @@ impl FullRuntime {
                 };
                 st.interaction.contact = Some(c);
                 self.freeze(st, false);
+                entry = st.proxy.triangle;
                 st.backup.clone_from(&st.state);
             }
             None => {
@@ -367,6 +380,8 @@ impl FullRuntime {
         // u, contact => probe reaction (bounded), contacts, penetration
         if let (Some(c), Some(p)) = (&st.interaction.contact, probe) {
             let (force, contacts) = c.reaction(&self.model, &st.state.u);
+            // Never into the organ (the reduced runtime's guarantee, one owner: the contact module).
+            let (force, inward) = contact::outward_reaction(force, contacts, entry, &self.topology, &self.reference);
             let (force, limited) = contact::bound_force(force, contact::MAX_FORCE);
             let mut end = contact::SurfaceContact::default();
             let mut proxy = st.proxy;
@@ -376,7 +391,7 @@ impl FullRuntime {
             out.force_limited = limited;
             out.penetration = geometry.penetration;
             out.tool_inside = geometry.signed_distance < 0.0;
-            out.fallback = out.tool_inside || !out.converged;
+            out.fallback = out.tool_inside || !out.converged || inward;
         }
         Ok(out)
     }

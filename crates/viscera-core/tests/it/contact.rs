@@ -206,12 +206,15 @@ fn reduced_probe_set_deep_at_once_is_pushed_out_and_flagged_inside() {
         last = norm(f);
     }
     // 5 cm at once: the centre is nearer the sides than the top (past the medial axis of this
-    // box), so the direction is the sides'; the force is still non-zero, bounded and flagged.
+    // box), so the direction is the sides'; the force is still non-zero and bounded. The damped
+    // contact rounds (contact::next_freeze) may settle on a state the coarse basis reaches with
+    // the tool outside its deformed surface (consistent, not flagged); a state with the tool
+    // inside must be flagged.
     let mut st = rt.new_state();
     let out = rt
         .step(&mut st, Some(&probe_at(0.5 * W + 0.002, 0.5 * W, H, 0.05, k)), 1e-3)
         .unwrap();
-    assert!(out.tool_inside && out.fallback, "{out:?}");
+    assert!(out.fallback == out.tool_inside && out.converged, "{out:?}");
     assert!(
         norm(out.probe_force) > 0.0 && norm(out.probe_force) <= viscera_core::contact::MAX_FORCE,
         "{out:?}"

@@ -7,6 +7,7 @@ mod analysis;
 mod bad_inputs;
 mod capsule;
 mod contact;
+mod contact_block;
 mod element;
 mod interaction;
 mod locking;

@@ -226,7 +226,22 @@ impl ReducedRuntime {
                     .into(),
             ));
         }
-        let topology = SurfaceTopology::new(s, &triangles).with_reference(&reference);
+        // The contact surface: the triangles not all of whose nodes are fixed (contact::touchable_triangles).
+        let mut fixed_local = vec![false; s];
+        for &a in &fixed {
+            if local[a] != usize::MAX {
+                fixed_local[local[a]] = true;
+            }
+        }
+        let touchable = contact::touchable_triangles(&triangles, |i| fixed_local[i]);
+        if touchable.is_empty() {
+            return Err(invalid(
+                "every surface triangle has all its nodes fixed: the probe could never deform the model; pass the \
+                 free boundary triangles"
+                    .into(),
+            ));
+        }
+        let topology = SurfaceTopology::new(s, &touchable).with_reference(&reference);
         let bbox = bounding_box(&points.iter().flatten().copied().collect::<Vec<f64>>());
         let default_stiffness = point_stiffness_median(&basis_s, &chol, r, s).ok_or_else(|| {
             invalid(

@@ -9,7 +9,6 @@ impl ReducedRuntime {
     /// The contact proxy (tracked across steps, see [`contact::Proxy`]) is updated; without a
     /// probe it is forgotten.
     pub(super) fn freeze_contact(&self, w: &mut Workspace, proxy: &mut contact::Proxy, probe: Option<&Probe>) {
-        let r = self.r;
         w.elem_bn.clear();
         w.elem_gap0.clear();
         let Some(p) = probe else {
@@ -17,8 +16,18 @@ impl ReducedRuntime {
             proxy.clear();
             return;
         };
+        w.x_freeze.copy_from_slice(&w.x);
+        self.freeze_at_positions(w, proxy, p);
+    }
+
+    /// The contact of `p` frozen at the surface positions w.x_freeze (proxy updated) and its
+    /// per-element B_T^T n and reference gap.
+    fn freeze_at_positions(&self, w: &mut Workspace, proxy: &mut contact::Proxy, p: &Probe) {
+        let r = self.r;
+        w.elem_bn.clear();
+        w.elem_gap0.clear();
         w.contact
-            .freeze_tracked(&p.tool(), p.stiffness, &w.x, &self.topology, None, Some(proxy));
+            .freeze_tracked(&p.tool(), p.stiffness, &w.x_freeze, &self.topology, None, Some(proxy));
         for e in w.contact.elements() {
             let mut gap0 = e.offset;
             for (&i, &b) in e.nodes.iter().zip(&e.bary) {
@@ -39,21 +48,25 @@ impl ReducedRuntime {
         }
     }
 
-    /// After a Newton round: true (and the contact frozen again at the end positions) if the
-    /// frozen contact's reaction there differs from the reaction of the contact frozen there
-    /// ([`contact::reaction_consistent`]).
+    /// After Newton round `round`: true (and the contact frozen again) if the frozen contact's
+    /// reaction at the end positions differs from the reaction of the contact frozen there
+    /// ([`contact::reaction_consistent`]). The next freeze is at the end positions after the
+    /// first round, then at the midpoint of the last freeze's positions and the end
+    /// ([`contact::next_freeze`]: the damped rounds).
     pub(super) fn contact_inconsistent(
         &self,
         w: &mut Workspace,
         proxy: &mut contact::Proxy,
         probe: Option<&Probe>,
+        round: usize,
     ) -> bool {
         let Some(p) = probe else { return false };
         let (f_step, _) = Self::contact_reaction(w, &w.x);
         let inconsistent =
             !contact::reaction_consistent(f_step, &p.tool(), p.stiffness, &w.x, &self.topology, proxy, &mut w.end);
         if inconsistent {
-            self.freeze_contact(w, proxy, probe);
+            contact::next_freeze(&mut w.x_freeze, &w.x, round);
+            self.freeze_at_positions(w, proxy, p);
         }
         inconsistent
     }

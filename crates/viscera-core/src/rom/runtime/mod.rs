@@ -191,6 +191,8 @@ struct Workspace {
     contact: SurfaceContact,
     /// The contact frozen at a round's end positions (consistency check, scratch).
     end: SurfaceContact,
+    /// Surface positions (3s) the contact was last frozen at [m] (see `contact::next_freeze`).
+    x_freeze: Vec<f64>,
     /// B_T^T n_T of each contact element (elements x r).
     elem_bn: Vec<f64>,
     /// Gap of each element at xi = 0, offset + n . sum_i b_i X_i [m].
@@ -378,6 +380,7 @@ impl ReducedRuntime {
                 x: self.reference.clone(),
                 contact: SurfaceContact::with_capacity(self.triangles.len()),
                 end: SurfaceContact::with_capacity(self.triangles.len()),
+                x_freeze: self.reference.clone(),
                 elem_bn: Vec::with_capacity(self.triangles.len() * r),
                 elem_gap0: Vec::with_capacity(self.triangles.len()),
                 jac: vec![0.0; r * r],
@@ -541,7 +544,7 @@ impl ReducedRuntime {
             self.reconstruct(&state.xi, &mut state.work.x);
             // Contact inconsistent at the end positions: freeze there and iterate again.
             if round + 1 == contact::MAX_CONTACT_ROUNDS
-                || !self.contact_inconsistent(&mut state.work, &mut state.proxy, probe)
+                || !self.contact_inconsistent(&mut state.work, &mut state.proxy, probe, round)
             {
                 break;
             }
@@ -556,10 +559,7 @@ impl ReducedRuntime {
             // Never into the organ: the reaction's part against the outward normal, in the
             // reference configuration, of the proxy's triangle at the step start (where the tool
             // is tracked from; the way it came in) is reflected and flagged.
-            let (force, inward) = match entry {
-                Some(k) if contacts > 0 => contact::outward_force(force, self.topology.face_normal(&self.reference, k)),
-                _ => (force, false),
-            };
+            let (force, inward) = contact::outward_reaction(force, contacts, entry, &self.topology, &self.reference);
             let (force, limited) = contact::bound_force(force, contact::MAX_FORCE);
             let mut end = SurfaceContact::default();
             let mut proxy = state.proxy;
