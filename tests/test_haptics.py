@@ -219,11 +219,12 @@ def test_runtime_rejects_out_of_range_poses_and_flags_what_it_cannot_follow():
                    stiffness=1e3 * rt.default_contact_stiffness)
     f = deep["probe_force"]
     assert np.all(np.isfinite(f)) and 0 < np.linalg.norm(f) <= protocol.MAX_FORCE and f[2] > 0.5 * np.linalg.norm(f)
-    # 2.5 cm at once, same penalty: the converged state has the surface folded over the tool and
-    # its reaction pointed into the organ (f_z = -20 N); the force sent never does (its inward part
-    # is reflected) and the step is flagged a fallback.
+    # 2.5 cm at once, same penalty: with the fixed base in the contact surface the reaction pointed
+    # through it, into the organ (f_z = -20 N); the base is not touchable (it cannot move), so the
+    # force pushes out of the top, bounded, and is flagged whenever it is not a converged reaction.
     folded = rt.step(rt.new_state(), probe_above_centre(2.5e-2, radius=0.02), 1e-3, radius=0.02,
                      stiffness=1e3 * rt.default_contact_stiffness)
     f = np.asarray(folded["probe_force"])
-    assert f[2] > 0.5 * np.linalg.norm(f) and np.linalg.norm(f) <= protocol.MAX_FORCE and folded["fallback"], folded
+    assert f[2] > 0.5 * np.linalg.norm(f) and np.linalg.norm(f) <= protocol.MAX_FORCE, folded
+    assert folded["fallback"] or (folded["converged"] and not folded["tool_inside"]), folded
     assert deep["converged"] or deep["fallback"], deep
