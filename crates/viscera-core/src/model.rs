@@ -220,7 +220,7 @@ impl ModelBuilder {
             })
             .collect();
         let (part_nodes, elem_parts) = element_parts(&mesh, rayon::current_num_threads());
-        let batches = crate::assembly::batch::batches_of(&elem_parts, &geometry);
+        let batches = crate::assembly::batch::batches_of(&elem_parts, &part_nodes, mesh.tets(), &geometry);
 
         let anp = (element == ElementKind::Tet4Anp).then(|| {
             let mut vol0 = vec![0.0; n];

@@ -31,13 +31,24 @@ pub(crate) struct ElementBatch {
     pub grad: [[Lanes; 3]; 4],
     /// Reference volumes [m^3].
     pub vol0: Lanes,
+    /// Whether the part owns every node of every element of the batch (no straddling element:
+    /// the scatter then needs no ownership test).
+    pub all_owned: bool,
 }
 
-/// The batches of every part, element order kept within each part.
-pub(crate) fn batches_of(parts: &[Vec<usize>], geometry: &[Tet4Geometry]) -> Vec<Vec<ElementBatch>> {
+/// The batches of every part, element order kept within each part; part p owns the nodes
+/// `part_nodes[p]..part_nodes[p + 1]` of the elements `tets`.
+pub(crate) fn batches_of(
+    parts: &[Vec<usize>],
+    part_nodes: &[usize],
+    tets: &[[usize; 4]],
+    geometry: &[Tet4Geometry],
+) -> Vec<Vec<ElementBatch>> {
     parts
         .iter()
-        .map(|elems| {
+        .enumerate()
+        .map(|(p, elems)| {
+            let owned = |a: usize| a >= part_nodes[p] && a < part_nodes[p + 1];
             elems
                 .chunks(LANES)
                 .map(|chunk| {
@@ -46,6 +57,7 @@ pub(crate) fn batches_of(parts: &[Vec<usize>], geometry: &[Tet4Geometry]) -> Vec
                         len: chunk.len(),
                         grad: [[[0.0; LANES]; 3]; 4],
                         vol0: [0.0; LANES],
+                        all_owned: chunk.iter().all(|&e| tets[e].iter().all(|&a| owned(a))),
                     };
                     for l in 0..LANES {
                         let e = chunk[l.min(chunk.len() - 1)];

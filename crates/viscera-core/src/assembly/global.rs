@@ -495,7 +495,7 @@ struct BatchOut {
     /// fe[a][i][l]: force on dof i of node a of lane l's element.
     fe: [[Lanes; 3]; 4],
     /// k[a][i][jj][b][l] = K(3a + i, 3b + jj) of lane l's element (the [`ElementMatrix`] layout
-    /// with lanes innermost).
+    /// with lanes innermost); only the upper blocks b >= a are written.
     k: [[[[Lanes; 4]; 3]; 3]; 4],
     energy: Lanes,
     pressure: Lanes,
@@ -693,8 +693,10 @@ fn element_batch(model: &Model, cx: &PartContext<'_>, b: &ElementBatch, out: &mu
             ht[i][bn] = lanes!(l => v0[l] * (two_psi1[l] * g[bn][i][l] + sg[bn][i][l]));
         }
     }
+    // Upper blocks only (bn >= a): K is symmetric (D and S are), so the scatter reads
+    // K_ba = K_ab^T from them; 10 of the 16 node blocks are computed.
     for a in 0..4 {
-        for bn in 0..4 {
+        for bn in a..4 {
             let diag = lanes!(l => g[a][0][l] * ht[0][bn][l] + g[a][1][l] * ht[1][bn][l] + g[a][2][l] * ht[2][bn][l]);
             for i in 0..3 {
                 for jj in 0..3 {
@@ -727,28 +729,54 @@ fn assemble_part_batched(model: &Model, cx: &PartContext<'_>, part: usize) -> Op
         if let Err(err) = element_batch(model, cx, b, &mut out) {
             return Some(err);
         }
-        for l in 0..b.len {
-            let outputs = ElementOutputs {
-                stress: out.stress[l],
-                pressure: out.pressure[l],
-                jacobian: out.jacobian[l],
-                energy: out.energy[l],
-            };
-            // SAFETY: as in `assemble_part_body` (disjoint node ranges of the parts).
-            unsafe {
-                scatter_element(
-                    model,
-                    cx,
-                    b.elems[l],
-                    owned,
-                    |a, i| out.fe[a][i][l],
-                    |r, i, jj, cn| out.k[r][i][jj][cn][l],
-                    &outputs,
-                );
-            }
+        if b.all_owned {
+            scatter_batch(model, cx, b, &out, |_| true);
+        } else {
+            scatter_batch(model, cx, b, &out, owned);
         }
     }
     None
+}
+
+/// The scatter of a batch's elements, lane by lane in element order, through
+/// [`scatter_element`]; `owned` is the part's node test (always true for a batch whose
+/// elements the part owns entirely).
+#[inline(always)]
+fn scatter_batch(
+    model: &Model,
+    cx: &PartContext<'_>,
+    b: &ElementBatch,
+    out: &BatchOut,
+    owned: impl Fn(usize) -> bool + Copy,
+) {
+    for l in 0..b.len {
+        let outputs = ElementOutputs {
+            stress: out.stress[l],
+            pressure: out.pressure[l],
+            jacobian: out.jacobian[l],
+            energy: out.energy[l],
+        };
+        // SAFETY: as in `assemble_part_body` (disjoint node ranges of the parts).
+        unsafe {
+            scatter_element(
+                model,
+                cx,
+                b.elems[l],
+                owned,
+                |a, i| out.fe[a][i][l],
+                // Upper blocks computed (see `element_batch`): K(3r + i, 3cn + jj) of a lower
+                // block is K(3cn + jj, 3r + i).
+                |r, i, jj, cn| {
+                    if r <= cn {
+                        out.k[r][i][jj][cn][l]
+                    } else {
+                        out.k[cn][jj][i][r][l]
+                    }
+                },
+                &outputs,
+            );
+        }
+    }
 }
 
 /// g_a = dv_a/dx = sum_{e∋a} (1/4) dv_e/dx of node `a` over its patch dofs, written to `g`
