@@ -579,63 +579,88 @@ fn element_batch(model: &Model, cx: &PartContext<'_>, b: &ElementBatch, out: &mu
             });
         }
     }
-    // The material law, lane by lane (as in `element`).
+    // The material law, one call for the four lanes (`Hyperelastic::energy_i1_i3_lanes`).
     let material = model.material.as_ref();
     let (gamma, visc) = match cx.visc {
         Some(v) => (v.gamma, Some(v.s_hist)),
         None => (1.0, None),
     };
+    // I1 = |F|^2 (column-major sum, as `Mat3::norm_squared`) and I3 = J^2.
+    let i1 = lanes!(l => {
+        let mut s = 0.0;
+        for q in 0..3 {
+            for p in 0..3 {
+                s += f[p][q][l] * f[p][q][l];
+            }
+        }
+        s
+    });
+    let i3 = lanes!(l => j[l] * j[l]);
+    let Some(psi) = material.energy_i1_i3_lanes(&i1, &i3) else {
+        return Err(Error::Material(format!(
+            "law {} gave its I1, I3 form at the reference state but not at element {}: \
+             energy_i1_i3 must be defined everywhere or nowhere",
+            material.name(),
+            b.elems[0]
+        )));
+    };
+    let p1 = lanes!(l => psi[l].first[0]);
+    let p3 = lanes!(l => psi[l].first[1]);
+    // C^-1 = cof^T cof / J^2; the elastic element-part stress S_e = 2 dPsi/dC.
+    let two_p1 = lanes!(l => 2.0 * p1[l]);
+    let two_p3_i3 = lanes!(l => 2.0 * p3[l] * i3[l]);
+    for p in 0..3 {
+        for q in 0..3 {
+            let s = lanes!(l => {
+                let c_inv = (cof[0][p][l] * cof[0][q][l] + cof[1][p][l] * cof[1][q][l] + cof[2][p][l] * cof[2][q][l])
+                    / i3[l];
+                let d = if p == q { two_p1[l] } else { 0.0 };
+                d + c_inv * two_p3_i3[l]
+            });
+            for l in 0..LANES {
+                out.stress[l][(p, q)] = s[l];
+            }
+        }
+    }
+    let mut w = lanes!(l => gamma * psi[l].value);
     let mut sh = [[[0.0f64; LANES]; 3]; 3];
-    let (mut psi1, mut tau, mut c_uu, mut c_uw, mut c_ww) =
-        ([0.0; LANES], [0.0; LANES], [0.0; LANES], [0.0; LANES], [0.0; LANES]);
-    for l in 0..LANES {
-        let e = b.elems[l];
-        let fl = Mat3::from_fn(|p, q| f[p][q][l]);
-        let cofl = Mat3::from_fn(|p, q| cof[p][q][l]);
-        let (jl, i3) = (j[l], j[l] * j[l]);
-        let Some(psi) = material.energy_i1_i3(fl.norm_squared(), i3) else {
-            return Err(Error::Material(format!(
-                "law {} gave its I1, I3 form at the reference state but not at element {e}: \
-                 energy_i1_i3 must be defined everywhere or nowhere",
-                material.name()
-            )));
-        };
-        let [p1, p3] = psi.first;
-        let [[p11, p13], [_, p33]] = psi.second;
-        let c_inv = cofl.tr_mul(&cofl) / i3;
-        out.stress[l] = Mat3::from_diagonal_element(2.0 * p1) + c_inv * (2.0 * p3 * i3);
-        let mut w = gamma * psi.value;
-        if let Some(s_hist) = visc {
-            let shl = &s_hist[e];
+    if let Some(s_hist) = visc {
+        for l in 0..LANES {
+            let shl = &s_hist[b.elems[l]];
+            let fl = Mat3::from_fn(|p, q| f[p][q][l]);
             let green = (fl.tr_mul(&fl) - Mat3::identity()) * 0.5;
-            w += shl.component_mul(&green).sum();
+            w[l] += shl.component_mul(&green).sum();
             for p in 0..3 {
                 for q in 0..3 {
                     sh[p][q][l] = shl[(p, q)];
                 }
             }
         }
-        let (pressure, p, q) = match model.element {
-            ElementKind::Tet4 => {
-                let vol = material.volumetric(jl);
-                w += vol.energy;
-                (vol.first, jl * vol.first, i3 * vol.second)
-            }
-            ElementKind::Tet4Anp => {
-                let nr = cx.nodal.expect("nodal data for T4ANP");
-                let pe = tets[e].iter().map(|&a| nr[a].first).sum::<f64>() / 4.0;
-                (pe, jl * pe, 0.0)
-            }
-        };
-        out.energy[l] = b.vol0[l] * w;
-        out.pressure[l] = pressure;
-        out.jacobian[l] = jl;
-        psi1[l] = gamma * p1;
-        tau[l] = 2.0 * gamma * p3 * i3 + p;
-        c_uu[l] = 4.0 * gamma * p11;
-        c_uw[l] = 4.0 * gamma * p13 * i3;
-        c_ww[l] = 4.0 * gamma * (p33 * i3 + p3) * i3 + p + q;
     }
+    // Kirchhoff pressure p = J U'(J) and q = J^2 U''(J) (see `element`).
+    let (pressure, p, q) = match model.element {
+        ElementKind::Tet4 => {
+            let vol = material.volumetric_lanes(&j);
+            for l in 0..LANES {
+                w[l] += vol[l].energy;
+            }
+            let first = lanes!(l => vol[l].first);
+            (first, lanes!(l => j[l] * first[l]), lanes!(l => i3[l] * vol[l].second))
+        }
+        ElementKind::Tet4Anp => {
+            let nr = cx.nodal.expect("nodal data for T4ANP");
+            let pe = lanes!(l => tets[b.elems[l]].iter().map(|&a| nr[a].first).sum::<f64>() / 4.0);
+            (pe, lanes!(l => j[l] * pe[l]), [0.0; LANES])
+        }
+    };
+    out.energy = lanes!(l => b.vol0[l] * w[l]);
+    out.pressure = pressure;
+    out.jacobian = j;
+    let psi1 = lanes!(l => gamma * p1[l]);
+    let tau = lanes!(l => 2.0 * gamma * p3[l] * i3[l] + p[l]);
+    let c_uu = lanes!(l => 4.0 * gamma * psi[l].second[0][0]);
+    let c_uw = lanes!(l => 4.0 * gamma * psi[l].second[0][1] * i3[l]);
+    let c_ww = lanes!(l => 4.0 * gamma * (psi[l].second[1][1] * i3[l] + p3[l]) * i3[l] + p[l] + q[l]);
     // `Tet4Geometry::spatial_force_and_tangent`, lanes innermost.
     let v0 = &b.vol0;
     let inv_j = lanes!(l => 1.0 / j[l]);

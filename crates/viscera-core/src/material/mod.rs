@@ -70,6 +70,22 @@ pub trait Hyperelastic: Send + Sync + std::fmt::Debug {
     fn energy_i1_i3(&self, _i1: f64, _i3: f64) -> Option<invariants::EnergyDerivatives<2>> {
         None
     }
+    /// [`Hyperelastic::energy_i1_i3`] at four states (I1, I3) at once: the material call of the
+    /// element-batched kernel (one call per four elements). The default evaluates them one by
+    /// one; a law may override it with a form the compiler vectorises, giving the same numbers
+    /// as [`Hyperelastic::energy_i1_i3`] lane by lane.
+    fn energy_i1_i3_lanes(&self, i1: &[f64; 4], i3: &[f64; 4]) -> Option<[invariants::EnergyDerivatives<2>; 4]> {
+        let mut out = [self.energy_i1_i3(i1[0], i3[0])?; 4];
+        for l in 1..4 {
+            out[l] = self.energy_i1_i3(i1[l], i3[l])?;
+        }
+        Some(out)
+    }
+    /// [`Hyperelastic::volumetric`] at four volume ratios at once (one call per four elements
+    /// of the batched kernel).
+    fn volumetric_lanes(&self, j: &[f64; 4]) -> [VolumetricResponse; 4] {
+        j.map(|jl| self.volumetric(jl))
+    }
     /// Full response W_e + U(J) at C (used by homogeneous tests and single-element evaluation).
     fn total(&self, c: &Mat3) -> ElasticResponse {
         let e = self.element_part(c);

@@ -167,6 +167,66 @@ impl ReducedPolynomial {
     }
 }
 
+/// The derivatives of Psi(I1, I3) = Wbar(Ibar1) with Ibar1 = s1 I1, s1 = I3^-1/3, from
+/// Wbar = `w`, Wbar' = `d1` and Wbar'' = `d2` at Ibar1 (the chain rule through dIbar1/dI1,
+/// dIbar1/dI3 and the second derivatives d^2Ibar1/dI1 dI3, d^2Ibar1/dI3^2).
+#[inline(always)]
+fn chain_i1_i3(i1: f64, i3: f64, s1: f64, w: f64, d1: f64, d2: f64) -> EnergyDerivatives<2> {
+    let ib1 = s1 * i1;
+    let r3 = i3.recip();
+    let (a1, a3) = (s1, -ib1 * r3 / 3.0);
+    let (b13, b33) = (-s1 * r3 / 3.0, 4.0 * ib1 * r3 * r3 / 9.0);
+    let p13 = d2 * a1 * a3 + d1 * b13;
+    EnergyDerivatives {
+        value: w,
+        first: [d1 * a1, d1 * a3],
+        second: [[d2 * a1 * a1, p13], [p13, d2 * a3 * a3 + d1 * b33]],
+    }
+}
+
+/// x^-1/3 for x > 0, to about 2 ulp, without a cube root or a division: the initial guess
+/// from the bit pattern (the exponent divided by -3, relative error below 4 %), then four Newton
+/// steps y <- y (4 - x y^3) / 3 on x y^3 = 1, whose error e becomes about 2 e^2 each (4e-2,
+/// 3e-3, 2e-5, 6e-10, then rounding). Outside the normal range (0, subnormal, infinite, NaN) it
+/// is `x.cbrt().recip()`.
+#[inline(always)]
+fn inverse_cube_root(x: f64) -> f64 {
+    if !x.is_normal() || x < 0.0 {
+        return x.cbrt().recip();
+    }
+    let mut y = f64::from_bits(INVERSE_CUBE_ROOT_MAGIC - x.to_bits() / 3);
+    for _ in 0..4 {
+        y = newton_inverse_cube_root(x, y);
+    }
+    y
+}
+
+/// [`inverse_cube_root`] of four values, the Newton steps lanes innermost (same numbers).
+#[inline(always)]
+fn inverse_cube_root_lanes(x: &[f64; 4]) -> [f64; 4] {
+    if x.iter().any(|v| !v.is_normal() || *v < 0.0) {
+        return x.map(inverse_cube_root);
+    }
+    let mut y = x.map(|v| f64::from_bits(INVERSE_CUBE_ROOT_MAGIC - v.to_bits() / 3));
+    for _ in 0..4 {
+        for l in 0..4 {
+            y[l] = newton_inverse_cube_root(x[l], y[l]);
+        }
+    }
+    y
+}
+
+/// About 4/3 of the bit pattern of 1.0 (so that magic - bits(x)/3 divides the exponent by -3),
+/// tuned so that the guess is within 4 % of x^-1/3 for every normal x > 0.
+const INVERSE_CUBE_ROOT_MAGIC: u64 = 0x553e_f0ff_289d_d794;
+
+/// One Newton step for y = x^-1/3: y (4 - x y^3) / 3.
+#[inline(always)]
+fn newton_inverse_cube_root(x: f64, y: f64) -> f64 {
+    let t = x * (y * y * y);
+    y * (4.0 - t) * (1.0 / 3.0)
+}
+
 impl Hyperelastic for ReducedPolynomial {
     fn name(&self) -> &'static str {
         "reduced_polynomial"
@@ -189,19 +249,35 @@ impl Hyperelastic for ReducedPolynomial {
     /// with no Ibar2 terms.
     #[inline]
     fn energy_i1_i3(&self, i1: f64, i3: f64) -> Option<EnergyDerivatives<2>> {
-        let s1 = i3.cbrt().recip(); // I3^-1/3
-        let ib1 = s1 * i1;
-        let r3 = i3.recip();
-        let (w, d1, d2) = self.wbar(ib1 - 3.0);
-        // dIbar1/dI1, dIbar1/dI3 and the second derivatives d^2Ibar1/dI1 dI3, d^2Ibar1/dI3^2.
-        let (a1, a3) = (s1, -ib1 * r3 / 3.0);
-        let (b13, b33) = (-s1 * r3 / 3.0, 4.0 * ib1 * r3 * r3 / 9.0);
-        let p13 = d2 * a1 * a3 + d1 * b13;
-        Some(EnergyDerivatives {
-            value: w,
-            first: [d1 * a1, d1 * a3],
-            second: [[d2 * a1 * a1, p13], [p13, d2 * a3 * a3 + d1 * b33]],
-        })
+        let s1 = inverse_cube_root(i3); // I3^-1/3
+        let (w, d1, d2) = self.wbar(s1 * i1 - 3.0);
+        Some(chain_i1_i3(i1, i3, s1, w, d1, d2))
+    }
+
+    /// [`Hyperelastic::energy_i1_i3`] in four lanes: each step is one loop over the lanes (which
+    /// the compiler vectorises) doing that lane's scalar operations in the same order, so the
+    /// numbers are those of `energy_i1_i3`.
+    fn energy_i1_i3_lanes(&self, i1: &[f64; 4], i3: &[f64; 4]) -> Option<[EnergyDerivatives<2>; 4]> {
+        let s1 = inverse_cube_root_lanes(i3);
+        let x: [f64; 4] = std::array::from_fn(|l| s1[l] * i1[l] - 3.0);
+        // Horner's rule of `wbar`, lanes innermost.
+        let (mut w, mut d1, mut d2) = ([0.0; 4], [0.0; 4], [0.0; 4]);
+        for i in (0..self.n).rev() {
+            let p = (i + 1) as f64;
+            let (c, pc, ppc) = (self.c[i], p * self.c[i], p * (p - 1.0) * self.c[i]);
+            for l in 0..4 {
+                w[l] = w[l] * x[l] + c;
+                d1[l] = d1[l] * x[l] + pc;
+            }
+            if i > 0 {
+                for l in 0..4 {
+                    d2[l] = d2[l] * x[l] + ppc;
+                }
+            }
+        }
+        Some(std::array::from_fn(|l| {
+            chain_i1_i3(i1[l], i3[l], s1[l], w[l] * x[l], d1[l], d2[l])
+        }))
     }
 
     #[inline]
@@ -228,6 +304,37 @@ mod tests {
         let l = ReducedPolynomial::liver();
         let checked = ReducedPolynomial::new(l.coefficients(), l.kappa(), l.volumetric_law()).unwrap();
         assert_eq!(checked, l);
+    }
+
+    /// The inverse cube root is within 3 ulp of x^-1/3 (checked exactly: |x y^3 - 1| / 3 is its
+    /// relative error) over the normal range, and the lanes form gives the same numbers.
+    #[test]
+    fn inverse_cube_root_is_accurate() {
+        let mut xs: Vec<f64> = (-300..=300).map(|k| 10f64.powi(k) * 1.2345).collect();
+        xs.extend((0..2000).map(|k| 0.5 + k as f64 * 7.7e-4));
+        xs.extend([f64::MIN_POSITIVE, f64::MAX, 1.0, 8.0, 0.125]);
+        for &x in &xs {
+            let y = inverse_cube_root(x);
+            // Against libm's cube root (within 1 ulp) and, below, exact cubes.
+            let r = x.cbrt().recip();
+            assert!((y - r).abs() <= 3.0 * f64::EPSILON * r, "x = {x:e}: {y:e} vs {r:e}");
+        }
+        assert_eq!(inverse_cube_root(8.0), 0.5);
+        assert_eq!(inverse_cube_root(0.125), 2.0);
+        let lanes = [0.9, 1.0, 1.1, 3.3e-7];
+        assert_eq!(inverse_cube_root_lanes(&lanes), lanes.map(inverse_cube_root));
+        assert!(inverse_cube_root(0.0).is_infinite() && inverse_cube_root(f64::NAN).is_nan());
+    }
+
+    /// The lanes form of the law gives the scalar form's numbers, lane by lane.
+    #[test]
+    fn lanes_match_scalar_law() {
+        let l = ReducedPolynomial::liver();
+        let (i1, i3) = ([3.0, 3.2, 2.95, 4.1], [1.0, 0.97, 1.05, 1.3]);
+        let lanes = l.energy_i1_i3_lanes(&i1, &i3).unwrap();
+        for k in 0..4 {
+            assert_eq!(lanes[k], l.energy_i1_i3(i1[k], i3[k]).unwrap());
+        }
     }
 
     #[test]
