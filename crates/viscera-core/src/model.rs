@@ -32,6 +32,10 @@ pub(crate) struct AnpData {
     pub pair_base: Vec<usize>,
     /// Node colours: nodes of one colour have disjoint patches.
     pub node_colours: Vec<Vec<usize>>,
+    /// For the k-th element around node a (`elems[elem_ptr[a] + k]`), the patch slot of each of
+    /// its four nodes in a's patch: elem_slot[elem_ptr[a] + k][ln] (so the patch pass needs no
+    /// search).
+    pub elem_slot: Vec<[u32; 4]>,
 }
 
 /// The finite-element model (immutable once built). Build it with [`Model::builder`].
@@ -241,7 +245,16 @@ impl ModelBuilder {
                 pair_ptr.push(pair_base.len());
             }
             let node_colours = colour(n, n, |a| patch[patch_ptr[a]..patch_ptr[a + 1]].iter().copied());
+            let mut elem_slot = Vec::with_capacity(elems.len());
+            for a in 0..n {
+                let p = &patch[patch_ptr[a]..patch_ptr[a + 1]];
+                for &e in &elems[elem_ptr[a]..elem_ptr[a + 1]] {
+                    // Every node of an element around a is in a's patch (its definition).
+                    elem_slot.push(mesh.tets()[e].map(|node| p.binary_search(&node).unwrap_or(0) as u32));
+                }
+            }
             AnpData {
+                elem_slot,
                 vol0,
                 elem_ptr: elem_ptr.clone(),
                 elems: elems.clone(),

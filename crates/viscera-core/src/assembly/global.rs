@@ -812,10 +812,11 @@ fn patch_gradient(model: &Model, vol_grad: &[(f64, [f64; 12])], a: usize, g: &mu
     let patch = &anp.patch[anp.patch_ptr[a]..anp.patch_ptr[a + 1]];
     assert!(g.len() == 3 * patch.len(), "patch gradient of node {a}");
     g.iter_mut().for_each(|v| *v = 0.0);
-    for &e in &anp.elems[anp.elem_ptr[a]..anp.elem_ptr[a + 1]] {
+    let range = anp.elem_ptr[a]..anp.elem_ptr[a + 1];
+    for (&e, slots) in anp.elems[range.clone()].iter().zip(&anp.elem_slot[range]) {
         let ge = &vol_grad[e].1;
-        for (ln, &node) in model.mesh.tets()[e].iter().enumerate() {
-            let slot = patch.binary_search(&node).expect("node in its patch");
+        for (ln, &slot) in slots.iter().enumerate() {
+            let slot = slot as usize;
             for i in 0..3 {
                 g[3 * slot + i] += 0.25 * ge[3 * ln + i];
             }
@@ -842,7 +843,32 @@ fn patch_coupling(model: &Model, coef: f64, g: &[f64], a: usize, k: Shared) {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn patch_coupling_avx2(model: &Model, coef: f64, g: &[f64], a: usize, k: Shared) {
-    patch_coupling_body(model, coef, g, a, k)
+    use std::arch::x86_64::*;
+    let anp = model.anp.as_ref().expect("T4ANP data");
+    let patch = &anp.patch[anp.patch_ptr[a]..anp.patch_ptr[a + 1]];
+    let p = patch.len();
+    let bases = &anp.pair_base[anp.pair_ptr[a]..anp.pair_ptr[a + 1]];
+    assert!(bases.len() == p * p && g.len() == 3 * p, "patch data of node {a}");
+    // The three rows of a patch node in one column are consecutive entries, and so are its
+    // three g entries: one masked 4-wide multiply-add per row node (the fourth lane neither
+    // read nor written). Each entry gets the scalar body's gr * gc, then +=: the same numbers.
+    let mask = _mm256_setr_epi64x(-1, -1, -1, 0);
+    for (cn, &cnode) in patch.iter().enumerate() {
+        let deg = model.pattern.deg(cnode);
+        for jj in 0..3 {
+            let gc = _mm256_set1_pd(coef * g[3 * cn + jj]);
+            for r in 0..p {
+                // SAFETY: r < p, r * p + cn < p * p and 3 r + 2 < 3 p (asserted above); the mask
+                // keeps the accesses to the three entries of row node r. Nodes of one colour have
+                // disjoint patches, hence disjoint matrix columns.
+                let col = *bases.get_unchecked(r * p + cn) + 3 * jj * deg;
+                let gr = _mm256_maskload_pd(g.as_ptr().add(3 * r), mask);
+                let dst = k.0.add(col);
+                let sum = _mm256_add_pd(_mm256_maskload_pd(dst, mask), _mm256_mul_pd(gr, gc));
+                _mm256_maskstore_pd(dst, mask, sum);
+            }
+        }
+    }
 }
 
 #[inline(always)]
@@ -1199,6 +1225,24 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// The T4ANP patch coupling gives the same matrix on the AVX2 path (masked 4-wide rows) as
+    /// on the portable one, bit for bit.
+    #[test]
+    fn patch_coupling_paths_agree() {
+        let (model, u, _) = setup(Arc::new(ReducedPolynomial::liver()), ElementKind::Tet4Anp);
+        let mut ev = Evaluation::default();
+        evaluate_split(&model, &u, None, 0.0, &mut ev).unwrap();
+        let anp = model.anp.as_ref().unwrap();
+        let (mut k1, mut k2) = (ev.k.clone(), ev.k.clone());
+        for a in 0..model.mesh.n_nodes() {
+            let g = &ev.anp_g[3 * anp.patch_ptr[a]..3 * anp.patch_ptr[a + 1]];
+            patch_coupling(&model, ev.anp_d[a], g, a, Shared(k1.as_mut_ptr()));
+            patch_coupling_body(&model, ev.anp_d[a], g, a, Shared(k2.as_mut_ptr()));
+        }
+        assert!(k1 != ev.k);
+        assert_eq!(k1, k2);
     }
 
     /// The batched kernel reports an inverted element as the per-element kernel does: the
