@@ -14,7 +14,9 @@ The Rust example ``crates/viscera-core/examples/assembly_rate.rs`` (built here w
 full evaluation (energy, internal force, tangent values on the model's sparsity pattern, the
 matrix zeroed each time) for ``--seconds`` of wall time each; it reports the median time per
 evaluation (the threads forced on with ``VISCERA_ASSEMBLY_PARALLEL=always``, so the 2-thread row
-measures the parallel pass even where the solver's tuner would pick one thread). Rates are tets per second; "per core" divides by the thread count; the parallel
+measures the parallel pass even where the solver's tuner would pick one thread). T4ANP is measured twice: ``tet4anp`` forms the full condensed tangent, ``tet4anp_solver`` the
+form the Newton solver uses (the node-patch coupling kept factored for the augmented solve).
+Rates are tets per second; "per core" divides by the thread count; the parallel
 efficiency is rate(2 threads) / (2 rate(1 thread)). The machine's load average is recorded: on a
 shared machine the wall-clock numbers are indicative only; the instruction counts per tet under
 ``valgrind --tool=callgrind`` of the same example (one thread, 12 minus 2 evaluations) are
@@ -67,24 +69,44 @@ def load_mesh(which: str) -> tuple[str, np.ndarray, np.ndarray, np.ndarray]:
     return "liver_like_mesh()", pts, tets, np.flatnonzero(fixed_region(pts))
 
 
-def instructions_per_tet(mesh_file: Path, n_tets: int) -> dict[str, float]:
-    """Instructions per tet per evaluation of each element (callgrind, one thread), or {} without valgrind."""
+#: the element formulations of the example (T4ANP twice: condensed tangent, and the solver's form)
+ELEMENTS = ("tet4", "tet4anp", "tet4anp_solver")
+
+
+def memset_instructions(cg_out: Path) -> int:
+    """Instructions callgrind counted in libc's memset (0 if callgrind_annotate is missing)."""
+    import shutil
+
+    if shutil.which("callgrind_annotate") is None:
+        return 0
+    run = subprocess.run(["callgrind_annotate", "--threshold=100", str(cg_out)], capture_output=True, text=True)
+    return sum(int(line.split()[0].replace(",", "")) for line in run.stdout.splitlines()
+               if "__memset" in line and line.strip()[:1].isdigit())
+
+
+def instructions_per_tet(mesh_file: Path, n_tets: int) -> tuple[dict[str, float], dict[str, float]]:
+    """Instructions per tet per evaluation of each element (callgrind, one thread), and the same
+    without libc's memset (the matrix zeroing: valgrind counts every byte of its ``rep stosb`` as
+    one instruction, so its count says little about its time); ({}, {}) without valgrind."""
     import re
     import shutil
 
     if shutil.which("valgrind") is None:
-        return {}
+        return {}, {}
     counts: dict[str, float] = {}
-    for element in ("tet4", "tet4anp"):
-        total = []
+    no_memset: dict[str, float] = {}
+    for element in ELEMENTS:
+        total, memset = [], []
         for n in (2, 12):
             with tempfile.TemporaryDirectory(prefix="viscera-callgrind-") as tmp:
                 run = subprocess.run(["valgrind", "--tool=callgrind", f"--callgrind-out-file={tmp}/cg.out",
                                       str(EXAMPLE), str(mesh_file), "--threads", "1", "--elements", element,
                                       "--iterations", str(n)], capture_output=True, text=True, check=True)
+                memset.append(memset_instructions(Path(tmp) / "cg.out"))
             total.append(int(re.search(r"Collected : (\d+)", run.stderr).group(1)))
         counts[element] = (total[1] - total[0]) / 10 / n_tets
-    return counts
+        no_memset[element] = (total[1] - total[0] - (memset[1] - memset[0])) / 10 / n_tets
+    return counts, no_memset
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -108,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
         write_mesh(mesh_file, pts, tets, fixed)
         out = subprocess.run([str(EXAMPLE), str(mesh_file), "--threads", args.threads,
                               "--seconds", str(args.seconds)], capture_output=True, text=True, check=True, env=env)
-        counts = {} if args.no_callgrind else instructions_per_tet(mesh_file, len(tets))
+        counts, no_memset = ({}, {}) if args.no_callgrind else instructions_per_tet(mesh_file, len(tets))
     load_after = os.getloadavg()
     rows = [json.loads(line) for line in out.stdout.splitlines() if line.startswith("{")]
     for r in rows:
@@ -123,16 +145,21 @@ def main(argv: list[str] | None = None) -> int:
     print(f"assembly (energy + force + tangent), Yeoh-5 liver law, {name}: {len(pts)} nodes, "
           f"{len(tets)} tets; load average {load_before[0]:.1f} before, {load_after[0]:.1f} after "
           f"({os.cpu_count()} CPUs)")
-    print(f"{'element':<8} {'threads':>7} {'median ms':>10} {'M tets/s':>9} {'M tets/s/core':>14} "
+    print(f"{'element':<14} {'threads':>7} {'median ms':>10} {'M tets/s':>9} {'M tets/s/core':>14} "
           f"{'par. eff.':>9} {'nnz':>9} {'vs tet4':>8}")
     for r in rows:
-        print(f"{r['element']:<8} {r['threads']:>7} {1e3 * r['median_s']:>10.2f} {r['tets_per_s'] / 1e6:>9.2f} "
+        print(f"{r['element']:<14} {r['threads']:>7} {1e3 * r['median_s']:>10.2f} {r['tets_per_s'] / 1e6:>9.2f} "
               f"{r['tets_per_s_per_thread'] / 1e6:>14.2f} {r['parallel_efficiency']:>9.2f} {r['nnz']:>9} "
               f"{r['time_vs_tet4_same_threads']:>7.2f}x")
     print(f"tet4, 1 thread: {tet4_1['tets_per_s_per_thread'] / 1e6:.2f} M tets/s per core (median), "
           f"{len(tets) / tet4_1['min_s'] / 1e6:.2f} M tets/s (fastest evaluation, the least disturbed by the load)")
     for element, n in counts.items():
-        print(f"{element}: {n:,.0f} instructions per tet per evaluation (callgrind, 1 thread; independent of the load)")
+        print(f"{element}: {n:,.0f} instructions per tet per evaluation, {no_memset[element]:,.0f} without the "
+              "memset of the matrix (callgrind, 1 thread; independent of the load)")
+    anp = next((r for r in rows if r["element"] == "tet4anp_solver" and r["threads"] == 1), None)
+    if anp is not None and "tet4" in counts and "tet4anp_solver" in counts:
+        print(f"T4ANP as the solver evaluates it / tet4: {anp['time_vs_tet4_same_threads']:.2f}x (median time), "
+              f"{counts['tet4anp_solver'] / counts['tet4']:.2f}x (instructions)")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({
         "benchmark": "assembly_rate", "mesh": name, "n_nodes": len(pts), "n_tets": len(tets),
@@ -140,8 +167,13 @@ def main(argv: list[str] | None = None) -> int:
         "loadavg_before": load_before, "loadavg_after": load_after, "nproc": os.cpu_count(),
         "note": "wall-clock medians on a possibly shared machine; re-run on an idle one for the record",
         "instructions_per_tet": counts,
+        "instructions_per_tet_without_memset": no_memset,
         "instructions_note": "callgrind, one thread: (instructions of 12 evaluations - of 2) / 10 / n_tets, "
-                             "so model building is excluded; does not depend on the machine load",
+                             "so model building is excluded; does not depend on the machine load. "
+                             "'without_memset' leaves out libc's memset (zeroing the matrix values), whose "
+                             "rep stosb valgrind counts once per byte. tet4anp: the full condensed tangent "
+                             "(Model::assemble_into); tet4anp_solver: as the Newton solver evaluates it, "
+                             "the node-patch coupling kept factored (Model::assemble_solver_form_into)",
         "rows": rows,
     }, indent=1) + "\n")
     print(f"wrote {args.out}")

@@ -5,10 +5,13 @@
 //!
 //! ```text
 //! cargo run --release --example assembly_rate -- MESH.txt [--threads 1,2] [--seconds 1.0] [--iterations N]
+//!     [--elements tet4,tet4anp,tet4anp_solver]
 //! ```
 //!
 //! `MESH.txt` has the format of the `liver_gravity` example (node and tet counts, points,
-//! tets, fixed nodes). For each element formulation (tet4, T4ANP) and thread count, a model is
+//! tets, fixed nodes). For each element formulation (`tet4`; `tet4anp` with the full condensed
+//! tangent; `tet4anp_solver`, T4ANP as the Newton solver evaluates it, the node-patch coupling
+//! kept factored, see `Model::assemble_solver_form_into`) and thread count, a model is
 //! built on a rayon pool of that many threads and the full evaluation (energy, internal force,
 //! tangent values on the model's pattern) is repeated at a fixed smooth displacement field for
 //! about `--seconds` of wall time (or exactly `--iterations` times, for instruction counting
@@ -53,7 +56,12 @@ fn main() -> AnyResult<()> {
     let mut threads = vec![1usize, 2];
     let mut seconds = 1.0f64;
     let mut iterations: Option<usize> = None;
-    let mut elements = vec![ElementKind::Tet4, ElementKind::Tet4Anp];
+    // (element, whether the T4ANP patch coupling is left factored as the Newton solver does)
+    let mut elements = vec![
+        (ElementKind::Tet4, false),
+        (ElementKind::Tet4Anp, false),
+        (ElementKind::Tet4Anp, true),
+    ];
     while let Some(a) = args.next() {
         let v = args.next().ok_or_else(|| format!("{a} needs a value"))?;
         match a.as_str() {
@@ -64,9 +72,10 @@ fn main() -> AnyResult<()> {
                 elements = v
                     .split(',')
                     .map(|s| match s {
-                        "tet4" => Ok(ElementKind::Tet4),
-                        "tet4anp" => Ok(ElementKind::Tet4Anp),
-                        _ => Err(format!("unknown element {s}: tet4 or tet4anp")),
+                        "tet4" => Ok((ElementKind::Tet4, false)),
+                        "tet4anp" => Ok((ElementKind::Tet4Anp, false)),
+                        "tet4anp_solver" => Ok((ElementKind::Tet4Anp, true)),
+                        _ => Err(format!("unknown element {s}: tet4, tet4anp or tet4anp_solver")),
                     })
                     .collect::<Result<_, _>>()?
             }
@@ -75,7 +84,14 @@ fn main() -> AnyResult<()> {
     }
     let mesh_file::MeshFile { points, tets, fixed } = read_mesh(&path)?;
     let u = displacement(&points);
-    for &kind in &elements {
+    for &(kind, solver_form) in &elements {
+        let assemble = |model: &Model, ws: &mut AssemblyWorkspace| {
+            if solver_form {
+                model.assemble_solver_form_into(&u, ws)
+            } else {
+                model.assemble_into(&u, true, ws)
+            }
+        };
         for &nt in &threads {
             let pool = rayon::ThreadPoolBuilder::new().num_threads(nt).build()?;
             let line = pool.install(|| -> AnyResult<String> {
@@ -85,12 +101,12 @@ fn main() -> AnyResult<()> {
                     .fix(fixed.clone())
                     .build()?;
                 let mut ws = AssemblyWorkspace::default();
-                model.assemble_into(&u, true, &mut ws)?; // warm-up: first touch of the buffers
+                assemble(&model, &mut ws)?; // warm-up: first touch of the buffers
                 let mut times = Vec::new();
                 let t_all = Instant::now();
                 loop {
                     let t0 = Instant::now();
-                    model.assemble_into(&u, true, &mut ws)?;
+                    assemble(&model, &mut ws)?;
                     times.push(t0.elapsed().as_secs_f64());
                     let done = match iterations {
                         Some(n) => times.len() >= n,
@@ -104,9 +120,10 @@ fn main() -> AnyResult<()> {
                 sorted.sort_by(f64::total_cmp);
                 let med = sorted[sorted.len() / 2];
                 let ne = model.mesh().n_tets() as f64;
-                let name = match kind {
-                    ElementKind::Tet4 => "tet4",
-                    ElementKind::Tet4Anp => "tet4anp",
+                let name = match (kind, solver_form) {
+                    (ElementKind::Tet4, _) => "tet4",
+                    (ElementKind::Tet4Anp, false) => "tet4anp",
+                    (ElementKind::Tet4Anp, true) => "tet4anp_solver",
                 };
                 let secs: Vec<String> = times.iter().map(|t| format!("{t:.6e}")).collect();
                 Ok(format!(

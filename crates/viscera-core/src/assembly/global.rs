@@ -570,7 +570,9 @@ fn element_batch(model: &Model, cx: &PartContext<'_>, b: &ElementBatch, out: &mu
         ],
     ];
     let j = lanes!(l => f[0][0][l] * cof[0][0][l] + f[0][1][l] * cof[0][1][l] + f[0][2][l] * cof[0][2][l]);
-    for l in 0..b.len {
+    // One test for the four lanes (the usual case), then the first bad lane of the batch.
+    let bad = lanes!(l => if j[l] > 0.0 && j[l].is_finite() { 0.0 } else { 1.0 });
+    for l in 0..if bad.iter().sum::<f64>() > 0.0 { b.len } else { 0 } {
         if !(j[l] > 0.0) || !j[l].is_finite() {
             return Err(Error::Inverted {
                 element: b.elems[l],
@@ -1146,6 +1148,25 @@ impl Model {
             )));
         }
         evaluate(self, u, None, tangent, 0.0, &mut ws.eval)
+    }
+
+    /// As [`Model::assemble_into`] with the tangent, in the form the Newton solver evaluates it:
+    /// for T4ANP the node-patch coupling sum_a U''(J_a)/V_a g_a g_a^T is left out of
+    /// [`AssemblyWorkspace::stiffness_values`] (the solver keeps it factored in its augmented
+    /// nodal-pressure system); for tet4 it is [`Model::assemble_into`].
+    ///
+    /// # Errors
+    ///
+    /// As [`Model::assemble_into`].
+    pub fn assemble_solver_form_into(&self, u: &[f64], ws: &mut AssemblyWorkspace) -> Result<()> {
+        if u.len() != self.n_dofs() {
+            return Err(Error::StateMismatch(format!(
+                "u has length {}, the model has {} dofs",
+                u.len(),
+                self.n_dofs()
+            )));
+        }
+        evaluate_split(self, u, None, 0.0, &mut ws.eval)
     }
 }
 

@@ -285,6 +285,10 @@ impl Hyperelastic for ReducedPolynomial {
         self.volumetric.eval(self.kappa, j)
     }
 
+    fn volumetric_lanes(&self, j: &[f64; 4]) -> [VolumetricResponse; 4] {
+        self.volumetric.eval_lanes(self.kappa, j)
+    }
+
     /// mu = 2 C10.
     fn shear_modulus(&self) -> f64 {
         2.0 * self.c[0]

@@ -60,6 +60,17 @@ impl VolumetricLaw {
         }
     }
 
+    /// [`VolumetricLaw::eval`] at four volume ratios (the form chosen once, then each lane's
+    /// scalar operations: the same numbers).
+    #[inline]
+    pub fn eval_lanes(&self, kappa: f64, j: &[f64; 4]) -> [VolumetricResponse; 4] {
+        match self {
+            VolumetricLaw::Quadratic => j.map(|jl| VolumetricLaw::Quadratic.eval(kappa, jl)),
+            VolumetricLaw::LogSquared => j.map(|jl| VolumetricLaw::LogSquared.eval(kappa, jl)),
+            VolumetricLaw::SimoTaylor => j.map(|jl| VolumetricLaw::SimoTaylor.eval(kappa, jl)),
+        }
+    }
+
     /// Short name used in messages and file formats: "quadratic", "log_squared", "simo_taylor".
     pub fn name(&self) -> &'static str {
         match self {
