@@ -1248,6 +1248,61 @@ mod tests {
         }
     }
 
+    /// On random states (displacements up to 20 % of the element size, random history
+    /// stresses and viscous factors), the batched kernel (upper blocks mirrored, the law's lanes
+    /// form with its Newton inverse cube root) agrees with the per-element reference kernel to
+    /// 1e-12 of each quantity's largest magnitude, for both laws and both elements.
+    #[test]
+    fn batched_kernel_matches_reference_on_random_states() {
+        let mut seed = 0x2545_f491_4f6c_dd1du64;
+        let mut uniform = move || {
+            // xorshift64*: deterministic, no dependency.
+            seed ^= seed >> 12;
+            seed ^= seed << 25;
+            seed ^= seed >> 27;
+            (seed.wrapping_mul(0x2545_f491_4f6c_dd1d) >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
+        };
+        let laws: [Arc<dyn Hyperelastic>; 2] = [
+            Arc::new(ReducedPolynomial::liver()),
+            Arc::new(CompressibleNeoHookean::new(1923.0, 2885.0).unwrap()),
+        ];
+        let max_abs = |v: &[f64]| v.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+        let close = |a: &[f64], b: &[f64]| {
+            let s = max_abs(b).max(1e-300);
+            a.len() == b.len() && a.iter().zip(b).all(|(p, q)| (p - q).abs() <= 1e-12 * s)
+        };
+        for law in laws {
+            for kind in [ElementKind::Tet4, ElementKind::Tet4Anp] {
+                let (model, _, _) = setup(law.clone(), kind);
+                for _ in 0..5 {
+                    // The box's elements are about 5 mm: displacements up to 1 mm.
+                    let u: Vec<f64> = (0..model.n_dofs()).map(|_| 1e-3 * uniform()).collect();
+                    let s_hist: Vec<Mat3> = (0..model.mesh.n_tets())
+                        .map(|_| {
+                            let a = Mat3::from_fn(|_, _| 300.0 * uniform());
+                            a + a.transpose()
+                        })
+                        .collect();
+                    let gamma = 0.5 + 0.5 * uniform().abs();
+                    for visc in [None, Some(Visc { gamma, s_hist: &s_hist })] {
+                        let (mut a, mut b) = (Evaluation::default(), Evaluation::default());
+                        evaluate_with(&model, &u, visc, true, 0.0, &mut a, true, false).unwrap();
+                        evaluate_with(&model, &u, visc, true, 0.0, &mut b, false, false).unwrap();
+                        assert!(
+                            (a.energy - b.energy).abs() <= 1e-12 * b.energy.abs(),
+                            "energy, {kind:?}"
+                        );
+                        assert!(close(&a.f_int, &b.f_int), "force, {kind:?}");
+                        assert!(close(&a.k, &b.k), "tangent, {kind:?}");
+                        assert!(close(&a.pressure, &b.pressure) && close(&a.jacobian, &b.jacobian));
+                        let flat = |s: &[Mat3]| s.iter().flat_map(|x| x.iter().copied()).collect::<Vec<f64>>();
+                        assert!(close(&flat(&a.s_elastic), &flat(&b.s_elastic)));
+                    }
+                }
+            }
+        }
+    }
+
     /// The T4ANP patch coupling gives the same matrix on the AVX2 path (masked 4-wide rows) as
     /// on the portable one, bit for bit.
     #[test]
