@@ -5,9 +5,10 @@
 //! quantity of one element becomes a `[f64; 4]` over the four elements of a batch, so each
 //! arithmetic step of the scalar kernel is one AVX2 instruction for four elements. The order of
 //! the floating-point operations of each lane is that of the scalar kernel (no fused
-//! multiply-adds, no reassociation), so a lane gives the scalar kernel's numbers. Only the
-//! material law (`Hyperelastic::energy_i1_i3`, `Hyperelastic::volumetric`: a cube root and a
-//! logarithm) is called lane by lane.
+//! multiply-adds, no reassociation), so a lane gives the scalar kernel's numbers up to the
+//! symmetric half: only the node blocks K_ab with b >= a are computed and K_ba is scattered
+//! from their transposes (equal to rounding). The material law is called once per batch
+//! (`Hyperelastic::energy_i1_i3_lanes`, `Hyperelastic::volumetric_lanes`).
 //!
 //! The batches of each assembly part are built once with the model: element indices in the
 //! part's element order (so every matrix entry still receives its contributions in element
