@@ -5,9 +5,10 @@
 //! quantity of one element becomes a `[f64; 4]` over the four elements of a batch, so each
 //! arithmetic step of the scalar kernel is one AVX2 instruction for four elements. The order of
 //! the floating-point operations of each lane is that of the scalar kernel (no fused
-//! multiply-adds, no reassociation), so a lane gives the scalar kernel's numbers. Only the
-//! material law (`Hyperelastic::energy_i1_i3`, `Hyperelastic::volumetric`: a cube root and a
-//! logarithm) is called lane by lane.
+//! multiply-adds, no reassociation), so a lane gives the scalar kernel's numbers up to the
+//! symmetric half: only the node blocks K_ab with b >= a are computed and K_ba is scattered
+//! from their transposes (equal to rounding). The material law is called once per batch
+//! (`Hyperelastic::energy_i1_i3_lanes`, `Hyperelastic::volumetric_lanes`).
 //!
 //! The batches of each assembly part are built once with the model: element indices in the
 //! part's element order (so every matrix entry still receives its contributions in element
@@ -31,13 +32,24 @@ pub(crate) struct ElementBatch {
     pub grad: [[Lanes; 3]; 4],
     /// Reference volumes [m^3].
     pub vol0: Lanes,
+    /// Whether the part owns every node of every element of the batch (no straddling element:
+    /// the scatter then needs no ownership test).
+    pub all_owned: bool,
 }
 
-/// The batches of every part, element order kept within each part.
-pub(crate) fn batches_of(parts: &[Vec<usize>], geometry: &[Tet4Geometry]) -> Vec<Vec<ElementBatch>> {
+/// The batches of every part, element order kept within each part; part p owns the nodes
+/// `part_nodes[p]..part_nodes[p + 1]` of the elements `tets`.
+pub(crate) fn batches_of(
+    parts: &[Vec<usize>],
+    part_nodes: &[usize],
+    tets: &[[usize; 4]],
+    geometry: &[Tet4Geometry],
+) -> Vec<Vec<ElementBatch>> {
     parts
         .iter()
-        .map(|elems| {
+        .enumerate()
+        .map(|(p, elems)| {
+            let owned = |a: usize| a >= part_nodes[p] && a < part_nodes[p + 1];
             elems
                 .chunks(LANES)
                 .map(|chunk| {
@@ -46,6 +58,7 @@ pub(crate) fn batches_of(parts: &[Vec<usize>], geometry: &[Tet4Geometry]) -> Vec
                         len: chunk.len(),
                         grad: [[[0.0; LANES]; 3]; 4],
                         vol0: [0.0; LANES],
+                        all_owned: chunk.iter().all(|&e| tets[e].iter().all(|&a| owned(a))),
                     };
                     for l in 0..LANES {
                         let e = chunk[l.min(chunk.len() - 1)];

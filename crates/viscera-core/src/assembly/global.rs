@@ -495,7 +495,7 @@ struct BatchOut {
     /// fe[a][i][l]: force on dof i of node a of lane l's element.
     fe: [[Lanes; 3]; 4],
     /// k[a][i][jj][b][l] = K(3a + i, 3b + jj) of lane l's element (the [`ElementMatrix`] layout
-    /// with lanes innermost).
+    /// with lanes innermost); only the upper blocks b >= a are written.
     k: [[[[Lanes; 4]; 3]; 3]; 4],
     energy: Lanes,
     pressure: Lanes,
@@ -570,7 +570,9 @@ fn element_batch(model: &Model, cx: &PartContext<'_>, b: &ElementBatch, out: &mu
         ],
     ];
     let j = lanes!(l => f[0][0][l] * cof[0][0][l] + f[0][1][l] * cof[0][1][l] + f[0][2][l] * cof[0][2][l]);
-    for l in 0..b.len {
+    // One test for the four lanes (the usual case), then the first bad lane of the batch.
+    let bad = lanes!(l => if j[l] > 0.0 && j[l].is_finite() { 0.0 } else { 1.0 });
+    for l in 0..if bad.iter().sum::<f64>() > 0.0 { b.len } else { 0 } {
         if !(j[l] > 0.0) || !j[l].is_finite() {
             return Err(Error::Inverted {
                 element: b.elems[l],
@@ -579,63 +581,88 @@ fn element_batch(model: &Model, cx: &PartContext<'_>, b: &ElementBatch, out: &mu
             });
         }
     }
-    // The material law, lane by lane (as in `element`).
+    // The material law, one call for the four lanes (`Hyperelastic::energy_i1_i3_lanes`).
     let material = model.material.as_ref();
     let (gamma, visc) = match cx.visc {
         Some(v) => (v.gamma, Some(v.s_hist)),
         None => (1.0, None),
     };
+    // I1 = |F|^2 (column-major sum, as `Mat3::norm_squared`) and I3 = J^2.
+    let i1 = lanes!(l => {
+        let mut s = 0.0;
+        for q in 0..3 {
+            for p in 0..3 {
+                s += f[p][q][l] * f[p][q][l];
+            }
+        }
+        s
+    });
+    let i3 = lanes!(l => j[l] * j[l]);
+    let Some(psi) = material.energy_i1_i3_lanes(&i1, &i3) else {
+        return Err(Error::Material(format!(
+            "law {} gave its I1, I3 form at the reference state but not at element {}: \
+             energy_i1_i3 must be defined everywhere or nowhere",
+            material.name(),
+            b.elems[0]
+        )));
+    };
+    let p1 = lanes!(l => psi[l].first[0]);
+    let p3 = lanes!(l => psi[l].first[1]);
+    // C^-1 = cof^T cof / J^2; the elastic element-part stress S_e = 2 dPsi/dC.
+    let two_p1 = lanes!(l => 2.0 * p1[l]);
+    let two_p3_i3 = lanes!(l => 2.0 * p3[l] * i3[l]);
+    for p in 0..3 {
+        for q in 0..3 {
+            let s = lanes!(l => {
+                let c_inv = (cof[0][p][l] * cof[0][q][l] + cof[1][p][l] * cof[1][q][l] + cof[2][p][l] * cof[2][q][l])
+                    / i3[l];
+                let d = if p == q { two_p1[l] } else { 0.0 };
+                d + c_inv * two_p3_i3[l]
+            });
+            for l in 0..LANES {
+                out.stress[l][(p, q)] = s[l];
+            }
+        }
+    }
+    let mut w = lanes!(l => gamma * psi[l].value);
     let mut sh = [[[0.0f64; LANES]; 3]; 3];
-    let (mut psi1, mut tau, mut c_uu, mut c_uw, mut c_ww) =
-        ([0.0; LANES], [0.0; LANES], [0.0; LANES], [0.0; LANES], [0.0; LANES]);
-    for l in 0..LANES {
-        let e = b.elems[l];
-        let fl = Mat3::from_fn(|p, q| f[p][q][l]);
-        let cofl = Mat3::from_fn(|p, q| cof[p][q][l]);
-        let (jl, i3) = (j[l], j[l] * j[l]);
-        let Some(psi) = material.energy_i1_i3(fl.norm_squared(), i3) else {
-            return Err(Error::Material(format!(
-                "law {} gave its I1, I3 form at the reference state but not at element {e}: \
-                 energy_i1_i3 must be defined everywhere or nowhere",
-                material.name()
-            )));
-        };
-        let [p1, p3] = psi.first;
-        let [[p11, p13], [_, p33]] = psi.second;
-        let c_inv = cofl.tr_mul(&cofl) / i3;
-        out.stress[l] = Mat3::from_diagonal_element(2.0 * p1) + c_inv * (2.0 * p3 * i3);
-        let mut w = gamma * psi.value;
-        if let Some(s_hist) = visc {
-            let shl = &s_hist[e];
+    if let Some(s_hist) = visc {
+        for l in 0..LANES {
+            let shl = &s_hist[b.elems[l]];
+            let fl = Mat3::from_fn(|p, q| f[p][q][l]);
             let green = (fl.tr_mul(&fl) - Mat3::identity()) * 0.5;
-            w += shl.component_mul(&green).sum();
+            w[l] += shl.component_mul(&green).sum();
             for p in 0..3 {
                 for q in 0..3 {
                     sh[p][q][l] = shl[(p, q)];
                 }
             }
         }
-        let (pressure, p, q) = match model.element {
-            ElementKind::Tet4 => {
-                let vol = material.volumetric(jl);
-                w += vol.energy;
-                (vol.first, jl * vol.first, i3 * vol.second)
-            }
-            ElementKind::Tet4Anp => {
-                let nr = cx.nodal.expect("nodal data for T4ANP");
-                let pe = tets[e].iter().map(|&a| nr[a].first).sum::<f64>() / 4.0;
-                (pe, jl * pe, 0.0)
-            }
-        };
-        out.energy[l] = b.vol0[l] * w;
-        out.pressure[l] = pressure;
-        out.jacobian[l] = jl;
-        psi1[l] = gamma * p1;
-        tau[l] = 2.0 * gamma * p3 * i3 + p;
-        c_uu[l] = 4.0 * gamma * p11;
-        c_uw[l] = 4.0 * gamma * p13 * i3;
-        c_ww[l] = 4.0 * gamma * (p33 * i3 + p3) * i3 + p + q;
     }
+    // Kirchhoff pressure p = J U'(J) and q = J^2 U''(J) (see `element`).
+    let (pressure, p, q) = match model.element {
+        ElementKind::Tet4 => {
+            let vol = material.volumetric_lanes(&j);
+            for l in 0..LANES {
+                w[l] += vol[l].energy;
+            }
+            let first = lanes!(l => vol[l].first);
+            (first, lanes!(l => j[l] * first[l]), lanes!(l => i3[l] * vol[l].second))
+        }
+        ElementKind::Tet4Anp => {
+            let nr = cx.nodal.expect("nodal data for T4ANP");
+            let pe = lanes!(l => tets[b.elems[l]].iter().map(|&a| nr[a].first).sum::<f64>() / 4.0);
+            (pe, lanes!(l => j[l] * pe[l]), [0.0; LANES])
+        }
+    };
+    out.energy = lanes!(l => b.vol0[l] * w[l]);
+    out.pressure = pressure;
+    out.jacobian = j;
+    let psi1 = lanes!(l => gamma * p1[l]);
+    let tau = lanes!(l => 2.0 * gamma * p3[l] * i3[l] + p[l]);
+    let c_uu = lanes!(l => 4.0 * gamma * psi[l].second[0][0]);
+    let c_uw = lanes!(l => 4.0 * gamma * psi[l].second[0][1] * i3[l]);
+    let c_ww = lanes!(l => 4.0 * gamma * (psi[l].second[1][1] * i3[l] + p3[l]) * i3[l] + p[l] + q[l]);
     // `Tet4Geometry::spatial_force_and_tangent`, lanes innermost.
     let v0 = &b.vol0;
     let inv_j = lanes!(l => 1.0 / j[l]);
@@ -693,8 +720,10 @@ fn element_batch(model: &Model, cx: &PartContext<'_>, b: &ElementBatch, out: &mu
             ht[i][bn] = lanes!(l => v0[l] * (two_psi1[l] * g[bn][i][l] + sg[bn][i][l]));
         }
     }
+    // Upper blocks only (bn >= a): K is symmetric (D and S are), so the scatter reads
+    // K_ba = K_ab^T from them; 10 of the 16 node blocks are computed.
     for a in 0..4 {
-        for bn in 0..4 {
+        for bn in a..4 {
             let diag = lanes!(l => g[a][0][l] * ht[0][bn][l] + g[a][1][l] * ht[1][bn][l] + g[a][2][l] * ht[2][bn][l]);
             for i in 0..3 {
                 for jj in 0..3 {
@@ -727,28 +756,54 @@ fn assemble_part_batched(model: &Model, cx: &PartContext<'_>, part: usize) -> Op
         if let Err(err) = element_batch(model, cx, b, &mut out) {
             return Some(err);
         }
-        for l in 0..b.len {
-            let outputs = ElementOutputs {
-                stress: out.stress[l],
-                pressure: out.pressure[l],
-                jacobian: out.jacobian[l],
-                energy: out.energy[l],
-            };
-            // SAFETY: as in `assemble_part_body` (disjoint node ranges of the parts).
-            unsafe {
-                scatter_element(
-                    model,
-                    cx,
-                    b.elems[l],
-                    owned,
-                    |a, i| out.fe[a][i][l],
-                    |r, i, jj, cn| out.k[r][i][jj][cn][l],
-                    &outputs,
-                );
-            }
+        if b.all_owned {
+            scatter_batch(model, cx, b, &out, |_| true);
+        } else {
+            scatter_batch(model, cx, b, &out, owned);
         }
     }
     None
+}
+
+/// The scatter of a batch's elements, lane by lane in element order, through
+/// [`scatter_element`]; `owned` is the part's node test (always true for a batch whose
+/// elements the part owns entirely).
+#[inline(always)]
+fn scatter_batch(
+    model: &Model,
+    cx: &PartContext<'_>,
+    b: &ElementBatch,
+    out: &BatchOut,
+    owned: impl Fn(usize) -> bool + Copy,
+) {
+    for l in 0..b.len {
+        let outputs = ElementOutputs {
+            stress: out.stress[l],
+            pressure: out.pressure[l],
+            jacobian: out.jacobian[l],
+            energy: out.energy[l],
+        };
+        // SAFETY: as in `assemble_part_body` (disjoint node ranges of the parts).
+        unsafe {
+            scatter_element(
+                model,
+                cx,
+                b.elems[l],
+                owned,
+                |a, i| out.fe[a][i][l],
+                // Upper blocks computed (see `element_batch`): K(3r + i, 3cn + jj) of a lower
+                // block is K(3cn + jj, 3r + i).
+                |r, i, jj, cn| {
+                    if r <= cn {
+                        out.k[r][i][jj][cn][l]
+                    } else {
+                        out.k[cn][jj][i][r][l]
+                    }
+                },
+                &outputs,
+            );
+        }
+    }
 }
 
 /// g_a = dv_a/dx = sum_{e∋a} (1/4) dv_e/dx of node `a` over its patch dofs, written to `g`
@@ -759,10 +814,11 @@ fn patch_gradient(model: &Model, vol_grad: &[(f64, [f64; 12])], a: usize, g: &mu
     let patch = &anp.patch[anp.patch_ptr[a]..anp.patch_ptr[a + 1]];
     assert!(g.len() == 3 * patch.len(), "patch gradient of node {a}");
     g.iter_mut().for_each(|v| *v = 0.0);
-    for &e in &anp.elems[anp.elem_ptr[a]..anp.elem_ptr[a + 1]] {
+    let range = anp.elem_ptr[a]..anp.elem_ptr[a + 1];
+    for (&e, slots) in anp.elems[range.clone()].iter().zip(&anp.elem_slot[range]) {
         let ge = &vol_grad[e].1;
-        for (ln, &node) in model.mesh.tets()[e].iter().enumerate() {
-            let slot = patch.binary_search(&node).expect("node in its patch");
+        for (ln, &slot) in slots.iter().enumerate() {
+            let slot = slot as usize;
             for i in 0..3 {
                 g[3 * slot + i] += 0.25 * ge[3 * ln + i];
             }
@@ -789,7 +845,32 @@ fn patch_coupling(model: &Model, coef: f64, g: &[f64], a: usize, k: Shared) {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn patch_coupling_avx2(model: &Model, coef: f64, g: &[f64], a: usize, k: Shared) {
-    patch_coupling_body(model, coef, g, a, k)
+    use std::arch::x86_64::*;
+    let anp = model.anp.as_ref().expect("T4ANP data");
+    let patch = &anp.patch[anp.patch_ptr[a]..anp.patch_ptr[a + 1]];
+    let p = patch.len();
+    let bases = &anp.pair_base[anp.pair_ptr[a]..anp.pair_ptr[a + 1]];
+    assert!(bases.len() == p * p && g.len() == 3 * p, "patch data of node {a}");
+    // The three rows of a patch node in one column are consecutive entries, and so are its
+    // three g entries: one masked 4-wide multiply-add per row node (the fourth lane neither
+    // read nor written). Each entry gets the scalar body's gr * gc, then +=: the same numbers.
+    let mask = _mm256_setr_epi64x(-1, -1, -1, 0);
+    for (cn, &cnode) in patch.iter().enumerate() {
+        let deg = model.pattern.deg(cnode);
+        for jj in 0..3 {
+            let gc = _mm256_set1_pd(coef * g[3 * cn + jj]);
+            for r in 0..p {
+                // SAFETY: r < p, r * p + cn < p * p and 3 r + 2 < 3 p (asserted above); the mask
+                // keeps the accesses to the three entries of row node r. Nodes of one colour have
+                // disjoint patches, hence disjoint matrix columns.
+                let col = *bases.get_unchecked(r * p + cn) + 3 * jj * deg;
+                let gr = _mm256_maskload_pd(g.as_ptr().add(3 * r), mask);
+                let dst = k.0.add(col);
+                let sum = _mm256_add_pd(_mm256_maskload_pd(dst, mask), _mm256_mul_pd(gr, gc));
+                _mm256_maskstore_pd(dst, mask, sum);
+            }
+        }
+    }
 }
 
 #[inline(always)]
@@ -1068,6 +1149,25 @@ impl Model {
         }
         evaluate(self, u, None, tangent, 0.0, &mut ws.eval)
     }
+
+    /// As [`Model::assemble_into`] with the tangent, in the form the Newton solver evaluates it:
+    /// for T4ANP the node-patch coupling sum_a U''(J_a)/V_a g_a g_a^T is left out of
+    /// [`AssemblyWorkspace::stiffness_values`] (the solver keeps it factored in its augmented
+    /// nodal-pressure system); for tet4 it is [`Model::assemble_into`].
+    ///
+    /// # Errors
+    ///
+    /// As [`Model::assemble_into`].
+    pub fn assemble_solver_form_into(&self, u: &[f64], ws: &mut AssemblyWorkspace) -> Result<()> {
+        if u.len() != self.n_dofs() {
+            return Err(Error::StateMismatch(format!(
+                "u has length {}, the model has {} dofs",
+                u.len(),
+                self.n_dofs()
+            )));
+        }
+        evaluate_split(self, u, None, 0.0, &mut ws.eval)
+    }
 }
 
 #[cfg(test)]
@@ -1146,6 +1246,79 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// On random states (displacements up to 20 % of the element size, random history
+    /// stresses and viscous factors), the batched kernel (upper blocks mirrored, the law's lanes
+    /// form with its Newton inverse cube root) agrees with the per-element reference kernel to
+    /// 1e-12 of each quantity's largest magnitude, for both laws and both elements.
+    #[test]
+    fn batched_kernel_matches_reference_on_random_states() {
+        let mut seed = 0x2545_f491_4f6c_dd1du64;
+        let mut uniform = move || {
+            // xorshift64*: deterministic, no dependency.
+            seed ^= seed >> 12;
+            seed ^= seed << 25;
+            seed ^= seed >> 27;
+            (seed.wrapping_mul(0x2545_f491_4f6c_dd1d) >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
+        };
+        let laws: [Arc<dyn Hyperelastic>; 2] = [
+            Arc::new(ReducedPolynomial::liver()),
+            Arc::new(CompressibleNeoHookean::new(1923.0, 2885.0).unwrap()),
+        ];
+        let max_abs = |v: &[f64]| v.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+        let close = |a: &[f64], b: &[f64]| {
+            let s = max_abs(b).max(1e-300);
+            a.len() == b.len() && a.iter().zip(b).all(|(p, q)| (p - q).abs() <= 1e-12 * s)
+        };
+        for law in laws {
+            for kind in [ElementKind::Tet4, ElementKind::Tet4Anp] {
+                let (model, _, _) = setup(law.clone(), kind);
+                for _ in 0..5 {
+                    // The box's elements are about 5 mm: displacements up to 1 mm.
+                    let u: Vec<f64> = (0..model.n_dofs()).map(|_| 1e-3 * uniform()).collect();
+                    let s_hist: Vec<Mat3> = (0..model.mesh.n_tets())
+                        .map(|_| {
+                            let a = Mat3::from_fn(|_, _| 300.0 * uniform());
+                            a + a.transpose()
+                        })
+                        .collect();
+                    let gamma = 0.5 + 0.5 * uniform().abs();
+                    for visc in [None, Some(Visc { gamma, s_hist: &s_hist })] {
+                        let (mut a, mut b) = (Evaluation::default(), Evaluation::default());
+                        evaluate_with(&model, &u, visc, true, 0.0, &mut a, true, false).unwrap();
+                        evaluate_with(&model, &u, visc, true, 0.0, &mut b, false, false).unwrap();
+                        assert!(
+                            (a.energy - b.energy).abs() <= 1e-12 * b.energy.abs(),
+                            "energy, {kind:?}"
+                        );
+                        assert!(close(&a.f_int, &b.f_int), "force, {kind:?}");
+                        assert!(close(&a.k, &b.k), "tangent, {kind:?}");
+                        assert!(close(&a.pressure, &b.pressure) && close(&a.jacobian, &b.jacobian));
+                        let flat = |s: &[Mat3]| s.iter().flat_map(|x| x.iter().copied()).collect::<Vec<f64>>();
+                        assert!(close(&flat(&a.s_elastic), &flat(&b.s_elastic)));
+                    }
+                }
+            }
+        }
+    }
+
+    /// The T4ANP patch coupling gives the same matrix on the AVX2 path (masked 4-wide rows) as
+    /// on the portable one, bit for bit.
+    #[test]
+    fn patch_coupling_paths_agree() {
+        let (model, u, _) = setup(Arc::new(ReducedPolynomial::liver()), ElementKind::Tet4Anp);
+        let mut ev = Evaluation::default();
+        evaluate_split(&model, &u, None, 0.0, &mut ev).unwrap();
+        let anp = model.anp.as_ref().unwrap();
+        let (mut k1, mut k2) = (ev.k.clone(), ev.k.clone());
+        for a in 0..model.mesh.n_nodes() {
+            let g = &ev.anp_g[3 * anp.patch_ptr[a]..3 * anp.patch_ptr[a + 1]];
+            patch_coupling(&model, ev.anp_d[a], g, a, Shared(k1.as_mut_ptr()));
+            patch_coupling_body(&model, ev.anp_d[a], g, a, Shared(k2.as_mut_ptr()));
+        }
+        assert!(k1 != ev.k);
+        assert_eq!(k1, k2);
     }
 
     /// The batched kernel reports an inverted element as the per-element kernel does: the
