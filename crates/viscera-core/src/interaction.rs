@@ -38,6 +38,30 @@ pub struct ProbeContact {
     contact: SurfaceContact,
 }
 
+/// `triangles` (local, of the surface `nodes`: [`local_boundary_triangles`]) without the faces
+/// whose three nodes are all fixed ([`crate::contact::touchable_triangles`]): the contact surface
+/// of the full model's real-time runtime and of the error check of reduced states, so both see the
+/// reduced runtime's surface.
+///
+/// Errors ([`Error::Parameter`]): every triangle fixed (the probe could never deform the model).
+pub(crate) fn local_touchable_triangles(
+    model: &Model,
+    nodes: &[usize],
+    triangles: &[[usize; 3]],
+) -> Result<Vec<[usize; 3]>> {
+    let constrained = model.constrained();
+    let touchable = crate::contact::touchable_triangles(triangles, |i| {
+        let a = nodes[i];
+        constrained[3 * a..3 * a + 3].iter().all(|&c| c)
+    });
+    if touchable.is_empty() {
+        return Err(Error::Parameter(
+            "every surface triangle has all its nodes fixed: the probe could never deform the model".into(),
+        ));
+    }
+    Ok(touchable)
+}
+
 /// The boundary triangles of the mesh whose three nodes are all in `nodes`, in local indices
 /// (local node i is mesh node `nodes[i]`): the touchable surface of a probe, for both the full
 /// model's interaction and its real-time runtime.

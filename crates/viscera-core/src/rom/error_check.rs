@@ -56,7 +56,7 @@ use faer::{Conj, Mat, Side};
 use crate::assembly::global::{evaluate, Evaluation};
 use crate::contact::{Probe, SurfaceContact, SurfaceTopology};
 use crate::error::{Error, Result};
-use crate::interaction::local_boundary_triangles;
+use crate::interaction::{local_boundary_triangles, local_touchable_triangles};
 use crate::model::Model;
 
 /// The loads of the state checked: the probe (its contact is frozen on the full surface at the
@@ -137,7 +137,13 @@ impl ErrorCheck {
                 "surface_nodes is empty: list the boundary nodes the probe can touch".into(),
             ));
         }
-        let triangles = local_boundary_triangles(&model, &surface_nodes)?;
+        // The runtimes' contact surface (fixed faces cannot be touched), so the check freezes the
+        // contact the reduced state's step had.
+        let triangles = local_touchable_triangles(
+            &model,
+            &surface_nodes,
+            &local_boundary_triangles(&model, &surface_nodes)?,
+        )?;
         let reference: Vec<f64> = surface_nodes.iter().flat_map(|&a| model.mesh.points()[a]).collect();
         let topology = SurfaceTopology::new(surface_nodes.len(), &triangles).with_reference(&reference);
         let fp = &model.free;
@@ -681,6 +687,37 @@ mod tests {
             "K_0 {} K(u) {} truth {truth}",
             e0.relative,
             e.relative
+        );
+    }
+
+    /// The check's contact surface is the runtimes' (contact::touchable_triangles): a tool set
+    /// inside the block and through its fixed base is pushed by the free surface, not out through
+    /// the base (which would pull it down, into the support), even when the surface list names
+    /// the base's nodes.
+    #[test]
+    fn fixed_faces_are_not_touchable() {
+        let (model, _) = block();
+        let mut all: Vec<usize> = model.mesh.boundary_faces().into_iter().flatten().collect();
+        all.sort();
+        all.dedup();
+        let check = ErrorCheck::new(model.clone(), all).unwrap();
+        let u = vec![0.0; model.n_dofs()];
+        let r = 0.006;
+        let probe = Probe {
+            position: [L[0] / 2.0, L[1] / 2.0, r - 0.001],
+            radius: r,
+            stiffness: 200.0,
+            tail: None,
+        };
+        let loads = CheckLoads {
+            probe: Some(probe),
+            ..Default::default()
+        };
+        let e = check.estimate(&u, &loads).unwrap();
+        let f = e.probe_point.and_then(|p| p.force).unwrap();
+        assert!(
+            e.contacts > 0 && f[2] > 0.0,
+            "the reaction must not point into the base: {e:?}"
         );
     }
 

@@ -37,7 +37,7 @@ use super::runtime::{StepOutput, DEFAULT_STIFFNESS_FACTOR};
 use crate::assembly::global::{evaluate, Evaluation};
 use crate::contact::{self, bounding_box, Probe, SurfaceTopology};
 use crate::error::{Error, Result};
-use crate::interaction::{local_boundary_triangles, Interaction, ProbeContact};
+use crate::interaction::{local_boundary_triangles, local_touchable_triangles, Interaction, ProbeContact};
 use crate::model::Model;
 use crate::params::NewtonParams;
 use crate::solver::linear::LinearSolver;
@@ -173,16 +173,7 @@ impl FullRuntime {
         let triangles = local_boundary_triangles(&model, &surface_nodes)?;
         let reference: Vec<f64> = surface_nodes.iter().flat_map(|&a| model.mesh.points()[a]).collect();
         // The contact surface: the triangles not all of whose nodes are fixed.
-        let constrained = model.constrained();
-        let touchable = contact::touchable_triangles(&triangles, |i| {
-            let a = surface_nodes[i];
-            constrained[3 * a..3 * a + 3].iter().all(|&c| c)
-        });
-        if touchable.is_empty() {
-            return Err(Error::Parameter(
-                "every surface triangle has all its nodes fixed: the probe could never deform the model".into(),
-            ));
-        }
+        let touchable = local_touchable_triangles(&model, &surface_nodes, &triangles)?;
         let topology = SurfaceTopology::new(surface_nodes.len(), &touchable).with_reference(&reference);
         let bbox = bounding_box(&model.mesh.points().iter().flatten().copied().collect::<Vec<f64>>());
         let default_stiffness = point_stiffness_median(&model, &surface_nodes)?.ok_or_else(|| {
