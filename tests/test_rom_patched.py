@@ -503,3 +503,31 @@ def test_the_fingerprint_sees_a_change_beyond_round_off_only():
     z = pt.probe_vectors(3, 2)
     assert z.shape == (3, 2) and np.all(np.abs(z) <= 1.0)
     np.testing.assert_array_equal(z, pt.probe_vectors(3, 2))
+
+
+def test_a_version_5_file_recomputes_its_columns_by_the_derivative_rule_it_records(v5, tmp_path, monkeypatch):
+    """The build records the static derivatives' volume-ratio rule (local_bases.DERIVATIVE_MIN_J)
+    and a version 5 file recomputes by it; a file made before that rule (no record, as the shipped
+    level -1 model) recomputes by the earlier rule (``min_j=None``), so its fingerprint still holds."""
+    from viscera.rom import local_bases as lb
+
+    path5, _ = v5
+    _, meta = rm._read(path5)
+    assert meta["patched"]["columns_recipe"]["derivative_min_j"] == lb.DERIVATIVE_MIN_J
+    rules: list[object] = []
+    real = pt.solve_patch_columns
+
+    def spy(*a, **kw):
+        rules.append(kw.get("derivative_min_j", "missing"))
+        return real(*a, **kw)
+
+    monkeypatch.setattr(pt, "solve_patch_columns", spy)
+    rm.ReducedModel.load(path5, cache_dir=None)
+
+    def before_the_rule(arrays, meta):
+        meta["patched"]["columns_recipe"].pop("derivative_min_j")
+        meta["patched"].pop("derivative_min_j", None)
+
+    old = rm.ReducedModel.load(_rewritten(path5, tmp_path, "old.vrom", before_the_rule), cache_dir=None)
+    assert rules == [lb.DERIVATIVE_MIN_J, None]
+    assert old.patched["columns"].derivatives.shape[1] > 0
