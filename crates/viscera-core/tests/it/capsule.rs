@@ -13,14 +13,11 @@ use viscera_core::realtime::{LoopParams, RealtimeLoop};
 use viscera_core::rom::{FullRuntime, FullRuntimeParams, Probe, StepOutput};
 
 use super::contact::{box_model, reduced, surface};
+use crate::common::norm;
 
 const W: f64 = 0.08;
 const H: f64 = 0.06;
 const R: f64 = 0.006;
-
-fn norm(f: [f64; 3]) -> f64 {
-    (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt()
-}
 
 /// A capsule of half-length `half` along x centred at (x, y), lying flat with its lowest line
 /// `depth` below the face z = `top`.

@@ -4,6 +4,7 @@ use std::sync::Arc;
 
 use viscera_core::material::{CompressibleNeoHookean, Hyperelastic, MooneyRivlin, ReducedPolynomial, VolumetricLaw};
 use viscera_core::mesh::TetMesh;
+use viscera_core::Model;
 
 /// Deterministic pseudo-random numbers in [-1, 1) (SplitMix64), so tests never depend on a crate.
 pub struct Rng(pub u64);
@@ -74,4 +75,37 @@ pub fn rel_diff(a: &[f64], b: &[f64]) -> f64 {
     let num: f64 = a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum();
     let den: f64 = b.iter().map(|y| y * y).sum();
     (num / den).sqrt()
+}
+
+/// Euclidean length of a force or vector.
+pub fn norm(f: [f64; 3]) -> f64 {
+    (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt()
+}
+
+/// The initial stiffness of `model` on its free dofs (the dofs of the `fixed` nodes removed), as
+/// a dense matrix: `(idx, pos, K_ff)` with `idx[j]` the dof of free row j and `pos[dof]` its row
+/// (`usize::MAX` for a fixed dof). For the small test boxes whose reduced runtimes are built from
+/// exact linear responses.
+pub fn free_stiffness(model: &Model, fixed: &[usize]) -> (Vec<usize>, Vec<usize>, nalgebra::DMatrix<f64>) {
+    let n = model.mesh().n_nodes();
+    let k = model.assemble(&vec![0.0; 3 * n], true).unwrap().stiffness;
+    let mut free = vec![true; 3 * n];
+    for &a in fixed {
+        free[3 * a..3 * a + 3].fill(false);
+    }
+    let idx: Vec<usize> = (0..3 * n).filter(|&i| free[i]).collect();
+    let mut pos = vec![usize::MAX; 3 * n];
+    for (j, &i) in idx.iter().enumerate() {
+        pos[i] = j;
+    }
+    let mut kf = nalgebra::DMatrix::<f64>::zeros(idx.len(), idx.len());
+    for c in 0..k.n {
+        for e in k.col_ptr[c]..k.col_ptr[c + 1] {
+            let r = k.row_idx[e];
+            if pos[r] != usize::MAX && pos[c] != usize::MAX {
+                kf[(pos[r], pos[c])] += k.values[e];
+            }
+        }
+    }
+    (idx, pos, kf)
 }

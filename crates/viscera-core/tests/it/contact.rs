@@ -9,6 +9,8 @@ use viscera_core::mesh::TetMesh;
 use viscera_core::rom::{FullRuntime, FullRuntimeParams, Probe, ReducedModelData, ReducedRuntime, StepOutput};
 use viscera_core::Model;
 
+use crate::common::norm;
+
 const W: f64 = 0.08;
 const H: f64 = 0.06;
 const R: f64 = 0.006;
@@ -96,10 +98,6 @@ pub(super) fn reduced(model: &Model, size: [f64; 3]) -> ReducedRuntime {
         fixed,
     })
     .unwrap()
-}
-
-fn norm(f: [f64; 3]) -> f64 {
-    (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt()
 }
 
 /// Checks a sampled force history: every sample opposes the push (mostly +z, the top's

@@ -12,7 +12,7 @@ use viscera_core::mesh::TetMesh;
 use viscera_core::rom::{Probe, ReducedModelData, ReducedRuntime, StepOutput};
 use viscera_core::Model;
 
-use crate::common::nodes_at;
+use crate::common::{free_stiffness, nodes_at, norm};
 
 const LX: f64 = 0.06;
 const LZ: f64 = 0.03;
@@ -30,25 +30,7 @@ pub(super) fn block_runtime() -> ReducedRuntime {
     let material = Arc::new(CompressibleNeoHookean::from_young_poisson(5000.0, 0.3).unwrap());
     let model = Model::builder(mesh, material).fix(fixed.clone()).build().unwrap();
     let n = points.len();
-    let k = model.assemble(&vec![0.0; 3 * n], true).unwrap().stiffness;
-    let mut free = vec![true; 3 * n];
-    for &a in &fixed {
-        free[3 * a..3 * a + 3].fill(false);
-    }
-    let idx: Vec<usize> = (0..3 * n).filter(|&i| free[i]).collect();
-    let mut pos = vec![usize::MAX; 3 * n];
-    for (j, &i) in idx.iter().enumerate() {
-        pos[i] = j;
-    }
-    let mut kf = DMatrix::<f64>::zeros(idx.len(), idx.len());
-    for c in 0..k.n {
-        for e in k.col_ptr[c]..k.col_ptr[c + 1] {
-            let r = k.row_idx[e];
-            if pos[r] != usize::MAX && pos[c] != usize::MAX {
-                kf[(pos[r], pos[c])] += k.values[e];
-            }
-        }
-    }
+    let (idx, pos, kf) = free_stiffness(&model, &fixed);
     let chol = kf.clone().cholesky().expect("free stiffness is SPD");
     let loaded: Vec<usize> = (0..n)
         .filter(|&a| {
@@ -88,10 +70,6 @@ pub(super) fn block_runtime() -> ReducedRuntime {
         fixed,
     })
     .unwrap()
-}
-
-fn norm(f: [f64; 3]) -> f64 {
-    (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt()
 }
 
 /// A 6 mm sphere at (x, y) whose lowest point is `depth` below the top face.

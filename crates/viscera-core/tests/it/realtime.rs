@@ -12,7 +12,7 @@ use viscera_core::realtime::{ForceSource, LoopParams, RealtimeLoop};
 use viscera_core::rom::{Probe, ReducedModelData, ReducedRuntime};
 use viscera_core::Model;
 
-use crate::common::nodes_at;
+use crate::common::{free_stiffness, nodes_at};
 
 const L: f64 = 0.04;
 
@@ -37,25 +37,7 @@ fn box_model_and_runtime(creep: bool) -> (Arc<Model>, ReducedRuntime) {
     let material = Arc::new(CompressibleNeoHookean::from_young_poisson(5000.0, 0.3).unwrap());
     let model = Model::builder(mesh, material).fix(fixed.clone()).build().unwrap();
     let n = points.len();
-    let k = model.assemble(&vec![0.0; 3 * n], true).unwrap().stiffness;
-    let mut free = vec![true; 3 * n];
-    for &a in &fixed {
-        free[3 * a..3 * a + 3].fill(false);
-    }
-    let idx: Vec<usize> = (0..3 * n).filter(|&i| free[i]).collect();
-    let mut pos = vec![usize::MAX; 3 * n];
-    for (j, &i) in idx.iter().enumerate() {
-        pos[i] = j;
-    }
-    let mut kf = DMatrix::<f64>::zeros(idx.len(), idx.len());
-    for c in 0..k.n {
-        for e in k.col_ptr[c]..k.col_ptr[c + 1] {
-            let r = k.row_idx[e];
-            if pos[r] != usize::MAX && pos[c] != usize::MAX {
-                kf[(pos[r], pos[c])] += k.values[e];
-            }
-        }
-    }
+    let (idx, pos, kf) = free_stiffness(&model, &fixed);
     let chol = kf.clone().cholesky().expect("free stiffness is SPD");
     // The top-centre node (2, 2, 4), its four neighbours and four others on the top face.
     let node = |i: usize, j: usize| {
