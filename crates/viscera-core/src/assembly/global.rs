@@ -1199,21 +1199,27 @@ mod tests {
         (model, u, s_hist)
     }
 
+    /// The two laws the kernels are checked with: the liver's Yeoh-5 and a neo-Hookean one.
+    fn batch_test_laws() -> [Arc<dyn Hyperelastic>; 2] {
+        [
+            Arc::new(ReducedPolynomial::liver()),
+            Arc::new(CompressibleNeoHookean::new(1923.0, 2885.0).unwrap()),
+        ]
+    }
+
+    /// Same length and every entry within `tol` of `b`'s largest magnitude.
+    fn close_to(a: &[f64], b: &[f64], tol: f64) -> bool {
+        let s = b.iter().fold(0.0f64, |m, x| m.max(x.abs())).max(1e-300);
+        a.len() == b.len() && a.iter().zip(b).all(|(p, q)| (p - q).abs() <= tol * s)
+    }
+
     /// The batched kernel (four elements per vector) gives the per-element kernel's energy, force,
     /// tangent and per-element outputs, elastic and with a QLV history, for T4 and T4ANP, on
     /// meshes whose element count is not a multiple of the batch width.
     #[test]
     fn batched_kernel_matches_per_element_kernel() {
-        let laws: [Arc<dyn Hyperelastic>; 2] = [
-            Arc::new(ReducedPolynomial::liver()),
-            Arc::new(CompressibleNeoHookean::new(1923.0, 2885.0).unwrap()),
-        ];
-        let max_abs = |v: &[f64]| v.iter().fold(0.0f64, |m, x| m.max(x.abs()));
-        let close = |a: &[f64], b: &[f64]| {
-            let s = max_abs(b).max(1e-300);
-            a.len() == b.len() && a.iter().zip(b).all(|(p, q)| (p - q).abs() <= 1e-13 * s)
-        };
-        for law in laws {
+        let close = |a: &[f64], b: &[f64]| close_to(a, b, 1e-13);
+        for law in batch_test_laws() {
             for kind in [ElementKind::Tet4, ElementKind::Tet4Anp] {
                 let (model, u, s_hist) = setup(law.clone(), kind);
                 // 48 tets: drop a few through a second model on fewer elements too.
@@ -1262,16 +1268,8 @@ mod tests {
             seed ^= seed >> 27;
             (seed.wrapping_mul(0x2545_f491_4f6c_dd1d) >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
         };
-        let laws: [Arc<dyn Hyperelastic>; 2] = [
-            Arc::new(ReducedPolynomial::liver()),
-            Arc::new(CompressibleNeoHookean::new(1923.0, 2885.0).unwrap()),
-        ];
-        let max_abs = |v: &[f64]| v.iter().fold(0.0f64, |m, x| m.max(x.abs()));
-        let close = |a: &[f64], b: &[f64]| {
-            let s = max_abs(b).max(1e-300);
-            a.len() == b.len() && a.iter().zip(b).all(|(p, q)| (p - q).abs() <= 1e-12 * s)
-        };
-        for law in laws {
+        let close = |a: &[f64], b: &[f64]| close_to(a, b, 1e-12);
+        for law in batch_test_laws() {
             for kind in [ElementKind::Tet4, ElementKind::Tet4Anp] {
                 let (model, _, _) = setup(law.clone(), kind);
                 for _ in 0..5 {
@@ -1356,11 +1354,7 @@ mod tests {
     /// force, tangent, stress and pressure, elastic and with a QLV history, for T4 and T4ANP.
     #[test]
     fn spatial_kernel_matches_voigt_kernel() {
-        let laws: [Arc<dyn Hyperelastic>; 2] = [
-            Arc::new(ReducedPolynomial::liver()),
-            Arc::new(CompressibleNeoHookean::new(1923.0, 2885.0).unwrap()),
-        ];
-        for law in laws {
+        for law in batch_test_laws() {
             for kind in [ElementKind::Tet4, ElementKind::Tet4Anp] {
                 let (model, u, s_hist) = setup(law.clone(), kind);
                 let nodal: Vec<VolumetricResponse> = (0..model.mesh.n_nodes())
