@@ -116,10 +116,15 @@ def test_demo_and_serve_pick_the_hyper_model_by_default(monkeypatch, tmp_path):
     assert default_model(parser.parse_args(["serve", "--level", "-1"])) == tmp_path / "h.vrom"
     assert default_model(parser.parse_args(["demo", "--paper-model"])) == tmp_path / "p.vrom"
     assert default_model(parser.parse_args(["serve", "--paper-model"])) == tmp_path / "p.vrom"
-    assert [(k, lv) for k, lv, _ in calls] == [("hyper", 0), ("hyper", -1), ("paper", 0), ("paper", 0)]
+    # without --level: the level of the shipped patched liver (the most accurate), else 0
+    shipped = build.shipped_levels(operator="patched")
+    first = max(shipped) if shipped else 0
+    assert [(k, lv) for k, lv, _ in calls] == [("hyper", first), ("hyper", -1), ("paper", 0), ("paper", 0)]
     default_model(parser.parse_args(["demo", "--modes", "8", "--scheduler", "tcp://127.0.0.1:8786"]))
     cfg = calls[-1][2]["config"]
-    assert cfg.n_modes == 8 and cfg.scheduler == "tcp://127.0.0.1:8786"
+    assert cfg.n_modes == 8 and cfg.scheduler == "tcp://127.0.0.1:8786" and calls[-1][1] == 0
+    default_model(parser.parse_args(["demo", "--global-model"]))
+    assert calls[-1][1] == 0  # another model asked for: the default level 0
 
 
 def test_demo_and_serve_build_the_patched_model_on_request(monkeypatch, tmp_path):

@@ -38,9 +38,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def add_model_options(p: argparse.ArgumentParser) -> None:
     """The options that choose and build the default model (`demo`, and `serve` without a file)."""
-    p.add_argument("--level", type=int, default=0,
-                   help="[integer] liver phantom refinement level (default 0: about 4000 nodes, the paper's size; "
-                        "-1 is coarse and quick to build)")
+    p.add_argument("--level", type=int, default=None,
+                   help="[integer] liver phantom refinement level (0: about 4000 nodes, the paper's size; -1 is "
+                        "coarse and quick to build; default: the level of the shipped patched model, the most "
+                        "accurate real-time liver, when one is shipped and no other model is asked for, else 0)")
     p.add_argument("--cache-dir", type=Path, default=DEFAULT_CACHE_DIR,
                    help=f"[folder] where reduced models are built and reused, and a shipped patched model's "
                         f"recomputed columns cached (default {DEFAULT_CACHE_DIR})")
@@ -74,11 +75,28 @@ def add_model_options(p: argparse.ArgumentParser) -> None:
                    help="[count] local cluster size for a build (default: all cores; implies --rebuild)")
 
 
+def default_level(args: argparse.Namespace) -> int:
+    """``--level``, or where it is not given the level of the shipped patched liver (the finest one
+    shipped) when the options ask for no other model (no --paper-model, --patched, --global-model,
+    --rebuild or build option), else 0."""
+    from viscera.rom import build
+
+    if args.level is not None:
+        return int(args.level)
+    other = (args.paper_model or args.patched or args.global_model or args.rebuild
+             or any(v is not None for v in (args.modes, args.tau, args.scheduler, args.workers)))
+    levels = [] if other else build.shipped_levels(operator="patched")
+    return max(levels) if levels else 0
+
+
 def default_model(args: argparse.Namespace) -> Path:
-    """The model file the options name (see :func:`add_model_options`), built if needed."""
+    """The model file the options name (see :func:`add_model_options`), built if needed; resolves
+    ``args.level`` (:func:`default_level`)."""
     import viscera as vc
     from viscera.cli import CliError
     from viscera.rom import build
+
+    args.level = default_level(args)
 
     if args.workers is not None and args.scheduler is not None:
         raise CliError("--workers sizes the local cluster and cannot be combined with --scheduler",
