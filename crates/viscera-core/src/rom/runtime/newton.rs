@@ -79,7 +79,10 @@ impl ReducedRuntime {
                 for (res, g) in w.res.iter_mut().zip(&w.g) {
                     *res -= g;
                 }
-                // contact: R -= B^T f, J += B^T K B
+                // contact: R -= B^T f, J += B^T K B. The rank-one term of the solve is this
+                // iteration's or none: one left from an earlier step's contact (a free step after
+                // the tool is lifted) would bend every update and make Newton merely linear.
+                w.rank_one_c = 0.0;
                 if let Some(p) = probe {
                     self.add_contact(w, xi, p);
                 }
@@ -335,6 +338,46 @@ mod tests {
             norm(&st.xi) <= 1e-12,
             "the organ stays at rest: |xi| = {:e}",
             norm(&st.xi)
+        );
+    }
+
+    #[test]
+    fn a_free_step_after_a_press_depends_on_the_state_not_on_the_last_steps_scratch() {
+        // Pressed 2 mm (10 steps of 10 ms), held 20, then stepped without a probe (the tool lifted
+        // off), from the state and from a copy whose scratch is new: the same step, bit for bit.
+        // The last contact iteration's rank-one term once stayed in the Newton solve of the free
+        // steps; on the liver's patch models (K_r with eigenvalues near 1, which do not shrink
+        // it) it bent every update: the free steps contracted linearly, ended unconverged and went
+        // back to their start, and the organ stayed dented for good.
+        let rt = block_runtime();
+        let k = rt.default_contact_stiffness();
+        let mut a = rt.new_state();
+        for i in 0..30 {
+            let p = Probe {
+                position: [0.5 * L, 0.5 * L, 0.02 + 0.005 - 2e-3 * ((i + 1) as f64 / 10.0).min(1.0)],
+                radius: 0.005,
+                stiffness: k,
+                tail: None,
+            };
+            assert!(rt.step(&mut a, Some(&p), 1e-2).unwrap().converged, "press step {i}");
+        }
+        assert!(a.work.rank_one_c != 0.0, "the press must leave a rank-one contact term");
+        let mut b = a.clone();
+        b.work = rt.new_state().work;
+        let pressed = norm(&a.xi);
+        for i in 0..5 {
+            let (x, y) = (
+                rt.step(&mut a, None, 1e-2).unwrap(),
+                rt.step(&mut b, None, 1e-2).unwrap(),
+            );
+            assert!(x.converged && !x.error_flag, "free step {i}: {x:?}");
+            assert_eq!(x, y, "free step {i}");
+            assert_eq!(a.xi, b.xi, "free step {i}");
+        }
+        assert!(
+            norm(&a.xi) < 0.8 * pressed,
+            "the dent springs back: |xi| {:e} of {pressed:e}",
+            norm(&a.xi)
         );
     }
 }

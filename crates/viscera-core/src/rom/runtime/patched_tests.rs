@@ -498,3 +498,59 @@ fn a_switch_whose_newton_updates_invert_an_element_is_rescued_by_the_line_search
         "{out:?}"
     );
 }
+
+#[test]
+fn after_the_tool_is_lifted_the_free_steps_converge_and_the_dent_creeps_back() {
+    // Pressed 2.5 mm at patch 1's centre (10 steps of 10 ms), held 40 steps, then stepped without
+    // a probe. The last contact iteration's rank-one term once stayed in the Newton solve of the
+    // free steps: every free step contracted only linearly (about 1/15 per iteration), ran out of
+    // iterations unconverged and went back to its start, so the organ stayed dented for good.
+    let fx = fixture();
+    let rt = &fx.patched;
+    let k = rt.default_contact_stiffness();
+    let mut st = rt.new_state();
+    for i in 0..50 {
+        let depth = 2.5e-3 * ((i + 1) as f64 / 10.0).min(1.0);
+        let out = rt.step(&mut st, Some(&probe(0.02, depth, k)), 1e-2).unwrap();
+        assert!(out.step.converged && out.patch == 1, "press step {i}: {out:?}");
+    }
+    let pressed = norm(st.xi());
+    let mut sizes = Vec::new();
+    let mut iterations = Vec::new();
+    for i in 0..40 {
+        let out = rt.step(&mut st, None, 1e-2).unwrap();
+        assert!(out.step.converged && !out.step.error_flag, "free step {i}: {out:?}");
+        iterations.push(out.step.iterations);
+        sizes.push(norm(st.xi()));
+    }
+    eprintln!(
+        "lifted: |xi| {pressed:.4e} pressed, {:.4e} after the first free step, {:.4e} after 40; iterations {iterations:?}",
+        sizes[0], sizes[39]
+    );
+    // The elastic part springs back at once, the viscous part creeps back: |xi| falls every step.
+    assert!(
+        sizes[0] < 0.8 * pressed,
+        "no instantaneous recovery: {:e} of {pressed:e}",
+        sizes[0]
+    );
+    for (i, w) in sizes.windows(2).enumerate() {
+        assert!(
+            w[1] < w[0],
+            "free step {}: |xi| {:e} -> {:e} (no creep recovery)",
+            i + 1,
+            w[0],
+            w[1]
+        );
+    }
+    assert!(
+        sizes[39] < 0.9 * sizes[0],
+        "the dent does not creep back: {:e} -> {:e}",
+        sizes[0],
+        sizes[39]
+    );
+    // A few iterations per free step (most of them with the kept tangent), far from the two
+    // attempts of 12 of a step that does not converge.
+    let first = iterations[0];
+    let most = iterations[1..].iter().copied().max().unwrap();
+    assert!(first <= 12 && most <= 8, "free-step iterations {iterations:?}");
+}
