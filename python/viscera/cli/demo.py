@@ -1,7 +1,7 @@
 """`viscera demo`: push the default real-time liver in your browser.
 
-The default model is the shipped patched liver of the requested level when viscera ships one
-(node-patch local bases over the whole free surface, switched by the probe: the most accurate
+The default model is the shipped patched liver (without --level: the level it is shipped for,
+today -1; with --level: when viscera ships one for that level) (node-patch local bases over the whole free surface, switched by the probe: the most accurate
 reduced model, 9.1 % median field error on held-out pushes at level -1; its columns are
 recomputed once into --cache-dir, then read from there), else the shipped hyper-reduced nonlinear
 viscoelastic liver with one global basis trained over the whole free surface (--global-model
