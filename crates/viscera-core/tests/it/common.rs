@@ -109,3 +109,32 @@ pub fn free_stiffness(model: &Model, fixed: &[usize]) -> (Vec<usize>, Vec<usize>
     }
     (idx, pos, kf)
 }
+
+/// A reduced basis of `r` modes spanning the exact linear responses to unit nodal forces (x, y,
+/// z) at the `loaded` nodes of `model` (the `fixed` nodes' dofs removed): the leading left
+/// singular vectors of the responses, as the runtime's node-major `(3n, r)` row layout, and the
+/// projected initial stiffness `K_r = V^T K V` (row-major, symmetrised).
+pub fn response_basis(model: &Model, fixed: &[usize], loaded: &[usize], r: usize) -> (Vec<f64>, Vec<f64>) {
+    let n = model.mesh().n_nodes();
+    let (idx, pos, kf) = free_stiffness(model, fixed);
+    let chol = kf.clone().cholesky().expect("free stiffness is SPD");
+    let mut responses = nalgebra::DMatrix::<f64>::zeros(idx.len(), 3 * loaded.len());
+    for (c, &a) in loaded.iter().enumerate() {
+        for d in 0..3 {
+            let mut f = nalgebra::DVector::<f64>::zeros(idx.len());
+            f[pos[3 * a + d]] = 1.0;
+            responses.set_column(3 * c + d, &chol.solve(&f));
+        }
+    }
+    let q = responses.svd(true, false).u.unwrap();
+    let modes = q.columns(0, r).into_owned();
+    let kr = modes.transpose() * &kf * &modes;
+    let kr = (&kr + kr.transpose()) * 0.5;
+    let mut basis = vec![0.0; 3 * n * r];
+    for (j, &i) in idx.iter().enumerate() {
+        for m in 0..r {
+            basis[i * r + m] = modes[(j, m)];
+        }
+    }
+    (basis, (0..r * r).map(|i| kr[(i / r, i % r)]).collect())
+}

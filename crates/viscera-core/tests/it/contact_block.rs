@@ -6,13 +6,12 @@
 
 use std::sync::Arc;
 
-use nalgebra::{DMatrix, DVector};
 use viscera_core::material::CompressibleNeoHookean;
 use viscera_core::mesh::TetMesh;
 use viscera_core::rom::{Probe, ReducedModelData, ReducedRuntime, StepOutput};
 use viscera_core::Model;
 
-use crate::common::{free_stiffness, nodes_at, norm};
+use crate::common::{nodes_at, norm, response_basis};
 
 const LX: f64 = 0.06;
 const LZ: f64 = 0.03;
@@ -30,8 +29,6 @@ pub(super) fn block_runtime() -> ReducedRuntime {
     let material = Arc::new(CompressibleNeoHookean::from_young_poisson(5000.0, 0.3).unwrap());
     let model = Model::builder(mesh, material).fix(fixed.clone()).build().unwrap();
     let n = points.len();
-    let (idx, pos, kf) = free_stiffness(&model, &fixed);
-    let chol = kf.clone().cholesky().expect("free stiffness is SPD");
     let loaded: Vec<usize> = (0..n)
         .filter(|&a| {
             let p = points[a];
@@ -39,29 +36,12 @@ pub(super) fn block_runtime() -> ReducedRuntime {
         })
         .collect();
     assert_eq!(loaded.len(), 9);
-    let mut responses = DMatrix::<f64>::zeros(idx.len(), 3 * loaded.len());
-    for (c, &a) in loaded.iter().enumerate() {
-        for d in 0..3 {
-            let mut f = DVector::<f64>::zeros(idx.len());
-            f[pos[3 * a + d]] = 1.0;
-            responses.set_column(3 * c + d, &chol.solve(&f));
-        }
-    }
-    let q = responses.svd(true, false).u.unwrap();
     let r = 8;
-    let modes = q.columns(0, r).into_owned();
-    let kr = modes.transpose() * &kf * &modes;
-    let kr = (&kr + kr.transpose()) * 0.5;
-    let mut basis = vec![0.0; 3 * n * r];
-    for (j, &i) in idx.iter().enumerate() {
-        for m in 0..r {
-            basis[i * r + m] = modes[(j, m)];
-        }
-    }
+    let (basis, stiffness) = response_basis(&model, &fixed, &loaded, r);
     ReducedRuntime::new(ReducedModelData {
         basis,
         n_modes: r,
-        stiffness: (0..r * r).map(|i| kr[(i / r, i % r)]).collect(),
+        stiffness,
         points,
         surface_nodes: surface,
         surface_triangles: faces,

@@ -4,7 +4,6 @@ use std::net::UdpSocket;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use nalgebra::{DMatrix, DVector};
 use viscera_core::material::CompressibleNeoHookean;
 use viscera_core::mesh::TetMesh;
 use viscera_core::realtime::haptics::{self, PoseMessage, POSE_ACTIVE};
@@ -12,7 +11,7 @@ use viscera_core::realtime::{ForceSource, LoopParams, RealtimeLoop};
 use viscera_core::rom::{Probe, ReducedModelData, ReducedRuntime};
 use viscera_core::Model;
 
-use crate::common::{free_stiffness, nodes_at};
+use crate::common::{nodes_at, response_basis};
 
 const L: f64 = 0.04;
 
@@ -36,9 +35,6 @@ fn box_model_and_runtime(creep: bool) -> (Arc<Model>, ReducedRuntime) {
     surface.dedup();
     let material = Arc::new(CompressibleNeoHookean::from_young_poisson(5000.0, 0.3).unwrap());
     let model = Model::builder(mesh, material).fix(fixed.clone()).build().unwrap();
-    let n = points.len();
-    let (idx, pos, kf) = free_stiffness(&model, &fixed);
-    let chol = kf.clone().cholesky().expect("free stiffness is SPD");
     // The top-centre node (2, 2, 4), its four neighbours and four others on the top face.
     let node = |i: usize, j: usize| {
         top.iter()
@@ -52,31 +48,14 @@ fn box_model_and_runtime(creep: bool) -> (Arc<Model>, ReducedRuntime) {
         .iter()
         .map(|&(i, j)| node(i, j))
         .collect();
-    let mut responses = DMatrix::<f64>::zeros(idx.len(), 3 * loaded.len());
-    for (c, &a) in loaded.iter().enumerate() {
-        for d in 0..3 {
-            let mut f = DVector::<f64>::zeros(idx.len());
-            f[pos[3 * a + d]] = 1.0;
-            responses.set_column(3 * c + d, &chol.solve(&f));
-        }
-    }
-    let q = responses.svd(true, false).u.unwrap();
     let r = 8;
-    let modes = q.columns(0, r).into_owned();
-    let kr = modes.transpose() * &kf * &modes;
-    let kr = (&kr + kr.transpose()) * 0.5;
-    let mut basis = vec![0.0; 3 * n * r];
-    for (j, &i) in idx.iter().enumerate() {
-        for m in 0..r {
-            basis[i * r + m] = modes[(j, m)];
-        }
-    }
+    let (basis, stiffness) = response_basis(&model, &fixed, &loaded, r);
     let s = surface.len();
     let a = if creep { [0.5, 0.2] } else { [0.0, 0.0] };
     let runtime = ReducedRuntime::new(ReducedModelData {
         basis,
         n_modes: r,
-        stiffness: (0..r * r).map(|i| kr[(i / r, i % r)]).collect(),
+        stiffness,
         points,
         surface_nodes: surface,
         surface_triangles: faces,
