@@ -531,3 +531,42 @@ def test_a_version_5_file_recomputes_its_columns_by_the_derivative_rule_it_recor
     old = rm.ReducedModel.load(_rewritten(path5, tmp_path, "old.vrom", before_the_rule), cache_dir=None)
     assert rules == [lb.DERIVATIVE_MIN_J, None]
     assert old.patched["columns"].derivatives.shape[1] > 0
+
+
+def test_an_interrupted_solve_of_the_static_responses_keeps_what_it_had_solved(problem, tmp_path, monkeypatch):
+    """The static responses are saved while they are solved (every RESPONSES_CHECKPOINT_S; here at
+    every block of 16 nodes): a build interrupted in that phase resumes with only the nodes it had
+    not solved, and ends with the same columns as an uninterrupted one."""
+    from viscera.rom import local_bases as lb
+
+    free_surface = np.setdiff1d(np.unique(problem.boundary_faces()), problem.fixed)
+    nodes = [free_surface[:40]]
+    constrained = np.asarray(problem.model().constrained, dtype=bool).reshape(-1)
+    centres = np.array([int(free_surface[0])])
+    whole = pt._patch_columns(problem, centres, nodes, PARAMS, constrained, tmp_path / "whole.npz", False)
+
+    monkeypatch.setattr(pt, "RESPONSES_CHECKPOINT_S", 0.0)
+    real = lb.StaticResponses.static_derivative
+    count = {"n": 0}
+
+    def interrupted(self, *a, **kw):
+        count["n"] += 1
+        if count["n"] == 20:  # in the second block of 16 nodes
+            raise KeyboardInterrupt
+        return real(self, *a, **kw)
+
+    monkeypatch.setattr(lb.StaticResponses, "static_derivative", interrupted)
+    part = tmp_path / "part.npz"
+    with pytest.raises(KeyboardInterrupt):
+        pt._patch_columns(problem, centres, nodes, PARAMS, constrained, part, False)
+    with np.load(part) as z:
+        assert z["nodes"].size == 16  # the first block was kept
+    monkeypatch.setattr(lb.StaticResponses, "static_derivative", real)
+    solved = []
+    real_solve = pt.solve_patch_columns
+    monkeypatch.setattr(pt, "solve_patch_columns", lambda p, n, **kw: solved.append(len(n)) or real_solve(p, n, **kw))
+    resumed = pt._patch_columns(problem, centres, nodes, PARAMS, constrained, part, False)
+    assert solved == [24]
+    np.testing.assert_allclose(resumed.responses, whole.responses, rtol=0, atol=1e-12 * np.abs(whole.responses).max())
+    np.testing.assert_allclose(resumed.derivatives, whole.derivatives, rtol=0,
+                               atol=1e-10 * np.abs(whole.derivatives).max())

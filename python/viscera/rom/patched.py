@@ -47,6 +47,7 @@ import json
 import os
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -471,8 +472,9 @@ def _patch_columns(problem: OrganProblem, centres: NDArray[np.int64], patch_node
                    progress: bool) -> PatchColumns:
     """The :class:`PatchColumns` of the patches: the static responses (and derivatives) of every
     node a patch uses, read from the part file ``path`` for the nodes it holds and solved for the
-    others (one LU, back-solves; progress with time left), the part file then rewritten atomically
-    (a resumed build solves only the nodes it lacks)."""
+    others (one LU, back-solves; progress with time left), the part file rewritten atomically every
+    :data:`RESPONSES_CHECKPOINT_S` while solving and at the end (a resumed build solves only the
+    nodes it lacks)."""
     from viscera.rom import local_bases as lb
 
     free = np.flatnonzero(~constrained).astype(np.int64)
@@ -487,18 +489,28 @@ def _patch_columns(problem: OrganProblem, centres: NDArray[np.int64], patch_node
             if np.array_equal(z["free_dofs"], free) and rule == lb.DERIVATIVE_MIN_J:
                 have, R, Dr = z["nodes"], z["responses"], z["derivatives"]
     missing = np.setdiff1d(needed, have)
-    if missing.size:
-        G, D = solve_patch_columns(problem, missing, radius_m=params.radius_m, derivatives=params.derivatives,
-                                   derivative_min_j=lb.DERIVATIVE_MIN_J, progress=progress)
-        nodes = np.concatenate([have, missing])
-        order = np.argsort(nodes, kind="stable")
-        R = np.hstack([R, G]).reshape(free.size, -1, 3)[:, order].reshape(free.size, -1)
-        Dr = np.hstack([Dr, D])[:, order] if params.derivatives else np.zeros((free.size, 0))
-        have = nodes[order]
+
+    def merged(nodes: NDArray[np.int64], G: NDArray[np.float64], D: NDArray[np.float64]):
+        """The part file's nodes and columns with those of ``nodes`` added, sorted by node."""
+        all_nodes = np.concatenate([have, nodes])
+        order = np.argsort(all_nodes, kind="stable")
+        R2 = np.hstack([R, G]).reshape(free.size, -1, 3)[:, order].reshape(free.size, -1)
+        D2 = np.hstack([Dr, D])[:, order] if params.derivatives else np.zeros((free.size, 0))
+        return all_nodes[order], R2, D2
+
+    def write(nodes: NDArray[np.int64], R2: NDArray[np.float64], D2: NDArray[np.float64]) -> None:
         tmp = path.with_suffix(".tmp.npz")
-        np.savez(tmp, nodes=have, free_dofs=free, responses=R, derivatives=Dr,
+        np.savez(tmp, nodes=nodes, free_dofs=free, responses=R2, derivatives=D2,
                  derivative_min_j=np.float64(lb.DERIVATIVE_MIN_J))
         os.replace(tmp, path)  # atomic
+
+    if missing.size:
+        # what is solved is kept every RESPONSES_CHECKPOINT_S: an interrupted build resumes there
+        G, D = solve_patch_columns(problem, missing, radius_m=params.radius_m, derivatives=params.derivatives,
+                                   derivative_min_j=lb.DERIVATIVE_MIN_J, progress=progress,
+                                   checkpoint=lambda k, Gk, Dk: write(*merged(missing[:k], Gk, Dk)))
+        have, R, Dr = merged(missing, G, D)
+        write(have, R, Dr)
     keep = np.searchsorted(have, needed)
     R = R.reshape(free.size, -1, 3)[:, keep].reshape(free.size, -1)
     Dr = Dr[:, keep] if params.derivatives else np.zeros((free.size, 0))
@@ -508,9 +520,15 @@ def _patch_columns(problem: OrganProblem, centres: NDArray[np.int64], patch_node
                         patch_nodes=np.concatenate(patch_nodes).astype(np.int64))
 
 
+#: Wall time [s] between two saves of the static responses solved so far (a level 0 build solves
+#: them for about 12 minutes on a loaded machine).
+RESPONSES_CHECKPOINT_S = 30.0
+
+
 def solve_patch_columns(problem: OrganProblem, nodes: NDArray[np.int64], *, radius_m: float, derivatives: bool,
                         amplitude_m: float = DERIVATIVE_AMPLITUDE_M, derivative_min_j: float | None = None,
                         progress: bool = False, desc: str = "patched: static responses and derivatives",
+                        checkpoint: Callable[[int, NDArray[np.float64], NDArray[np.float64]], None] | None = None,
                         ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """The columns of :class:`PatchColumns` for ``nodes`` (sorted surface nodes) of ``problem``, on
     its free dofs: ``(responses (f, 3u) [m/N], derivatives (f, u) [m] or (f, 0))``. One LU of
@@ -520,7 +538,9 @@ def solve_patch_columns(problem: OrganProblem, nodes: NDArray[np.int64], *, radi
     element would be compressed below the volume ratio ``derivative_min_j`` (the build's rule,
     :data:`~viscera.rom.local_bases.DERIVATIVE_MIN_J`; ``None`` the rule of files that do not record
     one, see :meth:`~viscera.rom.local_bases.StaticResponses.static_derivative`); progress with
-    time left. The one function that computes them: the build (:func:`build_patched`) and the
+    time left. ``checkpoint(k, G[:, :3k], D[:, :k])``, if given, is called with the first ``k``
+    nodes' finished columns at most every :data:`RESPONSES_CHECKPOINT_S` (the build keeps them, so
+    an interrupt loses at most that much). The one function that computes them: the build (:func:`build_patched`) and the
     loader of a version 5 file (:func:`recompute_columns`) both call it."""
     from viscera.progress import progress as bar_of
     from viscera.rom import local_bases as lb
@@ -531,6 +551,7 @@ def solve_patch_columns(problem: OrganProblem, nodes: NDArray[np.int64], *, radi
     n_work = nodes.size * (2 if derivatives else 1)
     G = np.zeros((free.size, 3 * nodes.size))
     D = np.zeros((free.size, nodes.size if derivatives else 0))
+    last = time.perf_counter()
     with bar_of(n_work, desc, "solve", enabled=progress) as bar:
         chunk = 16  # back-solves in blocks, so the bar moves
         for a in range(0, nodes.size, chunk):
@@ -542,6 +563,10 @@ def solve_patch_columns(problem: OrganProblem, nodes: NDArray[np.int64], *, radi
                 for j in range(block.size):
                     D[:, a + j] = sr.static_derivative(Gb[:, 3 * j], amplitude_m, min_j=derivative_min_j)[free]
                     bar.update(1)
+            done = a + block.size
+            if checkpoint is not None and done < nodes.size and time.perf_counter() - last >= RESPONSES_CHECKPOINT_S:
+                checkpoint(done, G[:, :3 * done], D[:, :done])
+                last = time.perf_counter()
     if progress and sr.amplitude_reduced:
         print(f"patched: {sr.amplitude_reduced} of {nodes.size} static derivatives taken at a lower amplitude than "
               f"{1e3 * amplitude_m:g} mm (an element "
