@@ -1,9 +1,10 @@
 """`viscera demo`: push the default real-time liver in your browser.
 
 The default model is the shipped patched liver (without --level: the level it is shipped for,
-today -1; with --level: when viscera ships one for that level) (node-patch local bases over the whole free surface, switched by the probe: the most accurate
-reduced model, 9.1 % median field error on held-out pushes at level -1; its columns are
-recomputed once into --cache-dir, then read from there), else the shipped hyper-reduced nonlinear
+today -1; with --level: when viscera ships one for that level): node-patch local bases over the
+whole free surface, switched by the probe, the most accurate reduced model (9.1 % median field
+error on held-out pushes at level -1); its columns are
+recomputed once into --cache-dir, then read from there; else the shipped hyper-reduced nonlinear
 viscoelastic liver with one global basis trained over the whole free surface (--global-model
 picks it always), otherwise that model built once (minutes, with progress and time left in every
 phase; --scheduler uses a running Dask cluster) into --cache-dir and reused afterwards.
@@ -75,6 +76,11 @@ def add_model_options(p: argparse.ArgumentParser) -> None:
                    help="[count] local cluster size for a build (default: all cores; implies --rebuild)")
 
 
+def _build_options(args: argparse.Namespace) -> bool:
+    """Whether the options ask for a model built here (--modes, --tau, --scheduler, --workers)."""
+    return any(v is not None for v in (args.modes, args.tau, args.scheduler, args.workers))
+
+
 def default_level(args: argparse.Namespace) -> int:
     """``--level``, or where it is not given the level of the shipped patched liver (the finest one
     shipped) when the options ask for no other model (no --paper-model, --patched, --global-model,
@@ -83,8 +89,7 @@ def default_level(args: argparse.Namespace) -> int:
 
     if args.level is not None:
         return int(args.level)
-    other = (args.paper_model or args.patched or args.global_model or args.rebuild
-             or any(v is not None for v in (args.modes, args.tau, args.scheduler, args.workers)))
+    other = args.paper_model or args.patched or args.global_model or args.rebuild or _build_options(args)
     levels = [] if other else build.shipped_levels(operator="patched")
     return max(levels) if levels else 0
 
@@ -128,7 +133,7 @@ def default_model(args: argparse.Namespace) -> Path:
             print(build.format_hyper_results(results), flush=True)
         return path
     config = None
-    if any(v is not None for v in (args.modes, args.tau, args.scheduler, args.workers)):
+    if _build_options(args):
         try:
             config = build.HyperConfig(level=args.level,
                                        n_modes=args.modes if args.modes is not None else build.DEFAULT_HYPER_MODES,
