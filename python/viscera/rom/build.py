@@ -48,7 +48,7 @@ import numpy as np
 import viscera as vc
 from viscera.rom.patched import DEFAULT_M_NODES, DEFAULT_SPACING_M
 from viscera.rom.reduced_model import (DEFAULT_CACHE_DIR, ReducedModel, ReducedModelFileError,
-                                       ReducedModelMismatchError, read_header)
+                                       ReducedModelMismatchError, error_calibration_of, read_header)
 
 __all__ = ["BuildConfig", "build_reduced_model", "default_reduced_liver", "DEFAULT_REGION", "linear_enrichment",
            "HyperConfig", "build_hyper_model", "default_liver_model", "default_patched_liver", "format_hyper_results",
@@ -1309,8 +1309,7 @@ def _main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     try:
         header = read_header(args.write_shipped)
-        table = (header.get("patched") if header.get("operator") == "patched" else header.get("hyper")) or {}
-        if not table.get("error_check"):
+        if error_calibration_of(header.get("operator"), header.get("hyper"), header.get("patched")) is None:
             print(f"calibrating the error check of {args.write_shipped} on its selection cases", file=sys.stderr)
             if calibrate_saved_model(args.write_shipped, args.store) is None:
                 raise vc.VisceraError("the store has no selection case to calibrate the error check on")

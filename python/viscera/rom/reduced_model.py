@@ -41,7 +41,7 @@ from viscera.rom.creep import CreepTable
 from viscera.rom.levels import LoadLevels
 
 __all__ = ["FORMAT", "VERSION", "ReducedModel", "ReducedModelMismatchError", "ReducedModelFileError", "describe",
-           "read_header", "DEFAULT_CACHE_DIR"]
+           "read_header", "error_calibration_of", "DEFAULT_CACHE_DIR"]
 
 FORMAT = "viscera-rom"
 #: Newest version (written for a compact patched model). History: 2 adds ``meta["operator"]``: ``"linear"`` (the paper
@@ -252,8 +252,7 @@ class ReducedModel:
         (:func:`viscera.rom.error_calibration.calibrate_error_check`: ``threshold``, its rule and
         counts), or ``None``: ``hyper["error_check"]``, or ``patched["error_check"]`` for a patched
         model; the paper-way model carries none."""
-        table = self.patched if self.operator == "patched" else self.hyper
-        return (table or {}).get("error_check") or None
+        return error_calibration_of(self.operator, self.hyper, self.patched)
 
     def record_error_calibration(self, calibration: dict[str, Any]) -> None:
         """Records ``calibration`` (:func:`viscera.rom.error_calibration.calibrate_error_check`)
@@ -673,6 +672,15 @@ def _check_compatible(provenance: dict[str, Any], n_nodes: int, n_tets: int, mes
         if diffs:
             raise ReducedModelMismatchError(f"{source} was built for another problem on this mesh: "
                                             f"{'; '.join(diffs)}. Rebuild it for this problem.")
+
+
+def error_calibration_of(operator: str | None, hyper: dict[str, Any] | None,
+                         patched: dict[str, Any] | None) -> dict[str, Any] | None:
+    """The error check calibration a model of ``operator`` records in its ``hyper`` or ``patched``
+    table (:attr:`ReducedModel.error_calibration`; also from a file's :func:`read_header`,
+    ``error_calibration_of(h.get("operator"), h.get("hyper"), h.get("patched"))``), or ``None``."""
+    table = patched if operator == "patched" else hyper
+    return (table or {}).get("error_check") or None
 
 
 def read_header(path: str | Path) -> dict[str, Any]:
