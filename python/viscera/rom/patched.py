@@ -540,8 +540,9 @@ def solve_patch_columns(problem: OrganProblem, nodes: NDArray[np.int64], *, radi
     one, see :meth:`~viscera.rom.local_bases.StaticResponses.static_derivative`); progress with
     time left. ``checkpoint(k, G[:, :3k], D[:, :k])``, if given, is called with the first ``k``
     nodes' finished columns at most every :data:`RESPONSES_CHECKPOINT_S` (the build keeps them, so
-    an interrupt loses at most that much). The one function that computes them: the build (:func:`build_patched`) and the
-    loader of a version 5 file (:func:`recompute_columns`) both call it."""
+    an interrupt loses at most that much). The one function that computes them: the build
+    (:func:`build_patched`) and the loader of a version 5 file (:func:`recompute_columns`) both
+    call it."""
     from viscera.progress import progress as bar_of
     from viscera.rom import local_bases as lb
 
@@ -679,14 +680,18 @@ def recompute_columns(problem: OrganProblem, skeleton: dict[str, NDArray], finge
             "the file's supports were changed; rebuild the model (viscera train --design probe --reduce --patched)")
     key = columns_cache_key(fingerprint, recipe, problem.fingerprint(), nodes, free)
     cache = None if cache_dir is None else Path(cache_dir) / f"{COLUMNS_CACHE_PREFIX}{key[:24]}.npz"
+
+    def gap_to_file(R: NDArray[np.float64], D: NDArray[np.float64]) -> tuple[float, int]:
+        """How far columns are from the file's fingerprint: (largest relative difference, column)."""
+        return fingerprint_gap(fingerprint, column_fingerprint(R, D, k=fingerprint.shape[1] - 1, seed=seed),
+                               seed=seed, n_rows=free.size)
+
     R = D = None
     if cache is not None and cache.exists():
         try:
             with np.load(cache, allow_pickle=False) as z:
                 R, D = z["responses"], z["derivatives"]
-            gap, _ = fingerprint_gap(fingerprint, column_fingerprint(R, D, k=fingerprint.shape[1] - 1, seed=seed),
-                                     seed=seed, n_rows=free.size)
-            if not gap <= COLUMN_MATCH_TOL:
+            if not gap_to_file(R, D)[0] <= COLUMN_MATCH_TOL:
                 R = D = None  # damaged or foreign: solved again below and rewritten
         except (OSError, ValueError, KeyError, EOFError):
             R = D = None
@@ -695,8 +700,7 @@ def recompute_columns(problem: OrganProblem, skeleton: dict[str, NDArray], finge
                                    amplitude_m=float(recipe["derivative_amplitude_m"]),
                                    derivative_min_j=recipe.get("derivative_min_j"), progress=progress,
                                    desc="patched: patch columns recomputed (once; then cached)")
-        gap, j = fingerprint_gap(fingerprint, column_fingerprint(R, D, k=fingerprint.shape[1] - 1, seed=seed),
-                                 seed=seed, n_rows=free.size)
+        gap, j = gap_to_file(R, D)
         if not gap <= COLUMN_MATCH_TOL:
             kind = "derivative" if j >= 3 * nodes.size else "footprint response"
             node = int(nodes[j - 3 * nodes.size] if j >= 3 * nodes.size else nodes[j // 3]) if j >= 0 else -1
