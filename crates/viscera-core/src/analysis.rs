@@ -580,13 +580,7 @@ impl Model {
     /// instantaneous elastic law at displacements `u` (3N) \[m\]. Useful for reduced models
     /// (B^T K B) and for checking the element against finite differences.
     pub fn assemble(&self, u: &[f64], tangent: bool) -> Result<Assembled> {
-        if u.len() != self.n_dofs() {
-            return Err(Error::StateMismatch(format!(
-                "u has length {}, the model has {} dofs",
-                u.len(),
-                self.n_dofs()
-            )));
-        }
+        self.check_dofs(u)?;
         if u.iter().any(|x| !x.is_finite()) {
             return Err(Error::Parameter(
                 "the displacement field contains NaN or infinite values".into(),

@@ -1132,6 +1132,19 @@ impl AssemblyWorkspace {
 }
 
 impl Model {
+    /// [`Error::StateMismatch`] unless `u` has one entry per dof (3N): the check of every
+    /// assembly entry point.
+    pub(crate) fn check_dofs(&self, u: &[f64]) -> Result<()> {
+        if u.len() != self.n_dofs() {
+            return Err(Error::StateMismatch(format!(
+                "u has length {}, the model has {} dofs",
+                u.len(),
+                self.n_dofs()
+            )));
+        }
+        Ok(())
+    }
+
     /// As [`Model::assemble`] (instantaneous elastic law, all dofs), but into reusable buffers:
     /// the form to time assembly or to call it in a loop.
     ///
@@ -1140,13 +1153,7 @@ impl Model {
     /// [`Error::StateMismatch`] when `u` does not have 3N entries, [`Error::Inverted`] on an
     /// element with J <= 0.
     pub fn assemble_into(&self, u: &[f64], tangent: bool, ws: &mut AssemblyWorkspace) -> Result<()> {
-        if u.len() != self.n_dofs() {
-            return Err(Error::StateMismatch(format!(
-                "u has length {}, the model has {} dofs",
-                u.len(),
-                self.n_dofs()
-            )));
-        }
+        self.check_dofs(u)?;
         evaluate(self, u, None, tangent, 0.0, &mut ws.eval)
     }
 
@@ -1159,13 +1166,7 @@ impl Model {
     ///
     /// As [`Model::assemble_into`].
     pub fn assemble_solver_form_into(&self, u: &[f64], ws: &mut AssemblyWorkspace) -> Result<()> {
-        if u.len() != self.n_dofs() {
-            return Err(Error::StateMismatch(format!(
-                "u has length {}, the model has {} dofs",
-                u.len(),
-                self.n_dofs()
-            )));
-        }
+        self.check_dofs(u)?;
         evaluate_split(self, u, None, 0.0, &mut ws.eval)
     }
 }
