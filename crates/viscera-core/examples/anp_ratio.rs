@@ -19,35 +19,27 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use viscera_core::material::{CompressibleNeoHookean, Hyperelastic, ReducedPolynomial};
-use viscera_core::mesh::TetMesh;
-use viscera_core::{AnpSolve, ElasticLimit, ElementKind, Load, Model, Solver, State, TimeFunction};
+use viscera_core::{AnpSolve, ElasticLimit, ElementKind, Solver, State};
 
 #[path = "support/mesh_file.rs"]
 mod mesh_file;
 use mesh_file::{read_mesh, AnyResult, MeshFile};
+#[path = "support/liver_sag.rs"]
+mod liver_sag;
+use liver_sag::{max_displacement, sag_model, LOAD_STEPS};
 
 /// One solve from scratch; prints its JSON line.
 fn run(mesh: &MeshFile, material: &Arc<dyn Hyperelastic>, element: ElementKind, mode: AnpSolve) -> AnyResult<()> {
-    let model = Model::builder(TetMesh::new(mesh.points.clone(), mesh.tets.clone())?, material.clone())
-        .element(element)
-        .fix(mesh.fixed.clone())
-        .load(Load::BodyForce {
-            density: [0.0, 0.0, -9810.0],
-            time: TimeFunction::Constant,
-        })
-        .build()?;
+    let model = sag_model(mesh, material.clone(), Some(element))?;
     let mut state = State::new(&model);
     let mut solver = Solver::default();
     solver.set_anp_solve(mode);
     let t0 = Instant::now();
-    let infos = solver.solve_static(&model, &mut state, 10, ElasticLimit::Instantaneous)?;
+    let infos = solver.solve_static(&model, &mut state, LOAD_STEPS, ElasticLimit::Instantaneous)?;
     let wall = t0.elapsed().as_secs_f64();
     let tm = solver.timings();
     let iters: Vec<usize> = infos.iter().map(|i| i.iterations).collect();
-    let u = state.displacement();
-    let umax = (0..model.mesh().n_nodes())
-        .map(|a| (u[3 * a] * u[3 * a] + u[3 * a + 1] * u[3 * a + 1] + u[3 * a + 2] * u[3 * a + 2]).sqrt())
-        .fold(0.0f64, f64::max);
+    let umax = max_displacement(state.displacement());
     let config = match (element, mode) {
         (ElementKind::Tet4, _) => "tet4",
         (ElementKind::Tet4Anp, AnpSolve::Condensed) => "tet4anp_condensed",

@@ -29,37 +29,30 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use viscera_core::material::CompressibleNeoHookean;
-use viscera_core::mesh::TetMesh;
-use viscera_core::{ElasticLimit, Load, Model, Solver, State, TimeFunction};
+use viscera_core::{ElasticLimit, Solver, State};
 
 #[path = "support/mesh_file.rs"]
 mod mesh_file;
 use mesh_file::{read_mesh, AnyResult, MeshFile};
+#[path = "support/liver_sag.rs"]
+mod liver_sag;
+use liver_sag::{max_displacement, sag_model, LOAD_STEPS};
 
 /// One complete solve from scratch; returns the wall time [s].
 fn run(mesh: &MeshFile, verbose: bool) -> AnyResult<f64> {
     let t0 = Instant::now();
     let material = Arc::new(CompressibleNeoHookean::from_young_poisson(5000.0, 0.3)?);
-    let model = Model::builder(TetMesh::new(mesh.points.clone(), mesh.tets.clone())?, material)
-        .fix(mesh.fixed.clone())
-        .load(Load::BodyForce {
-            density: [0.0, 0.0, -9810.0],
-            time: TimeFunction::Constant,
-        })
-        .build()?;
+    let model = sag_model(mesh, material, None)?;
     let t_model = t0.elapsed().as_secs_f64();
     let mut state = State::new(&model);
     let mut solver = Solver::default();
-    let infos = solver.solve_static(&model, &mut state, 10, ElasticLimit::Instantaneous)?;
+    let infos = solver.solve_static(&model, &mut state, LOAD_STEPS, ElasticLimit::Instantaneous)?;
     let wall = t0.elapsed().as_secs_f64();
 
     if verbose {
         let tm = solver.timings();
         let iters: Vec<usize> = infos.iter().map(|i| i.iterations).collect();
-        let u = state.displacement();
-        let umax = (0..model.mesh().n_nodes())
-            .map(|a| (u[3 * a] * u[3 * a] + u[3 * a + 1] * u[3 * a + 1] + u[3 * a + 2] * u[3 * a + 2]).sqrt())
-            .fold(0.0f64, f64::max);
+        let umax = max_displacement(state.displacement());
         println!(
             "mesh: {} nodes, {} tets, {} fixed nodes, {} free dofs, nnz {}",
             model.mesh().n_nodes(),
