@@ -70,6 +70,16 @@ pub fn nodes_at(mesh: &TetMesh, axis: usize, value: f64) -> Vec<usize> {
         .collect()
 }
 
+/// The boundary nodes of `mesh` (sorted, each once) and its boundary triangles: a reduced
+/// runtime's surface lists.
+pub fn boundary_nodes(mesh: &TetMesh) -> (Vec<usize>, Vec<[usize; 3]>) {
+    let faces = mesh.boundary_faces();
+    let mut nodes: Vec<usize> = faces.iter().flatten().copied().collect();
+    nodes.sort_unstable();
+    nodes.dedup();
+    (nodes, faces)
+}
+
 /// Relative difference ||a - b|| / ||b||.
 pub fn rel_diff(a: &[f64], b: &[f64]) -> f64 {
     let num: f64 = a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum();

@@ -11,7 +11,7 @@ use viscera_core::mesh::TetMesh;
 use viscera_core::rom::{Probe, ReducedModelData, ReducedRuntime, StepOutput};
 use viscera_core::Model;
 
-use crate::common::{nodes_at, norm, response_basis};
+use crate::common::{boundary_nodes, nodes_at, norm, response_basis};
 
 const LX: f64 = 0.06;
 const LZ: f64 = 0.03;
@@ -22,10 +22,7 @@ pub(super) fn block_runtime() -> ReducedRuntime {
     let mesh = TetMesh::box_grid([6, 6, 3], [LX, LX, LZ]).unwrap();
     let fixed = nodes_at(&mesh, 2, 0.0);
     let points = mesh.points().to_vec();
-    let faces = mesh.boundary_faces();
-    let mut surface: Vec<usize> = faces.iter().flatten().copied().collect();
-    surface.sort_unstable();
-    surface.dedup();
+    let (surface, faces) = boundary_nodes(&mesh);
     let material = Arc::new(CompressibleNeoHookean::from_young_poisson(5000.0, 0.3).unwrap());
     let model = Model::builder(mesh, material).fix(fixed.clone()).build().unwrap();
     let n = points.len();

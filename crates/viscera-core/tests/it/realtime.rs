@@ -11,7 +11,7 @@ use viscera_core::realtime::{ForceSource, LoopParams, RealtimeLoop};
 use viscera_core::rom::{Probe, ReducedModelData, ReducedRuntime};
 use viscera_core::Model;
 
-use crate::common::{nodes_at, response_basis};
+use crate::common::{boundary_nodes, nodes_at, response_basis};
 
 const L: f64 = 0.04;
 
@@ -29,10 +29,7 @@ fn box_model_and_runtime(creep: bool) -> (Arc<Model>, ReducedRuntime) {
     let fixed = nodes_at(&mesh, 2, 0.0);
     let top = nodes_at(&mesh, 2, L);
     let points = mesh.points().to_vec();
-    let faces = mesh.boundary_faces();
-    let mut surface: Vec<usize> = faces.iter().flatten().copied().collect();
-    surface.sort_unstable();
-    surface.dedup();
+    let (surface, faces) = boundary_nodes(&mesh);
     let material = Arc::new(CompressibleNeoHookean::from_young_poisson(5000.0, 0.3).unwrap());
     let model = Model::builder(mesh, material).fix(fixed.clone()).build().unwrap();
     // The top-centre node (2, 2, 4), its four neighbours and four others on the top face.

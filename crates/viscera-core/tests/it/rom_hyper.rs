@@ -11,7 +11,7 @@ use viscera_core::rom::{
 };
 use viscera_core::{ElasticLimit, ElementKind, Load, Model, Prony, Solver, State};
 
-use crate::common::{distorted_box, nodes_at, rel_diff, Rng};
+use crate::common::{boundary_nodes, distorted_box, nodes_at, rel_diff, Rng};
 
 const L: f64 = 0.03;
 
@@ -86,16 +86,8 @@ fn everything(model: &Model) -> HyperReduction {
     }
 }
 
-fn surface_nodes(model: &Model) -> (Vec<usize>, Vec<[usize; 3]>) {
-    let faces = model.mesh().boundary_faces();
-    let mut s: Vec<usize> = faces.iter().flatten().copied().collect();
-    s.sort_unstable();
-    s.dedup();
-    (s, faces)
-}
-
 fn hyper_runtime(model: &Model, basis: Vec<f64>, r: usize, hyper: &HyperReduction) -> ReducedRuntime {
-    let (surface, faces) = surface_nodes(model);
+    let (surface, faces) = boundary_nodes(model.mesh());
     let fixed = nodes_at(model.mesh(), 2, 0.0);
     let data = ReducedModelData {
         basis,
@@ -534,7 +526,7 @@ fn contact_rounds_settle_on_a_basis_that_dents_single_nodes_and_the_force_matche
         last = Some(out);
     }
     // The full model under the same press, ramped in over 5 ms then held to the same time.
-    let (surface, _) = surface_nodes(&model);
+    let (surface, _) = boundary_nodes(model.mesh());
     let full = viscera_core::rom::FullRuntime::new(model, surface, Default::default()).unwrap();
     let mut fs = full.new_state();
     let mut f_full = 0.0;
