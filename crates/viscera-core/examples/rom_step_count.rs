@@ -15,9 +15,12 @@
 //! 100-step ramp) and the free steps (default 300) run in the two functions `pressed_steps` and
 //! `free_steps`, never inlined, so that callgrind's inclusive cost of each divided by its step
 //! count is the instruction count of one step (independent of the machine's load), and the
-//! inclusive costs of the operator's functions below them break the step down. Prints one JSON
-//! object: per phase the step median / p99 / p99.9 wall time [us], Newton iterations and fresh
-//! tangents per step, and the last probe force and |xi| with all digits (to compare code paths).
+//! inclusive costs of the operator's functions below them break the step down. Each step is the
+//! runtime's `step_force` (what a haptic loop waits for: `Stepper::force_part`) then its
+//! `finish_step` (the QLV commits and neighbour patches, after the force: `Stepper::finish_part`).
+//! Prints one JSON object: per phase the step median / p99 / p99.9 wall time [us], the same of the
+//! force part alone, Newton iterations and fresh tangents per step, and the last probe force and
+//! |xi| with all digits (to compare code paths).
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -97,16 +100,33 @@ struct Step {
 }
 
 impl Stepper {
+    /// One whole step (the force part, then the rest).
     fn step(&mut self, probe: Option<&Probe>) -> AnyResult<Step> {
+        let out = self.force_part(probe)?;
+        self.finish_part()?;
+        Ok(out)
+    }
+    /// The step up to its force (`step_force`): what a haptic loop waits for.
+    #[inline(never)]
+    fn force_part(&mut self, probe: Option<&Probe>) -> AnyResult<Step> {
         let out = match self {
-            Self::Global(rt, st) => rt.step(st, probe, DT)?,
-            Self::Patched(rt, st) => rt.step(st, probe, DT)?.step,
+            Self::Global(rt, st) => rt.step_force(st, probe, DT)?,
+            Self::Patched(rt, st) => rt.step_force(st, probe, DT)?.step,
         };
         Ok(Step {
             force: out.probe_force,
             iterations: out.iterations,
             converged: out.converged,
         })
+    }
+    /// What the force did not need (`finish_step`): the QLV commits, the neighbour patches.
+    #[inline(never)]
+    fn finish_part(&mut self) -> AnyResult<()> {
+        match self {
+            Self::Global(rt, st) => rt.finish_step(st)?,
+            Self::Patched(rt, st) => rt.finish_step(st)?,
+        }
+        Ok(())
     }
     /// Fresh tangent evaluations so far of the stepped (active) patch.
     fn tangents(&self) -> u64 {
@@ -127,9 +147,11 @@ impl Stepper {
     }
 }
 
-/// Per phase: wall times [us], iterations, tangents, last force, unconverged steps.
+/// Per phase: wall times [us] of the whole step and of its force part, iterations, tangents,
+/// last force, unconverged steps.
 struct Phase {
     times: Vec<f64>,
+    force_times: Vec<f64>,
     iterations: Vec<f64>,
     tangents: u64,
     force: [f64; 3],
@@ -140,6 +162,7 @@ fn run(s: &mut Stepper, probe: Option<&Probe>, n: usize) -> AnyResult<Phase> {
     let t0 = s.tangents();
     let mut ph = Phase {
         times: Vec::with_capacity(n),
+        force_times: Vec::with_capacity(n),
         iterations: Vec::with_capacity(n),
         tangents: 0,
         force: [0.0; 3],
@@ -147,7 +170,9 @@ fn run(s: &mut Stepper, probe: Option<&Probe>, n: usize) -> AnyResult<Phase> {
     };
     for _ in 0..n {
         let c = Instant::now();
-        let out = s.step(probe)?;
+        let out = s.force_part(probe)?;
+        ph.force_times.push(c.elapsed().as_secs_f64() * 1e6);
+        s.finish_part()?;
         ph.times.push(c.elapsed().as_secs_f64() * 1e6);
         ph.iterations.push(out.iterations as f64);
         ph.force = out.force;
@@ -173,12 +198,16 @@ fn phase_json(name: &str, ph: &Phase) -> String {
     let n = ph.times.len().max(1) as f64;
     format!(
         "\"{name}\": {{\"steps\": {}, \"median_us\": {:.2}, \"p99_us\": {:.2}, \"p999_us\": {:.2}, \
+         \"force_median_us\": {:.2}, \"force_p99_us\": {:.2}, \"force_p999_us\": {:.2}, \
          \"iterations_per_step\": {:.3}, \"tangents_per_step\": {:.3}, \"unconverged\": {}, \
          \"force_n\": [{:e}, {:e}, {:e}]}}",
         ph.times.len(),
         quantile(&ph.times, 0.5),
         quantile(&ph.times, 0.99),
         quantile(&ph.times, 0.999),
+        quantile(&ph.force_times, 0.5),
+        quantile(&ph.force_times, 0.99),
+        quantile(&ph.force_times, 0.999),
         ph.iterations.iter().sum::<f64>() / n,
         ph.tangents as f64 / n,
         ph.unconverged,

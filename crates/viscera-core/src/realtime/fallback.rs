@@ -203,5 +203,6 @@ impl FallbackCore {
         self.server.publish();
         *self.api.back_mut() = sample;
         self.api.publish();
+        self.runtime.finish_step(&mut self.state);
     }
 }

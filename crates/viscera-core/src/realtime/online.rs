@@ -179,10 +179,13 @@ impl LoopModel {
         }
     }
 
+    /// One step up to its force: the reduced models leave what the force does not need (the QLV
+    /// commits, the neighbour patches' advance) for [`Self::finish_step`], which the loop calls
+    /// after it has sent the force (and the next step runs first if it did not).
     pub(crate) fn step(&self, st: &mut LoopState, probe: Option<&Probe>, dt: f64) -> Result<StepOutput> {
         match (self, st) {
-            (Self::Reduced(r), LoopState::Reduced(s)) => r.step(s, probe, dt),
-            (Self::Patched(r), LoopState::Patched(s)) => r.step(s, probe, dt).map(|o| o.step),
+            (Self::Reduced(r), LoopState::Reduced(s)) => r.step_force(s, probe, dt),
+            (Self::Patched(r), LoopState::Patched(s)) => r.step_force(s, probe, dt).map(|o| o.step),
             (Self::Full(r), LoopState::Full(s)) => r.step(s, probe, dt),
             (_, st) => {
                 // Cannot happen (states come from new_state of the same model); recover anyway.
@@ -192,6 +195,16 @@ impl LoopModel {
                 ))
             }
         }
+    }
+
+    /// What the last [`Self::step`] left for after its force (nothing for the full model).
+    pub(crate) fn finish_step(&self, st: &mut LoopState) {
+        // Same model, same state kind (as in `step`): cannot fail.
+        let _ = match (self, st) {
+            (Self::Reduced(r), LoopState::Reduced(s)) => r.finish_step(s),
+            (Self::Patched(r), LoopState::Patched(s)) => r.finish_step(s),
+            _ => Ok(()),
+        };
     }
 
     pub(crate) fn surface_positions(&self, st: &LoopState, out: &mut [f64]) -> Result<()> {

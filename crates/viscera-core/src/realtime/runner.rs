@@ -991,6 +991,8 @@ impl Core {
             *latest = *self.forces.back_mut();
         }
         self.forces.publish();
+        // The force is out: now what it did not need (QLV commits, neighbour patches).
+        self.runtime.finish_step(&mut self.state);
     }
 
     /// The step's error indicator: the latest asynchronous check if one is attached (the

@@ -235,6 +235,10 @@ pub struct RomState {
     proxy: contact::Proxy,
     /// Scratch (and the cached surface positions).
     work: Workspace,
+    /// dt \[s\] of the last step when its commit (the operator's internal variables at xi^{n+1})
+    /// has not run yet: [`ReducedRuntime::step_force`] returns the force first, the commit runs in
+    /// [`ReducedRuntime::finish_step`] or at the start of the next step.
+    pending: Option<f64>,
     runtime_id: u64,
 }
 
@@ -269,9 +273,15 @@ impl RomState {
             OperatorState::Hyper(_) => (&[], &[]),
         }
     }
-    /// The operator's state.
+    /// The operator's state. While a step's commit is pending ([`Self::step_pending`]) its
+    /// internal variables are those of the step's start.
     pub fn operator_state(&self) -> &OperatorState {
         &self.op
+    }
+    /// True after [`ReducedRuntime::step_force`] until [`ReducedRuntime::finish_step`] (or the next
+    /// step) has committed the step's internal variables.
+    pub fn step_pending(&self) -> bool {
+        self.pending.is_some()
     }
 }
 
@@ -395,6 +405,7 @@ impl ReducedRuntime {
                 update: vec![0.0; r],
                 loads: Vec::with_capacity(3 * self.triangles.len() + s),
             },
+            pending: None,
             runtime_id: self.id,
         }
     }
@@ -473,7 +484,47 @@ impl ReducedRuntime {
         surface_force: Option<&[f64]>,
         dt: f64,
     ) -> Result<StepOutput> {
+        let out = self.step_force_loaded(state, probe, surface_force, dt)?;
+        self.commit_pending(state);
+        Ok(out)
+    }
+
+    /// The part of [`Self::step`] the force needs (Newton, contact, force, flags), returned before
+    /// the commit of the operator's internal variables at xi^{n+1} (the QLV history of the sampled
+    /// elements), which the force does not read: that runs in [`Self::finish_step`] (e.g. after a
+    /// haptic loop has sent the force) or else at the start of the next step. Every step starts
+    /// from the same state either way, so the states and outputs are those of [`Self::step`] bit
+    /// for bit. The time and xi are already those of the step's end.
+    pub fn step_force(&self, state: &mut RomState, probe: Option<&Probe>, dt: f64) -> Result<StepOutput> {
+        self.step_force_loaded(state, probe, None, dt)
+    }
+
+    /// Runs what [`Self::step_force`] left for after the force (the commit of the step's internal
+    /// variables); nothing if no step is pending.
+    pub fn finish_step(&self, state: &mut RomState) -> Result<()> {
         self.check_state(state)?;
+        self.commit_pending(state);
+        Ok(())
+    }
+
+    /// The pending commit of the last step, if any: xi^{n+1} => internal variables.
+    fn commit_pending(&self, state: &mut RomState) {
+        if let Some(dt) = state.pending.take() {
+            self.operator.commit(&mut state.op, &state.xi, dt);
+        }
+    }
+
+    /// [`Self::step_force`] with external surface forces (3s) \[N\] (see [`Self::step_loaded`]).
+    pub fn step_force_loaded(
+        &self,
+        state: &mut RomState,
+        probe: Option<&Probe>,
+        surface_force: Option<&[f64]>,
+        dt: f64,
+    ) -> Result<StepOutput> {
+        self.check_state(state)?;
+        // the last step's commit, if it was left for after its force
+        self.commit_pending(state);
         if !(dt.is_finite() && dt > 0.0) {
             return Err(Error::Parameter(format!(
                 "time step dt = {dt} must be a positive finite time in seconds"
@@ -549,8 +600,8 @@ impl ReducedRuntime {
                 break;
             }
         }
-        // xi^{n+1} => internal variables, t
-        self.operator.commit(&mut state.op, &state.xi, dt);
+        // xi^{n+1} => internal variables: left for after the force (`commit_pending`); t
+        state.pending = Some(dt);
         state.t += dt;
         // x_s, contact => probe force (bounded), contacts, penetration
         if let Some(p) = probe {

@@ -380,4 +380,35 @@ mod tests {
             norm(&a.xi)
         );
     }
+
+    #[test]
+    fn the_force_first_step_gives_the_states_of_the_whole_step_bit_for_bit() {
+        // Pressed 2 mm, held (creep), lifted: the whole step against `step_force` with the QLV
+        // commit run by `finish_step` at every third step and by the next step otherwise.
+        let rt = block_runtime();
+        let k = rt.default_contact_stiffness();
+        let (mut whole, mut split) = (rt.new_state(), rt.new_state());
+        for i in 0..40 {
+            let p = (i < 30).then(|| Probe {
+                position: [0.5 * L, 0.5 * L, 0.02 + 0.005 - 2e-3 * ((i + 1) as f64 / 10.0).min(1.0)],
+                radius: 0.005,
+                stiffness: k,
+                tail: None,
+            });
+            let a = rt.step(&mut whole, p.as_ref(), 1e-2).unwrap();
+            let b = rt.step_force(&mut split, p.as_ref(), 1e-2).unwrap();
+            assert_eq!(a, b, "step {i}");
+            assert!(split.step_pending() && !whole.step_pending());
+            assert_ne!(
+                whole.op, split.op,
+                "step {i}: the QLV commit is left for after the force"
+            );
+            if i % 3 == 0 {
+                rt.finish_step(&mut split).unwrap();
+                assert_eq!(whole, split, "step {i}");
+            }
+        }
+        rt.finish_step(&mut split).unwrap();
+        assert_eq!(whole, split);
+    }
 }

@@ -81,6 +81,9 @@ pub struct PatchedState {
     refused: Option<(usize, [f64; 3])>,
     /// Scratch: all-node displacements (3n) at a switch.
     u: Vec<f64>,
+    /// dt \[s\] of the last step while what its force does not need (the active patch's commit
+    /// and the neighbours' advance) has not run yet ([`PatchedRuntime::step_force`]).
+    pending: Option<f64>,
     runtime_id: u64,
 }
 
@@ -104,6 +107,11 @@ impl PatchedState {
     /// The state of patch `p` (the active one, or a neighbour advanced alongside).
     pub fn patch_state(&self, p: usize) -> &RomState {
         &self.states[p]
+    }
+    /// True after [`PatchedRuntime::step_force`] until [`PatchedRuntime::finish_step`] (or the
+    /// next step) has run the step's remaining work.
+    pub fn step_pending(&self) -> bool {
+        self.pending.is_some()
     }
 }
 
@@ -281,6 +289,7 @@ impl PatchedRuntime {
             switches: 0,
             refused: None,
             u: vec![0.0; 3 * self.n_nodes()],
+            pending: None,
             runtime_id: self.id,
         }
     }
@@ -364,7 +373,47 @@ impl PatchedRuntime {
         surface_force: Option<&[f64]>,
         dt: f64,
     ) -> Result<PatchedStepOutput> {
+        let out = self.step_force_loaded(state, probe, surface_force, dt)?;
+        self.run_pending(state);
+        Ok(out)
+    }
+
+    /// The part of [`Self::step`] the force needs: selection, transfer, the active patch's
+    /// [`ReducedRuntime::step_force_loaded`]. What the force does not read, the active patch's
+    /// commit of its QLV history and the neighbours' advance (module documentation), is left for
+    /// [`Self::finish_step`] (after a haptic loop has sent the force) or else for the start of
+    /// the next step, so every step starts from the state [`Self::step`] gives, bit for bit.
+    pub fn step_force(&self, state: &mut PatchedState, probe: Option<&Probe>, dt: f64) -> Result<PatchedStepOutput> {
+        self.step_force_loaded(state, probe, None, dt)
+    }
+
+    /// Runs what [`Self::step_force`] left for after the force; nothing if no step is pending.
+    pub fn finish_step(&self, state: &mut PatchedState) -> Result<()> {
         self.check_state(state)?;
+        self.run_pending(state);
+        Ok(())
+    }
+
+    /// The pending work of the last step: the active patch's commit, then the neighbours' advance.
+    fn run_pending(&self, state: &mut PatchedState) {
+        if let Some(dt) = state.pending.take() {
+            let a = state.active;
+            self.patches[a].commit_pending(&mut state.states[a]);
+            self.advance_neighbours(state, dt);
+        }
+    }
+
+    /// [`Self::step_force`] with external surface forces (3s) \[N\] (see [`Self::step_loaded`]).
+    pub fn step_force_loaded(
+        &self,
+        state: &mut PatchedState,
+        probe: Option<&Probe>,
+        surface_force: Option<&[f64]>,
+        dt: f64,
+    ) -> Result<PatchedStepOutput> {
+        self.check_state(state)?;
+        // the last step's remaining work, if it was left for after its force
+        self.run_pending(state);
         if let Some(p) = probe {
             p.validate()?;
         }
@@ -411,7 +460,7 @@ impl PatchedRuntime {
             }
         }
         let active = state.active;
-        let step = self.patches[active].step_loaded(&mut state.states[active], probe, surface_force, dt);
+        let step = self.patches[active].step_force_loaded(&mut state.states[active], probe, surface_force, dt);
         let failed = !matches!(&step, Ok(o) if o.converged);
         let step = match undo {
             // The new patch's Newton failed from the transferred state (an iterate inverted an
@@ -425,7 +474,7 @@ impl PatchedRuntime {
                 out.switched = false;
                 out.switch_refused = true;
                 out.history_restarted = false;
-                self.patches[a].step_loaded(&mut state.states[a], probe, surface_force, dt)?
+                self.patches[a].step_force_loaded(&mut state.states[a], probe, surface_force, dt)?
             }
             _ => step?,
         };
@@ -434,7 +483,8 @@ impl PatchedRuntime {
         }
         out.patch = state.active;
         out.step = step;
-        self.advance_neighbours(state, dt);
+        // the active patch's commit and the neighbours' advance: `run_pending`
+        state.pending = Some(dt);
         Ok(out)
     }
 

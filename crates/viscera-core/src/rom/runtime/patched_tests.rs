@@ -554,3 +554,46 @@ fn after_the_tool_is_lifted_the_free_steps_converge_and_the_dent_creeps_back() {
     let most = iterations[1..].iter().copied().max().unwrap();
     assert!(first <= 12 && most <= 8, "free-step iterations {iterations:?}");
 }
+
+#[test]
+fn the_force_first_step_gives_the_states_and_outputs_of_the_whole_step_bit_for_bit() {
+    // Pressed 3 mm at the first centre, held, slid over both boundaries (switches, neighbour
+    // histories carried), held, then lifted (free steps while the dent creeps back): the whole
+    // step on one state; on another the force part (`step_force`), with the rest run by
+    // `finish_step` at every other step and by the next step itself otherwise.
+    let fx = fixture();
+    let rt = &fx.patched;
+    let k = rt.default_contact_stiffness();
+    let (mut whole, mut split) = (rt.new_state(), rt.new_state());
+    let mut schedule: Vec<Option<Probe>> = (0..10)
+        .map(|i| Some(probe(0.01, 3e-3 * (i + 1) as f64 / 10.0, k)))
+        .collect();
+    schedule.extend((0..5).map(|_| Some(probe(0.01, 3e-3, k))));
+    schedule.extend((0..=20).map(|i| Some(probe(0.01 + 0.02 * i as f64 / 20.0, 3e-3, k))));
+    schedule.extend((0..5).map(|_| Some(probe(0.03, 3e-3, k))));
+    schedule.extend((0..10).map(|_| None));
+    let mut deferred = 0;
+    for (i, p) in schedule.iter().enumerate() {
+        let a = rt.step(&mut whole, p.as_ref(), 1e-2).unwrap();
+        let b = rt.step_force(&mut split, p.as_ref(), 1e-2).unwrap();
+        assert!(!whole.step_pending() && split.step_pending(), "step {i}");
+        assert_eq!(a, b, "step {i}: the outputs");
+        assert_eq!(
+            whole.xi(),
+            split.xi(),
+            "step {i}: xi is the step's end before the rest runs"
+        );
+        // What was left is real work: the neighbours' histories are not yet at the step's end.
+        if let Some(&j) = rt.neighbours(split.active_patch()).first() {
+            assert_ne!(whole.patch_state(j), split.patch_state(j), "step {i}: neighbour {j}");
+        }
+        if i % 2 == 0 {
+            rt.finish_step(&mut split).unwrap();
+            assert_eq!(whole, split, "step {i}: the states after finish_step");
+            deferred += 1;
+        }
+    }
+    rt.finish_step(&mut split).unwrap();
+    assert_eq!(whole, split, "the states at the end");
+    assert!(whole.switches() >= 2 && deferred > 20, "{} switches", whole.switches());
+}
