@@ -76,6 +76,9 @@ pub struct HyperOperator {
     x_ref: Vec<f64>,
     /// Basis rows of the local nodes (3 x r per node, row-major).
     rows: Vec<f64>,
+    /// The same rows column-major (r columns of 3 x local nodes): the positions x = X + V xi as r
+    /// column updates, which vectorise, in the order of the row dot products (same bits).
+    cols: Vec<f64>,
     /// Sampled elements: local node ids, reference geometry, weight, global index.
     elem_nodes: Vec<[usize; 4]>,
     elem_geo: Vec<Tet4Geometry>,
@@ -92,9 +95,19 @@ pub struct HyperOperator {
     node_global: Vec<usize>,
     /// Sampled nodes' projected patch volume Hessians, precomputed: H_e is linear in x = X + V xi,
     /// so M_a(xi) = sum_{e in P(a)} V_e^T H_e V_e = M_a,0 + sum_q xi_q M_a,q+1 with
-    /// M_a,0 = sum V_e^T H_e(X) V_e and M_a,q+1 = sum V_e^T H_e(V_:q) V_e. Per node r + 1 symmetric
-    /// r x r matrices, packed upper triangles (r (r + 1) / 2 each, node-major).
+    /// M_a,0 = sum V_e^T H_e(X) V_e and M_a,q+1 = sum V_e^T H_e(V_:q) V_e. The latter are the
+    /// third derivatives of the cubic s_a(xi), T_a[q][p][t] = (M_a,q+1)_pt = d^3 s_a / dxi_q dxi_p
+    /// dxi_t, a fully symmetric tensor: stored once per index set q <= p <= t (r (r + 1) (r + 2) / 6
+    /// numbers instead of r times r (r + 1) / 2, 2.6x fewer at r = 24). Per node: M_a,0 packed
+    /// (upper triangle, r (r + 1) / 2), then T_a: packed once (see [`sym3_contract`]) when
+    /// `node_symmetric`, else as the r packed matrices M_a,q+1; node-major.
     node_hess: Vec<f64>,
+    /// The layout of `node_hess`: the symmetric T_a stored once (the models whose force takes the
+    /// node part from the patch elements, so the expansion serves the rare fresh tangents only and
+    /// its memory is what counts), or every M_a,q+1 (the models whose force-only evaluation
+    /// streams them: the r row updates of length r (r + 1) / 2 are faster there than the
+    /// contraction's short runs, 2.2x on the level 0 liver's step at r = 12).
+    node_symmetric: bool,
     /// Sampled nodes' patch volume sums at the reference, s_a,0 = sum_{e in P(a)} v_e(X) (p), and
     /// projected gradients g_a,0 = sum_{e in P(a)} V_e^T dv_e/dx(X) (p x r): with `node_hess`
     /// the exact cubic expansion of the patch volume in xi (see [`Self::node_polynomial`]).
@@ -238,6 +251,15 @@ impl HyperOperator {
         let (node_s0, node_g0) = node_reference_terms(&x_ref, &rows, r, &vol_nodes, &node_ptr, &node_patch);
         let n_local = x_ref.len() / 3;
         let node_polynomial = node_cost(r, node_vol0.len(), vol_nodes.len(), n_local - n_elem_local);
+        let node_symmetric = !node_polynomial;
+        let node_hess = if node_symmetric {
+            pack_node_hessians(&node_hess, r)
+        } else {
+            node_hess
+        };
+        let cols = (0..r)
+            .flat_map(|q| rows.chunks_exact(r).map(move |row| row[q]))
+            .collect();
         Ok(Self {
             r,
             material: model.material.clone(),
@@ -245,6 +267,7 @@ impl HyperOperator {
             kind: model.element,
             x_ref,
             rows,
+            cols,
             elem_nodes,
             elem_geo,
             elem_w: hyper.element_weights.clone(),
@@ -257,6 +280,7 @@ impl HyperOperator {
             node_patch,
             node_global: hyper.nodes.clone(),
             node_hess,
+            node_symmetric,
             node_s0,
             node_g0,
             node_polynomial,
@@ -343,20 +367,19 @@ impl HyperOperator {
         }
     }
 
-    /// xi => local node positions x = X + V xi of the first `n` local nodes.
+    /// xi => local node positions x = X + V xi of the first `n` local nodes: x = X, then
+    /// x += V_:q xi_q for q = 0..r (each entry sums in the order of the dot product X_i + sum_q
+    /// V_iq xi_q, so the bits are those of the row-wise evaluation; the column updates vectorise).
+    #[inline(always)]
     fn positions(&self, st: &mut HyperState, xi: &[f64], n: usize) {
-        let r = self.r;
         let m = 3 * n;
-        for ((x, x0), row) in st.x[..m]
-            .iter_mut()
-            .zip(&self.x_ref[..m])
-            .zip(self.rows.chunks_exact(r))
-        {
-            let mut s = *x0;
-            for (b, z) in row.iter().zip(xi) {
-                s += b * z;
+        let len = self.x_ref.len();
+        let x = &mut st.x[..m];
+        x.copy_from_slice(&self.x_ref[..m]);
+        for (col, &z) in self.cols.chunks_exact(len).zip(xi) {
+            for (o, b) in x.iter_mut().zip(&col[..m]) {
+                *o += b * z;
             }
-            *x = s;
         }
     }
 
@@ -592,7 +615,8 @@ impl HyperOperator {
                 }
                 // the pressure part: M_a(xi) = M_a,0 + M'(xi), O(r^2) per node once M' is formed
                 let c = 0.25 * w * resp.first;
-                let m0 = &self.node_hess[a * (r + 1) * np..a * (r + 1) * np + np];
+                let at = a * self.node_block();
+                let m0 = &self.node_hess[at..at + np];
                 for ((o, v0), v1) in kp.iter_mut().zip(m0).zip(mx.iter()) {
                     *o += c * (v0 + v1);
                 }
@@ -627,13 +651,17 @@ impl HyperOperator {
     fn node_expansion(&self, a: usize, xi: &[f64], mx: &mut [f64], y0: &mut [f64], grad: &mut [f64]) -> f64 {
         let r = self.r;
         let np = r * (r + 1) / 2;
-        let blocks = &self.node_hess[a * (r + 1) * np..(a + 1) * (r + 1) * np];
+        let blocks = &self.node_hess[a * self.node_block()..(a + 1) * self.node_block()];
         let (m0, mq) = blocks.split_at(np);
-        mx.fill(0.0);
-        for (m, &z) in mq.chunks_exact(np).zip(xi) {
-            if z != 0.0 {
-                for (o, v) in mx.iter_mut().zip(m) {
-                    *o += z * v;
+        if self.node_symmetric {
+            sym3_contract(mq, xi, mx, r);
+        } else {
+            mx.fill(0.0);
+            for (m, &z) in mq.chunks_exact(np).zip(xi) {
+                if z != 0.0 {
+                    for (o, v) in mx.iter_mut().zip(m) {
+                        *o += z * v;
+                    }
                 }
             }
         }
@@ -646,6 +674,17 @@ impl HyperOperator {
             *g = b + y + 0.5 * *g;
         }
         self.node_s0[a] + s
+    }
+
+    /// Numbers per sampled node in `node_hess` (its layout, `node_symmetric`).
+    #[inline(always)]
+    fn node_block(&self) -> usize {
+        let r = self.r;
+        if self.node_symmetric {
+            sym_node_block(r)
+        } else {
+            (r + 1) * r * (r + 1) / 2
+        }
     }
 
     /// J_a = s_a / (4 V_a) of sampled node `a` from its patch volume sum; [`Error::Inverted`]
@@ -666,6 +705,25 @@ impl HyperOperator {
 
     /// xi^{n+1} => S_e^{n+1} at the sampled elements; h_k^{n+1} = a_k h_k^n + b_k (S_e^{n+1} - S_e^n).
     pub fn commit(&self, st: &mut HyperState, xi: &[f64]) {
+        // As `force_and_tangent`: AVX2 when the CPU has it, the same operations in the same order.
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2 (checked just above).
+            return unsafe { self.commit_avx2(st, xi) };
+        }
+        self.commit_body(st, xi)
+    }
+
+    /// [`Self::commit_body`] compiled for AVX2.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn commit_avx2(&self, st: &mut HyperState, xi: &[f64]) {
+        self.commit_body(st, xi)
+    }
+
+    /// The body of [`Self::commit`].
+    #[inline(always)]
+    fn commit_body(&self, st: &mut HyperState, xi: &[f64]) {
         let Some(p) = self.prony.as_ref() else { return };
         let kk = p.len();
         self.positions(st, xi, self.n_elem_local);
@@ -735,6 +793,76 @@ fn node_hessians(
         }
     }
     out
+}
+
+/// Numbers per sampled node in the symmetric layout of `HyperOperator::node_hess`: M_a,0
+/// packed, then T_a packed.
+fn sym_node_block(r: usize) -> usize {
+    r * (r + 1) / 2 + r * (r + 1) * (r + 2) / 6
+}
+
+/// The (M_a,0, M_a,1..r) blocks of [`node_hessians`] (r + 1 packed triangles per node) => the
+/// layout of `HyperOperator::node_hess`: M_a,0, then T_a[i][j][k] = (M_a,i+1)_jk for i <= j <= k,
+/// ordered by i, then j, then k (for each (i, j) the run k = j..r).
+fn pack_node_hessians(full: &[f64], r: usize) -> Vec<f64> {
+    let np = r * (r + 1) / 2;
+    let row = |j: usize| j * r - j * j.saturating_sub(1) / 2;
+    let mut out = Vec::with_capacity(full.len() / ((r + 1) * np).max(1) * sym_node_block(r));
+    for blocks in full.chunks_exact((r + 1) * np) {
+        out.extend_from_slice(&blocks[..np]);
+        for i in 0..r {
+            let m = &blocks[(i + 1) * np..(i + 2) * np];
+            for j in i..r {
+                out.extend_from_slice(&m[row(j)..row(j) + r - j]);
+            }
+        }
+    }
+    out
+}
+
+/// M'(xi) = sum_q xi_q M_q+1 (packed upper triangle, into `mx`) from the symmetric tensor
+/// T[q][p][t] = (M_q+1)_pt stored once per q <= p <= t (`pack_node_hessians`). Each stored
+/// T_ijk enters (M')_pt for every distinct way {q, p, t} = {i, j, k}: (j, k) with xi_i, (i, k)
+/// with xi_j, (i, j) with xi_k, fewer when indices repeat. The runs over k are row updates and
+/// one dot product, so they vectorise.
+#[inline(always)]
+fn sym3_contract(t: &[f64], xi: &[f64], mx: &mut [f64], r: usize) {
+    let row = |j: usize| j * r - j * j.saturating_sub(1) / 2;
+    mx.fill(0.0);
+    let mut idx = 0;
+    for i in 0..r {
+        let zi = xi[i];
+        for j in i..r {
+            let run = &t[idx..idx + r - j];
+            idx += r - j;
+            let (t0, rest) = (run[0], &run[1..]);
+            let zj = xi[j];
+            // sum_{k > j} xi_k T_ijk: the pair (i, j) with q = k
+            let mut acc = 0.0;
+            for (v, z) in rest.iter().zip(&xi[j + 1..]) {
+                acc += v * z;
+            }
+            let (ri, rj) = (row(i), row(j));
+            if i < j {
+                // k = j: (j, j) with xi_i, (i, j) with xi_j
+                mx[rj] += zi * t0;
+                mx[ri + j - i] += zj * t0 + acc;
+                // k > j: (j, k) with xi_i, (i, k) with xi_j
+                for (o, v) in mx[rj + 1..rj + r - j].iter_mut().zip(rest) {
+                    *o += zi * v;
+                }
+                for (o, v) in mx[ri + j - i + 1..ri + r - i].iter_mut().zip(rest) {
+                    *o += zj * v;
+                }
+            } else {
+                // i = j: (i, i) with xi_i at k = i and with xi_k for k > i; (i, k) with xi_i
+                mx[ri] += zi * t0 + acc;
+                for (o, v) in mx[ri + 1..ri + r - i].iter_mut().zip(rest) {
+                    *o += zi * v;
+                }
+            }
+        }
+    }
 }
 
 /// Upper triangle (q >= p) of k += w V_e^T M V_e for a symmetric 12 x 12 M (kv: 12 x r scratch);
@@ -836,12 +964,15 @@ fn node_reference_terms(
 
 /// True if the cubic expansion (`HyperOperator::node_expansion`) is the cheaper way to the node
 /// part of a force-only evaluation. The expansion streams the sampled nodes' precomputed
-/// Hessians, p (r + 1) r (r + 1) / 2 numbers for `p` nodes and r modes, through one multiply-add
-/// each; the patch elements cost about 400 instructions each (positions, volume gradient, scatter;
+/// Hessians, p (r (r + 1) / 2 + r (r + 1) (r + 2) / 6) numbers for `p` nodes and r modes (M_a,0 and
+/// the symmetric T_a), through about one multiply-add each (three per stored T_a entry, which
+/// stands for three matrix entries); the patch elements cost about 400 instructions each (positions, volume gradient, scatter;
 /// callgrind) plus the positions and projection of the `extra_nodes` only they bring (6 r each).
 /// A streamed number is counted as 4 instructions: measured on the liver models (callgrind and
 /// wall), the expansion is 3x cheaper per evaluation at r = 12 with 95 nodes (0.8 MB streamed
-/// against 4046 patch elements) but 1.6x dearer at r = 24 with 42 nodes (2.5 MB against 904).
+/// against 4046 patch elements) but 1.6x dearer at r = 24 with 42 nodes (2.5 MB against 904), in
+/// the layout that stored all r + 1 matrices; the count is that layout's (p (r + 1) r (r + 1) / 2),
+/// so the choice on those models is the one measured.
 fn node_cost(r: usize, p: usize, patch_elements: usize, extra_nodes: usize) -> bool {
     4 * p * (r + 1) * r * (r + 1) / 2 < 400 * patch_elements + 6 * r * extra_nodes
 }

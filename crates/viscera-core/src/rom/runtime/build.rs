@@ -250,6 +250,23 @@ impl ReducedRuntime {
                     .into(),
             )
         })? * DEFAULT_STIFFNESS_FACTOR;
+        // B stored once: the surface rows column-major, the interior rows row-major.
+        let mut basis_t = vec![0.0; 3 * s * r];
+        for (dof, row) in basis_s.chunks_exact(r).enumerate() {
+            for (q, &b) in row.iter().enumerate() {
+                basis_t[q * 3 * s + dof] = b;
+            }
+        }
+        drop(basis_s);
+        let mut node_slot = local;
+        let mut interior = Vec::with_capacity(3 * (n - s) * r);
+        for (a, slot) in node_slot.iter_mut().enumerate() {
+            if *slot == usize::MAX {
+                *slot = s + interior.len() / (3 * r);
+                interior.extend_from_slice(&basis[3 * a * r..3 * (a + 1) * r]);
+            }
+        }
+        drop(basis);
         let operator = match hyper_operator {
             Some(op) => Operator::Hyper(op),
             None => Operator::Linear(LinearOperator::new(r, k_r.clone(), creep_terms, n_creep, s)),
@@ -259,8 +276,9 @@ impl ReducedRuntime {
             n_nodes: n,
             r,
             n_creep,
-            basis,
-            basis_s,
+            basis_t,
+            interior,
+            node_slot,
             k_r,
             operator,
             coverage: None,

@@ -39,10 +39,10 @@ impl ReducedRuntime {
             let at = w.elem_bn.len();
             w.elem_bn.resize(at + r, 0.0);
             for (&i, &b) in e.nodes.iter().zip(&e.bary) {
-                let rows = &self.basis_s[3 * i * r..3 * (i + 1) * r];
+                let row = |d: usize, a: usize| self.surface_basis(3 * i + d, a);
                 for a in 0..r {
                     w.elem_bn[at + a] +=
-                        b * (rows[a] * e.normal[0] + rows[r + a] * e.normal[1] + rows[2 * r + a] * e.normal[2]);
+                        b * (row(0, a) * e.normal[0] + row(1, a) * e.normal[1] + row(2, a) * e.normal[2]);
                 }
             }
         }
@@ -109,9 +109,10 @@ impl ReducedRuntime {
     pub(super) fn external_force(&self, g: &mut [f64], surface_force: Option<&[f64]>) {
         g.fill(0.0);
         if let Some(f) = surface_force {
-            for (row, fi) in self.basis_s.chunks_exact(self.r).zip(f) {
-                if *fi != 0.0 {
-                    for (ga, b) in g.iter_mut().zip(row) {
+            // (B_s column-major: per mode, the sum over the rows in their order)
+            for (ga, col) in g.iter_mut().zip(self.basis_t.chunks_exact(f.len())) {
+                for (b, fi) in col.iter().zip(f) {
+                    if *fi != 0.0 {
                         *ga += b * fi;
                     }
                 }

@@ -5,7 +5,8 @@
 //! | symbol | size      | field / meaning                                                     |
 //! |--------|-----------|---------------------------------------------------------------------|
 //! | B      | 3n x r    | `basis`: displacement modes over all dofs (dof 3a + i)              |
-//! | B_s    | 3s x r    | `basis_s`: the surface rows of B (the only rows the loop needs)     |
+//! | B_s    | 3s x r    | `basis_t`: the surface rows of B (the only rows the loop needs),    |
+//! |        |           | stored column-major (r columns of 3s); the other rows in `interior` |
 //! | K_r    | r x r     | `k_r`: B^T K B, symmetric positive definite [N/m]                   |
 //! | xi_e   | r         | `RomState::xi_e`: elastic (instantaneous) reduced coordinates       |
 //! | q_k    | K x r     | `RomState::q`: creep internal variables                             |
@@ -153,10 +154,14 @@ pub struct ReducedRuntime {
     n_nodes: usize,
     r: usize,
     n_creep: usize,
-    /// Full basis (3n x r) for reconstructing all nodes off the loop.
-    basis: Vec<f64>,
-    /// Surface rows B_s (3s x r).
-    basis_s: Vec<f64>,
+    /// Surface rows B_s (3s x r) column-major: column q is basis_t[q 3s..(q + 1) 3s], so the
+    /// surface positions X_s + B_s xi are r vectorised column updates.
+    basis_t: Vec<f64>,
+    /// The basis rows of the other (interior) nodes, row-major (3 x r per node): with `basis_t`
+    /// the whole basis, stored once, for reconstructing all nodes off the loop.
+    interior: Vec<f64>,
+    /// Per node: its surface index (< s) or s + its index among the interior nodes.
+    node_slot: Vec<usize>,
     /// K_r (r x r): the linear model's stiffness, or the hyper-reduced tangent at rest.
     k_r: Vec<f64>,
     /// The reduced internal force the Newton stage calls.
@@ -193,6 +198,9 @@ struct Workspace {
     end: SurfaceContact,
     /// Surface positions (3s) the contact was last frozen at [m] (see `contact::next_freeze`).
     x_freeze: Vec<f64>,
+    /// The xi that `x` holds the positions of (r): the step's first reconstruction is skipped
+    /// when the state's xi is still that one (the last step's end).
+    x_of: Vec<f64>,
     /// B_T^T n_T of each contact element (elements x r).
     elem_bn: Vec<f64>,
     /// Gap of each element at xi = 0, offset + n . sum_i b_i X_i [m].
@@ -391,6 +399,7 @@ impl ReducedRuntime {
                 contact: SurfaceContact::with_capacity(self.triangles.len()),
                 end: SurfaceContact::with_capacity(self.triangles.len()),
                 x_freeze: self.reference.clone(),
+                x_of: vec![0.0; r],
                 elem_bn: Vec::with_capacity(self.triangles.len() * r),
                 elem_gap0: Vec::with_capacity(self.triangles.len()),
                 jac: vec![0.0; r * r],
@@ -457,10 +466,31 @@ impl ReducedRuntime {
                 3 * self.n_nodes
             )));
         }
-        for (o, row) in out.iter_mut().zip(self.basis.chunks_exact(self.r)) {
-            *o = dot(row, xi);
+        let mut row = vec![0.0; self.r];
+        for (dof, o) in out.iter_mut().enumerate() {
+            self.basis_row(dof, &mut row);
+            *o = dot(&row, xi);
         }
         Ok(())
+    }
+
+    /// Row `dof` (dof 3a + i of node a) of the basis B into `row` (r).
+    pub(crate) fn basis_row(&self, dof: usize, row: &mut [f64]) {
+        let (slot, d, s) = (self.node_slot[dof / 3], dof % 3, self.n_surface());
+        if slot < s {
+            for (o, col) in row.iter_mut().zip(self.basis_t.chunks_exact(3 * s)) {
+                *o = col[3 * slot + d];
+            }
+        } else {
+            let at = (3 * (slot - s) + d) * self.r;
+            row.copy_from_slice(&self.interior[at..at + self.r]);
+        }
+    }
+
+    /// B_s entry (surface dof `dof`, mode `q`).
+    #[inline(always)]
+    pub(crate) fn surface_basis(&self, dof: usize, q: usize) -> f64 {
+        self.basis_t[q * self.reference.len() + dof]
     }
 
     /// Resets `state` to rest at t = 0 (keeps its memory).
@@ -546,8 +576,10 @@ impl ReducedRuntime {
                 return Err(Error::Parameter("surface force contains NaN or infinite values".into()));
             }
         }
-        // xi^n => x_s (predictor positions)
-        self.reconstruct(&state.xi, &mut state.work.x);
+        // xi^n => x_s (predictor positions; those the last step ended with, unless xi was set since)
+        if state.work.x_of != state.xi {
+            self.reconstruct_state(state);
+        }
         // x_s, probe => contact elements frozen at the step start
         self.freeze_contact(&mut state.work, &mut state.proxy, probe);
         let entry = state.proxy.triangle;
@@ -588,11 +620,11 @@ impl ReducedRuntime {
                 // No further round on an unconverged state: back to the round's start (the last
                 // converged state, with the contact frozen there), flagged.
                 state.xi.copy_from_slice(&state.work.xi_round);
-                self.reconstruct(&state.xi, &mut state.work.x);
+                self.reconstruct_state(state);
                 out.converged = false;
                 break;
             }
-            self.reconstruct(&state.xi, &mut state.work.x);
+            self.reconstruct_state(state);
             // Contact inconsistent at the end positions: freeze there and iterate again.
             if round + 1 == contact::MAX_CONTACT_ROUNDS
                 || !self.contact_inconsistent(&mut state.work, &mut state.proxy, probe, round)
@@ -678,10 +710,40 @@ impl ReducedRuntime {
         result
     }
 
-    /// xi => x = X_s + B_s xi (3s).
+    /// The state's xi => its surface positions (work.x), noted as those of that xi.
+    fn reconstruct_state(&self, state: &mut RomState) {
+        self.reconstruct(&state.xi, &mut state.work.x);
+        state.work.x_of.copy_from_slice(&state.xi);
+    }
+
+    /// xi => x = X_s + B_s xi (3s): B_s xi as r column updates (each entry sums in the order of
+    /// the row's dot product, so the bits are those of X_s + row . xi; the updates vectorise).
     fn reconstruct(&self, xi: &[f64], x: &mut [f64]) {
-        for ((o, row), x0) in x.iter_mut().zip(self.basis_s.chunks_exact(self.r)).zip(&self.reference) {
-            *o = x0 + dot(row, xi);
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2 (checked just above).
+            return unsafe { self.reconstruct_avx2(xi, x) };
+        }
+        self.reconstruct_body(xi, x)
+    }
+
+    /// [`Self::reconstruct_body`] compiled for AVX2 (same operations, 4 wide).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn reconstruct_avx2(&self, xi: &[f64], x: &mut [f64]) {
+        self.reconstruct_body(xi, x)
+    }
+
+    #[inline(always)]
+    fn reconstruct_body(&self, xi: &[f64], x: &mut [f64]) {
+        x.fill(0.0);
+        for (col, &z) in self.basis_t.chunks_exact(x.len()).zip(xi) {
+            for (o, b) in x.iter_mut().zip(col) {
+                *o += b * z;
+            }
+        }
+        for (o, x0) in x.iter_mut().zip(&self.reference) {
+            *o += x0;
         }
     }
 }

@@ -189,7 +189,7 @@ impl PatchedRuntime {
                     first.surface_nodes.len()
                 )));
             }
-            let dev = orthonormality_defect(&rt.basis, rt.r);
+            let dev = orthonormality_defect(rt);
             if dev > ORTHONORMAL_TOL {
                 return Err(invalid(format!(
                     "the basis of patch {p} is not orthonormal (max |V^T V - I| = {dev:.2e}): orthonormalise its \
@@ -573,13 +573,13 @@ fn restart(rt: &ReducedRuntime, st: &mut RomState, xi: &[f64], t: f64) {
 
 /// u = V_a xi_a (into `u`, 3n), xi_b = V_b^T u; returns ||u - V_b xi_b|| / ||u|| (0 for u = 0).
 fn project(a: &ReducedRuntime, b: &ReducedRuntime, xi_a: &[f64], u: &mut [f64], xi_b: &mut [f64]) -> f64 {
-    for (o, row) in u.iter_mut().zip(a.basis.chunks_exact(a.r)) {
-        *o = dot(row, xi_a);
-    }
+    let _ = a.displacement_of(xi_a, u);
     project_u(b, u, xi_b);
     let (mut e2, mut u2) = (0.0, 0.0);
-    for (ui, row) in u.iter().zip(b.basis.chunks_exact(b.r)) {
-        let d = ui - dot(row, xi_b);
+    let mut row = vec![0.0; b.r];
+    for (dof, ui) in u.iter().enumerate() {
+        b.basis_row(dof, &mut row);
+        let d = ui - dot(&row, xi_b);
         e2 += d * d;
         u2 += ui * ui;
     }
@@ -593,9 +593,11 @@ fn project(a: &ReducedRuntime, b: &ReducedRuntime, xi_a: &[f64], u: &mut [f64], 
 /// xi = V^T u (r) of runtime `rt`.
 fn project_u(rt: &ReducedRuntime, u: &[f64], xi: &mut [f64]) {
     xi.fill(0.0);
-    for (ui, row) in u.iter().zip(rt.basis.chunks_exact(rt.r)) {
+    let mut row = vec![0.0; rt.r];
+    for (dof, ui) in u.iter().enumerate() {
         if *ui != 0.0 {
-            for (x, v) in xi.iter_mut().zip(row) {
+            rt.basis_row(dof, &mut row);
+            for (x, v) in xi.iter_mut().zip(&row) {
                 *x += v * ui;
             }
         }
@@ -606,7 +608,10 @@ fn project_u(rt: &ReducedRuntime, u: &[f64], xi: &mut [f64]) {
 fn gram(j: &ReducedRuntime, a: &ReducedRuntime) -> Vec<f64> {
     let (rj, ra) = (j.r, a.r);
     let mut g = vec![0.0; rj * ra];
-    for (vj, va) in j.basis.chunks_exact(rj).zip(a.basis.chunks_exact(ra)) {
+    let (mut vj, mut va) = (vec![0.0; rj], vec![0.0; ra]);
+    for dof in 0..3 * j.n_nodes {
+        j.basis_row(dof, &mut vj);
+        a.basis_row(dof, &mut va);
         for (p, x) in vj.iter().enumerate() {
             if *x != 0.0 {
                 for (q, y) in va.iter().enumerate() {
@@ -618,10 +623,13 @@ fn gram(j: &ReducedRuntime, a: &ReducedRuntime) -> Vec<f64> {
     g
 }
 
-/// max |V^T V - I| of a 3n x r row-major basis.
-fn orthonormality_defect(basis: &[f64], r: usize) -> f64 {
+/// max |V^T V - I| of the basis of `rt`.
+fn orthonormality_defect(rt: &ReducedRuntime) -> f64 {
+    let r = rt.r;
     let mut g = vec![0.0; r * r];
-    for row in basis.chunks_exact(r) {
+    let mut row = vec![0.0; r];
+    for dof in 0..3 * rt.n_nodes {
+        rt.basis_row(dof, &mut row);
         for p in 0..r {
             for q in 0..r {
                 g[p * r + q] += row[p] * row[q];

@@ -206,32 +206,29 @@ fn the_state_transfer_is_exact_for_a_displacement_in_the_shared_span() {
         "the fixture's neighbouring patches share node responses"
     );
     let (u, r0) = (shared[0], rt.patch(0).n_modes());
+    // the patches' whole bases (3n x r row-major)
+    let basis = |p: usize| {
+        let (pr, r) = (rt.patch(p), rt.patch(p).n_modes());
+        let mut v = vec![0.0; 3 * pr.n_nodes() * r];
+        for (dof, row) in v.chunks_exact_mut(r).enumerate() {
+            pr.basis_row(dof, row);
+        }
+        v
+    };
+    let (b0, b1) = (basis(0), basis(1));
     let xi0: Vec<f64> = (0..r0)
-        .map(|q| {
-            u.iter()
-                .enumerate()
-                .map(|(i, v)| v * rt.patch(0).basis[i * r0 + q])
-                .sum()
-        })
+        .map(|q| u.iter().enumerate().map(|(i, v)| v * b0[i * r0 + q]).sum())
         .collect();
     let (xi1, err) = rt.transfer(0, &xi0, 1).unwrap();
     assert!(err < 1e-10, "transfer error {err:e} for u in both spans");
     let r1 = rt.patch(1).n_modes();
-    let back: Vec<f64> = (0..u.len())
-        .map(|i| dot(&rt.patch(1).basis[i * r1..(i + 1) * r1], &xi1))
-        .collect();
+    let back: Vec<f64> = (0..u.len()).map(|i| dot(&b1[i * r1..(i + 1) * r1], &xi1)).collect();
     let diff: Vec<f64> = back.iter().zip(u.iter()).map(|(a, b)| a - b).collect();
     assert!(norm(&diff) <= 1e-10 * norm(u));
     // and not exact for one that is not: the response at patch 0's far end is not in patch 2
     let only0: &Vec<f64> = fx.cols[0].iter().find(|c| !fx.cols[2].contains(c)).unwrap();
     let xi0: Vec<f64> = (0..r0)
-        .map(|q| {
-            only0
-                .iter()
-                .enumerate()
-                .map(|(i, v)| v * rt.patch(0).basis[i * r0 + q])
-                .sum()
-        })
+        .map(|q| only0.iter().enumerate().map(|(i, v)| v * b0[i * r0 + q]).sum())
         .collect();
     let (_, err) = rt.transfer(0, &xi0, 2).unwrap();
     assert!(err > 1e-3, "transfer error {err:e} of a response outside the span");
