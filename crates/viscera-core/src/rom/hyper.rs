@@ -1005,3 +1005,62 @@ fn check_entities(what: &str, idx: &[usize], w: &[f64], bound: usize) -> Result<
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mesh::TetMesh;
+
+    #[test]
+    fn the_patch_volume_third_derivatives_are_symmetric_and_stored_once_contract_to_the_same_hessian() {
+        // Two node patches (every element of a 2 x 2 x 1 box grid, and its first half) and a
+        // basis of r = 5 arbitrary modes: the blocks M_q+1 of `node_hessians` must be the slices of
+        // one symmetric tensor, (M_q+1)_pt = (M_p+1)_qt, and the packed tensor's contraction must
+        // give M'(xi) = sum_q xi_q M_q+1 (the tangent's pressure part).
+        let mesh = TetMesh::box_grid([2, 2, 1], [0.02, 0.02, 0.01]).unwrap();
+        let (n, r) = (mesh.n_nodes(), 5);
+        let np = r * (r + 1) / 2;
+        let x_ref: Vec<f64> = mesh.points().iter().flatten().copied().collect();
+        let rows: Vec<f64> = (0..3 * n * r)
+            .map(|i| ((i * 7919 % 1009) as f64 / 1009.0 - 0.5) * 1e-2)
+            .collect();
+        let vol_nodes = mesh.tets().to_vec();
+        let ne = vol_nodes.len();
+        let node_ptr = vec![0, ne, ne + ne / 2];
+        let node_patch: Vec<usize> = (0..ne).chain(0..ne / 2).collect();
+        let full = node_hessians(&x_ref, &rows, r, &vol_nodes, &node_ptr, &node_patch);
+        let packed = pack_node_hessians(&full, r);
+        assert_eq!(packed.len(), 2 * sym_node_block(r));
+        let row = |j: usize| j * r - j * j.saturating_sub(1) / 2;
+        let entry = |m: &[f64], p: usize, t: usize| {
+            let (p, t) = (p.min(t), p.max(t));
+            m[row(p) + t - p]
+        };
+        let xi: Vec<f64> = (0..r).map(|q| 0.3 - 0.17 * q as f64).collect();
+        let mut mx = vec![0.0; np];
+        for a in 0..2 {
+            let blocks = &full[a * (r + 1) * np..(a + 1) * (r + 1) * np];
+            let m = |q: usize| &blocks[(q + 1) * np..(q + 2) * np];
+            let scale = blocks[np..].iter().fold(0.0f64, |s, v| s.max(v.abs()));
+            assert!(scale > 0.0);
+            for q in 0..r {
+                for p in 0..r {
+                    for t in 0..r {
+                        let (x, y) = (entry(m(q), p, t), entry(m(p), q, t));
+                        assert!(
+                            (x - y).abs() <= 1e-12 * scale,
+                            "node {a}: T[{q}][{p}][{t}] {x:e} vs {y:e}"
+                        );
+                    }
+                }
+            }
+            let direct: Vec<f64> = (0..np).map(|k| (0..r).map(|q| xi[q] * m(q)[k]).sum()).collect();
+            let sb = sym_node_block(r);
+            assert_eq!(&packed[a * sb..a * sb + np], &blocks[..np], "M_a,0 is kept as it is");
+            sym3_contract(&packed[a * sb + np..(a + 1) * sb], &xi, &mut mx, r);
+            for (k, (x, y)) in mx.iter().zip(&direct).enumerate() {
+                assert!((x - y).abs() <= 1e-12 * scale, "node {a}: M'[{k}] {x:e} vs {y:e}");
+            }
+        }
+    }
+}

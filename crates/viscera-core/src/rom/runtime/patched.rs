@@ -17,7 +17,9 @@
 //!   elements. Every step, after the active patch's step, each neighbour j of the active patch
 //!   (the neighbour table: centres within a few spacings) is advanced by the exact recurrence of
 //!   its own operator at xi_j = V_j^T V_a xi_a (the r_j x r_a matrices V_j^T V_a are precomputed):
-//!   begin_step(dt) and commit(xi_j), no Newton. The history a neighbour holds at a switch is then
+//!   begin_step(dt) and commit(xi_j), no Newton; with the active patch's own commit this is what
+//!   the force does not need, so [`PatchedRuntime::step_force`] returns before it and
+//!   [`PatchedRuntime::finish_step`] (or the next step) runs it. The history a neighbour holds at a switch is then
 //!   the one its own model would hold had it followed the projection of the active trajectory,
 //!   i.e. consistent with the state xi_b = V_b^T u it receives (the history of the exact u at its
 //!   elements would pair the new model's elastic stress of V_b V_b^T u with the stress history of

@@ -594,3 +594,55 @@ fn the_force_first_step_gives_the_states_and_outputs_of_the_whole_step_bit_for_b
     assert_eq!(whole, split, "the states at the end");
     assert!(whole.switches() >= 2 && deferred > 20, "{} switches", whole.switches());
 }
+
+#[test]
+fn on_a_patch_model_the_kept_tangent_newton_reaches_the_full_newton_state_pressed_and_free() {
+    // The middle patch alone (its tangents' pressure part from the packed symmetric tensor):
+    // pressed 3 mm at its centre over 10 steps, held, lifted off; the modified Newton (kept
+    // tangents) against full Newton (a fresh tangent every iteration), same tolerance.
+    let fx = fixture();
+    let rt = fx.patched.patch(1);
+    assert!(
+        matches!(rt.operator(), Operator::Hyper(h) if !h.node_polynomial()),
+        "the fixture's patch must take its node part from the patch elements (the packed tensor's case)"
+    );
+    let k = fx.patched.default_contact_stiffness();
+    let (mut fast, mut full) = (rt.new_state(), rt.new_state());
+    fn tangents(st: &mut RomState) -> &mut crate::rom::TangentCache {
+        match &mut st.op {
+            OperatorState::Hyper(h) => h.tangent_cache_mut(),
+            OperatorState::Linear(_) => unreachable!("a hyper-reduced patch"),
+        }
+    }
+    tangents(&mut full).set_reuse(false);
+    let (mut pressed, mut free) = (0, 0);
+    for i in 0..40 {
+        let p = (i < 25).then(|| probe(0.02, 3e-3 * ((i + 1) as f64 / 10.0).min(1.0), k));
+        let a = rt.step(&mut fast, p.as_ref(), 1e-2).unwrap();
+        let b = rt.step(&mut full, p.as_ref(), 1e-2).unwrap();
+        assert!(a.converged && b.converged, "step {i}: {a:?} / {b:?}");
+        let scale = norm(&full.xi).max(1e-12);
+        let d: Vec<f64> = fast.xi.iter().zip(&full.xi).map(|(x, y)| x - y).collect();
+        assert!(
+            norm(&d) <= 1e-8 * scale,
+            "step {i}: xi differs by {:.1e} relative",
+            norm(&d) / scale
+        );
+        let f = norm(&b.probe_force);
+        let df: Vec<f64> = a.probe_force.iter().zip(&b.probe_force).map(|(x, y)| x - y).collect();
+        assert!(
+            norm(&df) <= 1e-7 * f.max(1e-6),
+            "step {i}: force {:?} vs {:?}",
+            a.probe_force,
+            b.probe_force
+        );
+        if p.is_some() && b.contacts > 0 {
+            pressed += 1;
+        } else if p.is_none() {
+            free += 1;
+        }
+    }
+    assert!(pressed >= 20 && free == 15 && norm(&full.xi) > 0.0);
+    let (nf, nn) = (tangents(&mut fast).evaluations(), tangents(&mut full).evaluations());
+    assert!(nf * 2 < nn, "kept-tangent evaluations {nf} against full Newton's {nn}");
+}
