@@ -5,7 +5,8 @@
 //! | symbol | size      | field / meaning                                                     |
 //! |--------|-----------|---------------------------------------------------------------------|
 //! | B      | 3n x r    | `basis`: displacement modes over all dofs (dof 3a + i)              |
-//! | B_s    | 3s x r    | `basis_s`: the surface rows of B (the only rows the loop needs)     |
+//! | B_s    | 3s x r    | `basis_t`: the surface rows of B (the only rows the loop needs),    |
+//! |        |           | stored column-major (r columns of 3s); the other rows in `interior` |
 //! | K_r    | r x r     | `k_r`: B^T K B, symmetric positive definite [N/m]                   |
 //! | xi_e   | r         | `RomState::xi_e`: elastic (instantaneous) reduced coordinates       |
 //! | q_k    | K x r     | `RomState::q`: creep internal variables                             |
@@ -153,10 +154,14 @@ pub struct ReducedRuntime {
     n_nodes: usize,
     r: usize,
     n_creep: usize,
-    /// Full basis (3n x r) for reconstructing all nodes off the loop.
-    basis: Vec<f64>,
-    /// Surface rows B_s (3s x r).
-    basis_s: Vec<f64>,
+    /// Surface rows B_s (3s x r) column-major: column q is basis_t[q 3s..(q + 1) 3s], so the
+    /// surface positions X_s + B_s xi are r vectorised column updates.
+    basis_t: Vec<f64>,
+    /// The basis rows of the other (interior) nodes, row-major (3 x r per node): with `basis_t`
+    /// the whole basis, stored once, for reconstructing all nodes off the loop.
+    interior: Vec<f64>,
+    /// Per node: its surface index (< s) or s + its index among the interior nodes.
+    node_slot: Vec<usize>,
     /// K_r (r x r): the linear model's stiffness, or the hyper-reduced tangent at rest.
     k_r: Vec<f64>,
     /// The reduced internal force the Newton stage calls.
@@ -193,6 +198,9 @@ struct Workspace {
     end: SurfaceContact,
     /// Surface positions (3s) the contact was last frozen at [m] (see `contact::next_freeze`).
     x_freeze: Vec<f64>,
+    /// The xi that `x` holds the positions of (r): the step's first reconstruction is skipped
+    /// when the state's xi is still that one (the last step's end).
+    x_of: Vec<f64>,
     /// B_T^T n_T of each contact element (elements x r).
     elem_bn: Vec<f64>,
     /// Gap of each element at xi = 0, offset + n . sum_i b_i X_i [m].
@@ -235,6 +243,10 @@ pub struct RomState {
     proxy: contact::Proxy,
     /// Scratch (and the cached surface positions).
     work: Workspace,
+    /// dt \[s\] of the last step when its commit (the operator's internal variables at xi^{n+1})
+    /// has not run yet: [`ReducedRuntime::step_force`] returns the force first, the commit runs in
+    /// [`ReducedRuntime::finish_step`] or at the start of the next step.
+    pending: Option<f64>,
     runtime_id: u64,
 }
 
@@ -269,9 +281,15 @@ impl RomState {
             OperatorState::Hyper(_) => (&[], &[]),
         }
     }
-    /// The operator's state.
+    /// The operator's state. While a step's commit is pending ([`Self::step_pending`]) its
+    /// internal variables are those of the step's start.
     pub fn operator_state(&self) -> &OperatorState {
         &self.op
+    }
+    /// True after [`ReducedRuntime::step_force`] until [`ReducedRuntime::finish_step`] (or the next
+    /// step) has committed the step's internal variables.
+    pub fn step_pending(&self) -> bool {
+        self.pending.is_some()
     }
 }
 
@@ -381,6 +399,7 @@ impl ReducedRuntime {
                 contact: SurfaceContact::with_capacity(self.triangles.len()),
                 end: SurfaceContact::with_capacity(self.triangles.len()),
                 x_freeze: self.reference.clone(),
+                x_of: vec![0.0; r],
                 elem_bn: Vec::with_capacity(self.triangles.len() * r),
                 elem_gap0: Vec::with_capacity(self.triangles.len()),
                 jac: vec![0.0; r * r],
@@ -395,6 +414,7 @@ impl ReducedRuntime {
                 update: vec![0.0; r],
                 loads: Vec::with_capacity(3 * self.triangles.len() + s),
             },
+            pending: None,
             runtime_id: self.id,
         }
     }
@@ -446,10 +466,31 @@ impl ReducedRuntime {
                 3 * self.n_nodes
             )));
         }
-        for (o, row) in out.iter_mut().zip(self.basis.chunks_exact(self.r)) {
-            *o = dot(row, xi);
+        let mut row = vec![0.0; self.r];
+        for (dof, o) in out.iter_mut().enumerate() {
+            self.basis_row(dof, &mut row);
+            *o = dot(&row, xi);
         }
         Ok(())
+    }
+
+    /// Row `dof` (dof 3a + i of node a) of the basis B into `row` (r).
+    pub(crate) fn basis_row(&self, dof: usize, row: &mut [f64]) {
+        let (slot, d, s) = (self.node_slot[dof / 3], dof % 3, self.n_surface());
+        if slot < s {
+            for (o, col) in row.iter_mut().zip(self.basis_t.chunks_exact(3 * s)) {
+                *o = col[3 * slot + d];
+            }
+        } else {
+            let at = (3 * (slot - s) + d) * self.r;
+            row.copy_from_slice(&self.interior[at..at + self.r]);
+        }
+    }
+
+    /// B_s entry (surface dof `dof`, mode `q`).
+    #[inline(always)]
+    pub(crate) fn surface_basis(&self, dof: usize, q: usize) -> f64 {
+        self.basis_t[q * self.reference.len() + dof]
     }
 
     /// Resets `state` to rest at t = 0 (keeps its memory).
@@ -473,7 +514,47 @@ impl ReducedRuntime {
         surface_force: Option<&[f64]>,
         dt: f64,
     ) -> Result<StepOutput> {
+        let out = self.step_force_loaded(state, probe, surface_force, dt)?;
+        self.commit_pending(state);
+        Ok(out)
+    }
+
+    /// The part of [`Self::step`] the force needs (Newton, contact, force, flags), returned before
+    /// the commit of the operator's internal variables at xi^{n+1} (the QLV history of the sampled
+    /// elements), which the force does not read: that runs in [`Self::finish_step`] (e.g. after a
+    /// haptic loop has sent the force) or else at the start of the next step. Every step starts
+    /// from the same state either way, so the states and outputs are those of [`Self::step`] bit
+    /// for bit. The time and xi are already those of the step's end.
+    pub fn step_force(&self, state: &mut RomState, probe: Option<&Probe>, dt: f64) -> Result<StepOutput> {
+        self.step_force_loaded(state, probe, None, dt)
+    }
+
+    /// Runs what [`Self::step_force`] left for after the force (the commit of the step's internal
+    /// variables); nothing if no step is pending.
+    pub fn finish_step(&self, state: &mut RomState) -> Result<()> {
         self.check_state(state)?;
+        self.commit_pending(state);
+        Ok(())
+    }
+
+    /// The pending commit of the last step, if any: xi^{n+1} => internal variables.
+    fn commit_pending(&self, state: &mut RomState) {
+        if let Some(dt) = state.pending.take() {
+            self.operator.commit(&mut state.op, &state.xi, dt);
+        }
+    }
+
+    /// [`Self::step_force`] with external surface forces (3s) \[N\] (see [`Self::step_loaded`]).
+    pub fn step_force_loaded(
+        &self,
+        state: &mut RomState,
+        probe: Option<&Probe>,
+        surface_force: Option<&[f64]>,
+        dt: f64,
+    ) -> Result<StepOutput> {
+        self.check_state(state)?;
+        // the last step's commit, if it was left for after its force
+        self.commit_pending(state);
         if !(dt.is_finite() && dt > 0.0) {
             return Err(Error::Parameter(format!(
                 "time step dt = {dt} must be a positive finite time in seconds"
@@ -495,8 +576,10 @@ impl ReducedRuntime {
                 return Err(Error::Parameter("surface force contains NaN or infinite values".into()));
             }
         }
-        // xi^n => x_s (predictor positions)
-        self.reconstruct(&state.xi, &mut state.work.x);
+        // xi^n => x_s (predictor positions; those the last step ended with, unless xi was set since)
+        if state.work.x_of != state.xi {
+            self.reconstruct_state(state);
+        }
         // x_s, probe => contact elements frozen at the step start
         self.freeze_contact(&mut state.work, &mut state.proxy, probe);
         let entry = state.proxy.triangle;
@@ -537,11 +620,11 @@ impl ReducedRuntime {
                 // No further round on an unconverged state: back to the round's start (the last
                 // converged state, with the contact frozen there), flagged.
                 state.xi.copy_from_slice(&state.work.xi_round);
-                self.reconstruct(&state.xi, &mut state.work.x);
+                self.reconstruct_state(state);
                 out.converged = false;
                 break;
             }
-            self.reconstruct(&state.xi, &mut state.work.x);
+            self.reconstruct_state(state);
             // Contact inconsistent at the end positions: freeze there and iterate again.
             if round + 1 == contact::MAX_CONTACT_ROUNDS
                 || !self.contact_inconsistent(&mut state.work, &mut state.proxy, probe, round)
@@ -549,8 +632,8 @@ impl ReducedRuntime {
                 break;
             }
         }
-        // xi^{n+1} => internal variables, t
-        self.operator.commit(&mut state.op, &state.xi, dt);
+        // xi^{n+1} => internal variables: left for after the force (`commit_pending`); t
+        state.pending = Some(dt);
         state.t += dt;
         // x_s, contact => probe force (bounded), contacts, penetration
         if let Some(p) = probe {
@@ -627,10 +710,40 @@ impl ReducedRuntime {
         result
     }
 
-    /// xi => x = X_s + B_s xi (3s).
+    /// The state's xi => its surface positions (work.x), noted as those of that xi.
+    fn reconstruct_state(&self, state: &mut RomState) {
+        self.reconstruct(&state.xi, &mut state.work.x);
+        state.work.x_of.copy_from_slice(&state.xi);
+    }
+
+    /// xi => x = X_s + B_s xi (3s): B_s xi as r column updates (each entry sums in the order of
+    /// the row's dot product, so the bits are those of X_s + row . xi; the updates vectorise).
     fn reconstruct(&self, xi: &[f64], x: &mut [f64]) {
-        for ((o, row), x0) in x.iter_mut().zip(self.basis_s.chunks_exact(self.r)).zip(&self.reference) {
-            *o = x0 + dot(row, xi);
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2 (checked just above).
+            return unsafe { self.reconstruct_avx2(xi, x) };
+        }
+        self.reconstruct_body(xi, x)
+    }
+
+    /// [`Self::reconstruct_body`] compiled for AVX2 (same operations, 4 wide).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn reconstruct_avx2(&self, xi: &[f64], x: &mut [f64]) {
+        self.reconstruct_body(xi, x)
+    }
+
+    #[inline(always)]
+    fn reconstruct_body(&self, xi: &[f64], x: &mut [f64]) {
+        x.fill(0.0);
+        for (col, &z) in self.basis_t.chunks_exact(x.len()).zip(xi) {
+            for (o, b) in x.iter_mut().zip(col) {
+                *o += b * z;
+            }
+        }
+        for (o, x0) in x.iter_mut().zip(&self.reference) {
+            *o += x0;
         }
     }
 }

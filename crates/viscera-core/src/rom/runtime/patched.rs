@@ -17,7 +17,9 @@
 //!   elements. Every step, after the active patch's step, each neighbour j of the active patch
 //!   (the neighbour table: centres within a few spacings) is advanced by the exact recurrence of
 //!   its own operator at xi_j = V_j^T V_a xi_a (the r_j x r_a matrices V_j^T V_a are precomputed):
-//!   begin_step(dt) and commit(xi_j), no Newton. The history a neighbour holds at a switch is then
+//!   begin_step(dt) and commit(xi_j), no Newton; with the active patch's own commit this is what
+//!   the force does not need, so [`PatchedRuntime::step_force`] returns before it and
+//!   [`PatchedRuntime::finish_step`] (or the next step) runs it. The history a neighbour holds at a switch is then
 //!   the one its own model would hold had it followed the projection of the active trajectory,
 //!   i.e. consistent with the state xi_b = V_b^T u it receives (the history of the exact u at its
 //!   elements would pair the new model's elastic stress of V_b V_b^T u with the stress history of
@@ -81,6 +83,9 @@ pub struct PatchedState {
     refused: Option<(usize, [f64; 3])>,
     /// Scratch: all-node displacements (3n) at a switch.
     u: Vec<f64>,
+    /// dt \[s\] of the last step while what its force does not need (the active patch's commit
+    /// and the neighbours' advance) has not run yet ([`PatchedRuntime::step_force`]).
+    pending: Option<f64>,
     runtime_id: u64,
 }
 
@@ -104,6 +109,11 @@ impl PatchedState {
     /// The state of patch `p` (the active one, or a neighbour advanced alongside).
     pub fn patch_state(&self, p: usize) -> &RomState {
         &self.states[p]
+    }
+    /// True after [`PatchedRuntime::step_force`] until [`PatchedRuntime::finish_step`] (or the
+    /// next step) has run the step's remaining work.
+    pub fn step_pending(&self) -> bool {
+        self.pending.is_some()
     }
 }
 
@@ -181,7 +191,7 @@ impl PatchedRuntime {
                     first.surface_nodes.len()
                 )));
             }
-            let dev = orthonormality_defect(&rt.basis, rt.r);
+            let dev = orthonormality_defect(rt);
             if dev > ORTHONORMAL_TOL {
                 return Err(invalid(format!(
                     "the basis of patch {p} is not orthonormal (max |V^T V - I| = {dev:.2e}): orthonormalise its \
@@ -281,6 +291,7 @@ impl PatchedRuntime {
             switches: 0,
             refused: None,
             u: vec![0.0; 3 * self.n_nodes()],
+            pending: None,
             runtime_id: self.id,
         }
     }
@@ -364,7 +375,47 @@ impl PatchedRuntime {
         surface_force: Option<&[f64]>,
         dt: f64,
     ) -> Result<PatchedStepOutput> {
+        let out = self.step_force_loaded(state, probe, surface_force, dt)?;
+        self.run_pending(state);
+        Ok(out)
+    }
+
+    /// The part of [`Self::step`] the force needs: selection, transfer, the active patch's
+    /// [`ReducedRuntime::step_force_loaded`]. What the force does not read, the active patch's
+    /// commit of its QLV history and the neighbours' advance (module documentation), is left for
+    /// [`Self::finish_step`] (after a haptic loop has sent the force) or else for the start of
+    /// the next step, so every step starts from the state [`Self::step`] gives, bit for bit.
+    pub fn step_force(&self, state: &mut PatchedState, probe: Option<&Probe>, dt: f64) -> Result<PatchedStepOutput> {
+        self.step_force_loaded(state, probe, None, dt)
+    }
+
+    /// Runs what [`Self::step_force`] left for after the force; nothing if no step is pending.
+    pub fn finish_step(&self, state: &mut PatchedState) -> Result<()> {
         self.check_state(state)?;
+        self.run_pending(state);
+        Ok(())
+    }
+
+    /// The pending work of the last step: the active patch's commit, then the neighbours' advance.
+    fn run_pending(&self, state: &mut PatchedState) {
+        if let Some(dt) = state.pending.take() {
+            let a = state.active;
+            self.patches[a].commit_pending(&mut state.states[a]);
+            self.advance_neighbours(state, dt);
+        }
+    }
+
+    /// [`Self::step_force`] with external surface forces (3s) \[N\] (see [`Self::step_loaded`]).
+    pub fn step_force_loaded(
+        &self,
+        state: &mut PatchedState,
+        probe: Option<&Probe>,
+        surface_force: Option<&[f64]>,
+        dt: f64,
+    ) -> Result<PatchedStepOutput> {
+        self.check_state(state)?;
+        // the last step's remaining work, if it was left for after its force
+        self.run_pending(state);
         if let Some(p) = probe {
             p.validate()?;
         }
@@ -411,7 +462,7 @@ impl PatchedRuntime {
             }
         }
         let active = state.active;
-        let step = self.patches[active].step_loaded(&mut state.states[active], probe, surface_force, dt);
+        let step = self.patches[active].step_force_loaded(&mut state.states[active], probe, surface_force, dt);
         let failed = !matches!(&step, Ok(o) if o.converged);
         let step = match undo {
             // The new patch's Newton failed from the transferred state (an iterate inverted an
@@ -425,7 +476,7 @@ impl PatchedRuntime {
                 out.switched = false;
                 out.switch_refused = true;
                 out.history_restarted = false;
-                self.patches[a].step_loaded(&mut state.states[a], probe, surface_force, dt)?
+                self.patches[a].step_force_loaded(&mut state.states[a], probe, surface_force, dt)?
             }
             _ => step?,
         };
@@ -434,7 +485,8 @@ impl PatchedRuntime {
         }
         out.patch = state.active;
         out.step = step;
-        self.advance_neighbours(state, dt);
+        // the active patch's commit and the neighbours' advance: `run_pending`
+        state.pending = Some(dt);
         Ok(out)
     }
 
@@ -523,13 +575,13 @@ fn restart(rt: &ReducedRuntime, st: &mut RomState, xi: &[f64], t: f64) {
 
 /// u = V_a xi_a (into `u`, 3n), xi_b = V_b^T u; returns ||u - V_b xi_b|| / ||u|| (0 for u = 0).
 fn project(a: &ReducedRuntime, b: &ReducedRuntime, xi_a: &[f64], u: &mut [f64], xi_b: &mut [f64]) -> f64 {
-    for (o, row) in u.iter_mut().zip(a.basis.chunks_exact(a.r)) {
-        *o = dot(row, xi_a);
-    }
+    let _ = a.displacement_of(xi_a, u);
     project_u(b, u, xi_b);
     let (mut e2, mut u2) = (0.0, 0.0);
-    for (ui, row) in u.iter().zip(b.basis.chunks_exact(b.r)) {
-        let d = ui - dot(row, xi_b);
+    let mut row = vec![0.0; b.r];
+    for (dof, ui) in u.iter().enumerate() {
+        b.basis_row(dof, &mut row);
+        let d = ui - dot(&row, xi_b);
         e2 += d * d;
         u2 += ui * ui;
     }
@@ -543,9 +595,11 @@ fn project(a: &ReducedRuntime, b: &ReducedRuntime, xi_a: &[f64], u: &mut [f64], 
 /// xi = V^T u (r) of runtime `rt`.
 fn project_u(rt: &ReducedRuntime, u: &[f64], xi: &mut [f64]) {
     xi.fill(0.0);
-    for (ui, row) in u.iter().zip(rt.basis.chunks_exact(rt.r)) {
+    let mut row = vec![0.0; rt.r];
+    for (dof, ui) in u.iter().enumerate() {
         if *ui != 0.0 {
-            for (x, v) in xi.iter_mut().zip(row) {
+            rt.basis_row(dof, &mut row);
+            for (x, v) in xi.iter_mut().zip(&row) {
                 *x += v * ui;
             }
         }
@@ -556,7 +610,10 @@ fn project_u(rt: &ReducedRuntime, u: &[f64], xi: &mut [f64]) {
 fn gram(j: &ReducedRuntime, a: &ReducedRuntime) -> Vec<f64> {
     let (rj, ra) = (j.r, a.r);
     let mut g = vec![0.0; rj * ra];
-    for (vj, va) in j.basis.chunks_exact(rj).zip(a.basis.chunks_exact(ra)) {
+    let (mut vj, mut va) = (vec![0.0; rj], vec![0.0; ra]);
+    for dof in 0..3 * j.n_nodes {
+        j.basis_row(dof, &mut vj);
+        a.basis_row(dof, &mut va);
         for (p, x) in vj.iter().enumerate() {
             if *x != 0.0 {
                 for (q, y) in va.iter().enumerate() {
@@ -568,10 +625,13 @@ fn gram(j: &ReducedRuntime, a: &ReducedRuntime) -> Vec<f64> {
     g
 }
 
-/// max |V^T V - I| of a 3n x r row-major basis.
-fn orthonormality_defect(basis: &[f64], r: usize) -> f64 {
+/// max |V^T V - I| of the basis of `rt`.
+fn orthonormality_defect(rt: &ReducedRuntime) -> f64 {
+    let r = rt.r;
     let mut g = vec![0.0; r * r];
-    for row in basis.chunks_exact(r) {
+    let mut row = vec![0.0; r];
+    for dof in 0..3 * rt.n_nodes {
+        rt.basis_row(dof, &mut row);
         for p in 0..r {
             for q in 0..r {
                 g[p * r + q] += row[p] * row[q];

@@ -206,32 +206,29 @@ fn the_state_transfer_is_exact_for_a_displacement_in_the_shared_span() {
         "the fixture's neighbouring patches share node responses"
     );
     let (u, r0) = (shared[0], rt.patch(0).n_modes());
+    // the patches' whole bases (3n x r row-major)
+    let basis = |p: usize| {
+        let (pr, r) = (rt.patch(p), rt.patch(p).n_modes());
+        let mut v = vec![0.0; 3 * pr.n_nodes() * r];
+        for (dof, row) in v.chunks_exact_mut(r).enumerate() {
+            pr.basis_row(dof, row);
+        }
+        v
+    };
+    let (b0, b1) = (basis(0), basis(1));
     let xi0: Vec<f64> = (0..r0)
-        .map(|q| {
-            u.iter()
-                .enumerate()
-                .map(|(i, v)| v * rt.patch(0).basis[i * r0 + q])
-                .sum()
-        })
+        .map(|q| u.iter().enumerate().map(|(i, v)| v * b0[i * r0 + q]).sum())
         .collect();
     let (xi1, err) = rt.transfer(0, &xi0, 1).unwrap();
     assert!(err < 1e-10, "transfer error {err:e} for u in both spans");
     let r1 = rt.patch(1).n_modes();
-    let back: Vec<f64> = (0..u.len())
-        .map(|i| dot(&rt.patch(1).basis[i * r1..(i + 1) * r1], &xi1))
-        .collect();
+    let back: Vec<f64> = (0..u.len()).map(|i| dot(&b1[i * r1..(i + 1) * r1], &xi1)).collect();
     let diff: Vec<f64> = back.iter().zip(u.iter()).map(|(a, b)| a - b).collect();
     assert!(norm(&diff) <= 1e-10 * norm(u));
     // and not exact for one that is not: the response at patch 0's far end is not in patch 2
     let only0: &Vec<f64> = fx.cols[0].iter().find(|c| !fx.cols[2].contains(c)).unwrap();
     let xi0: Vec<f64> = (0..r0)
-        .map(|q| {
-            only0
-                .iter()
-                .enumerate()
-                .map(|(i, v)| v * rt.patch(0).basis[i * r0 + q])
-                .sum()
-        })
+        .map(|q| only0.iter().enumerate().map(|(i, v)| v * b0[i * r0 + q]).sum())
         .collect();
     let (_, err) = rt.transfer(0, &xi0, 2).unwrap();
     assert!(err > 1e-3, "transfer error {err:e} of a response outside the span");
@@ -553,4 +550,99 @@ fn after_the_tool_is_lifted_the_free_steps_converge_and_the_dent_creeps_back() {
     let first = iterations[0];
     let most = iterations[1..].iter().copied().max().unwrap();
     assert!(first <= 12 && most <= 8, "free-step iterations {iterations:?}");
+}
+
+#[test]
+fn the_force_first_step_gives_the_states_and_outputs_of_the_whole_step_bit_for_bit() {
+    // Pressed 3 mm at the first centre, held, slid over both boundaries (switches, neighbour
+    // histories carried), held, then lifted (free steps while the dent creeps back): the whole
+    // step on one state; on another the force part (`step_force`), with the rest run by
+    // `finish_step` at every other step and by the next step itself otherwise.
+    let fx = fixture();
+    let rt = &fx.patched;
+    let k = rt.default_contact_stiffness();
+    let (mut whole, mut split) = (rt.new_state(), rt.new_state());
+    let mut schedule: Vec<Option<Probe>> = (0..10)
+        .map(|i| Some(probe(0.01, 3e-3 * (i + 1) as f64 / 10.0, k)))
+        .collect();
+    schedule.extend((0..5).map(|_| Some(probe(0.01, 3e-3, k))));
+    schedule.extend((0..=20).map(|i| Some(probe(0.01 + 0.02 * i as f64 / 20.0, 3e-3, k))));
+    schedule.extend((0..5).map(|_| Some(probe(0.03, 3e-3, k))));
+    schedule.extend((0..10).map(|_| None));
+    let mut deferred = 0;
+    for (i, p) in schedule.iter().enumerate() {
+        let a = rt.step(&mut whole, p.as_ref(), 1e-2).unwrap();
+        let b = rt.step_force(&mut split, p.as_ref(), 1e-2).unwrap();
+        assert!(!whole.step_pending() && split.step_pending(), "step {i}");
+        assert_eq!(a, b, "step {i}: the outputs");
+        assert_eq!(
+            whole.xi(),
+            split.xi(),
+            "step {i}: xi is the step's end before the rest runs"
+        );
+        // What was left is real work: the neighbours' histories are not yet at the step's end.
+        if let Some(&j) = rt.neighbours(split.active_patch()).first() {
+            assert_ne!(whole.patch_state(j), split.patch_state(j), "step {i}: neighbour {j}");
+        }
+        if i % 2 == 0 {
+            rt.finish_step(&mut split).unwrap();
+            assert_eq!(whole, split, "step {i}: the states after finish_step");
+            deferred += 1;
+        }
+    }
+    rt.finish_step(&mut split).unwrap();
+    assert_eq!(whole, split, "the states at the end");
+    assert!(whole.switches() >= 2 && deferred > 20, "{} switches", whole.switches());
+}
+
+#[test]
+fn on_a_patch_model_the_kept_tangent_newton_reaches_the_full_newton_state_pressed_and_free() {
+    // The middle patch alone (its tangents' pressure part from the packed symmetric tensor):
+    // pressed 3 mm at its centre over 10 steps, held, lifted off; the modified Newton (kept
+    // tangents) against full Newton (a fresh tangent every iteration), same tolerance.
+    let fx = fixture();
+    let rt = fx.patched.patch(1);
+    assert!(
+        matches!(rt.operator(), Operator::Hyper(h) if !h.node_polynomial()),
+        "the fixture's patch must take its node part from the patch elements (the packed tensor's case)"
+    );
+    let k = fx.patched.default_contact_stiffness();
+    let (mut fast, mut full) = (rt.new_state(), rt.new_state());
+    fn tangents(st: &mut RomState) -> &mut crate::rom::TangentCache {
+        match &mut st.op {
+            OperatorState::Hyper(h) => h.tangent_cache_mut(),
+            OperatorState::Linear(_) => unreachable!("a hyper-reduced patch"),
+        }
+    }
+    tangents(&mut full).set_reuse(false);
+    let (mut pressed, mut free) = (0, 0);
+    for i in 0..40 {
+        let p = (i < 25).then(|| probe(0.02, 3e-3 * ((i + 1) as f64 / 10.0).min(1.0), k));
+        let a = rt.step(&mut fast, p.as_ref(), 1e-2).unwrap();
+        let b = rt.step(&mut full, p.as_ref(), 1e-2).unwrap();
+        assert!(a.converged && b.converged, "step {i}: {a:?} / {b:?}");
+        let scale = norm(&full.xi).max(1e-12);
+        let d: Vec<f64> = fast.xi.iter().zip(&full.xi).map(|(x, y)| x - y).collect();
+        assert!(
+            norm(&d) <= 1e-8 * scale,
+            "step {i}: xi differs by {:.1e} relative",
+            norm(&d) / scale
+        );
+        let f = norm(&b.probe_force);
+        let df: Vec<f64> = a.probe_force.iter().zip(&b.probe_force).map(|(x, y)| x - y).collect();
+        assert!(
+            norm(&df) <= 1e-7 * f.max(1e-6),
+            "step {i}: force {:?} vs {:?}",
+            a.probe_force,
+            b.probe_force
+        );
+        if p.is_some() && b.contacts > 0 {
+            pressed += 1;
+        } else if p.is_none() {
+            free += 1;
+        }
+    }
+    assert!(pressed >= 20 && free == 15 && norm(&full.xi) > 0.0);
+    let (nf, nn) = (tangents(&mut fast).evaluations(), tangents(&mut full).evaluations());
+    assert!(nf * 2 < nn, "kept-tangent evaluations {nf} against full Newton's {nn}");
 }
