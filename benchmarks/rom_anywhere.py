@@ -83,8 +83,8 @@ def test_cases(problem: OrganProblem, n_positions: int, seed: int, exclude: np.n
 
 def case_key(problem: OrganProblem, case: pd.ProbeCase, protocol: pd.ProbeProtocol) -> str:
     """Cache key of a reference solution: problem identity + case (without index and role) + protocol
-    (with the full model's contact for a depth-controlled case, so references of an older contact
-    are not reused; a force-controlled push has no contact, its key leaves it out)."""
+    (with the full model's contact and its rounds for a depth-controlled case, so references of an
+    older contact are not reused; a force-controlled push has no contact, its key leaves it out)."""
     fp = problem.fingerprint()
     ident = {k: fp[k] for k in ("mesh_sha256", "material", "fixed_sha256", "element")}
     c = case.to_dict()
@@ -95,6 +95,8 @@ def case_key(problem: OrganProblem, case: pd.ProbeCase, protocol: pd.ProbeProtoc
         prot.pop("max_hold_step_s")  # no effect on a case without a hold
     if case.control == "force":
         prot.pop("contact")
+    else:  # references solved before the rounds ran to consistency are not reused
+        prot["reference_contact_rounds"] = pd.REFERENCE_CONTACT_ROUNDS
     text = json.dumps({"problem": ident, "case": c, "protocol": prot}, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:24]
 

@@ -355,6 +355,8 @@ class _RomStep(TypedDict):
     probe_force: _Float64Array
     contacts: int
     iterations: int
+    rounds: int  # contact rounds of the step
+    contact_mismatch: float  # step reaction vs the contact frozen at the step's end (relative)
     converged: bool
     residual: float
     error_estimate: float | None  # None without a training design (no indicator)
@@ -595,6 +597,8 @@ class FullRuntime:
         max_dt: float = 0.05,
         rtol: float = 1e-6,
         max_iterations: int = 15,
+        time_budget_s: float = 0.2,
+        contact_rounds: int = 5,
     ) -> FullRuntime: ...
     @property
     def model(self) -> Model: ...

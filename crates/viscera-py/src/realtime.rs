@@ -124,6 +124,8 @@ pub(crate) fn step_dict<'py>(py: Python<'py>, out: &StepOutput) -> PyResult<Boun
     d.set_item("probe_force", PyArray1::from_slice(py, &out.probe_force))?;
     d.set_item("contacts", out.contacts)?;
     d.set_item("iterations", out.iterations)?;
+    d.set_item("rounds", out.rounds)?;
+    d.set_item("contact_mismatch", out.contact_mismatch)?;
     d.set_item("converged", out.converged)?;
     d.set_item("residual", out.residual)?;
     // None (not 0) when the model carries no indicator, so that readers say "not available".
@@ -480,6 +482,13 @@ impl PyRomState {
 ///     Newton's relative residual tolerance (default 1e-6, in [1e-14, 1e-2]).
 /// max_iterations : int
 ///     Newton iterations per (sub)step before it is cut back (default 15, >= 1).
+/// time_budget_s : float
+///     Wall-time budget of one step [s] (default 0.2, in (0, 60]): no contact round starts after
+///     it is spent. An offline solve that must not depend on the machine's speed sets 60.
+/// contact_rounds : int
+///     Most contact rounds of one step (default 5, in [1, 100]); each redoes the step with the
+///     contact frozen again until the step's reaction and the reaction of the contact frozen at its
+///     end agree within 1 % (the step output's ``contact_mismatch``).
 ///
 /// Raises
 /// ------
@@ -500,7 +509,8 @@ pub struct PyFullState {
 #[pymethods]
 impl PyFullRuntime {
     #[new]
-    #[pyo3(signature = (model, surface_nodes, *, max_dt=0.05, rtol=1e-6, max_iterations=15))]
+    #[pyo3(signature = (model, surface_nodes, *, max_dt=0.05, rtol=1e-6, max_iterations=15, time_budget_s=0.2, contact_rounds=5))]
+    #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
         model: Py<PyModel>,
@@ -508,6 +518,8 @@ impl PyFullRuntime {
         max_dt: f64,
         rtol: f64,
         #[pyo3(from_py_with = crate::solver::max_iterations_arg)] max_iterations: usize,
+        time_budget_s: f64,
+        contact_rounds: usize,
     ) -> PyResult<Self> {
         let (_, nodes) = read_index(surface_nodes, "surface_nodes", 1)?;
         let defaults = FullRuntimeParams::default();
@@ -518,6 +530,8 @@ impl PyFullRuntime {
                 max_iterations,
                 ..defaults.newton
             },
+            time_budget_s,
+            contact_rounds,
             ..defaults
         };
         let m = model.get().inner.clone();

@@ -452,6 +452,14 @@ def patch_weights(problem: OrganProblem, point: NDArray[np.float64],
 # one case, full model
 
 
+#: contact rounds allowed per step of a reference (depth-controlled) solve: enough for the damped
+#: rounds to reach the 1 % consistency of every step measured (at most 26 on the level -1 liver)
+REFERENCE_CONTACT_ROUNDS = 60
+#: wall-time budget per step of a reference solve [s]: the engine's largest, so that the rounds,
+#: not the machine's load, decide where a step ends
+REFERENCE_TIME_BUDGET_S = 60.0
+
+
 def probe_stiffness(problem: OrganProblem, protocol: ProbeProtocol) -> float:
     """The probe's penalty stiffness [N/m] under ``protocol`` on ``problem``: its
     ``stiffness_n_m``, or the full model's default (``FullRuntime.default_contact_stiffness`` on
@@ -492,10 +500,16 @@ def solve_probe_case(problem: OrganProblem, case: ProbeCase, protocol: ProbeProt
         from viscera.realtime import FullRuntime
 
         rows = np.unique(problem.boundary_faces())
-        rt = FullRuntime(problem.model(viscoelastic=True), rows)
+        # Offline: the contact rounds run until each step's contact is its own (not cut by the
+        # real-time loop's wall-time budget, which on a loaded machine ended every step after one
+        # round, 20-66 % off its own contact: docs/local-bases.md, "The reference's contact rounds").
+        rt = FullRuntime(problem.model(viscoelastic=True), rows, time_budget_s=REFERENCE_TIME_BUDGET_S,
+                         contact_rounds=REFERENCE_CONTACT_ROUNDS)
         k = rt.default_contact_stiffness if protocol.stiffness_n_m is None else protocol.stiffness_n_m
         state = rt.new_state()
         t_prev, d_prev, j = 0.0, 0.0, 0
+        rounds: list[int] = []
+        mismatch = 0.0
         for t, d, recorded in zip(*protocol.steps(case)):
             m = max(1, math.ceil(abs(float(d) - d_prev) / protocol.max_depth_step_m - 1e-9))
             for s in range(1, m + 1):  # substeps: the probe and the time advance linearly
@@ -505,6 +519,8 @@ def solve_probe_case(problem: OrganProblem, case: ProbeCase, protocol: ProbeProt
                     raise vc.NotConvergedError(f"probe case {case.index} ({case.label()}): the full model did not "
                                                f"converge at t = {t:.4g} s")
                 iterations += int(out["iterations"])
+                rounds.append(int(out["rounds"]))
+                mismatch = max(mismatch, float(out["contact_mismatch"]))
             if recorded:
                 U[j] = np.asarray(rt.displacement(state)).ravel()
                 F[j] = out["probe_force"]
@@ -537,6 +553,9 @@ def solve_probe_case(problem: OrganProblem, case: ProbeCase, protocol: ProbeProt
     stats = {"seconds": _time.perf_counter() - t0, "cpu_seconds": _time.process_time() - c0,
              "iterations": iterations, "records": int(times.size),
              "contact_stiffness_n_m": None if k is None else float(k),
+             # depth control: contact rounds per step and the largest end mismatch of a step's
+             # reaction with its own contact's (<= 1 % when every step's rounds converged)
+             **({"contact_rounds": rounds, "contact_mismatch": mismatch} if case.control == "depth" else {}),
              "max_displacement_m": float(np.linalg.norm(Un[-1], axis=1).max())}
     return {"times": times, "values": values, "displacements": U, "probe_force": F, "probe_displacement": probe_u,
             "patch_nodes": nodes, "patch_weights": w, "stats": stats}

@@ -114,12 +114,22 @@ pub use penalty::{ContactElement, ContactGeometry, Proxy, SurfaceContact};
 /// Relative difference of the step's reaction and the reaction of the contact frozen at the
 /// step's end above which the step is redone with the latter (see the module documentation).
 pub const CONTACT_RTOL: f64 = 0.01;
-/// Most Newton rounds of one step, each with the contact frozen again ([`next_freeze`]).
+/// Most Newton rounds of one step, each with the contact frozen again ([`next_freeze`]), in the
+/// real-time runtimes (the full model's [`crate::rom::FullRuntimeParams::contact_rounds`] can
+/// raise it for offline solves).
 pub const MAX_CONTACT_ROUNDS: usize = 5;
+/// Most contact rounds a runtime may be configured to (an offline reference solve uses it).
+pub const MAX_CONFIGURABLE_ROUNDS: usize = 100;
 
-/// The positions `y` (3s) \[m\] the contact is frozen at for the round after `round`, whose end
-/// positions `x` were inconsistent with the contact frozen at `y`: `x` after the first round,
-/// then the midpoint (y + x) / 2.
+/// Largest ratio of a round's contact mismatch to the previous round's for which the next freeze
+/// is the plain end positions ([`next_freeze`]): 1/2.
+pub const ROUND_CONTRACTION: f64 = 0.5;
+
+/// The positions `y` (3s) \[m\] the contact is frozen at for the next round, after a round whose
+/// end positions `x` had the contact mismatch `mismatch` ([`reaction_mismatch`]) with the contact
+/// frozen at `y`, the round before it `previous` (infinite after the first round): `x` while the
+/// mismatch contracts (`mismatch <= ROUND_CONTRACTION previous`), else the midpoint (y + x) / 2.
+/// Returns true if it damped.
 ///
 /// The rounds are a fixed-point iteration y -> x(y), x(y) the equilibrium under the contact
 /// frozen at y. Where the frozen law is a poor model of the surface over the motion it causes,
@@ -128,15 +138,18 @@ pub const MAX_CONTACT_ROUNDS: usize = 5;
 /// frozen at rest, a state whose surface had left the tool (no triangle touching), and the
 /// contact frozen there sent the next round back to rest: a two-cycle between rest and that
 /// state, every other step 0 N with the tool in the organ (tests/it/contact_block.rs). Halving
-/// the move of the freeze from the second round on damps the cycle (it converges where the map's
-/// slope is near -1, as in a two-cycle) and leaves a convergent iteration convergent.
-pub fn next_freeze(y: &mut [f64], x: &[f64], round: usize) {
-    if round == 0 {
+/// the move of the freeze where the mismatch stops contracting damps the cycle (it converges where
+/// the map's slope is near -1, as in a two-cycle), and a convergent iteration keeps its plain
+/// (faster) rounds.
+pub fn next_freeze(y: &mut [f64], x: &[f64], mismatch: f64, previous: f64) -> bool {
+    if mismatch <= ROUND_CONTRACTION * previous {
         y.copy_from_slice(x);
+        false
     } else {
         for (a, b) in y.iter_mut().zip(x) {
             *a = 0.5 * (*a + b);
         }
+        true
     }
 }
 
@@ -153,11 +166,36 @@ pub fn reaction_consistent(
     proxy: &Proxy,
     scratch: &mut SurfaceContact,
 ) -> bool {
+    reaction_mismatch(f_step, tool, stiffness, x, topology, proxy, scratch) <= CONTACT_RTOL
+}
+
+/// |F_end - F_step| / max(|F_end|, |F_step|) (0 if both vanish): how far `f_step` \[N\], the
+/// reaction of a step's frozen contact at the surface positions `x` (3s), is from the reaction
+/// F_end of the contact of `tool` frozen at `x` itself, i.e. how far the step is from a state
+/// whose contact is its own (the rounds' fixed point). Arguments as [`reaction_consistent`].
+pub fn reaction_mismatch(
+    f_step: Vec3,
+    tool: &Tool,
+    stiffness: f64,
+    x: &[f64],
+    topology: &SurfaceTopology,
+    proxy: &Proxy,
+    scratch: &mut SurfaceContact,
+) -> f64 {
     let mut proxy = *proxy;
     scratch.freeze_tracked(tool, stiffness, x, topology, None, Some(&mut proxy));
     let (f_end, _) = scratch.reaction(|i| [x[3 * i], x[3 * i + 1], x[3 * i + 2]]);
-    let scale = geometry::norm(f_end).max(geometry::norm(f_step));
-    geometry::norm(geometry::sub(f_end, f_step)) <= CONTACT_RTOL * scale
+    relative_mismatch(f_end, f_step)
+}
+
+/// |a - b| / max(|a|, |b|), 0 if both vanish.
+pub fn relative_mismatch(a: Vec3, b: Vec3) -> f64 {
+    let scale = geometry::norm(a).max(geometry::norm(b));
+    if scale > 0.0 {
+        geometry::norm(geometry::sub(a, b)) / scale
+    } else {
+        0.0
+    }
 }
 
 use crate::error::{Error, Result};

@@ -65,6 +65,11 @@ pub struct FullRuntimeParams {
     /// Wall-time budget of one step \[s\]: no contact round starts after it is spent (the step
     /// then ends with the contact it has). Default 0.2, range (0, 60].
     pub time_budget_s: f64,
+    /// Most contact rounds of one step (each redoes the step with the contact frozen again, see
+    /// [`crate::contact::next_freeze`]). Default [`crate::contact::MAX_CONTACT_ROUNDS`] (5), range
+    /// [1, [`crate::contact::MAX_CONFIGURABLE_ROUNDS`]]; an offline reference solve raises it (and
+    /// the time budget) so that its rounds end consistent (`StepOutput::contact_mismatch`).
+    pub contact_rounds: usize,
 }
 
 impl Default for FullRuntimeParams {
@@ -78,6 +83,7 @@ impl Default for FullRuntimeParams {
                 ..NewtonParams::default()
             },
             time_budget_s: 0.2,
+            contact_rounds: contact::MAX_CONTACT_ROUNDS,
         }
     }
 }
@@ -95,6 +101,14 @@ impl FullRuntimeParams {
             return Err(Error::Parameter(format!(
                 "time_budget_s = {} must lie in (0, 60] seconds (e.g. 0.2)",
                 self.time_budget_s
+            )));
+        }
+        if !(1..=contact::MAX_CONFIGURABLE_ROUNDS).contains(&self.contact_rounds) {
+            return Err(Error::Parameter(format!(
+                "contact_rounds = {} must lie in [1, {}] (e.g. {})",
+                self.contact_rounds,
+                contact::MAX_CONFIGURABLE_ROUNDS,
+                contact::MAX_CONTACT_ROUNDS
             )));
         }
         self.newton.validate()
@@ -134,6 +148,8 @@ pub struct FullState {
     x: Vec<f64>,
     /// Surface positions at the start of the step (3s) [m].
     x_start: Vec<f64>,
+    /// Surface positions the step's contact was last frozen at (3s) [m] ([`contact::next_freeze`]).
+    x_freeze: Vec<f64>,
     /// The step's interaction (its buffers are reused).
     interaction: Interaction,
     /// The contact proxy: where the tool touches the surface, tracked across steps
@@ -242,6 +258,7 @@ impl FullRuntime {
             solver,
             x: self.reference.clone(),
             x_start: self.reference.clone(),
+            x_freeze: self.reference.clone(),
             interaction: Interaction::default(),
             proxy: contact::Proxy::default(),
             runtime_id: self.id,
@@ -329,7 +346,11 @@ impl FullRuntime {
             ..Default::default()
         };
         let mut scratch = contact::SurfaceContact::default();
-        for round in 0..contact::MAX_CONTACT_ROUNDS {
+        let mut previous = f64::INFINITY;
+        for round in 0..self.params.contact_rounds {
+            if probe.is_some() {
+                out.rounds = round + 1;
+            }
             if round > 0 {
                 // Keep the last round's converged end (restored if this round fails), then redo
                 // the step from its start with the contact frozen at that end.
@@ -362,21 +383,30 @@ impl FullRuntime {
             self.gather_surface(st);
             // x_s, probe => contact inconsistent at the end (redo the step with it frozen there)
             let in_budget = started.elapsed().as_secs_f64() < self.params.time_budget_s;
-            let last = round + 1 == contact::MAX_CONTACT_ROUNDS;
-            if last || !out.converged || !in_budget || probe.is_none_or(|p| self.consistent(st, p, &mut scratch)) {
+            let last = round + 1 == self.params.contact_rounds;
+            let Some(p) = probe.filter(|_| !last && out.converged && in_budget) else {
+                break;
+            };
+            let mismatch = self.mismatch(st, p, &mut scratch);
+            if mismatch <= contact::CONTACT_RTOL {
                 break;
             }
+            contact::next_freeze(&mut st.x_freeze, &st.x, mismatch, previous);
+            previous = mismatch;
             self.freeze(st, true);
         }
         // u, contact => probe reaction (bounded), contacts, penetration
         if let (Some(c), Some(p)) = (&st.interaction.contact, probe) {
-            let (force, contacts) = c.reaction(&self.model, &st.state.u);
+            let (raw, contacts) = c.reaction(&self.model, &st.state.u);
             // Never into the organ (the reduced runtime's guarantee, one owner: the contact module).
-            let (force, inward) = contact::outward_reaction(force, contacts, entry, &self.topology, &self.reference);
+            let (force, inward) = contact::outward_reaction(raw, contacts, entry, &self.topology, &self.reference);
             let (force, limited) = contact::bound_force(force, contact::MAX_FORCE);
             let mut end = contact::SurfaceContact::default();
             let mut proxy = st.proxy;
             let geometry = end.freeze_tracked(&p.tool(), p.stiffness, &st.x, &self.topology, None, Some(&mut proxy));
+            let x = &st.x;
+            let (f_end, _) = end.reaction(|i| [x[3 * i], x[3 * i + 1], x[3 * i + 2]]);
+            out.contact_mismatch = contact::relative_mismatch(f_end, raw);
             out.probe_force = force;
             out.contacts = contacts;
             out.force_limited = limited;
@@ -396,18 +426,22 @@ impl FullRuntime {
         }
     }
 
-    /// Freezes the step's contact at the step-start (`at_end` false) or current surface positions.
-    fn freeze(&self, st: &mut FullState, at_end: bool) {
+    /// Freezes the step's contact at the step-start (`later_round` false; the round freeze then
+    /// starts there) or at the round freeze positions `x_freeze` ([`contact::next_freeze`]).
+    fn freeze(&self, st: &mut FullState, later_round: bool) {
         let FullState {
             interaction,
-            x,
+            x_freeze,
             x_start,
             proxy,
             ..
         } = st;
+        if !later_round {
+            x_freeze.copy_from_slice(x_start);
+        }
         if let Some(c) = interaction.contact.as_mut() {
             c.freeze_tracked(
-                if at_end { x } else { x_start },
+                if later_round { x_freeze } else { x_start },
                 &self.topology,
                 &self.surface_nodes,
                 proxy,
@@ -415,14 +449,14 @@ impl FullRuntime {
         }
     }
 
-    /// True if the frozen contact's reaction at the current surface positions agrees with the
-    /// reaction of the contact frozen there ([`contact::reaction_consistent`]).
-    fn consistent(&self, st: &FullState, p: &Probe, scratch: &mut contact::SurfaceContact) -> bool {
+    /// The mismatch of the frozen contact's reaction at the current surface positions with the
+    /// reaction of the contact frozen there ([`contact::reaction_mismatch`]; 0 without contact).
+    fn mismatch(&self, st: &FullState, p: &Probe, scratch: &mut contact::SurfaceContact) -> f64 {
         let Some(c) = st.interaction.contact.as_ref() else {
-            return true;
+            return 0.0;
         };
         let (f_step, _) = c.reaction(&self.model, &st.state.u);
-        contact::reaction_consistent(
+        contact::reaction_mismatch(
             f_step,
             &p.tool(),
             p.stiffness,

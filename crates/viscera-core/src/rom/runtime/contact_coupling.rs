@@ -49,10 +49,10 @@ impl ReducedRuntime {
     }
 
     /// After Newton round `round`: true (and the contact frozen again) if the frozen contact's
-    /// reaction at the end positions differs from the reaction of the contact frozen there
-    /// ([`contact::reaction_consistent`]). The next freeze is at the end positions after the
-    /// first round, then at the midpoint of the last freeze's positions and the end
-    /// ([`contact::next_freeze`]: the damped rounds).
+    /// reaction at the end positions differs from the reaction of the contact frozen there by more
+    /// than [`contact::CONTACT_RTOL`] ([`contact::reaction_mismatch`]). The next freeze is at the
+    /// end positions, or at the midpoint of the last freeze's positions and the end
+    /// ([`contact::next_freeze`]: the rounds damped where their mismatch stops contracting).
     pub(super) fn contact_inconsistent(
         &self,
         w: &mut Workspace,
@@ -62,10 +62,13 @@ impl ReducedRuntime {
     ) -> bool {
         let Some(p) = probe else { return false };
         let (f_step, _) = Self::contact_reaction(w, &w.x);
-        let inconsistent =
-            !contact::reaction_consistent(f_step, &p.tool(), p.stiffness, &w.x, &self.topology, proxy, &mut w.end);
+        let mismatch =
+            contact::reaction_mismatch(f_step, &p.tool(), p.stiffness, &w.x, &self.topology, proxy, &mut w.end);
+        let previous = if round == 0 { f64::INFINITY } else { w.last_mismatch };
+        w.last_mismatch = mismatch;
+        let inconsistent = mismatch > contact::CONTACT_RTOL;
         if inconsistent {
-            contact::next_freeze(&mut w.x_freeze, &w.x, round);
+            contact::next_freeze(&mut w.x_freeze, &w.x, mismatch, previous);
             self.freeze_at_positions(w, proxy, p);
         }
         inconsistent

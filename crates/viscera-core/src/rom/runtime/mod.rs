@@ -92,6 +92,14 @@ pub struct StepOutput {
     pub contacts: usize,
     /// Newton iterations used (all rounds).
     pub iterations: usize,
+    /// Contact rounds of the step (Newton passes with the contact frozen again, at most
+    /// [`crate::contact::MAX_CONTACT_ROUNDS`]; 0 without a probe).
+    pub rounds: usize,
+    /// Relative difference of the step's probe reaction and the reaction of the contact frozen at
+    /// the step's end positions ([`crate::contact::reaction_mismatch`]): how far the step's state
+    /// is from one whose contact is its own (0 without a probe; above
+    /// [`crate::contact::CONTACT_RTOL`] when the rounds stopped short).
+    pub contact_mismatch: f64,
     /// False if Newton stopped at its iteration limit before reaching the tolerance (the state is
     /// still advanced with the last iterate, which is finite).
     pub converged: bool,
@@ -193,6 +201,8 @@ struct Workspace {
     end: SurfaceContact,
     /// Surface positions (3s) the contact was last frozen at [m] (see `contact::next_freeze`).
     x_freeze: Vec<f64>,
+    /// The contact mismatch of the step's last round ([`contact::reaction_mismatch`]).
+    last_mismatch: f64,
     /// B_T^T n_T of each contact element (elements x r).
     elem_bn: Vec<f64>,
     /// Gap of each element at xi = 0, offset + n . sum_i b_i X_i [m].
@@ -381,6 +391,7 @@ impl ReducedRuntime {
                 contact: SurfaceContact::with_capacity(self.triangles.len()),
                 end: SurfaceContact::with_capacity(self.triangles.len()),
                 x_freeze: self.reference.clone(),
+                last_mismatch: 0.0,
                 elem_bn: Vec::with_capacity(self.triangles.len() * r),
                 elem_gap0: Vec::with_capacity(self.triangles.len()),
                 jac: vec![0.0; r * r],
@@ -516,6 +527,9 @@ impl ReducedRuntime {
         };
         state.work.xi_start.copy_from_slice(&state.xi);
         for round in 0..contact::MAX_CONTACT_ROUNDS {
+            if probe.is_some() {
+                out.rounds = round + 1;
+            }
             state.work.xi_round.copy_from_slice(&state.xi);
             // Round 0 starts from the last converged state, where the frozen weights are the
             // current gaps' ones: Newton on the law itself (weights of the current gaps, see
@@ -555,15 +569,17 @@ impl ReducedRuntime {
         // x_s, contact => probe force (bounded), contacts, penetration
         if let Some(p) = probe {
             let w = &state.work;
-            let (force, contacts) = Self::contact_reaction(w, &w.x);
+            let (raw, contacts) = Self::contact_reaction(w, &w.x);
             // Never into the organ: the reaction's part against the outward normal, in the
             // reference configuration, of the proxy's triangle at the step start (where the tool
             // is tracked from; the way it came in) is reflected and flagged.
-            let (force, inward) = contact::outward_reaction(force, contacts, entry, &self.topology, &self.reference);
+            let (force, inward) = contact::outward_reaction(raw, contacts, entry, &self.topology, &self.reference);
             let (force, limited) = contact::bound_force(force, contact::MAX_FORCE);
             let mut end = SurfaceContact::default();
             let mut proxy = state.proxy;
             let geometry = end.freeze_tracked(&p.tool(), p.stiffness, &w.x, &self.topology, None, Some(&mut proxy));
+            let (f_end, _) = end.reaction(|i| [w.x[3 * i], w.x[3 * i + 1], w.x[3 * i + 2]]);
+            out.contact_mismatch = contact::relative_mismatch(f_end, raw);
             out.probe_force = force;
             out.contacts = contacts;
             out.force_limited = limited;
