@@ -8,6 +8,7 @@ mod bad_inputs;
 mod capsule;
 mod contact;
 mod contact_block;
+mod contact_rounds;
 mod element;
 mod interaction;
 mod locking;
