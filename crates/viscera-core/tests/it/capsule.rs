@@ -130,7 +130,13 @@ fn both_models() -> Vec<(&'static str, f64, Step<'static>)> {
     let k_red = rt.default_contact_stiffness();
     let full_model = Arc::new(box_model([8, 8, 6], [W, W, H]));
     let (nodes, _) = surface(&full_model);
-    let full = Arc::new(FullRuntime::new(full_model, nodes, FullRuntimeParams::default()).unwrap());
+    // The largest time budget: the rounds, not the machine's load, end a step (equal probes must
+    // give equal steps).
+    let params = FullRuntimeParams {
+        time_budget_s: 60.0,
+        ..FullRuntimeParams::default()
+    };
+    let full = Arc::new(FullRuntime::new(full_model, nodes, params).unwrap());
     let k_full = full.default_contact_stiffness();
     vec![
         (
