@@ -532,7 +532,6 @@ impl PyFullRuntime {
             },
             time_budget_s,
             contact_rounds,
-            ..defaults
         };
         let m = model.get().inner.clone();
         let inner = py
