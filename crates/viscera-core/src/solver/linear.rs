@@ -35,6 +35,7 @@ use faer::sparse::linalg::solvers::{Lu, SymbolicLu};
 use faer::sparse::{SparseColMatRef, SymbolicSparseColMatRef};
 use faer::{Conj, MatMut, Par, Side};
 
+use super::ordering::{factor_flops, NodeGraph, OrderingChoice};
 use super::supernodal32::SupernodalF32;
 use crate::assembly::pattern::FreePattern;
 use crate::error::{Error, Result};
@@ -59,6 +60,13 @@ pub struct Timings {
     /// How many of them ran on several threads (the rest ran on the calling thread, which
     /// measured faster at the time: see the assembly's thread tuner).
     pub assembly_parallel_passes: usize,
+    /// Fill-reducing ordering of the last symbolic Cholesky analysis ("AMD", "nested
+    /// dissection"; empty before the first).
+    pub ordering: &'static str,
+    /// Stored entries of that Cholesky factor.
+    pub factor_entries: usize,
+    /// Predicted flops of one numeric factorisation with it (sum of squared column counts).
+    pub factor_flops: f64,
 }
 
 /// Relative residual |b - K x| / |b| every solve reaches. Far below what Newton needs (its
@@ -182,6 +190,8 @@ pub(crate) struct LinearSolver {
     fail_drift: f64,
     /// False: factorise every matrix in f64 and never reuse a factor (`NewtonParams::reuse_factor`).
     pub(crate) factor_every_solve: bool,
+    /// Fill-reducing ordering of the Cholesky factor; None: [`OrderingChoice::from_env`].
+    pub(crate) ordering: Option<OrderingChoice>,
     pub timings: Timings,
 }
 
@@ -416,16 +426,9 @@ impl LinearSolver {
         // SAFETY: the free pattern is built sorted, without duplicates, indices in range.
         let sym = unsafe { SymbolicSparseColMatRef::new_unchecked(n, n, &fp.col_ptr, None, &fp.row_idx) };
         if self.symbolic.is_none() {
-            let (symbolic, numeric, solve) = symbolic_with_workspaces(sym, SymmetricOrdering::Amd, Numeric::Llt)?;
+            let (symbolic, numeric, solve) = self.analyse(fp, sym)?;
             self.numeric_mem = Some(numeric);
             self.solve_mem = Some(solve);
-            if std::env::var_os("VISCERA_DEBUG").is_some() {
-                eprintln!(
-                    "  linear: symbolic Cholesky of {n} dofs, {} stored entries in the factor ({})",
-                    symbolic.len_val(),
-                    FactorSetup::current().describe()
-                );
-            }
             self.supernodal32 = SupernodalF32::new(&symbolic);
             self.symbolic = Some(symbolic);
             self.factor = None;
@@ -526,6 +529,69 @@ impl LinearSolver {
             return Ok(());
         }
         self.solve_lu(fp, k_full, b)
+    }
+
+    /// The symbolic Cholesky analysis with the fill-reducing ordering of [`Self::ordering`]
+    /// (by default whichever of AMD and nested dissection predicts fewer flops), and its
+    /// workspaces.
+    fn analyse(
+        &mut self,
+        fp: &FreePattern,
+        sym: SymbolicSparseColMatRef<'_, usize>,
+    ) -> Result<(SymbolicCholesky<usize>, MemBuffer, MemBuffer)> {
+        let n = fp.n();
+        let choice = self.ordering.unwrap_or_else(OrderingChoice::from_env);
+        let debug = std::env::var_os("VISCERA_DEBUG").is_some();
+        let amd = if choice == OrderingChoice::NestedDissection {
+            None
+        } else {
+            Some(symbolic_with_workspaces(sym, SymmetricOrdering::Amd, Numeric::Llt)?)
+        };
+        let nd = if choice == OrderingChoice::Amd {
+            None
+        } else {
+            let graph = NodeGraph::new(fp);
+            let (fwd, inv) = graph.dof_permutation(&graph.nested_dissection()?);
+            let perm = faer::perm::PermRef::new_checked(&fwd, &inv, n);
+            Some(symbolic_with_workspaces(
+                sym,
+                SymmetricOrdering::Custom(perm),
+                Numeric::Llt,
+            )?)
+        };
+        let flops = |a: &Option<(SymbolicCholesky<usize>, MemBuffer, MemBuffer)>| {
+            a.as_ref().map_or(f64::INFINITY, |(s, _, _)| factor_flops(s))
+        };
+        let (f_amd, f_nd) = (flops(&amd), flops(&nd));
+        if debug {
+            for (name, a, f) in [("AMD", &amd, f_amd), ("nested dissection", &nd, f_nd)] {
+                if let Some((s, _, _)) = a {
+                    eprintln!(
+                        "  linear: symbolic Cholesky of {n} dofs, {name}: {} stored entries, {:.3e} flops ({})",
+                        s.len_val(),
+                        f,
+                        FactorSetup::current().describe()
+                    );
+                }
+            }
+        }
+        // Fewer predicted flops wins (ties: AMD, faer's default).
+        let (name, chosen) = match (amd, nd) {
+            (Some(a), Some(d)) => {
+                if f_nd < f_amd {
+                    ("nested dissection", d)
+                } else {
+                    ("AMD", a)
+                }
+            }
+            (Some(a), None) => ("AMD", a),
+            (None, Some(d)) => ("nested dissection", d),
+            (None, None) => unreachable!("at least one ordering is computed"),
+        };
+        self.timings.ordering = name;
+        self.timings.factor_entries = chosen.0.len_val();
+        self.timings.factor_flops = factor_flops(&chosen.0);
+        Ok(chosen)
     }
 
     /// Intranode LBL^T of the current lower-triangle values; true (with x in `b`) when the

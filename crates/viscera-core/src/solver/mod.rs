@@ -4,6 +4,7 @@
 pub(crate) mod augmented;
 pub(crate) mod linear;
 pub(crate) mod newton;
+pub(crate) mod ordering;
 mod supernodal32;
 
 pub use augmented::AnpSolve;
