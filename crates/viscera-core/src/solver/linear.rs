@@ -24,6 +24,7 @@
 //! chooses from the flop count) is computed once per pattern; numeric factor values and all
 //! workspaces are allocated once and reused. Only the lower triangle of K is gathered.
 
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::time::Instant;
 
 use faer::dyn_stack::{MemBuffer, MemStack, StackReq};
@@ -84,19 +85,22 @@ pub(crate) const MAX_STALE_ITERATIONS: usize = 10;
 pub(crate) const MAX_FRESH_ITERATIONS: usize = 12;
 
 /// How the numeric Cholesky factorisation runs: sequential (`Par::Seq`) or faer's parallel
-/// supernodal path, always after an AMD fill-reducing ordering.
+/// supernodal path (faer 0.24's supernodal Cholesky walks the supernodes in order and
+/// parallelises only the dense kernels inside each one, so threads pay only on the large
+/// separator blocks at the top of the elimination tree).
 ///
-/// Read once per process from `VISCERA_FACTOR_THREADS` (1: sequential, the default; n >= 2:
-/// the parallel path on n rayon threads; 0: rayon's thread count; anything else: the default).
-/// The default is the measured choice on the 12.3k-dof liver of `benchmarks/liver_static.py`
-/// (see `docs/performance.md`): on the two-core machine the parallel path took longer than the
-/// sequential one. AMD is faer's only working choice here: `SymmetricOrdering::Identity` (the
-/// mesh's dof order) fails inside faer 0.24.4's numeric factorisation for a lower-triangle
-/// input, and a custom ordering has not been measured to beat AMD.
+/// Read once per process from `VISCERA_FACTOR_THREADS`: unset (the default), the choice is made
+/// by measurement ([`FactorTuner`]) between sequential and rayon's thread count; 1: always
+/// sequential; n >= 2: always parallel on n rayon threads; 0: always parallel on rayon's thread
+/// count. Measured on the 12.3k-dof liver of `benchmarks/liver_static.py` at load average ~13
+/// on the two cores (see `docs/performance.md`): the parallel path took 1.45x the sequential
+/// time, `Par::rayon(1)` the same as `Par::Seq`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(crate) struct FactorSetup {
-    /// Threads of the numeric factorisation (1 = `Par::Seq`).
+    /// Threads of the parallel path (1 = sequential only).
     pub(crate) threads: usize,
+    /// Choose between sequential and `threads` by measurement.
+    pub(crate) tuned: bool,
 }
 
 impl FactorSetup {
@@ -104,34 +108,125 @@ impl FactorSetup {
     pub(crate) fn current() -> Self {
         static SETUP: std::sync::OnceLock<FactorSetup> = std::sync::OnceLock::new();
         *SETUP.get_or_init(|| {
-            let threads = match std::env::var("VISCERA_FACTOR_THREADS")
+            let rayon_threads = rayon::current_num_threads();
+            match std::env::var("VISCERA_FACTOR_THREADS")
                 .ok()
-                .and_then(|v| v.trim().parse().ok())
+                .and_then(|v| v.trim().parse::<usize>().ok())
             {
-                Some(0) => rayon::current_num_threads(),
-                Some(n) => n,
-                None => 1,
-            };
-            FactorSetup { threads }
+                Some(0) => FactorSetup {
+                    threads: rayon_threads,
+                    tuned: false,
+                },
+                Some(n) => FactorSetup {
+                    threads: n,
+                    tuned: false,
+                },
+                None => FactorSetup {
+                    threads: rayon_threads,
+                    tuned: rayon_threads >= 2,
+                },
+            }
         })
     }
 
-    /// faer's parallelism for this setting.
+    /// faer's parallelism for factorisations that are not tuned (the augmented and LBL^T
+    /// paths): the fixed setting, sequential when tuned.
     pub(crate) fn par(&self) -> Par {
-        if self.threads <= 1 {
+        if self.threads <= 1 || self.tuned {
             Par::Seq
         } else {
             Par::rayon(self.threads)
         }
     }
 
-    /// One-line description, e.g. "sequential, AMD ordering".
-    pub(crate) fn describe(&self) -> String {
-        if self.threads <= 1 {
-            "sequential, AMD ordering".to_string()
+    /// The parallelism of the next Cholesky factorisation of the free tangent, and whether it
+    /// is the parallel path (to record its time with [`FactorTuner::record`]).
+    pub(crate) fn next_llt(&self) -> (Par, bool) {
+        let parallel = if self.tuned {
+            FACTOR_TUNER.parallel()
         } else {
-            format!("parallel on {} threads, AMD ordering", self.threads)
+            self.threads > 1
+        };
+        if parallel {
+            (Par::rayon(self.threads), true)
+        } else {
+            (Par::Seq, false)
         }
+    }
+
+    /// One-line description, e.g. "sequential".
+    pub(crate) fn describe(&self) -> String {
+        if self.tuned {
+            format!("sequential or parallel on {} threads, by measurement", self.threads)
+        } else if self.threads <= 1 {
+            "sequential".to_string()
+        } else {
+            format!("parallel on {} threads", self.threads)
+        }
+    }
+}
+
+/// Chooses by measurement whether a Cholesky factorisation runs sequentially or on faer's
+/// parallel path: a moving average of the seconds per predicted flop of each mode, the faster
+/// used, the other measured again every [`FactorTuner::PROBE_EVERY`] factorisations so the
+/// choice follows the machine's load (as the assembly's `PassTuner`). Both modes compute the
+/// same factor up to round-off, and every solve ends on the same f64 residual test, so the
+/// choice changes the linear algebra's time, not its tolerance.
+pub(crate) struct FactorTuner {
+    /// Moving averages [s per flop] as f64 bits, parallel then sequential; 0: not measured.
+    cost: [AtomicU64; 2],
+    count: AtomicUsize,
+}
+
+/// The process-wide factorisation tuner (the load it measures is the machine's).
+pub(crate) static FACTOR_TUNER: FactorTuner = FactorTuner::new();
+
+impl FactorTuner {
+    /// Every this many factorisations the slower mode is measured again.
+    const PROBE_EVERY: usize = 16;
+    /// Weight of the newest measurement in the moving average.
+    const WEIGHT: f64 = 0.3;
+
+    pub(crate) const fn new() -> Self {
+        Self {
+            cost: [AtomicU64::new(0), AtomicU64::new(0)],
+            count: AtomicUsize::new(0),
+        }
+    }
+
+    /// Whether the next factorisation should take the parallel path. The sequential path is
+    /// measured first, so a single-factorisation solve never pays for a parallel probe.
+    pub(crate) fn parallel(&self) -> bool {
+        let k = self.count.fetch_add(1, Ordering::Relaxed);
+        let par = f64::from_bits(self.cost[0].load(Ordering::Relaxed));
+        let seq = f64::from_bits(self.cost[1].load(Ordering::Relaxed));
+        if seq == 0.0 {
+            return false;
+        }
+        if par == 0.0 {
+            return true;
+        }
+        let faster_par = par < seq;
+        if k % Self::PROBE_EVERY == Self::PROBE_EVERY - 1 {
+            !faster_par
+        } else {
+            faster_par
+        }
+    }
+
+    /// Records the time per predicted flop of a factorisation.
+    pub(crate) fn record(&self, parallel: bool, seconds_per_flop: f64) {
+        if !(seconds_per_flop > 0.0 && seconds_per_flop.is_finite()) {
+            return;
+        }
+        let slot = &self.cost[usize::from(!parallel)];
+        let old = f64::from_bits(slot.load(Ordering::Relaxed));
+        let new = if old == 0.0 {
+            seconds_per_flop
+        } else {
+            old + Self::WEIGHT * (seconds_per_flop - old)
+        };
+        slot.store(new.to_bits(), Ordering::Relaxed);
     }
 }
 
@@ -190,6 +285,8 @@ pub(crate) struct LinearSolver {
     fail_drift: f64,
     /// False: factorise every matrix in f64 and never reuse a factor (`NewtonParams::reuse_factor`).
     pub(crate) factor_every_solve: bool,
+    /// Predicted flops of one numeric factorisation with `symbolic`.
+    flops: f64,
     /// Fill-reducing ordering of the Cholesky factor; None: [`OrderingChoice::from_env`].
     pub(crate) ordering: Option<OrderingChoice>,
     pub timings: Timings,
@@ -253,21 +350,29 @@ pub(crate) fn symbolic_with_workspaces(
 ) -> Result<(SymbolicCholesky<usize>, MemBuffer, MemBuffer)> {
     let symbolic = factorize_symbolic_cholesky(sym, Side::Lower, ordering, CholeskySymbolicParams::default())
         .map_err(|e| Error::Singular(format!("symbolic factorisation failed: {e:?}")))?;
-    let par = FactorSetup::current().par();
-    let factor = match numeric {
-        Numeric::Llt => StackReq::or(
-            symbolic.factorize_numeric_llt_scratch::<f32>(par, Default::default()),
-            symbolic.factorize_numeric_llt_scratch::<f64>(par, Default::default()),
-        ),
-        Numeric::Ldlt => StackReq::or(
-            symbolic.factorize_numeric_ldlt_scratch::<f32>(par, Default::default()),
-            symbolic.factorize_numeric_ldlt_scratch::<f64>(par, Default::default()),
-        ),
-    };
-    let solve = StackReq::or(
-        symbolic.solve_in_place_scratch::<f32>(1, par),
-        symbolic.solve_in_place_scratch::<f64>(1, par),
-    );
+    // Workspaces for the sequential and the parallel path (whichever the tuner picks).
+    let setup = FactorSetup::current();
+    let mut factor = StackReq::EMPTY;
+    let mut solve = StackReq::EMPTY;
+    for par in [Par::Seq, Par::rayon(setup.threads.max(1))] {
+        factor = match numeric {
+            Numeric::Llt => StackReq::any_of(&[
+                factor,
+                symbolic.factorize_numeric_llt_scratch::<f32>(par, Default::default()),
+                symbolic.factorize_numeric_llt_scratch::<f64>(par, Default::default()),
+            ]),
+            Numeric::Ldlt => StackReq::any_of(&[
+                factor,
+                symbolic.factorize_numeric_ldlt_scratch::<f32>(par, Default::default()),
+                symbolic.factorize_numeric_ldlt_scratch::<f64>(par, Default::default()),
+            ]),
+        };
+        solve = StackReq::any_of(&[
+            solve,
+            symbolic.solve_in_place_scratch::<f32>(1, par),
+            symbolic.solve_in_place_scratch::<f64>(1, par),
+        ]);
+    }
     let oom = |_| Error::Singular("out of memory for the sparse factorisation's workspace".into());
     Ok((
         symbolic,
@@ -590,7 +695,8 @@ impl LinearSolver {
         };
         self.timings.ordering = name;
         self.timings.factor_entries = chosen.0.len_val();
-        self.timings.factor_flops = factor_flops(&chosen.0);
+        self.flops = factor_flops(&chosen.0);
+        self.timings.factor_flops = self.flops;
         Ok(chosen)
     }
 
@@ -652,6 +758,8 @@ impl LinearSolver {
         let symbolic = self.symbolic.as_ref().expect("symbolic analysis done");
         let stack = MemStack::new(self.numeric_mem.as_mut().expect("allocated with the symbolic analysis"));
         self.factor = None;
+        let (par, parallel) = FactorSetup::current().next_llt();
+        let t0 = Instant::now();
         let ok = match precision {
             Precision::F64 => {
                 self.l64.resize(symbolic.len_val(), 0.0);
@@ -662,7 +770,7 @@ impl LinearSolver {
                         mat,
                         Side::Lower,
                         Default::default(),
-                        FactorSetup::current().par(),
+                        par,
                         stack,
                         Default::default(),
                     )
@@ -682,7 +790,7 @@ impl LinearSolver {
                         mat,
                         Side::Lower,
                         Default::default(),
-                        FactorSetup::current().par(),
+                        par,
                         stack,
                         Default::default(),
                     )
@@ -697,6 +805,9 @@ impl LinearSolver {
         };
         if ok {
             self.factor = Some(precision);
+            if self.flops > 0.0 {
+                FACTOR_TUNER.record(parallel, t0.elapsed().as_secs_f64() / self.flops);
+            }
         }
         ok
     }
@@ -769,8 +880,201 @@ impl LinearSolver {
 
 #[cfg(test)]
 mod tests {
+    use std::sync::Arc;
+
     use super::*;
+    use crate::assembly::global::{evaluate, Evaluation};
     use crate::assembly::pattern::Pattern;
+    use crate::loads::{Load, TimeFunction};
+    use crate::material::CompressibleNeoHookean;
+    use crate::mesh::TetMesh;
+    use crate::model::Model;
+    use crate::params::{ElasticLimit, NewtonParams};
+    use crate::solver::ordering::OrderingChoice;
+    use crate::{Solver, State};
+
+    /// An organ-like solid: the cubes (6 tets each) of a grid of spacing `h` \[m\] whose centres
+    /// lie in the union of a large and a smaller, flatter ellipsoid (two lobes, about
+    /// 0.16 x 0.10 x 0.07 m), its nodes renumbered. Nodes at the large lobe's end (x < 0.02 m)
+    /// are fixed.
+    fn organ(h: f64) -> Model {
+        let inside = |p: [f64; 3]| {
+            let q = |c: [f64; 3], a: [f64; 3]| {
+                ((p[0] - c[0]) / a[0]).powi(2) + ((p[1] - c[1]) / a[1]).powi(2) + ((p[2] - c[2]) / a[2]).powi(2)
+            };
+            q([0.06, 0.05, 0.035], [0.06, 0.05, 0.035]) < 1.0 || q([0.11, 0.055, 0.04], [0.05, 0.035, 0.02]) < 1.0
+        };
+        let n = [(0.165 / h) as usize, (0.105 / h) as usize, (0.075 / h) as usize];
+        let grid = TetMesh::box_grid(n, [n[0] as f64 * h, n[1] as f64 * h, n[2] as f64 * h]).unwrap();
+        let (pts, tets) = (grid.points(), grid.tets());
+        let mut keep = vec![usize::MAX; pts.len()];
+        let (mut points, mut kept) = (Vec::new(), Vec::new());
+        // box_grid writes the 6 tets of each cube consecutively.
+        for cube in tets.chunks_exact(6) {
+            let c = cube[0].iter().chain(cube[5].iter()).fold([0.0; 3], |acc, &a| {
+                [
+                    acc[0] + pts[a][0] / 8.0,
+                    acc[1] + pts[a][1] / 8.0,
+                    acc[2] + pts[a][2] / 8.0,
+                ]
+            });
+            if inside(c) {
+                for t in cube {
+                    kept.push(t.map(|a| {
+                        if keep[a] == usize::MAX {
+                            keep[a] = points.len();
+                            points.push(pts[a]);
+                        }
+                        keep[a]
+                    }));
+                }
+            }
+        }
+        let fixed: Vec<usize> = (0..points.len()).filter(|&a| points[a][0] < 0.02).collect();
+        let mesh = TetMesh::new(points, kept).unwrap();
+        let material = Arc::new(CompressibleNeoHookean::from_young_poisson(5000.0, 0.3).unwrap());
+        Model::builder(mesh, material)
+            .fix(fixed)
+            .load(Load::BodyForce {
+                density: [0.0, 0.0, -9810.0],
+                time: TimeFunction::Constant,
+            })
+            .build()
+            .unwrap()
+    }
+
+    /// A 10 x 6 x 5 block of 0.1 x 0.06 x 0.05 m, its x = 0 face fixed, under gravity.
+    fn block() -> Model {
+        let mesh = TetMesh::box_grid([10, 6, 5], [0.1, 0.06, 0.05]).unwrap();
+        let fixed: Vec<usize> = (0..mesh.points().len())
+            .filter(|&a| mesh.points()[a][0] < 1e-9)
+            .collect();
+        let material = Arc::new(CompressibleNeoHookean::from_young_poisson(5000.0, 0.3).unwrap());
+        Model::builder(mesh, material)
+            .fix(fixed)
+            .load(Load::BodyForce {
+                density: [0.0, 0.0, -9810.0],
+                time: TimeFunction::Constant,
+            })
+            .build()
+            .unwrap()
+    }
+
+    /// |K x - b| / |b| with K the lower triangle `lower` on `fp`.
+    fn relative_residual(fp: &FreePattern, lower: &[f64], x: &[f64], b: &[f64]) -> f64 {
+        let mut kx = vec![0.0; fp.n()];
+        fp.sym_matvec(lower, x, &mut kx);
+        let r: f64 = kx.iter().zip(b).map(|(p, q)| (p - q) * (p - q)).sum();
+        (r / dot(b, b)).sqrt()
+    }
+
+    /// Both orderings factorise the tangent of a deformed organ and block into factors that
+    /// solve K x = b to REL_TOL (fresh factor and reused factor), agree with each other to the
+    /// conditioning, and nested dissection (a permutation of the dofs, node blocks together)
+    /// keeps its fill within that of AMD's order of magnitude.
+    #[test]
+    fn nested_dissection_and_amd_factors_solve_the_tangent() {
+        for (name, model) in [("organ", organ(0.006)), ("block", block())] {
+            let fp = &model.free;
+            assert!(fp.n() > 1000, "{name}: {} dofs", fp.n());
+            // A smooth deformation of a few per cent strain.
+            let u: Vec<f64> = (0..model.n_dofs())
+                .map(|d| {
+                    let p = model.mesh.points()[d / 3];
+                    if model.constrained[d] {
+                        0.0
+                    } else {
+                        1e-3 * (20.0 * p[(d + 1) % 3] + (d % 3) as f64).sin() * p[0] / 0.1
+                    }
+                })
+                .collect();
+            let mut ev = Evaluation::default();
+            evaluate(&model, &u, None, true, 0.0, &mut ev).unwrap();
+            let lower: Vec<f64> = fp.src.iter().map(|&s| ev.k[s]).collect();
+            let b1: Vec<f64> = (0..fp.n()).map(|i| (i as f64 * 0.91).cos()).collect();
+            let b2: Vec<f64> = (0..fp.n()).map(|i| (i as f64 * 0.37).sin() + 0.5).collect();
+            let mut solutions = Vec::new();
+            let mut entries = Vec::new();
+            for ordering in [OrderingChoice::Amd, OrderingChoice::NestedDissection] {
+                let mut lin = LinearSolver {
+                    ordering: Some(ordering),
+                    ..Default::default()
+                };
+                for b in [&b1, &b2] {
+                    let mut x = b.clone();
+                    lin.solve(fp, &ev.k, &mut x).unwrap();
+                    let res = relative_residual(fp, &lower, &x, b);
+                    assert!(res <= REL_TOL, "{name}, {ordering:?}: residual {res:e}");
+                    solutions.push(x);
+                }
+                let expected = match ordering {
+                    OrderingChoice::Amd => "AMD",
+                    _ => "nested dissection",
+                };
+                assert_eq!(lin.timings.ordering, expected);
+                assert_eq!(
+                    lin.timings.factorisations, 1,
+                    "{name}: the second solve reuses the factor"
+                );
+                assert_eq!(lin.timings.lblt_fallbacks + lin.timings.lu_fallbacks, 0);
+                entries.push(lin.timings.factor_entries);
+            }
+            for (x, y) in solutions[..2].iter().zip(&solutions[2..]) {
+                let scale = y.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+                let diff = x.iter().zip(y).fold(0.0f64, |m, (p, q)| m.max((p - q).abs()));
+                assert!(
+                    diff <= 1e-6 * scale,
+                    "{name}: orderings differ by {diff:e} of {scale:e}"
+                );
+            }
+            assert!(
+                (entries[1] as f64) < 1.5 * entries[0] as f64,
+                "{name}: nested dissection {} entries against AMD's {}",
+                entries[1],
+                entries[0]
+            );
+        }
+    }
+
+    /// The Newton iterates (hence the answers) of a large-deformation sag do not depend on the
+    /// ordering beyond the linear tolerance: same iteration counts, displacements equal to 1e-9
+    /// of the largest one.
+    #[test]
+    fn newton_answers_do_not_depend_on_the_ordering() {
+        let model = organ(0.008);
+        let mut answers = Vec::new();
+        for ordering in [OrderingChoice::Amd, OrderingChoice::NestedDissection] {
+            let mut solver = Solver::new(NewtonParams {
+                rtol: 1e-10,
+                ..NewtonParams::default()
+            });
+            solver.bind(&model);
+            solver.lin.ordering = Some(ordering);
+            let mut state = State::new(&model);
+            let infos = solver
+                .solve_static(&model, &mut state, 3, ElasticLimit::Instantaneous)
+                .unwrap();
+            let expected = match ordering {
+                OrderingChoice::Amd => "AMD",
+                _ => "nested dissection",
+            };
+            assert_eq!(solver.timings().ordering, expected, "the solver kept the ordering");
+            answers.push((
+                infos.iter().map(|i| i.iterations).collect::<Vec<_>>(),
+                state.displacement().to_vec(),
+            ));
+        }
+        let (its_amd, u_amd) = &answers[0];
+        let (its_nd, u_nd) = &answers[1];
+        assert_eq!(its_amd, its_nd);
+        let scale = u_amd.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        assert!(scale > 1e-3, "the organ sags ({scale:e} m)");
+        let diff = u_amd.iter().zip(u_nd).fold(0.0f64, |m, (p, q)| m.max((p - q).abs()));
+        assert!(
+            diff <= 1e-9 * scale,
+            "displacements differ by {diff:e} m of {scale:e} m"
+        );
+    }
 
     /// Solves the 6 x 6 system of two coupled nodes for a given full (column-major) matrix.
     fn solve(k: &[[f64; 6]; 6], b: &[f64; 6]) -> (Vec<f64>, Timings) {
