@@ -20,7 +20,8 @@ Euclidean norm of a nodal displacement).
 
 Solvers
 -------
-* viscera (this repository): Rust assembly, faer sparse Cholesky (symbolic factorisation reused).
+* viscera (this repository): Rust assembly, faer sparse Cholesky (symbolic factorisation reused;
+  nested-dissection or AMD ordering, whichever predicts fewer flops).
 * scikit-fem 12.0.2 (``peers/skfem_neohookean.py``): vectorised NumPy assembly, SuperLU.
 * SfePy 2026.3 (``peers/sfepy_neohookean.py``): updated-Lagrangian user-function term with the
   exact push-forward (same discrete equations for P1), SuperLU; only if installed
@@ -105,11 +106,13 @@ LAM = YOUNG * POISSON / ((1.0 + POISSON) * (1.0 - 2.0 * POISSON))
 REL_L2_LIMIT = 1e-6
 
 PEERS = ("skfem", "sfepy")
-#: the numeric Cholesky setting viscera runs with (``VISCERA_FACTOR_THREADS``, default 1 =
-#: sequential, chosen by measurement; AMD ordering): see ``docs/performance.md``
-FACTORISATION = ("sequential (faer Par::Seq)" if os.environ.get("VISCERA_FACTOR_THREADS", "1").strip() in ("", "1")
-                 else f"faer parallel supernodal, VISCERA_FACTOR_THREADS={os.environ['VISCERA_FACTOR_THREADS']}"
-                 ) + ", AMD ordering"
+#: the numeric Cholesky threads viscera runs with (``VISCERA_FACTOR_THREADS``; default unset =
+#: sequential or faer's parallel path, whichever measures faster, re-measured as the load
+#: changes): see ``docs/performance.md``; the fill-reducing ordering is reported per run
+_FACTOR_THREADS = os.environ.get("VISCERA_FACTOR_THREADS", "").strip()
+FACTORISATION = ("threads by measurement (faer Par::Seq or parallel supernodal)" if _FACTOR_THREADS == ""
+                 else "sequential (faer Par::Seq)" if _FACTOR_THREADS == "1"
+                 else f"faer parallel supernodal, VISCERA_FACTOR_THREADS={_FACTOR_THREADS}")
 
 PEER_LABEL = {"viscera": "viscera", "viscera_factor_each": "viscera, factor/it",
               "skfem": "scikit-fem", "sfepy": "SfePy"}
@@ -205,7 +208,8 @@ def machine_info() -> dict[str, Any]:
         "git_modified": status.splitlines() if status else [],
         "thread_env": {k: os.environ[k] for k in
                        ("RAYON_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS",
-                        "MKL_NUM_THREADS", "VISCERA_FACTOR_THREADS", "VISCERA_ASSEMBLY_PARALLEL")
+                        "MKL_NUM_THREADS", "VISCERA_FACTOR_THREADS", "VISCERA_ASSEMBLY_PARALLEL",
+                        "VISCERA_ORDERING")
                        if k in os.environ},
         "factorisation": FACTORISATION,
     }
@@ -308,6 +312,8 @@ def run_viscera(pb: Problem, args: argparse.Namespace, reuse_factor: bool = True
             "factorisations": tim["factorisations"], "lu_fallbacks": tim["lu_fallbacks"],
             "assembly_passes": tim["assembly_passes"],
             "assembly_parallel_passes": tim["assembly_parallel_passes"],
+            "ordering": tim["ordering"], "factor_entries": tim["factor_entries"],
+            "factor_flops": tim["factor_flops"],
             "iterations": iters,
             "residuals": [[float(r) / pb.f_ref for r in s["residuals"]] for s in steps],
             "max_u_mm": 1e3 * float(np.linalg.norm(u, axis=1).max()),
@@ -658,7 +664,10 @@ def main(argv: list[str] | None = None) -> int:
     log(f"threads: rayon {os.environ.get('RAYON_NUM_THREADS', 'default')} of {os.cpu_count()} CPUs; element "
         f"passes run on several threads (chosen by measurement, the rest on one): "
         + ", ".join(f"{a}/{b}" for a, b in par))
-    log(f"factorisation: {FACTORISATION}")
+    orderings = sorted({r["ordering"] for r in v_runs})
+    log(f"factorisation: {FACTORISATION}; fill-reducing ordering {', '.join(orderings)} (the fewer predicted "
+        f"flops of AMD and nested dissection): {v_runs[0]['factor_entries']:,} factor entries, "
+        f"{v_runs[0]['factor_flops']:.3g} flops per factorisation")
     log(f"load average before {tuple(machine['loadavg_before'])}, after "
         f"{tuple(machine['loadavg_after'])}; {machine['nproc']} CPUs")
     log("")

@@ -376,7 +376,9 @@ impl PySolver {
 
     /// Accumulated wall-clock seconds per phase (``assembly``, ``factorisation``, ``solve``)
     /// and counts (``factorisations``, ``lblt_fallbacks``, ``lu_fallbacks``: solves of an
-    /// indefinite tangent by symmetric LBL^T, or by LU when LBL^T was not accurate).
+    /// indefinite tangent by symmetric LBL^T, or by LU when LBL^T was not accurate), and the
+    /// Cholesky factor's fill-reducing ``ordering``, stored ``factor_entries`` and predicted
+    /// ``factor_flops`` per factorisation.
     #[getter]
     fn timings<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let t = self.inner.timings();
@@ -389,6 +391,9 @@ impl PySolver {
         d.set_item("lu_fallbacks", t.lu_fallbacks)?;
         d.set_item("assembly_passes", t.assembly_passes)?;
         d.set_item("assembly_parallel_passes", t.assembly_parallel_passes)?;
+        d.set_item("ordering", t.ordering)?;
+        d.set_item("factor_entries", t.factor_entries)?;
+        d.set_item("factor_flops", t.factor_flops)?;
         Ok(d)
     }
 
