@@ -20,8 +20,9 @@
 //! 3. **LU fallback** for a tangent that is not positive definite (beyond a limit point, far from
 //!    equilibrium): sparse LU of the full sub-matrix, its symbolic part reused.
 //!
-//! The symbolic Cholesky analysis (AMD fill-reducing ordering, supernodal or simplicial as faer
-//! chooses from the flop count) is computed once per pattern; numeric factor values and all
+//! The symbolic Cholesky analysis (fill-reducing ordering AMD or nested dissection, whichever
+//! predicts fewer flops, see `solver::ordering`; supernodal or simplicial as faer chooses from
+//! the flop count) is computed once per pattern; numeric factor values and all
 //! workspaces are allocated once and reused. Only the lower triangle of K is gathered.
 
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
@@ -93,7 +94,7 @@ pub(crate) const MAX_FRESH_ITERATIONS: usize = 12;
 /// by measurement ([`FactorTuner`]) between sequential and rayon's thread count; 1: always
 /// sequential; n >= 2: always parallel on n rayon threads; 0: always parallel on rayon's thread
 /// count. Measured on the 12.3k-dof liver of `benchmarks/liver_static.py` at load average ~13
-/// on the two cores (see `docs/performance.md`): the parallel path took 1.45x the sequential
+/// on the two cores (see `docs/performance.md`): the parallel path took 1.42x the sequential
 /// time, `Par::rayon(1)` the same as `Par::Seq`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(crate) struct FactorSetup {
@@ -892,6 +893,29 @@ mod tests {
     use crate::params::{ElasticLimit, NewtonParams};
     use crate::solver::ordering::OrderingChoice;
     use crate::{Solver, State};
+
+    /// The tuner measures the sequential path first, then probes the parallel one, uses the
+    /// faster and re-probes the slower every PROBE_EVERY factorisations.
+    #[test]
+    fn factor_tuner_uses_the_faster_mode_and_reprobes() {
+        let tuner = FactorTuner::new();
+        assert!(!tuner.parallel(), "sequential first");
+        tuner.record(false, 1e-9);
+        assert!(tuner.parallel(), "then one parallel probe");
+        tuner.record(true, 3e-9);
+        let picks: Vec<bool> = (0..2 * FactorTuner::PROBE_EVERY).map(|_| tuner.parallel()).collect();
+        assert_eq!(picks.iter().filter(|&&p| p).count(), 2, "{picks:?}");
+        // The parallel path becomes faster (an idle machine): it is taken from then on.
+        for _ in 0..10 {
+            tuner.record(true, 2e-10);
+        }
+        let picks: Vec<bool> = (0..FactorTuner::PROBE_EVERY).map(|_| tuner.parallel()).collect();
+        assert_eq!(picks.iter().filter(|&&p| !p).count(), 1, "{picks:?}");
+        // Nonsense timings are ignored.
+        tuner.record(false, f64::NAN);
+        tuner.record(false, 0.0);
+        assert!(f64::from_bits(tuner.cost[1].load(Ordering::Relaxed)) == 1e-9);
+    }
 
     /// An organ-like solid: the cubes (6 tets each) of a grid of spacing `h` \[m\] whose centres
     /// lie in the union of a large and a smaller, flatter ellipsoid (two lobes, about
