@@ -304,6 +304,7 @@ def run_viscera(pb: Problem, args: argparse.Namespace, reuse_factor: bool = True
         t2 = time.perf_counter()
         u = np.asarray(state.displacement)
         tim = dict(solver.timings)
+        tim.update(solver.factor_info)
         iters = [int(s["iterations"]) for s in steps]
         rec = {
             "build": t1 - t0, "solve": t2 - t1, "total": t2 - t0,

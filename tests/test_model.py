@@ -423,8 +423,7 @@ def test_long_term_strain_energy_is_half_the_external_work(uniaxial):
 def test_solver_timings_accumulate_and_reset(viscous_bar):
     s = vc.Solver()
     assert s.timings == {"assembly": 0.0, "factorisation": 0.0, "solve": 0.0, "factorisations": 0, "lblt_fallbacks": 0,
-                         "lu_fallbacks": 0, "assembly_passes": 0, "assembly_parallel_passes": 0,
-                         "ordering": "", "factor_entries": 0, "factor_flops": 0.0}
+                         "lu_fallbacks": 0, "assembly_passes": 0, "assembly_parallel_passes": 0}
     steps = s.static(viscous_bar, viscous_bar.new_state(), n_steps=2)
     t = s.timings
     assert 1 <= t["factorisations"] <= sum(step["iterations"] for step in steps)
@@ -435,9 +434,10 @@ def test_solver_timings_accumulate_and_reset(viscous_bar):
     assert 0 <= t["lu_fallbacks"] + t["lblt_fallbacks"] <= t["factorisations"]
     # The fill-reducing ordering of the condensed tangent's Cholesky factor, its size and predicted
     # cost ("" and 0 when every system went through T4ANP's augmented solve instead).
-    assert t["ordering"] in ("", "AMD", "nested dissection")
-    assert (t["ordering"] == "") == (t["factor_entries"] == 0)
-    assert t["factor_flops"] >= t["factor_entries"]
+    f = s.factor_info
+    assert f["ordering"] in ("", "AMD", "nested dissection")
+    assert (f["ordering"] == "") == (f["factor_entries"] == 0)
+    assert f["factor_flops"] >= f["factor_entries"]
     s.reset_timings()
     assert s.timings["factorisations"] == 0 and s.timings["assembly"] == 0.0
 

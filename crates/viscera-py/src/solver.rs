@@ -376,9 +376,7 @@ impl PySolver {
 
     /// Accumulated wall-clock seconds per phase (``assembly``, ``factorisation``, ``solve``)
     /// and counts (``factorisations``, ``lblt_fallbacks``, ``lu_fallbacks``: solves of an
-    /// indefinite tangent by symmetric LBL^T, or by LU when LBL^T was not accurate), and the
-    /// Cholesky factor's fill-reducing ``ordering``, stored ``factor_entries`` and predicted
-    /// ``factor_flops`` per factorisation.
+    /// indefinite tangent by symmetric LBL^T, or by LU when LBL^T was not accurate).
     #[getter]
     fn timings<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let t = self.inner.timings();
@@ -391,6 +389,17 @@ impl PySolver {
         d.set_item("lu_fallbacks", t.lu_fallbacks)?;
         d.set_item("assembly_passes", t.assembly_passes)?;
         d.set_item("assembly_parallel_passes", t.assembly_parallel_passes)?;
+        Ok(d)
+    }
+
+    /// The condensed tangent's Cholesky factor of the last symbolic analysis: its fill-reducing
+    /// ``ordering`` ("AMD" or "nested dissection"; "" before any, or when every system went
+    /// through T4ANP's augmented solve), stored ``factor_entries`` and predicted ``factor_flops``
+    /// per numeric factorisation.
+    #[getter]
+    fn factor_info<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let t = self.inner.timings();
+        let d = PyDict::new(py);
         d.set_item("ordering", t.ordering)?;
         d.set_item("factor_entries", t.factor_entries)?;
         d.set_item("factor_flops", t.factor_flops)?;
