@@ -432,6 +432,12 @@ def test_solver_timings_accumulate_and_reset(viscous_bar):
     assert 0 <= t["assembly_parallel_passes"] <= t["assembly_passes"]
     assert t["assembly"] > 0 and t["factorisation"] > 0 and t["solve"] > 0
     assert 0 <= t["lu_fallbacks"] + t["lblt_fallbacks"] <= t["factorisations"]
+    # The fill-reducing ordering of the condensed tangent's Cholesky factor, its size and predicted
+    # cost ("" and 0 when every system went through T4ANP's augmented solve instead).
+    f = s.factor_info
+    assert f["ordering"] in ("", "AMD", "nested dissection")
+    assert (f["ordering"] == "") == (f["factor_entries"] == 0)
+    assert f["factor_flops"] >= f["factor_entries"]
     s.reset_timings()
     assert s.timings["factorisations"] == 0 and s.timings["assembly"] == 0.0
 

@@ -392,6 +392,20 @@ impl PySolver {
         Ok(d)
     }
 
+    /// The condensed tangent's Cholesky factor of the last symbolic analysis: its fill-reducing
+    /// ``ordering`` ("AMD" or "nested dissection"; "" before any, or when every system went
+    /// through T4ANP's augmented solve), stored ``factor_entries`` and predicted ``factor_flops``
+    /// per numeric factorisation.
+    #[getter]
+    fn factor_info<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let t = self.inner.timings();
+        let d = PyDict::new(py);
+        d.set_item("ordering", t.ordering)?;
+        d.set_item("factor_entries", t.factor_entries)?;
+        d.set_item("factor_flops", t.factor_flops)?;
+        Ok(d)
+    }
+
     /// Resets the accumulated timings.
     fn reset_timings(&mut self) {
         self.inner.reset_timings();
