@@ -36,6 +36,16 @@ pub(crate) struct AnpData {
     /// its four nodes in a's patch: elem_slot[elem_ptr[a] + k][ln] (so the patch pass needs no
     /// search).
     pub elem_slot: Vec<[u32; 4]>,
+    /// The element part's own pattern (the tet4 1-ring: node pairs of a common element), on
+    /// which the solver form (`assembly::global::evaluate_split`) writes K_e: the augmented
+    /// solve needs no more, and it is about a quarter of the 2-ring model pattern.
+    pub elem_pattern: Pattern,
+    /// Per element, the block bases of its 16 node pairs in `elem_pattern` (as
+    /// [`Model::elem_base`] in the model pattern).
+    pub elem_base: Vec<[usize; 16]>,
+    /// Index in the model pattern of every entry of `elem_pattern` (to form the condensed
+    /// tangent from a solver-form evaluation).
+    pub elem_to_model: Vec<usize>,
 }
 
 /// The finite-element model (immutable once built). Build it with [`Model::builder`].
@@ -197,8 +207,9 @@ impl ModelBuilder {
         let (patch_ptr, patch) = node_patches(&mesh, &elem_ptr, &elems);
 
         // Sparsity: 1-ring for T4; for T4ANP nodes coupled through a common patch (2-ring).
+        let ring1 = || -> Vec<Vec<usize>> { (0..n).map(|c| patch[patch_ptr[c]..patch_ptr[c + 1]].to_vec()).collect() };
         let adjacency: Vec<Vec<usize>> = match element {
-            ElementKind::Tet4 => (0..n).map(|c| patch[patch_ptr[c]..patch_ptr[c + 1]].to_vec()).collect(),
+            ElementKind::Tet4 => ring1(),
             ElementKind::Tet4Anp => (0..n)
                 .map(|c| {
                     let mut v = Vec::new();
@@ -210,19 +221,21 @@ impl ModelBuilder {
                 .collect(),
         };
         let pattern = Pattern::from_adjacency(adjacency);
-        let elem_base: Vec<[usize; 16]> = mesh
-            .tets()
-            .iter()
-            .map(|t| {
-                let mut b = [0usize; 16];
-                for r in 0..4 {
-                    for c in 0..4 {
-                        b[4 * r + c] = pattern.block_base(t[r], t[c]);
+        let elem_bases = |pattern: &Pattern| -> Vec<[usize; 16]> {
+            mesh.tets()
+                .iter()
+                .map(|t| {
+                    let mut b = [0usize; 16];
+                    for r in 0..4 {
+                        for c in 0..4 {
+                            b[4 * r + c] = pattern.block_base(t[r], t[c]);
+                        }
                     }
-                }
-                b
-            })
-            .collect();
+                    b
+                })
+                .collect()
+        };
+        let elem_base = elem_bases(&pattern);
         let (part_nodes, elem_parts) = element_parts(&mesh, rayon::current_num_threads());
         let batches = crate::assembly::batch::batches_of(&elem_parts, &part_nodes, mesh.tets(), &geometry);
 
@@ -253,7 +266,24 @@ impl ModelBuilder {
                     elem_slot.push(mesh.tets()[e].map(|node| p.binary_search(&node).unwrap_or(0) as u32));
                 }
             }
+            let elem_pattern = Pattern::from_adjacency(ring1());
+            let anp_elem_base = elem_bases(&elem_pattern);
+            // Entry (3b + i, 3c + j) of the 1-ring pattern in the 2-ring one, block by block.
+            let mut elem_to_model = vec![0usize; elem_pattern.nnz()];
+            for c in 0..n {
+                for &b in &elem_pattern.nbr[elem_pattern.ptr[c]..elem_pattern.ptr[c + 1]] {
+                    let (eb, mb) = (elem_pattern.block_base(b, c), pattern.block_base(b, c));
+                    for j in 0..3 {
+                        for i in 0..3 {
+                            elem_to_model[elem_pattern.entry(eb, c, i, j)] = pattern.entry(mb, c, i, j);
+                        }
+                    }
+                }
+            }
             AnpData {
+                elem_pattern,
+                elem_base: anp_elem_base,
+                elem_to_model,
                 elem_slot,
                 vol0,
                 elem_ptr: elem_ptr.clone(),
@@ -428,6 +458,11 @@ impl Model {
     /// Stored non-zeros of the global matrix (both triangles).
     pub fn nnz(&self) -> usize {
         self.pattern.nnz()
+    }
+    /// The pattern of the solver form's tangent (`assembly::global::evaluate_split`): the
+    /// element part's 1-ring pattern for T4ANP, the model pattern otherwise.
+    pub(crate) fn solver_form_pattern(&self) -> &Pattern {
+        self.anp.as_ref().map_or(&self.pattern, |a| &a.elem_pattern)
     }
     /// Mask of constrained dofs (3N).
     pub fn constrained(&self) -> &[bool] {

@@ -35,7 +35,8 @@ pub(crate) struct Evaluation {
     pub energy: f64,
     /// Internal force (3N) [N].
     pub f_int: Vec<f64>,
-    /// Tangent values on the model's pattern (empty when not requested).
+    /// Tangent values on the model's pattern (empty when not requested); for a T4ANP solver
+    /// form ([`evaluate_split`]) the element part K_e on `AnpData::elem_pattern`.
     pub k: Vec<f64>,
     /// Elastic element-part stress S_e per element (for the QLV update) [Pa].
     pub s_elastic: Vec<Mat3>,
@@ -57,7 +58,7 @@ pub(crate) struct Evaluation {
     /// T4ANP with the tangent: D_a = U''(J_a)/V_a of each node [Pa/m^3].
     pub anp_d: Vec<f64>,
     /// Whether `k` leaves out the T4ANP patch coupling G^T D G (set by [`evaluate_split`]):
-    /// the tangent is then k + G^T D G.
+    /// the tangent is then k + G^T D G, with k on `AnpData::elem_pattern`.
     pub anp_split: bool,
 }
 
@@ -353,6 +354,11 @@ struct PartContext<'a> {
     /// Whether the element pass uses the batched spatial kernel (`assembly::batch`): laws in
     /// I1 and I3 only.
     batched: bool,
+    /// Where the tangent is written: per element the block bases of its 16 node pairs, and the
+    /// node pointer of their pattern (the model pattern, or the element part's own 1-ring
+    /// pattern for a T4ANP solver form).
+    base: &'a [[usize; 16]],
+    pattern_ptr: &'a [usize],
     f: Shared,
     k: Shared,
     se: usize,
@@ -411,7 +417,7 @@ unsafe fn scatter_element(
     outputs: &ElementOutputs,
 ) {
     let t = model.mesh.tets()[e];
-    let ptr = &model.pattern.ptr;
+    let ptr = cx.pattern_ptr;
     for a in 0..4 {
         if owned(t[a]) {
             for i in 0..3 {
@@ -420,7 +426,7 @@ unsafe fn scatter_element(
         }
     }
     if cx.tangent {
-        let base = &model.elem_base[e];
+        let base = &cx.base[e];
         for cn in 0..4 {
             if !owned(t[cn]) {
                 continue;
@@ -912,6 +918,15 @@ pub(crate) fn add_patch_coupling(model: &Model, out: &mut Evaluation) {
     if !out.anp_split {
         return;
     }
+    if out.k.len() == anp.elem_pattern.nnz() {
+        // K_e of the solver form sits on the 1-ring pattern: place it in the model's 2-ring
+        // one (the other entries are zero, as the element pass leaves them there).
+        let mut full = vec![0.0; model.pattern.nnz()];
+        for (&m, &v) in anp.elem_to_model.iter().zip(&out.k) {
+            full[m] = v;
+        }
+        out.k = full;
+    }
     let k_ptr = Shared(out.k.as_mut_ptr());
     let (g, d) = (&out.anp_g, &out.anp_d);
     let ptr = &anp.patch_ptr;
@@ -936,14 +951,16 @@ pub(crate) fn evaluate(
     time: f64,
     out: &mut Evaluation,
 ) -> Result<()> {
-    evaluate_with(model, u, visc, tangent, time, out, true, false)
+    evaluate_with(model, u, visc, tangent, time, out, true, TangentForm::Assembled)
 }
 
 /// [`evaluate`] with the tangent, except that for T4ANP the patch coupling sum_a D_a g_a g_a^T
 /// (stage 3) is left out of `out.k` and kept factored: `out.anp_g` holds the rows g_a of G,
 /// `out.anp_d` the D_a = U''(J_a)/V_a, and `out.anp_split` is set. The tangent is then
 /// K = out.k + G^T D G (solved through the augmented system of `solver::augmented`;
-/// [`add_patch_coupling`] forms it). For T4 it is [`evaluate`].
+/// [`add_patch_coupling`] forms it), with `out.k` = K_e on the element part's 1-ring pattern
+/// (`AnpData::elem_pattern`, `Model::solver_form_pattern`), whose entries receive the same
+/// sums in the same order as on the model pattern. For T4 it is [`evaluate`].
 pub(crate) fn evaluate_split(
     model: &Model,
     u: &[f64],
@@ -951,12 +968,26 @@ pub(crate) fn evaluate_split(
     time: f64,
     out: &mut Evaluation,
 ) -> Result<()> {
-    evaluate_with(model, u, visc, true, time, out, true, model.anp.is_some())
+    evaluate_with(model, u, visc, true, time, out, true, TangentForm::Factored)
+}
+
+/// The form of the tangent an evaluation leaves in `Evaluation::k`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum TangentForm {
+    /// The whole tangent, T4ANP patch coupling included, on the model pattern.
+    Assembled,
+    /// For T4ANP the element part only, on its 1-ring pattern, the patch coupling kept factored
+    /// (see [`evaluate_split`]); for tet4 as `Assembled`.
+    Factored,
+    /// As `Factored` but on the model's 2-ring pattern: the former solver form, kept as the
+    /// reference the 1-ring one is tested against.
+    #[cfg(test)]
+    FactoredOnModelPattern,
 }
 
 /// [`evaluate`], with the batched kernel allowed or not (`batched = false`: the per-element
 /// kernels, kept as the reference the batched one is tested against), and the T4ANP patch
-/// coupling added to the tangent or kept factored (`split`, see [`evaluate_split`]).
+/// coupling added to the tangent or kept factored (`form`, see [`evaluate_split`]).
 #[allow(clippy::too_many_arguments)]
 fn evaluate_with(
     model: &Model,
@@ -966,15 +997,22 @@ fn evaluate_with(
     time: f64,
     out: &mut Evaluation,
     batched: bool,
-    split: bool,
+    form: TangentForm,
 ) -> Result<()> {
+    let split = model.anp.is_some() && form != TangentForm::Assembled;
     let ne = model.mesh.n_tets();
     let ndof = model.n_dofs();
     out.f_int.clear();
     out.f_int.resize(ndof, 0.0);
+    // The T4ANP solver form writes K_e on the element part's 1-ring pattern (the patch
+    // coupling, the only 2-ring part, stays factored).
+    let (k_pattern, k_base) = match (&model.anp, form) {
+        (Some(anp), TangentForm::Factored) => (&anp.elem_pattern, &anp.elem_base[..]),
+        _ => (&model.pattern, &model.elem_base[..]),
+    };
     if tangent {
         out.k.clear();
-        out.k.resize(model.pattern.nnz(), 0.0);
+        out.k.resize(k_pattern.nnz(), 0.0);
     }
     out.s_elastic.resize(ne, Mat3::zeros());
     out.pressure.resize(ne, 0.0);
@@ -1042,6 +1080,8 @@ fn evaluate_with(
         tangent,
         time,
         batched: batched && material.energy_i1_i3(3.0, 1.0).is_some(),
+        base: k_base,
+        pattern_ptr: &k_pattern.ptr,
         f: f_ptr,
         k: k_ptr,
         se: se_ptr,
@@ -1125,7 +1165,9 @@ impl AssemblyWorkspace {
         &self.eval.f_int
     }
     /// Tangent values of the last evaluation on the model's pattern (the order of
-    /// [`crate::Assembled::stiffness`]), empty when the tangent was not requested [N/m].
+    /// [`crate::Assembled::stiffness`]), empty when the tangent was not requested [N/m]. After
+    /// [`Model::assemble_solver_form_into`] of a T4ANP model: the element part K_e on the
+    /// sparser pattern of node pairs sharing an element.
     pub fn stiffness_values(&self) -> &[f64] {
         &self.eval.k
     }
@@ -1160,7 +1202,9 @@ impl Model {
     /// As [`Model::assemble_into`] with the tangent, in the form the Newton solver evaluates it:
     /// for T4ANP the node-patch coupling sum_a U''(J_a)/V_a g_a g_a^T is left out of
     /// [`AssemblyWorkspace::stiffness_values`] (the solver keeps it factored in its augmented
-    /// nodal-pressure system); for tet4 it is [`Model::assemble_into`].
+    /// nodal-pressure system), and the element part left is written on the pattern of node
+    /// pairs sharing an element (the tet4 pattern, about a quarter of the model's); for tet4 it
+    /// is [`Model::assemble_into`].
     ///
     /// # Errors
     ///
@@ -1240,8 +1284,8 @@ mod tests {
                         }),
                     ] {
                         let (mut a, mut b) = (Evaluation::default(), Evaluation::default());
-                        evaluate_with(m, &u, visc, true, 0.0, &mut a, true, false).unwrap();
-                        evaluate_with(m, &u, visc, true, 0.0, &mut b, false, false).unwrap();
+                        evaluate_with(m, &u, visc, true, 0.0, &mut a, true, TangentForm::Assembled).unwrap();
+                        evaluate_with(m, &u, visc, true, 0.0, &mut b, false, TangentForm::Assembled).unwrap();
                         assert!((a.energy - b.energy).abs() <= 1e-13 * b.energy.abs());
                         assert!(close(&a.f_int, &b.f_int), "force, {kind:?}");
                         assert!(close(&a.k, &b.k), "tangent, {kind:?}");
@@ -1285,8 +1329,8 @@ mod tests {
                     let gamma = 0.5 + 0.5 * uniform().abs();
                     for visc in [None, Some(Visc { gamma, s_hist: &s_hist })] {
                         let (mut a, mut b) = (Evaluation::default(), Evaluation::default());
-                        evaluate_with(&model, &u, visc, true, 0.0, &mut a, true, false).unwrap();
-                        evaluate_with(&model, &u, visc, true, 0.0, &mut b, false, false).unwrap();
+                        evaluate_with(&model, &u, visc, true, 0.0, &mut a, true, TangentForm::Assembled).unwrap();
+                        evaluate_with(&model, &u, visc, true, 0.0, &mut b, false, TangentForm::Assembled).unwrap();
                         assert!(
                             (a.energy - b.energy).abs() <= 1e-12 * b.energy.abs(),
                             "energy, {kind:?}"
@@ -1302,13 +1346,90 @@ mod tests {
         }
     }
 
+    /// The T4ANP solver form on the element part's 1-ring pattern agrees with the former one on
+    /// the model's 2-ring pattern on random states (displacements up to 1 mm on 2.5 to 5 mm
+    /// elements, random history stresses and viscous factors), for both laws: energy, force,
+    /// G and D to 1e-12 of their largest magnitude, every 1-ring entry of K_e to 1e-12 of the
+    /// largest, the 2-ring entries outside it zero; and adding the patch coupling gives the
+    /// assembled tangent to 1e-12.
+    #[test]
+    fn solver_form_on_element_pattern_matches_model_pattern() {
+        let mut seed = 0x9e37_79b9_7f4a_7c15u64;
+        let mut uniform = move || {
+            // xorshift64*, as above.
+            seed ^= seed >> 12;
+            seed ^= seed << 25;
+            seed ^= seed >> 27;
+            (seed.wrapping_mul(0x2545_f491_4f6c_dd1d) >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
+        };
+        let close = |a: &[f64], b: &[f64]| close_to(a, b, 1e-12);
+        for law in batch_test_laws() {
+            let mesh = TetMesh::box_grid([4, 3, 2], [0.02, 0.015, 0.01]).unwrap();
+            let model = Model::builder(mesh, law.clone())
+                .element(ElementKind::Tet4Anp)
+                .fix(vec![0, 1, 2])
+                .build()
+                .unwrap();
+            let anp = model.anp.as_ref().unwrap();
+            assert!(
+                2 * anp.elem_pattern.nnz() < model.pattern.nnz(),
+                "the 1-ring pattern is the sparser one"
+            );
+            let mut in_ring1 = vec![false; model.pattern.nnz()];
+            anp.elem_to_model.iter().for_each(|&m| in_ring1[m] = true);
+            for _ in 0..4 {
+                let u: Vec<f64> = (0..model.n_dofs()).map(|_| 1e-3 * uniform()).collect();
+                let s_hist: Vec<Mat3> = (0..model.mesh.n_tets())
+                    .map(|_| {
+                        let a = Mat3::from_fn(|_, _| 300.0 * uniform());
+                        a + a.transpose()
+                    })
+                    .collect();
+                let gamma = 0.5 + 0.5 * uniform().abs();
+                for visc in [None, Some(Visc { gamma, s_hist: &s_hist })] {
+                    let (mut new, mut old, mut full) =
+                        (Evaluation::default(), Evaluation::default(), Evaluation::default());
+                    evaluate_with(&model, &u, visc, true, 0.0, &mut new, true, TangentForm::Factored).unwrap();
+                    let old_form = TangentForm::FactoredOnModelPattern;
+                    evaluate_with(&model, &u, visc, true, 0.0, &mut old, true, old_form).unwrap();
+                    evaluate_with(&model, &u, visc, true, 0.0, &mut full, true, TangentForm::Assembled).unwrap();
+                    assert!(new.anp_split && old.anp_split && !full.anp_split);
+                    assert_eq!(new.k.len(), anp.elem_pattern.nnz());
+                    assert_eq!(old.k.len(), model.pattern.nnz());
+                    assert!((new.energy - old.energy).abs() <= 1e-12 * old.energy.abs());
+                    assert!(close(&new.f_int, &old.f_int), "force");
+                    assert!(close(&new.anp_g, &old.anp_g) && close(&new.anp_d, &old.anp_d), "G, D");
+                    assert!(close(&new.pressure, &old.pressure) && close(&new.jacobian, &old.jacobian));
+                    let old_on_ring1: Vec<f64> = anp.elem_to_model.iter().map(|&m| old.k[m]).collect();
+                    assert!(close(&new.k, &old_on_ring1), "K_e on the 1-ring pattern");
+                    assert!(
+                        old.k.iter().zip(&in_ring1).all(|(&v, &r)| r || v == 0.0),
+                        "K_e outside the 1-ring"
+                    );
+                    add_patch_coupling(&model, &mut new);
+                    assert!(!new.anp_split && close(&new.k, &full.k), "K_e + G^T D G");
+                }
+            }
+        }
+    }
+
     /// The T4ANP patch coupling gives the same matrix on the AVX2 path (masked 4-wide rows) as
     /// on the portable one, bit for bit.
     #[test]
     fn patch_coupling_paths_agree() {
         let (model, u, _) = setup(Arc::new(ReducedPolynomial::liver()), ElementKind::Tet4Anp);
         let mut ev = Evaluation::default();
-        evaluate_split(&model, &u, None, 0.0, &mut ev).unwrap();
+        evaluate_with(
+            &model,
+            &u,
+            None,
+            true,
+            0.0,
+            &mut ev,
+            true,
+            TangentForm::FactoredOnModelPattern,
+        )
+        .unwrap();
         let anp = model.anp.as_ref().unwrap();
         let (mut k1, mut k2) = (ev.k.clone(), ev.k.clone());
         for a in 0..model.mesh.n_nodes() {
@@ -1329,8 +1450,8 @@ mod tests {
         let n = model.mesh.n_nodes() / 2;
         u[3 * n] = -1.0;
         let (mut a, mut b) = (Evaluation::default(), Evaluation::default());
-        let ea = evaluate_with(&model, &u, None, true, 0.5, &mut a, true, false).unwrap_err();
-        let eb = evaluate_with(&model, &u, None, true, 0.5, &mut b, false, false).unwrap_err();
+        let ea = evaluate_with(&model, &u, None, true, 0.5, &mut a, true, TangentForm::Assembled).unwrap_err();
+        let eb = evaluate_with(&model, &u, None, true, 0.5, &mut b, false, TangentForm::Assembled).unwrap_err();
         match (ea, eb) {
             (
                 Error::Inverted {

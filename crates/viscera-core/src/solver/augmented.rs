@@ -92,7 +92,8 @@ pub(crate) struct AugmentedSolver {
     /// End of the K_e entries of each displacement column (the G entries follow up to
     /// col_ptr[j + 1]).
     k_end: Vec<usize>,
-    /// K_e entries: (position in `values`, index in the model's full tangent values).
+    /// K_e entries: (position in `values`, index in the solver form's values, on the element
+    /// part's 1-ring pattern `AnpData::elem_pattern`).
     k_map: Vec<(usize, usize)>,
     /// G entries: (position in `values`, index in `Evaluation::anp_g`).
     g_map: Vec<(usize, usize)>,
@@ -145,6 +146,11 @@ impl AugmentedSolver {
         let nf = fp.n();
         let n_nodes = model.mesh.n_nodes();
         let patch = |a: usize| &anp.patch[anp.patch_ptr[a]..anp.patch_ptr[a + 1]];
+        // Model-pattern index -> index in the solver form's 1-ring values.
+        let mut to_elem = vec![usize::MAX; model.pattern.nnz()];
+        for (e, &m) in anp.elem_to_model.iter().enumerate() {
+            to_elem[m] = e;
+        }
         // Pressure unknowns: nodes whose patch has a free dof.
         let mut p_index = vec![usize::MAX; n_nodes];
         let mut p_node = Vec::new();
@@ -170,7 +176,8 @@ impl AugmentedSolver {
                 let r = fp.row_idx[k];
                 // Only node pairs of a common element: the rest of the T4ANP pattern is G^T D G.
                 if patch(c).binary_search(&(fp.free[r] / 3)).is_ok() {
-                    k_map.push((row_idx.len(), fp.src[k]));
+                    debug_assert!(to_elem[fp.src[k]] != usize::MAX, "node pair of an element");
+                    k_map.push((row_idx.len(), to_elem[fp.src[k]]));
                     row_idx.push(r);
                 }
             }
@@ -227,7 +234,8 @@ impl AugmentedSolver {
     }
 
     /// Solves (K_e + G^T D G) x = b on the free dofs in place (b on entry, x on return), with K_e
-    /// the full tangent values `k_full` of a split evaluation (`Evaluation::anp_split`), G its
+    /// the tangent values `k_full` of a split evaluation (`Evaluation::anp_split`, on the 1-ring
+    /// `AnpData::elem_pattern`), G its
     /// `anp_g` and D its `anp_d`. Returns false, `b` untouched, when the augmented form does not
     /// apply (a non-finite D_a, or the f64 factor does not solve the condensed system): the caller
     /// then solves the condensed tangent.

@@ -194,8 +194,13 @@ impl Solver {
 
         let reusable = cacheable
             && self.eval_u.as_deref() == Some(&u[..])
-            && self.eval.k.len() == model.nnz()
-            && self.eval.anp_split == split;
+            && self.eval.anp_split == split
+            && self.eval.k.len()
+                == if split {
+                    model.solver_form_pattern().nnz()
+                } else {
+                    model.nnz()
+                };
         if !reusable {
             self.eval_u = None;
             let t_asm = Instant::now();
@@ -215,10 +220,16 @@ impl Solver {
             coupling_diag.resize(n, 0.0);
             add_coupling_diagonal(model, &self.eval.anp_g, &self.eval.anp_d, &mut coupling_diag);
         }
+        // The pattern `self.eval.k` is on (the 1-ring element part of a split evaluation).
+        let k_pattern = if self.eval.anp_split {
+            model.solver_form_pattern()
+        } else {
+            &model.pattern
+        };
         self.kdiag_max = model.free.free.iter().fold(0.0f64, |a, &d| {
-            let (lo, hi) = (model.pattern.col_ptr[d], model.pattern.col_ptr[d + 1]);
+            let (lo, hi) = (k_pattern.col_ptr[d], k_pattern.col_ptr[d + 1]);
             let k = lo
-                + model.pattern.row_idx[lo..hi]
+                + k_pattern.row_idx[lo..hi]
                     .binary_search(&d)
                     .expect("diagonal in pattern");
             a.max((self.eval.k[k] + coupling_diag.get(d).copied().unwrap_or(0.0)).abs())
@@ -292,7 +303,11 @@ impl Solver {
             let mut rhs: Vec<f64> = fp.free.iter().map(|&d| -r[d]).collect();
             if first && has_du_c {
                 let k_ref: &[f64] = k_eff.as_deref().unwrap_or(&self.eval.k);
-                let pat = &model.pattern;
+                let pat = if self.eval.anp_split {
+                    model.solver_form_pattern()
+                } else {
+                    &model.pattern
+                };
                 for col in 0..n {
                     if du_c[col] != 0.0 {
                         for k in pat.col_ptr[col]..pat.col_ptr[col + 1] {
