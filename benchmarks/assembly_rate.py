@@ -14,7 +14,9 @@ The Rust example ``crates/viscera-core/examples/assembly_rate.rs`` (built here w
 full evaluation (energy, internal force, tangent values on the model's sparsity pattern, the
 matrix zeroed each time) for ``--seconds`` of wall time each; it reports the median time per
 evaluation (the threads forced on with ``VISCERA_ASSEMBLY_PARALLEL=always``, so the 2-thread row
-measures the parallel pass even where the solver's tuner would pick one thread). T4ANP is measured twice: ``tet4anp`` forms the full condensed tangent, ``tet4anp_solver`` the
+measures the parallel pass even where the solver's tuner would pick one thread), then once more on 2
+threads without the override (``auto_rows``: which mode the thread rule chose, pass by pass, and its
+median against the forced 1-thread one). T4ANP is measured twice: ``tet4anp`` forms the full condensed tangent, ``tet4anp_solver`` the
 form the Newton solver uses (the node-patch coupling kept factored for the augmented solve).
 Rates are tets per second; "per core" divides by the thread count; the parallel
 efficiency is rate(2 threads) / (2 rate(1 thread)). The machine's load average is recorded: on a
@@ -130,9 +132,18 @@ def main(argv: list[str] | None = None) -> int:
         write_mesh(mesh_file, pts, tets, fixed)
         out = subprocess.run([str(EXAMPLE), str(mesh_file), "--threads", args.threads,
                               "--seconds", str(args.seconds)], capture_output=True, text=True, check=True, env=env)
+        # The thread rule as the solver uses it (no override): on a rayon pool of 2 threads the
+        # element pass runs on 2 threads or on 1, whichever has measured faster lately.
+        auto_env = {k: v for k, v in os.environ.items() if k != "VISCERA_ASSEMBLY_PARALLEL"}
+        auto_out = subprocess.run([str(EXAMPLE), str(mesh_file), "--threads", "2", "--seconds", str(args.seconds),
+                                   "--elements", "tet4,tet4anp_solver"],
+                                  capture_output=True, text=True, check=True, env=auto_env)
         counts, no_memset = ({}, {}) if args.no_callgrind else instructions_per_tet(mesh_file, len(tets))
     load_after = os.getloadavg()
     rows = [json.loads(line) for line in out.stdout.splitlines() if line.startswith("{")]
+    auto_rows = [json.loads(line) for line in auto_out.stdout.splitlines() if line.startswith("{")]
+    for r in auto_rows:
+        r.pop("seconds", None)
     for r in rows:
         one = next(x for x in rows if x["element"] == r["element"] and x["threads"] == 1)
         r["parallel_efficiency"] = r["tets_per_s"] / (r["threads"] * one["tets_per_s"])
@@ -156,6 +167,17 @@ def main(argv: list[str] | None = None) -> int:
     for element, n in counts.items():
         print(f"{element}: {n:,.0f} instructions per tet per evaluation, {no_memset[element]:,.0f} without the "
               "memset of the matrix (callgrind, 1 thread; independent of the load)")
+    print("thread rule (no override, 2-thread pool): the element pass runs on 2 threads or 1, whichever "
+          "measured faster lately (the slower mode re-measured every 16th pass)")
+    for r in auto_rows:
+        one = next(x for x in rows if x["element"] == r["element"] and x["threads"] == 1)
+        two = next((x for x in rows if x["element"] == r["element"] and x["threads"] == 2), None)
+        r["thread_choice"] = (f"{r['parallel_passes']} of {r['evaluations']} passes on 2 threads, "
+                              f"the rest on 1")
+        r["time_vs_forced_1_thread"] = r["median_s"] / one["median_s"]
+        forced2 = f", forced 2 threads {1e3 * two['median_s']:.2f} ms" if two else ""
+        print(f"  {r['element']:<14} {1e3 * r['median_s']:>8.2f} ms median ({r['thread_choice']}); forced 1 thread "
+              f"{1e3 * one['median_s']:.2f} ms{forced2}")
     anp = next((r for r in rows if r["element"] == "tet4anp_solver" and r["threads"] == 1), None)
     if anp is not None and "tet4" in counts and "tet4anp_solver" in counts:
         print(f"T4ANP as the solver evaluates it / tet4: {anp['time_vs_tet4_same_threads']:.2f}x (median time), "
@@ -175,6 +197,10 @@ def main(argv: list[str] | None = None) -> int:
                              "(Model::assemble_into); tet4anp_solver: as the Newton solver evaluates it, "
                              "the node-patch coupling kept factored (Model::assemble_solver_form_into)",
         "rows": rows,
+        "thread_rule_note": "rows forced with VISCERA_ASSEMBLY_PARALLEL=always; auto_rows: no override, a pool of "
+                            "2 threads, the measured rule (moving average of the time per element of each mode, "
+                            "the faster used, the other re-measured every 16th pass) choosing per pass",
+        "auto_rows": auto_rows,
     }, indent=1) + "\n")
     print(f"wrote {args.out}")
     return 0

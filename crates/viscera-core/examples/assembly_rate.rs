@@ -16,8 +16,11 @@
 //! tangent values on the model's pattern) is repeated at a fixed smooth displacement field for
 //! about `--seconds` of wall time (or exactly `--iterations` times, for instruction counting
 //! under callgrind). Prints one JSON object per line:
-//! `{"element", "threads", "evaluations", "seconds": [...per evaluation...], "median_s",
-//! "tets_per_s", "tets_per_s_per_thread", "n_tets", "n_nodes", "nnz"}`.
+//! `{"element", "threads", "evaluations", "parallel_passes" (evaluations whose element pass
+//! ran on several threads: all with `VISCERA_ASSEMBLY_PARALLEL=always`, the thread rule's choice
+//! without it), "seconds": [...per evaluation...], "median_s",
+//! "tets_per_s", "tets_per_s_per_thread", "n_tets", "n_nodes", "nnz"}` (nnz: the tangent values
+//! stored, for `tet4anp_solver` those of the element part on its 1-ring pattern).
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -103,11 +106,13 @@ fn main() -> AnyResult<()> {
                 let mut ws = AssemblyWorkspace::default();
                 assemble(&model, &mut ws)?; // warm-up: first touch of the buffers
                 let mut times = Vec::new();
+                let mut parallel_passes = 0usize;
                 let t_all = Instant::now();
                 loop {
                     let t0 = Instant::now();
                     assemble(&model, &mut ws)?;
                     times.push(t0.elapsed().as_secs_f64());
+                    parallel_passes += usize::from(ws.ran_in_parallel());
                     let done = match iterations {
                         Some(n) => times.len() >= n,
                         None => t_all.elapsed().as_secs_f64() >= seconds && times.len() >= 5,
@@ -127,7 +132,8 @@ fn main() -> AnyResult<()> {
                 };
                 let secs: Vec<String> = times.iter().map(|t| format!("{t:.6e}")).collect();
                 Ok(format!(
-                    "{{\"element\": \"{name}\", \"threads\": {nt}, \"evaluations\": {}, \"median_s\": {med:.6e}, \
+                    "{{\"element\": \"{name}\", \"threads\": {nt}, \"evaluations\": {}, \"parallel_passes\": {parallel_passes}, \
+                     \"median_s\": {med:.6e}, \
                      \"min_s\": {:.6e}, \"tets_per_s\": {:.6e}, \"tets_per_s_per_thread\": {:.6e}, \"n_tets\": {}, \
                      \"n_nodes\": {}, \"nnz\": {}, \"energy\": {:.17e}, \"seconds\": [{}]}}",
                     times.len(),
@@ -136,7 +142,8 @@ fn main() -> AnyResult<()> {
                     ne / med / nt as f64,
                     model.mesh().n_tets(),
                     model.mesh().n_nodes(),
-                    model.nnz(),
+                    // the stored tangent: the 1-ring element part for the T4ANP solver form
+                    ws.stiffness_values().len(),
                     ws.energy(),
                     secs.join(", ")
                 ))

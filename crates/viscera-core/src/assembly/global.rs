@@ -103,6 +103,16 @@ impl PassTuner {
         if let Some(f) = forced {
             return *f;
         }
+        self.decide()
+    }
+
+    /// The measured rule behind [`PassTuner::parallel`]: parallel first, then one sequential
+    /// pass, then whichever mode has the smaller moving average of its time per element, except
+    /// that every [`PassTuner::PROBE_EVERY`]-th pass runs the other one to follow the load. So
+    /// at most one pass in `PROBE_EVERY` runs in the slower mode, and a mode that became slower
+    /// (two threads on a machine whose other core got busy) is left at the next pass after its
+    /// average crosses the other's.
+    fn decide(&self) -> bool {
         let k = self.passes.fetch_add(1, Ordering::Relaxed);
         let par = f64::from_bits(self.cost[0].load(Ordering::Relaxed));
         let seq = f64::from_bits(self.cost[1].load(Ordering::Relaxed));
@@ -1171,6 +1181,12 @@ impl AssemblyWorkspace {
     pub fn stiffness_values(&self) -> &[f64] {
         &self.eval.k
     }
+    /// Whether the element pass of the last evaluation ran on several threads: the choice of
+    /// the measured thread rule (rayon's threads, or one after another on the calling thread,
+    /// whichever has been faster lately), or of `VISCERA_ASSEMBLY_PARALLEL=always|never`.
+    pub fn ran_in_parallel(&self) -> bool {
+        self.eval.parallel
+    }
 }
 
 impl Model {
@@ -1411,6 +1427,53 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// The thread rule: both modes are measured first; then the one with the smaller moving
+    /// average runs, the other once every `PROBE_EVERY` passes; when the parallel pass becomes
+    /// slower than the sequential one (a busy machine) the rule leaves it once the average
+    /// crosses, and returns when it is faster again. Fed with synthetic timings, not measured.
+    #[test]
+    fn thread_rule_runs_the_faster_mode_and_probes_the_other() {
+        let tuner = PassTuner {
+            cost: [AtomicU64::new(0), AtomicU64::new(0)],
+            passes: AtomicUsize::new(0),
+        };
+        // Synthetic costs per element [s] of each mode, and a run of `n` passes: the modes chosen.
+        let run = |n: usize, par_cost: f64, seq_cost: f64| -> Vec<bool> {
+            (0..n)
+                .map(|_| {
+                    let par = tuner.decide();
+                    tuner.record(par, 4, if par { par_cost } else { seq_cost });
+                    par
+                })
+                .collect()
+        };
+        // Unmeasured: one parallel pass, then one sequential one.
+        assert_eq!(run(2, 1e-8, 2e-8), [true, false]);
+        // Two threads twice as fast: parallel, except one sequential probe in PROBE_EVERY passes.
+        let modes = run(4 * PassTuner::PROBE_EVERY, 1e-8, 2e-8);
+        let seq_passes = modes.iter().filter(|&&p| !p).count();
+        assert_eq!(seq_passes, 4, "{modes:?}");
+        // The machine gets busy: two threads now three times slower than one. The average of the
+        // parallel mode crosses the sequential one's within a few passes; from then on at most
+        // one pass in PROBE_EVERY runs in parallel.
+        let modes = run(4 * PassTuner::PROBE_EVERY, 6e-8, 2e-8);
+        let first_seq = modes.iter().position(|&p| !p).expect("switches to one thread");
+        assert!(first_seq <= 3, "{modes:?}");
+        let par_after = modes[first_seq..].iter().filter(|&&p| p).count();
+        assert!(par_after <= 4, "{modes:?}");
+        // Idle again: the probes see the parallel pass faster and the rule returns to it (after
+        // a few probes, each of weight WEIGHT in the parallel average); then again at most one
+        // sequential probe in PROBE_EVERY passes.
+        let modes = run(8 * PassTuner::PROBE_EVERY, 1e-8, 2e-8);
+        let tail = &modes[modes.len() - 2 * PassTuner::PROBE_EVERY..];
+        assert!(tail.iter().filter(|&&p| !p).count() <= 2, "{modes:?}");
+        // A record of a non-positive time or of a single part is ignored.
+        let before = tuner.cost[0].load(Ordering::Relaxed);
+        tuner.record(true, 4, 0.0);
+        tuner.record(true, 1, 1.0);
+        assert_eq!(tuner.cost[0].load(Ordering::Relaxed), before);
     }
 
     /// The T4ANP patch coupling gives the same matrix on the AVX2 path (masked 4-wide rows) as
