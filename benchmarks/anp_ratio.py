@@ -120,7 +120,8 @@ def main(argv: list[str] | None = None) -> int:
         "benchmark": "anp_ratio", "mesh": name, "n_nodes": len(pts), "n_tets": len(tets),
         "material": args.material, "load": "gravity 9810 N/m^3 along -z, 10 load steps",
         "repeats": args.repeats, "loadavg_before": load_before, "loadavg_after": load_after,
-        "nproc": os.cpu_count(), "threads": os.environ.get("RAYON_NUM_THREADS", "default"),
+        "nproc": os.cpu_count(), "nice": os.nice(0),
+        "threads": os.environ.get("RAYON_NUM_THREADS", "default"),
         "note": "wall-clock medians of interleaved runs on a possibly shared machine; model build excluded",
         "same_iterates": same, "summary": summary, "runs": runs,
     }, indent=1) + "\n")
