@@ -44,6 +44,7 @@ use super::linear::{
     dot, pcg_with, symbolic_with_workspaces, Cg, CgWork, FactorSetup, Numeric, Precision, Timings,
     MAX_FRESH_ITERATIONS, MAX_STALE_ITERATIONS, REL_TOL, SINGULAR_TOL,
 };
+use super::ordering::{factor_flops, NodeGraph, OrderingChoice};
 use crate::error::{Error, Result};
 use crate::model::Model;
 
@@ -124,6 +125,9 @@ pub(crate) struct AugmentedSolver {
     fail_drift: f64,
     /// Systems solved through the augmented form.
     pub(crate) solves: usize,
+    /// The fill-reducing ordering chosen ("AMD" or "nested dissection"), the factor's stored
+    /// entries and its predicted flops per factorisation.
+    pub(crate) ordering: (&'static str, usize, f64),
 }
 
 impl std::fmt::Debug for AugmentedSolver {
@@ -224,6 +228,7 @@ impl AugmentedSolver {
             drift: 0.0,
             fail_drift: 0.0,
             solves: 0,
+            ordering: ("", 0, 0.0),
         }
     }
 
@@ -295,6 +300,7 @@ impl AugmentedSolver {
         }
         if self.symbolic.is_none() {
             self.analyse()?;
+            (timings.ordering, timings.factor_entries, timings.factor_flops) = self.ordering;
         }
         timings.factorisation += t0.elapsed().as_secs_f64();
         self.cg.resize(nf);
@@ -373,37 +379,63 @@ impl AugmentedSolver {
         }
     }
 
-    /// Symbolic analysis (node-graph AMD ordering, see [`Self::node_ordering`]) and workspaces,
-    /// once per pattern.
+    /// Symbolic analysis and workspaces, once per pattern, with the fill-reducing ordering of
+    /// the node graph that predicts fewer flops (see [`Self::node_graph`]).
     fn analyse(&mut self) -> Result<()> {
         let n = self.nf + self.np;
         // SAFETY: built above sorted, without duplicates, indices in range.
         let sym = unsafe { SymbolicSparseColMatRef::new_unchecked(n, n, &self.col_ptr, None, &self.row_idx) };
-        let (fwd, inv) = self.node_ordering()?;
-        let perm = faer::perm::PermRef::new_checked(&fwd, &inv, n);
-        let (symbolic, numeric, solve) = symbolic_with_workspaces(sym, SymmetricOrdering::Custom(perm), Numeric::Ldlt)?;
+        let graph = self.node_graph();
+        let choice = OrderingChoice::from_env();
+        let debug = std::env::var_os("VISCERA_DEBUG").is_some();
+        type Analysis = (SymbolicCholesky<usize>, MemBuffer, MemBuffer);
+        let mut best: Option<(&'static str, f64, Analysis)> = None;
+        for (name, wanted) in [
+            ("AMD", OrderingChoice::Amd),
+            ("nested dissection", OrderingChoice::NestedDissection),
+        ] {
+            if choice != OrderingChoice::Auto && choice != wanted {
+                continue;
+            }
+            let order = match wanted {
+                OrderingChoice::NestedDissection => graph.nested_dissection()?,
+                _ => node_amd(&graph)?,
+            };
+            let (fwd, inv) = graph.dof_permutation(&order);
+            let perm = faer::perm::PermRef::new_checked(&fwd, &inv, n);
+            let analysis = symbolic_with_workspaces(sym, SymmetricOrdering::Custom(perm), Numeric::Ldlt)?;
+            let flops = factor_flops(&analysis.0);
+            if debug {
+                eprintln!(
+                    "  linear (augmented): symbolic LDL^T of {} + {} unknowns, {} lower entries, {name}: {} in the factor, {flops:.3e} flops",
+                    self.nf,
+                    self.np,
+                    self.row_idx.len(),
+                    analysis.0.len_val()
+                );
+            }
+            // Fewer predicted flops wins (ties: AMD).
+            if best.as_ref().is_none_or(|b| flops < b.1) {
+                best = Some((name, flops, analysis));
+            }
+        }
+        let (name, flops, (symbolic, numeric, solve)) = best.expect("at least one ordering is computed");
+        self.ordering = (name, symbolic.len_val(), flops);
         self.numeric_mem = Some(numeric);
         self.solve_mem = Some(solve);
-        if std::env::var_os("VISCERA_DEBUG").is_some() {
-            eprintln!(
-                "  linear (augmented): symbolic LDL^T of {} + {} unknowns, {} lower entries, {} in the factor",
-                self.nf,
-                self.np,
-                self.row_idx.len(),
-                symbolic.len_val()
-            );
-        }
         self.symbolic = Some(symbolic);
         self.factor = None;
         Ok(())
     }
 
-    /// The fill-reducing ordering: AMD on the node graph (nodes coupled through a common element),
-    /// each node's unknowns (its free displacement dofs, then its pressure) kept together. AMD on
-    /// the unknowns themselves does not see that a node's pressure shares its displacements'
-    /// couplings and gave a factor 2.6x tet4's (16.2 M entries on the 12.3k-dof liver, against
-    /// the 1.8x of four unknowns per node).
-    fn node_ordering(&self) -> Result<(Vec<usize>, Vec<usize>)> {
+    /// The node graph of the augmented system (nodes coupled through a common element, the
+    /// 1-ring), each node's unknowns (its free displacement dofs, then its pressure) kept
+    /// together, for the orderings of `solver::ordering`. Ordering the unknowns themselves (AMD
+    /// on the augmented pattern) does not see that a node's pressure shares its displacements'
+    /// couplings: on the 12.3k-dof liver it gave 16.2 M factor entries and 1.78e10 flops against
+    /// node-graph AMD's 11.3 M and 9.5e9 (the (4/3)^3 = 2.37 x of tet4's 4.0e9 for four
+    /// unknowns per node instead of three) and nested dissection's 9.7 M and 6.1e9.
+    fn node_graph(&self) -> NodeGraph {
         let (nf, np) = (self.nf, self.np);
         let n = nf + np;
         let node_of = |x: usize| {
@@ -425,46 +457,27 @@ impl AugmentedSolver {
             }
             members[active[a]].push(x);
         }
-        let m = members.len();
         // Node adjacency (both triangles), from the augmented pattern.
-        let mut adj: Vec<Vec<usize>> = vec![Vec::new(); m];
+        let mut lists: Vec<Vec<usize>> = vec![Vec::new(); members.len()];
         for j in 0..n {
             let cj = active[node_of(j)];
             for &i in &self.row_idx[self.col_ptr[j]..self.col_ptr[j + 1]] {
                 let ci = active[node_of(i)];
                 if ci != cj {
-                    adj[cj].push(ci);
-                    adj[ci].push(cj);
+                    lists[cj].push(ci);
+                    lists[ci].push(cj);
                 }
             }
         }
-        let mut col_ptr = vec![0usize];
-        let mut row_idx = Vec::new();
-        for list in &mut adj {
+        let mut ptr = vec![0usize];
+        let mut adj = Vec::new();
+        for list in &mut lists {
             list.sort_unstable();
             list.dedup();
-            row_idx.extend_from_slice(list);
-            col_ptr.push(row_idx.len());
+            adj.extend_from_slice(list);
+            ptr.push(adj.len());
         }
-        // SAFETY: sorted, deduplicated, in range.
-        let graph = unsafe { SymbolicSparseColMatRef::new_unchecked(m, m, &col_ptr, None, &row_idx) };
-        let (mut node_fwd, mut node_inv) = (vec![0usize; m], vec![0usize; m]);
-        let mut mem = MemBuffer::try_new(faer::sparse::linalg::amd::order_scratch::<usize>(m, row_idx.len()))
-            .map_err(|_| Error::Singular("out of memory".into()))?;
-        faer::sparse::linalg::amd::order(
-            &mut node_fwd,
-            &mut node_inv,
-            graph,
-            Default::default(),
-            MemStack::new(&mut mem),
-        )
-        .map_err(|e| Error::Singular(format!("fill-reducing ordering failed: {e:?}")))?;
-        let fwd: Vec<usize> = node_fwd.iter().flat_map(|&c| members[c].iter().copied()).collect();
-        let mut inv = vec![0usize; n];
-        for (k, &x) in fwd.iter().enumerate() {
-            inv[x] = k;
-        }
-        Ok((fwd, inv))
+        NodeGraph { members, ptr, adj }
     }
 
     /// Numeric LDL^T of the current values; false on a zero pivot or a non-finite factor.
@@ -521,6 +534,19 @@ impl AugmentedSolver {
         };
         pcg_with(b, tol, max_it, matvec, precondition, cg)
     }
+}
+
+/// AMD order of all the nodes of `graph` (faer's approximate minimum degree on the node graph).
+fn node_amd(graph: &NodeGraph) -> Result<Vec<usize>> {
+    let m = graph.len();
+    // SAFETY: the adjacency lists are sorted, deduplicated and in range (`NodeGraph`).
+    let pattern = unsafe { SymbolicSparseColMatRef::new_unchecked(m, m, &graph.ptr, None, &graph.adj) };
+    let (mut fwd, mut inv) = (vec![0usize; m], vec![0usize; m]);
+    let mut mem = MemBuffer::try_new(faer::sparse::linalg::amd::order_scratch::<usize>(m, graph.adj.len()))
+        .map_err(|_| Error::Singular("out of memory for the fill-reducing ordering".into()))?;
+    faer::sparse::linalg::amd::order(&mut fwd, &mut inv, pattern, Default::default(), MemStack::new(&mut mem))
+        .map_err(|e| Error::Singular(format!("fill-reducing ordering failed: {e:?}")))?;
+    Ok(fwd)
 }
 
 /// A precision the augmented matrix is factorised in (f32 for the cheap factor that CG refines,
