@@ -20,7 +20,8 @@
 //! solved by Newton with line search and cut-back ([`Solver::step_quasi_static`], contact term as
 //! in [`crate::interaction`]); if the contact frozen at the end positions gives a reaction there
 //! that differs from the step's by more than [`crate::contact::CONTACT_RTOL`], the contact is
-//! frozen there and the step redone (at most [`crate::contact::MAX_CONTACT_ROUNDS`] rounds, and
+//! frozen again (there after the first round, then at the midpoint of the last freeze's positions
+//! and the end's: [`crate::contact::next_freeze`], as the reduced runtime) and the step redone (at most [`crate::contact::MAX_CONTACT_ROUNDS`] rounds, and
 //! only within [`FullRuntimeParams::time_budget_s`]). The reaction on the probe is F = -sum_i f_i, the same
 //! definition as the reduced runtime's, bounded by [`crate::contact::MAX_FORCE`].
 //!
@@ -132,8 +133,10 @@ pub struct FullState {
     round_end: State,
     /// Surface positions x_s (3s) [m] of `state`; written after every step.
     x: Vec<f64>,
-    /// Surface positions at the start of the step (3s) [m].
-    x_start: Vec<f64>,
+    /// Surface positions the step's contact is frozen at (3s) [m]: the step start's, then after
+    /// each inconsistent round those of [`contact::next_freeze`] (the rounds' damping, the
+    /// reduced runtime's rule).
+    x_freeze: Vec<f64>,
     /// The step's interaction (its buffers are reused).
     interaction: Interaction,
     /// The contact proxy: where the tool touches the surface, tracked across steps
@@ -241,7 +244,7 @@ impl FullRuntime {
             state,
             solver,
             x: self.reference.clone(),
-            x_start: self.reference.clone(),
+            x_freeze: self.reference.clone(),
             interaction: Interaction::default(),
             proxy: contact::Proxy::default(),
             runtime_id: self.id,
@@ -303,7 +306,7 @@ impl FullRuntime {
         }
         let started = std::time::Instant::now();
         // x_s, probe => contact frozen at the step start
-        st.x_start.copy_from_slice(&st.x);
+        st.x_freeze.copy_from_slice(&st.x);
         let mut entry = None;
         match probe {
             Some(p) => {
@@ -315,7 +318,7 @@ impl FullRuntime {
                     None => ProbeContact::empty(*p)?,
                 };
                 st.interaction.contact = Some(c);
-                self.freeze(st, false);
+                self.freeze(st);
                 entry = st.proxy.triangle;
                 st.backup.clone_from(&st.state);
             }
@@ -366,7 +369,11 @@ impl FullRuntime {
             if last || !out.converged || !in_budget || probe.is_none_or(|p| self.consistent(st, p, &mut scratch)) {
                 break;
             }
-            self.freeze(st, true);
+            // The next freeze: the end positions after the first round, then the midpoint of
+            // the last freeze's and the end's (contact::next_freeze: the fixed-point iteration of
+            // the rounds damped, so a press the frozen law overshoots does not alternate).
+            contact::next_freeze(&mut st.x_freeze, &st.x, round);
+            self.freeze(st);
         }
         // u, contact => probe reaction (bounded), contacts, penetration
         if let (Some(c), Some(p)) = (&st.interaction.contact, probe) {
@@ -396,22 +403,16 @@ impl FullRuntime {
         }
     }
 
-    /// Freezes the step's contact at the step-start (`at_end` false) or current surface positions.
-    fn freeze(&self, st: &mut FullState, at_end: bool) {
+    /// Freezes the step's contact at the surface positions `st.x_freeze`.
+    fn freeze(&self, st: &mut FullState) {
         let FullState {
             interaction,
-            x,
-            x_start,
+            x_freeze,
             proxy,
             ..
         } = st;
         if let Some(c) = interaction.contact.as_mut() {
-            c.freeze_tracked(
-                if at_end { x } else { x_start },
-                &self.topology,
-                &self.surface_nodes,
-                proxy,
-            );
+            c.freeze_tracked(x_freeze, &self.topology, &self.surface_nodes, proxy);
         }
     }
 

@@ -393,3 +393,51 @@ fn force_stays_continuous_sliding_with_the_tool_inside_the_deformed_surface() {
     );
     check_history("reduced crossing", &crossing, 0.05);
 }
+
+#[test]
+fn full_presses_set_at_once_settle_without_a_cycle() {
+    // Set at once from rest and held, off-centre (over cell edges), 4 to 12 mm deep, with the
+    // default penalty and 10 x it: the contact rounds of every step must end on one state, not
+    // alternate between two from step to step. Undamped (each round frozen where the last one
+    // ended) the 4 mm press alternated 0.31 N / 0.36 N with its lateral part swinging 3 x; the
+    // damped rounds (contact::next_freeze, as in the reduced runtime) settle.
+    let size = [0.04, 0.04, 0.03];
+    let model = Arc::new(box_model([4, 4, 3], size));
+    let (nodes, _) = surface(&model);
+    let rt = FullRuntime::new(model, nodes, FullRuntimeParams::default()).unwrap();
+    let k = rt.default_contact_stiffness();
+    for (depth, stiffer) in [
+        (0.004, 1.0),
+        (0.008, 1.0),
+        (0.012, 1.0),
+        (0.004, 10.0),
+        (0.008, 10.0),
+        (0.012, 10.0),
+    ] {
+        let p = probe_at(
+            0.5 * size[0] + 0.0011,
+            0.5 * size[1] - 0.0017,
+            size[2],
+            depth,
+            stiffer * k,
+        );
+        let mut st = rt.new_state();
+        let out: Vec<StepOutput> = (0..12).map(|_| rt.step(&mut st, Some(&p), 0.01).unwrap()).collect();
+        let last = out.last().unwrap();
+        for o in &out[8..] {
+            let f = o.probe_force;
+            assert!(norm(f) > 0.0 && f[2] > 0.7 * norm(f), "{depth}: {o:?}");
+            let d = norm([
+                f[0] - last.probe_force[0],
+                f[1] - last.probe_force[1],
+                f[2] - last.probe_force[2],
+            ]);
+            assert!(
+                d <= 0.01 * norm(f),
+                "{depth}: does not settle: {f:?} vs {:?}",
+                last.probe_force
+            );
+            assert_eq!(o.fallback, last.fallback, "{depth}: {o:?}");
+        }
+    }
+}
