@@ -112,14 +112,17 @@ impl ProbeContact {
     }
 
     /// The contact at the positions of `state` with the boundary triangles of the mesh whose
-    /// three nodes are all in `nodes` (the touchable surface).
+    /// three nodes are all in `nodes`, without those whose three nodes are all fixed
+    /// ([`local_touchable_triangles`]: the touchable surface, the one the real-time runtimes and
+    /// the error check see, so a probe is never pushed by the organ's support).
     ///
-    /// Errors: an invalid probe, a state of another model, a node out of range or listed twice, or
-    /// no boundary triangle within `nodes`.
+    /// Errors: an invalid probe, a state of another model, a node out of range or listed twice,
+    /// no boundary triangle within `nodes`, or only fixed ones.
     pub fn frozen(model: &Model, state: &State, probe: Probe, nodes: &[usize]) -> Result<Self> {
         probe.validate()?;
         state.check(model)?;
         let triangles = local_boundary_triangles(model, nodes)?;
+        let triangles = local_touchable_triangles(model, nodes, &triangles)?;
         let topo = SurfaceTopology::new(nodes.len(), &triangles);
         let x: Vec<f64> = nodes
             .iter()

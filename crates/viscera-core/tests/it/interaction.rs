@@ -45,6 +45,37 @@ fn probe(depth: f64, stiffness: f64) -> Probe {
 }
 
 #[test]
+fn frozen_probe_contact_never_touches_the_fixed_base() {
+    // Every boundary node passed, the fixed base included: a probe overlapping the front face
+    // and the fixed base near their shared edge touches the front face only (no element has all
+    // three nodes fixed), and one 3 mm into the top is pushed up. Only fixed faces: refused.
+    let model = box_model(None);
+    let state = State::new(&model);
+    let nodes = surface(&model);
+    let fixed = nodes_at(model.mesh(), 2, 0.0);
+    let corner = Probe {
+        position: [L / 2.0 + 1.3e-3, 4e-3, 2e-3],
+        ..probe(3e-3, 2000.0)
+    };
+    let c = ProbeContact::frozen(&model, &state, corner, &nodes).unwrap();
+    assert!(!c.elements().is_empty());
+    for e in c.elements() {
+        assert!(
+            !e.nodes.iter().all(|a| fixed.contains(a)),
+            "a fixed face touched: {e:?}"
+        );
+    }
+    let c = ProbeContact::frozen(&model, &state, probe(3e-3, 2000.0), &nodes).unwrap();
+    let (f, contacts) = c.reaction(&model, state.displacement());
+    assert!(contacts >= 1 && f[2] > 0.0, "{f:?}");
+    // Only fixed triangles: refused, naming the problem.
+    let err = ProbeContact::frozen(&model, &state, corner, &fixed)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("fixed"), "{err}");
+}
+
+#[test]
 fn static_probe_push_is_balanced_by_the_support_reactions() {
     let model = box_model(None);
     let mut state = State::new(&model);
