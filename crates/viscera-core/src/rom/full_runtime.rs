@@ -346,7 +346,7 @@ impl FullRuntime {
             ..Default::default()
         };
         let mut scratch = contact::SurfaceContact::default();
-        let mut previous = f64::INFINITY;
+        let mut previous = f64::INFINITY; // the first round's end: a plain freeze
         for round in 0..self.params.contact_rounds {
             if probe.is_some() {
                 out.rounds = round + 1;
@@ -392,7 +392,11 @@ impl FullRuntime {
                 break;
             }
             contact::next_freeze(&mut st.x_freeze, &st.x, mismatch, previous);
-            previous = mismatch;
+            // Every later round damps (previous = 0): each step's rounds restart from a freeze at
+            // the step start, and with plain rounds while the mismatch contracted an 8 mm press set
+            // at once on the test block ended every step at the 5-round limit on one of two states
+            // (mismatch 0.24, the force's lateral part swinging step to step; tests/it/contact.rs).
+            previous = 0.0;
             self.freeze(st, true);
         }
         // u, contact => probe reaction (bounded), contacts, penetration

@@ -10,10 +10,10 @@ use std::time::{Duration, Instant};
 use viscera_core::contact::{SurfaceContact, SurfaceTopology, MAX_FORCE, MAX_TOOL_LENGTH};
 use viscera_core::realtime::haptics::{self, PoseMessage, POSE_ACTIVE, POSE_TAIL};
 use viscera_core::realtime::{LoopParams, RealtimeLoop};
-use viscera_core::rom::{FullRuntime, FullRuntimeParams, Probe, StepOutput};
+use viscera_core::rom::{FullRuntime, Probe, StepOutput};
 
 use super::contact::{box_model, reduced, surface};
-use crate::common::norm;
+use crate::common::{norm, unhurried_full_params};
 
 const W: f64 = 0.08;
 const H: f64 = 0.06;
@@ -130,13 +130,7 @@ fn both_models() -> Vec<(&'static str, f64, Step<'static>)> {
     let k_red = rt.default_contact_stiffness();
     let full_model = Arc::new(box_model([8, 8, 6], [W, W, H]));
     let (nodes, _) = surface(&full_model);
-    // The largest time budget: the rounds, not the machine's load, end a step (equal probes must
-    // give equal steps).
-    let params = FullRuntimeParams {
-        time_budget_s: 60.0,
-        ..FullRuntimeParams::default()
-    };
-    let full = Arc::new(FullRuntime::new(full_model, nodes, params).unwrap());
+    let full = Arc::new(FullRuntime::new(full_model, nodes, unhurried_full_params()).unwrap());
     let k_full = full.default_contact_stiffness();
     vec![
         (

@@ -148,3 +148,13 @@ pub fn response_basis(model: &Model, fixed: &[usize], loaded: &[usize], r: usize
     }
     (basis, (0..r * r).map(|i| kr[(i / r, i % r)]).collect())
 }
+
+/// The full runtime's parameters for a test: the defaults with the engine's largest per-step
+/// time budget, so that the contact rounds (not the machine's load) decide where a step ends
+/// and equal probes give equal steps on any machine (the 0.2 s default is the haptic loop's).
+pub fn unhurried_full_params() -> viscera_core::rom::FullRuntimeParams {
+    viscera_core::rom::FullRuntimeParams {
+        time_budget_s: 60.0,
+        ..viscera_core::rom::FullRuntimeParams::default()
+    }
+}

@@ -9,7 +9,7 @@ use viscera_core::mesh::TetMesh;
 use viscera_core::rom::{FullRuntime, FullRuntimeParams, Probe, ReducedModelData, ReducedRuntime, StepOutput};
 use viscera_core::Model;
 
-use crate::common::norm;
+use crate::common::{norm, unhurried_full_params};
 
 const W: f64 = 0.08;
 const H: f64 = 0.06;
@@ -224,7 +224,7 @@ fn full_force_is_continuous_outward_and_nonzero_through_the_push_and_slide() {
     let size = [0.04, 0.04, 0.03];
     let model = Arc::new(box_model([4, 4, 3], size));
     let (nodes, _) = surface(&model);
-    let rt = FullRuntime::new(model, nodes, FullRuntimeParams::default()).unwrap();
+    let rt = FullRuntime::new(model, nodes, unhurried_full_params()).unwrap();
     let k = rt.default_contact_stiffness();
     let mut st = rt.new_state();
     let (x0, y0) = (0.5 * size[0] + 0.0011, 0.5 * size[1] - 0.0017);
@@ -306,7 +306,7 @@ fn full_step_whose_newton_fails_is_flagged_with_a_bounded_outward_force() {
             max_cutbacks: 0,
             ..FullRuntimeParams::default().newton
         },
-        ..FullRuntimeParams::default()
+        ..unhurried_full_params()
     };
     let rt = FullRuntime::new(model, nodes, params).unwrap();
     let k = rt.default_contact_stiffness();
@@ -404,7 +404,7 @@ fn full_presses_set_at_once_settle_without_a_cycle() {
     let size = [0.04, 0.04, 0.03];
     let model = Arc::new(box_model([4, 4, 3], size));
     let (nodes, _) = surface(&model);
-    let rt = FullRuntime::new(model, nodes, FullRuntimeParams::default()).unwrap();
+    let rt = FullRuntime::new(model, nodes, unhurried_full_params()).unwrap();
     let k = rt.default_contact_stiffness();
     for (depth, stiffer) in [
         (0.004, 1.0),

@@ -17,7 +17,7 @@ use viscera_core::mesh::TetMesh;
 use viscera_core::rom::{FullRuntime, FullRuntimeParams, HyperReduction, Probe, ReducedModelData, ReducedRuntime};
 use viscera_core::Model;
 
-use crate::common::{boundary_nodes, nodes_at, norm, response_basis};
+use crate::common::{boundary_nodes, nodes_at, norm, response_basis, unhurried_full_params};
 
 const LX: f64 = 0.06;
 const LZ: f64 = 0.03;
@@ -45,8 +45,7 @@ fn probe(depth_mm: f64, k: f64) -> Probe {
 fn full_press(model: &Model, surface: &[usize], rounds: usize, k: f64) -> (f64, [f64; 3], Vec<Vec<f64>>) {
     let params = FullRuntimeParams {
         contact_rounds: rounds,
-        time_budget_s: 60.0,
-        ..FullRuntimeParams::default()
+        ..unhurried_full_params()
     };
     let rt = FullRuntime::new(Arc::new(model.clone()), surface.to_vec(), params).unwrap();
     let mut st = rt.new_state();

@@ -10,7 +10,7 @@ use viscera_core::realtime::{LoopParams, RealtimeLoop};
 use viscera_core::rom::{FullRuntime, FullRuntimeParams, Probe};
 use viscera_core::{Interaction, Model, ProbeContact, Prony, Solver, State};
 
-use crate::common::nodes_at;
+use crate::common::{nodes_at, unhurried_full_params};
 
 const L: f64 = 0.04;
 
@@ -133,7 +133,7 @@ fn static_probe_push_is_balanced_by_the_support_reactions() {
 fn full_runtime_force_grows_with_depth_and_relaxes_when_held() {
     let model = Arc::new(box_model(Some(Prony::new(&[(0.5, 0.2), (0.2, 2.0)]).unwrap())));
     let s = surface(&model);
-    let rt = FullRuntime::new(model, s.clone(), FullRuntimeParams::default()).unwrap();
+    let rt = FullRuntime::new(model, s.clone(), unhurried_full_params()).unwrap();
     let k = rt.default_contact_stiffness();
     assert!(k > 0.0 && k.is_finite());
     let mut last = 0.0;
@@ -174,7 +174,7 @@ fn full_runtime_force_grows_with_depth_and_relaxes_when_held() {
 fn free_running_loop_steps_the_full_model_without_counting_misses() {
     let model = Arc::new(box_model(Some(Prony::liver())));
     let s = surface(&model);
-    let rt = Arc::new(FullRuntime::new(model, s, FullRuntimeParams::default()).unwrap());
+    let rt = Arc::new(FullRuntime::new(model, s, unhurried_full_params()).unwrap());
     let params = LoopParams {
         rate_hz: 0.0,
         probe_radius: 0.01,
