@@ -265,17 +265,19 @@ def design_store_path(problem: OrganProblem, design: pd.ProbeDesign, level: int,
 
 
 def patched_model(problem: OrganProblem, level: int, cache_dir: str, spacing_m: float, m_nodes: int, tau: float,
-                  scheduler=None, n_workers=None):
+                  scheduler=None, n_workers=None, push_force_n: float | None = None):
     """The patched model (``viscera.rom.patched.build_patched``: node-patch bases at farthest-point
     centres ``spacing_m`` apart, m nearest nodes with static derivatives, one ECSW reduction per
     patch trained on the default probe design's training pushes near it plus pseudo-states), built
     once into ``cache_dir`` by ``viscera.rom.build.default_patched_liver`` (the default probe
-    design's store, per-patch parts: resumable) and loaded from its ``.vrom``."""
+    design's store, per-patch parts: resumable) and loaded from its ``.vrom``; ``push_force_n`` [N]:
+    each patch node's columns gain the full model's states of a push of that force
+    (``patch_training.ForcePushes``)."""
     from viscera.rom.build import HyperConfig, default_patched_liver
     from viscera.rom.reduced_model import ReducedModel
 
     config = HyperConfig(level=level, tau=tau, scheduler=scheduler, n_workers=n_workers, patched=True,
-                         patch_spacing_m=spacing_m, patch_nodes=m_nodes)
+                         patch_spacing_m=spacing_m, patch_nodes=m_nodes, patch_push_force_n=push_force_n)
     params = config.patch_parameters()
     print(f"models: patched ({json.dumps(dataclasses.asdict(params))}) ...", file=sys.stderr, flush=True)
     vrom, _ = default_patched_liver(level, cache_dir, config=config)
@@ -288,6 +290,7 @@ def patched_model(problem: OrganProblem, level: int, cache_dir: str, spacing_m: 
             "neighbours_mean": float(np.mean(np.diff(pt["neighbour_offsets"]))),
             "offline_s": float(pt.get("build_s", float("nan"))),
             "static_responses_s": float(pt.get("static_responses_s", float("nan"))),
+            "push_columns_s": float(pt.get("push_columns_s", 0.0)),
             "reduce_s_total": float(sum(p["reduce_s"] for p in pt.get("patches", []))),
             "vrom_mb": vrom.stat().st_size / 1e6, "vrom": str(vrom),
             "offline_note": "offline_s is the last build call's wall time (a resumed build counts only its remaining "
@@ -437,6 +440,9 @@ def main() -> int:
                     help="[mm] patched model: spacing of the patch centres (default 12 mm)")
     ap.add_argument("--patch-nodes", type=int, default=6,
                     help="[count] patched model: nearest surface nodes per patch basis (r = 4 x this; default 6)")
+    ap.add_argument("--patch-push-n", type=float, default=None,
+                    help="[N] patched model: add to every patch node's columns the full model's 0.4 and 1.0 ramp "
+                         "records of a force push of this force (e.g. 1.2; default: none)")
     ap.add_argument("--patch-tau", type=float, default=1e-2,
                     help="[relative] patched model: ECSW tolerance of each patch (default 1e-2, the basis study's)")
     args = ap.parse_args()
@@ -477,7 +483,8 @@ def main() -> int:
         models.append(paper_linear(problem, args.level, args.model_cache))
     if "patched" in wanted:
         patched, info = patched_model(problem, args.level, args.model_cache, 1e-3 * args.patch_spacing_mm,
-                                      args.patch_nodes, args.patch_tau, args.scheduler, args.workers)
+                                      args.patch_nodes, args.patch_tau, args.scheduler, args.workers,
+                                      args.patch_push_n)
         models.append(patched)
         notes["patched"] = json.dumps(vc_json(info))
     hyper, why = (hyper_model(problem, args.level, args.model_cache, args.hyper_modes, args.scheduler, args.workers,

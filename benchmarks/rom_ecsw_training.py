@@ -47,7 +47,8 @@ from rom_basis_study import open_store  # noqa: E402
 from viscera.rom import local_bases as lb  # noqa: E402
 from viscera.rom import probe_design as pd  # noqa: E402
 from viscera.rom import probe_metrics as pm  # noqa: E402
-from viscera.rom.patch_training import ReducedPushes, reduced_training_states, unit_weight_runtime  # noqa: E402
+from viscera.rom.patch_training import (ForcePushes, ReducedPushes, extend_basis, force_push_case,  # noqa: E402
+                                        full_push_states, reduced_training_states, unit_weight_runtime)
 from viscera.rom.patched import DERIVATIVE_AMPLITUDE_M, admissible, pseudo_snapshots  # noqa: E402
 from viscera.rom.problem import OrganProblem  # noqa: E402
 
@@ -62,31 +63,27 @@ def enriched_basis(kind, problem, protocol, near, G, V, sr, constrained) -> tupl
     a sphere pushed to 12 mm at the node), unit-normalised and orthonormalised
     after ``V`` (its span is kept); with the full pushes' record series and times (``+nl``; empty
     otherwise), the ECSW training states of ``ecsw-nl+pushes+pseudo``."""
-    from viscera.rom.design import vertex_normals
-
     cols, QS, TS = [], [], []
     if kind == "patch+d+d10":
         cols = [sr.static_derivative(G[:, 3 * j], 0.010) for j in range(near.size)]
     else:
-        normals = vertex_normals(problem.mesh.points, problem.boundary_faces())
-        pushes = [("force", 1.2)] + ([("depth", 0.012)] if kind == "patch+d+nl+depth" else [])
+        # the full pushes and the basis extension are the patched build's own (patch_training)
+        force = ForcePushes(1.2, (0.4, 1.0))
         for a in near:
-            for control, target in pushes:
-                case = pd.ProbeCase(0, int(a), tuple(problem.mesh.points[a]), tuple(normals[a]), control, target,
-                                    0.0, "train")
+            A, U, times = full_push_states(problem, int(a), force, protocol)
+            cols += list(A.T)
+            QS.append(U)
+            TS.append(times)
+            if kind == "patch+d+nl+depth":
+                case = pd.ProbeCase(0, int(a), tuple(problem.mesh.points[a]),
+                                    tuple(force_push_case(problem, int(a), 1.0).normal), "depth", 0.012, 0.0, "train")
                 sol = pd.solve_probe_case(problem, case, protocol)
-                U = sol["displacements"]
-                cols += [U[1], U[-1]]
-                QS.append(U)
+                cols += [sol["displacements"][1], sol["displacements"][-1]]  # the 4.8 and 12 mm records
+                QS.append(sol["displacements"])
                 TS.append(sol["times"])
-    A = np.column_stack(cols)
-    A[constrained] = 0.0
-    A = A - V @ (V.T @ A)
-    A /= np.linalg.norm(A, axis=0)
-    W, _ = np.linalg.qr(np.hstack([V, A]))
+    W = extend_basis(V, np.column_stack(cols), constrained)
     n3 = V.shape[0]
-    return (np.ascontiguousarray(W), np.vstack(QS) if QS else np.zeros((0, n3)),
-            np.concatenate(TS) if TS else np.zeros(0))
+    return (W, np.vstack(QS) if QS else np.zeros((0, n3)), np.concatenate(TS) if TS else np.zeros(0))
 
 
 def model_name(name: str, tau: float, taus: list[float]) -> str:

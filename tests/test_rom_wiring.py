@@ -321,8 +321,8 @@ def test_the_patched_model_is_built_and_cached_like_the_default_one(built, liver
         build.HyperConfig(level=-1, patched=True, patch_spacing_m=0.0)
 
 
-def test_the_patched_model_is_shipped_small_hash_checked_calibrated_and_version_5():
-    from viscera.rom.reduced_model import VERSION, read_header
+def test_the_patched_model_is_shipped_small_hash_checked_calibrated_and_recomputed_at_load():
+    from viscera.rom.reduced_model import RECOMPUTED_VERSIONS, read_header
 
     manifest = json.loads((build.SHIPPED_DIR / "manifest.json").read_text())
     assert manifest["patched_models"], "no patched liver is shipped"
@@ -332,7 +332,8 @@ def test_the_patched_model_is_shipped_small_hash_checked_calibrated_and_version_
         assert path.stat().st_size == entry["bytes"] <= build.SHIPPED_MAX_BYTES
         assert entry["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
         meta = read_header(path)
-        assert meta["operator"] == "patched" and meta["version"] == VERSION == entry["file_version"]
+        assert meta["operator"] == "patched" and meta["version"] == entry["file_version"]
+        assert meta["version"] in RECOMPUTED_VERSIONS  # 5, or 6 with its push columns stored
         assert meta["provenance"]["mesh_sha256"] == entry["mesh_sha256"]
         check = meta["patched"]["error_check"]  # the build's calibration, in the shipped file itself
         assert check["threshold"] > 0 and entry["error_check"]["threshold"] == check["threshold"]
@@ -344,7 +345,7 @@ def test_the_default_real_time_liver_is_the_shipped_patched_model(monkeypatch, t
     if -1 not in build.shipped_levels(operator="patched"):
         pytest.skip("no patched liver of level -1 is shipped")
     primed = []
-    monkeypatch.setattr(build, "prime_patched_columns", lambda path, cache, **kw: primed.append((path, cache)))
+    monkeypatch.setattr(build, "prime_columns_cache", lambda path, cache, **kw: primed.append((path, cache)))
     monkeypatch.setattr(build, "default_liver_model", lambda *a, **kw: pytest.fail("nothing should be built"))
     path, results = build.real_time_liver(-1, tmp_path, progress=False)
     assert results is None and path == build.shipped_liver_model(-1, operator="patched")

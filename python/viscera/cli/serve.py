@@ -141,10 +141,10 @@ def run(args: argparse.Namespace) -> int:
 
         path = default_model(args)
     else:  # a version 5 patched file: its columns recomputed once with progress (then cached)
-        from viscera.rom.build import prime_patched_columns
+        from viscera.rom.reduced_model import prime_columns_cache
 
         try:
-            prime_patched_columns(path, args.cache_dir)
+            prime_columns_cache(path, args.cache_dir)
         except ReducedModelFileError as e:
             raise CliError(str(e)) from None
 

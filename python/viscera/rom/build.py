@@ -48,13 +48,14 @@ import numpy as np
 import viscera as vc
 from viscera.rom.patched import DEFAULT_M_NODES, DEFAULT_SPACING_M
 from viscera.rom.reduced_model import (DEFAULT_CACHE_DIR, ReducedModel, ReducedModelFileError,
-                                       ReducedModelMismatchError, error_calibration_of, read_header)
+                                       ReducedModelMismatchError, error_calibration_of, prime_columns_cache,
+                                       read_header)
 
 __all__ = ["BuildConfig", "build_reduced_model", "default_reduced_liver", "DEFAULT_REGION", "linear_enrichment",
            "HyperConfig", "build_hyper_model", "default_liver_model", "default_patched_liver", "format_hyper_results",
            "probe_store_key",
            "DEFAULT_HYPER_MODES", "DEFAULT_HYPER_TAU", "real_time_liver", "shipped_liver_model", "shipped_levels",
-           "write_shipped_model", "SHIPPED_DIR", "prime_patched_columns"]
+           "write_shipped_model", "SHIPPED_DIR"]
 
 #: The default training region (a ``viscera.regions.select`` table, mm): the upper surface within
 #: 30 mm of the top surface node, where the paper loads the liver; a 6 mm probe has room to push
@@ -656,6 +657,9 @@ class HyperConfig:
             unused (each patch has ``4 patch_nodes`` modes) and ``tau`` is each patch's tolerance.
         patch_spacing_m: spacing of the patch centres [m] (``patched`` only).
         patch_nodes: nearest free surface nodes per patch basis (``patched`` only).
+        patch_push_force_n: force [N] of the full-model force push at every patch node whose
+            0.4 and 1.0 ramp records join the node's columns (``patched`` only; None: none;
+            :class:`viscera.rom.patch_training.ForcePushes`).
     """
 
     level: int = 0
@@ -668,6 +672,7 @@ class HyperConfig:
     patched: bool = False
     patch_spacing_m: float = DEFAULT_SPACING_M
     patch_nodes: int = DEFAULT_M_NODES
+    patch_push_force_n: float | None = None
 
     def __post_init__(self) -> None:
         if int(self.n_modes) != self.n_modes or self.n_modes < 1:
@@ -695,9 +700,12 @@ class HyperConfig:
         and ``tau`` given here, the probe radius and ramp time of the design's protocol."""
         from viscera.rom.patched import PatchParameters
 
+        from viscera.rom.patch_training import ForcePushes
+
         protocol = self.probe_design().protocol
+        pushes = None if self.patch_push_force_n is None else ForcePushes(float(self.patch_push_force_n))
         return PatchParameters(spacing_m=float(self.patch_spacing_m), m_nodes=self.patch_nodes, tau=float(self.tau),
-                               radius_m=protocol.radius_m, pseudo_time_s=protocol.ramp_s)
+                               radius_m=protocol.radius_m, pseudo_time_s=protocol.ramp_s, push_columns=pushes)
 
     def physics(self) -> dict[str, Any]:
         """The settings that change the model (not where or how fast it is computed)."""
@@ -985,7 +993,8 @@ def _build_patched_model(config: HyperConfig, problem, store, store_path, out_pa
 
     provenance = _provenance(config, problem, store, store_path, used, Q)
     rom = build_patched(problem, Q, T, QP, config.patch_parameters(), parts_dir=patched_parts_dir(out_path),
-                        provenance=provenance, progress=progress)
+                        provenance=provenance, progress=progress, scheduler=config.scheduler,
+                        n_workers=config.n_workers)
     lap("reduce")
     # the same calibration as the single-basis model, on the same selection cases
     calibration = _calibrate_error_check(rom, problem, store, config.probe_design(), progress)
@@ -1266,25 +1275,9 @@ def real_time_liver(level: int = 0, cache_dir: str | Path = DEFAULT_CACHE_DIR, *
                       file=sys.stderr)
                 continue
             if operator == "patched":
-                prime_patched_columns(path, cache_dir, progress=progress)
+                prime_columns_cache(path, cache_dir, progress=progress)
             return path, None
     return default_liver_model(level, cache_dir, config=config, progress=progress)
-
-
-def prime_patched_columns(path: str | Path, cache_dir: str | Path = DEFAULT_CACHE_DIR, *,
-                          progress: bool = True) -> None:
-    """Puts the recomputed columns of the version 5 patched file ``path`` into ``cache_dir`` (the
-    cache :meth:`ReducedModel.load` reads) if they are not there yet, with progress and time left,
-    without forming the bases: a first `viscera demo` then shows the one step that takes seconds.
-    Nothing to do for other files."""
-    from viscera.rom import reduced_model as rm
-
-    meta = read_header(path)
-    if meta.get("operator") != "patched" or meta.get("version") != rm.VERSION:
-        return
-    arrays, meta = rm._read(Path(path))
-    patched = {k: arrays[f"patched/{k}"] for k in rm.PATCHED_ARRAYS} | dict(meta.get("patched") or {})
-    rm._recomputed_columns(Path(path), arrays, meta, patched, cache_dir, progress)
 
 
 def _main(argv: list[str] | None = None) -> int:

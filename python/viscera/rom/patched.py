@@ -56,7 +56,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 import viscera as vc
-from viscera.rom.patch_training import ReducedPushes
+from viscera.rom.patch_training import ForcePushes, ReducedPushes
 
 if TYPE_CHECKING:
     from viscera.rom.problem import OrganProblem
@@ -109,6 +109,10 @@ class PatchParameters:
             unit-weight Galerkin model under ``reduced_pushes`` at its nodes:
             :mod:`viscera.rom.patch_training`). Default ``pushes+pseudo``.
         reduced_pushes: the reduced pushes of the ``reduced`` source.
+        push_columns: full-model force pushes whose recorded states join every patch node's
+            columns (:class:`~viscera.rom.patch_training.ForcePushes`: ``r = 4 m + k m``, ``k``
+            records per node; docs/local-bases.md "Where the node-patch hyper model loses against
+            its basis"), or None (default: the columns of the responses and derivatives only).
     """
 
     spacing_m: float = DEFAULT_SPACING_M
@@ -123,6 +127,7 @@ class PatchParameters:
     pseudo_time_s: float = 0.1
     ecsw_states: str = DEFAULT_ECSW_STATES
     reduced_pushes: ReducedPushes = ReducedPushes()
+    push_columns: ForcePushes | None = None
 
     def __post_init__(self) -> None:
         for name in ("spacing_m", "tau", "train_radius_m", "neighbour_spacings", "radius_m", "pseudo_time_s"):
@@ -149,6 +154,10 @@ class PatchParameters:
         d = asdict(self)
         if self.ecsw_states == DEFAULT_ECSW_STATES:
             d.pop("ecsw_states")
+        if self.push_columns is None:  # the hash of the models built before push columns existed
+            d.pop("push_columns")
+        else:
+            d["push_columns"] = self.push_columns.to_dict()
         if "reduced" not in self.ecsw_sources:
             d.pop("reduced_pushes")
         else:
@@ -241,6 +250,10 @@ class PatchColumns:
         centre_nodes: ``(P,)`` the patch centres.
         patch_offsets: ``(P + 1,)`` split ``patch_nodes`` per patch.
         patch_nodes: the patches' nodes, nearest to their centre first, concatenated.
+        pushes: ``(f, k u)`` per node ``k`` full-model push states [m] (columns ``k j .. k j + k - 1``
+            of node ``j``; :func:`viscera.rom.patch_training.solve_push_columns`), or ``(f, 0)``
+            (default) for patches without them. A patch basis appends them after its responses and
+            derivatives (:func:`viscera.rom.patch_training.extend_basis`).
     """
 
     nodes: NDArray[np.int64]
@@ -250,8 +263,9 @@ class PatchColumns:
     centre_nodes: NDArray[np.int64]
     patch_offsets: NDArray[np.int64]
     patch_nodes: NDArray[np.int64]
+    pushes: NDArray[np.float64] | None = None
 
-    #: names of the arrays, as in the ``.vrom`` (under ``patched/columns/``)
+    #: names of the arrays, as in the ``.vrom`` (under ``patched/columns/``; ``pushes`` optional)
     ARRAYS = ("nodes", "free_dofs", "responses", "derivatives", "centre_nodes", "patch_offsets", "patch_nodes")
 
     def __post_init__(self) -> None:
@@ -260,12 +274,15 @@ class PatchColumns:
         self.responses = np.ascontiguousarray(self.responses, dtype=np.float64)
         self.derivatives = np.ascontiguousarray(self.derivatives, dtype=np.float64)
         u, f = self.nodes.size, self.free_dofs.size
+        self.pushes = np.ascontiguousarray(np.zeros((f, 0)) if self.pushes is None else self.pushes, dtype=np.float64)
         off = self.patch_offsets
         problems = []
         if self.responses.shape != (f, 3 * u):
             problems.append(f"responses {self.responses.shape} is not (free dofs, 3 x nodes) = ({f}, {3 * u})")
         if self.derivatives.shape not in ((f, u), (f, 0)):
             problems.append(f"derivatives {self.derivatives.shape} is not ({f}, {u}) or ({f}, 0)")
+        if self.pushes.ndim != 2 or self.pushes.shape[0] != f or (u and self.pushes.shape[1] % u):
+            problems.append(f"pushes {self.pushes.shape} is not ({f}, k x {u}) for k push records per node")
         if off.size != self.centre_nodes.size + 1 or off[0] != 0 or off[-1] != self.patch_nodes.size \
                 or np.any(np.diff(off) <= 0):
             problems.append(f"patch_offsets do not split {self.patch_nodes.size} patch nodes into "
@@ -280,9 +297,17 @@ class PatchColumns:
         """Whether each node brings its static derivative (``r = 4 m``; else ``3 m``)."""
         return self.derivatives.shape[1] > 0
 
+    @property
+    def push_records(self) -> int:
+        """Full-model push columns per node (0: none)."""
+        return self.pushes.shape[1] // self.nodes.size if self.nodes.size else 0
+
     def arrays(self) -> dict[str, NDArray]:
-        """The arrays by name (:attr:`ARRAYS`)."""
-        return {k: getattr(self, k) for k in self.ARRAYS}
+        """The arrays by name (:attr:`ARRAYS`, and ``pushes`` when the columns have them)."""
+        out = {k: getattr(self, k) for k in self.ARRAYS}
+        if self.push_records:
+            out["pushes"] = self.pushes
+        return out
 
     def patch(self, k: int) -> NDArray[np.int64]:
         """The nodes of patch ``k``, nearest to its centre first."""
@@ -299,6 +324,7 @@ def patch_bases(columns: PatchColumns, points: NDArray[np.float64], patches: lis
     (165 QRs of 2790 x 24 take seconds on a loaded machine)."""
     from viscera.progress import progress as bar_of
     from viscera.rom import local_bases as lb
+    from viscera.rom.patch_training import extend_basis
 
     x = np.asarray(points, dtype=np.float64)
     ndof = 3 * x.shape[0]
@@ -319,7 +345,13 @@ def patch_bases(columns: PatchColumns, points: NDArray[np.float64], patches: lis
                 D = np.zeros((ndof, js.size))
                 D[columns.free_dofs] = columns.derivatives[:, js]
             c = int(columns.centre_nodes[k])
-            out.append(lb.patch_basis(x[c], near.size, x, near, G, D, None, constrained))
+            V = lb.patch_basis(x[c], near.size, x, near, G, D, None, constrained)
+            kp = columns.push_records
+            if kp:  # the full-model push states, after the responses and derivatives (their span kept)
+                A = np.zeros((ndof, kp * js.size))
+                A[columns.free_dofs] = columns.pushes[:, (kp * js[:, None] + np.arange(kp)).ravel()]
+                V = extend_basis(V, A, constrained)
+            out.append(V)
             bar.update(1)
     return out
 
@@ -327,7 +359,8 @@ def patch_bases(columns: PatchColumns, points: NDArray[np.float64], patches: lis
 def build_patched(problem: OrganProblem, snapshots: NDArray[np.float64], times: NDArray[np.float64],
                   snapshot_points: NDArray[np.float64], params: PatchParameters = PatchParameters(), *,
                   parts_dir: str | Path, candidates: NDArray[np.int64] | None = None,
-                  provenance: dict[str, Any] | None = None, progress: bool = True) -> ReducedModel:
+                  provenance: dict[str, Any] | None = None, progress: bool = True,
+                  scheduler: str | None = None, n_workers: int | None = None) -> ReducedModel:
     """The patched model of ``problem`` (module docstring).
 
     Args:
@@ -341,6 +374,9 @@ def build_patched(problem: OrganProblem, snapshots: NDArray[np.float64], times: 
         candidates: nodes the centres are sampled from (default: the free surface nodes).
         provenance: extra provenance entries of the model.
         progress: progress with time left on stderr.
+        scheduler: Dask scheduler of the full-model push columns (``params.push_columns``;
+            ``None``: a local cluster of ``n_workers``; an address; ``"serial"``).
+        n_workers: local cluster size (default: all cores).
     """
     from viscera.progress import progress as bar_of
     from viscera.rom import local_bases as lb
@@ -374,6 +410,18 @@ def build_patched(problem: OrganProblem, snapshots: NDArray[np.float64], times: 
     columns = _patch_columns(problem, centres, patch_nodes, params, constrained, parts / f"responses-{key}.npz",
                              progress)
     t_responses = time.perf_counter() - t0
+    t_pushes = 0.0
+    if params.push_columns is not None:
+        from viscera.rom import probe_design as pd
+        from viscera.rom.patch_training import solve_push_columns
+
+        t0 = time.perf_counter()
+        protocol = pd.ProbeProtocol(radius_m=params.radius_m, ramp_s=params.pseudo_time_s)
+        columns.pushes = solve_push_columns(problem, columns.nodes, params.push_columns, protocol,
+                                            checkpoint_dir=parts.parent, scheduler=scheduler,
+                                            n_workers=n_workers, progress=progress)
+        columns.__post_init__()  # shape checks
+        t_pushes = time.perf_counter() - t0
     if todo:
         with bar_of(len(todo), "patched: ECSW reduction per patch", "patch", enabled=progress) as bar:
             for k in todo:
@@ -462,7 +510,8 @@ def build_patched(problem: OrganProblem, snapshots: NDArray[np.float64], times: 
         "element": problem.element, "parameters": params.to_dict(),
         # the static derivatives' amplitude rule, recorded so a version 5 file recomputes its columns by it
         "derivative_min_j": lb.DERIVATIVE_MIN_J,
-        "patches": info, "static_responses_s": t_responses, "build_s": time.perf_counter() - t_start,
+        "patches": info, "static_responses_s": t_responses, "push_columns_s": t_pushes,
+        "build_s": time.perf_counter() - t_start,
     }
     return ReducedModel.patched_from(problem, np.hstack(bases), patched, provenance=provenance)
 

@@ -41,7 +41,7 @@ from viscera.rom.creep import CreepTable
 from viscera.rom.levels import LoadLevels
 
 __all__ = ["FORMAT", "VERSION", "ReducedModel", "ReducedModelMismatchError", "ReducedModelFileError", "describe",
-           "read_header", "error_calibration_of", "DEFAULT_CACHE_DIR"]
+           "read_header", "error_calibration_of", "DEFAULT_CACHE_DIR", "prime_columns_cache", "PUSHES_ENCODING"]
 
 FORMAT = "viscera-rom"
 #: Newest version (written for a compact patched model). History: 2 adds ``meta["operator"]``: ``"linear"`` (the paper
@@ -63,8 +63,19 @@ FORMAT = "viscera-rom"
 #: with fixed pseudo-random vectors, :func:`viscera.rom.patched.column_fingerprint`) and
 #: ``meta["patched"]["columns_recipe"]`` (what they are computed with); loading solves the columns
 #: again for the problem the file records (:func:`viscera.rom.patched.recompute_columns`, the build's
-#: own function), checks them against the fingerprint and caches them.
-VERSION = 5
+#: own function), checks them against the fingerprint and caches them. 6 is version 5 for a patched
+#: model whose columns include full-model push states (``PatchColumns.pushes``, 700 nonlinear
+#: solves at level -1: not recomputed at load): the same arrays plus ``patched/columns/pushes``,
+#: those columns stored as float32 (:data:`PUSHES_ENCODING`; relative change of every column at most
+#: 6e-8, docs/reduction.md "The `.vrom` file"); the fingerprint covers the recomputed columns only.
+VERSION = 6
+#: Version of a patched model whose columns are all recomputed at load (no push columns).
+VERSION_COLUMNS_RECOMPUTED = 5
+#: Versions whose static columns are recomputed at load (checked by their fingerprint).
+RECOMPUTED_VERSIONS = (VERSION_COLUMNS_RECOMPUTED, VERSION)
+#: How a version 6 file stores its push columns: float32 values (half of float64, within 6e-8 of
+#: each column; zlib and a global POD measured no smaller at the accuracy kept, docs/reduction.md).
+PUSHES_ENCODING = "float32"
 #: Version of a patched model that stores its columns (compact; :class:`viscera.rom.patched.PatchColumns`).
 VERSION_PATCHED_COLUMNS = 4
 #: Version of a patched model that keeps its bases whole (no columns: read from a version 3 file).
@@ -72,9 +83,9 @@ VERSION_PATCHED_BASES = 3
 #: Version of the files of the linear and hyper operators.
 VERSION_SINGLE = 2
 #: Versions read: version 1 files are paper-way (linear) models.
-READABLE_VERSIONS = (1, 2, 3, 4, 5)
+READABLE_VERSIONS = (1, 2, 3, 4, 5, 6)
 #: Versions of patched models.
-PATCHED_VERSIONS = (VERSION_PATCHED_BASES, VERSION_PATCHED_COLUMNS, VERSION)
+PATCHED_VERSIONS = (VERSION_PATCHED_BASES, VERSION_PATCHED_COLUMNS, VERSION_COLUMNS_RECOMPUTED, VERSION)
 #: Where reduced models are built and cached, and a version 5 file's recomputed columns kept
 #: (relative to the working directory; `viscera demo --cache-dir` and the builds take another).
 DEFAULT_CACHE_DIR = Path("results/cache")
@@ -448,14 +459,17 @@ class ReducedModel:
 
     def file_version(self, recompute_columns: bool | None = None) -> int:
         """The ``.vrom`` version :meth:`save` writes: for a patched model with its columns 5 (only
-        their fingerprint, ``recompute_columns``; default :attr:`columns_recomputed`) or 4 (the
-        columns), 3 for one with whole bases only; 2 for the single-basis operators."""
+        their fingerprint, ``recompute_columns``; default :attr:`columns_recomputed`), 6 (the same
+        with the push columns stored) or 4 (the columns), 3 for one with whole bases only; 2 for
+        the single-basis operators."""
         if self.operator != "patched":
             return VERSION_SINGLE
         if (self.patched or {}).get("columns") is None:
             return VERSION_PATCHED_BASES
         recompute = self.columns_recomputed if recompute_columns is None else recompute_columns
-        return VERSION if recompute else VERSION_PATCHED_COLUMNS
+        if not recompute:
+            return VERSION_PATCHED_COLUMNS
+        return VERSION if self.patched["columns"].push_records else VERSION_COLUMNS_RECOMPUTED
 
     def organ_problem(self):
         """The :class:`~viscera.rom.problem.OrganProblem` this model was built for, rebuilt from
@@ -490,7 +504,8 @@ class ReducedModel:
 
         ``recompute_columns`` (patched models with columns; default :attr:`columns_recomputed`):
         write version 5, the columns' fingerprint instead of the columns (a few hundred kB instead
-        of tens of MB; loading solves them again once, then reads them from its cache);
+        of tens of MB; loading solves them again once, then reads them from its cache), or 6 when
+        the columns include full-model push states (stored as float32, :data:`PUSHES_ENCODING`);
         ``columns_cache_dir``: also put the columns in that cache now, so the first load of the
         file reads them instead of solving."""
         path = Path(path)
@@ -523,7 +538,7 @@ class ReducedModel:
             for k in PATCHED_ARRAYS:
                 arrays[f"patched/{k}"] = np.asarray(p[k])
             meta["patched"] = {k: v for k, v in p.items() if k not in PATCHED_ARRAYS and k != "columns"}
-            if columns is not None and version == VERSION:
+            if columns is not None and version in RECOMPUTED_VERSIONS:
                 from viscera.rom import patched as pt
 
                 for k in SKELETON_ARRAYS:
@@ -533,6 +548,9 @@ class ReducedModel:
                                            seed=int(recipe["seed"]))
                 arrays[COLUMNS_PREFIX + "fingerprint"] = fp
                 meta["patched"]["columns_recipe"] = recipe
+                if version == VERSION:  # the push columns cannot be recomputed cheaply: stored
+                    arrays[COLUMNS_PREFIX + "pushes"] = columns.pushes.astype(np.float32)
+                    meta["patched"]["pushes_encoding"] = PUSHES_ENCODING
                 if columns_cache_dir is not None:
                     problem = self.organ_problem()
                     key = pt.columns_cache_key(fp, recipe, problem.fingerprint(), columns.nodes, columns.free_dofs)
@@ -615,9 +633,10 @@ class ReducedModel:
         patched = None
         if meta.get("operator") == "patched":
             patched = {k: arrays[f"patched/{k}"] for k in PATCHED_ARRAYS} | dict(meta.get("patched") or {})
-            if meta["version"] == VERSION:  # the columns solved again (or read from the cache), then checked
+            if meta["version"] in RECOMPUTED_VERSIONS:  # the columns solved again (or cached), then checked
                 _check_mesh(path, meta.get("provenance", {}), arrays["points"], arrays["tets"], mesh)
                 arrays.update(_recomputed_columns(path, arrays, meta, patched, cache_dir, progress))
+                patched.pop("pushes_encoding", None)
             if meta["version"] >= VERSION_PATCHED_COLUMNS:
                 patched["columns"], basis = _patched_bases(path, arrays, patched, progress)
         model = cls(basis=basis, k_r=arrays["k_r"], stiffness_name=meta["stiffness_name"],
@@ -628,7 +647,7 @@ class ReducedModel:
                     hyper=({k: arrays[f"hyper/{k}"] for k in ("elements", "element_weights", "nodes", "node_weights",
                                                               "coverage_points") if f"hyper/{k}" in arrays}
                            | dict(meta.get("hyper") or {})) if meta.get("operator") == "hyper" else None,
-                    patched=patched, columns_recomputed=meta["version"] == VERSION and patched is not None)
+                    patched=patched, columns_recomputed=meta["version"] in RECOMPUTED_VERSIONS and patched is not None)
         _check_mesh(path, model.provenance, model.points, model.tets, mesh)
         return model
 
@@ -710,9 +729,31 @@ def read_header(path: str | Path) -> dict[str, Any]:
     return meta
 
 
+def prime_columns_cache(path: str | Path, cache_dir: str | Path | None = DEFAULT_CACHE_DIR, *,
+                        progress: bool = True) -> bool:
+    """Puts the recomputed columns of the version 5 or 6 patched file ``path`` into ``cache_dir``
+    (the cache :meth:`ReducedModel.load` reads) if they are not there yet, with progress and time
+    left, without forming the bases: a first `viscera demo` or `viscera serve` then shows the one
+    step that takes a minute. Returns whether the file has recomputed columns (nothing to do for
+    other files).
+
+    Raises:
+        ReducedModelFileError: not a reduced-model file, damaged, or (``PatchColumnsMismatchError``)
+            its recomputed columns do not match its fingerprint.
+    """
+    path = Path(path)
+    meta = read_header(path)
+    if meta.get("operator") != "patched" or meta.get("version") not in RECOMPUTED_VERSIONS:
+        return False
+    arrays, meta = _read(path)
+    patched = {k: arrays[f"patched/{k}"] for k in PATCHED_ARRAYS} | dict(meta.get("patched") or {})
+    _recomputed_columns(path, arrays, meta, patched, cache_dir, progress)
+    return True
+
+
 def _recomputed_columns(path: Path, arrays: dict[str, NDArray], meta: dict[str, Any], patched: dict[str, Any],
                         cache_dir: str | Path | None, progress: bool) -> dict[str, NDArray]:
-    """The ``patched/columns/responses`` and ``derivatives`` arrays of a version 5 file, solved
+    """The ``patched/columns/responses`` and ``derivatives`` arrays of a version 5 or 6 file, solved
     again for the problem it records (:func:`viscera.rom.patched.recompute_columns`: checked
     against its fingerprint, cached in ``cache_dir``)."""
     from viscera.materials import from_dict
@@ -790,8 +831,14 @@ def _read(path: Path) -> tuple[dict[str, NDArray], dict[str, Any]]:
         lacking = {f"patched/{k}" for k in PATCHED_ARRAYS} - set(arrays)
         if meta["version"] == VERSION_PATCHED_COLUMNS:
             lacking |= {COLUMNS_PREFIX + k for k in PatchColumns.ARRAYS} - set(arrays)
-        if meta["version"] == VERSION:
+        if meta["version"] in RECOMPUTED_VERSIONS:
             lacking |= {COLUMNS_PREFIX + k for k in (*SKELETON_ARRAYS, "fingerprint")} - set(arrays)
+        if meta["version"] == VERSION:
+            lacking |= {COLUMNS_PREFIX + "pushes"} - set(arrays)
+            encoding = (meta.get("patched") or {}).get("pushes_encoding")
+            if encoding != PUSHES_ENCODING:
+                raise ReducedModelFileError(f"{path}: push columns encoded as {encoding!r}; this viscera reads "
+                                            f"{PUSHES_ENCODING!r}. Rebuild the model with this viscera")
         if lacking:
             raise ReducedModelFileError(f"{path}: patched model without {sorted(lacking)}; the file is damaged, "
                                         "rebuild it")
@@ -812,7 +859,9 @@ def _patched_bases(path: Path, arrays: dict[str, NDArray], patched: dict[str, An
     from viscera.rom.patched import PatchColumns, patch_bases
 
     try:
-        columns = PatchColumns(**{k: arrays[COLUMNS_PREFIX + k] for k in PatchColumns.ARRAYS})
+        pushes = arrays.get(COLUMNS_PREFIX + "pushes")  # optional: columns without push states have none
+        columns = PatchColumns(**{k: arrays[COLUMNS_PREFIX + k] for k in PatchColumns.ARRAYS},
+                               pushes=None if pushes is None else np.asarray(pushes, dtype=np.float64))
         points = arrays["points"]
         if columns.free_dofs.size and (columns.free_dofs[0] < 0 or columns.free_dofs[-1] >= 3 * points.shape[0]):
             raise ParameterError("free dofs outside the mesh")
