@@ -100,6 +100,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--patch-nodes", type=int, default=None, metavar="N",
                    help=f"[count] with --patched: nearest free surface nodes per patch basis, 4 modes each "
                         f"(default: {DEFAULT_M_NODES})")
+    g.add_argument("--patch-push-n", type=float, default=None, metavar="N",
+                   help="[N] with --patched: add to every patch node's columns the full model's states of a "
+                        "force-controlled push of this force (its 0.4 and 1.0 ramp records; one full solve per "
+                        "node on Dask, resumable; 1.2 is the measured choice, with --tau 0.001; default: none)")
     g.add_argument("--ship", action="store_true",
                    help="[flag] with --reduce: also copy the model into the package as the shipped real-time "
                         "liver of --level (with --patched: the shipped patched model, written as a version 5 file "
@@ -225,15 +229,18 @@ def _run_probe(args: argparse.Namespace) -> int:
 
 
 def _patched_options_given(args: argparse.Namespace) -> bool:
-    return bool(args.patched or args.patch_spacing_mm is not None or args.patch_nodes is not None)
+    return bool(args.patched or args.patch_spacing_mm is not None or args.patch_nodes is not None
+                or args.patch_push_n is not None)
 
 
 def _check_patched_options(args: argparse.Namespace) -> None:
     """The --patched options' combinations, refused with the fix before any training."""
     from viscera.cli import CliError
 
-    if (args.patch_spacing_mm is not None or args.patch_nodes is not None) and not args.patched:
-        raise CliError("--patch-spacing-mm and --patch-nodes set the patched model", hint="add --patched")
+    if (args.patch_spacing_mm is not None or args.patch_nodes is not None or args.patch_push_n is not None) \
+            and not args.patched:
+        raise CliError("--patch-spacing-mm, --patch-nodes and --patch-push-n set the patched model",
+                       hint="add --patched")
     if args.patched and not args.reduce:
         raise CliError("--patched chooses the model --reduce builds", hint="add --reduce")
     if args.patched and args.modes is not None:
@@ -241,15 +248,17 @@ def _check_patched_options(args: argparse.Namespace) -> None:
                        hint="drop --modes, or set --patch-nodes")
     if args.patched:  # the parameters' own checks, before the training
         import viscera as vc
+        from viscera.rom.patch_training import ForcePushes
         from viscera.rom.patched import PatchParameters
 
         try:
             PatchParameters(spacing_m=1e-3 * (args.patch_spacing_mm if args.patch_spacing_mm is not None
                                               else 1e3 * DEFAULT_SPACING_M),
-                            m_nodes=args.patch_nodes if args.patch_nodes is not None else DEFAULT_M_NODES)
+                            m_nodes=args.patch_nodes if args.patch_nodes is not None else DEFAULT_M_NODES,
+                            push_columns=None if args.patch_push_n is None else ForcePushes(args.patch_push_n))
         except vc.ParameterError as e:
             raise CliError(str(e), hint="--patch-spacing-mm is a positive length in mm, --patch-nodes a count "
-                                        ">= 1") from None
+                                        ">= 1, --patch-push-n a positive force in N") from None
 
 
 def _reduce_probe(args: argparse.Namespace, problem, design) -> None:
@@ -267,7 +276,8 @@ def _reduce_probe(args: argparse.Namespace, problem, design) -> None:
                                    scheduler=args.scheduler, n_workers=args.workers, patched=args.patched,
                                    patch_spacing_m=1e-3 * (args.patch_spacing_mm if args.patch_spacing_mm is not None
                                                            else 1e3 * DEFAULT_SPACING_M),
-                                   patch_nodes=args.patch_nodes if args.patch_nodes is not None else DEFAULT_M_NODES)
+                                   patch_nodes=args.patch_nodes if args.patch_nodes is not None else DEFAULT_M_NODES,
+                                   patch_push_force_n=args.patch_push_n if args.patched else None)
     except vc.ParameterError as e:
         raise CliError(str(e), hint="--modes >= 1, 0 < --tau < 1, --patch-spacing-mm (mm) > 0 and --patch-nodes "
                                     ">= 1") from None

@@ -37,6 +37,15 @@ internal-force assemblies per node), so the file may keep only per column a fing
 loading solves them again with the build's own :func:`solve_patch_columns`, checks them against
 the fingerprint within :data:`COLUMN_MATCH_TOL` and caches them (the ECSW weights depend only on
 each basis's span, so round-off in the columns leaves them valid).
+
+**Push columns** (``PatchParameters.push_columns``, :class:`~viscera.rom.patch_training.ForcePushes`):
+each used node's columns may also hold the full model's states of a force-controlled push at the
+node (the 0.4 and 1.0 ramp records of a 1.2 N push: finite-strain equilibria, which free the
+basis of its volumetric locking; docs/local-bases.md). They are solved on Dask with progress and
+a checkpoint in the cache folder next to the parts
+(:func:`~viscera.rom.patch_training.solve_push_columns`), appended to each patch basis after its
+static columns (:func:`~viscera.rom.patch_training.extend_basis`), and, being 700 nonlinear
+solves at level -1, stored in the file (version 6: float32) rather than recomputed at load.
 """
 
 from __future__ import annotations
