@@ -1180,7 +1180,8 @@ def write_shipped_model(model_path: str | Path, level: int, results: dict[str, A
     records its sha256, size, error check calibration and build settings in the manifest (how the
     shipped file is regenerated; run on purpose only). A hyper-reduced model is copied as
     ``directory/liver_l{level}.vrom`` (section ``models``); a patched one is written as version 5
-    (columns recomputed at load, :meth:`ReducedModel.save`) to ``liver_patched_l{level}.vrom``
+    (columns recomputed at load, :meth:`ReducedModel.save`; version 6 with its full-model push
+    columns stored) to ``liver_patched_l{level}.vrom``
     (section ``patched_models``), its columns also cached in ``columns_cache_dir`` if given.
     Refuses a file above :data:`SHIPPED_MAX_BYTES` and a hyper or patched model without its
     error check calibration (:func:`calibrate_saved_model` adds it). Returns the manifest entry."""
@@ -1211,6 +1212,9 @@ def write_shipped_model(model_path: str | Path, level: int, results: dict[str, A
     tmp.replace(directory / name)
     prov = model.provenance
     patched = " --patched" if model.operator == "patched" else ""
+    push = ((model.patched or {}).get("parameters") or {}).get("push_columns") if model.operator == "patched" else None
+    if push:  # the options of the push columns and the per-patch tolerance they are measured with
+        patched += f" --patch-push-n {push['force_n']:g} --tau {float((prov.get('config') or {}).get('tau', 0.01)):g}"
     entry = {
         "file": name,
         "sha256": hashlib.sha256((directory / name).read_bytes()).hexdigest(),
