@@ -184,10 +184,28 @@ fn the_loop_runs_a_patched_model_with_its_error_check() {
             && s.check.reading.is_some_and(|c| c.contact && c.state_seq > s0)
             && !s.check.pending
     });
-    // a held elastic-ish press: take a reading of a settled state (steps after the target was applied)
+    // A reading is the check of a state a few steps older than the latest (how many depends on
+    // the machine's load, and the held press relaxes in between): keep the snapshots seen while
+    // waiting, and compare a reading with the offline check of the very state it checked.
     let (checks0, _) = lp.error_check_counts();
-    until("three more checks", || lp.error_check_counts().0 >= checks0 + 3);
-    let s = lp.snapshot();
+    let mut seen = std::collections::HashMap::new();
+    let mut matched = None;
+    until("a check of a state seen in a snapshot", || {
+        let s = lp.snapshot();
+        let reading = s.check.reading.filter(|c| c.contact && c.state_seq > s0);
+        seen.insert(s.seq, s.clone());
+        if lp.error_check_counts().0 >= checks0 + 1 {
+            if let Some(c) = reading {
+                if let Some(at) = seen.get(&c.state_seq) {
+                    matched = Some((c, at.clone(), s));
+                    return true;
+                }
+            }
+        }
+        seen.retain(|&q, _| q + 5000 > s.seq);
+        false
+    });
+    let (reading, at, s) = matched.unwrap();
     lp.stop();
     assert_eq!(s.patch, Some(1));
     assert_eq!(
@@ -197,25 +215,20 @@ fn the_loop_runs_a_patched_model_with_its_error_check() {
     assert_eq!(s.xi.len(), rt.patch(1).n_modes());
     assert!(s.probe_force[2] > 0.0 && s.contacts > 0, "{:?}", s.probe_force);
     assert_eq!(s.haptic_force, s.probe_force, "no switch: the model's force");
-    let reading = s.check.reading.unwrap();
     assert!(reading.relative.is_finite() && !reading.failed, "{reading:?}");
-    // the reading is the check of the snapshot's active patch's state u = V_1 xi (a state a few
-    // steps older than the snapshot's: the held press relaxes little in between)
+    // the reading is the check of the active patch's state u = V_1 xi at step `state_seq`
     let mut u = vec![0.0; 3 * rt.n_nodes()];
-    lp.runtime().displacement_of(s.patch, &s.xi, &mut u).unwrap();
+    lp.runtime().displacement_of(at.patch, &at.xi, &mut u).unwrap();
     let loads = CheckLoads {
-        probe: s.applied_probe,
+        probe: at.applied_probe,
         ..Default::default()
     };
     let offline = check.estimate(&u, &loads).unwrap().relative;
-    eprintln!(
-        "loop reading {} of step {} against the offline check {offline} of step {}",
-        reading.relative, reading.state_seq, s.seq
-    );
     assert!(
-        (reading.relative - offline).abs() <= 0.05 * offline,
-        "loop reading {} against the offline check {offline}",
-        reading.relative
+        (reading.relative - offline).abs() <= 1e-6 * offline,
+        "loop reading {} of step {} against the offline check {offline} of the same state",
+        reading.relative,
+        reading.state_seq
     );
     assert!(offline > 0.0 && offline.is_finite());
     lp.reset();
