@@ -194,7 +194,7 @@ fn the_loop_runs_a_patched_model_with_its_error_check() {
         let s = lp.snapshot();
         let reading = s.check.reading.filter(|c| c.contact && c.state_seq > s0);
         seen.insert(s.seq, s.clone());
-        if lp.error_check_counts().0 >= checks0 + 1 {
+        if lp.error_check_counts().0 > checks0 {
             if let Some(c) = reading {
                 if let Some(at) = seen.get(&c.state_seq) {
                     matched = Some((c, at.clone(), s));
