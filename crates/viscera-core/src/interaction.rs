@@ -113,7 +113,7 @@ impl ProbeContact {
 
     /// The contact at the positions of `state` with the boundary triangles of the mesh whose
     /// three nodes are all in `nodes`, without those whose three nodes are all fixed
-    /// ([`local_touchable_triangles`]: the touchable surface, the one the real-time runtimes and
+    /// (the touchable surface, the one the real-time runtimes and
     /// the error check see, so a probe is never pushed by the organ's support).
     ///
     /// Errors: an invalid probe, a state of another model, a node out of range or listed twice,
