@@ -1315,20 +1315,24 @@ mod tests {
         }
     }
 
+    /// Deterministic uniform numbers in [-1, 1) from `seed` (xorshift64*: no dependency, the
+    /// same sequence on every machine).
+    fn uniform_numbers(mut seed: u64) -> impl FnMut() -> f64 {
+        move || {
+            seed ^= seed >> 12;
+            seed ^= seed << 25;
+            seed ^= seed >> 27;
+            (seed.wrapping_mul(0x2545_f491_4f6c_dd1d) >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
+        }
+    }
+
     /// On random states (displacements up to 20 % of the element size, random history
     /// stresses and viscous factors), the batched kernel (upper blocks mirrored, the law's lanes
     /// form with its Newton inverse cube root) agrees with the per-element reference kernel to
     /// 1e-12 of each quantity's largest magnitude, for both laws and both elements.
     #[test]
     fn batched_kernel_matches_reference_on_random_states() {
-        let mut seed = 0x2545_f491_4f6c_dd1du64;
-        let mut uniform = move || {
-            // xorshift64*: deterministic, no dependency.
-            seed ^= seed >> 12;
-            seed ^= seed << 25;
-            seed ^= seed >> 27;
-            (seed.wrapping_mul(0x2545_f491_4f6c_dd1d) >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
-        };
+        let mut uniform = uniform_numbers(0x2545_f491_4f6c_dd1d);
         let close = |a: &[f64], b: &[f64]| close_to(a, b, 1e-12);
         for law in batch_test_laws() {
             for kind in [ElementKind::Tet4, ElementKind::Tet4Anp] {
@@ -1370,14 +1374,7 @@ mod tests {
     /// assembled tangent to 1e-12.
     #[test]
     fn solver_form_on_element_pattern_matches_model_pattern() {
-        let mut seed = 0x9e37_79b9_7f4a_7c15u64;
-        let mut uniform = move || {
-            // xorshift64*, as above.
-            seed ^= seed >> 12;
-            seed ^= seed << 25;
-            seed ^= seed >> 27;
-            (seed.wrapping_mul(0x2545_f491_4f6c_dd1d) >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
-        };
+        let mut uniform = uniform_numbers(0x9e37_79b9_7f4a_7c15);
         let close = |a: &[f64], b: &[f64]| close_to(a, b, 1e-12);
         for law in batch_test_laws() {
             let mesh = TetMesh::box_grid([4, 3, 2], [0.02, 0.015, 0.01]).unwrap();

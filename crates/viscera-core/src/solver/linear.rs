@@ -956,6 +956,12 @@ mod tests {
         }
         let fixed: Vec<usize> = (0..points.len()).filter(|&a| points[a][0] < 0.02).collect();
         let mesh = TetMesh::new(points, kept).unwrap();
+        sagging(mesh, fixed)
+    }
+
+    /// `mesh` of compressible neo-Hookean (E = 5 kPa, nu = 0.3), `fixed` held, under gravity
+    /// (the liver_static problem's law and load).
+    fn sagging(mesh: TetMesh, fixed: Vec<usize>) -> Model {
         let material = Arc::new(CompressibleNeoHookean::from_young_poisson(5000.0, 0.3).unwrap());
         Model::builder(mesh, material)
             .fix(fixed)
@@ -973,15 +979,7 @@ mod tests {
         let fixed: Vec<usize> = (0..mesh.points().len())
             .filter(|&a| mesh.points()[a][0] < 1e-9)
             .collect();
-        let material = Arc::new(CompressibleNeoHookean::from_young_poisson(5000.0, 0.3).unwrap());
-        Model::builder(mesh, material)
-            .fix(fixed)
-            .load(Load::BodyForce {
-                density: [0.0, 0.0, -9810.0],
-                time: TimeFunction::Constant,
-            })
-            .build()
-            .unwrap()
+        sagging(mesh, fixed)
     }
 
     /// |K x - b| / |b| with K the lower triangle `lower` on `fp`.
