@@ -436,8 +436,7 @@ impl AugmentedSolver {
     /// node-graph AMD's 11.3 M and 9.5e9 (the (4/3)^3 = 2.37 x of tet4's 4.0e9 for four
     /// unknowns per node instead of three) and nested dissection's 9.7 M and 6.1e9.
     fn node_graph(&self) -> NodeGraph {
-        let (nf, np) = (self.nf, self.np);
-        let n = nf + np;
+        let nf = self.nf;
         let node_of = |x: usize| {
             if x < nf {
                 self.free_node[x]
@@ -445,39 +444,7 @@ impl AugmentedSolver {
                 self.p_node[x - nf]
             }
         };
-        // Active nodes (with an unknown), numbered in order of appearance.
-        let n_nodes = self.free_node.iter().chain(&self.p_node).max().map_or(0, |m| m + 1);
-        let mut active = vec![usize::MAX; n_nodes];
-        let mut members: Vec<Vec<usize>> = Vec::new();
-        for x in 0..n {
-            let a = node_of(x);
-            if active[a] == usize::MAX {
-                active[a] = members.len();
-                members.push(Vec::new());
-            }
-            members[active[a]].push(x);
-        }
-        // Node adjacency (both triangles), from the augmented pattern.
-        let mut lists: Vec<Vec<usize>> = vec![Vec::new(); members.len()];
-        for j in 0..n {
-            let cj = active[node_of(j)];
-            for &i in &self.row_idx[self.col_ptr[j]..self.col_ptr[j + 1]] {
-                let ci = active[node_of(i)];
-                if ci != cj {
-                    lists[cj].push(ci);
-                    lists[ci].push(cj);
-                }
-            }
-        }
-        let mut ptr = vec![0usize];
-        let mut adj = Vec::new();
-        for list in &mut lists {
-            list.sort_unstable();
-            list.dedup();
-            adj.extend_from_slice(list);
-            ptr.push(adj.len());
-        }
-        NodeGraph { members, ptr, adj }
+        NodeGraph::of_pattern(nf + self.np, node_of, &self.col_ptr, &self.row_idx)
     }
 
     /// Numeric LDL^T of the current values; false on a zero pivot or a non-finite factor.

@@ -68,26 +68,32 @@ pub(crate) struct NodeGraph {
 impl NodeGraph {
     /// Builds the node graph of `fp` (a free dof d belongs to node d / 3 of the mesh).
     pub(crate) fn new(fp: &FreePattern) -> Self {
-        let n = fp.n();
-        let n_mesh_nodes = fp.free.iter().map(|&d| d / 3 + 1).max().unwrap_or(0);
+        Self::of_pattern(fp.n(), |i| fp.free[i] / 3, &fp.col_ptr, &fp.row_idx)
+    }
+
+    /// Builds the node graph of `n` unknowns, unknown x belonging to mesh node `node_of(x)`,
+    /// whose couplings are the compressed-column pattern (`col_ptr`, `row_idx`; one triangle or
+    /// both): the nodes with an unknown are numbered in order of appearance.
+    pub(crate) fn of_pattern(n: usize, node_of: impl Fn(usize) -> usize, col_ptr: &[usize], row_idx: &[usize]) -> Self {
+        let n_mesh_nodes = (0..n).map(|x| node_of(x) + 1).max().unwrap_or(0);
         let mut active = vec![usize::MAX; n_mesh_nodes];
         let mut members: Vec<Vec<usize>> = Vec::new();
-        let mut node_of = vec![0usize; n];
-        for (i, &d) in fp.free.iter().enumerate() {
-            let a = d / 3;
+        let mut local = vec![0usize; n];
+        for x in 0..n {
+            let a = node_of(x);
             if active[a] == usize::MAX {
                 active[a] = members.len();
                 members.push(Vec::new());
             }
-            members[active[a]].push(i);
-            node_of[i] = active[a];
+            members[active[a]].push(x);
+            local[x] = active[a];
         }
         let m = members.len();
         let mut lists: Vec<Vec<usize>> = vec![Vec::new(); m];
         for j in 0..n {
-            let cj = node_of[j];
-            for &i in &fp.row_idx[fp.col_ptr[j]..fp.col_ptr[j + 1]] {
-                let ci = node_of[i];
+            let cj = local[j];
+            for &i in &row_idx[col_ptr[j]..col_ptr[j + 1]] {
+                let ci = local[i];
                 if ci != cj {
                     lists[cj].push(ci);
                     lists[ci].push(cj);
