@@ -94,7 +94,11 @@ def test_forming_the_bases_at_load_shows_progress(built, capsys):
 
 def test_the_compact_file_steps_as_the_model_in_memory(built, problem):
     """A saved and loaded patched model answers as the built one (the build's bases, ECSW weights
-    fitted with them) to round-off, at every patch and across switches."""
+    fitted with them) at every patch and across switches, to well within the reduced Newton's
+    tolerance: the loaded bases are formed again from the columns and agree to round-off, which
+    BLAS's blocking (its thread count) changes, and the Newton iterates carry that round-off up to
+    their 1e-10 relative residual (1.8e-10 in xi seen with one BLAS thread), so 1e-8, far below
+    what a wrong column or weight gives (order 1)."""
     from viscera.rom.design import vertex_normals
 
     model, path, _ = built
@@ -112,12 +116,12 @@ def test_the_compact_file_steps_as_the_model_in_memory(built, problem):
             assert s["patch"] == t["patch"] and s["switched"] == t["switched"]
             patches.add(s["patch"])
             f = np.asarray(s["probe_force"])
-            assert np.linalg.norm(np.asarray(t["probe_force"]) - f) <= 1e-10 * max(np.linalg.norm(f), 1e-12)
-            assert np.linalg.norm(b.xi - a.xi) <= 1e-10 * max(np.linalg.norm(a.xi), 1e-30)
+            assert np.linalg.norm(np.asarray(t["probe_force"]) - f) <= 1e-8 * max(np.linalg.norm(f), 1e-12)
+            assert np.linalg.norm(b.xi - a.xi) <= 1e-8 * max(np.linalg.norm(a.xi), 1e-30)
         assert np.linalg.norm(f) > 0
     assert patches == set(range(model.n_patches))
     ua, ub = a_rt.displacement(a), b_rt.displacement(b)
-    assert np.linalg.norm(ub - ua) <= 1e-10 * np.linalg.norm(ua)
+    assert np.linalg.norm(ub - ua) <= 1e-8 * np.linalg.norm(ua)
 
 
 def test_a_version_3_file_with_whole_bases_still_loads(built, problem, tmp_path):
@@ -397,8 +401,8 @@ def _assert_same_steps(model, back, problem) -> None:
             s, t = a_rt.step(a, pos, 0.02, stiffness=k), b_rt.step(b, pos, 0.02, stiffness=k)
             assert s["patch"] == t["patch"]
             f = np.asarray(s["probe_force"])
-            assert np.linalg.norm(np.asarray(t["probe_force"]) - f) <= 1e-10 * max(np.linalg.norm(f), 1e-12)
-            assert np.linalg.norm(b.xi - a.xi) <= 1e-10 * max(np.linalg.norm(a.xi), 1e-30)
+            assert np.linalg.norm(np.asarray(t["probe_force"]) - f) <= 1e-8 * max(np.linalg.norm(f), 1e-12)
+            assert np.linalg.norm(b.xi - a.xi) <= 1e-8 * max(np.linalg.norm(a.xi), 1e-30)
         assert np.linalg.norm(f) > 0  # the deepest press loads the organ
 
 
