@@ -363,9 +363,10 @@ class ReducedModel:
         """
         return np.unique(np.asarray(self.surface_triangles, dtype=np.int64))
 
-    def runtime(self):
+    def runtime(self, progress: bool = False):
         """The native real-time loop, ``viscera._core.ReducedRuntime``, built from this model on
-        :meth:`runtime_nodes`.
+        :meth:`runtime_nodes`; ``progress``: a bar with time left on stderr while a patched
+        model's patch operators are built (about a minute for the shipped level -1 model).
 
         The per-surface-node creep terms ``(s, K, 2)`` come from the nearest recorded creep node
         (all zero, i.e. no creep, without a creep table).
@@ -380,7 +381,7 @@ class ReducedModel:
         if self.operator == "hyper":
             return self._hyper_runtime(nodes)
         if self.operator == "patched":
-            return self._patched_runtime(nodes)
+            return self._patched_runtime(nodes, progress=progress)
         if self.creep is not None:
             terms = self.creep.terms_for(nodes, self.points)
         else:
@@ -428,13 +429,18 @@ class ReducedModel:
                                     np.asarray(p["nodes"][no[k]:no[k + 1]], np.int64),
                                     np.asarray(p["node_weights"][no[k]:no[k + 1]], np.float64))
 
-    def _patched_runtime(self, nodes: NDArray[np.int64], only: int | None = None):
+    def _patched_runtime(self, nodes: NDArray[np.int64], only: int | None = None, progress: bool = False):
         from viscera._core import PatchedRuntime
+        from viscera.progress import progress as bar_of
 
         p = self.patched or {}
         model = self.full_model()
         ks = range(self.n_patches) if only is None else [only]
-        patches = [self._patch_runtime(model, nodes, k) for k in ks]
+        patches = []
+        with bar_of(len(ks), "patched: real-time patch operators", "patch", enabled=progress) as bar:
+            for k in ks:
+                patches.append(self._patch_runtime(model, nodes, k))
+                bar.update(1)
         if only is not None:
             return PatchedRuntime(patches, np.asarray(p["centres"], np.float64)[[only]], float(p["spacing_m"]), [[]],
                                   float(p.get("hysteresis", 0.25)))

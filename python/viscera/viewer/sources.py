@@ -171,8 +171,9 @@ def reduced_runtime(model: Any) -> Any:
     """``viscera._core.ReducedRuntime`` of a loaded ``ReducedModel`` (``ReducedModel.runtime()``:
     on every surface-triangle node, free and fixed, with each node's creep terms from the nearest
     recorded creep node); for a patched model (``operator == "patched"``) its
-    ``viscera._core.PatchedRuntime``, which the loop steps the same way."""
-    return model.runtime()
+    ``viscera._core.PatchedRuntime``, which the loop steps the same way (built with a bar and
+    the time left: a minute or more for a patched model)."""
+    return model.runtime(progress=True)
 
 
 def full_problem(model: Any) -> Any:
