@@ -1326,6 +1326,20 @@ mod tests {
         }
     }
 
+    /// A random state of `model` from `uniform`: displacements up to 1 mm, symmetric history
+    /// stresses up to 600 Pa per entry and a viscous factor in [0.5, 1).
+    fn random_state(model: &Model, uniform: &mut impl FnMut() -> f64) -> (Vec<f64>, Vec<Mat3>, f64) {
+        let u: Vec<f64> = (0..model.n_dofs()).map(|_| 1e-3 * uniform()).collect();
+        let s_hist: Vec<Mat3> = (0..model.mesh.n_tets())
+            .map(|_| {
+                let a = Mat3::from_fn(|_, _| 300.0 * uniform());
+                a + a.transpose()
+            })
+            .collect();
+        let gamma = 0.5 + 0.5 * uniform().abs();
+        (u, s_hist, gamma)
+    }
+
     /// On random states (displacements up to 20 % of the element size, random history
     /// stresses and viscous factors), the batched kernel (upper blocks mirrored, the law's lanes
     /// form with its Newton inverse cube root) agrees with the per-element reference kernel to
@@ -1339,14 +1353,7 @@ mod tests {
                 let (model, _, _) = setup(law.clone(), kind);
                 for _ in 0..5 {
                     // The box's elements are about 5 mm: displacements up to 1 mm.
-                    let u: Vec<f64> = (0..model.n_dofs()).map(|_| 1e-3 * uniform()).collect();
-                    let s_hist: Vec<Mat3> = (0..model.mesh.n_tets())
-                        .map(|_| {
-                            let a = Mat3::from_fn(|_, _| 300.0 * uniform());
-                            a + a.transpose()
-                        })
-                        .collect();
-                    let gamma = 0.5 + 0.5 * uniform().abs();
+                    let (u, s_hist, gamma) = random_state(&model, &mut uniform);
                     for visc in [None, Some(Visc { gamma, s_hist: &s_hist })] {
                         let (mut a, mut b) = (Evaluation::default(), Evaluation::default());
                         evaluate_with(&model, &u, visc, true, 0.0, &mut a, true, TangentForm::Assembled).unwrap();
@@ -1391,14 +1398,7 @@ mod tests {
             let mut in_ring1 = vec![false; model.pattern.nnz()];
             anp.elem_to_model.iter().for_each(|&m| in_ring1[m] = true);
             for _ in 0..4 {
-                let u: Vec<f64> = (0..model.n_dofs()).map(|_| 1e-3 * uniform()).collect();
-                let s_hist: Vec<Mat3> = (0..model.mesh.n_tets())
-                    .map(|_| {
-                        let a = Mat3::from_fn(|_, _| 300.0 * uniform());
-                        a + a.transpose()
-                    })
-                    .collect();
-                let gamma = 0.5 + 0.5 * uniform().abs();
+                let (u, s_hist, gamma) = random_state(&model, &mut uniform);
                 for visc in [None, Some(Visc { gamma, s_hist: &s_hist })] {
                     let (mut new, mut old, mut full) =
                         (Evaluation::default(), Evaluation::default(), Evaluation::default());
