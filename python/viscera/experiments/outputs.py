@@ -56,6 +56,14 @@ def write_atomic(path: str | Path, data: bytes | str) -> Path:
     return path
 
 
+def write_npz_atomic(path: str | Path, **arrays: Any) -> Path:
+    """``np.savez`` of ``arrays`` to ``path`` through :func:`write_atomic` (a checkpoint read back
+    after an interrupt is the old one or the new one, never half)."""
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return write_atomic(path, buf.getvalue())
+
+
 # ----------------------------------------------------------------------------------------------
 # Histories
 

@@ -41,7 +41,6 @@ checkpoint every :data:`PUSHES_CHECKPOINT_S` (an interrupted build solves only t
 
 from __future__ import annotations
 
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -358,11 +357,11 @@ def solve_push_columns(problem: OrganProblem, nodes: NDArray[np.int64], pushes: 
     def save() -> None:
         if path is None or not done:
             return
+        from viscera.experiments.outputs import write_npz_atomic
+
         have = np.array(sorted(done), dtype=np.int64)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.npz")
         path.parent.mkdir(parents=True, exist_ok=True)
-        np.savez(tmp, nodes=have, columns=np.hstack([done[int(a)] for a in have]), tag=np.str_(tag))
-        os.replace(tmp, path)  # atomic
+        write_npz_atomic(path, nodes=have, columns=np.hstack([done[int(a)] for a in have]), tag=np.str_(tag))
 
     todo = [int(a) for a in nodes if int(a) not in done]
     if todo:

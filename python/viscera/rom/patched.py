@@ -557,10 +557,10 @@ def _patch_columns(problem: OrganProblem, centres: NDArray[np.int64], patch_node
         return all_nodes[order], R2, D2
 
     def write(nodes: NDArray[np.int64], R2: NDArray[np.float64], D2: NDArray[np.float64]) -> None:
-        tmp = path.with_suffix(".tmp.npz")
-        np.savez(tmp, nodes=nodes, free_dofs=free, responses=R2, derivatives=D2,
-                 derivative_min_j=np.float64(lb.DERIVATIVE_MIN_J))
-        os.replace(tmp, path)  # atomic
+        from viscera.experiments.outputs import write_npz_atomic
+
+        write_npz_atomic(path, nodes=nodes, free_dofs=free, responses=R2, derivatives=D2,
+                         derivative_min_j=np.float64(lb.DERIVATIVE_MIN_J))
 
     if missing.size:
         # what is solved is kept every RESPONSES_CHECKPOINT_S: an interrupted build resumes there
